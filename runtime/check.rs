@@ -1,0 +1,1 @@
+//! `flashvla check`: every kernel against its CPU twin at realistic shapes.

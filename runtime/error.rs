@@ -1,0 +1,43 @@
+//! The one error type of the crate. Every fallible public function returns [`Result`].
+
+use std::fmt;
+
+/// Everything that can go wrong in flashvla, with enough context to act on.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// No GPU adapter matched (or none exists). The message says how to get one.
+    #[error("no GPU adapter available: {0}")]
+    NoAdapter(String),
+    /// The adapter exists but the device could not be created with what we asked for.
+    #[error("could not open the GPU device: {0}")]
+    Device(String),
+    /// A kernel launch was refused before reaching the GPU: shapes, dtypes, sizes or limits.
+    #[error("kernel `{kernel}`: {message}")]
+    Launch {
+        kernel: &'static str,
+        message: String,
+    },
+    /// wgpu reported a validation or out-of-memory error for an operation.
+    #[error("GPU error during {context}: {message}")]
+    Gpu { context: String, message: String },
+    /// A shader failed to parse or validate (a bug in flashvla, reported rather than panicking).
+    #[error("shader `{name}` is invalid: {message}")]
+    Shader { name: String, message: String },
+    /// Invalid input data (NaN/Inf, out-of-range ids, wrong lengths...).
+    #[error("invalid input: {0}")]
+    Input(String),
+    #[error("I/O error: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// A launch error for `kernel`, with a formatted message.
+    pub fn launch(kernel: &'static str, message: impl fmt::Display) -> Self {
+        Error::Launch {
+            kernel,
+            message: message.to_string(),
+        }
+    }
+}

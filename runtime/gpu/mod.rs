@@ -1,0 +1,339 @@
+//! Device bring-up: choose an adapter, request what the kernels can use, remember what was granted.
+//!
+//! Optional features (`SHADER_F16`, `SUBGROUP`, `TIMESTAMP_QUERY`) are requested only when the adapter
+//! offers them; every kernel has a path that works without them, and [`Caps`] tells launchers which
+//! path they may take.
+
+mod tensor;
+
+pub use tensor::{DType, Tensor};
+
+use crate::error::{Error, Result};
+use crate::kernels::Dispatch;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// How to pick an adapter. [`GpuOptions::from_env`] reads `FLASHVLA_ADAPTER` and `FLASHVLA_BACKEND`.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Case-insensitive substring of the adapter name that must match.
+    pub adapter: Option<String>,
+    /// Restrict to one backend: vulkan, metal, dx12 or gl.
+    pub backend: Option<String>,
+}
+
+impl GpuOptions {
+    pub fn from_env() -> Self {
+        GpuOptions {
+            adapter: std::env::var("FLASHVLA_ADAPTER")
+                .ok()
+                .filter(|s| !s.is_empty()),
+            backend: std::env::var("FLASHVLA_BACKEND")
+                .ok()
+                .filter(|s| !s.is_empty()),
+        }
+    }
+}
+
+/// What the device was granted, in the form launchers need.
+#[derive(Clone, Debug)]
+pub struct Caps {
+    pub f16: bool,
+    pub subgroup: bool,
+    pub timestamp: bool,
+    pub subgroup_min_size: u32,
+    pub subgroup_max_size: u32,
+    pub max_storage_binding: u64,
+    pub max_workgroup_storage: u32,
+    pub max_invocations: u32,
+    pub max_workgroups_per_dim: u32,
+    pub min_storage_offset_alignment: u32,
+    /// A CPU rasteriser (lavapipe, WARP, SwiftShader): prefer barrier-free kernels.
+    pub is_cpu: bool,
+}
+
+/// An open device and everything the kernels share: queue, pipeline cache, dummy buffers.
+pub struct Gpu {
+    pub adapter: wgpu::Adapter,
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub caps: Caps,
+    pub(crate) pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
+    pub(crate) layouts: Mutex<HashMap<String, Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
+    /// A small zeroed storage buffer bound where a kernel's optional input is absent.
+    pub(crate) dummy: wgpu::Buffer,
+}
+
+fn parse_backend(name: &str) -> Result<wgpu::Backends> {
+    match name.to_ascii_lowercase().as_str() {
+        "vulkan" | "vk" => Ok(wgpu::Backends::VULKAN),
+        "metal" => Ok(wgpu::Backends::METAL),
+        "dx12" | "d3d12" => Ok(wgpu::Backends::DX12),
+        "gl" | "gles" | "opengl" => Ok(wgpu::Backends::GL),
+        other => Err(Error::NoAdapter(format!(
+            "FLASHVLA_BACKEND={other} is not one of vulkan, metal, dx12, gl"
+        ))),
+    }
+}
+
+fn instance(backends: wgpu::Backends) -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends,
+        flags: wgpu::InstanceFlags::from_env_or_default(),
+        ..wgpu::InstanceDescriptor::new_without_display_handle()
+    })
+}
+
+const HOW_TO_GET_ONE: &str = "install a GPU driver with Vulkan, Metal, DX12 or GL support; on a machine \
+without a GPU, install Mesa's software Vulkan device (`apt-get install mesa-vulkan-drivers`, lavapipe)";
+
+/// Higher is preferred when no adapter is named: discrete > integrated > virtual > cpu > other.
+fn type_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 4,
+        wgpu::DeviceType::IntegratedGpu => 3,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 1,
+        wgpu::DeviceType::Other => 0,
+    }
+}
+
+/// Features flashvla uses when offered.
+pub fn wanted_features() -> wgpu::Features {
+    wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY
+}
+
+/// One line of `flashvla info`.
+pub struct AdapterReport {
+    pub info: wgpu::AdapterInfo,
+    pub features: wgpu::Features,
+    pub limits: wgpu::Limits,
+}
+
+impl Gpu {
+    /// Every adapter wgpu can see, for `flashvla info`.
+    pub fn list_adapters(opts: &GpuOptions) -> Result<Vec<AdapterReport>> {
+        let backends = match &opts.backend {
+            Some(b) => parse_backend(b)?,
+            None => wgpu::Backends::all(),
+        };
+        let adapters = pollster::block_on(instance(backends).enumerate_adapters(backends));
+        Ok(adapters
+            .into_iter()
+            .map(|a| AdapterReport {
+                info: a.get_info(),
+                features: a.features(),
+                limits: a.limits(),
+            })
+            .collect())
+    }
+
+    /// Opens the adapter chosen by `FLASHVLA_ADAPTER` / `FLASHVLA_BACKEND` (default: the highest
+    /// performance adapter).
+    pub fn from_env() -> Result<Gpu> {
+        Gpu::new(&GpuOptions::from_env())
+    }
+
+    pub fn new(opts: &GpuOptions) -> Result<Gpu> {
+        // Without a named backend, look at the primary APIs first and fall back to GL only when
+        // they offer nothing (probing GL/EGL is slow and noisy on headless machines).
+        let (backends, adapters) = match &opts.backend {
+            Some(b) => {
+                let b = parse_backend(b)?;
+                (b, pollster::block_on(instance(b).enumerate_adapters(b)))
+            }
+            None => {
+                let p = wgpu::Backends::PRIMARY;
+                let found = pollster::block_on(instance(p).enumerate_adapters(p));
+                if found.is_empty() {
+                    let all = wgpu::Backends::all();
+                    (
+                        all,
+                        pollster::block_on(instance(all).enumerate_adapters(all)),
+                    )
+                } else {
+                    (p, found)
+                }
+            }
+        };
+        if adapters.is_empty() {
+            return Err(Error::NoAdapter(format!(
+                "wgpu found no adapter on backends {backends:?}; {HOW_TO_GET_ONE}"
+            )));
+        }
+        let seen: Vec<String> = adapters
+            .iter()
+            .map(|a| {
+                let i = a.get_info();
+                format!("{} ({:?})", i.name, i.backend)
+            })
+            .collect();
+        let mut candidates: Vec<wgpu::Adapter> = adapters
+            .into_iter()
+            .filter(|a| match &opts.adapter {
+                Some(want) => a
+                    .get_info()
+                    .name
+                    .to_ascii_lowercase()
+                    .contains(&want.to_ascii_lowercase()),
+                None => true,
+            })
+            // Compute needs storage buffers; downlevel GL adapters without them are useless here.
+            .filter(|a| {
+                a.get_downlevel_capabilities()
+                    .flags
+                    .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+            })
+            .collect();
+        if candidates.is_empty() {
+            return Err(Error::NoAdapter(match &opts.adapter {
+                Some(want) => format!(
+                    "no compute-capable adapter name contains {want:?} (FLASHVLA_ADAPTER); adapters seen: {}",
+                    seen.join(", ")
+                ),
+                None => format!(
+                    "no adapter supports compute shaders; adapters seen: {}; {HOW_TO_GET_ONE}",
+                    seen.join(", ")
+                ),
+            }));
+        }
+        // Stable choice: best device type, then Vulkan/Metal/DX12 before GL.
+        candidates.sort_by_key(|a| {
+            let i = a.get_info();
+            let backend_rank = match i.backend {
+                wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 1,
+                _ => 0,
+            };
+            std::cmp::Reverse((type_rank(i.device_type), backend_rank))
+        });
+        let adapter = candidates.swap_remove(0);
+        Gpu::open(adapter)
+    }
+
+    fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
+        let info = adapter.get_info();
+        let offered = adapter.features();
+        let features = offered & wanted_features();
+        let al = adapter.limits();
+        // Ask for what the adapter has where our kernels can use more than the defaults.
+        let limits = wgpu::Limits {
+            max_storage_buffer_binding_size: al.max_storage_buffer_binding_size,
+            max_buffer_size: al.max_buffer_size,
+            max_storage_buffers_per_shader_stage: al.max_storage_buffers_per_shader_stage.min(16),
+            max_compute_workgroup_storage_size: al.max_compute_workgroup_storage_size,
+            max_compute_invocations_per_workgroup: al.max_compute_invocations_per_workgroup,
+            max_compute_workgroup_size_x: al.max_compute_workgroup_size_x,
+            max_compute_workgroups_per_dimension: al.max_compute_workgroups_per_dimension,
+            ..wgpu::Limits::downlevel_defaults().using_resolution(al.clone())
+        };
+        let limits = wgpu::Limits {
+            max_bind_groups: 4,
+            ..limits
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("flashvla"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device(format!("{} ({:?}): {e}", info.name, info.backend)))?;
+        // Errors are caught with error scopes where they can happen; anything that escapes is
+        // logged instead of aborting the process (wgpu's default handler panics).
+        device.on_uncaptured_error(Arc::new(|e: wgpu::Error| {
+            eprintln!("flashvla: uncaptured GPU error: {e}");
+        }));
+        let granted = device.limits();
+        let caps = Caps {
+            f16: features.contains(wgpu::Features::SHADER_F16),
+            subgroup: features.contains(wgpu::Features::SUBGROUP),
+            timestamp: features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            subgroup_min_size: info.subgroup_min_size,
+            subgroup_max_size: info.subgroup_max_size,
+            max_storage_binding: granted.max_storage_buffer_binding_size as u64,
+            max_workgroup_storage: granted.max_compute_workgroup_storage_size,
+            max_invocations: granted.max_compute_invocations_per_workgroup,
+            max_workgroups_per_dim: granted.max_compute_workgroups_per_dimension,
+            min_storage_offset_alignment: granted.min_storage_buffer_offset_alignment,
+            is_cpu: info.device_type == wgpu::DeviceType::Cpu,
+        };
+        let dummy = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("flashvla dummy"),
+            size: 256,
+            usage: wgpu::BufferUsages::STORAGE,
+            mapped_at_creation: false,
+        });
+        Ok(Gpu {
+            adapter,
+            device,
+            queue,
+            info,
+            caps,
+            pipelines: Mutex::new(HashMap::new()),
+            layouts: Mutex::new(HashMap::new()),
+            dummy,
+        })
+    }
+
+    /// One line naming the adapter, for logs and bench headers.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} ({:?}, {:?}, driver {} {})",
+            self.info.name,
+            self.info.backend,
+            self.info.device_type,
+            self.info.driver,
+            self.info.driver_info
+        )
+    }
+
+    /// Runs `f` inside validation + out-of-memory error scopes and turns a captured error into
+    /// [`Error::Gpu`], so bad requests surface as errors instead of being logged and ignored.
+    pub(crate) fn scoped<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let val = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let v = pollster::block_on(val.pop());
+        let o = pollster::block_on(oom.pop());
+        match v.or(o) {
+            Some(e) => Err(Error::Gpu {
+                context: context.to_string(),
+                message: e.to_string(),
+            }),
+            None => Ok(out),
+        }
+    }
+
+    /// Encodes `dispatches` into one compute pass, submits once and waits for completion.
+    pub fn run(&self, dispatches: &[&Dispatch]) -> Result<()> {
+        self.scoped("run", || {
+            let mut enc = self
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+                for d in dispatches {
+                    d.encode(&mut pass);
+                }
+            }
+            self.queue.submit([enc.finish()])
+        })
+        .and_then(|idx| self.wait(idx))
+    }
+
+    /// Blocks until `submission` has finished on the GPU.
+    pub fn wait(&self, submission: wgpu::SubmissionIndex) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(submission),
+                timeout: None,
+            })
+            .map(|_| ())
+            .map_err(|e| Error::Gpu {
+                context: "waiting for the GPU".into(),
+                message: e.to_string(),
+            })
+    }
+}

@@ -1,0 +1,330 @@
+//! Packed linear `y = x·Wᵀ + b` with fused epilogues (`shaders/linear.wgsl`).
+//!
+//! Two paths: `tiled` (4×4 register blocks, barrier-free; many rows) and `small_m` (≤ 8 rows, the
+//! K loop split across lanes so each weight is read once). [`LinearPath::Auto`] picks by M.
+
+use super::{
+    build, expect_f32, grid, Access, Bind, Dispatch, LevelTable, LevelTableCpu, ShaderSpec,
+};
+use crate::error::{Error, Result};
+use crate::gpu::{DType, Gpu, Tensor};
+
+const KERNEL: &str = "linear";
+const LAYOUT: &[Access] = &[
+    Access::Uniform,
+    Access::Read,      // x
+    Access::Read,      // w
+    Access::Read,      // bias
+    Access::Read,      // gate table
+    Access::Read,      // levels
+    Access::ReadWrite, // out
+];
+
+/// What happens to `acc = x·wᵀ + b` before it is stored in `out[m, n]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Epilogue {
+    /// `out = acc`
+    None,
+    /// `out = gelu_tanh(acc)`
+    GeluTanh,
+    /// `out = silu(acc)`
+    Silu,
+    /// `out = gelu_tanh(gate) · up`, W packed as `[gate rows; up rows]` (2N rows).
+    GeGlu,
+    /// `out = silu(gate) · up`, W packed as `[gate rows; up rows]` (2N rows).
+    SwiGlu,
+    /// `out += acc` (the residual stream is updated in place).
+    Residual,
+    /// `out += gate[level(m), n] · acc` (π0.5 adaRMS gated residual).
+    GatedResidual,
+}
+
+impl Epilogue {
+    pub const ALL: [Epilogue; 7] = [
+        Epilogue::None,
+        Epilogue::GeluTanh,
+        Epilogue::Silu,
+        Epilogue::GeGlu,
+        Epilogue::SwiGlu,
+        Epilogue::Residual,
+        Epilogue::GatedResidual,
+    ];
+    fn code(self) -> u32 {
+        self as u32
+    }
+    pub fn is_glu(self) -> bool {
+        matches!(self, Epilogue::GeGlu | Epilogue::SwiGlu)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Epilogue::None => "none",
+            Epilogue::GeluTanh => "gelu",
+            Epilogue::Silu => "silu",
+            Epilogue::GeGlu => "geglu",
+            Epilogue::SwiGlu => "swiglu",
+            Epilogue::Residual => "residual",
+            Epilogue::GatedResidual => "gated-residual",
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LinearPath {
+    Auto,
+    Tiled,
+    SmallM,
+}
+
+/// Arguments of one linear launch. `w` is `[N, K]` (or `[2N, K]` for GLU epilogues), `out` is
+/// `[M, N]`, `bias` is `[N]` (or `[2N]`).
+pub struct Linear<'a> {
+    pub x: &'a Tensor,
+    pub w: &'a Tensor,
+    pub bias: Option<&'a Tensor>,
+    pub out: &'a Tensor,
+    pub epilogue: Epilogue,
+    /// Required by [`Epilogue::GatedResidual`]: the per-token gate, `[N]` wide.
+    pub gate: Option<LevelTable<'a>>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    k4: u32,
+    x_stride: u32,
+    w_stride4: u32,
+    up_offset: u32,
+    has_bias: u32,
+    gate_stride: u32,
+    gate_offset: u32,
+    n_levels: u32,
+    tiles_n: u32,
+}
+
+fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue) -> ShaderSpec<'static> {
+    let wdef = match wdtype {
+        DType::F16 => "W_F16",
+        DType::Bf16 => "W_BF16",
+        _ => "W_F32",
+    };
+    let mut defines = vec![(wdef, "1".to_string()), ("EPI", epi.code().to_string())];
+    if vec4_x {
+        defines.push(("VEC4_X", "1".into()));
+    }
+    ShaderSpec {
+        family: KERNEL,
+        entry,
+        defines,
+        constants: vec![],
+        layout: LAYOUT,
+    }
+}
+
+/// All WGSL variants this launcher can request (for naga validation).
+pub fn variants() -> Vec<ShaderSpec<'static>> {
+    let mut v = Vec::new();
+    for entry in ["tiled", "small_m"] {
+        for dt in [DType::F32, DType::F16, DType::Bf16] {
+            for vec4 in [false, true] {
+                for epi in Epilogue::ALL {
+                    v.push(spec(entry, dt, vec4, epi));
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Rows at or below which [`LinearPath::Auto`] takes the small-M path.
+pub const SMALL_M_ROWS: usize = 8;
+
+/// Validates `a` and builds the dispatch.
+pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
+    let x = a.x;
+    if x.shape.len() != 2 {
+        return Err(Error::launch(
+            KERNEL,
+            format!("x must be [M, K], got {:?}", x.shape),
+        ));
+    }
+    let (m, k) = (x.shape[0], x.shape[1]);
+    expect_f32(KERNEL, "x", x, &[m, k])?;
+    let w = a.w;
+    if w.shape.len() != 2 || w.shape[1] != k {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "w has shape {:?}; expected [N, {k}] to match x {:?}",
+                w.shape, x.shape
+            ),
+        ));
+    }
+    if !matches!(w.dtype, DType::F32 | DType::F16 | DType::Bf16) || w.row_stride % 4 != 0 {
+        return Err(Error::launch(
+            KERNEL,
+            "w must be uploaded with Gpu::upload_weight (f32/f16/bf16, rows padded to 4)",
+        ));
+    }
+    if w.dtype == DType::F16 && !gpu.caps.f16 {
+        return Err(Error::launch(KERNEL, "f16 weights need SHADER_F16"));
+    }
+    let glu = a.epilogue.is_glu();
+    let w_rows = w.shape[0];
+    if glu && w_rows % 2 != 0 {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "{} needs W packed as [gate; up] with an even row count, got {w_rows}",
+                a.epilogue.name()
+            ),
+        ));
+    }
+    let n = if glu { w_rows / 2 } else { w_rows };
+    if m == 0 || n == 0 || k == 0 {
+        return Err(Error::launch(
+            KERNEL,
+            format!("zero-sized problem M={m} N={n} K={k}"),
+        ));
+    }
+    expect_f32(KERNEL, "out", a.out, &[m, n])?;
+    if let Some(b) = a.bias {
+        expect_f32(KERNEL, "bias", b, &[w_rows])?;
+    }
+    let (gate_stride, gate_offset, n_levels) = match (a.epilogue, &a.gate) {
+        (Epilogue::GatedResidual, Some(g)) => {
+            g.check(KERNEL, m, n)?;
+            (g.row_stride, g.col_offset, g.n_levels())
+        }
+        (Epilogue::GatedResidual, None) => {
+            return Err(Error::launch(KERNEL, "gated residual needs a gate table"))
+        }
+        _ => (0, 0, 1),
+    };
+    let small = match path {
+        LinearPath::Auto => m <= SMALL_M_ROWS,
+        LinearPath::SmallM => true,
+        LinearPath::Tiled => false,
+    };
+    if small && m > SMALL_M_ROWS {
+        return Err(Error::launch(
+            KERNEL,
+            format!("small-M path takes at most {SMALL_M_ROWS} rows, got {m}"),
+        ));
+    }
+    let vec4_x = k % 4 == 0;
+    let entry = if small { "small_m" } else { "tiled" };
+    let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue))?;
+    let tiles_n = n.div_ceil(64);
+    let count = if small {
+        n.div_ceil(8)
+    } else {
+        tiles_n * m.div_ceil(16)
+    };
+    let params = Params {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        k4: k.div_ceil(4) as u32,
+        x_stride: k as u32,
+        w_stride4: (w.row_stride / 4) as u32,
+        up_offset: n as u32,
+        has_bias: a.bias.is_some() as u32,
+        gate_stride: gate_stride as u32,
+        gate_offset: gate_offset as u32,
+        n_levels: n_levels as u32,
+        tiles_n: tiles_n as u32,
+    };
+    let gate_binds = match &a.gate {
+        Some(g) if a.epilogue == Epilogue::GatedResidual => {
+            [Bind::Tensor(g.table), Bind::Tensor(g.levels)]
+        }
+        _ => [Bind::Dummy, Bind::Dummy],
+    };
+    let [gt, gl] = gate_binds;
+    let mut d = build(
+        gpu,
+        KERNEL,
+        pipeline,
+        LAYOUT,
+        &params,
+        &[
+            Bind::Tensor(x),
+            Bind::Tensor(w),
+            a.bias.map(Bind::Tensor).unwrap_or(Bind::Dummy),
+            gt,
+            gl,
+            Bind::Tensor(a.out),
+        ],
+        grid(KERNEL, gpu, count as u64)?,
+    )?;
+    d.label = format!(
+        "linear[{entry} {}x{}x{} {} {}]",
+        m,
+        n,
+        k,
+        w.dtype.name(),
+        a.epilogue.name()
+    );
+    d.flops = 2.0 * (m * w_rows * k) as f64;
+    d.bytes = (w.bytes() + (m * k * 4) as u64 + (m * n * 4) as u64) as f64;
+    Ok(d)
+}
+
+pub fn gelu_tanh(v: f32) -> f32 {
+    let v = v as f64;
+    let inner = 0.7978845608028654 * (v + 0.044715 * v * v * v);
+    (0.5 * v * (1.0 + inner.tanh())) as f32
+}
+
+pub fn silu(v: f32) -> f32 {
+    let v = v as f64;
+    (v / (1.0 + (-v).exp())) as f32
+}
+
+/// CPU twin. `w` is `[rows, k]` unpadded f32 (already rounded to the storage dtype if the GPU
+/// copy is 16-bit); `out` is `[m, n]` and is read for the residual epilogues. f64 accumulation.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_ref(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    m: usize,
+    k: usize,
+    epilogue: Epilogue,
+    gate: Option<LevelTableCpu>,
+    out: &mut [f32],
+) {
+    let w_rows = w.len() / k;
+    let n = if epilogue.is_glu() {
+        w_rows / 2
+    } else {
+        w_rows
+    };
+    let dot = |r: usize, row: usize| -> f64 {
+        let xr = &x[r * k..(r + 1) * k];
+        let wr = &w[row * k..(row + 1) * k];
+        let mut s = 0f64;
+        for i in 0..k {
+            s += xr[i] as f64 * wr[i] as f64;
+        }
+        s + bias.map(|b| b[row] as f64).unwrap_or(0.0)
+    };
+    for r in 0..m {
+        for c in 0..n {
+            let y = dot(r, c) as f32;
+            let o = &mut out[r * n + c];
+            *o = match epilogue {
+                Epilogue::None => y,
+                Epilogue::GeluTanh => gelu_tanh(y),
+                Epilogue::Silu => silu(y),
+                Epilogue::GeGlu => gelu_tanh(y) * dot(r, c + n) as f32,
+                Epilogue::SwiGlu => silu(y) * dot(r, c + n) as f32,
+                Epilogue::Residual => *o + y,
+                Epilogue::GatedResidual => *o + gate.expect("gate table").at(r, c) * y,
+            };
+        }
+    }
+}

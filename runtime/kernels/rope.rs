@@ -1,0 +1,4 @@
+use super::ShaderSpec;
+pub fn variants() -> Vec<ShaderSpec<'static>> {
+    vec![]
+}

@@ -1,0 +1,307 @@
+//! Packed linear kernel vs its CPU twin: every epilogue, every weight dtype, both paths, and shapes
+//! that are not tile multiples (M not a multiple of 16 or 4, N not a multiple of 64, K not of 4).
+
+mod common;
+use common::{gpu, F32_TOL, HALF_TOL};
+use flashvla::kernels::linear::{linear, linear_ref, Epilogue, Linear, LinearPath};
+use flashvla::kernels::{LevelTable, LevelTableCpu};
+use flashvla::util::{assert_close, SplitMix};
+use flashvla::DType;
+
+struct Case {
+    m: usize,
+    n: usize,
+    k: usize,
+    epi: Epilogue,
+    dtype: DType,
+    path: LinearPath,
+    bias: bool,
+}
+
+fn run_case(c: &Case, rng: &mut SplitMix) {
+    let g = gpu();
+    let w_rows = if c.epi.is_glu() { 2 * c.n } else { c.n };
+    let x = rng.vec(c.m * c.k, 1.0);
+    let w = rng.vec(w_rows * c.k, 0.5);
+    let b = rng.vec(w_rows, 0.5);
+    let init = rng.vec(c.m * c.n, 1.0);
+    let n_levels = 3;
+    let table = rng.vec(n_levels * (2 * c.n + 5), 1.0);
+    let levels: Vec<u32> = (0..c.m).map(|i| (i % n_levels) as u32).collect();
+    let gate_cpu = LevelTableCpu {
+        table: &table,
+        levels: &levels,
+        row_stride: 2 * c.n + 5,
+        col_offset: c.n + 3,
+    };
+
+    let xt = g.upload(&x, &[c.m, c.k]).unwrap();
+    let wt = g.upload_weight(&w, &[w_rows, c.k], c.dtype).unwrap();
+    let bt = g.upload(&b, &[w_rows]).unwrap();
+    let out = g.upload(&init, &[c.m, c.n]).unwrap();
+    let tt = g.upload(&table, &[table.len()]).unwrap();
+    let lt = g.upload_u32(&levels, &[c.m]).unwrap();
+    let gate = LevelTable {
+        table: &tt,
+        levels: &lt,
+        row_stride: gate_cpu.row_stride,
+        col_offset: gate_cpu.col_offset,
+    };
+    let d = linear(
+        g,
+        &Linear {
+            x: &xt,
+            w: &wt,
+            bias: c.bias.then_some(&bt),
+            out: &out,
+            epilogue: c.epi,
+            gate: Some(gate),
+        },
+        c.path,
+    )
+    .unwrap();
+    g.run(&[&d]).unwrap();
+    let got = g.read(&out).unwrap();
+
+    // Reference with the weights the GPU actually holds (rounded to the storage dtype): f32 tolerance.
+    let w_rounded: Vec<f32> = w.iter().map(|&v| c.dtype.round(v)).collect();
+    let mut want = init.clone();
+    linear_ref(
+        &x,
+        &w_rounded,
+        c.bias.then_some(&b[..]),
+        c.m,
+        c.k,
+        c.epi,
+        Some(gate_cpu),
+        &mut want,
+    );
+    let what = format!(
+        "linear {:?} {}x{}x{} {:?} {}",
+        c.path,
+        c.m,
+        c.n,
+        c.k,
+        c.epi,
+        c.dtype.name()
+    );
+    // Accumulating K terms in f32 vs f64: scale the absolute tolerance with sqrt(K).
+    let atol = F32_TOL * (c.k as f32).sqrt().max(1.0) / 4.0;
+    assert_close(&what, &got, &want, atol.max(F32_TOL), F32_TOL);
+    if c.dtype != DType::F32 {
+        // And against the full-precision weights: the 16-bit storage tolerance.
+        let mut want32 = init.clone();
+        linear_ref(
+            &x,
+            &w,
+            c.bias.then_some(&b[..]),
+            c.m,
+            c.k,
+            c.epi,
+            Some(gate_cpu),
+            &mut want32,
+        );
+        let scale = want32.iter().fold(0f32, |a, v| a.max(v.abs())).max(1.0);
+        assert_close(
+            &format!("{what} vs f32 weights"),
+            &got,
+            &want32,
+            HALF_TOL * scale,
+            HALF_TOL,
+        );
+    }
+}
+
+fn dtypes() -> Vec<DType> {
+    let mut v = vec![DType::F32, DType::Bf16];
+    if gpu().caps.f16 {
+        v.push(DType::F16);
+    }
+    v
+}
+
+#[test]
+fn every_epilogue_and_dtype_on_both_paths() {
+    let mut rng = SplitMix::new(1);
+    for dtype in dtypes() {
+        for epi in Epilogue::ALL {
+            for (m, path) in [
+                (5, LinearPath::SmallM),
+                (1, LinearPath::Auto),
+                (37, LinearPath::Tiled),
+            ] {
+                run_case(
+                    &Case {
+                        m,
+                        n: 70,
+                        k: 36,
+                        epi,
+                        dtype,
+                        path,
+                        bias: true,
+                    },
+                    &mut rng,
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn random_awkward_shapes() {
+    let mut rng = SplitMix::new(2);
+    for i in 0..24 {
+        let m = 1 + rng.below(70);
+        let n = 1 + rng.below(150);
+        let k = 1 + rng.below(140);
+        let epi = Epilogue::ALL[rng.below(Epilogue::ALL.len())];
+        let ds = dtypes();
+        let dtype = ds[rng.below(ds.len())];
+        let path = if m <= 8 && i % 2 == 0 {
+            LinearPath::SmallM
+        } else {
+            LinearPath::Tiled
+        };
+        run_case(
+            &Case {
+                m,
+                n,
+                k,
+                epi,
+                dtype,
+                path,
+                bias: i % 3 != 0,
+            },
+            &mut rng,
+        );
+    }
+}
+
+#[test]
+fn expert_sized_projection() {
+    // SmolVLA expert QKV (720 → 15·64 + 2·5·64 = 1600) at a streaming tick's 40 tokens.
+    let mut rng = SplitMix::new(3);
+    run_case(
+        &Case {
+            m: 40,
+            n: 1600,
+            k: 720,
+            epi: Epilogue::None,
+            dtype: DType::Bf16,
+            path: LinearPath::Auto,
+            bias: false,
+        },
+        &mut rng,
+    );
+    run_case(
+        &Case {
+            m: 4,
+            n: 96,
+            k: 1024,
+            epi: Epilogue::GeGlu,
+            dtype: DType::F32,
+            path: LinearPath::Auto,
+            bias: false,
+        },
+        &mut rng,
+    );
+}
+
+#[test]
+fn bad_launches_are_errors_naming_the_kernel() {
+    let g = gpu();
+    let x = g.zeros(&[4, 8]).unwrap();
+    let w = g
+        .upload_weight(&vec![0.0; 6 * 9], &[6, 9], DType::F32)
+        .unwrap();
+    let out = g.zeros(&[4, 6]).unwrap();
+    let e = linear(
+        g,
+        &Linear {
+            x: &x,
+            w: &w,
+            bias: None,
+            out: &out,
+            epilogue: Epilogue::None,
+            gate: None,
+        },
+        LinearPath::Auto,
+    )
+    .err()
+    .expect("K mismatch must fail");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("linear") && msg.contains("[6, 9]") && msg.contains("[4, 8]"),
+        "{msg}"
+    );
+
+    let w = g
+        .upload_weight(&vec![0.0; 6 * 8], &[6, 8], DType::F32)
+        .unwrap();
+    let wrong_out = g.zeros(&[4, 5]).unwrap();
+    let e = linear(
+        g,
+        &Linear {
+            x: &x,
+            w: &w,
+            bias: None,
+            out: &wrong_out,
+            epilogue: Epilogue::None,
+            gate: None,
+        },
+        LinearPath::Auto,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("out") && e.contains("[4, 5]"), "{e}");
+    let e = linear(
+        g,
+        &Linear {
+            x: &x,
+            w: &w,
+            bias: None,
+            out: &out,
+            epilogue: Epilogue::GatedResidual,
+            gate: None,
+        },
+        LinearPath::Auto,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("gate"), "{e}");
+    let big = g.zeros(&[9, 8]).unwrap();
+    let out9 = g.zeros(&[9, 6]).unwrap();
+    let e = linear(
+        g,
+        &Linear {
+            x: &big,
+            w: &w,
+            bias: None,
+            out: &out9,
+            epilogue: Epilogue::None,
+            gate: None,
+        },
+        LinearPath::SmallM,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("small-M"), "{e}");
+    // The runtime stays usable after errors.
+    let ok = linear(
+        g,
+        &Linear {
+            x: &x,
+            w: &w,
+            bias: None,
+            out: &out,
+            epilogue: Epilogue::None,
+            gate: None,
+        },
+        LinearPath::Auto,
+    )
+    .unwrap();
+    g.run(&[&ok]).unwrap();
+}
