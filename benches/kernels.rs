@@ -1,1 +1,202 @@
-fn main() {}
+//! Kernel microbenchmarks at the real models' shapes. Every case is first verified against its CPU
+//! twin (a failing case aborts the bench), then timed with criterion; the closing table reports
+//! GFLOP/s, GB/s and the fraction of the adapter's own roofline, all measured in this one run.
+//!
+//! `cargo bench --bench kernels` (quick set; `FLASHVLA_BENCH_FULL=1` adds M = 1024 and the largest
+//! projections). Criterion filters work as usual: `cargo bench --bench kernels -- linear`.
+
+use criterion::{Criterion, SamplingMode, Throughput};
+use flashvla::check::{linear_case, measure_roofline, norm_case, Case, Roofline};
+use flashvla::kernels::linear::{Epilogue, LinearPath};
+use flashvla::kernels::norm::{NormKind, WeightMode};
+use flashvla::{DType, Gpu};
+use std::cell::RefCell;
+use std::io::Write;
+use std::time::Duration;
+
+fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
+    let mut ms = vec![1, 8, 40, 50, 256];
+    // (K, N): SmolVLA expert MLP in/out, π0.5 expert QKV / MLP in / MLP out, SmolVLM QKV-ish.
+    let mut kn = vec![
+        (720, 2048),
+        (2048, 720),
+        (1024, 2560),
+        (1024, 4096),
+        (4096, 1024),
+        (960, 2560),
+    ];
+    if full {
+        ms.push(1024);
+        kn.extend([(2048, 4096), (4096, 2048), (2560, 960)]);
+    }
+    let mut v = Vec::new();
+    let mut seed = 100;
+    for &m in &ms {
+        for &(k, n) in &kn {
+            seed += 1;
+            v.push(
+                linear_case(
+                    gpu,
+                    m,
+                    n,
+                    k,
+                    DType::Bf16,
+                    Epilogue::None,
+                    LinearPath::Auto,
+                    seed,
+                )
+                .expect("linear case"),
+            );
+        }
+    }
+    // Storage dtypes and fused epilogues at one expert shape.
+    for dt in [DType::F32, DType::F16] {
+        if dt == DType::F16 && !gpu.caps.f16 {
+            continue;
+        }
+        v.push(linear_case(gpu, 40, 2048, 720, dt, Epilogue::None, LinearPath::Auto, 1).unwrap());
+    }
+    v.push(
+        linear_case(
+            gpu,
+            40,
+            2048,
+            720,
+            DType::Bf16,
+            Epilogue::SwiGlu,
+            LinearPath::Auto,
+            2,
+        )
+        .unwrap(),
+    );
+    v.push(
+        linear_case(
+            gpu,
+            50,
+            1024,
+            4096,
+            DType::Bf16,
+            Epilogue::GatedResidual,
+            LinearPath::Auto,
+            3,
+        )
+        .unwrap(),
+    );
+    for &(m, d) in &[(40, 720), (50, 1024), (256, 960), (1024, 2048)] {
+        v.push(norm_case(gpu, m, d, NormKind::Rms, WeightMode::Plain, true, 7).unwrap());
+    }
+    v.push(
+        norm_case(
+            gpu,
+            1024,
+            1152,
+            NormKind::Layer,
+            WeightMode::Plain,
+            false,
+            8,
+        )
+        .unwrap(),
+    );
+    v
+}
+
+struct Row {
+    kernel: String,
+    shape: String,
+    seconds: f64,
+    flops: f64,
+    bytes: f64,
+}
+
+fn main() {
+    let gpu = Gpu::from_env().unwrap_or_else(|e| panic!("benchmarks need an adapter: {e}"));
+    let full = std::env::var("FLASHVLA_BENCH_FULL").is_ok_and(|v| v != "0");
+    let roof: Roofline = measure_roofline(&gpu).expect("roofline probes");
+    println!("adapter: {}", gpu.describe());
+    println!(
+        "roofline: FMA peak {:.1} GFLOP/s, copy {:.2} GB/s",
+        roof.fma_gflops, roof.copy_gbs
+    );
+
+    let mut crit = Criterion::default()
+        .configure_from_args()
+        .sample_size(10)
+        .warm_up_time(Duration::from_millis(300))
+        .measurement_time(Duration::from_secs(2));
+    let mut rows = Vec::new();
+    for case in cases(&gpu, full) {
+        let id = format!("{} {}", case.kernel, case.shape);
+        if !crit_filter_matches(&id) {
+            continue;
+        }
+        let r = case.verify(&gpu).expect("verify");
+        assert!(r.pass, "{id}: GPU result differs from the CPU twin (max abs {:e}, max rel {:e}); not timing a wrong kernel", r.max_abs, r.max_rel);
+        let samples: RefCell<Vec<f64>> = RefCell::new(Vec::new());
+        let refs = case.refs();
+        {
+            let mut g = crit.benchmark_group(&case.kernel);
+            g.sampling_mode(SamplingMode::Flat);
+            g.throughput(Throughput::Elements(case.flops() as u64));
+            g.bench_function(&case.shape, |b| {
+                b.iter_custom(|iters| {
+                    let t = gpu.time(&refs, iters).expect("timing");
+                    samples.borrow_mut().push(t.as_secs_f64() / iters as f64);
+                    t
+                })
+            });
+            g.finish();
+        }
+        let mut s = samples.into_inner();
+        s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let median = s[s.len() / 2];
+        rows.push(Row {
+            kernel: case.kernel.clone(),
+            shape: case.shape.clone(),
+            seconds: median,
+            flops: case.flops(),
+            bytes: case.bytes(),
+        });
+    }
+    report(&gpu, &roof, &rows);
+}
+
+/// Criterion's positional filter, applied before building expensive inputs' timings.
+fn crit_filter_matches(id: &str) -> bool {
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
+    args.is_empty() || args.iter().any(|f| id.contains(f.as_str()))
+}
+
+fn report(gpu: &Gpu, roof: &Roofline, rows: &[Row]) {
+    let mut out = String::new();
+    out += &format!("adapter: {}\n", gpu.describe());
+    out += &format!(
+        "roofline probes: FMA {:.1} GFLOP/s, copy {:.2} GB/s\n\n",
+        roof.fma_gflops, roof.copy_gbs
+    );
+    out += "| kernel | shape | time | GFLOP/s | GB/s | % FMA peak | % roofline |\n|---|---|---:|---:|---:|---:|---:|\n";
+    for r in rows {
+        let gflops = r.flops / r.seconds / 1e9;
+        let gbs = r.bytes / r.seconds / 1e9;
+        // Roofline time: the slower of doing the FLOPs at peak and moving the bytes at peak.
+        let t_roof = (r.flops / (roof.fma_gflops * 1e9)).max(r.bytes / (roof.copy_gbs * 1e9));
+        out += &format!(
+            "| {} | {} | {:.3} ms | {:.2} | {:.2} | {:.0}% | {:.0}% |\n",
+            r.kernel,
+            r.shape,
+            r.seconds * 1e3,
+            gflops,
+            gbs,
+            100.0 * gflops / roof.fma_gflops,
+            100.0 * t_roof / r.seconds
+        );
+    }
+    println!("\n{out}");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/flashvla-kernels.md");
+    if let Ok(mut f) = std::fs::File::create(&path) {
+        let _ = f.write_all(out.as_bytes());
+        println!("table written to {}", path.display());
+    }
+}

@@ -1,1 +1,402 @@
-//! `flashvla check`: every kernel against its CPU twin at realistic shapes.
+//! Kernel cases at realistic shapes, each able to verify itself against its CPU twin. `flashvla
+//! check` runs them and prints a table; the benchmarks verify the same cases before timing them.
+
+use crate::error::Result;
+use crate::gpu::{DType, Gpu, Tensor};
+use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
+use crate::kernels::norm::{self, Modulation, ModulationCpu, Norm, NormKind, WeightMode};
+use crate::kernels::{roofline, Dispatch, LevelTable, LevelTableCpu};
+use crate::util::{compare, Compare, SplitMix};
+use std::time::Duration;
+
+/// Runs the case's dispatches on fresh inputs and compares with the twin.
+type Verify = Box<dyn Fn(&Gpu, &[&Dispatch]) -> Result<Compare>>;
+
+/// One kernel launch at one shape, with its inputs resident and a way to check its output.
+pub struct Case {
+    pub kernel: String,
+    pub shape: String,
+    pub dispatches: Vec<Dispatch>,
+    verify: Verify,
+    /// Tolerances `verify` applies (printed in the report).
+    pub atol: f32,
+    pub rtol: f32,
+}
+
+impl Case {
+    pub fn verify(&self, gpu: &Gpu) -> Result<Compare> {
+        (self.verify)(gpu, &self.refs())
+    }
+    pub fn flops(&self) -> f64 {
+        self.dispatches.iter().map(|d| d.flops).sum()
+    }
+    pub fn bytes(&self) -> f64 {
+        self.dispatches.iter().map(|d| d.bytes).sum()
+    }
+    pub fn refs(&self) -> Vec<&Dispatch> {
+        self.dispatches.iter().collect()
+    }
+}
+
+/// Up to `n` row indices spread over `0..m`, first and last included. Large cases are verified on
+/// these rows only: rows are independent in every kernel checked this way.
+pub fn sample_rows(m: usize, n: usize) -> Vec<usize> {
+    if m <= n {
+        return (0..m).collect();
+    }
+    let mut v: Vec<usize> = (0..n).map(|i| i * (m - 1) / (n - 1)).collect();
+    v.dedup();
+    v
+}
+
+/// Reads `out`, keeps `rows` (each `width` wide) and compares them with `want`.
+fn compare_rows(
+    gpu: &Gpu,
+    out: &Tensor,
+    rows: &[usize],
+    width: usize,
+    want: &[f32],
+    atol: f32,
+    rtol: f32,
+) -> Result<Compare> {
+    let all = gpu.read(out)?;
+    let got: Vec<f32> = rows
+        .iter()
+        .flat_map(|&r| all[r * width..(r + 1) * width].iter().copied())
+        .collect();
+    Ok(compare(&got, want, atol, rtol))
+}
+
+/// A linear case: x [m, k], W [n (2n for GLU), k] stored as `dtype`, bias, and the epilogue.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_case(
+    gpu: &Gpu,
+    m: usize,
+    n: usize,
+    k: usize,
+    dtype: DType,
+    epi: Epilogue,
+    path: LinearPath,
+    seed: u64,
+) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let w_rows = if epi.is_glu() { 2 * n } else { n };
+    let x = rng.vec(m * k, 1.0);
+    let w = rng.vec(w_rows * k, 1.0 / (k as f32).sqrt());
+    let b = rng.vec(w_rows, 0.1);
+    let init = rng.vec(m * n, 1.0);
+    let n_levels = 4;
+    let table = rng.vec(n_levels * n, 1.0);
+    let levels: Vec<u32> = (0..m).map(|i| (i % n_levels) as u32).collect();
+    let xt = gpu.upload(&x, &[m, k])?;
+    let wt = gpu.upload_weight(&w, &[w_rows, k], dtype)?;
+    let bt = gpu.upload(&b, &[w_rows])?;
+    let out = gpu.upload(&init, &[m, n])?;
+    let tt = gpu.upload(&table, &[n_levels, n])?;
+    let lt = gpu.upload_u32(&levels, &[m])?;
+    let gate = LevelTable {
+        table: &tt,
+        levels: &lt,
+        row_stride: n,
+        col_offset: 0,
+    };
+    let d = linear::linear(
+        gpu,
+        &Linear {
+            x: &xt,
+            w: &wt,
+            bias: Some(&bt),
+            out: &out,
+            epilogue: epi,
+            gate: Some(gate),
+        },
+        path,
+    )?;
+    let rows = sample_rows(m, 8);
+    let w_stored: Vec<f32> = w.iter().map(|&v| dtype.round(v)).collect();
+    let mut want = Vec::with_capacity(rows.len() * n);
+    for &r in &rows {
+        let mut o = init[r * n..(r + 1) * n].to_vec();
+        let g = LevelTableCpu {
+            table: &table,
+            levels: &levels[r..r + 1],
+            row_stride: n,
+            col_offset: 0,
+        };
+        linear::linear_ref(
+            &x[r * k..(r + 1) * k],
+            &w_stored,
+            Some(&b),
+            1,
+            k,
+            epi,
+            Some(g),
+            &mut o,
+        );
+        want.extend(o);
+    }
+    // f32 accumulation over K terms against an f64 twin: the absolute tolerance grows with √K.
+    let (atol, rtol) = (1e-4 * ((k as f32).sqrt() / 4.0).max(1.0), 1e-4);
+    let entry = if d.label.contains("small_m") {
+        "small_m"
+    } else {
+        "tiled"
+    };
+    Ok(Case {
+        kernel: format!("linear/{entry}/{}", epi.name()),
+        shape: format!("M={m} N={n} K={k} {}", dtype.name()),
+        dispatches: vec![d],
+        verify: Box::new(move |gpu, ds| {
+            gpu.write(&out, &init)?;
+            gpu.run(ds)?;
+            compare_rows(gpu, &out, &rows, n, &want, atol, rtol)
+        }),
+        atol,
+        rtol,
+    })
+}
+
+/// A norm case over [m, d]; `modulated` adds an adaRMS/FiLM table lookup.
+pub fn norm_case(
+    gpu: &Gpu,
+    m: usize,
+    d: usize,
+    kind: NormKind,
+    wm: WeightMode,
+    modulated: bool,
+    seed: u64,
+) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let x = rng.vec(m * d, 2.0);
+    let w = rng.vec(d, 1.0);
+    let b = rng.vec(d, 1.0);
+    let n_levels = 5;
+    let table = rng.vec(n_levels * 3 * d, 0.5);
+    let levels: Vec<u32> = (0..m).map(|i| (i % n_levels) as u32).collect();
+    let xt = gpu.upload(&x, &[m, d])?;
+    let out = gpu.zeros(&[m, d])?;
+    let wt = gpu.upload(&w, &[d])?;
+    let bt = gpu.upload(&b, &[d])?;
+    let tt = gpu.upload(&table, &[n_levels, 3 * d])?;
+    let lt = gpu.upload_u32(&levels, &[m])?;
+    let bias = kind == NormKind::Layer;
+    let eps = if wm == WeightMode::OnePlus {
+        norm::GEMMA_EPS
+    } else {
+        norm::LLAMA_EPS
+    };
+    let dsp = norm::norm(
+        gpu,
+        &Norm {
+            x: &xt,
+            out: &out,
+            kind,
+            weight_mode: wm,
+            weight: (wm != WeightMode::None).then_some(&wt),
+            bias: bias.then_some(&bt),
+            modulation: modulated.then_some(Modulation {
+                table: &tt,
+                levels: &lt,
+                row_stride: 3 * d,
+                scale_offset: 0,
+                shift_offset: d,
+            }),
+            eps,
+        },
+    )?;
+    let want = norm::norm_ref(
+        &x,
+        d,
+        kind,
+        wm,
+        (wm != WeightMode::None).then_some(&w[..]),
+        bias.then_some(&b[..]),
+        modulated.then_some(ModulationCpu {
+            table: &table,
+            levels: &levels,
+            row_stride: 3 * d,
+            scale_offset: 0,
+            shift_offset: d,
+        }),
+        eps,
+    );
+    let rows: Vec<usize> = (0..m).collect();
+    Ok(Case {
+        kernel: format!(
+            "norm/{kind:?}/{wm:?}{}",
+            if modulated { "+mod" } else { "" }
+        )
+        .to_lowercase(),
+        shape: format!("M={m} D={d}"),
+        dispatches: vec![dsp],
+        verify: Box::new(move |gpu, ds| {
+            gpu.run(ds)?;
+            compare_rows(gpu, &out, &rows, d, &want, 1e-4, 1e-4)
+        }),
+        atol: 1e-4,
+        rtol: 1e-4,
+    })
+}
+
+/// The adapter's measured peaks.
+#[derive(Clone, Copy, Debug)]
+pub struct Roofline {
+    pub fma_gflops: f64,
+    pub copy_gbs: f64,
+}
+
+/// Measures the pure-FMA and copy probes (best of a few runs, after a warm-up).
+pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
+    let inv = 64 * 256;
+    let iters = 2048;
+    let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
+    let dst = gpu.zeros(&[inv * 4])?;
+    let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters)?;
+    let n = 16 << 20; // 64 MiB each way
+    let a = gpu.zeros(&[n])?;
+    let b = gpu.zeros(&[n])?;
+    let cp = roofline::copy(gpu, &a, &b)?;
+    let best = |d: &Dispatch| -> Result<f64> {
+        gpu.time(&[d], 1)?;
+        let mut t = Duration::MAX;
+        for _ in 0..3 {
+            t = t.min(gpu.time(&[d], 1)?);
+        }
+        Ok(t.as_secs_f64())
+    };
+    Ok(Roofline {
+        fma_gflops: fma.flops / best(&fma)? / 1e9,
+        copy_gbs: cp.bytes / best(&cp)? / 1e9,
+    })
+}
+
+/// The shapes `flashvla check` runs: the real models' shapes, trimmed to what a software adapter
+/// finishes in seconds.
+pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
+    let bf = DType::Bf16;
+    let mut v = vec![
+        // SmolVLA expert: QKV (720 → 15·64 + 2·5·64) and SwiGLU MLP at a streaming tick (40 tokens).
+        linear_case(gpu, 40, 1600, 720, bf, Epilogue::None, LinearPath::Auto, 1),
+        linear_case(
+            gpu,
+            40,
+            2048,
+            720,
+            bf,
+            Epilogue::SwiGlu,
+            LinearPath::Auto,
+            2,
+        ),
+        linear_case(
+            gpu,
+            40,
+            720,
+            2048,
+            bf,
+            Epilogue::Residual,
+            LinearPath::Auto,
+            3,
+        ),
+        // π0.5 expert: GeGLU and the gated residual; the small-M path at 8 tokens.
+        linear_case(
+            gpu,
+            50,
+            1024,
+            4096,
+            bf,
+            Epilogue::GatedResidual,
+            LinearPath::Auto,
+            4,
+        ),
+        linear_case(gpu, 8, 4096, 1024, bf, Epilogue::GeGlu, LinearPath::Auto, 5),
+        linear_case(
+            gpu,
+            1,
+            1024,
+            1024,
+            DType::F32,
+            Epilogue::Silu,
+            LinearPath::Auto,
+            6,
+        ),
+        // SigLIP MLP (GELU-tanh) over a few patches.
+        linear_case(
+            gpu,
+            64,
+            3072,
+            768,
+            bf,
+            Epilogue::GeluTanh,
+            LinearPath::Auto,
+            7,
+        ),
+        norm_case(gpu, 40, 720, NormKind::Rms, WeightMode::Plain, true, 8),
+        norm_case(gpu, 50, 1024, NormKind::Rms, WeightMode::None, true, 9),
+        norm_case(
+            gpu,
+            256,
+            2048,
+            NormKind::Rms,
+            WeightMode::OnePlus,
+            false,
+            10,
+        ),
+        norm_case(
+            gpu,
+            256,
+            1152,
+            NormKind::Layer,
+            WeightMode::Plain,
+            false,
+            11,
+        ),
+    ];
+    if gpu.caps.f16 {
+        v.push(linear_case(
+            gpu,
+            40,
+            960,
+            960,
+            DType::F16,
+            Epilogue::None,
+            LinearPath::Auto,
+            12,
+        ));
+    }
+    v
+}
+
+/// One row of the check table.
+pub struct CheckRow {
+    pub kernel: String,
+    pub shape: String,
+    pub max_abs: f32,
+    pub max_rel: f32,
+    pub pass: bool,
+    pub error: Option<String>,
+}
+
+/// Runs every check case and returns the table rows.
+pub fn run_checks(gpu: &Gpu) -> Vec<CheckRow> {
+    check_cases(gpu)
+        .into_iter()
+        .map(|c| match c.and_then(|c| c.verify(gpu).map(|r| (c, r))) {
+            Ok((c, r)) => CheckRow {
+                kernel: c.kernel,
+                shape: c.shape,
+                max_abs: r.max_abs,
+                max_rel: r.max_rel,
+                pass: r.pass,
+                error: None,
+            },
+            Err(e) => CheckRow {
+                kernel: "?".into(),
+                shape: String::new(),
+                max_abs: f32::NAN,
+                max_rel: f32::NAN,
+                pass: false,
+                error: Some(e.to_string()),
+            },
+        })
+        .collect()
+}

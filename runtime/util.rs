@@ -30,7 +30,7 @@ impl SplitMix {
     }
 }
 
-/// Max absolute error, max relative error (|a−b| / max(|b|, floor)) and whether every element is
+/// Max absolute error, max relative error (|a−b| / max(|b|, atol)) and whether every element is
 /// within `atol + rtol·|b|`. `b` is the reference.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Compare {
@@ -57,7 +57,8 @@ pub fn compare(got: &[f32], want: &[f32], atol: f32, rtol: f32) -> Compare {
         if d > c.max_abs || d.is_nan() {
             c.max_abs = if d.is_nan() { f32::INFINITY } else { d };
         }
-        let r = d / b.abs().max(1e-6);
+        // Relative to the reference, floored at atol so near-zero elements do not dominate.
+        let r = d / b.abs().max(atol).max(f32::MIN_POSITIVE);
         if r > c.max_rel {
             c.max_rel = r;
         }

@@ -5,6 +5,7 @@
 //! path they may take.
 
 mod tensor;
+mod timing;
 
 pub use tensor::{DType, Tensor};
 

@@ -1,4 +1,101 @@
-use super::ShaderSpec;
+//! Roofline probes: a pure-FMA kernel and a copy kernel (`shaders/roofline.wgsl`). Their measured
+//! rates are the adapter's practical peaks, against which the benchmarks express every kernel.
+
+use super::{build, grid, Access, Bind, Dispatch, ShaderSpec};
+use crate::error::{Error, Result};
+use crate::gpu::{Gpu, Tensor};
+
+const KERNEL: &str = "roofline";
+const LAYOUT: &[Access] = &[Access::Uniform, Access::Read, Access::ReadWrite];
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    iters: u32,
+    _a: u32,
+    _b: u32,
+}
+
+fn spec(entry: &'static str) -> ShaderSpec<'static> {
+    ShaderSpec {
+        family: KERNEL,
+        entry,
+        defines: vec![],
+        constants: vec![],
+        layout: LAYOUT,
+    }
+}
+
 pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![]
+    vec![spec("fma_peak"), spec("copy")]
+}
+
+/// `invocations` threads each running `iters` trips of 8 vec4 FMAs; `src` needs ≥ 1 vec4 and
+/// `dst` one vec4 per invocation.
+pub fn fma_peak(
+    gpu: &Gpu,
+    src: &Tensor,
+    dst: &Tensor,
+    invocations: usize,
+    iters: u32,
+) -> Result<Dispatch> {
+    if invocations == 0 || invocations % 64 != 0 || dst.numel() < invocations * 4 || src.numel() < 4
+    {
+        return Err(Error::launch(
+            KERNEL,
+            format!("fma_peak: {invocations} invocations (multiple of 64) need dst ≥ {} floats, got {:?}", invocations * 4, dst.shape),
+        ));
+    }
+    let p = Params {
+        n: invocations as u32,
+        iters,
+        _a: 0,
+        _b: 0,
+    };
+    let mut d = build(
+        gpu,
+        KERNEL,
+        gpu.pipeline(&spec("fma_peak"))?,
+        LAYOUT,
+        &p,
+        &[Bind::Tensor(src), Bind::Tensor(dst)],
+        grid(KERNEL, gpu, (invocations / 64) as u64)?,
+    )?;
+    d.label = format!("fma_peak[{invocations}x{iters}]");
+    d.flops = invocations as f64 * iters as f64 * 64.0;
+    Ok(d)
+}
+
+/// Copies `src` into `dst` (same length, a multiple of 4 floats).
+pub fn copy(gpu: &Gpu, src: &Tensor, dst: &Tensor) -> Result<Dispatch> {
+    let n = src.numel();
+    if n == 0 || n % 4 != 0 || dst.numel() != n {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "copy: src {:?} and dst {:?} must match and hold a multiple of 4 floats",
+                src.shape, dst.shape
+            ),
+        ));
+    }
+    let n4 = n / 4;
+    let p = Params {
+        n: n4 as u32,
+        iters: 0,
+        _a: 0,
+        _b: 0,
+    };
+    let mut d = build(
+        gpu,
+        KERNEL,
+        gpu.pipeline(&spec("copy"))?,
+        LAYOUT,
+        &p,
+        &[Bind::Tensor(src), Bind::Tensor(dst)],
+        grid(KERNEL, gpu, n4.div_ceil(64) as u64)?,
+    )?;
+    d.label = format!("copy[{n}]");
+    d.bytes = (2 * n * 4) as f64;
+    Ok(d)
 }
