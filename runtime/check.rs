@@ -251,7 +251,6 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
     let iters = 2048;
     let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
     let dst = gpu.zeros(&[inv * 4])?;
-    let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters)?;
     let n = 16 << 20; // 64 MiB each way
     let a = gpu.zeros(&[n])?;
     let b = gpu.zeros(&[n])?;
@@ -264,8 +263,13 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
         }
         Ok(t.as_secs_f64())
     };
+    let mut fma_gflops = 0f64;
+    for chains in roofline::FMA_CHAINS {
+        let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters, chains)?;
+        fma_gflops = fma_gflops.max(fma.flops / best(&fma)? / 1e9);
+    }
     Ok(Roofline {
-        fma_gflops: fma.flops / best(&fma)? / 1e9,
+        fma_gflops,
         copy_gbs: cp.bytes / best(&cp)? / 1e9,
     })
 }

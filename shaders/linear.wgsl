@@ -114,54 +114,95 @@ fn store(row: u32, col: u32, acc: f32, acc_up: f32) {
     }
 }
 
-// ---- tiled: 64 invocations = 16 (N) × 4 (M), each a 4×4 block → a 16×64 output tile ----
+// ---- tiled: 64 invocations = 16 (N) × 4 (M). Each invocation owns 4 rows × two groups of 4
+// weight rows: for GLU the gate and up rows of 4 output columns, otherwise 8 output columns.
+// Output tile: 16 rows × 128 columns (64 for GLU). ----
+const COLS_PER_THREAD: u32 = select(8u, 4u, GLU);
+
 @compute @workgroup_size(64)
 fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
          @builtin(local_invocation_index) lid: u32) {
     let t = wid.x + wid.y * nwg.x;
     let tile_n = t % p.tiles_n;
     let tile_m = t / p.tiles_n;
+    // Adjacent invocations take adjacent column groups of the same rows (measured faster on
+    // lavapipe than spreading adjacent invocations over rows).
     let row0 = tile_m * 16u + (lid / 16u) * 4u;
-    let col0 = tile_n * 64u + (lid % 16u) * 4u;
+    let col0 = (tile_n * 16u + lid % 16u) * COLS_PER_THREAD;
     if (row0 >= p.m || col0 >= p.n) {
         return;
     }
-    // Clamp rows/cols past the edge to a valid one: they are computed and then not stored.
-    var r: array<u32, 4>;
-    var c: array<u32, 4>;
-    for (var i = 0u; i < 4u; i++) {
-        r[i] = min(row0 + i, p.m - 1u);
-        c[i] = min(col0 + i, p.n - 1u);
+    // Rows/columns past the edge are clamped to valid ones: computed, then not stored.
+    // Written out by hand (no private arrays): CPU adapters turn dynamically indexed private
+    // arrays into memory, which costs more than the arithmetic.
+    let r0 = row0;
+    let r1 = min(row0 + 1u, p.m - 1u);
+    let r2 = min(row0 + 2u, p.m - 1u);
+    let r3 = min(row0 + 3u, p.m - 1u);
+    let a0 = col0;
+    let a1 = min(col0 + 1u, p.n - 1u);
+    let a2 = min(col0 + 2u, p.n - 1u);
+    let a3 = min(col0 + 3u, p.n - 1u);
+    // Second weight-row group: the "up" rows (GLU) or the next 4 columns.
+    var b0 = a0 + p.up_offset;
+    var b1 = a1 + p.up_offset;
+    var b2 = a2 + p.up_offset;
+    var b3 = a3 + p.up_offset;
+    if (!GLU) {
+        b0 = min(col0 + 4u, p.n - 1u);
+        b1 = min(col0 + 5u, p.n - 1u);
+        b2 = min(col0 + 6u, p.n - 1u);
+        b3 = min(col0 + 7u, p.n - 1u);
     }
-    var acc: array<vec4<f32>, 4>;   // acc[i][j]: row i, column j
-    var accu: array<vec4<f32>, 4>;  // GLU "up" half
+    // aI / bI: row I against weight groups a and b.
+    var acc_a0 = vec4<f32>(0.0);
+    var acc_a1 = vec4<f32>(0.0);
+    var acc_a2 = vec4<f32>(0.0);
+    var acc_a3 = vec4<f32>(0.0);
+    var acc_b0 = vec4<f32>(0.0);
+    var acc_b1 = vec4<f32>(0.0);
+    var acc_b2 = vec4<f32>(0.0);
+    var acc_b3 = vec4<f32>(0.0);
     for (var k4 = 0u; k4 < p.k4; k4++) {
-        let x0 = load_x4(r[0], k4);
-        let x1 = load_x4(r[1], k4);
-        let x2 = load_x4(r[2], k4);
-        let x3 = load_x4(r[3], k4);
-        for (var j = 0u; j < 4u; j++) {
-            let wv = load_w4(c[j], k4);
-            acc[0][j] += dot(x0, wv);
-            acc[1][j] += dot(x1, wv);
-            acc[2][j] += dot(x2, wv);
-            acc[3][j] += dot(x3, wv);
-            if (GLU) {
-                let wu = load_w4(c[j] + p.up_offset, k4);
-                accu[0][j] += dot(x0, wu);
-                accu[1][j] += dot(x1, wu);
-                accu[2][j] += dot(x2, wu);
-                accu[3][j] += dot(x3, wu);
-            }
-        }
+        let x0 = load_x4(r0, k4);
+        let x1 = load_x4(r1, k4);
+        let x2 = load_x4(r2, k4);
+        let x3 = load_x4(r3, k4);
+        let wa0 = load_w4(a0, k4);
+        let wa1 = load_w4(a1, k4);
+        let wa2 = load_w4(a2, k4);
+        let wa3 = load_w4(a3, k4);
+        acc_a0 += vec4<f32>(dot(x0, wa0), dot(x0, wa1), dot(x0, wa2), dot(x0, wa3));
+        acc_a1 += vec4<f32>(dot(x1, wa0), dot(x1, wa1), dot(x1, wa2), dot(x1, wa3));
+        acc_a2 += vec4<f32>(dot(x2, wa0), dot(x2, wa1), dot(x2, wa2), dot(x2, wa3));
+        acc_a3 += vec4<f32>(dot(x3, wa0), dot(x3, wa1), dot(x3, wa2), dot(x3, wa3));
+        let wb0 = load_w4(b0, k4);
+        let wb1 = load_w4(b1, k4);
+        let wb2 = load_w4(b2, k4);
+        let wb3 = load_w4(b3, k4);
+        acc_b0 += vec4<f32>(dot(x0, wb0), dot(x0, wb1), dot(x0, wb2), dot(x0, wb3));
+        acc_b1 += vec4<f32>(dot(x1, wb0), dot(x1, wb1), dot(x1, wb2), dot(x1, wb3));
+        acc_b2 += vec4<f32>(dot(x2, wb0), dot(x2, wb1), dot(x2, wb2), dot(x2, wb3));
+        acc_b3 += vec4<f32>(dot(x3, wb0), dot(x3, wb1), dot(x3, wb2), dot(x3, wb3));
     }
-    for (var i = 0u; i < 4u; i++) {
-        if (row0 + i < p.m) {
-            for (var j = 0u; j < 4u; j++) {
-                if (col0 + j < p.n) {
-                    store(row0 + i, col0 + j, acc[i][j], accu[i][j]);
-                }
-            }
+    store_row(row0, col0, acc_a0, acc_b0);
+    store_row(row0 + 1u, col0, acc_a1, acc_b1);
+    store_row(row0 + 2u, col0, acc_a2, acc_b2);
+    store_row(row0 + 3u, col0, acc_a3, acc_b3);
+}
+
+// Stores one row's results from a tile: columns col0..col0+3 (GLU: gate a, up b) or
+// col0..col0+7 (a then b), skipping what falls outside the output.
+fn store_row(row: u32, col0: u32, a: vec4<f32>, b: vec4<f32>) {
+    if (row >= p.m) {
+        return;
+    }
+    for (var j = 0u; j < 4u; j++) {
+        if (col0 + j < p.n) {
+            store(row, col0 + j, a[j], b[j]);
+        }
+        if (!GLU && col0 + 4u + j < p.n) {
+            store(row, col0 + 4u + j, b[j], 0.0);
         }
     }
 }

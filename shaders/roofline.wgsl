@@ -12,21 +12,34 @@ struct Params {
 @group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
 
-// Eight independent vec4 FMA chains per invocation: 64 FLOPs per trip, no memory traffic.
+// Independent vec4 FMA chains per invocation (CHAINS of them: enough to hide FMA latency, few
+// enough to stay in registers; the probe keeps the fastest), 8·CHAINS FLOPs per trip, no memory traffic.
 @compute @workgroup_size(64)
 fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
     let s = src[0];
     let b = s + vec4<f32>(f32(i) * 1e-9);
     let c = s * 0.5;
-    var a0 = b; var a1 = b + 1.0; var a2 = b + 2.0; var a3 = b + 3.0;
-    var a4 = b + 4.0; var a5 = b + 5.0; var a6 = b + 6.0; var a7 = b + 7.0;
+    var a0 = b;
+    var a1 = b + 1.0;
+#if CHAINS4
+    var a2 = b + 2.0;
+    var a3 = b + 3.0;
+#endif
     for (var t = 0u; t < p.iters; t++) {
-        a0 = fma(a0, b, c); a1 = fma(a1, b, c); a2 = fma(a2, b, c); a3 = fma(a3, b, c);
-        a4 = fma(a4, b, c); a5 = fma(a5, b, c); a6 = fma(a6, b, c); a7 = fma(a7, b, c);
+        a0 = fma(a0, b, c);
+        a1 = fma(a1, b, c);
+#if CHAINS4
+        a2 = fma(a2, b, c);
+        a3 = fma(a3, b, c);
+#endif
     }
+    var r = a0 + a1;
+#if CHAINS4
+    r += a2 + a3;
+#endif
     if (i < p.n) {
-        dst[i] = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7;
+        dst[i] = r;
     }
 }
 

@@ -1,4 +1,434 @@
-use super::ShaderSpec;
+//! The flow-matching step of the streaming action decoder, and a counter-based Gaussian RNG
+//! (`shaders/flow.wgsl`).
+//!
+//! The action buffer is `[N·C, A]`: N slots of C actions × A dims, slot 0 cleanest. One step computes
+//! `y_i = x_in[i] − delta[i]·v[i]` per slot and then either keeps the slots in place
+//! ([`FlowMode::Euler`]) or shifts them left by one, with fresh noise entering slot N−1
+//! ([`FlowMode::Shift`]). Slot 0's `y` can be popped into a `[C, A]` tensor in either mode.
+//!
+//! **Padding.** Slots `i ≥ n_valid` are padding: their `y` is 0. So Euler writes them as 0, and a
+//! shift moves that zero padding left with everything else (output slots `n_valid−1 .. N−2` are 0)
+//! while slot N−1 still receives fresh noise, i.e. the valid region ends one slot earlier and the
+//! noise slot is always the last one. `n_valid ≥ N` means no padding.
+//!
+//! **Per-tick state.** Seed, tick and `n_valid` live in a caller-owned uniform ([`FlowStateBuffer`])
+//! bound next to the dispatch's static parameters, so a step plan advances the tick with one
+//! `queue.write_buffer` and replays the same [`Dispatch`].
+//!
+//! **RNG.** Element `e` of a noise run (the fresh slot, or a [`gaussian`] tensor) comes from
+//! Philox4x32-10 with counter `(e / 4, tick, 0, 0)` and key `(seed as u32, (seed >> 32) as u32)`,
+//! output word `e % 4`; words (0, 1) and (2, 3) each make one Box–Muller pair. The fresh slot at
+//! tick `t` therefore equals the first C·A values of `gaussian(seed, t)`: fill an initial buffer with
+//! a tick that no step uses (e.g. steps count from 1 and the fill uses tick 0), or the two repeat.
+
+use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
+use crate::error::{Error, Result};
+use crate::gpu::{Gpu, Tensor};
+use std::sync::Arc;
+
+const KERNEL: &str = "flow";
+const LAYOUT: &[Access] = &[
+    Access::Uniform,   // static params
+    Access::Uniform,   // FlowState
+    Access::ReadWrite, // x_out
+    Access::ReadWrite, // popped
+    Access::Read,      // x_in
+    Access::Read,      // v
+    Access::Read,      // delta
+    Access::Read,      // noise
+];
+/// `gaussian` and `bits` bind a prefix of the step's layout: params, state, out.
+const RNG_LAYOUT: &[Access] = &[Access::Uniform, Access::Uniform, Access::ReadWrite];
+const WORKGROUP: u64 = 64;
+
+/// Where a shift's fresh slot comes from. `T` is `&Tensor` for launches, `&[f32]` for the twin.
+#[derive(Clone, Copy, Debug)]
+pub enum Noise<T> {
+    /// Philox4x32-10 + Box–Muller keyed by the [`FlowState`]'s seed and tick.
+    Philox,
+    /// Copied from a caller's `[C, A]` buffer.
+    Buffer(T),
+}
+
+#[derive(Clone, Copy, Debug)]
+pub enum FlowMode<T> {
+    /// `x_out[i] = y_i` (isolated baseline, cold start): no shift, no noise.
+    Euler,
+    /// `x_out[i] = y_{i+1}`, `x_out[N−1] = noise` (streaming steady tick).
+    Shift(Noise<T>),
+}
+
+/// The per-tick values, laid out as the shader's `State` uniform.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct FlowState {
+    /// The Philox key: the seed's low and high words.
+    pub key: [u32; 2],
+    /// Philox counter word 1.
+    pub tick: u32,
+    /// Slots at or past this index are padding (0). Ignored by [`gaussian`].
+    pub n_valid: u32,
+}
+
+impl FlowState {
+    pub fn new(seed: u64, tick: u32, n_valid: u32) -> Self {
+        FlowState {
+            key: [seed as u32, (seed >> 32) as u32],
+            tick,
+            n_valid,
+        }
+    }
+    pub fn seed(&self) -> u64 {
+        self.key[0] as u64 | (self.key[1] as u64) << 32
+    }
+}
+
+/// A [`FlowState`] on the device, bound by reference: writing it changes what every dispatch
+/// built on it does next, without rebuilding them.
+pub struct FlowStateBuffer {
+    pub buffer: wgpu::Buffer,
+}
+
+impl FlowStateBuffer {
+    pub fn new(gpu: &Gpu, state: &FlowState) -> Self {
+        FlowStateBuffer {
+            buffer: gpu.uniform(state),
+        }
+    }
+    /// Queues the update; it lands before the next submission.
+    pub fn write(&self, gpu: &Gpu, state: &FlowState) {
+        gpu.queue
+            .write_buffer(&self.buffer, 0, bytemuck::bytes_of(state));
+    }
+}
+
+/// Arguments of one flow step. `x_in`, `v` and `x_out` are `[N·C, A]`, `delta` is `[N]`, `popped`
+/// and a noise buffer are `[C, A]`. `x_out` must not be `x_in`: slots move, so the caller ping-pongs.
+pub struct FlowStep<'a> {
+    pub x_in: &'a Tensor,
+    pub v: &'a Tensor,
+    pub delta: &'a Tensor,
+    pub x_out: &'a Tensor,
+    pub popped: Option<&'a Tensor>,
+    pub n_slots: usize,
+    pub mode: FlowMode<&'a Tensor>,
+    pub state: &'a FlowStateBuffer,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n_slots: u32,
+    slot_len: u32,
+    blocks: u32,
+    _pad: u32,
+}
+
+impl Params {
+    fn new(n_slots: usize, slot_len: usize) -> Self {
+        Params {
+            n_slots: n_slots as u32,
+            slot_len: slot_len as u32,
+            blocks: slot_len.div_ceil(4) as u32,
+            _pad: 0,
+        }
+    }
+    fn workgroups(&self) -> u64 {
+        (self.n_slots as u64 * self.blocks as u64).div_ceil(WORKGROUP)
+    }
+}
+
+fn step_spec(shift: bool, philox: bool, pop: bool) -> ShaderSpec<'static> {
+    ShaderSpec {
+        family: KERNEL,
+        entry: "update",
+        defines: vec![],
+        constants: vec![
+            ("SHIFT", shift as u32 as f64),
+            ("PHILOX", philox as u32 as f64),
+            ("POP", pop as u32 as f64),
+        ],
+        layout: LAYOUT,
+    }
+}
+
+fn rng_spec(bits: bool) -> ShaderSpec<'static> {
+    ShaderSpec {
+        family: KERNEL,
+        entry: if bits { "bits" } else { "gaussian" },
+        defines: if bits {
+            vec![("BITS", "1".into())]
+        } else {
+            vec![]
+        },
+        constants: vec![],
+        layout: RNG_LAYOUT,
+    }
+}
+
+/// All WGSL variants this family can request (for naga validation). The step's modes are
+/// `override` constants, so one source covers all of them.
 pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![]
+    vec![
+        step_spec(false, true, false),
+        rng_spec(false),
+        rng_spec(true),
+    ]
+}
+
+fn same(a: &Tensor, b: &Tensor) -> bool {
+    Arc::ptr_eq(&a.buffer, &b.buffer)
+}
+
+/// Validates `a` and builds the dispatch.
+pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
+    let x = a.x_in;
+    if x.shape.len() != 2 {
+        return Err(Error::launch(
+            KERNEL,
+            format!("x_in must be [N*C, A], got {:?}", x.shape),
+        ));
+    }
+    let (rows, dims) = (x.shape[0], x.shape[1]);
+    let n = a.n_slots;
+    if n == 0 || rows == 0 || dims == 0 || rows % n != 0 {
+        return Err(Error::launch(
+            KERNEL,
+            format!("x_in {:?} is not N={n} non-empty slots of [C, A]", x.shape),
+        ));
+    }
+    let chunk = rows / n;
+    expect_f32(KERNEL, "x_in", x, &[rows, dims])?;
+    expect_f32(KERNEL, "v", a.v, &[rows, dims])?;
+    expect_f32(KERNEL, "x_out", a.x_out, &[rows, dims])?;
+    expect_f32(KERNEL, "delta", a.delta, &[n])?;
+    if let Some(p) = a.popped {
+        expect_f32(KERNEL, "popped", p, &[chunk, dims])?;
+    }
+    let noise = match a.mode {
+        FlowMode::Shift(Noise::Buffer(t)) => {
+            expect_f32(KERNEL, "noise", t, &[chunk, dims])?;
+            Some(t)
+        }
+        _ => None,
+    };
+    // Outputs must not alias inputs or each other: slots move across invocations, and wgpu
+    // refuses a buffer bound both read-only and read-write in one dispatch anyway.
+    let mut reads = vec![("x_in", x), ("v", a.v), ("delta", a.delta)];
+    reads.extend(noise.map(|t| ("noise", t)));
+    let mut writes = vec![("x_out", a.x_out)];
+    writes.extend(a.popped.map(|t| ("popped", t)));
+    for (i, &(w, o)) in writes.iter().enumerate() {
+        for &(r, t) in reads.iter().chain(&writes[..i]) {
+            if same(o, t) {
+                return Err(Error::launch(
+                    KERNEL,
+                    format!(
+                        "{w} {:?} must be a different buffer from {r} (ping-pong two buffers)",
+                        o.shape
+                    ),
+                ));
+            }
+        }
+    }
+    let (shift, philox) = match a.mode {
+        FlowMode::Euler => (false, false),
+        FlowMode::Shift(noise) => (true, matches!(noise, Noise::Philox)),
+    };
+    let pop = a.popped.is_some();
+    let pipeline = gpu.pipeline(&step_spec(shift, philox, pop))?;
+    let params = Params::new(n, chunk * dims);
+    let mut d = build(
+        gpu,
+        KERNEL,
+        pipeline,
+        LAYOUT,
+        &params,
+        &[
+            Bind::Buffer(&a.state.buffer),
+            Bind::Tensor(a.x_out),
+            // Without a pop, x_out stands in (never written through this binding): the shared
+            // dummy may already be bound read-only as `noise`, and one dispatch cannot use a
+            // buffer both ways.
+            Bind::Tensor(a.popped.unwrap_or(a.x_out)),
+            Bind::Tensor(x),
+            Bind::Tensor(a.v),
+            Bind::Tensor(a.delta),
+            noise.map(Bind::Tensor).unwrap_or(Bind::Dummy),
+        ],
+        grid(KERNEL, gpu, params.workgroups())?,
+    )?;
+    let elems = rows * dims;
+    d.label = format!(
+        "flow[{} {n}x{chunk}x{dims}{}{}]",
+        if shift { "shift" } else { "euler" },
+        if shift && philox { " philox" } else { "" },
+        if pop { " pop" } else { "" }
+    );
+    d.flops = 2.0 * elems as f64;
+    d.bytes = (4 * (3 * elems + if pop { chunk * dims } else { 0 })) as f64;
+    Ok(d)
+}
+
+fn rng_dispatch(gpu: &Gpu, out: &Tensor, state: &FlowStateBuffer, bits: bool) -> Result<Dispatch> {
+    let len = out.numel();
+    if len == 0 {
+        return Err(Error::launch(
+            KERNEL,
+            format!("noise output {:?} is empty", out.shape),
+        ));
+    }
+    let params = Params::new(1, len);
+    let mut d = build(
+        gpu,
+        KERNEL,
+        gpu.pipeline(&rng_spec(bits))?,
+        RNG_LAYOUT,
+        &params,
+        &[Bind::Buffer(&state.buffer), Bind::Tensor(out)],
+        grid(KERNEL, gpu, params.workgroups())?,
+    )?;
+    d.label = format!(
+        "flow[{} {len}]",
+        if bits { "philox bits" } else { "gaussian" }
+    );
+    d.bytes = (4 * len) as f64;
+    Ok(d)
+}
+
+/// Fills the f32 tensor `out` (any shape, unpadded) with N(0, 1) noise: element `e` (row-major)
+/// is keyed by the state's (seed, tick) and `e`, as described in the module docs.
+pub fn gaussian(gpu: &Gpu, out: &Tensor, state: &FlowStateBuffer) -> Result<Dispatch> {
+    expect_f32(KERNEL, "noise output", out, &out.shape)?;
+    rng_dispatch(gpu, out, state, false)
+}
+
+/// Fills the u32 tensor `out` with the raw Philox words behind [`gaussian`] (element `e` = word
+/// `e % 4` of block `e / 4`): checks a GPU's integer path bit for bit.
+pub fn philox_bits(gpu: &Gpu, out: &Tensor, state: &FlowStateBuffer) -> Result<Dispatch> {
+    expect_u32(KERNEL, "bits output", out, out.numel())?;
+    rng_dispatch(gpu, out, state, true)
+}
+
+const PHILOX_M: [u32; 2] = [0xD251_1F53, 0xCD9E_8D57];
+const PHILOX_W: [u32; 2] = [0x9E37_79B9, 0xBB67_AE85];
+
+/// Philox4x32-10 (Salmon et al., Random123), bit-exact with the shader.
+pub fn philox4x32_10(counter: [u32; 4], key: [u32; 2]) -> [u32; 4] {
+    let mulhilo = |m: u32, x: u32| {
+        let p = m as u64 * x as u64;
+        ((p >> 32) as u32, p as u32)
+    };
+    let (mut c, mut k) = (counter, key);
+    for _ in 0..10 {
+        let (hi0, lo0) = mulhilo(PHILOX_M[0], c[0]);
+        let (hi1, lo1) = mulhilo(PHILOX_M[1], c[2]);
+        c = [hi1 ^ c[1] ^ k[0], lo1, hi0 ^ c[3] ^ k[1], lo0];
+        k = [
+            k[0].wrapping_add(PHILOX_W[0]),
+            k[1].wrapping_add(PHILOX_W[1]),
+        ];
+    }
+    c
+}
+
+/// The shader's Box–Muller pair, evaluated in f64 from the same 24-bit uniforms.
+fn box_muller(a: u32, b: u32) -> [f32; 2] {
+    let two_neg24 = 1.0 / (1u64 << 24) as f64;
+    let u1 = ((a >> 8) as f64 + 1.0) * two_neg24;
+    let theta = std::f64::consts::TAU * ((b >> 8) as f64 * two_neg24 - 0.5);
+    let r = (-2.0 * u1.ln()).sqrt();
+    [(-r * theta.cos()) as f32, (-r * theta.sin()) as f32]
+}
+
+/// CPU twin of [`gaussian`]: `n` normals keyed by (seed, tick). The GPU's integers match exactly,
+/// its normals only to a few f32 ULPs of `r`, since `log`/`sin`/`cos` differ between GPUs.
+pub fn gaussian_ref(seed: u64, tick: u32, n: usize) -> Vec<f32> {
+    let key = FlowState::new(seed, tick, 0).key;
+    (0..n.div_ceil(4))
+        .flat_map(|b| {
+            let u = philox4x32_10([b as u32, tick, 0, 0], key);
+            let [z0, z1] = box_muller(u[0], u[1]);
+            let [z2, z3] = box_muller(u[2], u[3]);
+            [z0, z1, z2, z3]
+        })
+        .take(n)
+        .collect()
+}
+
+/// CPU twin of [`flow_step`] on `[N·C, A]` row-major data. Returns `(x_out, popped)`; `popped`
+/// (`y_0`, `[C, A]`) is what a launch with a `popped` tensor writes.
+pub fn flow_step_ref(
+    x_in: &[f32],
+    v: &[f32],
+    delta: &[f32],
+    n_slots: usize,
+    mode: FlowMode<&[f32]>,
+    state: &FlowState,
+) -> (Vec<f32>, Vec<f32>) {
+    let slot_len = x_in.len() / n_slots;
+    let y = |slot: usize| -> Vec<f32> {
+        let range = slot * slot_len..(slot + 1) * slot_len;
+        if slot >= state.n_valid as usize {
+            return vec![0.0; slot_len];
+        }
+        x_in[range.clone()]
+            .iter()
+            .zip(&v[range])
+            .map(|(&x, &v)| x - delta[slot] * v)
+            .collect()
+    };
+    let x_out: Vec<f32> = match mode {
+        FlowMode::Euler => (0..n_slots).flat_map(y).collect(),
+        FlowMode::Shift(noise) => {
+            let fresh = match noise {
+                Noise::Philox => gaussian_ref(state.seed(), state.tick, slot_len),
+                Noise::Buffer(b) => b.to_vec(),
+            };
+            (1..n_slots).flat_map(y).chain(fresh).collect()
+        }
+    };
+    (x_out, y(0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Known-answer vectors from Random123's `kat_vectors` for philox4x32-10.
+    #[test]
+    fn philox_matches_random123_known_answers() {
+        let cases = [
+            (
+                [0; 4],
+                [0; 2],
+                [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8],
+            ),
+            (
+                [u32::MAX; 4],
+                [u32::MAX; 2],
+                [0x408f276d, 0x41c83b0e, 0xa20bc7c6, 0x6d5451fd],
+            ),
+            (
+                [0x243f6a88, 0x85a308d3, 0x13198a2e, 0x03707344],
+                [0xa4093822, 0x299f31d0],
+                [0xd16cfe09, 0x94fdcceb, 0x5001e420, 0x24126ea1],
+            ),
+        ];
+        for (ctr, key, want) in cases {
+            assert_eq!(
+                philox4x32_10(ctr, key),
+                want,
+                "counter {ctr:08x?} key {key:08x?}"
+            );
+        }
+    }
+
+    #[test]
+    fn seed_splits_into_key_words() {
+        let s = FlowState::new(0x0123_4567_89ab_cdef, 7, 3);
+        assert_eq!(s.key, [0x89ab_cdef, 0x0123_4567]);
+        assert_eq!(s.seed(), 0x0123_4567_89ab_cdef);
+        assert_eq!(std::mem::size_of::<FlowState>(), 16);
+    }
 }

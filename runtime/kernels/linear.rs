@@ -217,7 +217,8 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let vec4_x = k % 4 == 0;
     let entry = if small { "small_m" } else { "tiled" };
     let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue))?;
-    let tiles_n = n.div_ceil(64);
+    // Tiled: 16 rows × 128 columns per workgroup (64 for GLU); small-M: 8 columns.
+    let tiles_n = n.div_ceil(if glu { 64 } else { 128 });
     let count = if small {
         n.div_ceil(8)
     } else {

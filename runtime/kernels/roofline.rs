@@ -17,34 +17,49 @@ struct Params {
     _b: u32,
 }
 
-fn spec(entry: &'static str) -> ShaderSpec<'static> {
+fn spec(entry: &'static str, chains: u32) -> ShaderSpec<'static> {
+    let defines = if chains == 4 {
+        vec![("CHAINS4", "1".to_string())]
+    } else {
+        vec![]
+    };
     ShaderSpec {
         family: KERNEL,
         entry,
-        defines: vec![],
+        defines,
         constants: vec![],
         layout: LAYOUT,
     }
 }
 
 pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![spec("fma_peak"), spec("copy")]
+    vec![spec("fma_peak", 2), spec("fma_peak", 4), spec("copy", 0)]
 }
 
-/// `invocations` threads each running `iters` trips of 8 vec4 FMAs; `src` needs ≥ 1 vec4 and
-/// `dst` one vec4 per invocation.
+/// Chain counts the FMA probe is built with; [`crate::check::measure_roofline`] keeps the fastest.
+pub const FMA_CHAINS: [u32; 2] = [2, 4];
+
+/// `invocations` threads each running `iters` trips of `chains` independent vec4 FMAs (one of
+/// [`FMA_CHAINS`]); `src` needs ≥ 1 vec4 and `dst` one vec4 per invocation.
 pub fn fma_peak(
     gpu: &Gpu,
     src: &Tensor,
     dst: &Tensor,
     invocations: usize,
     iters: u32,
+    chains: u32,
 ) -> Result<Dispatch> {
     if invocations == 0 || invocations % 64 != 0 || dst.numel() < invocations * 4 || src.numel() < 4
     {
         return Err(Error::launch(
             KERNEL,
             format!("fma_peak: {invocations} invocations (multiple of 64) need dst ≥ {} floats, got {:?}", invocations * 4, dst.shape),
+        ));
+    }
+    if !FMA_CHAINS.contains(&chains) {
+        return Err(Error::launch(
+            KERNEL,
+            format!("fma_peak: {chains} chains (supported: {FMA_CHAINS:?})"),
         ));
     }
     let p = Params {
@@ -56,14 +71,14 @@ pub fn fma_peak(
     let mut d = build(
         gpu,
         KERNEL,
-        gpu.pipeline(&spec("fma_peak"))?,
+        gpu.pipeline(&spec("fma_peak", chains))?,
         LAYOUT,
         &p,
         &[Bind::Tensor(src), Bind::Tensor(dst)],
         grid(KERNEL, gpu, (invocations / 64) as u64)?,
     )?;
-    d.label = format!("fma_peak[{invocations}x{iters}]");
-    d.flops = invocations as f64 * iters as f64 * 64.0;
+    d.label = format!("fma_peak[{invocations}x{iters}x{chains}]");
+    d.flops = invocations as f64 * iters as f64 * 8.0 * chains as f64;
     Ok(d)
 }
 
@@ -89,7 +104,7 @@ pub fn copy(gpu: &Gpu, src: &Tensor, dst: &Tensor) -> Result<Dispatch> {
     let mut d = build(
         gpu,
         KERNEL,
-        gpu.pipeline(&spec("copy"))?,
+        gpu.pipeline(&spec("copy", 0))?,
         LAYOUT,
         &p,
         &[Bind::Tensor(src), Bind::Tensor(dst)],
