@@ -5,7 +5,7 @@ use crate::error::Result;
 use crate::gpu::{DType, Gpu, Tensor};
 use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
 use crate::kernels::norm::{self, Modulation, ModulationCpu, Norm, NormKind, WeightMode};
-use crate::kernels::{roofline, Dispatch, LevelTable, LevelTableCpu};
+use crate::kernels::{embed, flow, roofline, rope, Dispatch, LevelTable, LevelTableCpu};
 use crate::util::{compare, Compare, SplitMix};
 use std::time::Duration;
 
@@ -238,6 +238,265 @@ pub fn norm_case(
     })
 }
 
+/// A case whose dispatches write `out`, compared whole with `want`. `reset` restores an input the
+/// dispatch updates in place before each verification.
+#[allow(clippy::too_many_arguments)]
+fn whole_output_case(
+    kernel: &str,
+    shape: String,
+    dispatches: Vec<Dispatch>,
+    out: Tensor,
+    want: Vec<f32>,
+    reset: Option<(Tensor, Vec<f32>)>,
+    atol: f32,
+    rtol: f32,
+) -> Case {
+    Case {
+        kernel: kernel.to_string(),
+        shape,
+        dispatches,
+        verify: Box::new(move |gpu, ds| {
+            if let Some((t, v)) = &reset {
+                gpu.write(t, v)?;
+            }
+            gpu.run(ds)?;
+            Ok(compare(&gpu.read(&out)?, &want, atol, rtol))
+        }),
+        atol,
+        rtol,
+    }
+}
+
+/// RoPE on the q|k heads of a packed QKV buffer `[rows, (hq + 2·hkv)·d]`.
+pub fn rope_case(
+    gpu: &Gpu,
+    rows: usize,
+    hq: usize,
+    hkv: usize,
+    d: usize,
+    theta: f32,
+    seed: u64,
+) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let stride = (hq + 2 * hkv) * d;
+    let x = rng.vec(rows * stride, 1.0);
+    let positions: Vec<u32> = (0..rows as u32).map(|i| 3 + 2 * i).collect();
+    let max_pos = positions.iter().max().map_or(1, |&p| p as usize + 1);
+    let table = rope::RopeTable::new(gpu, theta, d, max_pos)?;
+    let xt = gpu.upload(&x, &[rows, stride])?;
+    let pt = gpu.upload_u32(&positions, &[rows])?;
+    let dsp = rope::rope(
+        gpu,
+        &rope::Rope {
+            x: &xt,
+            positions: &pt,
+            table: &table,
+            n_rows: rows,
+            head_dim: d,
+            n_heads: hq + hkv,
+            head_start: 0,
+            col_offset: 0,
+        },
+    )?;
+    let mut want = x.clone();
+    rope::rope_ref(&mut want, stride, &positions, theta, d, hq + hkv, 0, 0);
+    Ok(whole_output_case(
+        "rope",
+        format!("rows={rows} heads={hq}+{hkv} d={d}"),
+        vec![dsp],
+        xt.clone(),
+        want,
+        Some((xt, x)),
+        1e-4,
+        1e-4,
+    ))
+}
+
+/// The sinusoidal time embedding of `m` noise levels at width `dim`.
+pub fn time_embedding_case(gpu: &Gpu, m: usize, dim: usize) -> Result<Case> {
+    let t: Vec<f32> = (0..m).map(|i| (i + 1) as f32 / m as f32).collect();
+    let table = embed::TimeFreqTable::new(gpu, dim, embed::MIN_PERIOD, embed::MAX_PERIOD)?;
+    let tt = gpu.upload(&t, &[m])?;
+    let out = gpu.zeros(&[m, dim])?;
+    let dsp = embed::time_embedding(gpu, &tt, &table, &out)?;
+    let want = embed::time_embedding_ref(&t, dim, embed::MIN_PERIOD, embed::MAX_PERIOD);
+    Ok(whole_output_case(
+        "embed/time",
+        format!("M={m} D={dim}"),
+        vec![dsp],
+        out,
+        want,
+        None,
+        1e-4,
+        1e-4,
+    ))
+}
+
+/// Token-embedding gather ×√D from a `[vocab, dim]` table stored as `dtype`.
+pub fn gather_case(
+    gpu: &Gpu,
+    m: usize,
+    vocab: usize,
+    dim: usize,
+    dtype: DType,
+    seed: u64,
+) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let table = rng.vec(vocab * dim, 1.0);
+    let ids: Vec<u32> = (0..m).map(|_| rng.below(vocab) as u32).collect();
+    let scale = (dim as f32).sqrt();
+    let tt = gpu.upload_weight(&table, &[vocab, dim], dtype)?;
+    let it = gpu.upload_u32(&ids, &[m])?;
+    let out = gpu.zeros(&[m, dim])?;
+    let dsp = embed::gather(gpu, &it, &tt, scale, &out)?;
+    let stored: Vec<f32> = table.iter().map(|&v| dtype.round(v)).collect();
+    let want = embed::gather_ref(&ids, &stored, dim, scale);
+    Ok(whole_output_case(
+        "embed/gather",
+        format!("M={m} V={vocab} D={dim} {}", dtype.name()),
+        vec![dsp],
+        out,
+        want,
+        None,
+        1e-4,
+        1e-4,
+    ))
+}
+
+/// Patch embedding: im2col of a `[3, size, size]` image, then the linear kernel with the conv
+/// weight `[dim, 3·p·p]`; checked against the two twins composed on the CPU.
+pub fn patch_embed_case(
+    gpu: &Gpu,
+    size: usize,
+    patch: usize,
+    dim: usize,
+    seed: u64,
+) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let image = rng.vec(3 * size * size, 1.0);
+    let kdim = 3 * patch * patch;
+    let np = (size / patch) * (size / patch);
+    let w = rng.vec(dim * kdim, 0.1);
+    let b = rng.vec(dim, 0.1);
+    let it = gpu.upload(&image, &[3, size, size])?;
+    let patches = gpu.zeros(&[np, kdim])?;
+    let wt = gpu.upload_weight(&w, &[dim, kdim], DType::F32)?;
+    let bt = gpu.upload(&b, &[dim])?;
+    let out = gpu.zeros(&[np, dim])?;
+    let d1 = embed::im2col(gpu, &it, patch, &patches)?;
+    let d2 = linear::linear(
+        gpu,
+        &Linear {
+            x: &patches,
+            w: &wt,
+            bias: Some(&bt),
+            out: &out,
+            epilogue: Epilogue::None,
+            gate: None,
+        },
+        LinearPath::Auto,
+    )?;
+    let cols = embed::im2col_ref(&image, 3, size, size, patch);
+    let mut want = vec![0.0; np * dim];
+    linear::linear_ref(
+        &cols,
+        &w,
+        Some(&b),
+        np,
+        kdim,
+        Epilogue::None,
+        None,
+        &mut want,
+    );
+    let atol = 1e-4 * ((kdim as f32).sqrt() / 4.0).max(1.0);
+    Ok(whole_output_case(
+        "embed/patch (im2col+linear)",
+        format!("{size}x{size} p={patch} D={dim}"),
+        vec![d1, d2],
+        out,
+        want,
+        None,
+        atol,
+        1e-4,
+    ))
+}
+
+/// SmolVLA's pixel shuffle of a `side × side` token grid of width `dim`, factor `s` (exact).
+pub fn pixel_shuffle_case(gpu: &Gpu, side: usize, dim: usize, s: usize, seed: u64) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let seq = side * side;
+    let x = rng.vec(seq * dim, 1.0);
+    let xt = gpu.upload(&x, &[seq, dim])?;
+    let out = gpu.zeros(&[seq / (s * s), dim * s * s])?;
+    let dsp = embed::pixel_shuffle(gpu, &xt, s, &out)?;
+    let want = embed::pixel_shuffle_ref(&x, seq, dim, s);
+    Ok(whole_output_case(
+        "embed/pixel-shuffle",
+        format!("{side}x{side}x{dim} s={s}"),
+        vec![dsp],
+        out,
+        want,
+        None,
+        0.0,
+        0.0,
+    ))
+}
+
+/// One streaming flow step (Euler, pop slot 0, shift, Philox noise into the tail) on an
+/// `n × c × a` buffer.
+pub fn flow_case(gpu: &Gpu, n: usize, c: usize, a: usize, seed: u64) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let x = rng.vec(n * c * a, 1.0);
+    let v = rng.vec(n * c * a, 1.0);
+    let delta = vec![1.0 / n as f32; n];
+    let state = flow::FlowState::new(seed, 7, n as u32);
+    let sb = flow::FlowStateBuffer::new(gpu, &state);
+    let xt = gpu.upload(&x, &[n * c, a])?;
+    let vt = gpu.upload(&v, &[n * c, a])?;
+    let dt = gpu.upload(&delta, &[n])?;
+    let xo = gpu.zeros(&[n * c, a])?;
+    let popped = gpu.zeros(&[c, a])?;
+    let mode = flow::FlowMode::Shift(flow::Noise::Philox);
+    let dsp = flow::flow_step(
+        gpu,
+        &flow::FlowStep {
+            x_in: &xt,
+            v: &vt,
+            delta: &dt,
+            x_out: &xo,
+            popped: Some(&popped),
+            n_slots: n,
+            mode,
+            state: &sb,
+        },
+    )?;
+    let (want_x, want_pop) = flow::flow_step_ref(
+        &x,
+        &v,
+        &delta,
+        n,
+        flow::FlowMode::Shift(flow::Noise::Philox),
+        &state,
+    );
+    let want: Vec<f32> = want_pop.into_iter().chain(want_x).collect();
+    Ok(Case {
+        kernel: "flow/step+pop+shift+philox".into(),
+        shape: format!("N={n} C={c} A={a}"),
+        dispatches: vec![dsp],
+        verify: Box::new(move |gpu, ds| {
+            gpu.run(ds)?;
+            let got: Vec<f32> = gpu
+                .read(&popped)?
+                .into_iter()
+                .chain(gpu.read(&xo)?)
+                .collect();
+            Ok(compare(&got, &want, 1e-4, 1e-4))
+        }),
+        atol: 1e-4,
+        rtol: 1e-4,
+    })
+}
+
 /// The adapter's measured peaks.
 #[derive(Clone, Copy, Debug)]
 pub struct Roofline {
@@ -366,7 +625,21 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
             LinearPath::Auto,
             12,
         ));
+        v.push(gather_case(gpu, 48, 4096, 960, DType::F16, 13));
     }
+    v.extend([
+        // Gemma (π0.5): 8 q + 1 kv heads of 256; SmolVLM: 15 + 5 of 64.
+        rope_case(gpu, 50, 8, 1, 256, 10_000.0, 14),
+        rope_case(gpu, 40, 15, 5, 64, 100_000.0, 15),
+        time_embedding_case(gpu, 10, 1024),
+        time_embedding_case(gpu, 4, 720),
+        gather_case(gpu, 48, 4096, 960, DType::Bf16, 16),
+        // SigLIP B/16 patching at a reduced image size; SmolVLA's 32×32 → 8×8 pixel shuffle.
+        patch_embed_case(gpu, 64, 16, 768, 17),
+        pixel_shuffle_case(gpu, 32, 768, 4, 18),
+        flow_case(gpu, 4, 10, 32, 19),
+        flow_case(gpu, 5, 50, 32, 20),
+    ]);
     v
 }
 
