@@ -6,7 +6,11 @@
 //! projections). Criterion filters work as usual: `cargo bench --bench kernels -- linear`.
 
 use criterion::{Criterion, SamplingMode, Throughput};
-use flashvla::check::{linear_case, measure_roofline, norm_case, Case, Roofline};
+use flashvla::check::{
+    attention_case, flow_case, gather_case, linear_case, measure_roofline, norm_case,
+    patch_embed_case, pixel_shuffle_case, prefix_attention_shape, rope_case,
+    streaming_attention_shape, time_embedding_case, Case, Roofline,
+};
 use flashvla::kernels::linear::{Epilogue, LinearPath};
 use flashvla::kernels::norm::{NormKind, WeightMode};
 use flashvla::{DType, Gpu};
@@ -97,6 +101,75 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
         )
         .unwrap(),
     );
+    // Attention: streaming (N=4, C=10) and isolated (H=50) expert layers over prefixes of 16–1024
+    // keys, SmolVLA (15/5 heads of 64) and π0.5 (8/1 of 256); SigLIP prefix self-attention.
+    let mut prefixes = vec![16, 256];
+    if full {
+        prefixes.push(1024);
+    }
+    for &p in &prefixes {
+        v.push(
+            attention_case(
+                gpu,
+                "smolvla-stream",
+                streaming_attention_shape(15, 5, 64, p, 4, 10, true, false),
+                9,
+            )
+            .unwrap(),
+        );
+        v.push(
+            attention_case(
+                gpu,
+                "smolvla-isolated",
+                streaming_attention_shape(15, 5, 64, p, 50, 1, true, false),
+                10,
+            )
+            .unwrap(),
+        );
+        v.push(
+            attention_case(
+                gpu,
+                "pi05-stream",
+                streaming_attention_shape(8, 1, 256, p, 4, 10, false, false),
+                11,
+            )
+            .unwrap(),
+        );
+        v.push(
+            attention_case(
+                gpu,
+                "pi05-isolated",
+                streaming_attention_shape(8, 1, 256, p, 1, 50, false, false),
+                12,
+            )
+            .unwrap(),
+        );
+    }
+    v.push(
+        attention_case(
+            gpu,
+            "smolvla-cross",
+            streaming_attention_shape(15, 5, 64, 256, 4, 10, true, true),
+            13,
+        )
+        .unwrap(),
+    );
+    v.push(
+        attention_case(
+            gpu,
+            "siglip-b16",
+            prefix_attention_shape(12, 12, 64, 256),
+            14,
+        )
+        .unwrap(),
+    );
+    v.push(rope_case(gpu, 40, 15, 5, 64, 100_000.0, 15).unwrap());
+    v.push(rope_case(gpu, 256, 8, 1, 256, 10_000.0, 16).unwrap());
+    v.push(time_embedding_case(gpu, 10, 1024).unwrap());
+    v.push(gather_case(gpu, 256, 8192, 2048, DType::Bf16, 17).unwrap());
+    v.push(patch_embed_case(gpu, 224, 14, 1152, 18).unwrap());
+    v.push(pixel_shuffle_case(gpu, 32, 768, 4, 19).unwrap());
+    v.push(flow_case(gpu, 4, 10, 32, 20).unwrap());
     v
 }
 

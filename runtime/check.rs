@@ -3,6 +3,7 @@
 
 use crate::error::Result;
 use crate::gpu::{DType, Gpu, Tensor};
+use crate::kernels::attention::{self, AttentionShape};
 use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
 use crate::kernels::norm::{self, Modulation, ModulationCpu, Norm, NormKind, WeightMode};
 use crate::kernels::{embed, flow, roofline, rope, Dispatch, LevelTable, LevelTableCpu};
@@ -497,6 +498,168 @@ pub fn flow_case(gpu: &Gpu, n: usize, c: usize, a: usize, seed: u64) -> Result<C
     })
 }
 
+/// Attention at `shape`: queries (and the suffix K/V) read from one packed QKV buffer
+/// `[rows, (Hq + 2·Hkv)·d]` as the expert produces it, prefix K/V from a separate per-layer cache.
+pub fn attention_case(gpu: &Gpu, name: &str, shape: AttentionShape, seed: u64) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let (hq, hkv, d) = (shape.n_heads, shape.n_kv_heads, shape.head_dim);
+    let rows = shape.n_queries();
+    let stride = (hq + 2 * hkv) * d;
+    let qkv = rng.vec(rows * stride, 1.0);
+    let p = shape.prefix_len.max(1);
+    let pk = rng.vec(p * hkv * d, 1.0);
+    let pv = rng.vec(p * hkv * d, 1.0);
+    let qkv_t = gpu.upload(&qkv, &[rows, stride])?;
+    let pk_t = gpu.upload(&pk, &[p, hkv * d])?;
+    let pv_t = gpu.upload(&pv, &[p, hkv * d])?;
+    let out = gpu.zeros(&[rows, hq * d])?;
+    let view = |t, offset, stride| attention::View {
+        tensor: t,
+        offset,
+        stride,
+    };
+    let has_prefix = shape.prefix_len > 0 && !shape.queries_are_prefix;
+    // Prefix self-attention (vision tower, VLM prefill) takes its keys from its own QKV rows.
+    let (pkv, pvv) = if shape.queries_are_prefix {
+        (
+            Some(view(&qkv_t, hq * d, stride)),
+            Some(view(&qkv_t, (hq + hkv) * d, stride)),
+        )
+    } else if has_prefix {
+        (Some(view(&pk_t, 0, hkv * d)), Some(view(&pv_t, 0, hkv * d)))
+    } else {
+        (None, None)
+    };
+    let suffix = shape.suffix_len > 0 && !shape.drop_suffix_keys;
+    let (skv, svv) = if suffix {
+        (
+            Some(view(&qkv_t, hq * d, stride)),
+            Some(view(&qkv_t, (hq + hkv) * d, stride)),
+        )
+    } else {
+        (None, None)
+    };
+    let dsp = attention::attention(
+        gpu,
+        &attention::Attention {
+            q: view(&qkv_t, 0, stride),
+            prefix_k: pkv,
+            prefix_v: pvv,
+            suffix_k: skv,
+            suffix_v: svv,
+            out: &out,
+            shape,
+        },
+    )?;
+    let cview = |data, offset, stride| attention::ViewCpu {
+        data,
+        offset,
+        stride,
+    };
+    let (cpk, cpv) = if shape.queries_are_prefix {
+        (
+            Some(cview(&qkv[..], hq * d, stride)),
+            Some(cview(&qkv[..], (hq + hkv) * d, stride)),
+        )
+    } else if has_prefix {
+        (
+            Some(cview(&pk[..], 0, hkv * d)),
+            Some(cview(&pv[..], 0, hkv * d)),
+        )
+    } else {
+        (None, None)
+    };
+    let (csk, csv) = if suffix {
+        (
+            Some(cview(&qkv[..], hq * d, stride)),
+            Some(cview(&qkv[..], (hq + hkv) * d, stride)),
+        )
+    } else {
+        (None, None)
+    };
+    let mut want = vec![0.0; rows * hq * d];
+    attention::attention_ref(
+        &attention::AttentionCpu {
+            q: cview(&qkv[..], 0, stride),
+            prefix_k: cpk,
+            prefix_v: cpv,
+            suffix_k: csk,
+            suffix_v: csv,
+            shape,
+        },
+        &mut want,
+    );
+    let keys = if shape.queries_are_prefix {
+        shape.prefix_len
+    } else {
+        shape.prefix_len + shape.suffix_len
+    };
+    Ok(whole_output_case(
+        &format!("attention/{name}"),
+        format!("Hq={hq} Hkv={hkv} d={d} q={rows} keys={keys}"),
+        vec![dsp],
+        out,
+        want,
+        None,
+        1e-4,
+        1e-4,
+    ))
+}
+
+/// A streaming expert layer's attention: `n·c` suffix tokens in chunk-causal blocks of `c` after a
+/// `prefix`-token observation (SmolVLA: state token in block 1, suffix blocks from 2).
+#[allow(clippy::too_many_arguments)]
+pub fn streaming_attention_shape(
+    hq: usize,
+    hkv: usize,
+    d: usize,
+    prefix: usize,
+    n: usize,
+    c: usize,
+    state_token: bool,
+    cross: bool,
+) -> AttentionShape {
+    AttentionShape {
+        n_heads: hq,
+        n_kv_heads: hkv,
+        head_dim: d,
+        prefix_len: prefix,
+        prefix_valid: prefix,
+        suffix_len: n * c,
+        suffix_valid: n * c,
+        block_len: c,
+        suffix_block_base: if state_token { 2 } else { 1 },
+        prefix_tail_block1: state_token,
+        drop_suffix_keys: cross,
+        queries_are_prefix: false,
+        scale: 1.0 / (d as f32).sqrt(),
+    }
+}
+
+/// Bidirectional self-attention over `tokens` prefix tokens (vision tower, VLM prefill).
+pub fn prefix_attention_shape(
+    heads: usize,
+    kv_heads: usize,
+    d: usize,
+    tokens: usize,
+) -> AttentionShape {
+    AttentionShape {
+        n_heads: heads,
+        n_kv_heads: kv_heads,
+        head_dim: d,
+        prefix_len: tokens,
+        prefix_valid: tokens,
+        suffix_len: 0,
+        suffix_valid: 0,
+        block_len: 1,
+        suffix_block_base: 1,
+        prefix_tail_block1: false,
+        drop_suffix_keys: false,
+        queries_are_prefix: true,
+        scale: 1.0 / (d as f32).sqrt(),
+    }
+}
+
 /// The adapter's measured peaks.
 #[derive(Clone, Copy, Debug)]
 pub struct Roofline {
@@ -638,6 +801,52 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
         patch_embed_case(gpu, 64, 16, 768, 17),
         pixel_shuffle_case(gpu, 32, 768, 4, 18),
         flow_case(gpu, 4, 10, 32, 19),
+        // SmolVLA expert streaming N=4, C=10 over a 1-camera prefix (64 image + 48 text + state):
+        // self-attention and cross-attention layers; π0.5 (8/1 heads of 256) over 256 + 40 tokens.
+        attention_case(
+            gpu,
+            "smolvla-self",
+            streaming_attention_shape(15, 5, 64, 113, 4, 10, true, false),
+            21,
+        ),
+        attention_case(
+            gpu,
+            "smolvla-cross",
+            streaming_attention_shape(15, 5, 64, 113, 4, 10, true, true),
+            22,
+        ),
+        attention_case(
+            gpu,
+            "pi05-stream",
+            streaming_attention_shape(8, 1, 256, 296, 4, 10, false, false),
+            23,
+        ),
+        // Isolated baselines: SmolVLA token-causal and π0.5 bidirectional over one 50-action chunk.
+        attention_case(
+            gpu,
+            "smolvla-isolated",
+            streaming_attention_shape(15, 5, 64, 113, 50, 1, true, false),
+            24,
+        ),
+        attention_case(
+            gpu,
+            "pi05-isolated",
+            streaming_attention_shape(8, 1, 256, 296, 1, 50, false, false),
+            25,
+        ),
+        // SigLIP So400m (16 heads of 72) over 256 patches; B/16 (12 of 64).
+        attention_case(
+            gpu,
+            "siglip-so400m",
+            prefix_attention_shape(16, 16, 72, 256),
+            26,
+        ),
+        attention_case(
+            gpu,
+            "siglip-b16",
+            prefix_attention_shape(12, 12, 64, 256),
+            27,
+        ),
         flow_case(gpu, 5, 50, 32, 20),
     ]);
     v

@@ -52,7 +52,12 @@ fn print_adapter(i: usize, a: &AdapterReport) {
         (wgpu::Features::SUBGROUP, "SUBGROUP"),
         (wgpu::Features::TIMESTAMP_QUERY, "TIMESTAMP_QUERY"),
     ];
-    debug_assert_eq!(named.iter().fold(wgpu::Features::empty(), |a, (f, _)| a | *f), wanted_features());
+    debug_assert_eq!(
+        named
+            .iter()
+            .fold(wgpu::Features::empty(), |a, (f, _)| a | *f),
+        wanted_features()
+    );
     let used: Vec<String> = named
         .iter()
         .map(|(f, name)| format!("{}{name}", if a.features.contains(*f) { "+" } else { "-" }))
@@ -101,7 +106,7 @@ fn check() -> flashvla::Result<ExitCode> {
     let gpu = Gpu::from_env()?;
     println!("adapter: {}", gpu.describe());
     println!(
-        "{:<34} {:<28} {:>12} {:>12}  result",
+        "{:<36} {:<38} {:>12} {:>12}  result",
         "kernel", "shape", "max abs err", "max rel err"
     );
     let rows = run_checks(&gpu);
@@ -111,11 +116,11 @@ fn check() -> flashvla::Result<ExitCode> {
         failed += usize::from(!r.pass);
         match &r.error {
             Some(e) => println!(
-                "{:<34} {:<28} {:>12} {:>12}  FAIL: {e}",
+                "{:<36} {:<38} {:>12} {:>12}  FAIL: {e}",
                 r.kernel, r.shape, "-", "-"
             ),
             None => println!(
-                "{:<34} {:<28} {:>12.3e} {:>12.3e}  {verdict}",
+                "{:<36} {:<38} {:>12.3e} {:>12.3e}  {verdict}",
                 r.kernel, r.shape, r.max_abs, r.max_rel
             ),
         }

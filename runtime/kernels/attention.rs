@@ -1,4 +1,521 @@
-use super::ShaderSpec;
+//! Fused attention with online softmax, GQA/MQA and index-computed block masks
+//! (`shaders/attention.wgsl`).
+//!
+//! Keys are the global sequence `[prefix ; suffix]`: a per-layer prefix K/V cache followed by the
+//! suffix tokens' own K/V. Queries are the suffix tokens (action expert) or the prefix tokens
+//! (VLM and vision towers). Every token has a block id and a token may see a key iff both are valid
+//! and `block(key) <= block(query)`, which covers bidirectional, token-causal and FlashVLA's
+//! chunk-wise causal attention with one parameter, [`AttentionShape::block_len`].
+//!
+//! Operands are [`View`]s (tensor, offset of head 0 within a row, row stride), so Q, K and V are
+//! read straight out of a packed QKV projection without a split.
+
+use super::{build, expect_f32, grid, Access, Bind, Dispatch, ShaderSpec};
+use crate::error::{Error, Result};
+use crate::gpu::{DType, Gpu, Tensor};
+
+const KERNEL: &str = "attention";
+const LAYOUT: &[Access] = &[
+    Access::Uniform,
+    Access::Read,      // q
+    Access::Read,      // prefix k
+    Access::Read,      // prefix v
+    Access::Read,      // suffix k
+    Access::Read,      // suffix v
+    Access::ReadWrite, // out
+];
+
+/// Head dims with a compiled variant (the shader sizes its private arrays by the head dim).
+pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 160, 192, 256];
+
+/// Queries per workgroup (the shader's `@workgroup_size`).
+const QUERIES_PER_WORKGROUP: usize = 64;
+
+/// Shape and mask of one attention launch, shared by the launcher and the CPU twin.
+///
+/// Prefix token `j` is valid iff `j < prefix_valid` and has block 0, except the last one
+/// (`j == prefix_len - 1`) which has block 1 when `prefix_tail_block1` is set (SmolVLA's state
+/// token). Suffix token `i` is valid iff `i < suffix_valid` and has block
+/// `suffix_block_base + i / block_len`: `block_len` = chunk size is chunk-wise causal, 1 is
+/// token-causal, ≥ `suffix_len` is bidirectional.
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionShape {
+    pub n_heads: usize,
+    /// Must divide `n_heads`; query head `h` uses kv head `h / (n_heads / n_kv_heads)`.
+    pub n_kv_heads: usize,
+    pub head_dim: usize,
+    pub prefix_len: usize,
+    pub prefix_valid: usize,
+    pub suffix_len: usize,
+    pub suffix_valid: usize,
+    pub block_len: usize,
+    pub suffix_block_base: usize,
+    pub prefix_tail_block1: bool,
+    /// Queries see prefix keys only (SmolVLA's cross-attention layers); suffix K/V are not read.
+    pub drop_suffix_keys: bool,
+    /// Query row `r` is prefix token `r` (`prefix_len` queries); otherwise suffix token `r`
+    /// (`suffix_len` queries).
+    pub queries_are_prefix: bool,
+    /// Softmax scale, usually `1 / sqrt(head_dim)`.
+    pub scale: f32,
+}
+
+impl AttentionShape {
+    pub fn n_queries(&self) -> usize {
+        if self.queries_are_prefix {
+            self.prefix_len
+        } else {
+            self.suffix_len
+        }
+    }
+    /// Length of the global key sequence `[prefix ; suffix]`.
+    pub fn n_keys(&self) -> usize {
+        self.prefix_len + self.suffix_len
+    }
+    /// Position of query row `r` in the global sequence.
+    pub fn query_token(&self, r: usize) -> usize {
+        if self.queries_are_prefix {
+            r
+        } else {
+            self.prefix_len + r
+        }
+    }
+    /// Block of global token `g`, or `None` when it is not valid.
+    pub fn block(&self, g: usize) -> Option<usize> {
+        if g < self.prefix_len {
+            let tail = self.prefix_tail_block1 && g + 1 == self.prefix_len;
+            (g < self.prefix_valid).then_some(tail as usize)
+        } else {
+            let i = g - self.prefix_len;
+            (i < self.suffix_valid).then(|| self.suffix_block_base + i / self.block_len)
+        }
+    }
+    /// Whether query row `r` may attend global key `k`: the whole mask, by definition.
+    pub fn allowed(&self, r: usize, k: usize) -> bool {
+        if self.drop_suffix_keys && k >= self.prefix_len {
+            return false;
+        }
+        match (self.block(self.query_token(r)), self.block(k)) {
+            (Some(bq), Some(bk)) => bk <= bq,
+            _ => false,
+        }
+    }
+    /// The keys query row `r` sees as two ranges, prefix `0..a` and suffix `0..b`: the closed form
+    /// the shader uses instead of testing [`allowed`](Self::allowed) per key.
+    fn visible(&self, r: usize) -> (usize, usize) {
+        let Some(bq) = self.block(self.query_token(r)) else {
+            return (0, 0);
+        };
+        let mut n_prefix = self.prefix_valid;
+        if self.prefix_tail_block1 && bq == 0 {
+            n_prefix = n_prefix.min(self.prefix_len.saturating_sub(1));
+        }
+        let n_suffix = if self.drop_suffix_keys || bq < self.suffix_block_base {
+            0
+        } else {
+            ((bq - self.suffix_block_base + 1).saturating_mul(self.block_len))
+                .min(self.suffix_valid)
+        };
+        (n_prefix, n_suffix)
+    }
+}
+
+/// One operand on the GPU: head `h` of row `t` starts at element `offset + t·stride + h·head_dim`
+/// of `tensor` (an unpadded f32 tensor, read as flat storage).
+#[derive(Clone, Copy)]
+pub struct View<'a> {
+    pub tensor: &'a Tensor,
+    pub offset: usize,
+    pub stride: usize,
+}
+
+/// Arguments of one attention launch. `q` has `shape.n_queries()` rows of `n_heads` heads, the
+/// prefix K/V `prefix_len` rows and the suffix K/V `suffix_len` rows of `n_kv_heads` heads. Prefix
+/// K/V are required when `prefix_len > 0`, suffix K/V when `suffix_len > 0` and not
+/// `drop_suffix_keys`; otherwise they are ignored. `out` is `[n_queries, n_heads · head_dim]` and
+/// must not share a buffer with an input.
+pub struct Attention<'a> {
+    pub q: View<'a>,
+    pub prefix_k: Option<View<'a>>,
+    pub prefix_v: Option<View<'a>>,
+    pub suffix_k: Option<View<'a>>,
+    pub suffix_v: Option<View<'a>>,
+    pub out: &'a Tensor,
+    pub shape: AttentionShape,
+}
+
+/// CPU form of a [`View`].
+#[derive(Clone, Copy)]
+pub struct ViewCpu<'a> {
+    pub data: &'a [f32],
+    pub offset: usize,
+    pub stride: usize,
+}
+
+impl ViewCpu<'_> {
+    fn head(&self, row: usize, head: usize, d: usize) -> &[f32] {
+        let start = self.offset + row * self.stride + head * d;
+        &self.data[start..start + d]
+    }
+}
+
+/// CPU form of [`Attention`] (the output is a separate `&mut [f32]`).
+pub struct AttentionCpu<'a> {
+    pub q: ViewCpu<'a>,
+    pub prefix_k: Option<ViewCpu<'a>>,
+    pub prefix_v: Option<ViewCpu<'a>>,
+    pub suffix_k: Option<ViewCpu<'a>>,
+    pub suffix_v: Option<ViewCpu<'a>>,
+    pub shape: AttentionShape,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n_heads: u32,
+    group: u32,
+    n_queries: u32,
+    q_tiles: u32,
+    prefix_len: u32,
+    prefix_valid: u32,
+    suffix_valid: u32,
+    block_len: u32,
+    suffix_block_base: u32,
+    flags: u32,
+    scale: f32,
+    out_stride4: u32,
+    q_off4: u32,
+    q_stride4: u32,
+    pk_off4: u32,
+    pk_stride4: u32,
+    pv_off4: u32,
+    pv_stride4: u32,
+    sk_off4: u32,
+    sk_stride4: u32,
+    sv_off4: u32,
+    sv_stride4: u32,
+    _pad: [u32; 2],
+}
+
+const TAIL_BLOCK1: u32 = 1;
+const DROP_SUFFIX_KEYS: u32 = 2;
+const QUERIES_ARE_PREFIX: u32 = 4;
+
+fn spec(head_dim: usize) -> ShaderSpec<'static> {
+    ShaderSpec {
+        family: KERNEL,
+        entry: "attention",
+        defines: vec![("HEAD_DIM", head_dim.to_string())],
+        constants: vec![],
+        layout: LAYOUT,
+    }
+}
+
+/// All WGSL variants this launcher can request (for naga validation).
 pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![]
+    HEAD_DIMS.iter().map(|&d| spec(d)).collect()
+}
+
+fn to_u32(what: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::launch(KERNEL, format!("{what} = {v} does not fit in u32")))
+}
+
+/// Checks that `v` holds `rows` rows of `width` elements and returns its (offset, stride) in vec4s.
+fn check_view(what: &str, v: &View, rows: usize, width: usize) -> Result<(u32, u32)> {
+    let t = v.tensor;
+    if t.dtype != DType::F32 || t.row_stride != t.cols() {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "{what} must be an unpadded f32 tensor, got {} {:?}",
+                t.dtype.name(),
+                t.shape
+            ),
+        ));
+    }
+    if !v.offset.is_multiple_of(4) || !v.stride.is_multiple_of(4) {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "{what} offset {} and stride {} must be multiples of 4 (vec4 loads)",
+                v.offset, v.stride
+            ),
+        ));
+    }
+    if v.offset.saturating_add(width) > v.stride {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "{what} columns {}..{} do not fit in row stride {}",
+                v.offset,
+                v.offset + width,
+                v.stride
+            ),
+        ));
+    }
+    if rows.saturating_mul(v.stride) > t.numel() {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "{what} tensor {:?} is too small for {rows} rows of stride {}",
+                t.shape, v.stride
+            ),
+        ));
+    }
+    Ok((to_u32(what, v.offset / 4)?, to_u32(what, v.stride / 4)?))
+}
+
+/// A required operand when `needed`, else `None` (bound as a dummy).
+fn operand<'a>(what: &str, v: Option<View<'a>>, needed: bool) -> Result<Option<View<'a>>> {
+    match (v, needed) {
+        (Some(v), true) => Ok(Some(v)),
+        (None, true) => Err(Error::launch(KERNEL, format!("{what} is required"))),
+        (_, false) => Ok(None),
+    }
+}
+
+/// Validates `a` and builds the dispatch.
+pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
+    let s = &a.shape;
+    let (hq, hkv, d) = (s.n_heads, s.n_kv_heads, s.head_dim);
+    let nq = s.n_queries();
+    let what = format!(
+        "{hq} query heads / {hkv} kv heads, head_dim {d}, {nq} queries, prefix {}/{}, suffix {}/{}",
+        s.prefix_valid, s.prefix_len, s.suffix_valid, s.suffix_len
+    );
+    if !HEAD_DIMS.contains(&d) {
+        return Err(Error::launch(
+            KERNEL,
+            format!("head_dim {d} has no variant; supported: {HEAD_DIMS:?}"),
+        ));
+    }
+    if hq == 0 || hkv == 0 || !hq.is_multiple_of(hkv) {
+        return Err(Error::launch(
+            KERNEL,
+            format!("{hkv} kv heads must divide {hq} query heads (both non-zero)"),
+        ));
+    }
+    if nq == 0 {
+        return Err(Error::launch(KERNEL, format!("no queries ({what})")));
+    }
+    if s.block_len == 0 {
+        return Err(Error::launch(KERNEL, "block_len must be at least 1"));
+    }
+    if s.prefix_valid > s.prefix_len || s.suffix_valid > s.suffix_len {
+        return Err(Error::launch(
+            KERNEL,
+            format!("valid counts exceed lengths ({what})"),
+        ));
+    }
+    if !s.scale.is_finite() {
+        return Err(Error::launch(
+            KERNEL,
+            format!("scale {} is not finite", s.scale),
+        ));
+    }
+    // Block ids and key counts must stay within u32 in the shader.
+    to_u32(
+        "suffix_block_base + suffix_len",
+        s.suffix_block_base.saturating_add(s.suffix_len),
+    )?;
+    to_u32(
+        "prefix_len + suffix_len",
+        s.prefix_len.saturating_add(s.suffix_len),
+    )?;
+
+    let (q_off4, q_stride4) = check_view("q", &a.q, nq, hq * d)?;
+    let kv_width = hkv * d;
+    let prefix_k = operand("prefix_k", a.prefix_k, s.prefix_len > 0)?;
+    let prefix_v = operand("prefix_v", a.prefix_v, s.prefix_len > 0)?;
+    let suffix_keys = s.suffix_len > 0 && !s.drop_suffix_keys;
+    let suffix_k = operand("suffix_k", a.suffix_k, suffix_keys)?;
+    let suffix_v = operand("suffix_v", a.suffix_v, suffix_keys)?;
+    let view = |what: &str, v: &Option<View>, rows: usize| match v {
+        Some(v) => check_view(what, v, rows, kv_width),
+        None => Ok((0, 0)),
+    };
+    let (pk_off4, pk_stride4) = view("prefix_k", &prefix_k, s.prefix_len)?;
+    let (pv_off4, pv_stride4) = view("prefix_v", &prefix_v, s.prefix_len)?;
+    let (sk_off4, sk_stride4) = view("suffix_k", &suffix_k, s.suffix_len)?;
+    let (sv_off4, sv_stride4) = view("suffix_v", &suffix_v, s.suffix_len)?;
+    expect_f32(KERNEL, "out", a.out, &[nq, hq * d])?;
+    let inputs = [Some(a.q), prefix_k, prefix_v, suffix_k, suffix_v];
+    if inputs
+        .iter()
+        .flatten()
+        .any(|v| *v.tensor.buffer == *a.out.buffer)
+    {
+        return Err(Error::launch(
+            KERNEL,
+            "out must not share a buffer with an input",
+        ));
+    }
+
+    let q_tiles = nq.div_ceil(QUERIES_PER_WORKGROUP);
+    let flags = (s.prefix_tail_block1 as u32 * TAIL_BLOCK1)
+        | (s.drop_suffix_keys as u32 * DROP_SUFFIX_KEYS)
+        | (s.queries_are_prefix as u32 * QUERIES_ARE_PREFIX);
+    let params = Params {
+        n_heads: hq as u32,
+        group: (hq / hkv) as u32,
+        n_queries: nq as u32,
+        q_tiles: q_tiles as u32,
+        prefix_len: s.prefix_len as u32,
+        prefix_valid: s.prefix_valid as u32,
+        suffix_valid: s.suffix_valid as u32,
+        // i / L is the same for every L ≥ suffix_len; clamping keeps the shader's
+        // `suffix_valid + block_len` from overflowing.
+        block_len: s.block_len.min(s.suffix_len.max(1)) as u32,
+        suffix_block_base: s.suffix_block_base as u32,
+        flags,
+        scale: s.scale,
+        out_stride4: (hq * d / 4) as u32,
+        q_off4,
+        q_stride4,
+        pk_off4,
+        pk_stride4,
+        pv_off4,
+        pv_stride4,
+        sk_off4,
+        sk_stride4,
+        sv_off4,
+        sv_stride4,
+        _pad: [0; 2],
+    };
+    fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
+        v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
+    }
+    let pipeline = gpu.pipeline(&spec(d))?;
+    let mut disp = build(
+        gpu,
+        KERNEL,
+        pipeline,
+        LAYOUT,
+        &params,
+        &[
+            Bind::Tensor(a.q.tensor),
+            bind(&prefix_k),
+            bind(&prefix_v),
+            bind(&suffix_k),
+            bind(&suffix_v),
+            Bind::Tensor(a.out),
+        ],
+        grid(KERNEL, gpu, (hq * q_tiles) as u64)?,
+    )?;
+    disp.label = format!(
+        "attention[{} {nq}q {hq}/{hkv}h d{d} P{} S{} L{}]",
+        if s.queries_are_prefix {
+            "prefix"
+        } else {
+            "suffix"
+        },
+        s.prefix_len,
+        s.suffix_len,
+        s.block_len
+    );
+    // Per visible (query, key, head): a QK dot and a PV update. K/V are counted once per
+    // workgroup-shared read, Q and out once.
+    let pairs: usize = (0..nq)
+        .map(|r| {
+            let (a, b) = s.visible(r);
+            a + b
+        })
+        .sum();
+    let kv_rows = s.prefix_valid + if suffix_keys { s.suffix_valid } else { 0 };
+    disp.flops = 4.0 * (pairs * hq * d) as f64;
+    disp.bytes = 4.0 * (2 * nq * hq * d + 2 * kv_rows * kv_width) as f64;
+    Ok(disp)
+}
+
+/// CPU twin: the mask straight from [`AttentionShape::allowed`], a plain (not online) softmax in
+/// f64. `out` is `[n_queries, n_heads · head_dim]`; a query that sees no key gets zeros.
+pub fn attention_ref(a: &AttentionCpu, out: &mut [f32]) {
+    let s = &a.shape;
+    let (hq, d) = (s.n_heads, s.head_dim);
+    let group = hq / s.n_kv_heads;
+    let kv = |g: usize| -> (&ViewCpu, &ViewCpu, usize) {
+        if g < s.prefix_len {
+            let k = a.prefix_k.as_ref().expect("prefix_k");
+            let v = a.prefix_v.as_ref().expect("prefix_v");
+            (k, v, g)
+        } else {
+            let k = a.suffix_k.as_ref().expect("suffix_k");
+            let v = a.suffix_v.as_ref().expect("suffix_v");
+            (k, v, g - s.prefix_len)
+        }
+    };
+    for r in 0..s.n_queries() {
+        let keys: Vec<usize> = (0..s.n_keys()).filter(|&k| s.allowed(r, k)).collect();
+        for h in 0..hq {
+            let o = &mut out[(r * hq + h) * d..(r * hq + h + 1) * d];
+            o.fill(0.0);
+            if keys.is_empty() {
+                continue;
+            }
+            let qh = a.q.head(r, h, d);
+            let scores: Vec<f64> = keys
+                .iter()
+                .map(|&g| {
+                    let (k, _, row) = kv(g);
+                    let kh = k.head(row, h / group, d);
+                    let dot: f64 = qh.iter().zip(kh).map(|(&x, &y)| x as f64 * y as f64).sum();
+                    dot * s.scale as f64
+                })
+                .collect();
+            let max = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let weights: Vec<f64> = scores.iter().map(|&x| (x - max).exp()).collect();
+            let sum: f64 = weights.iter().sum();
+            let mut acc = vec![0f64; d];
+            for (&g, &w) in keys.iter().zip(&weights) {
+                let (_, v, row) = kv(g);
+                for (a, &x) in acc.iter_mut().zip(v.head(row, h / group, d)) {
+                    *a += w * x as f64;
+                }
+            }
+            for (o, a) in o.iter_mut().zip(acc) {
+                *o = (a / sum) as f32;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The shader's closed-form key ranges agree with the mask definition on every flag mix.
+    #[test]
+    fn visible_ranges_match_the_mask() {
+        for bits in 0..8u32 {
+            for (p, pv, sl, sv, l, base) in [
+                (5, 5, 7, 7, 3, 1),
+                (5, 3, 7, 4, 1, 0),
+                (1, 1, 6, 6, 6, 2),
+                (0, 0, 9, 8, 4, 1),
+                (4, 0, 0, 0, 1, 1),
+            ] {
+                let s = AttentionShape {
+                    n_heads: 1,
+                    n_kv_heads: 1,
+                    head_dim: 8,
+                    prefix_len: p,
+                    prefix_valid: pv,
+                    suffix_len: sl,
+                    suffix_valid: sv,
+                    block_len: l,
+                    suffix_block_base: base,
+                    prefix_tail_block1: bits & 1 != 0,
+                    drop_suffix_keys: bits & 2 != 0,
+                    queries_are_prefix: bits & 4 != 0,
+                    scale: 1.0,
+                };
+                for r in 0..s.n_queries() {
+                    let (a, b) = s.visible(r);
+                    let want: Vec<usize> = (0..s.n_keys()).filter(|&k| s.allowed(r, k)).collect();
+                    let got: Vec<usize> = (0..a).chain(p..p + b).collect();
+                    assert_eq!(got, want, "{s:?} query {r}");
+                }
+            }
+        }
+    }
 }

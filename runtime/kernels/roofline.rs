@@ -114,3 +114,29 @@ pub fn copy(gpu: &Gpu, src: &Tensor, dst: &Tensor) -> Result<Dispatch> {
     d.bytes = (2 * n * 4) as f64;
     Ok(d)
 }
+
+/// CPU twin of [`fma_peak`]: what invocation `i` stores, for `invocations` invocations.
+pub fn fma_peak_ref(src: [f32; 4], invocations: usize, iters: u32, chains: u32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(invocations * 4);
+    for i in 0..invocations {
+        for &s in &src {
+            let b = s + i as f32 * 1e-9;
+            let c = s * 0.5;
+            let mut parts = Vec::new();
+            for ch in 0..chains {
+                let mut a = b + ch as f32;
+                for _ in 0..iters {
+                    a = a.mul_add(b, c);
+                }
+                parts.push(a);
+            }
+            // Same association as the shader: (a0 + a1) [+ (a2 + a3)].
+            let mut sum = parts[0] + parts[1];
+            if chains == 4 {
+                sum += parts[2] + parts[3];
+            }
+            out.push(sum);
+        }
+    }
+    out
+}
