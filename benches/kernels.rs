@@ -53,6 +53,35 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
             );
         }
     }
+    // The small-M path that GPUs take for M ≤ 8 (CPU adapters run `tiled`, see linear::choose_path).
+    for &m in &[1, 8] {
+        v.push(
+            linear_case(
+                gpu,
+                m,
+                2048,
+                720,
+                DType::Bf16,
+                Epilogue::None,
+                LinearPath::SmallM,
+                60,
+            )
+            .unwrap(),
+        );
+        v.push(
+            linear_case(
+                gpu,
+                m,
+                1024,
+                4096,
+                DType::Bf16,
+                Epilogue::None,
+                LinearPath::SmallM,
+                61,
+            )
+            .unwrap(),
+        );
+    }
     // Storage dtypes and fused epilogues at one expert shape.
     for dt in [DType::F32, DType::F16] {
         if dt == DType::F16 && !gpu.caps.f16 {

@@ -138,11 +138,12 @@ pub fn linear_case(
     }
     // f32 accumulation over K terms against an f64 twin: the absolute tolerance grows with √K.
     let (atol, rtol) = (1e-4 * ((k as f32).sqrt() / 4.0).max(1.0), 1e-4);
-    let entry = if d.label.contains("small_m") {
-        "small_m"
-    } else {
-        "tiled"
-    };
+    // The entry point the launcher chose, from its label "linear[<entry> ...]".
+    let entry = d.label["linear[".len()..]
+        .split(' ')
+        .next()
+        .unwrap_or("")
+        .to_string();
     Ok(Case {
         kernel: format!("linear/{entry}/{}", epi.name()),
         shape: format!("M={m} N={n} K={k} {}", dtype.name()),
@@ -737,12 +738,22 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
         linear_case(gpu, 8, 4096, 1024, bf, Epilogue::GeGlu, LinearPath::Auto, 5),
         linear_case(
             gpu,
+            8,
+            4096,
+            1024,
+            bf,
+            Epilogue::GeGlu,
+            LinearPath::SmallM,
+            5,
+        ),
+        linear_case(
+            gpu,
             1,
             1024,
             1024,
             DType::F32,
             Epilogue::Silu,
-            LinearPath::Auto,
+            LinearPath::SmallM,
             6,
         ),
         // SigLIP MLP (GELU-tanh) over a few patches.

@@ -138,8 +138,35 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
     v
 }
 
-/// Rows at or below which [`LinearPath::Auto`] takes the small-M path.
+/// The most rows the small-M path takes.
 pub const SMALL_M_ROWS: usize = 8;
+
+/// What [`LinearPath::Auto`] runs for `m` rows. On GPUs, few rows go to `small_m`, whose grid has one
+/// workgroup per 8 columns (`tiled` would launch a handful of workgroups). On CPU adapters
+/// (lavapipe) `tiled` wins at every M: measured 3.4× faster at M = 1 and 3.6× at M = 8 (2048×720,
+/// bf16), because `small_m`'s workgroup-memory reduction and barrier cost more than the
+/// arithmetic there. Kept free of GPU types so it unit-tests.
+pub fn choose_path(m: usize, is_cpu_adapter: bool) -> LinearPath {
+    if m <= SMALL_M_ROWS && !is_cpu_adapter {
+        LinearPath::SmallM
+    } else {
+        LinearPath::Tiled
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_path_choice() {
+        assert_eq!(choose_path(1, false), LinearPath::SmallM);
+        assert_eq!(choose_path(8, false), LinearPath::SmallM);
+        assert_eq!(choose_path(9, false), LinearPath::Tiled);
+        assert_eq!(choose_path(1, true), LinearPath::Tiled);
+        assert_eq!(choose_path(50, true), LinearPath::Tiled);
+    }
+}
 
 /// Validates `a` and builds the dispatch.
 pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
@@ -204,7 +231,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         _ => (0, 0, 1),
     };
     let small = match path {
-        LinearPath::Auto => m <= SMALL_M_ROWS,
+        LinearPath::Auto => choose_path(m, gpu.caps.is_cpu) == LinearPath::SmallM,
         LinearPath::SmallM => true,
         LinearPath::Tiled => false,
     };
