@@ -259,6 +259,17 @@ fn main() {
             bytes: case.bytes(),
         });
     }
+    // The machine is shared: probe again at the end and keep the better peaks, so no kernel's
+    // fraction is flattered by a probe that ran during a slow spell.
+    let end = measure_roofline(&gpu).expect("roofline probes");
+    println!(
+        "roofline at the end: FMA peak {:.1} GFLOP/s, copy {:.2} GB/s",
+        end.fma_gflops, end.copy_gbs
+    );
+    let roof = Roofline {
+        fma_gflops: roof.fma_gflops.max(end.fma_gflops),
+        copy_gbs: roof.copy_gbs.max(end.copy_gbs),
+    };
     report(&gpu, &roof, &rows);
 }
 
