@@ -110,6 +110,7 @@ pub fn linear_case(
             out: &out,
             epilogue: epi,
             gate: Some(gate),
+            level_bias: None,
         },
         path,
     )?;
@@ -132,6 +133,7 @@ pub fn linear_case(
             k,
             epi,
             Some(g),
+            None,
             &mut o,
         );
         want.extend(o);
@@ -395,6 +397,7 @@ pub fn patch_embed_case(
             out: &out,
             epilogue: Epilogue::None,
             gate: None,
+            level_bias: None,
         },
         LinearPath::Auto,
     )?;
@@ -407,6 +410,7 @@ pub fn patch_embed_case(
         np,
         kdim,
         Epilogue::None,
+        None,
         None,
         &mut want,
     );

@@ -21,10 +21,14 @@ struct Params {
     w_stride4: u32,   // vec4s between W rows
     up_offset: u32,   // GLU: row (and bias) offset of the "up" half, = N
     has_bias: u32,
-    gate_stride: u32, // gated residual: level-table row stride, column offset, number of levels
+    gate_stride: u32, // level table (gate or per-token bias): row stride, column offset, levels
     gate_offset: u32,
     n_levels: u32,
     tiles_n: u32,     // tiled: workgroup tiles along N
+    level_bias: u32,  // 1: add the level-table row to acc before the epilogue (per-token bias)
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -98,6 +102,10 @@ fn store(row: u32, col: u32, acc: f32, acc_up: f32) {
         if (GLU) {
             up += bias[col + p.up_offset];
         }
+    }
+    if (p.level_bias != 0u) {
+        let lvl = min(levels[row], p.n_levels - 1u);
+        y += gate_table[lvl * p.gate_stride + p.gate_offset + col];
     }
     let o = row * p.n + col;
     switch EPILOGUE {

@@ -190,6 +190,7 @@ fn im2col_then_linear_is_a_strided_conv2d() {
             out: &out,
             epilogue: Epilogue::None,
             gate: None,
+            level_bias: None,
         },
         LinearPath::Auto,
     )

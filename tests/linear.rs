@@ -56,6 +56,7 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
             out: &out,
             epilogue: c.epi,
             gate: Some(gate),
+            level_bias: None,
         },
         c.path,
     )
@@ -74,6 +75,7 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
         c.k,
         c.epi,
         Some(gate_cpu),
+        None,
         &mut want,
     );
     let what = format!(
@@ -99,6 +101,7 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
             c.k,
             c.epi,
             Some(gate_cpu),
+            None,
             &mut want32,
         );
         let scale = want32.iter().fold(0f32, |a, v| a.max(v.abs())).max(1.0);
@@ -224,6 +227,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             out: &out,
             epilogue: Epilogue::None,
             gate: None,
+            level_bias: None,
         },
         LinearPath::Auto,
     )
@@ -248,6 +252,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             out: &wrong_out,
             epilogue: Epilogue::None,
             gate: None,
+            level_bias: None,
         },
         LinearPath::Auto,
     )
@@ -264,6 +269,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             out: &out,
             epilogue: Epilogue::GatedResidual,
             gate: None,
+            level_bias: None,
         },
         LinearPath::Auto,
     )
@@ -282,6 +288,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             out: &out9,
             epilogue: Epilogue::None,
             gate: None,
+            level_bias: None,
         },
         LinearPath::SmallM,
     )
@@ -299,9 +306,99 @@ fn bad_launches_are_errors_naming_the_kernel() {
             out: &out,
             epilogue: Epilogue::None,
             gate: None,
+            level_bias: None,
         },
         LinearPath::Auto,
     )
     .unwrap();
     g.run(&[&ok]).unwrap();
+}
+
+#[test]
+fn level_bias_is_added_per_token_before_the_activation() {
+    let g = gpu();
+    let mut rng = SplitMix::new(9);
+    for (m, n, k, epi) in [
+        (6, 33, 20, Epilogue::Silu),
+        (40, 70, 32, Epilogue::None),
+        (3, 10, 8, Epilogue::SwiGlu),
+    ] {
+        let w_rows = if epi.is_glu() { 2 * n } else { n };
+        let x = rng.vec(m * k, 1.0);
+        let w = rng.vec(w_rows * k, 0.5);
+        let b = rng.vec(w_rows, 0.5);
+        let table = rng.vec(4 * (n + 2), 1.0);
+        let levels: Vec<u32> = (0..m).map(|i| (i % 4) as u32).collect();
+        let xt = g.upload(&x, &[m, k]).unwrap();
+        let wt = g.upload_weight(&w, &[w_rows, k], DType::F32).unwrap();
+        let bt = g.upload(&b, &[w_rows]).unwrap();
+        let out = g.zeros(&[m, n]).unwrap();
+        let tt = g.upload(&table, &[4, n + 2]).unwrap();
+        let lt = g.upload_u32(&levels, &[m]).unwrap();
+        let lb = LevelTable {
+            table: &tt,
+            levels: &lt,
+            row_stride: n + 2,
+            col_offset: 2,
+        };
+        let d = linear(
+            g,
+            &Linear {
+                x: &xt,
+                w: &wt,
+                bias: Some(&bt),
+                out: &out,
+                epilogue: epi,
+                gate: None,
+                level_bias: Some(lb),
+            },
+            LinearPath::Auto,
+        )
+        .unwrap();
+        g.run(&[&d]).unwrap();
+        let mut want = vec![0.0; m * n];
+        let lbc = LevelTableCpu {
+            table: &table,
+            levels: &levels,
+            row_stride: n + 2,
+            col_offset: 2,
+        };
+        linear_ref(&x, &w, Some(&b), m, k, epi, None, Some(lbc), &mut want);
+        assert_close(
+            &format!("level bias {m}x{n}x{k} {epi:?}"),
+            &g.read(&out).unwrap(),
+            &want,
+            2e-4,
+            F32_TOL,
+        );
+    }
+    // A gate and a level bias cannot share the table bindings.
+    let x = g.zeros(&[2, 4]).unwrap();
+    let w = g.upload_weight(&[0.0; 12], &[3, 4], DType::F32).unwrap();
+    let out = g.zeros(&[2, 3]).unwrap();
+    let tt = g.zeros(&[3]).unwrap();
+    let lt = g.upload_u32(&[0, 0], &[2]).unwrap();
+    let t = LevelTable {
+        table: &tt,
+        levels: &lt,
+        row_stride: 3,
+        col_offset: 0,
+    };
+    let e = linear(
+        g,
+        &Linear {
+            x: &x,
+            w: &w,
+            bias: None,
+            out: &out,
+            epilogue: Epilogue::GatedResidual,
+            gate: Some(t),
+            level_bias: Some(t),
+        },
+        LinearPath::Auto,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("level bias"), "{e}");
 }

@@ -85,6 +85,9 @@ pub struct Linear<'a> {
     pub epilogue: Epilogue,
     /// Required by [`Epilogue::GatedResidual`]: the per-token gate, `[N]` wide.
     pub gate: Option<LevelTable<'a>>,
+    /// A per-token bias `[N]` wide added before the epilogue (e.g. a time embedding folded into
+    /// a projection, precomputed per noise level). Not combinable with a gate.
+    pub level_bias: Option<LevelTable<'a>>,
 }
 
 #[repr(C)]
@@ -102,6 +105,8 @@ struct Params {
     gate_offset: u32,
     n_levels: u32,
     tiles_n: u32,
+    level_bias: u32,
+    _pad: [u32; 3],
 }
 
 fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue) -> ShaderSpec<'static> {
@@ -220,15 +225,27 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     if let Some(b) = a.bias {
         expect_f32(KERNEL, "bias", b, &[w_rows])?;
     }
-    let (gate_stride, gate_offset, n_levels) = match (a.epilogue, &a.gate) {
-        (Epilogue::GatedResidual, Some(g)) => {
-            g.check(KERNEL, m, n)?;
-            (g.row_stride, g.col_offset, g.n_levels())
+    // The gate (gated residual) and the per-token bias share the level-table bindings.
+    let table = match (a.epilogue, &a.gate, &a.level_bias) {
+        (_, Some(_), Some(_)) if a.epilogue == Epilogue::GatedResidual => {
+            return Err(Error::launch(
+                KERNEL,
+                "a gated residual cannot also take a level bias",
+            ))
         }
-        (Epilogue::GatedResidual, None) => {
+        (Epilogue::GatedResidual, Some(g), _) => Some(*g),
+        (Epilogue::GatedResidual, None, _) => {
             return Err(Error::launch(KERNEL, "gated residual needs a gate table"))
         }
-        _ => (0, 0, 1),
+        (_, _, Some(b)) => Some(*b),
+        _ => None,
+    };
+    let (gate_stride, gate_offset, n_levels) = match &table {
+        Some(t) => {
+            t.check(KERNEL, m, n)?;
+            (t.row_stride, t.col_offset, t.n_levels())
+        }
+        None => (0, 0, 1),
     };
     let small = match path {
         LinearPath::Auto => choose_path(m, gpu.caps.is_cpu) == LinearPath::SmallM,
@@ -264,12 +281,12 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         gate_offset: gate_offset as u32,
         n_levels: n_levels as u32,
         tiles_n: tiles_n as u32,
+        level_bias: (a.epilogue != Epilogue::GatedResidual && a.level_bias.is_some()) as u32,
+        _pad: [0; 3],
     };
-    let gate_binds = match &a.gate {
-        Some(g) if a.epilogue == Epilogue::GatedResidual => {
-            [Bind::Tensor(g.table), Bind::Tensor(g.levels)]
-        }
-        _ => [Bind::Dummy, Bind::Dummy],
+    let gate_binds = match &table {
+        Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],
+        None => [Bind::Dummy, Bind::Dummy],
     };
     let [gt, gl] = gate_binds;
     let mut d = build(
@@ -312,7 +329,7 @@ pub fn silu(v: f32) -> f32 {
     (v / (1.0 + (-v).exp())) as f32
 }
 
-/// CPU twin. `w` is `[rows, k]` unpadded f32 (already rounded to the storage dtype if the GPU
+/// CPU twin. `level_bias` is added (per token) before the epilogue. `w` is `[rows, k]` unpadded f32 (already rounded to the storage dtype if the GPU
 /// copy is 16-bit); `out` is `[m, n]` and is read for the residual epilogues. f64 accumulation.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_ref(
@@ -323,6 +340,7 @@ pub fn linear_ref(
     k: usize,
     epilogue: Epilogue,
     gate: Option<LevelTableCpu>,
+    level_bias: Option<LevelTableCpu>,
     out: &mut [f32],
 ) {
     let w_rows = w.len() / k;
@@ -342,7 +360,8 @@ pub fn linear_ref(
     };
     for r in 0..m {
         for c in 0..n {
-            let y = dot(r, c) as f32;
+            let lb = level_bias.map_or(0.0, |t| t.at(r, c) as f64);
+            let y = (dot(r, c) + lb) as f32;
             let o = &mut out[r * n + c];
             *o = match epilogue {
                 Epilogue::None => y,

@@ -1,0 +1,293 @@
+//! The typed policy description, read from a checkpoint's `config.json` (serde JSON).
+//!
+//! One schema covers both families: a VLM prefix language model whose per-layer K/V the action
+//! expert attends to, the expert and its coupling, the time conditioning, padded dims, the stream
+//! settings and the normalisation statistics. Every field is checked by [`PolicyConfig::validate`]
+//! so a bad config fails at load with the field's name.
+
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+
+/// Which published model family the checkpoint follows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// π0.5: Gemma VLM + Gemma expert, joint attention in every layer, adaRMS time conditioning.
+    Pi05,
+    /// SmolVLA: SmolVLM text model + a narrower expert, cross/self attention, concat time MLP.
+    Smolvla,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// GeGLU with tanh-approximated GELU (Gemma).
+    GeluTanh,
+    /// SwiGLU (Llama / SmolVLM).
+    Silu,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormStyle {
+    /// `(1 + w) · x̂` (Gemma).
+    Gemma,
+    /// `w · x̂` (Llama / SmolVLM).
+    Llama,
+}
+
+/// A decoder-only transformer stack (the VLM text model or the action expert).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StackConfig {
+    pub width: usize,
+    pub depth: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    pub mlp_dim: usize,
+    pub activation: Activation,
+    pub norm: NormStyle,
+    pub rms_norm_eps: f32,
+    pub rope_theta: f32,
+}
+
+/// How the expert reads the VLM.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Coupling {
+    /// π0.5: every expert layer attends to [VLM layer prefix K/V ; suffix K/V].
+    Joint,
+    /// SmolVLA: layers with `index % self_attn_every_n == 0` attend to [prefix K/V ; suffix K/V];
+    /// the others attend to the prefix only, through the expert's own k/v projections of the VLM's
+    /// cached K/V.
+    Cross { self_attn_every_n: usize },
+}
+
+/// How the noise level reaches the expert.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeConditioning {
+    /// π0.5: cond = SiLU(time_mlp_out(SiLU(time_mlp_in(emb(t))))); each expert norm is adaRMS
+    /// `x̂·(1+scale)+shift` with `[scale, shift, gate] = dense(cond)` and a gated residual.
+    AdaRms,
+    /// SmolVLA: the action token is `action_time_mlp_out(SiLU(action_time_mlp_in([a ‖ emb(t)])))`.
+    Concat,
+    /// SmolVLA-FlashVLA: `Concat`, plus FiLM in every expert norm: `[scale, shift] = dense(cond)`
+    /// from the same time MLP as π0.5, no gate.
+    ConcatFilm,
+}
+
+/// Hold action returned during the cold start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ColdStartHold {
+    /// The normalised action that un-normalises to zero.
+    ZeroDelta,
+    /// The current state mapped into action space.
+    CurrentState,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormMode {
+    /// z = (x − mean) / std
+    MeanStd,
+    /// z = 2 (x − q01) / (q99 − q01) − 1
+    Quantiles,
+    /// z = x
+    Identity,
+}
+
+/// Per-feature normalisation statistics (length = the feature's real dim).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormStats {
+    pub mode: NormMode,
+    #[serde(default)]
+    pub mean: Vec<f32>,
+    #[serde(default)]
+    pub std: Vec<f32>,
+    #[serde(default)]
+    pub q01: Vec<f32>,
+    #[serde(default)]
+    pub q99: Vec<f32>,
+}
+
+/// The streaming buffer: `num_slots` chunks of `chunk_size` actions.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StreamConfig {
+    pub chunk_size: usize,
+    pub num_slots: usize,
+}
+
+/// The isolated (baseline) decoder: one `chunk_size` chunk, `num_steps` Euler steps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IsolatedConfig {
+    pub chunk_size: usize,
+    pub num_steps: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    pub family: Family,
+    pub vlm: StackConfig,
+    pub vocab_size: usize,
+    pub expert: StackConfig,
+    pub coupling: Coupling,
+    pub time_conditioning: TimeConditioning,
+    /// Real dims of the robot's action and state.
+    pub action_dim: usize,
+    pub state_dim: usize,
+    /// Padded dims the model computes in (32 in released checkpoints; never assumed).
+    pub max_action_dim: usize,
+    pub max_state_dim: usize,
+    /// SmolVLA: the state is a prefix token (`state_proj`) in its own block after the prompt.
+    pub state_token: bool,
+    /// A FlashVLA fine-tune (streams); stock checkpoints run the isolated decoder.
+    pub streaming: bool,
+    pub stream: StreamConfig,
+    pub isolated: IsolatedConfig,
+    pub cold_start: ColdStartHold,
+    pub action_norm: NormStats,
+    pub state_norm: NormStats,
+    #[serde(default = "default_min_period")]
+    pub min_period: f64,
+    #[serde(default = "default_max_period")]
+    pub max_period: f64,
+}
+
+fn default_min_period() -> f64 {
+    4e-3
+}
+fn default_max_period() -> f64 {
+    4.0
+}
+
+fn field(name: &str, msg: impl std::fmt::Display) -> Error {
+    Error::Config(format!("{name}: {msg}"))
+}
+
+impl StackConfig {
+    fn validate(&self, name: &str) -> Result<()> {
+        for (f, v) in [
+            ("width", self.width),
+            ("depth", self.depth),
+            ("num_heads", self.num_heads),
+            ("num_kv_heads", self.num_kv_heads),
+            ("head_dim", self.head_dim),
+            ("mlp_dim", self.mlp_dim),
+        ] {
+            if v == 0 {
+                return Err(field(&format!("{name}.{f}"), "must be positive"));
+            }
+        }
+        if self.num_heads % self.num_kv_heads != 0 {
+            return Err(field(
+                &format!("{name}.num_kv_heads"),
+                format!("{} does not divide num_heads {}", self.num_kv_heads, self.num_heads),
+            ));
+        }
+        if self.head_dim % 4 != 0 {
+            return Err(field(&format!("{name}.head_dim"), "must be a multiple of 4"));
+        }
+        if !(self.rms_norm_eps > 0.0) || !(self.rope_theta > 0.0) {
+            return Err(field(&format!("{name}.rms_norm_eps/rope_theta"), "must be positive"));
+        }
+        Ok(())
+    }
+}
+
+impl NormStats {
+    fn validate(&self, name: &str, dim: usize) -> Result<()> {
+        let need: &[(&str, &Vec<f32>)] = match self.mode {
+            NormMode::MeanStd => &[("mean", &self.mean), ("std", &self.std)],
+            NormMode::Quantiles => &[("q01", &self.q01), ("q99", &self.q99)],
+            NormMode::Identity => &[],
+        };
+        for (f, v) in need {
+            if v.len() != dim {
+                return Err(field(&format!("{name}.{f}"), format!("has {} values, expected {dim}", v.len())));
+            }
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(field(&format!("{name}.{f}"), "contains NaN or Inf"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Normalised value of raw feature `i`.
+    pub fn normalize(&self, i: usize, x: f32) -> f32 {
+        match self.mode {
+            NormMode::MeanStd => (x - self.mean[i]) / self.std[i].max(1e-8),
+            NormMode::Quantiles => 2.0 * (x - self.q01[i]) / (self.q99[i] - self.q01[i]).max(1e-8) - 1.0,
+            NormMode::Identity => x,
+        }
+    }
+
+    /// Raw value of normalised feature `i`.
+    pub fn unnormalize(&self, i: usize, z: f32) -> f32 {
+        match self.mode {
+            NormMode::MeanStd => z * self.std[i].max(1e-8) + self.mean[i],
+            NormMode::Quantiles => (z + 1.0) / 2.0 * (self.q99[i] - self.q01[i]).max(1e-8) + self.q01[i],
+            NormMode::Identity => z,
+        }
+    }
+}
+
+impl PolicyConfig {
+    pub fn from_json(text: &str) -> Result<Self> {
+        let cfg: PolicyConfig =
+            serde_json::from_str(text).map_err(|e| Error::Config(format!("config.json: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_json(&self) -> String {
+        serde_json::to_string_pretty(self).expect("config serialises")
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.vlm.validate("vlm")?;
+        self.expert.validate("expert")?;
+        let (v, e) = (&self.vlm, &self.expert);
+        if e.num_kv_heads * e.head_dim != v.num_kv_heads * v.head_dim {
+            return Err(field(
+                "expert.num_kv_heads/head_dim",
+                "the expert's K/V width must equal the VLM's, since expert queries attend to VLM keys",
+            ));
+        }
+        if let Coupling::Cross { self_attn_every_n } = self.coupling {
+            if self_attn_every_n == 0 {
+                return Err(field("coupling.self_attn_every_n", "must be positive"));
+            }
+        }
+        if e.depth > v.depth {
+            return Err(field("expert.depth", format!("{} exceeds vlm.depth {}: each expert layer reads one VLM layer's K/V", e.depth, v.depth)));
+        }
+        if self.vocab_size == 0 {
+            return Err(field("vocab_size", "must be positive"));
+        }
+        if self.action_dim == 0 || self.action_dim > self.max_action_dim {
+            return Err(field("action_dim", format!("{} must be in 1..=max_action_dim ({})", self.action_dim, self.max_action_dim)));
+        }
+        if self.state_dim > self.max_state_dim {
+            return Err(field("state_dim", format!("{} exceeds max_state_dim {}", self.state_dim, self.max_state_dim)));
+        }
+        if self.stream.chunk_size == 0 || self.stream.num_slots == 0 {
+            return Err(field("stream", "chunk_size and num_slots must be positive"));
+        }
+        if self.isolated.chunk_size == 0 || self.isolated.num_steps == 0 {
+            return Err(field("isolated", "chunk_size and num_steps must be positive"));
+        }
+        let expects_time_mlp = matches!(self.time_conditioning, TimeConditioning::AdaRms | TimeConditioning::ConcatFilm);
+        if self.family == Family::Pi05 && self.time_conditioning != TimeConditioning::AdaRms {
+            return Err(field("time_conditioning", "pi05 uses ada_rms"));
+        }
+        if self.family == Family::Smolvla && self.time_conditioning == TimeConditioning::AdaRms {
+            return Err(field("time_conditioning", "smolvla uses concat or concat_film"));
+        }
+        let _ = expects_time_mlp;
+        self.action_norm.validate("action_norm", self.action_dim)?;
+        self.state_norm.validate("state_norm", self.state_dim)?;
+        Ok(())
+    }
+}
