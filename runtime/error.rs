@@ -23,6 +23,13 @@ pub enum Error {
     /// A shader failed to parse or validate (a bug in flashvla, reported rather than panicking).
     #[error("shader `{name}` is invalid: {message}")]
     Shader { name: String, message: String },
+    /// A policy config that is missing a field or holds an impossible value (names the field).
+    #[error("bad policy config: {0}")]
+    Config(String),
+    /// A checkpoint whose tensors do not match the config: missing, unexpected or mis-shaped
+    /// tensors (named), a truncated or unreadable file.
+    #[error("bad checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
     /// Invalid input data (NaN/Inf, out-of-range ids, wrong lengths...).
     #[error("invalid input: {0}")]
     Input(String),

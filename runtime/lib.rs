@@ -15,6 +15,8 @@ pub mod check;
 pub mod error;
 pub mod gpu;
 pub mod kernels;
+pub mod model;
+pub mod stream;
 pub mod util;
 
 pub use error::{Error, Result};

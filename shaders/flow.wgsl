@@ -3,14 +3,19 @@
 //
 // The action buffer holds N slots of S = C·A f32 values (slot 0 cleanest); v has the same layout.
 // Per slot i: y_i = x_in[i] − delta[i]·v[i], with y_i = 0 for padding slots i ≥ n_valid.
-//   euler: x_out[i] = y_i.
-//   shift: x_out[i] = y_{i+1} for i < N−1 (0 once i+1 ≥ n_valid), x_out[N−1] = fresh noise.
-//   POP:   popped = y_0 (either mode).
-// Fresh noise is either Philox4x32-10 + Box–Muller (PHILOX) or copied from `noise` [C, A].
+// The step taken is the *runtime* `st.mode`, so one pipeline and bind group serve every tick:
+//   EULER: x_out[i] = y_i (0 for i ≥ n_valid); no noise.
+//   SHIFT: x_out[i] = y_{i+1} for i < N−1 (0 once i+1 ≥ n_valid), x_out[N−1] = fresh noise.
+//   COLD:  x_out[i] = y_i for i < n_valid, x_out[n_valid] = fresh noise (if n_valid < N), 0 after.
+//   (any other value runs as EULER; the host refuses to write such a state.)
+//   st.pop != 0 and POP (a popped tensor is bound): popped = y_0. Otherwise popped is not written.
+// Fresh noise is Philox4x32-10 + Box–Muller (NOISE = 1), copied from `noise` [C, A] (NOISE = 2),
+// or 0 (NOISE = 0, a dispatch built without a noise source).
 //
 // RNG layout: element e of a noise run uses Philox counter (e / 4, tick, 0, 0) under key
 // (seed_lo, seed_hi); the 4 output words map to elements 4b..4b+3, words (0, 1) and (2, 3) each
-// forming one Box–Muller pair. Each invocation owns one such block of 4 elements.
+// forming one Box–Muller pair. Each invocation owns one such block of 4 elements, so the fresh
+// slot's element e gets the same value in SHIFT (slot N−1) and COLD (slot n_valid).
 //
 // Entry points: `update` (the flow step), `gaussian` (fills x_out with noise: one slot of S
 // elements) and, in the BITS variant, `bits` (the raw Philox words, to check the integer math).
@@ -27,7 +32,15 @@ struct State {
     key: vec2<u32>, // seed, low word first
     tick: u32,
     n_valid: u32,
+    mode: u32, // MODE_*
+    pop: u32,  // 0 or 1
+    _pad0: u32,
+    _pad1: u32,
 }
+
+const MODE_EULER: u32 = 0u;
+const MODE_SHIFT: u32 = 1u;
+const MODE_COLD: u32 = 2u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<uniform> st: State;
@@ -41,8 +54,9 @@ struct State {
 @group(0) @binding(6) var<storage, read> delta: array<f32>;
 @group(0) @binding(7) var<storage, read> noise: array<f32>;
 
-override SHIFT: bool = false;
-override PHILOX: bool = true;
+// Build-time: the fresh-noise source (0 none, 1 Philox, 2 `noise` buffer) and whether a popped
+// tensor is bound (otherwise binding 3 aliases x_out and must never be written).
+override NOISE: u32 = 1u;
 override POP: bool = false;
 #endif
 
@@ -115,6 +129,17 @@ fn y(slot: u32, e: u32) -> f32 {
     return x_in[i] - delta[slot] * v[i];
 }
 
+// The slot that receives fresh noise this tick, or 0xffffffff (never a slot) when none does.
+fn fresh_slot() -> u32 {
+    if (st.mode == MODE_SHIFT) {
+        return p.n_slots - 1u;
+    }
+    if (st.mode == MODE_COLD) {
+        return st.n_valid; // ≥ N: no room, so no fresh slot
+    }
+    return 0xffffffffu;
+}
+
 @compute @workgroup_size(64)
 fn update(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
           @builtin(local_invocation_index) lid: u32) {
@@ -126,23 +151,23 @@ fn update(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
     let e0 = 4u * b;
     let base = slot * p.slot_len;
-    if (SHIFT && slot == p.n_slots - 1u) {
+    if (slot == fresh_slot()) {
         var z = vec4<f32>(0.0);
-        if (PHILOX) {
+        if (NOISE == 1u) {
             z = gaussian4(b);
         }
         for (var j = 0u; j < 4u; j++) {
             let e = e0 + j;
             if (e < p.slot_len) {
-                if (PHILOX) {
-                    x_out[base + e] = z[j];
-                } else {
+                if (NOISE == 2u) {
                     x_out[base + e] = noise[e];
+                } else {
+                    x_out[base + e] = z[j];
                 }
             }
         }
     } else {
-        let src = select(slot, slot + 1u, SHIFT);
+        let src = select(slot, slot + 1u, st.mode == MODE_SHIFT);
         for (var j = 0u; j < 4u; j++) {
             let e = e0 + j;
             if (e < p.slot_len) {
@@ -150,7 +175,7 @@ fn update(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
             }
         }
     }
-    if (POP && slot == 0u) {
+    if (POP && st.pop != 0u && slot == 0u) {
         for (var j = 0u; j < 4u; j++) {
             let e = e0 + j;
             if (e < p.slot_len) {

@@ -1,47 +1,51 @@
-//! Flow step and Gaussian RNG vs their CPU twins: both modes, both noise sources, padding slots,
-//! shapes that are not multiples of the 4-element Philox block, exact slot movement, per-tick
-//! state rewritten under a fixed dispatch, and the noise's statistics.
+//! Flow step and Gaussian RNG vs their CPU twins: every runtime step mode (euler, shift, cold) on
+//! every noise source, the runtime pop flag, padding slots, shapes that are not multiples of the
+//! 4-element Philox block, exact slot movement, one fixed ping-pong plan driven through a cold
+//! start into the steady state by rewriting the state alone, and the noise's statistics.
 
 mod common;
 use common::{gpu, F32_TOL};
 use flashvla::kernels::flow::{
     flow_step, flow_step_ref, gaussian, gaussian_ref, philox4x32_10, philox_bits, FlowMode,
-    FlowState, FlowStateBuffer, FlowStep, Noise,
+    FlowState, FlowStateBuffer, FlowStep, Noise, StepMode,
 };
 use flashvla::util::{assert_close, SplitMix};
 use flashvla::Tensor;
 
+/// The dispatch's build-time noise source.
 #[derive(Clone, Copy, Debug, PartialEq)]
-enum Kind {
-    Euler,
+enum Source {
+    None,
     Philox,
     Buffer,
 }
 
-fn gpu_mode(kind: Kind, noise: &Tensor) -> FlowMode<&Tensor> {
-    match kind {
-        Kind::Euler => FlowMode::Euler,
-        Kind::Philox => FlowMode::Shift(Noise::Philox),
-        Kind::Buffer => FlowMode::Shift(Noise::Buffer(noise)),
+fn gpu_mode(src: Source, noise: &Tensor) -> FlowMode<&Tensor> {
+    match src {
+        Source::None => FlowMode::Euler,
+        Source::Philox => FlowMode::Shift(Noise::Philox),
+        Source::Buffer => FlowMode::Shift(Noise::Buffer(noise)),
     }
 }
 
-fn cpu_mode(kind: Kind, noise: &[f32]) -> FlowMode<&[f32]> {
-    match kind {
-        Kind::Euler => FlowMode::Euler,
-        Kind::Philox => FlowMode::Shift(Noise::Philox),
-        Kind::Buffer => FlowMode::Shift(Noise::Buffer(noise)),
+fn cpu_mode(src: Source, noise: &[f32]) -> FlowMode<&[f32]> {
+    match src {
+        Source::None => FlowMode::Euler,
+        Source::Philox => FlowMode::Shift(Noise::Philox),
+        Source::Buffer => FlowMode::Shift(Noise::Buffer(noise)),
     }
 }
 
-/// One step at `[n·c, a]` against the twin. Outputs start as NaN so an unwritten element fails.
-fn check_step(
-    n: usize,
-    c: usize,
-    a: usize,
-    kind: Kind,
-    pop: bool,
-    n_valid: u32,
+const MODES: [StepMode; 3] = [StepMode::Euler, StepMode::Shift, StepMode::Cold];
+
+/// One step at `[n·c, a]` against the twin, for each state in `states`, all through one dispatch
+/// (the state is rewritten between runs). Outputs are reset to NaN before every run so an
+/// unwritten element fails; with the pop flag clear, `popped` must stay NaN.
+fn check_steps(
+    (n, c, a): (usize, usize, usize),
+    src: Source,
+    bind_popped: bool,
+    states: &[FlowState],
     rng: &mut SplitMix,
 ) {
     let g = gpu();
@@ -50,14 +54,13 @@ fn check_step(
     let v = rng.vec(len, 1.0);
     let delta = rng.vec(n, 0.5);
     let noise = rng.vec(c * a, 1.0);
-    let state = FlowState::new(rng.next_u64(), rng.next_u64() as u32, n_valid);
     let xt = g.upload(&x, &[n * c, a]).unwrap();
     let vt = g.upload(&v, &[n * c, a]).unwrap();
     let dt = g.upload(&delta, &[n]).unwrap();
     let nt = g.upload(&noise, &[c, a]).unwrap();
-    let out = g.upload(&vec![f32::NAN; len], &[n * c, a]).unwrap();
-    let popped = g.upload(&vec![f32::NAN; c * a], &[c, a]).unwrap();
-    let sb = FlowStateBuffer::new(g, &state);
+    let out = g.zeros(&[n * c, a]).unwrap();
+    let popped = g.zeros(&[c, a]).unwrap();
+    let sb = FlowStateBuffer::new(g, &states[0]);
     let d = flow_step(
         g,
         &FlowStep {
@@ -65,48 +68,91 @@ fn check_step(
             v: &vt,
             delta: &dt,
             x_out: &out,
-            popped: pop.then_some(&popped),
+            popped: bind_popped.then_some(&popped),
             n_slots: n,
-            mode: gpu_mode(kind, &nt),
+            mode: gpu_mode(src, &nt),
             state: &sb,
         },
     )
     .unwrap();
-    g.run(&[&d]).unwrap();
-    let (want, want_pop) = flow_step_ref(&x, &v, &delta, n, cpu_mode(kind, &noise), &state);
-    let what = format!("flow {kind:?} N={n} C={c} A={a} n_valid={n_valid} pop={pop}");
-    assert_close(&what, &g.read(&out).unwrap(), &want, F32_TOL, F32_TOL);
-    if pop {
-        assert_close(
-            &format!("{what} popped"),
-            &g.read(&popped).unwrap(),
-            &want_pop,
-            F32_TOL,
-            F32_TOL,
+    for state in states {
+        sb.write(g, state).unwrap();
+        g.write(&out, &vec![f32::NAN; len]).unwrap();
+        g.write(&popped, &vec![f32::NAN; c * a]).unwrap();
+        g.run(&[&d]).unwrap();
+        let (want, want_pop) = flow_step_ref(&x, &v, &delta, n, cpu_mode(src, &noise), state);
+        let what = format!(
+            "flow {:?} src={src:?} N={n} C={c} A={a} n_valid={} pop={} bound={bind_popped}",
+            state.step_mode().unwrap(),
+            state.n_valid,
+            state.pop
         );
+        assert_close(&what, &g.read(&out).unwrap(), &want, F32_TOL, F32_TOL);
+        assert_eq!(want_pop.is_empty(), !state.pops(), "{what}: twin's popped");
+        let got_pop = g.read(&popped).unwrap();
+        if bind_popped && state.pops() {
+            assert_close(
+                &format!("{what} popped"),
+                &got_pop,
+                &want_pop,
+                F32_TOL,
+                F32_TOL,
+            );
+        } else {
+            assert!(got_pop.iter().all(|z| z.is_nan()), "{what}: popped written");
+        }
     }
 }
 
 #[test]
 fn step_matches_twin_in_every_mode_and_awkward_shape() {
     let mut rng = SplitMix::new(11);
-    for kind in [Kind::Euler, Kind::Philox, Kind::Buffer] {
-        for pop in [false, true] {
+    for src in [Source::None, Source::Philox, Source::Buffer] {
+        for bind_popped in [false, true] {
             for (n, c, a) in [(3, 5, 7), (4, 10, 32), (1, 3, 4), (1, 1, 1), (5, 2, 3)] {
-                // Full buffer, one padding slot, only slot 0 valid, and all padding.
-                let mut valid = vec![n as u32, n as u32 - 1, 1, 0];
-                valid.sort_unstable_by(|a, b| b.cmp(a));
-                valid.dedup();
-                for n_valid in valid {
-                    check_step(n, c, a, kind, pop, n_valid, &mut rng);
+                let mut states = Vec::new();
+                for (k, mode) in MODES.into_iter().enumerate() {
+                    // Cold: every n_valid from 0 (fresh slot 0) to N+1 (no fresh slot). Otherwise
+                    // full buffer, one padding slot, only slot 0 valid, and all padding.
+                    let valid: Vec<u32> = if mode == StepMode::Cold {
+                        (0..=n as u32 + 1).collect()
+                    } else {
+                        vec![n as u32, n as u32 - 1, 1, 0]
+                    };
+                    for (i, n_valid) in valid.into_iter().enumerate() {
+                        let tick = rng.next_u64() as u32;
+                        let pop = (i + k) % 2 == 0;
+                        states.push(FlowState::with(rng.next_u64(), tick, n_valid, mode, pop));
+                    }
                 }
+                check_steps((n, c, a), src, bind_popped, &states, &mut rng);
             }
         }
     }
 }
 
 #[test]
-fn shift_moves_each_slot_down_by_exactly_one() {
+fn state_constructors_pick_mode_and_pop() {
+    let s = FlowState::new(9, 7, 4);
+    assert_eq!(s, FlowState::steady(9, 7, 4));
+    assert_eq!((s.step_mode().unwrap(), s.pops()), (StepMode::Shift, true));
+    let c = FlowState::cold(9, 7, 2);
+    assert_eq!((c.step_mode().unwrap(), c.pops()), (StepMode::Cold, false));
+    let e = FlowState::euler(9, 7, 2);
+    assert_eq!((e.step_mode().unwrap(), e.pops()), (StepMode::Euler, false));
+    assert!(e.with_pop(true).pops());
+    assert_eq!(
+        FlowState::with(9, 7, 2, StepMode::Cold, false),
+        c,
+        "with() is the general constructor"
+    );
+    assert_eq!(std::mem::size_of::<FlowState>() % 16, 0);
+}
+
+/// Exact slot movement with delta = 0 (y_i = x_i exactly, also under a fused multiply-add), all
+/// modes through one dispatch.
+#[test]
+fn modes_move_slots_exactly() {
     let g = gpu();
     let (n, c, a) = (4, 3, 5);
     let s = c * a;
@@ -117,11 +163,10 @@ fn shift_moves_each_slot_down_by_exactly_one() {
     let xt = g.upload(&x, &[n * c, a]).unwrap();
     let vt = g.upload(&v, &[n * c, a]).unwrap();
     let nt = g.upload(&noise, &[c, a]).unwrap();
-    // delta = 0 makes y_i = x_i exactly (also under a fused multiply-add), so slots compare bitwise.
     let zero = g.zeros(&[n]).unwrap();
     let out = g.zeros(&[n * c, a]).unwrap();
     let popped = g.zeros(&[c, a]).unwrap();
-    let sb = FlowStateBuffer::new(g, &FlowState::new(5, 1, n as u32));
+    let sb = FlowStateBuffer::new(g, &FlowState::steady(5, 1, n as u32));
     let step = |mode| FlowStep {
         x_in: &xt,
         v: &vt,
@@ -133,8 +178,15 @@ fn shift_moves_each_slot_down_by_exactly_one() {
         state: &sb,
     };
     let d = flow_step(g, &step(FlowMode::Shift(Noise::Buffer(&nt)))).unwrap();
-    g.run(&[&d]).unwrap();
-    let got = g.read(&out).unwrap();
+    let run = |state: FlowState| {
+        sb.write(g, &state).unwrap();
+        g.write(&popped, &vec![f32::NAN; s]).unwrap();
+        g.run(&[&d]).unwrap();
+        (g.read(&out).unwrap(), g.read(&popped).unwrap())
+    };
+
+    // Shift: slot i ← x_{i+1}, tail ← noise, popped ← x_0.
+    let (got, pop) = run(FlowState::steady(5, 1, n as u32));
     for i in 0..n - 1 {
         assert_eq!(
             got[i * s..(i + 1) * s],
@@ -143,22 +195,206 @@ fn shift_moves_each_slot_down_by_exactly_one() {
         );
     }
     assert_eq!(got[(n - 1) * s..], noise[..], "tail slot");
-    assert_eq!(g.read(&popped).unwrap(), x[..s], "popped slot 0");
+    assert_eq!(pop, x[..s], "popped slot 0");
 
-    // Euler with delta = 0 is the identity, slot for slot.
-    let d = flow_step(g, &step(FlowMode::Euler)).unwrap();
-    g.run(&[&d]).unwrap();
-    assert_eq!(g.read(&out).unwrap(), x);
-    assert_eq!(g.read(&popped).unwrap(), x[..s]);
+    // Euler with delta = 0 is the identity, slot for slot; pop on here too.
+    let (got, pop) = run(FlowState::euler(5, 1, n as u32).with_pop(true));
+    assert_eq!(got, x);
+    assert_eq!(pop, x[..s]);
 
-    // Padding: with 2 valid slots, the shift leaves slot 0 = x_1 and zeros up to the noise slot.
-    sb.write(g, &FlowState::new(5, 1, 2));
-    let d = flow_step(g, &step(FlowMode::Shift(Noise::Buffer(&nt)))).unwrap();
-    g.run(&[&d]).unwrap();
-    let got = g.read(&out).unwrap();
+    // Shift padding: with 2 valid slots, slot 0 = x_1 and zeros up to the noise slot.
+    let (got, pop) = run(FlowState::steady(5, 1, 2));
     assert_eq!(got[..s], x[s..2 * s]);
     assert!(got[s..(n - 1) * s].iter().all(|&z| z == 0.0));
     assert_eq!(got[(n - 1) * s..], noise[..]);
+    assert_eq!(pop, x[..s]);
+
+    // Cold: slots < n_valid keep x, slot n_valid gets the noise, later slots are 0, no pop.
+    for n_valid in 0..=n {
+        let (got, pop) = run(FlowState::cold(5, 1, n_valid as u32));
+        for i in 0..n {
+            let slot = &got[i * s..(i + 1) * s];
+            if i < n_valid {
+                assert_eq!(
+                    slot,
+                    &x[i * s..(i + 1) * s],
+                    "cold n_valid={n_valid} slot {i}"
+                );
+            } else if i == n_valid {
+                assert_eq!(slot, &noise[..], "cold n_valid={n_valid}: fresh slot {i}");
+            } else {
+                assert!(
+                    slot.iter().all(|&z| z == 0.0),
+                    "cold n_valid={n_valid} slot {i}"
+                );
+            }
+        }
+        assert!(
+            pop.iter().all(|z| z.is_nan()),
+            "cold n_valid={n_valid} popped"
+        );
+    }
+}
+
+/// COLD's fresh slot `n_valid` and SHIFT's tail slot hold the same Philox values for one state,
+/// bit for bit, and those are the first C·A values of `gaussian` at that (seed, tick).
+#[test]
+fn cold_and_shift_draw_the_same_philox_slot() {
+    let g = gpu();
+    let (n, c, a) = (5, 3, 7);
+    let s = c * a;
+    let mut rng = SplitMix::new(14);
+    let x = g.upload(&rng.vec(n * s, 1.0), &[n * c, a]).unwrap();
+    let v = g.upload(&rng.vec(n * s, 1.0), &[n * c, a]).unwrap();
+    let delta = g.upload(&rng.vec(n, 0.5), &[n]).unwrap();
+    let out = g.zeros(&[n * c, a]).unwrap();
+    let (seed, tick) = (0xabcd_0123_4567_89ef, 31);
+    let sb = FlowStateBuffer::new(g, &FlowState::steady(seed, tick, n as u32));
+    let d = flow_step(
+        g,
+        &FlowStep {
+            x_in: &x,
+            v: &v,
+            delta: &delta,
+            x_out: &out,
+            popped: None,
+            n_slots: n,
+            mode: FlowMode::Shift(Noise::Philox),
+            state: &sb,
+        },
+    )
+    .unwrap();
+    g.run(&[&d]).unwrap();
+    let tail = g.read(&out).unwrap()[(n - 1) * s..].to_vec();
+    let want = gpu_noise(s, &FlowState::steady(seed, tick, 0));
+    assert_eq!(tail, want, "shift tail vs gaussian");
+    assert_close(
+        "shift tail vs twin",
+        &tail,
+        &gaussian_ref(seed, tick, s),
+        F32_TOL,
+        F32_TOL,
+    );
+    for n_valid in 0..n {
+        sb.write(g, &FlowState::cold(seed, tick, n_valid as u32))
+            .unwrap();
+        g.run(&[&d]).unwrap();
+        let got = g.read(&out).unwrap();
+        assert_eq!(
+            got[n_valid * s..(n_valid + 1) * s],
+            tail[..],
+            "cold n_valid={n_valid}"
+        );
+        assert!(got[(n_valid + 1) * s..].iter().all(|&z| z == 0.0));
+    }
+}
+
+/// A streaming plan: two dispatches built once (a→b, b→a) sharing one state buffer, driven through
+/// a whole cold start (COLD, n_valid = 1 .. N−1, no pop) and then steady ticks (SHIFT, pop) —
+/// each tick only rewrites the state. Every tick must match the twin, and the noise follow the tick.
+fn drive_plan(src: Source) {
+    let g = gpu();
+    let (n, c, a) = (4, 3, 5); // S = 15: not a multiple of the Philox block
+    let (len, s) = (n * c * a, c * a);
+    let mut rng = SplitMix::new(13);
+    let seed = 0xfeed_f00d;
+    let v = rng.vec(len, 1.0);
+    let delta = [0.1, 0.2, 0.3, 0.4];
+    let noise = rng.vec(s, 1.0);
+    let bufs = [g.zeros(&[n * c, a]).unwrap(), g.zeros(&[n * c, a]).unwrap()];
+    let vt = g.upload(&v, &[n * c, a]).unwrap();
+    let dt = g.upload(&delta, &[n]).unwrap();
+    let nt = g.upload(&noise, &[c, a]).unwrap();
+    let popped = g.zeros(&[c, a]).unwrap();
+    // The initial buffer uses tick 0 (only slot 0 is valid at the first cold tick); steps count
+    // from 1 so no slot repeats.
+    let sb = FlowStateBuffer::new(g, &FlowState::cold(seed, 0, 1));
+    g.run(&[&gaussian(g, &bufs[0], &sb).unwrap()]).unwrap();
+    let mut x = gaussian_ref(seed, 0, len);
+    let plan: Vec<_> = (0..2)
+        .map(|i| {
+            flow_step(
+                g,
+                &FlowStep {
+                    x_in: &bufs[i],
+                    v: &vt,
+                    delta: &dt,
+                    x_out: &bufs[1 - i],
+                    popped: Some(&popped),
+                    n_slots: n,
+                    mode: gpu_mode(src, &nt),
+                    state: &sb,
+                },
+            )
+            .unwrap()
+        })
+        .collect();
+    g.write(&popped, &vec![f32::NAN; s]).unwrap();
+    let steady_ticks = 4;
+    let mut tails = Vec::new();
+    for tick in 1..n as u32 + steady_ticks {
+        let cold = tick < n as u32;
+        let state = if cold {
+            FlowState::cold(seed, tick, tick)
+        } else if tick == n as u32 + steady_ticks - 1 {
+            // The last tick shrinks the valid region, which the same dispatch must also honour.
+            FlowState::steady(seed, tick, 1)
+        } else {
+            FlowState::steady(seed, tick, n as u32)
+        };
+        sb.write(g, &state).unwrap();
+        let i = (tick as usize - 1) % 2;
+        g.write(&bufs[1 - i], &vec![f32::NAN; len]).unwrap();
+        g.run(&[&plan[i]]).unwrap();
+        let (want, want_pop) = flow_step_ref(&x, &v, &delta, n, cpu_mode(src, &noise), &state);
+        let got = g.read(&bufs[1 - i]).unwrap();
+        let what = format!("{src:?} tick {tick} {state:?}");
+        assert_close(&what, &got, &want, F32_TOL, F32_TOL);
+        let got_pop = g.read(&popped).unwrap();
+        let fresh = if cold { tick as usize } else { n - 1 };
+        if cold {
+            assert!(
+                got_pop.iter().all(|z| z.is_nan()),
+                "{what}: popped during cold start"
+            );
+            assert!(
+                got[(fresh + 1) * s..].iter().all(|&z| z == 0.0),
+                "{what}: padding"
+            );
+        } else {
+            assert_close(
+                &format!("{what} popped"),
+                &got_pop,
+                &want_pop,
+                F32_TOL,
+                F32_TOL,
+            );
+        }
+        if tick == n as u32 - 1 {
+            // The cold start has filled the buffer: no slot is padding any more.
+            for k in 0..n {
+                assert!(
+                    got[k * s..(k + 1) * s].iter().any(|&z| z != 0.0),
+                    "{what}: slot {k}"
+                );
+            }
+        }
+        tails.push(got[fresh * s..(fresh + 1) * s].to_vec());
+        x = want;
+    }
+    for (i, t) in tails.iter().enumerate().skip(1) {
+        if src == Source::Philox {
+            assert_ne!(t, &tails[i - 1], "tick {} reused tick {}'s noise", i + 1, i);
+        } else {
+            assert_eq!(t, &noise, "tick {}: fresh slot is the noise buffer", i + 1);
+        }
+    }
+}
+
+#[test]
+fn one_plan_runs_the_cold_start_then_the_steady_state() {
+    drive_plan(Source::Philox);
+    drive_plan(Source::Buffer);
 }
 
 #[test]
@@ -167,7 +403,7 @@ fn philox_bits_are_bit_exact() {
     let len = 4 * 1000 + 3;
     let out = g.upload_u32(&vec![0; len], &[len]).unwrap();
     // seed 0, tick 0: block 0 is Random123's all-zero known answer.
-    let sb = FlowStateBuffer::new(g, &FlowState::new(0, 0, 0));
+    let sb = FlowStateBuffer::new(g, &FlowState::steady(0, 0, 0));
     let d = philox_bits(g, &out, &sb).unwrap();
     g.run(&[&d]).unwrap();
     assert_eq!(
@@ -175,10 +411,10 @@ fn philox_bits_are_bit_exact() {
         [0x6627e8d5, 0xe169c58d, 0xbc57ac4c, 0x9b00dbd8]
     );
     for state in [
-        FlowState::new(0xdead_beef_0123_4567, 9, 0),
-        FlowState::new(u64::MAX, u32::MAX, 0),
+        FlowState::steady(0xdead_beef_0123_4567, 9, 0),
+        FlowState::steady(u64::MAX, u32::MAX, 0),
     ] {
-        sb.write(g, &state);
+        sb.write(g, &state).unwrap();
         g.run(&[&d]).unwrap();
         let want: Vec<u32> = (0..len.div_ceil(4))
             .flat_map(|b| philox4x32_10([b as u32, state.tick, 0, 0], state.key))
@@ -201,7 +437,7 @@ fn gpu_noise(len: usize, state: &FlowState) -> Vec<f32> {
 #[test]
 fn gaussian_matches_twin() {
     for (seed, tick, len) in [(1u64, 0u32, 100_003usize), (0x1234_5678_9abc_def0, 77, 7)] {
-        let got = gpu_noise(len, &FlowState::new(seed, tick, 0));
+        let got = gpu_noise(len, &FlowState::steady(seed, tick, 0));
         let want = gaussian_ref(seed, tick, len);
         assert_close(
             &format!("gaussian seed={seed:#x} tick={tick}"),
@@ -216,7 +452,7 @@ fn gaussian_matches_twin() {
 #[test]
 fn same_key_repeats_and_any_key_word_changes_the_noise() {
     let len = 4096;
-    let base = FlowState::new(0x0000_0001_0000_0001, 3, 0);
+    let base = FlowState::steady(0x0000_0001_0000_0001, 3, 0);
     let a = gpu_noise(len, &base);
     assert_eq!(
         a,
@@ -224,9 +460,9 @@ fn same_key_repeats_and_any_key_word_changes_the_noise() {
         "same (seed, tick) must repeat exactly"
     );
     for other in [
-        FlowState::new(0x0000_0001_0000_0002, 3, 0), // low seed word
-        FlowState::new(0x0000_0002_0000_0001, 3, 0), // high seed word
-        FlowState::new(0x0000_0001_0000_0001, 4, 0), // tick
+        FlowState::steady(0x0000_0001_0000_0002, 3, 0), // low seed word
+        FlowState::steady(0x0000_0002_0000_0001, 3, 0), // high seed word
+        FlowState::steady(0x0000_0001_0000_0001, 4, 0), // tick
     ] {
         let b = gpu_noise(len, &other);
         let equal = a.iter().zip(&b).filter(|(x, y)| x == y).count();
@@ -240,7 +476,7 @@ fn same_key_repeats_and_any_key_word_changes_the_noise() {
 #[test]
 fn gaussian_statistics_on_a_million_samples() {
     let n = 1_000_000;
-    let z = gpu_noise(n, &FlowState::new(2024, 1, 0));
+    let z = gpu_noise(n, &FlowState::steady(2024, 1, 0));
     let nf = n as f64;
     let moment = |k: i32| z.iter().map(|&v| (v as f64).powi(k)).sum::<f64>() / nf;
     let (mean, m2, m4) = (moment(1), moment(2), moment(4));
@@ -272,69 +508,6 @@ fn gaussian_statistics_on_a_million_samples() {
     assert!(z.iter().all(|v| v.is_finite() && v.abs() < 5.8));
 }
 
-/// A streaming plan: two dispatches built once (a→b, b→a) sharing one state buffer; each tick
-/// only rewrites the state. The noise must follow the tick, and every tick must match the twin.
-#[test]
-fn rewriting_the_state_drives_a_fixed_ping_pong_plan() {
-    let g = gpu();
-    let (n, c, a) = (3, 4, 6);
-    let (len, s) = (n * c * a, c * a);
-    let mut rng = SplitMix::new(13);
-    let seed = 0xfeed_f00d;
-    let v = rng.vec(len, 1.0);
-    let delta = [0.1, 0.2, 0.3];
-    let bufs = [g.zeros(&[n * c, a]).unwrap(), g.zeros(&[n * c, a]).unwrap()];
-    let vt = g.upload(&v, &[n * c, a]).unwrap();
-    let dt = g.upload(&delta, &[n]).unwrap();
-    let popped = g.zeros(&[c, a]).unwrap();
-    // The initial buffer uses tick 0; steps count from 1 so no slot repeats.
-    let sb = FlowStateBuffer::new(g, &FlowState::new(seed, 0, n as u32));
-    g.run(&[&gaussian(g, &bufs[0], &sb).unwrap()]).unwrap();
-    let mut x = gaussian_ref(seed, 0, len);
-    let plan: Vec<_> = (0..2)
-        .map(|i| {
-            flow_step(
-                g,
-                &FlowStep {
-                    x_in: &bufs[i],
-                    v: &vt,
-                    delta: &dt,
-                    x_out: &bufs[1 - i],
-                    popped: Some(&popped),
-                    n_slots: n,
-                    mode: FlowMode::Shift(Noise::Philox),
-                    state: &sb,
-                },
-            )
-            .unwrap()
-        })
-        .collect();
-    let mut tails = Vec::new();
-    for tick in 1..=4u32 {
-        // The last tick shrinks the valid region, which the same dispatch must also honour.
-        let state = FlowState::new(seed, tick, if tick == 4 { 1 } else { n as u32 });
-        sb.write(g, &state);
-        let i = (tick as usize - 1) % 2;
-        g.run(&[&plan[i]]).unwrap();
-        let (want, want_pop) =
-            flow_step_ref(&x, &v, &delta, n, FlowMode::Shift(Noise::Philox), &state);
-        let got = g.read(&bufs[1 - i]).unwrap();
-        assert_close(&format!("tick {tick}"), &got, &want, F32_TOL, F32_TOL);
-        assert_close(
-            &format!("tick {tick} popped"),
-            &g.read(&popped).unwrap(),
-            &want_pop,
-            F32_TOL,
-            F32_TOL,
-        );
-        tails.push(got[(n - 1) * s..].to_vec());
-        x = want;
-    }
-    for (i, t) in tails.iter().enumerate().skip(1) {
-        assert_ne!(t, &tails[i - 1], "tick {} reused tick {}'s noise", i + 1, i);
-    }
-}
-
 #[test]
 fn bad_launches_are_errors_naming_the_kernel() {
     let g = gpu();
@@ -344,7 +517,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
     let out = g.zeros(&[n * c, a]).unwrap();
     let delta = g.zeros(&[n]).unwrap();
     let noise = g.zeros(&[c, a]).unwrap();
-    let sb = FlowStateBuffer::new(g, &FlowState::new(1, 1, n as u32));
+    let sb = FlowStateBuffer::new(g, &FlowState::steady(1, 1, n as u32));
     let ok = FlowStep {
         x_in: &x,
         v: &v,
@@ -412,6 +585,33 @@ fn bad_launches_are_errors_naming_the_kernel() {
         .unwrap()
         .to_string();
     assert!(e.contains("flow") && e.contains("[0]"), "{e}");
+
+    // Bad states: refused on upload and on rewrite (the buffer keeps its previous state).
+    let mut bad_mode = FlowState::cold(1, 1, 1);
+    bad_mode.mode = 3;
+    let e = FlowStateBuffer::try_new(g, &bad_mode)
+        .err()
+        .expect("mode 3 must be refused")
+        .to_string();
+    assert!(e.contains("flow") && e.contains("mode 3"), "{e}");
+    let e = sb.write(g, &bad_mode).err().unwrap().to_string();
+    assert!(e.contains("flow") && e.contains("mode"), "{e}");
+    let mut bad_pop = FlowState::steady(1, 1, 1);
+    bad_pop.pop = 2;
+    let e = sb.write(g, &bad_pop).err().unwrap().to_string();
+    assert!(e.contains("flow") && e.contains("pop"), "{e}");
+    assert!(
+        std::panic::catch_unwind(|| flow_step_ref(
+            &[0.0; 3],
+            &[0.0; 3],
+            &[0.0],
+            1,
+            FlowMode::Euler,
+            &bad_pop
+        ))
+        .is_err(),
+        "the twin refuses a bad state"
+    );
 
     // The runtime stays usable after errors.
     g.run(&[&flow_step(g, &ok).unwrap()]).unwrap();

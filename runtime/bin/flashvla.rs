@@ -1,10 +1,16 @@
-//! The `flashvla` command line: `info` (adapters), `check` (kernels vs CPU twins).
+//! The `flashvla` command line: `info` (adapters), `check` (kernels vs CPU twins), `run` (stream a
+//! policy), `make-demo` (regenerate the demo checkpoint).
 
 use clap::{Parser, Subcommand};
 use flashvla::check::run_checks;
 use flashvla::gpu::{wanted_features, AdapterReport};
+use flashvla::model::config::PolicyConfig;
+use flashvla::model::Observation;
+use flashvla::stream::{Policy, StreamOptions};
 use flashvla::{Gpu, GpuOptions};
+use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Instant;
 
 #[derive(Parser)]
 #[command(
@@ -23,6 +29,10 @@ enum Command {
     Info,
     /// Run every kernel on the chosen adapter against its CPU twin; non-zero exit on any failure.
     Check,
+    /// Stream a policy (default: the shipped demo) over a synthetic observation stream.
+    Run(RunArgs),
+    /// Regenerate the demo checkpoint (deterministic random weights).
+    MakeDemo(DemoArgs),
 }
 
 fn main() -> ExitCode {
@@ -30,6 +40,8 @@ fn main() -> ExitCode {
     let result = match cli.command.unwrap_or(Command::Check) {
         Command::Info => info(),
         Command::Check => check(),
+        Command::Run(a) => run(a),
+        Command::MakeDemo(a) => make_demo(a),
     };
     match result {
         Ok(code) => code,
@@ -131,4 +143,173 @@ fn check() -> flashvla::Result<ExitCode> {
     } else {
         ExitCode::FAILURE
     })
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Checkpoint directory (config.json + model.safetensors); default: the shipped demo policy.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Ticks to run (streaming) or chunks to decode (isolated).
+    #[arg(long, default_value_t = 12)]
+    ticks: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// cpu: the whole policy on the kernels' CPU twins (exact, slow). The GPU step plan is next.
+    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    backend: BackendArg,
+    #[arg(long, value_enum, default_value_t = ModeArg::Streaming)]
+    mode: ModeArg,
+    /// One JSON object per tick, then a summary object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum BackendArg {
+    Cpu,
+    Gpu,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum, PartialEq)]
+enum ModeArg {
+    Streaming,
+    Isolated,
+}
+
+fn demo_dir() -> PathBuf {
+    let local = PathBuf::from("weights/demo");
+    if local.join("config.json").exists() {
+        local
+    } else {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo")
+    }
+}
+
+/// The synthetic observation stream: a fixed prompt and a slowly moving state.
+fn synthetic_observation(cfg: &PolicyConfig, tick: usize) -> Observation {
+    let tokens = (0..12u32)
+        .map(|i| (7 * i + 3) % cfg.vocab_size as u32)
+        .collect();
+    let state = (0..cfg.state_dim)
+        .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
+        .collect();
+    Observation { tokens, state }
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
+    if let BackendArg::Gpu = a.backend {
+        return Err(flashvla::Error::Input(
+            "--backend gpu: the GPU step plan for whole policies is not built yet; use --backend cpu (the kernels themselves run on the GPU in `flashvla check` and the benches)".into(),
+        ));
+    }
+    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let t0 = Instant::now();
+    let policy = Policy::load(&dir)?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let cfg = policy.config.clone();
+    if !a.json {
+        println!(
+            "policy {} ({:?}, {}), loaded in {load_ms:.1} ms",
+            dir.display(),
+            cfg.family,
+            if cfg.streaming {
+                "FlashVLA streaming"
+            } else {
+                "stock"
+            }
+        );
+        println!(
+            "mode {:?}, backend cpu, {} ticks, seed {}",
+            if a.mode == ModeArg::Streaming {
+                "streaming"
+            } else {
+                "isolated"
+            },
+            a.ticks,
+            a.seed
+        );
+    }
+    let mut latencies = Vec::with_capacity(a.ticks);
+    let (mut observe_ms, mut step_ms) = (0.0, 0.0);
+    let mut streamer = policy.streamer(StreamOptions { seed: a.seed });
+    let started = Instant::now();
+    for tick in 0..a.ticks {
+        let obs = synthetic_observation(&cfg, tick);
+        let t = Instant::now();
+        let (phase, actions) = if a.mode == ModeArg::Streaming {
+            streamer.observe(&obs)?;
+            let o = t.elapsed().as_secs_f64() * 1e3;
+            observe_ms += o;
+            let s = streamer.step()?;
+            step_ms += t.elapsed().as_secs_f64() * 1e3 - o;
+            (
+                if s.is_hold() { "cold" } else { "steady" },
+                s.actions().clone(),
+            )
+        } else {
+            (
+                "isolated",
+                policy.decode_isolated(&obs, None, a.seed + tick as u64)?,
+            )
+        };
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        latencies.push(ms);
+        if a.json {
+            println!(
+                "{}",
+                serde_json::json!({"tick": tick, "phase": phase, "actions": actions, "latency_ms": ms})
+            );
+        } else {
+            let first = actions
+                .first()
+                .map(|r| format!("{:.3?}", &r[..r.len().min(4)]))
+                .unwrap_or_default();
+            println!("tick {tick:>4} {phase:<8} {ms:>9.2} ms  first action {first}");
+        }
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let mut sorted = latencies.clone();
+    sorted.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    let summary = serde_json::json!({
+        "ticks": a.ticks,
+        "hz": a.ticks as f64 / wall,
+        "latency_ms": {"p50": percentile(&sorted, 0.5), "p90": percentile(&sorted, 0.9), "p99": percentile(&sorted, 0.99)},
+        "phases_ms": {"load": load_ms, "observe_total": observe_ms, "step_total": step_ms},
+        "backend": "cpu",
+        "mode": if a.mode == ModeArg::Streaming { "streaming" } else { "isolated" },
+    });
+    if a.json {
+        println!("{}", serde_json::json!({ "summary": summary }));
+    } else {
+        println!(
+            "{} ticks in {:.2} s ({:.1} Hz); latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms; prefill {:.1} ms, expert+flow {:.1} ms in total",
+            a.ticks, wall, a.ticks as f64 / wall, percentile(&sorted, 0.5), percentile(&sorted, 0.9), percentile(&sorted, 0.99), observe_ms, step_ms
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+struct DemoArgs {
+    /// Output directory.
+    #[arg(long, default_value = "weights/demo")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// Writes the demo checkpoint: a SmolVLA-FlashVLA-shaped policy with deterministic random weights.
+fn make_demo(a: DemoArgs) -> flashvla::Result<ExitCode> {
+    let cfg = flashvla::model::demo::smolvla_flashvla_tiny();
+    flashvla::model::demo::write_random(&a.out, &cfg, a.seed, flashvla::DType::F32)?;
+    println!("wrote {} (seed {})", a.out.display(), a.seed);
+    Ok(ExitCode::SUCCESS)
 }

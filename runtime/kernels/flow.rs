@@ -2,24 +2,35 @@
 //! (`shaders/flow.wgsl`).
 //!
 //! The action buffer is `[N·C, A]`: N slots of C actions × A dims, slot 0 cleanest. One step computes
-//! `y_i = x_in[i] − delta[i]·v[i]` per slot and then either keeps the slots in place
-//! ([`FlowMode::Euler`]) or shifts them left by one, with fresh noise entering slot N−1
-//! ([`FlowMode::Shift`]). Slot 0's `y` can be popped into a `[C, A]` tensor in either mode.
+//! `y_i = x_in[i] − delta[i]·v[i]` per slot, then places the slots according to the tick's
+//! [`StepMode`], a *runtime* field of the [`FlowState`] uniform:
+//!
+//! - [`StepMode::Euler`]: `x_out[i] = y_i` — isolated baseline steps, no noise.
+//! - [`StepMode::Shift`] (steady tick): `x_out[i] = y_{i+1}`, fresh noise enters slot N−1.
+//! - [`StepMode::Cold`] (FlashVLA cold start): `x_out[i] = y_i` for `i < n_valid`, fresh noise
+//!   enters slot `n_valid` (if `< N`), later slots are 0; nothing moves. Cold tick `k` runs with
+//!   `n_valid = k + 1`, so after it slot `k + 1` holds fresh noise for the next tick.
+//!
+//! With the state's `pop` flag set (and a `popped` tensor bound), slot 0's `y` is also written to a
+//! `[C, A]` tensor; with it clear, `popped` is left untouched. So one prebuilt dispatch (or a
+//! ping-pong pair) runs a whole cold start and then the steady state: between ticks the caller
+//! only rewrites the state with [`FlowStateBuffer::write`].
 //!
 //! **Padding.** Slots `i ≥ n_valid` are padding: their `y` is 0. So Euler writes them as 0, and a
 //! shift moves that zero padding left with everything else (output slots `n_valid−1 .. N−2` are 0)
 //! while slot N−1 still receives fresh noise, i.e. the valid region ends one slot earlier and the
-//! noise slot is always the last one. `n_valid ≥ N` means no padding.
+//! noise slot is always the last one. `n_valid ≥ N` means no padding (and, in COLD, no fresh slot).
 //!
-//! **Per-tick state.** Seed, tick and `n_valid` live in a caller-owned uniform ([`FlowStateBuffer`])
-//! bound next to the dispatch's static parameters, so a step plan advances the tick with one
-//! `queue.write_buffer` and replays the same [`Dispatch`].
+//! **Build-time choices.** A dispatch is built for one fresh-noise source ([`FlowMode`]: Philox,
+//! a caller buffer, or none) and for whether a `popped` tensor is bound; everything else is the
+//! state's.
 //!
-//! **RNG.** Element `e` of a noise run (the fresh slot, or a [`gaussian`] tensor) comes from
-//! Philox4x32-10 with counter `(e / 4, tick, 0, 0)` and key `(seed as u32, (seed >> 32) as u32)`,
-//! output word `e % 4`; words (0, 1) and (2, 3) each make one Box–Muller pair. The fresh slot at
-//! tick `t` therefore equals the first C·A values of `gaussian(seed, t)`: fill an initial buffer with
-//! a tick that no step uses (e.g. steps count from 1 and the fill uses tick 0), or the two repeat.
+//! **RNG.** Element `e` of a noise run (the fresh slot — slot N−1 in SHIFT, slot `n_valid` in
+//! COLD — or a [`gaussian`] tensor) comes from Philox4x32-10 with counter `(e / 4, tick, 0, 0)` and
+//! key `(seed as u32, (seed >> 32) as u32)`, output word `e % 4`; words (0, 1) and (2, 3) each make
+//! one Box–Muller pair. The fresh slot at tick `t` therefore equals the first C·A values of
+//! `gaussian(seed, t)`: fill an initial buffer with a tick that no step uses (e.g. steps count from
+//! 1 and the fill uses tick 0), or the two repeat.
 
 use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
 use crate::error::{Error, Result};
@@ -41,7 +52,7 @@ const LAYOUT: &[Access] = &[
 const RNG_LAYOUT: &[Access] = &[Access::Uniform, Access::Uniform, Access::ReadWrite];
 const WORKGROUP: u64 = 64;
 
-/// Where a shift's fresh slot comes from. `T` is `&Tensor` for launches, `&[f32]` for the twin.
+/// Where the fresh slot's noise comes from. `T` is `&Tensor` for launches, `&[f32]` for the twin.
 #[derive(Clone, Copy, Debug)]
 pub enum Noise<T> {
     /// Philox4x32-10 + Box–Muller keyed by the [`FlowState`]'s seed and tick.
@@ -50,15 +61,51 @@ pub enum Noise<T> {
     Buffer(T),
 }
 
+/// What a step dispatch is built with: its fresh-noise source. The step it *takes* each tick
+/// (Euler, shift or cold start) is the state's [`StepMode`], so every variant runs every mode.
 #[derive(Clone, Copy, Debug)]
 pub enum FlowMode<T> {
-    /// `x_out[i] = y_i` (isolated baseline, cold start): no shift, no noise.
+    /// No noise source: meant for dispatches that only run [`StepMode::Euler`] ticks. A SHIFT or
+    /// COLD tick on such a dispatch writes its fresh slot as 0.
     Euler,
-    /// `x_out[i] = y_{i+1}`, `x_out[N−1] = noise` (streaming steady tick).
+    /// Fresh noise (SHIFT and COLD ticks) from this source. The streaming plan's dispatch.
     Shift(Noise<T>),
 }
 
-/// The per-tick values, laid out as the shader's `State` uniform.
+impl<T> FlowMode<T> {
+    /// The fresh-noise source, if any.
+    pub fn noise(self) -> Option<Noise<T>> {
+        match self {
+            FlowMode::Euler => None,
+            FlowMode::Shift(n) => Some(n),
+        }
+    }
+}
+
+/// The step a tick takes: [`FlowState::mode`] holds it as a `u32`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum StepMode {
+    /// `x_out[i] = y_i`; no noise.
+    Euler = 0,
+    /// `x_out[i] = y_{i+1}`, `x_out[N−1] = noise`.
+    Shift = 1,
+    /// `x_out[i] = y_i` for `i < n_valid`, `x_out[n_valid] = noise`, 0 after.
+    Cold = 2,
+}
+
+impl StepMode {
+    fn from_u32(m: u32) -> Option<Self> {
+        Some(match m {
+            0 => StepMode::Euler,
+            1 => StepMode::Shift,
+            2 => StepMode::Cold,
+            _ => return None,
+        })
+    }
+}
+
+/// The per-tick values, laid out as the shader's `State` uniform (32 bytes).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct FlowState {
@@ -66,20 +113,78 @@ pub struct FlowState {
     pub key: [u32; 2],
     /// Philox counter word 1.
     pub tick: u32,
-    /// Slots at or past this index are padding (0). Ignored by [`gaussian`].
+    /// Slots at or past this index are padding (0); in COLD, the slot that gets fresh noise.
+    /// Ignored by [`gaussian`].
     pub n_valid: u32,
+    /// A [`StepMode`] as `u32`. Ignored by [`gaussian`].
+    pub mode: u32,
+    /// 1: write `popped = y_0` (when the dispatch has a `popped` tensor); 0: leave it untouched.
+    pub pop: u32,
+    _pad: [u32; 2],
 }
 
 impl FlowState {
+    /// The steady streaming tick: [`FlowState::steady`] (SHIFT, pop on).
     pub fn new(seed: u64, tick: u32, n_valid: u32) -> Self {
+        Self::steady(seed, tick, n_valid)
+    }
+    /// A state for any mode and pop flag.
+    pub fn with(seed: u64, tick: u32, n_valid: u32, mode: StepMode, pop: bool) -> Self {
         FlowState {
             key: [seed as u32, (seed >> 32) as u32],
             tick,
             n_valid,
+            mode: mode as u32,
+            pop: pop as u32,
+            _pad: [0; 2],
         }
+    }
+    /// Steady tick: SHIFT with pop. `n_valid` is normally N (the buffer is full).
+    pub fn steady(seed: u64, tick: u32, n_valid: u32) -> Self {
+        Self::with(seed, tick, n_valid, StepMode::Shift, true)
+    }
+    /// Cold-start tick: COLD, no pop. Cold tick `k` (from 0) has `n_valid = k + 1`.
+    pub fn cold(seed: u64, tick: u32, n_valid: u32) -> Self {
+        Self::with(seed, tick, n_valid, StepMode::Cold, false)
+    }
+    /// Isolated Euler step: EULER, no pop.
+    pub fn euler(seed: u64, tick: u32, n_valid: u32) -> Self {
+        Self::with(seed, tick, n_valid, StepMode::Euler, false)
+    }
+    /// This state with the pop flag set or cleared.
+    pub fn with_pop(mut self, pop: bool) -> Self {
+        self.pop = pop as u32;
+        self
     }
     pub fn seed(&self) -> u64 {
         self.key[0] as u64 | (self.key[1] as u64) << 32
+    }
+    /// The decoded mode; an error for a `mode` that is not a [`StepMode`].
+    pub fn step_mode(&self) -> Result<StepMode> {
+        StepMode::from_u32(self.mode).ok_or_else(|| {
+            Error::launch(
+                KERNEL,
+                format!(
+                    "state mode {} is not a step mode (0 euler, 1 shift, 2 cold)",
+                    self.mode
+                ),
+            )
+        })
+    }
+    /// Whether this tick pops slot 0.
+    pub fn pops(&self) -> bool {
+        self.pop != 0
+    }
+    /// Refuses a `mode` outside [`StepMode`] or a `pop` other than 0/1.
+    pub fn check(&self) -> Result<()> {
+        self.step_mode()?;
+        if self.pop > 1 {
+            return Err(Error::launch(
+                KERNEL,
+                format!("state pop flag {} must be 0 or 1", self.pop),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -90,20 +195,33 @@ pub struct FlowStateBuffer {
 }
 
 impl FlowStateBuffer {
+    /// Uploads `state`.
+    ///
+    /// # Panics
+    /// If `state` fails [`FlowState::check`]; [`FlowStateBuffer::try_new`] returns the error.
     pub fn new(gpu: &Gpu, state: &FlowState) -> Self {
-        FlowStateBuffer {
-            buffer: gpu.uniform(state),
-        }
+        Self::try_new(gpu, state).unwrap_or_else(|e| panic!("{e}"))
     }
-    /// Queues the update; it lands before the next submission.
-    pub fn write(&self, gpu: &Gpu, state: &FlowState) {
+    /// Uploads `state`, or refuses one that fails [`FlowState::check`].
+    pub fn try_new(gpu: &Gpu, state: &FlowState) -> Result<Self> {
+        state.check()?;
+        Ok(FlowStateBuffer {
+            buffer: gpu.uniform(state),
+        })
+    }
+    /// Queues the update; it lands before the next submission. A state that fails
+    /// [`FlowState::check`] is refused and the buffer keeps its previous value.
+    pub fn write(&self, gpu: &Gpu, state: &FlowState) -> Result<()> {
+        state.check()?;
         gpu.queue
             .write_buffer(&self.buffer, 0, bytemuck::bytes_of(state));
+        Ok(())
     }
 }
 
-/// Arguments of one flow step. `x_in`, `v` and `x_out` are `[N·C, A]`, `delta` is `[N]`, `popped`
-/// and a noise buffer are `[C, A]`. `x_out` must not be `x_in`: slots move, so the caller ping-pongs.
+/// Arguments of one flow step dispatch. `x_in`, `v` and `x_out` are `[N·C, A]`, `delta` is `[N]`,
+/// `popped` and a noise buffer are `[C, A]`. `x_out` must not be `x_in`: slots move, so the caller
+/// ping-pongs. `mode` picks the fresh-noise source; the step itself follows `state` at run time.
 pub struct FlowStep<'a> {
     pub x_in: &'a Tensor,
     pub v: &'a Tensor,
@@ -138,16 +256,13 @@ impl Params {
     }
 }
 
-fn step_spec(shift: bool, philox: bool, pop: bool) -> ShaderSpec<'static> {
+/// `noise`: 0 none, 1 Philox, 2 buffer (the shader's `NOISE`); `pop`: a popped tensor is bound.
+fn step_spec(noise: u32, pop: bool) -> ShaderSpec<'static> {
     ShaderSpec {
         family: KERNEL,
         entry: "update",
         defines: vec![],
-        constants: vec![
-            ("SHIFT", shift as u32 as f64),
-            ("PHILOX", philox as u32 as f64),
-            ("POP", pop as u32 as f64),
-        ],
+        constants: vec![("NOISE", noise as f64), ("POP", pop as u32 as f64)],
         layout: LAYOUT,
     }
 }
@@ -166,14 +281,10 @@ fn rng_spec(bits: bool) -> ShaderSpec<'static> {
     }
 }
 
-/// All WGSL variants this family can request (for naga validation). The step's modes are
-/// `override` constants, so one source covers all of them.
+/// All WGSL variants this family can request (for naga validation). The step's build choices are
+/// `override` constants and its mode is runtime state, so one source covers all of them.
 pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![
-        step_spec(false, true, false),
-        rng_spec(false),
-        rng_spec(true),
-    ]
+    vec![step_spec(1, false), rng_spec(false), rng_spec(true)]
 }
 
 fn same(a: &Tensor, b: &Tensor) -> bool {
@@ -205,8 +316,9 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
     if let Some(p) = a.popped {
         expect_f32(KERNEL, "popped", p, &[chunk, dims])?;
     }
-    let noise = match a.mode {
-        FlowMode::Shift(Noise::Buffer(t)) => {
+    let source = a.mode.noise();
+    let noise = match source {
+        Some(Noise::Buffer(t)) => {
             expect_f32(KERNEL, "noise", t, &[chunk, dims])?;
             Some(t)
         }
@@ -231,12 +343,13 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
             }
         }
     }
-    let (shift, philox) = match a.mode {
-        FlowMode::Euler => (false, false),
-        FlowMode::Shift(noise) => (true, matches!(noise, Noise::Philox)),
+    let (noise_id, noise_name) = match source {
+        None => (0, "no noise"),
+        Some(Noise::Philox) => (1, "philox"),
+        Some(Noise::Buffer(_)) => (2, "noise buffer"),
     };
     let pop = a.popped.is_some();
-    let pipeline = gpu.pipeline(&step_spec(shift, philox, pop))?;
+    let pipeline = gpu.pipeline(&step_spec(noise_id, pop))?;
     let params = Params::new(n, chunk * dims);
     let mut d = build(
         gpu,
@@ -247,7 +360,8 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
         &[
             Bind::Buffer(&a.state.buffer),
             Bind::Tensor(a.x_out),
-            // Without a pop, x_out stands in (never written through this binding): the shared
+            // Without a popped tensor, x_out stands in (`POP` is false, so the shader never writes
+            // through this binding whatever the state's pop flag says): the shared
             // dummy may already be bound read-only as `noise`, and one dispatch cannot use a
             // buffer both ways.
             Bind::Tensor(a.popped.unwrap_or(a.x_out)),
@@ -259,11 +373,11 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
         grid(KERNEL, gpu, params.workgroups())?,
     )?;
     let elems = rows * dims;
+    // The step (euler / shift / cold) and the pop are the state's, so the label names only the
+    // build: shape, noise source and whether a popped tensor is bound.
     d.label = format!(
-        "flow[{} {n}x{chunk}x{dims}{}{}]",
-        if shift { "shift" } else { "euler" },
-        if shift && philox { " philox" } else { "" },
-        if pop { " pop" } else { "" }
+        "flow[step {n}x{chunk}x{dims} {noise_name}{}]",
+        if pop { " +popped" } else { "" }
     );
     d.flops = 2.0 * elems as f64;
     d.bytes = (4 * (3 * elems + if pop { chunk * dims } else { 0 })) as f64;
@@ -356,8 +470,13 @@ pub fn gaussian_ref(seed: u64, tick: u32, n: usize) -> Vec<f32> {
         .collect()
 }
 
-/// CPU twin of [`flow_step`] on `[N·C, A]` row-major data. Returns `(x_out, popped)`; `popped`
-/// (`y_0`, `[C, A]`) is what a launch with a `popped` tensor writes.
+/// CPU twin of [`flow_step`] on `[N·C, A]` row-major data, for a dispatch built with `mode`'s noise
+/// source and run under `state` (its [`StepMode`] and pop flag). Returns `(x_out, popped)`:
+/// `popped` is `y_0` (`[C, A]`) when `state.pop` is set — what a launch with a `popped` tensor
+/// writes — and empty when it is clear (the launch leaves `popped` untouched).
+///
+/// # Panics
+/// If `state` fails [`FlowState::check`] (the device never sees such a state).
 pub fn flow_step_ref(
     x_in: &[f32],
     v: &[f32],
@@ -366,10 +485,14 @@ pub fn flow_step_ref(
     mode: FlowMode<&[f32]>,
     state: &FlowState,
 ) -> (Vec<f32>, Vec<f32>) {
+    if let Err(e) = state.check() {
+        panic!("{e}");
+    }
     let slot_len = x_in.len() / n_slots;
+    let n_valid = state.n_valid as usize;
     let y = |slot: usize| -> Vec<f32> {
         let range = slot * slot_len..(slot + 1) * slot_len;
-        if slot >= state.n_valid as usize {
+        if slot >= n_valid {
             return vec![0.0; slot_len];
         }
         x_in[range.clone()]
@@ -378,17 +501,20 @@ pub fn flow_step_ref(
             .map(|(&x, &v)| x - delta[slot] * v)
             .collect()
     };
-    let x_out: Vec<f32> = match mode {
-        FlowMode::Euler => (0..n_slots).flat_map(y).collect(),
-        FlowMode::Shift(noise) => {
-            let fresh = match noise {
-                Noise::Philox => gaussian_ref(state.seed(), state.tick, slot_len),
-                Noise::Buffer(b) => b.to_vec(),
-            };
-            (1..n_slots).flat_map(y).chain(fresh).collect()
-        }
+    let fresh = || match mode.noise() {
+        None => vec![0.0; slot_len],
+        Some(Noise::Philox) => gaussian_ref(state.seed(), state.tick, slot_len),
+        Some(Noise::Buffer(b)) => b.to_vec(),
     };
-    (x_out, y(0))
+    let x_out: Vec<f32> = match state.step_mode().expect("checked above") {
+        StepMode::Euler => (0..n_slots).flat_map(y).collect(),
+        StepMode::Shift => (1..n_slots).flat_map(y).chain(fresh()).collect(),
+        StepMode::Cold => (0..n_slots)
+            .flat_map(|i| if i == n_valid { fresh() } else { y(i) })
+            .collect(),
+    };
+    let popped = if state.pops() { y(0) } else { Vec::new() };
+    (x_out, popped)
 }
 
 #[cfg(test)]
@@ -429,6 +555,12 @@ mod tests {
         let s = FlowState::new(0x0123_4567_89ab_cdef, 7, 3);
         assert_eq!(s.key, [0x89ab_cdef, 0x0123_4567]);
         assert_eq!(s.seed(), 0x0123_4567_89ab_cdef);
-        assert_eq!(std::mem::size_of::<FlowState>(), 16);
+        assert_eq!(std::mem::size_of::<FlowState>(), 32);
+        assert_eq!((s.mode, s.pop), (StepMode::Shift as u32, 1));
+        assert_eq!(
+            FlowState::cold(1, 2, 3).step_mode().unwrap(),
+            StepMode::Cold
+        );
+        assert!(!FlowState::euler(1, 2, 3).pops());
     }
 }

@@ -183,14 +183,23 @@ impl StackConfig {
         if self.num_heads % self.num_kv_heads != 0 {
             return Err(field(
                 &format!("{name}.num_kv_heads"),
-                format!("{} does not divide num_heads {}", self.num_kv_heads, self.num_heads),
+                format!(
+                    "{} does not divide num_heads {}",
+                    self.num_kv_heads, self.num_heads
+                ),
             ));
         }
         if self.head_dim % 4 != 0 {
-            return Err(field(&format!("{name}.head_dim"), "must be a multiple of 4"));
+            return Err(field(
+                &format!("{name}.head_dim"),
+                "must be a multiple of 4",
+            ));
         }
         if !(self.rms_norm_eps > 0.0) || !(self.rope_theta > 0.0) {
-            return Err(field(&format!("{name}.rms_norm_eps/rope_theta"), "must be positive"));
+            return Err(field(
+                &format!("{name}.rms_norm_eps/rope_theta"),
+                "must be positive",
+            ));
         }
         Ok(())
     }
@@ -205,7 +214,10 @@ impl NormStats {
         };
         for (f, v) in need {
             if v.len() != dim {
-                return Err(field(&format!("{name}.{f}"), format!("has {} values, expected {dim}", v.len())));
+                return Err(field(
+                    &format!("{name}.{f}"),
+                    format!("has {} values, expected {dim}", v.len()),
+                ));
             }
             if v.iter().any(|x| !x.is_finite()) {
                 return Err(field(&format!("{name}.{f}"), "contains NaN or Inf"));
@@ -218,7 +230,9 @@ impl NormStats {
     pub fn normalize(&self, i: usize, x: f32) -> f32 {
         match self.mode {
             NormMode::MeanStd => (x - self.mean[i]) / self.std[i].max(1e-8),
-            NormMode::Quantiles => 2.0 * (x - self.q01[i]) / (self.q99[i] - self.q01[i]).max(1e-8) - 1.0,
+            NormMode::Quantiles => {
+                2.0 * (x - self.q01[i]) / (self.q99[i] - self.q01[i]).max(1e-8) - 1.0
+            }
             NormMode::Identity => x,
         }
     }
@@ -227,7 +241,9 @@ impl NormStats {
     pub fn unnormalize(&self, i: usize, z: f32) -> f32 {
         match self.mode {
             NormMode::MeanStd => z * self.std[i].max(1e-8) + self.mean[i],
-            NormMode::Quantiles => (z + 1.0) / 2.0 * (self.q99[i] - self.q01[i]).max(1e-8) + self.q01[i],
+            NormMode::Quantiles => {
+                (z + 1.0) / 2.0 * (self.q99[i] - self.q01[i]).max(1e-8) + self.q01[i]
+            }
             NormMode::Identity => z,
         }
     }
@@ -261,31 +277,53 @@ impl PolicyConfig {
             }
         }
         if e.depth > v.depth {
-            return Err(field("expert.depth", format!("{} exceeds vlm.depth {}: each expert layer reads one VLM layer's K/V", e.depth, v.depth)));
+            return Err(field(
+                "expert.depth",
+                format!(
+                    "{} exceeds vlm.depth {}: each expert layer reads one VLM layer's K/V",
+                    e.depth, v.depth
+                ),
+            ));
         }
         if self.vocab_size == 0 {
             return Err(field("vocab_size", "must be positive"));
         }
         if self.action_dim == 0 || self.action_dim > self.max_action_dim {
-            return Err(field("action_dim", format!("{} must be in 1..=max_action_dim ({})", self.action_dim, self.max_action_dim)));
+            return Err(field(
+                "action_dim",
+                format!(
+                    "{} must be in 1..=max_action_dim ({})",
+                    self.action_dim, self.max_action_dim
+                ),
+            ));
         }
         if self.state_dim > self.max_state_dim {
-            return Err(field("state_dim", format!("{} exceeds max_state_dim {}", self.state_dim, self.max_state_dim)));
+            return Err(field(
+                "state_dim",
+                format!(
+                    "{} exceeds max_state_dim {}",
+                    self.state_dim, self.max_state_dim
+                ),
+            ));
         }
         if self.stream.chunk_size == 0 || self.stream.num_slots == 0 {
             return Err(field("stream", "chunk_size and num_slots must be positive"));
         }
         if self.isolated.chunk_size == 0 || self.isolated.num_steps == 0 {
-            return Err(field("isolated", "chunk_size and num_steps must be positive"));
+            return Err(field(
+                "isolated",
+                "chunk_size and num_steps must be positive",
+            ));
         }
-        let expects_time_mlp = matches!(self.time_conditioning, TimeConditioning::AdaRms | TimeConditioning::ConcatFilm);
         if self.family == Family::Pi05 && self.time_conditioning != TimeConditioning::AdaRms {
             return Err(field("time_conditioning", "pi05 uses ada_rms"));
         }
         if self.family == Family::Smolvla && self.time_conditioning == TimeConditioning::AdaRms {
-            return Err(field("time_conditioning", "smolvla uses concat or concat_film"));
+            return Err(field(
+                "time_conditioning",
+                "smolvla uses concat or concat_film",
+            ));
         }
-        let _ = expects_time_mlp;
         self.action_norm.validate("action_norm", self.action_dim)?;
         self.state_norm.validate("state_norm", self.state_dim)?;
         Ok(())

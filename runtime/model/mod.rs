@@ -1,0 +1,220 @@
+//! Policies: the typed config, canonical checkpoints, the precomputed time conditioning, and the
+//! forward pass. [`reference`] runs the whole policy on the kernels' CPU twins — slow, exact, and
+//! the oracle the GPU path is tested against.
+
+pub mod config;
+pub mod demo;
+pub mod reference;
+pub mod weights;
+
+use crate::error::{Error, Result};
+use crate::kernels::{embed, linear};
+use config::{Family, PolicyConfig, TimeConditioning};
+use std::collections::HashMap;
+use weights::Checkpoint;
+
+/// Weights on the host in f32 (exactly the stored values), plus the packed matrices the kernels
+/// want: Q|K|V rows in one matrix and gate|up rows in one matrix, so each is one dispatch.
+pub struct HostWeights {
+    map: HashMap<String, Vec<f32>>,
+}
+
+impl HostWeights {
+    pub fn load(ck: &Checkpoint) -> Result<HostWeights> {
+        let cfg = &ck.config;
+        let mut map = HashMap::new();
+        for (name, _) in weights::schema(cfg) {
+            map.insert(name.clone(), ck.f32(&name)?);
+        }
+        let mut w = HostWeights { map };
+        w.pack(cfg);
+        Ok(w)
+    }
+
+    fn pack(&mut self, cfg: &PolicyConfig) {
+        let cat = |m: &HashMap<String, Vec<f32>>, names: &[String]| -> Vec<f32> {
+            names.iter().flat_map(|n| m[n].iter().copied()).collect()
+        };
+        let mut packed = Vec::new();
+        for (stack, depth) in [("vlm", cfg.expert.depth), ("expert", cfg.expert.depth)] {
+            for i in 0..depth {
+                let p = format!("{stack}.layers.{i}");
+                let qkv: Vec<String> = ["q", "k", "v"]
+                    .iter()
+                    .map(|x| format!("{p}.self_attn.{x}_proj.weight"))
+                    .collect();
+                let gu: Vec<String> = ["gate", "up"]
+                    .iter()
+                    .map(|x| format!("{p}.mlp.{x}_proj.weight"))
+                    .collect();
+                if !(stack == "expert" && weights::is_cross_layer(cfg, i)) {
+                    packed.push((format!("{p}.self_attn.qkv.weight"), cat(&self.map, &qkv)));
+                }
+                packed.push((format!("{p}.mlp.gate_up.weight"), cat(&self.map, &gu)));
+            }
+        }
+        if cfg.family == Family::Smolvla {
+            // action_time_mlp_in acts on [action ‖ time]: split its columns so the action half is a
+            // GEMM and the time half folds into a per-level bias (see TimeTables).
+            let w = cfg.expert.width;
+            let full = &self.map["action_time_mlp_in.weight"];
+            let (mut a, mut t) = (Vec::with_capacity(w * w), Vec::with_capacity(w * w));
+            for r in 0..w {
+                a.extend_from_slice(&full[r * 2 * w..r * 2 * w + w]);
+                t.extend_from_slice(&full[r * 2 * w + w..(r + 1) * 2 * w]);
+            }
+            packed.push(("action_time_mlp_in.action.weight".into(), a));
+            packed.push(("action_time_mlp_in.time.weight".into(), t));
+        }
+        self.map.extend(packed);
+    }
+
+    pub fn get(&self, name: &str) -> &[f32] {
+        self.map
+            .get(name)
+            .unwrap_or_else(|| panic!("weight {name} was validated at load"))
+    }
+}
+
+/// Norm sites of the expert, in order: layer i input = 2i, layer i post-attention = 2i + 1,
+/// final norm = 2·depth.
+pub fn norm_sites(cfg: &PolicyConfig) -> Vec<String> {
+    let mut v = Vec::new();
+    for i in 0..cfg.expert.depth {
+        v.push(format!("expert.layers.{i}.input_layernorm"));
+        v.push(format!("expert.layers.{i}.post_attention_layernorm"));
+    }
+    v.push("expert.norm".into());
+    v
+}
+
+/// Everything the time conditioning contributes, computed once per noise level: FlashVLA runs a
+/// fixed grid of levels, so the time MLP and every norm's dense layer leave the hot path.
+pub struct TimeTables {
+    /// The noise level t of each level index.
+    pub t: Vec<f32>,
+    /// `[levels, sites · k · width]`: per norm site, `k` blocks of `width` (scale, shift[, gate]);
+    /// empty without adaRMS/FiLM.
+    pub norm: Vec<f32>,
+    /// Values per site (`k · width`): 3·width for adaRMS, 2·width for FiLM, 0 otherwise.
+    pub site_stride: usize,
+    /// SmolVLA: `[levels, width]` = time half of action_time_mlp_in · emb(t) + its bias.
+    pub action_time_bias: Vec<f32>,
+}
+
+impl TimeTables {
+    pub fn new(cfg: &PolicyConfig, w: &HostWeights, t: &[f32]) -> TimeTables {
+        let width = cfg.expert.width;
+        let n = t.len();
+        let emb = embed::time_embedding_ref(t, width, cfg.min_period, cfg.max_period);
+        let lin = |x: &[f32], name: &str, rows: usize, epi: linear::Epilogue| -> Vec<f32> {
+            let mut out = vec![0.0; n * rows];
+            let k = x.len() / n;
+            let bias = format!("{name}.bias");
+            linear::linear_ref(
+                x,
+                w.get(&format!("{name}.weight")),
+                Some(w.get(&bias)),
+                n,
+                k,
+                epi,
+                None,
+                None,
+                &mut out,
+            );
+            out
+        };
+        let k = match cfg.time_conditioning {
+            TimeConditioning::AdaRms => 3,
+            TimeConditioning::ConcatFilm => 2,
+            TimeConditioning::Concat => 0,
+        };
+        let mut norm = Vec::new();
+        if k > 0 {
+            // cond = SiLU(time_mlp_out(SiLU(time_mlp_in(emb(t))))): note the trailing SiLU.
+            let h = lin(&emb, "time_mlp_in", width, linear::Epilogue::Silu);
+            let cond = lin(&h, "time_mlp_out", width, linear::Epilogue::Silu);
+            let sites = norm_sites(cfg);
+            let per_site: Vec<Vec<f32>> = sites
+                .iter()
+                .map(|s| {
+                    lin(
+                        &cond,
+                        &format!("{s}.dense"),
+                        k * width,
+                        linear::Epilogue::None,
+                    )
+                })
+                .collect();
+            for l in 0..n {
+                for site in &per_site {
+                    norm.extend_from_slice(&site[l * k * width..(l + 1) * k * width]);
+                }
+            }
+        }
+        let mut action_time_bias = Vec::new();
+        if cfg.family == Family::Smolvla {
+            let mut out = vec![0.0; n * width];
+            linear::linear_ref(
+                &emb,
+                w.get("action_time_mlp_in.time.weight"),
+                Some(w.get("action_time_mlp_in.bias")),
+                n,
+                width,
+                linear::Epilogue::None,
+                None,
+                None,
+                &mut out,
+            );
+            action_time_bias = out;
+        }
+        TimeTables {
+            t: t.to_vec(),
+            norm,
+            site_stride: k * width,
+            action_time_bias,
+        }
+    }
+}
+
+/// What one expert pass is asked to do, beyond the weights: which noise level each suffix token is
+/// at, the block length of the suffix mask, and how many suffix tokens are real.
+#[derive(Clone, Debug)]
+pub struct SuffixSpec {
+    pub levels: Vec<u32>,
+    pub block_len: usize,
+    pub suffix_valid: usize,
+}
+
+/// A tokenised observation for the prefix: prompt token ids and the raw state.
+#[derive(Clone, Debug, Default)]
+pub struct Observation {
+    pub tokens: Vec<u32>,
+    pub state: Vec<f32>,
+}
+
+/// Checks an observation against the config; returns the normalised, zero-padded state.
+pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> {
+    if obs.state.len() != cfg.state_dim {
+        return Err(Error::Input(format!(
+            "state has {} values, the policy expects {}",
+            obs.state.len(),
+            cfg.state_dim
+        )));
+    }
+    if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
+        return Err(Error::Input(format!("state[{i}] is {}", obs.state[i])));
+    }
+    if obs.tokens.is_empty() {
+        return Err(Error::Input("the prompt has no tokens".into()));
+    }
+    embed::check_ids(&obs.tokens, cfg.vocab_size)?;
+    let mut s: Vec<f32> = obs
+        .state
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| cfg.state_norm.normalize(i, x))
+        .collect();
+    s.resize(cfg.max_state_dim, 0.0);
+    Ok(s)
+}

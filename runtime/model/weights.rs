@@ -1,0 +1,340 @@
+//! Canonical checkpoints: a directory with `config.json` and `model.safetensors` (memory-mapped;
+//! f32, bf16 or f16 tensors). The tensor names below are the one schema every layout maps onto
+//! (LeRobot's names without their module prefixes). Loading is strict: a tensor the model needs
+//! that is missing, a tensor nobody uses, or a wrong shape is an error that names every key.
+
+use super::config::{Coupling, Family, PolicyConfig, TimeConditioning};
+use crate::error::{Error, Result};
+use crate::gpu::DType;
+use half::{bf16, f16};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+/// Name and shape of every tensor a policy with this config reads, in a stable order.
+pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
+    let mut v: Vec<(String, Vec<usize>)> = Vec::new();
+    let mut add = |name: String, shape: &[usize]| v.push((name, shape.to_vec()));
+    let (vl, ex) = (&cfg.vlm, &cfg.expert);
+    let kv = vl.num_kv_heads * vl.head_dim;
+    add(
+        "vlm.embed_tokens.weight".into(),
+        &[cfg.vocab_size, vl.width],
+    );
+    // Every VLM layer is required (checkpoints carry them all), though only the first
+    // `expert.depth` layers' K/V are computed: nothing else of the VLM reaches the actions.
+    for i in 0..vl.depth {
+        let p = format!("vlm.layers.{i}");
+        add(format!("{p}.input_layernorm.weight"), &[vl.width]);
+        add(
+            format!("{p}.self_attn.q_proj.weight"),
+            &[vl.num_heads * vl.head_dim, vl.width],
+        );
+        add(format!("{p}.self_attn.k_proj.weight"), &[kv, vl.width]);
+        add(format!("{p}.self_attn.v_proj.weight"), &[kv, vl.width]);
+        add(
+            format!("{p}.self_attn.o_proj.weight"),
+            &[vl.width, vl.num_heads * vl.head_dim],
+        );
+        add(format!("{p}.post_attention_layernorm.weight"), &[vl.width]);
+        add(format!("{p}.mlp.gate_proj.weight"), &[vl.mlp_dim, vl.width]);
+        add(format!("{p}.mlp.up_proj.weight"), &[vl.mlp_dim, vl.width]);
+        add(format!("{p}.mlp.down_proj.weight"), &[vl.width, vl.mlp_dim]);
+    }
+    if cfg.state_token {
+        add("state_proj.weight".into(), &[vl.width, cfg.max_state_dim]);
+        add("state_proj.bias".into(), &[vl.width]);
+    }
+    let w = ex.width;
+    let norm_dense = match cfg.time_conditioning {
+        TimeConditioning::AdaRms => Some(3 * w),
+        TimeConditioning::ConcatFilm => Some(2 * w),
+        TimeConditioning::Concat => None,
+    };
+    let norm_weight = cfg.family == Family::Smolvla;
+    let norm = |name: String, v: &mut Vec<(String, Vec<usize>)>| {
+        if norm_weight {
+            v.push((format!("{name}.weight"), vec![w]));
+        }
+        if let Some(d) = norm_dense {
+            v.push((format!("{name}.dense.weight"), vec![d, w]));
+            v.push((format!("{name}.dense.bias"), vec![d]));
+        }
+    };
+    for i in 0..ex.depth {
+        let p = format!("expert.layers.{i}");
+        norm(format!("{p}.input_layernorm"), &mut v);
+        let cross = is_cross_layer(cfg, i);
+        let kin = if cross { kv } else { w };
+        v.push((
+            format!("{p}.self_attn.q_proj.weight"),
+            vec![ex.num_heads * ex.head_dim, w],
+        ));
+        v.push((format!("{p}.self_attn.k_proj.weight"), vec![kv, kin]));
+        v.push((format!("{p}.self_attn.v_proj.weight"), vec![kv, kin]));
+        v.push((
+            format!("{p}.self_attn.o_proj.weight"),
+            vec![w, ex.num_heads * ex.head_dim],
+        ));
+        norm(format!("{p}.post_attention_layernorm"), &mut v);
+        v.push((format!("{p}.mlp.gate_proj.weight"), vec![ex.mlp_dim, w]));
+        v.push((format!("{p}.mlp.up_proj.weight"), vec![ex.mlp_dim, w]));
+        v.push((format!("{p}.mlp.down_proj.weight"), vec![w, ex.mlp_dim]));
+    }
+    norm("expert.norm".into(), &mut v);
+    let a = cfg.max_action_dim;
+    v.push(("action_in_proj.weight".into(), vec![w, a]));
+    v.push(("action_in_proj.bias".into(), vec![w]));
+    v.push(("action_out_proj.weight".into(), vec![a, w]));
+    v.push(("action_out_proj.bias".into(), vec![a]));
+    if cfg.family == Family::Smolvla {
+        v.push(("action_time_mlp_in.weight".into(), vec![w, 2 * w]));
+        v.push(("action_time_mlp_in.bias".into(), vec![w]));
+        v.push(("action_time_mlp_out.weight".into(), vec![w, w]));
+        v.push(("action_time_mlp_out.bias".into(), vec![w]));
+    }
+    if norm_dense.is_some() {
+        for n in ["time_mlp_in", "time_mlp_out"] {
+            v.push((format!("{n}.weight"), vec![w, w]));
+            v.push((format!("{n}.bias"), vec![w]));
+        }
+    }
+    v
+}
+
+/// Whether expert layer `i` is a SmolVLA cross-attention layer (prefix keys only, through the
+/// expert's k/v projections of the VLM's cached K/V).
+pub fn is_cross_layer(cfg: &PolicyConfig, i: usize) -> bool {
+    match cfg.coupling {
+        Coupling::Joint => false,
+        Coupling::Cross { self_attn_every_n } => i % self_attn_every_n != 0,
+    }
+}
+
+/// Tensors a checkpoint may carry that flashvla knowingly ignores.
+fn known_unused(name: &str) -> bool {
+    name.ends_with("lm_head.weight") || name == "vlm.norm.weight"
+}
+
+struct Entry {
+    dtype: DType,
+    shape: Vec<usize>,
+    start: usize,
+    end: usize,
+}
+
+/// An opened checkpoint: its config and its memory-mapped tensors, validated against the schema.
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub config: PolicyConfig,
+    map: memmap2::Mmap,
+    entries: HashMap<String, Entry>,
+}
+
+fn ckpt_err(path: &Path, message: impl std::fmt::Display) -> Error {
+    Error::Checkpoint {
+        path: path.display().to_string(),
+        message: message.to_string(),
+    }
+}
+
+impl Checkpoint {
+    pub fn open(dir: impl AsRef<Path>) -> Result<Checkpoint> {
+        let dir = dir.as_ref().to_path_buf();
+        let cfg_path = dir.join("config.json");
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| ckpt_err(&cfg_path, e))?;
+        let config = PolicyConfig::from_json(&text)?;
+        let st_path = dir.join("model.safetensors");
+        let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
+        // SAFETY: the file is opened read-only; a checkpoint rewritten while mapped is the
+        // caller's problem, as with every mmap-based loader.
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ckpt_err(&st_path, e))?;
+        let (header, meta) = safetensors::SafeTensors::read_metadata(&map)
+            .map_err(|e| ckpt_err(&st_path, format!("not a valid safetensors file ({e:?})")))?;
+        let data_start = 8 + header;
+        let mut entries = HashMap::new();
+        for (name, info) in meta.tensors() {
+            let dtype =
+                match info.dtype {
+                    safetensors::Dtype::F32 => DType::F32,
+                    safetensors::Dtype::BF16 => DType::Bf16,
+                    safetensors::Dtype::F16 => DType::F16,
+                    other => return Err(ckpt_err(
+                        &st_path,
+                        format!(
+                            "tensor {name} has unsupported dtype {other:?} (f32, bf16, f16 only)"
+                        ),
+                    )),
+                };
+            let (start, end) = (
+                data_start + info.data_offsets.0,
+                data_start + info.data_offsets.1,
+            );
+            if end > map.len() {
+                return Err(ckpt_err(
+                    &st_path,
+                    format!(
+                        "truncated: tensor {name} ends at byte {end} of a {}-byte file",
+                        map.len()
+                    ),
+                ));
+            }
+            let n: usize = info.shape.iter().product();
+            if end - start != n * dtype.size() {
+                return Err(ckpt_err(
+                    &st_path,
+                    format!(
+                        "tensor {name}: {} bytes for shape {:?}",
+                        end - start,
+                        info.shape
+                    ),
+                ));
+            }
+            entries.insert(
+                name,
+                Entry {
+                    dtype,
+                    shape: info.shape.clone(),
+                    start,
+                    end,
+                },
+            );
+        }
+        let ck = Checkpoint {
+            dir,
+            config,
+            map,
+            entries,
+        };
+        ck.check_coverage(&st_path)?;
+        Ok(ck)
+    }
+
+    fn check_coverage(&self, path: &Path) -> Result<()> {
+        let want = schema(&self.config);
+        let mut problems = Vec::new();
+        let missing: Vec<&str> = want
+            .iter()
+            .filter(|(n, _)| !self.entries.contains_key(n))
+            .map(|(n, _)| n.as_str())
+            .collect();
+        if !missing.is_empty() {
+            problems.push(format!("missing tensors: {}", missing.join(", ")));
+        }
+        let wrong: Vec<String> = want
+            .iter()
+            .filter_map(|(n, s)| {
+                self.entries
+                    .get(n)
+                    .filter(|e| &e.shape != s)
+                    .map(|e| format!("{n} is {:?}, expected {s:?}", e.shape))
+            })
+            .collect();
+        if !wrong.is_empty() {
+            problems.push(format!("wrong shapes: {}", wrong.join("; ")));
+        }
+        let wanted: std::collections::HashSet<&str> =
+            want.iter().map(|(n, _)| n.as_str()).collect();
+        let mut unexpected: Vec<&str> = self
+            .entries
+            .keys()
+            .map(|s| s.as_str())
+            .filter(|n| !wanted.contains(n) && !known_unused(n))
+            .collect();
+        unexpected.sort();
+        if !unexpected.is_empty() {
+            problems.push(format!("unexpected tensors: {}", unexpected.join(", ")));
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(ckpt_err(path, problems.join(" | ")))
+        }
+    }
+
+    /// The stored dtype of `name`.
+    pub fn dtype(&self, name: &str) -> Result<DType> {
+        self.entry(name).map(|e| e.dtype)
+    }
+
+    fn entry(&self, name: &str) -> Result<&Entry> {
+        self.entries
+            .get(name)
+            .ok_or_else(|| ckpt_err(&self.dir, format!("missing tensor {name}")))
+    }
+
+    /// `name` converted to f32 (exact for every stored dtype).
+    pub fn f32(&self, name: &str) -> Result<Vec<f32>> {
+        let e = self.entry(name)?;
+        let b = &self.map[e.start..e.end];
+        let v: Vec<f32> = match e.dtype {
+            DType::F32 => b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            DType::Bf16 => b
+                .chunks_exact(2)
+                .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            DType::F16 => b
+                .chunks_exact(2)
+                .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            DType::U32 => unreachable!("rejected at open"),
+        };
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(ckpt_err(
+                &self.dir,
+                format!("tensor {name} holds a non-finite value at element {i}"),
+            ));
+        }
+        Ok(v)
+    }
+}
+
+/// Writes a canonical checkpoint: `config.json` and `model.safetensors` with every tensor stored
+/// as `dtype` (f32, bf16 or f16).
+pub fn write_checkpoint(
+    dir: &Path,
+    cfg: &PolicyConfig,
+    tensors: &BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    dtype: DType,
+) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    std::fs::write(dir.join("config.json"), cfg.to_json() + "\n")?;
+    let st_dtype = match dtype {
+        DType::F32 => safetensors::Dtype::F32,
+        DType::Bf16 => safetensors::Dtype::BF16,
+        DType::F16 => safetensors::Dtype::F16,
+        DType::U32 => return Err(Error::Input("checkpoints hold float tensors".into())),
+    };
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, (shape, data))| {
+            let b: Vec<u8> = match dtype {
+                DType::F32 => data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                DType::Bf16 => data
+                    .iter()
+                    .flat_map(|&x| bf16::from_f32(x).to_le_bytes())
+                    .collect(),
+                _ => data
+                    .iter()
+                    .flat_map(|&x| f16::from_f32(x).to_le_bytes())
+                    .collect(),
+            };
+            (n.clone(), shape.clone(), b)
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
+        .iter()
+        .map(|(n, s, b)| {
+            Ok((
+                n.clone(),
+                safetensors::tensor::TensorView::new(st_dtype, s.clone(), b)
+                    .map_err(|e| Error::Input(format!("{n}: {e:?}")))?,
+            ))
+        })
+        .collect::<Result<_>>()?;
+    safetensors::serialize_to_file(views, None, &dir.join("model.safetensors"))
+        .map_err(|e| ckpt_err(dir, format!("{e:?}")))?;
+    Ok(())
+}

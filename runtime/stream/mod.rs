@@ -1,0 +1,284 @@
+//! FlashVLA streaming action decoding and the isolated baseline, on top of a [`Policy`].
+//!
+//! The buffer holds N slots × C actions × max_action_dim, slot 0 cleanest. A steady tick runs one
+//! expert pass over all N·C tokens (slot i at t = (i+1)/N, chunk-wise causal attention), Euler
+//! `x ← x − v/N`, pops slot 0 as the executable chunk, shifts left and puts fresh noise in slot
+//! N−1. After `reset()` come N−1 cold ticks in which only the first k+1 slots are real (slot i at
+//! t = (N−k+i)/N), nothing is popped, and slot k+1 receives fresh noise; each returns the hold
+//! action. Both tick kinds are the same computation driven by a different per-tick state.
+//!
+//! Noise comes from Philox keyed by (seed, tick, element): `reset()` fills slot 0 at tick 0 and the
+//! k-th step after it draws at tick k + 1, so the same seed gives the same stream.
+
+use crate::error::{Error, Result};
+use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
+use crate::model::config::{ColdStartHold, Family, PolicyConfig};
+use crate::model::reference::{self, PrefixCache};
+use crate::model::weights::Checkpoint;
+use crate::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
+use std::path::Path;
+
+/// Un-normalised actions, `[chunk][action_dim]`.
+pub type Chunk = Vec<Vec<f32>>;
+
+/// What one streaming tick produced.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Step {
+    /// Cold start: the hold action, repeated for the chunk.
+    Hold(Chunk),
+    /// An executable chunk.
+    Chunk(Chunk),
+}
+
+impl Step {
+    pub fn actions(&self) -> &Chunk {
+        match self {
+            Step::Hold(c) | Step::Chunk(c) => c,
+        }
+    }
+    pub fn is_hold(&self) -> bool {
+        matches!(self, Step::Hold(_))
+    }
+}
+
+/// A loaded policy. This backend runs on the kernels' CPU twins (`--backend cpu`): slow, exact,
+/// and the oracle for the GPU step plan.
+pub struct Policy {
+    pub config: PolicyConfig,
+    weights: HostWeights,
+}
+
+/// Stream settings chosen by the caller.
+#[derive(Clone, Copy, Debug)]
+pub struct StreamOptions {
+    pub seed: u64,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        StreamOptions { seed: 0 }
+    }
+}
+
+impl Policy {
+    pub fn load(dir: impl AsRef<Path>) -> Result<Policy> {
+        let ck = Checkpoint::open(dir)?;
+        let weights = HostWeights::load(&ck)?;
+        Ok(Policy {
+            config: ck.config,
+            weights,
+        })
+    }
+
+    pub fn streamer(&self, opts: StreamOptions) -> Streamer<'_> {
+        let n = self.config.stream.num_slots;
+        let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
+        let mut s = Streamer {
+            policy: self,
+            tables: TimeTables::new(&self.config, &self.weights, &t),
+            seed: opts.seed,
+            buffer: Vec::new(),
+            ticks: 0,
+            prefix: None,
+            raw_state: Vec::new(),
+            next_noise: None,
+        };
+        s.reset();
+        s
+    }
+
+    fn un_normalize(&self, rows: &[f32]) -> Chunk {
+        let (a, dim) = (self.config.max_action_dim, self.config.action_dim);
+        rows.chunks(a)
+            .map(|r| {
+                (0..dim)
+                    .map(|i| self.config.action_norm.unnormalize(i, r[i]))
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// The stock decoder: one chunk from pure noise (`noise` `[H, max_action_dim]`, or Philox at
+    /// `seed`), S Euler steps t = 1, 1 − 1/S, …, 1/S, with the family's own suffix mask
+    /// (π0.5 bidirectional, SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`.
+    pub fn decode_isolated(
+        &self,
+        obs: &Observation,
+        noise: Option<&[f32]>,
+        seed: u64,
+    ) -> Result<Chunk> {
+        let cfg = &self.config;
+        let (h, steps, a) = (
+            cfg.isolated.chunk_size,
+            cfg.isolated.num_steps,
+            cfg.max_action_dim,
+        );
+        let state = prepare_state(cfg, obs)?;
+        let mut x = match noise {
+            Some(n) => check_noise(n, h * a)?.to_vec(),
+            None => gaussian_ref(seed, 0, h * a),
+        };
+        let prefix = reference::prefill(cfg, &self.weights, &obs.tokens, &state);
+        let t: Vec<f32> = (0..steps)
+            .map(|s| (steps - s) as f32 / steps as f32)
+            .collect();
+        let tables = TimeTables::new(cfg, &self.weights, &t);
+        let block_len = match cfg.family {
+            Family::Pi05 => h,
+            Family::Smolvla => 1,
+        };
+        for s in 0..steps {
+            let spec = SuffixSpec {
+                levels: vec![s as u32; h],
+                block_len,
+                suffix_valid: h,
+            };
+            let v = reference::expert(cfg, &self.weights, &tables, &prefix, &x, &spec);
+            let dt = 1.0 / steps as f32;
+            for (xi, vi) in x.iter_mut().zip(&v) {
+                *xi -= dt * vi;
+            }
+        }
+        Ok(self.un_normalize(&x))
+    }
+}
+
+fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
+    if n.len() != len {
+        return Err(Error::Input(format!(
+            "noise has {} values, expected {len}",
+            n.len()
+        )));
+    }
+    if n.iter().any(|v| !v.is_finite()) {
+        return Err(Error::Input("noise contains NaN or Inf".into()));
+    }
+    Ok(n)
+}
+
+/// One episode's streaming state.
+pub struct Streamer<'p> {
+    policy: &'p Policy,
+    tables: TimeTables,
+    seed: u64,
+    buffer: Vec<f32>,
+    /// Ticks since `reset()`.
+    ticks: u32,
+    prefix: Option<PrefixCache>,
+    raw_state: Vec<f32>,
+    next_noise: Option<Vec<f32>>,
+}
+
+impl Streamer<'_> {
+    fn slot_len(&self) -> usize {
+        self.policy.config.stream.chunk_size * self.policy.config.max_action_dim
+    }
+
+    /// Starts a new episode: the buffer is zero but for slot 0, which holds fresh noise.
+    pub fn reset(&mut self) {
+        let n = self.policy.config.stream.num_slots;
+        let sl = self.slot_len();
+        self.buffer = vec![0.0; n * sl];
+        self.buffer[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl));
+        self.ticks = 0;
+    }
+
+    /// Feeds the latest observation: runs the VLM prefill once; every tick until the next
+    /// observation reuses its K/V.
+    pub fn observe(&mut self, obs: &Observation) -> Result<()> {
+        let cfg = &self.policy.config;
+        let state = prepare_state(cfg, obs)?;
+        self.prefix = Some(reference::prefill(
+            cfg,
+            &self.policy.weights,
+            &obs.tokens,
+            &state,
+        ));
+        self.raw_state = obs.state.clone();
+        Ok(())
+    }
+
+    /// Supplies the fresh noise (`[C, max_action_dim]`) the next tick puts into the buffer, instead
+    /// of drawing it from Philox (for parity checks against other implementations).
+    pub fn set_next_noise(&mut self, noise: &[f32]) -> Result<()> {
+        self.next_noise = Some(check_noise(noise, self.slot_len())?.to_vec());
+        Ok(())
+    }
+
+    /// Whether the next tick is still part of the cold start.
+    pub fn is_cold(&self) -> bool {
+        (self.ticks as usize) < self.policy.config.stream.num_slots - 1
+    }
+
+    /// One tick: an expert pass over the whole buffer and a flow step.
+    pub fn step(&mut self) -> Result<Step> {
+        let cfg = &self.policy.config;
+        let prefix = self
+            .prefix
+            .as_ref()
+            .ok_or_else(|| Error::Input("step() before the first observe()".into()))?;
+        let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
+        let cold = self.is_cold();
+        let real = if cold { self.ticks as usize + 1 } else { n };
+        // Slot i of `real` sits at t = (n − real + 1 + i)/n, i.e. level n − real + i; padding slots
+        // take the last level (their values never reach a real token and are zeroed after).
+        let levels: Vec<u32> = (0..n * c)
+            .map(|tok| {
+                let slot = tok / c;
+                (if slot < real { n - real + slot } else { n - 1 }) as u32
+            })
+            .collect();
+        let spec = SuffixSpec {
+            levels,
+            block_len: c,
+            suffix_valid: real * c,
+        };
+        let v = reference::expert(
+            cfg,
+            &self.policy.weights,
+            &self.tables,
+            prefix,
+            &self.buffer,
+            &spec,
+        );
+        let tick = self.ticks + 1;
+        let state = if cold {
+            FlowState::cold(self.seed, tick, real as u32)
+        } else {
+            FlowState::steady(self.seed, tick, n as u32)
+        };
+        let delta = vec![1.0 / n as f32; n];
+        let noise = self.next_noise.take();
+        let mode = match &noise {
+            Some(b) => FlowMode::Shift(Noise::Buffer(&b[..])),
+            None => FlowMode::Shift(Noise::Philox),
+        };
+        let (next, popped) = flow_step_ref(&self.buffer, &v, &delta, n, mode, &state);
+        self.buffer = next;
+        self.ticks += 1;
+        if cold {
+            Ok(Step::Hold(self.hold_chunk()))
+        } else {
+            Ok(Step::Chunk(self.policy.un_normalize(&popped)))
+        }
+    }
+
+    /// The hold action (un-normalised), repeated for a chunk.
+    fn hold_chunk(&self) -> Chunk {
+        let cfg = &self.policy.config;
+        let action: Vec<f32> = match cfg.cold_start {
+            // The normalised action that un-normalises to zero is, un-normalised, zero.
+            ColdStartHold::ZeroDelta => vec![0.0; cfg.action_dim],
+            // The state mapped into action space (its first action_dim dims, in raw units).
+            ColdStartHold::CurrentState => (0..cfg.action_dim)
+                .map(|i| self.raw_state.get(i).copied().unwrap_or(0.0))
+                .collect(),
+        };
+        vec![action; cfg.stream.chunk_size]
+    }
+
+    /// The raw buffer (normalised actions, `[N·C, max_action_dim]`), for tests and inspection.
+    pub fn buffer(&self) -> &[f32] {
+        &self.buffer
+    }
+}

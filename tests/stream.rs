@@ -1,0 +1,321 @@
+//! Streaming semantics through the whole policy (CPU-twin backend): the cold start, the shift,
+//! causality between slots, determinism, the isolated baseline, and bad input.
+
+use flashvla::model::config::PolicyConfig;
+use flashvla::model::demo::{pi05_flashvla_tiny, smolvla_flashvla_tiny, write_random};
+use flashvla::model::Observation;
+use flashvla::stream::{Policy, Step, StreamOptions};
+use flashvla::DType;
+use std::path::PathBuf;
+
+fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType) -> Policy {
+    let dir = std::env::temp_dir().join(format!("flashvla-test-{name}-{}", std::process::id()));
+    write_random(&dir, cfg, 42, dtype).unwrap();
+    Policy::load(&dir).unwrap()
+}
+
+fn families() -> Vec<(&'static str, Policy)> {
+    vec![
+        (
+            "smolvla",
+            tiny("smolvla", &smolvla_flashvla_tiny(), DType::F32),
+        ),
+        ("pi05", tiny("pi05", &pi05_flashvla_tiny(), DType::Bf16)),
+    ]
+}
+
+fn obs(p: &Policy, k: usize) -> Observation {
+    let c = &p.config;
+    Observation {
+        tokens: (0..9u32)
+            .map(|i| (5 * i + k as u32) % c.vocab_size as u32)
+            .collect(),
+        state: (0..c.state_dim)
+            .map(|i| 0.3 * ((k + i) as f32).cos())
+            .collect(),
+    }
+}
+
+#[test]
+fn cold_start_is_exactly_n_minus_1_holds_then_a_chunk_every_tick() {
+    for (name, p) in families() {
+        let n = p.config.stream.num_slots;
+        let mut s = p.streamer(StreamOptions { seed: 1 });
+        for episode in 0..2 {
+            for k in 0..3 * n {
+                s.observe(&obs(&p, k)).unwrap();
+                let step = s.step().unwrap();
+                assert_eq!(
+                    step.is_hold(),
+                    k < n - 1,
+                    "{name} episode {episode} tick {k}"
+                );
+                assert_eq!(step.actions().len(), p.config.stream.chunk_size);
+                assert!(step
+                    .actions()
+                    .iter()
+                    .all(|a| a.len() == p.config.action_dim && a.iter().all(|v| v.is_finite())));
+            }
+            s.reset();
+        }
+    }
+}
+
+#[test]
+fn hold_action_follows_the_cold_start_mode() {
+    for (name, p) in families() {
+        let mut s = p.streamer(StreamOptions::default());
+        let o = obs(&p, 0);
+        s.observe(&o).unwrap();
+        let Step::Hold(h) = s.step().unwrap() else {
+            panic!("{name}: first tick must hold")
+        };
+        let want: Vec<f32> = match p.config.cold_start {
+            flashvla::model::config::ColdStartHold::ZeroDelta => vec![0.0; p.config.action_dim],
+            flashvla::model::config::ColdStartHold::CurrentState => {
+                o.state[..p.config.action_dim].to_vec()
+            }
+        };
+        assert!(h.iter().all(|a| *a == want), "{name}: {h:?}");
+    }
+}
+
+#[test]
+fn the_shift_moves_slot_i_plus_1_to_slot_i() {
+    for (name, p) in families() {
+        let (n, c, a) = (
+            p.config.stream.num_slots,
+            p.config.stream.chunk_size,
+            p.config.max_action_dim,
+        );
+        let sl = c * a;
+        let mut s = p.streamer(StreamOptions { seed: 3 });
+        s.observe(&obs(&p, 0)).unwrap();
+        for _ in 0..n - 1 {
+            s.step().unwrap();
+        }
+        // Every slot is real now; after a steady tick, slot i must hold what slot i+1 held, moved
+        // by one Euler step (so different, but closer to it than to any other slot).
+        let before = s.buffer().to_vec();
+        s.step().unwrap();
+        let after = s.buffer().to_vec();
+        for i in 0..n - 1 {
+            let dist = |j: usize| -> f32 {
+                after[i * sl..(i + 1) * sl]
+                    .iter()
+                    .zip(&before[j * sl..(j + 1) * sl])
+                    .map(|(x, y)| (x - y).abs())
+                    .sum()
+            };
+            let best = (0..n)
+                .min_by(|&x, &y| dist(x).partial_cmp(&dist(y)).unwrap())
+                .unwrap();
+            assert_eq!(
+                best,
+                i + 1,
+                "{name}: slot {i} after the tick is nearest to slot {best} before it"
+            );
+        }
+    }
+}
+
+#[test]
+fn noise_of_a_later_slot_never_changes_an_earlier_popped_chunk() {
+    for (name, p) in families() {
+        let (n, c, a) = (
+            p.config.stream.num_slots,
+            p.config.stream.chunk_size,
+            p.config.max_action_dim,
+        );
+        let run = |perturb: bool| -> Vec<Step> {
+            let mut s = p.streamer(StreamOptions { seed: 5 });
+            let mut out = Vec::new();
+            for k in 0..=2 * n {
+                s.observe(&obs(&p, k)).unwrap();
+                if perturb && k == n {
+                    s.set_next_noise(&vec![3.0; c * a]).unwrap();
+                }
+                out.push(s.step().unwrap());
+            }
+            out
+        };
+        let (base, pert) = (run(false), run(true));
+        // Tick n's fresh noise enters slot n−1 and moves down one slot a tick: every chunk popped
+        // before it reaches slot 0 — always an earlier slot than it — is unchanged; the chunk it
+        // becomes (popped at tick 2n) is not.
+        for k in 0..2 * n {
+            assert_eq!(
+                base[k], pert[k],
+                "{name}: tick {k} changed by noise injected at tick {n}"
+            );
+        }
+        assert_ne!(
+            base[2 * n],
+            pert[2 * n],
+            "{name}: the injected noise must reach its own chunk"
+        );
+    }
+}
+
+#[test]
+fn same_seed_same_stream_different_seed_different_stream() {
+    for (name, p) in families() {
+        let run = |seed| -> Vec<Step> {
+            let mut s = p.streamer(StreamOptions { seed });
+            (0..6)
+                .map(|k| {
+                    s.observe(&obs(&p, k)).unwrap();
+                    s.step().unwrap()
+                })
+                .collect()
+        };
+        assert_eq!(run(7), run(7), "{name}");
+        assert_ne!(run(7)[5], run(8)[5], "{name}");
+    }
+}
+
+#[test]
+fn isolated_decoder_is_deterministic_and_depends_on_the_noise() {
+    for (name, p) in families() {
+        let o = obs(&p, 1);
+        let a = p.decode_isolated(&o, None, 11).unwrap();
+        assert_eq!(a.len(), p.config.isolated.chunk_size);
+        assert_eq!(a, p.decode_isolated(&o, None, 11).unwrap(), "{name}");
+        assert_ne!(a, p.decode_isolated(&o, None, 12).unwrap(), "{name}");
+        let noise = vec![0.5; p.config.isolated.chunk_size * p.config.max_action_dim];
+        let b = p.decode_isolated(&o, Some(&noise), 0).unwrap();
+        assert!(b.iter().flatten().all(|v| v.is_finite()));
+        assert!(
+            p.decode_isolated(&o, Some(&noise[1..]), 0).is_err(),
+            "{name}: short noise"
+        );
+    }
+}
+
+#[test]
+fn bad_input_is_an_error_and_the_streamer_keeps_working() {
+    for (name, p) in families() {
+        let mut s = p.streamer(StreamOptions::default());
+        let e = s.step().unwrap_err().to_string();
+        assert!(e.contains("observe"), "{name}: {e}");
+        let good = obs(&p, 0);
+        let mut bad = good.clone();
+        bad.state.pop();
+        assert!(
+            s.observe(&bad)
+                .unwrap_err()
+                .to_string()
+                .contains("state has"),
+            "{name}"
+        );
+        let mut nan = good.clone();
+        nan.state[0] = f32::NAN;
+        assert!(
+            s.observe(&nan).unwrap_err().to_string().contains("NaN"),
+            "{name}"
+        );
+        let mut inf = good.clone();
+        inf.state[0] = f32::INFINITY;
+        assert!(s.observe(&inf).is_err(), "{name}");
+        let mut ids = good.clone();
+        ids.tokens[2] = p.config.vocab_size as u32;
+        assert!(
+            s.observe(&ids)
+                .unwrap_err()
+                .to_string()
+                .contains("vocabulary"),
+            "{name}"
+        );
+        let empty = Observation {
+            tokens: vec![],
+            state: good.state.clone(),
+        };
+        assert!(s.observe(&empty).is_err(), "{name}");
+        assert!(s.set_next_noise(&[0.0; 3]).is_err());
+        s.observe(&good).unwrap();
+        assert!(s.step().unwrap().is_hold());
+    }
+}
+
+#[test]
+fn checkpoint_errors_name_the_key() {
+    let cfg = smolvla_flashvla_tiny();
+    let base = std::env::temp_dir().join(format!("flashvla-ckpt-{}", std::process::id()));
+    let write = |name: &str,
+                 edit: &dyn Fn(&mut std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>)|
+     -> PathBuf {
+        let dir = base.join(name);
+        let mut t = flashvla::model::demo::random_tensors(&cfg, 1);
+        edit(&mut t);
+        flashvla::model::weights::write_checkpoint(&dir, &cfg, &t, DType::F32).unwrap();
+        dir
+    };
+    let err = |dir: &PathBuf| Policy::load(dir).err().expect("must fail").to_string();
+    let d = write("missing", &|t| {
+        t.remove("expert.layers.1.self_attn.k_proj.weight");
+    });
+    assert!(
+        err(&d).contains("missing tensors: expert.layers.1.self_attn.k_proj.weight"),
+        "{}",
+        err(&d)
+    );
+    let d = write("unexpected", &|t| {
+        t.insert("expert.layers.9.bogus".into(), (vec![2], vec![0.0, 0.0]));
+    });
+    assert!(
+        err(&d).contains("unexpected tensors: expert.layers.9.bogus"),
+        "{}",
+        err(&d)
+    );
+    let d = write("shape", &|t| {
+        t.insert("action_out_proj.bias".into(), (vec![31], vec![0.0; 31]));
+    });
+    assert!(
+        err(&d).contains("action_out_proj.bias is [31], expected [32]"),
+        "{}",
+        err(&d)
+    );
+    let d = write("nan", &|t| {
+        t.get_mut("state_proj.bias").unwrap().1[3] = f32::NAN;
+    });
+    assert!(
+        err(&d).contains("state_proj.bias") && err(&d).contains("non-finite"),
+        "{}",
+        err(&d)
+    );
+    // known-unused heads are accepted
+    let d = write("lm_head", &|t| {
+        t.insert("vlm.lm_head.weight".into(), (vec![2, 2], vec![0.0; 4]));
+    });
+    Policy::load(&d).unwrap();
+    // a truncated file
+    let d = write("truncated", &|_| {});
+    let st = d.join("model.safetensors");
+    let bytes = std::fs::read(&st).unwrap();
+    std::fs::write(&st, &bytes[..bytes.len() - 100]).unwrap();
+    assert!(err(&d).contains("truncated"), "{}", err(&d));
+    // a bad config names the field
+    let d = write("config", &|_| {});
+    let text = std::fs::read_to_string(d.join("config.json"))
+        .unwrap()
+        .replace("\"num_kv_heads\": 2", "\"num_kv_heads\": 3");
+    std::fs::write(d.join("config.json"), text).unwrap();
+    assert!(err(&d).contains("num_kv_heads"), "{}", err(&d));
+    let d = write("noconfig", &|_| {});
+    std::fs::remove_file(d.join("config.json")).unwrap();
+    assert!(err(&d).contains("config.json"), "{}", err(&d));
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+#[test]
+fn shipped_demo_policy_loads_and_streams() {
+    let p = Policy::load(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/demo")).unwrap();
+    assert_eq!(
+        p.config,
+        smolvla_flashvla_tiny(),
+        "weights/demo was generated from another config: rerun `flashvla make-demo`"
+    );
+    let mut s = p.streamer(StreamOptions::default());
+    s.observe(&obs(&p, 0)).unwrap();
+    s.step().unwrap();
+}
