@@ -111,6 +111,7 @@ pub fn linear_case(
             epilogue: epi,
             gate: Some(gate),
             level_bias: None,
+            x_cols: None,
         },
         path,
     )?;
@@ -398,6 +399,7 @@ pub fn patch_embed_case(
             epilogue: Epilogue::None,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::Auto,
     )?;

@@ -26,7 +26,7 @@ struct Params {
     n_levels: u32,
     tiles_n: u32,     // tiled: workgroup tiles along N
     level_bias: u32,  // 1: add the level-table row to acc before the epilogue (per-token bias)
-    _pad0: u32,
+    x_offset: u32,    // column of x's row where this layer's input starts (a view into a wider row)
     _pad1: u32,
     _pad2: u32,
 }
@@ -57,9 +57,9 @@ const GLU: bool = EPILOGUE == 3u || EPILOGUE == 4u;
 
 fn load_x4(row: u32, k4: u32) -> vec4<f32> {
 #if VEC4_X
-    return x4[row * (p.x_stride / 4u) + k4];
+    return x4[(row * p.x_stride + p.x_offset) / 4u + k4];
 #else
-    let base = row * p.x_stride + 4u * k4;
+    let base = row * p.x_stride + p.x_offset + 4u * k4;
     let kk = 4u * k4;
     return vec4<f32>(
         select(0.0, x[base], kk < p.k),

@@ -191,6 +191,7 @@ fn im2col_then_linear_is_a_strided_conv2d() {
             epilogue: Epilogue::None,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::Auto,
     )

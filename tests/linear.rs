@@ -57,6 +57,7 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
             epilogue: c.epi,
             gate: Some(gate),
             level_bias: None,
+            x_cols: None,
         },
         c.path,
     )
@@ -228,6 +229,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             epilogue: Epilogue::None,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::Auto,
     )
@@ -253,6 +255,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             epilogue: Epilogue::None,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::Auto,
     )
@@ -270,6 +273,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             epilogue: Epilogue::GatedResidual,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::Auto,
     )
@@ -289,6 +293,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             epilogue: Epilogue::None,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::SmallM,
     )
@@ -307,6 +312,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
             epilogue: Epilogue::None,
             gate: None,
             level_bias: None,
+            x_cols: None,
         },
         LinearPath::Auto,
     )
@@ -351,6 +357,7 @@ fn level_bias_is_added_per_token_before_the_activation() {
                 epilogue: epi,
                 gate: None,
                 level_bias: Some(lb),
+                x_cols: None,
             },
             LinearPath::Auto,
         )
@@ -394,6 +401,7 @@ fn level_bias_is_added_per_token_before_the_activation() {
             epilogue: Epilogue::GatedResidual,
             gate: Some(t),
             level_bias: Some(t),
+            x_cols: None,
         },
         LinearPath::Auto,
     )
@@ -401,4 +409,72 @@ fn level_bias_is_added_per_token_before_the_activation() {
     .unwrap()
     .to_string();
     assert!(e.contains("level bias"), "{e}");
+}
+
+#[test]
+fn x_column_window_reads_part_of_a_wider_row() {
+    let g = gpu();
+    let mut rng = SplitMix::new(10);
+    // (offset, K, row stride): vec4-aligned and not.
+    for (off, k, stride, m, n) in [
+        (8, 16, 40, 5, 9),
+        (3, 10, 17, 12, 20),
+        (64, 32, 128, 40, 70),
+    ] {
+        let wide = rng.vec(m * stride, 1.0);
+        let w = rng.vec(n * k, 0.5);
+        let xt = g.upload(&wide, &[m, stride]).unwrap();
+        let wt = g.upload_weight(&w, &[n, k], DType::Bf16).unwrap();
+        let out = g.zeros(&[m, n]).unwrap();
+        let d = linear(
+            g,
+            &Linear {
+                x: &xt,
+                w: &wt,
+                bias: None,
+                out: &out,
+                epilogue: Epilogue::None,
+                gate: None,
+                level_bias: None,
+                x_cols: Some((off, k)),
+            },
+            LinearPath::Auto,
+        )
+        .unwrap();
+        g.run(&[&d]).unwrap();
+        let x: Vec<f32> = (0..m)
+            .flat_map(|r| wide[r * stride + off..r * stride + off + k].to_vec())
+            .collect();
+        let wr: Vec<f32> = w.iter().map(|&v| DType::Bf16.round(v)).collect();
+        let mut want = vec![0.0; m * n];
+        linear_ref(&x, &wr, None, m, k, Epilogue::None, None, None, &mut want);
+        assert_close(
+            &format!("x window {off}+{k} of {stride}"),
+            &g.read(&out).unwrap(),
+            &want,
+            F32_TOL,
+            F32_TOL,
+        );
+    }
+    let xt = g.zeros(&[2, 8]).unwrap();
+    let wt = g.upload_weight(&[0.0; 12], &[3, 4], DType::F32).unwrap();
+    let out = g.zeros(&[2, 3]).unwrap();
+    let e = linear(
+        g,
+        &Linear {
+            x: &xt,
+            w: &wt,
+            bias: None,
+            out: &out,
+            epilogue: Epilogue::None,
+            gate: None,
+            level_bias: None,
+            x_cols: Some((6, 4)),
+        },
+        LinearPath::Auto,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("do not fit"), "{e}");
 }

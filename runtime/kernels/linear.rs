@@ -85,6 +85,8 @@ pub struct Linear<'a> {
     pub epilogue: Epilogue,
     /// Required by [`Epilogue::GatedResidual`]: the per-token gate, `[N]` wide.
     pub gate: Option<LevelTable<'a>>,
+    /// Read x's columns `offset..offset + K` of each row instead of the whole row: `(offset, K)`.
+    pub x_cols: Option<(usize, usize)>,
     /// A per-token bias `[N]` wide added before the epilogue (e.g. a time embedding folded into
     /// a projection, precomputed per noise level). Not combinable with a gate.
     pub level_bias: Option<LevelTable<'a>>,
@@ -106,7 +108,8 @@ struct Params {
     n_levels: u32,
     tiles_n: u32,
     level_bias: u32,
-    _pad: [u32; 3],
+    x_offset: u32,
+    _pad: [u32; 2],
 }
 
 fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue) -> ShaderSpec<'static> {
@@ -176,14 +179,29 @@ mod tests {
 /// Validates `a` and builds the dispatch.
 pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let x = a.x;
-    if x.shape.len() != 2 {
+    if x.shape.len() != 2 || x.dtype != DType::F32 || x.row_stride != x.cols() {
         return Err(Error::launch(
             KERNEL,
-            format!("x must be [M, K], got {:?}", x.shape),
+            format!(
+                "x must be an f32 [M, K] tensor, got {} {:?}",
+                x.dtype.name(),
+                x.shape
+            ),
         ));
     }
-    let (m, k) = (x.shape[0], x.shape[1]);
-    expect_f32(KERNEL, "x", x, &[m, k])?;
+    // x may be a column window of a wider row (e.g. the K part of a packed QKV output).
+    let (m, x_stride) = (x.shape[0], x.shape[1]);
+    let (x_offset, k) = a.x_cols.unwrap_or((0, x_stride));
+    if x_offset + k > x_stride || k == 0 {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "x columns {x_offset}..{} do not fit rows of {x_stride} (x {:?})",
+                x_offset + k,
+                x.shape
+            ),
+        ));
+    }
     let w = a.w;
     if w.shape.len() != 2 || w.shape[1] != k {
         return Err(Error::launch(
@@ -258,7 +276,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
             format!("small-M path takes at most {SMALL_M_ROWS} rows, got {m}"),
         ));
     }
-    let vec4_x = k % 4 == 0;
+    let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
     let entry = if small { "small_m" } else { "tiled" };
     let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue))?;
     // Tiled: 16 rows × 128 columns per workgroup (64 for GLU); small-M: 8 columns.
@@ -273,7 +291,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         n: n as u32,
         k: k as u32,
         k4: k.div_ceil(4) as u32,
-        x_stride: k as u32,
+        x_stride: x_stride as u32,
         w_stride4: (w.row_stride / 4) as u32,
         up_offset: n as u32,
         has_bias: a.bias.is_some() as u32,
@@ -282,7 +300,8 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         n_levels: n_levels as u32,
         tiles_n: tiles_n as u32,
         level_bias: (a.epilogue != Epilogue::GatedResidual && a.level_bias.is_some()) as u32,
-        _pad: [0; 3],
+        x_offset: x_offset as u32,
+        _pad: [0; 2],
     };
     let gate_binds = match &table {
         Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],

@@ -153,18 +153,19 @@ impl Checkpoint {
         let data_start = 8 + header;
         let mut entries = HashMap::new();
         for (name, info) in meta.tensors() {
-            let dtype =
-                match info.dtype {
-                    safetensors::Dtype::F32 => DType::F32,
-                    safetensors::Dtype::BF16 => DType::Bf16,
-                    safetensors::Dtype::F16 => DType::F16,
-                    other => return Err(ckpt_err(
+            let dtype = match info.dtype {
+                safetensors::Dtype::F32 => DType::F32,
+                safetensors::Dtype::BF16 => DType::Bf16,
+                safetensors::Dtype::F16 => DType::F16,
+                other => {
+                    return Err(ckpt_err(
                         &st_path,
                         format!(
                             "tensor {name} has unsupported dtype {other:?} (f32, bf16, f16 only)"
                         ),
-                    )),
-                };
+                    ))
+                }
+            };
             let (start, end) = (
                 data_start + info.data_offsets.0,
                 data_start + info.data_offsets.1,
