@@ -16,6 +16,7 @@ pub mod error;
 pub mod gpu;
 pub mod kernels;
 pub mod model;
+pub mod plan;
 pub mod stream;
 pub mod util;
 

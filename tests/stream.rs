@@ -1,6 +1,7 @@
 //! Streaming semantics through the whole policy (CPU-twin backend): the cold start, the shift,
 //! causality between slots, determinism, the isolated baseline, and bad input.
 
+mod common;
 use flashvla::model::config::PolicyConfig;
 use flashvla::model::demo::{pi05_flashvla_tiny, smolvla_flashvla_tiny, write_random};
 use flashvla::model::Observation;
@@ -8,20 +9,31 @@ use flashvla::stream::{Policy, Step, StreamOptions};
 use flashvla::DType;
 use std::path::PathBuf;
 
-fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType) -> Policy {
+/// Every test runs on both backends: the CPU twins and the GPU step plan (lavapipe in CI).
+fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType, on_gpu: bool) -> Policy<'static> {
     let dir = std::env::temp_dir().join(format!("flashvla-test-{name}-{}", std::process::id()));
     write_random(&dir, cfg, 42, dtype).unwrap();
-    Policy::load(&dir).unwrap()
+    if on_gpu {
+        Policy::load_on(common::gpu(), &dir).unwrap()
+    } else {
+        Policy::load(&dir).unwrap()
+    }
 }
 
-fn families() -> Vec<(&'static str, Policy)> {
-    vec![
-        (
-            "smolvla",
-            tiny("smolvla", &smolvla_flashvla_tiny(), DType::F32),
-        ),
-        ("pi05", tiny("pi05", &pi05_flashvla_tiny(), DType::Bf16)),
-    ]
+fn families() -> Vec<(String, Policy<'static>)> {
+    let mut v = Vec::new();
+    for on_gpu in [false, true] {
+        let b = if on_gpu { "gpu" } else { "cpu" };
+        v.push((
+            format!("smolvla/{b}"),
+            tiny("smolvla", &smolvla_flashvla_tiny(), DType::F32, on_gpu),
+        ));
+        v.push((
+            format!("pi05/{b}"),
+            tiny("pi05", &pi05_flashvla_tiny(), DType::Bf16, on_gpu),
+        ));
+    }
+    v
 }
 
 fn obs(p: &Policy, k: usize) -> Observation {
@@ -40,7 +52,7 @@ fn obs(p: &Policy, k: usize) -> Observation {
 fn cold_start_is_exactly_n_minus_1_holds_then_a_chunk_every_tick() {
     for (name, p) in families() {
         let n = p.config.stream.num_slots;
-        let mut s = p.streamer(StreamOptions { seed: 1 });
+        let mut s = p.streamer(StreamOptions { seed: 1 }).unwrap();
         for episode in 0..2 {
             for k in 0..3 * n {
                 s.observe(&obs(&p, k)).unwrap();
@@ -56,7 +68,7 @@ fn cold_start_is_exactly_n_minus_1_holds_then_a_chunk_every_tick() {
                     .iter()
                     .all(|a| a.len() == p.config.action_dim && a.iter().all(|v| v.is_finite())));
             }
-            s.reset();
+            s.reset().unwrap();
         }
     }
 }
@@ -64,7 +76,7 @@ fn cold_start_is_exactly_n_minus_1_holds_then_a_chunk_every_tick() {
 #[test]
 fn hold_action_follows_the_cold_start_mode() {
     for (name, p) in families() {
-        let mut s = p.streamer(StreamOptions::default());
+        let mut s = p.streamer(StreamOptions::default()).unwrap();
         let o = obs(&p, 0);
         s.observe(&o).unwrap();
         let Step::Hold(h) = s.step().unwrap() else {
@@ -89,16 +101,16 @@ fn the_shift_moves_slot_i_plus_1_to_slot_i() {
             p.config.max_action_dim,
         );
         let sl = c * a;
-        let mut s = p.streamer(StreamOptions { seed: 3 });
+        let mut s = p.streamer(StreamOptions { seed: 3 }).unwrap();
         s.observe(&obs(&p, 0)).unwrap();
         for _ in 0..n - 1 {
             s.step().unwrap();
         }
         // Every slot is real now; after a steady tick, slot i must hold what slot i+1 held, moved
         // by one Euler step (so different, but closer to it than to any other slot).
-        let before = s.buffer().to_vec();
+        let before = s.buffer().unwrap();
         s.step().unwrap();
-        let after = s.buffer().to_vec();
+        let after = s.buffer().unwrap();
         for i in 0..n - 1 {
             let dist = |j: usize| -> f32 {
                 after[i * sl..(i + 1) * sl]
@@ -128,7 +140,7 @@ fn noise_of_a_later_slot_never_changes_an_earlier_popped_chunk() {
             p.config.max_action_dim,
         );
         let run = |perturb: bool| -> Vec<Step> {
-            let mut s = p.streamer(StreamOptions { seed: 5 });
+            let mut s = p.streamer(StreamOptions { seed: 5 }).unwrap();
             let mut out = Vec::new();
             for k in 0..=2 * n {
                 s.observe(&obs(&p, k)).unwrap();
@@ -161,7 +173,7 @@ fn noise_of_a_later_slot_never_changes_an_earlier_popped_chunk() {
 fn same_seed_same_stream_different_seed_different_stream() {
     for (name, p) in families() {
         let run = |seed| -> Vec<Step> {
-            let mut s = p.streamer(StreamOptions { seed });
+            let mut s = p.streamer(StreamOptions { seed }).unwrap();
             (0..6)
                 .map(|k| {
                     s.observe(&obs(&p, k)).unwrap();
@@ -195,7 +207,7 @@ fn isolated_decoder_is_deterministic_and_depends_on_the_noise() {
 #[test]
 fn bad_input_is_an_error_and_the_streamer_keeps_working() {
     for (name, p) in families() {
-        let mut s = p.streamer(StreamOptions::default());
+        let mut s = p.streamer(StreamOptions::default()).unwrap();
         let e = s.step().unwrap_err().to_string();
         assert!(e.contains("observe"), "{name}: {e}");
         let good = obs(&p, 0);
@@ -315,7 +327,66 @@ fn shipped_demo_policy_loads_and_streams() {
         smolvla_flashvla_tiny(),
         "weights/demo was generated from another config: rerun `flashvla make-demo`"
     );
-    let mut s = p.streamer(StreamOptions::default());
+    let mut s = p.streamer(StreamOptions::default()).unwrap();
     s.observe(&obs(&p, 0)).unwrap();
     s.step().unwrap();
+}
+
+#[test]
+fn gpu_stream_equals_the_cpu_twin_stream() {
+    let g = common::gpu();
+    for (name, cfg, dtype) in [
+        ("smolvla", smolvla_flashvla_tiny(), DType::F32),
+        ("pi05", pi05_flashvla_tiny(), DType::Bf16),
+    ] {
+        let dir =
+            std::env::temp_dir().join(format!("flashvla-parity-{name}-{}", std::process::id()));
+        write_random(&dir, &cfg, 9, dtype).unwrap();
+        let cpu = Policy::load(&dir).unwrap();
+        let gpu = Policy::load_on(g, &dir).unwrap();
+        let n = cfg.stream.num_slots;
+        let mut sc = cpu.streamer(StreamOptions { seed: 21 }).unwrap();
+        let mut sg = gpu.streamer(StreamOptions { seed: 21 }).unwrap();
+        let mut worst = 0f32;
+        for k in 0..3 * n + 1 {
+            // A new observation every other tick, and one prompt length change (a plan rebuild).
+            if k % 2 == 0 {
+                let mut o = obs(&cpu, k);
+                if k == 2 * n {
+                    o.tokens.push(3);
+                }
+                sc.observe(&o).unwrap();
+                sg.observe(&o).unwrap();
+            }
+            let (a, b) = (sc.step().unwrap(), sg.step().unwrap());
+            assert_eq!(a.is_hold(), b.is_hold(), "{name} tick {k}");
+            let (fa, fb): (Vec<f32>, Vec<f32>) = (a.actions().concat(), b.actions().concat());
+            // f32 tolerance over the whole policy and N Euler steps (measured: under 1e-6).
+            flashvla::util::assert_close(&format!("{name} tick {k} actions"), &fb, &fa, 1e-4, 1e-4);
+            let (ba, bb) = (sc.buffer().unwrap(), sg.buffer().unwrap());
+            flashvla::util::assert_close(&format!("{name} tick {k} buffer"), &bb, &ba, 1e-4, 1e-4);
+            worst = ba
+                .iter()
+                .zip(&bb)
+                .fold(worst, |m, (x, y)| m.max((x - y).abs()));
+        }
+        eprintln!(
+            "{name}: worst buffer difference GPU vs CPU twin over {} ticks: {worst:e}",
+            3 * n + 1
+        );
+        // The isolated baseline too.
+        let o = obs(&cpu, 3);
+        let (a, b) = (
+            cpu.decode_isolated(&o, None, 4).unwrap(),
+            gpu.decode_isolated(&o, None, 4).unwrap(),
+        );
+        flashvla::util::assert_close(
+            &format!("{name} isolated"),
+            &b.concat(),
+            &a.concat(),
+            1e-3,
+            1e-3,
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -155,8 +155,8 @@ struct RunArgs {
     ticks: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// cpu: the whole policy on the kernels' CPU twins (exact, slow). The GPU step plan is next.
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    /// gpu: the replayed step plan on the chosen adapter; cpu: the kernels' CPU twins (exact, slow).
+    #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
     backend: BackendArg,
     #[arg(long, value_enum, default_value_t = ModeArg::Streaming)]
     mode: ModeArg,
@@ -205,14 +205,16 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
-    if let BackendArg::Gpu = a.backend {
-        return Err(flashvla::Error::Input(
-            "--backend gpu: the GPU step plan for whole policies is not built yet; use --backend cpu (the kernels themselves run on the GPU in `flashvla check` and the benches)".into(),
-        ));
-    }
     let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let gpu_holder;
     let t0 = Instant::now();
-    let policy = Policy::load(&dir)?;
+    let policy = match a.backend {
+        BackendArg::Cpu => Policy::load(&dir)?,
+        BackendArg::Gpu => {
+            gpu_holder = Gpu::from_env()?;
+            Policy::load_on(&gpu_holder, &dir)?
+        }
+    };
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let cfg = policy.config.clone();
     if !a.json {
@@ -239,7 +241,8 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
     }
     let mut latencies = Vec::with_capacity(a.ticks);
     let (mut observe_ms, mut step_ms) = (0.0, 0.0);
-    let mut streamer = policy.streamer(StreamOptions { seed: a.seed });
+    let mut streamer = policy.streamer(StreamOptions { seed: a.seed })?;
+    let mut isolated = policy.isolated_decoder()?;
     let started = Instant::now();
     for tick in 0..a.ticks {
         let obs = synthetic_observation(&cfg, tick);
@@ -257,7 +260,7 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
         } else {
             (
                 "isolated",
-                policy.decode_isolated(&obs, None, a.seed + tick as u64)?,
+                isolated.decode(&obs, None, a.seed + tick as u64)?,
             )
         };
         let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -283,7 +286,8 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
         "hz": a.ticks as f64 / wall,
         "latency_ms": {"p50": percentile(&sorted, 0.5), "p90": percentile(&sorted, 0.9), "p99": percentile(&sorted, 0.99)},
         "phases_ms": {"load": load_ms, "observe_total": observe_ms, "step_total": step_ms},
-        "backend": "cpu",
+        "backend": policy.backend(),
+        "dispatches_per_tick": streamer.dispatches_per_tick(),
         "mode": if a.mode == ModeArg::Streaming { "streaming" } else { "isolated" },
     });
     if a.json {

@@ -8,6 +8,7 @@ pub mod reference;
 pub mod weights;
 
 use crate::error::{Error, Result};
+use crate::gpu::DType;
 use crate::kernels::{embed, linear};
 use config::{Family, PolicyConfig, TimeConditioning};
 use std::collections::HashMap;
@@ -16,15 +17,27 @@ use weights::Checkpoint;
 /// Weights on the host in f32 (exactly the stored values), plus the packed matrices the kernels
 /// want: Q|K|V rows in one matrix and gate|up rows in one matrix, so each is one dispatch.
 pub struct HostWeights {
-    map: HashMap<String, Vec<f32>>,
+    map: HashMap<String, HostTensor>,
+}
+
+struct HostTensor {
+    shape: Vec<usize>,
+    data: Vec<f32>,
+    /// How the checkpoint stored it (a packed matrix takes its parts' dtype).
+    stored: DType,
 }
 
 impl HostWeights {
     pub fn load(ck: &Checkpoint) -> Result<HostWeights> {
         let cfg = &ck.config;
         let mut map = HashMap::new();
-        for (name, _) in weights::schema(cfg) {
-            map.insert(name.clone(), ck.f32(&name)?);
+        for (name, shape) in weights::schema(cfg) {
+            let t = HostTensor {
+                data: ck.f32(&name)?,
+                stored: ck.dtype(&name)?,
+                shape,
+            };
+            map.insert(name, t);
         }
         let mut w = HostWeights { map };
         w.pack(cfg);
@@ -32,12 +45,21 @@ impl HostWeights {
     }
 
     fn pack(&mut self, cfg: &PolicyConfig) {
-        let cat = |m: &HashMap<String, Vec<f32>>, names: &[String]| -> Vec<f32> {
-            names.iter().flat_map(|n| m[n].iter().copied()).collect()
+        let cat = |m: &HashMap<String, HostTensor>, names: &[String]| -> HostTensor {
+            let rows: usize = names.iter().map(|n| m[n].shape[0]).sum();
+            let first = &m[&names[0]];
+            HostTensor {
+                shape: vec![rows, first.shape[1]],
+                data: names
+                    .iter()
+                    .flat_map(|n| m[n].data.iter().copied())
+                    .collect(),
+                stored: first.stored,
+            }
         };
         let mut packed = Vec::new();
-        for (stack, depth) in [("vlm", cfg.expert.depth), ("expert", cfg.expert.depth)] {
-            for i in 0..depth {
+        for stack in ["vlm", "expert"] {
+            for i in 0..cfg.expert.depth {
                 let p = format!("{stack}.layers.{i}");
                 let qkv: Vec<String> = ["q", "k", "v"]
                     .iter()
@@ -60,19 +82,47 @@ impl HostWeights {
             let full = &self.map["action_time_mlp_in.weight"];
             let (mut a, mut t) = (Vec::with_capacity(w * w), Vec::with_capacity(w * w));
             for r in 0..w {
-                a.extend_from_slice(&full[r * 2 * w..r * 2 * w + w]);
-                t.extend_from_slice(&full[r * 2 * w + w..(r + 1) * 2 * w]);
+                a.extend_from_slice(&full.data[r * 2 * w..r * 2 * w + w]);
+                t.extend_from_slice(&full.data[r * 2 * w + w..(r + 1) * 2 * w]);
             }
-            packed.push(("action_time_mlp_in.action.weight".into(), a));
-            packed.push(("action_time_mlp_in.time.weight".into(), t));
+            let stored = full.stored;
+            packed.push((
+                "action_time_mlp_in.action.weight".into(),
+                HostTensor {
+                    shape: vec![w, w],
+                    data: a,
+                    stored,
+                },
+            ));
+            packed.push((
+                "action_time_mlp_in.time.weight".into(),
+                HostTensor {
+                    shape: vec![w, w],
+                    data: t,
+                    stored,
+                },
+            ));
         }
         self.map.extend(packed);
     }
 
     pub fn get(&self, name: &str) -> &[f32] {
-        self.map
+        &self
+            .map
             .get(name)
             .unwrap_or_else(|| panic!("weight {name} was validated at load"))
+            .data
+    }
+
+    /// Every tensor (name, shape, stored dtype), packed ones included.
+    pub fn entries(&self) -> Vec<(String, Vec<usize>, DType)> {
+        let mut v: Vec<_> = self
+            .map
+            .iter()
+            .map(|(n, t)| (n.clone(), t.shape.clone(), t.stored))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
     }
 }
 

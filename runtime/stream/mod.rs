@@ -11,11 +11,13 @@
 //! k-th step after it draws at tick k + 1, so the same seed gives the same stream.
 
 use crate::error::{Error, Result};
+use crate::gpu::Gpu;
 use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
 use crate::model::config::{ColdStartHold, Family, PolicyConfig};
 use crate::model::reference::{self, PrefixCache};
 use crate::model::weights::Checkpoint;
 use crate::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
+use crate::plan::{DecodeKind, GpuDecoder, GpuWeights};
 use std::path::Path;
 
 /// Un-normalised actions, `[chunk][action_dim]`.
@@ -41,50 +43,86 @@ impl Step {
     }
 }
 
-/// A loaded policy. This backend runs on the kernels' CPU twins (`--backend cpu`): slow, exact,
-/// and the oracle for the GPU step plan.
-pub struct Policy {
+/// A loaded policy, on the GPU ([`Policy::load_on`]: the replayed step plan) or on the kernels'
+/// CPU twins ([`Policy::load`], `--backend cpu`: slow, exact, the GPU path's oracle).
+pub struct Policy<'g> {
     pub config: PolicyConfig,
     weights: HostWeights,
+    gpu: Option<(&'g Gpu, GpuWeights)>,
 }
 
 /// Stream settings chosen by the caller.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct StreamOptions {
     pub seed: u64,
 }
 
-impl Default for StreamOptions {
-    fn default() -> Self {
-        StreamOptions { seed: 0 }
-    }
-}
-
-impl Policy {
-    pub fn load(dir: impl AsRef<Path>) -> Result<Policy> {
+impl Policy<'static> {
+    /// Loads `dir` for the CPU-twin backend.
+    pub fn load(dir: impl AsRef<Path>) -> Result<Policy<'static>> {
         let ck = Checkpoint::open(dir)?;
         let weights = HostWeights::load(&ck)?;
         Ok(Policy {
             config: ck.config,
             weights,
+            gpu: None,
+        })
+    }
+}
+
+impl<'g> Policy<'g> {
+    /// Loads `dir` onto `gpu`: weights uploaded once, matrices in their stored precision.
+    pub fn load_on(gpu: &'g Gpu, dir: impl AsRef<Path>) -> Result<Policy<'g>> {
+        let ck = Checkpoint::open(dir)?;
+        let weights = HostWeights::load(&ck)?;
+        let gw = GpuWeights::upload(gpu, &weights)?;
+        Ok(Policy {
+            config: ck.config,
+            weights,
+            gpu: Some((gpu, gw)),
         })
     }
 
-    pub fn streamer(&self, opts: StreamOptions) -> Streamer<'_> {
+    pub fn backend(&self) -> &'static str {
+        if self.gpu.is_some() {
+            "gpu"
+        } else {
+            "cpu"
+        }
+    }
+
+    /// A streaming decoder for one episode (its plan is built here, not per tick).
+    pub fn streamer(&self, opts: StreamOptions) -> Result<Streamer<'_, 'g>> {
         let n = self.config.stream.num_slots;
-        let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
+        let engine = match &self.gpu {
+            Some((gpu, _)) => Engine::Gpu(GpuDecoder::new(
+                gpu,
+                &self.config,
+                &self.weights,
+                DecodeKind::Streaming,
+            )?),
+            None => {
+                let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
+                Engine::Cpu {
+                    tables: TimeTables::new(&self.config, &self.weights, &t),
+                    buffer: Vec::new(),
+                    prefix: None,
+                }
+            }
+        };
+        let popped = vec![0.0; self.config.stream.chunk_size * self.config.max_action_dim];
         let mut s = Streamer {
             policy: self,
-            tables: TimeTables::new(&self.config, &self.weights, &t),
+            engine,
             seed: opts.seed,
-            buffer: Vec::new(),
             ticks: 0,
-            prefix: None,
+            observed: false,
             raw_state: Vec::new(),
             next_noise: None,
+            popped,
         };
-        s.reset();
-        s
+        s.reset()?;
+        Ok(s)
     }
 
     fn un_normalize(&self, rows: &[f32]) -> Chunk {
@@ -98,48 +136,97 @@ impl Policy {
             .collect()
     }
 
-    /// The stock decoder: one chunk from pure noise (`noise` `[H, max_action_dim]`, or Philox at
-    /// `seed`), S Euler steps t = 1, 1 − 1/S, …, 1/S, with the family's own suffix mask
-    /// (π0.5 bidirectional, SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`.
+    /// The stock decoder for one observation; see [`IsolatedDecoder::decode`].
     pub fn decode_isolated(
         &self,
         obs: &Observation,
         noise: Option<&[f32]>,
         seed: u64,
     ) -> Result<Chunk> {
-        let cfg = &self.config;
+        self.isolated_decoder()?.decode(obs, noise, seed)
+    }
+
+    /// A reusable isolated decoder (its GPU plan is built once).
+    pub fn isolated_decoder(&self) -> Result<IsolatedDecoder<'_, 'g>> {
+        let gpu = match &self.gpu {
+            Some((gpu, _)) => Some(GpuDecoder::new(
+                gpu,
+                &self.config,
+                &self.weights,
+                DecodeKind::Isolated,
+            )?),
+            None => None,
+        };
+        Ok(IsolatedDecoder { policy: self, gpu })
+    }
+}
+
+/// The stock decoder, reusable across observations.
+pub struct IsolatedDecoder<'p, 'g> {
+    policy: &'p Policy<'g>,
+    gpu: Option<GpuDecoder>,
+}
+
+impl IsolatedDecoder<'_, '_> {
+    /// One chunk from pure noise (`noise` `[H, max_action_dim]`, or Philox at `seed`), S Euler
+    /// steps t = 1, 1 − 1/S, …, 1/S, with the family's own suffix mask (π0.5 bidirectional,
+    /// SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`.
+    pub fn decode(&mut self, obs: &Observation, noise: Option<&[f32]>, seed: u64) -> Result<Chunk> {
+        let p = self.policy;
+        let cfg = &p.config;
         let (h, steps, a) = (
             cfg.isolated.chunk_size,
             cfg.isolated.num_steps,
             cfg.max_action_dim,
         );
         let state = prepare_state(cfg, obs)?;
-        let mut x = match noise {
+        let x0 = match noise {
             Some(n) => check_noise(n, h * a)?.to_vec(),
             None => gaussian_ref(seed, 0, h * a),
         };
-        let prefix = reference::prefill(cfg, &self.weights, &obs.tokens, &state);
-        let t: Vec<f32> = (0..steps)
-            .map(|s| (steps - s) as f32 / steps as f32)
-            .collect();
-        let tables = TimeTables::new(cfg, &self.weights, &t);
-        let block_len = match cfg.family {
-            Family::Pi05 => h,
-            Family::Smolvla => 1,
-        };
-        for s in 0..steps {
-            let spec = SuffixSpec {
-                levels: vec![s as u32; h],
-                block_len,
-                suffix_valid: h,
-            };
-            let v = reference::expert(cfg, &self.weights, &tables, &prefix, &x, &spec);
-            let dt = 1.0 / steps as f32;
-            for (xi, vi) in x.iter_mut().zip(&v) {
-                *xi -= dt * vi;
+        let x = match (&mut self.gpu, &p.gpu) {
+            (Some(dec), Some((gpu, gw))) => {
+                dec.set_buffer(gpu, &x0)?;
+                dec.observe(gpu, cfg, gw, &obs.tokens, &state)?;
+                let levels: Vec<Vec<u32>> = (0..steps).map(|s| vec![s as u32; h]).collect();
+                for (s, lv) in levels.iter().enumerate() {
+                    dec.tick(
+                        gpu,
+                        lv,
+                        &FlowState::euler(seed, s as u32 + 1, 1),
+                        None,
+                        None,
+                    )?;
+                }
+                dec.read_buffer(gpu)?
             }
-        }
-        Ok(self.un_normalize(&x))
+            _ => {
+                let mut x = x0;
+                let prefix = reference::prefill(cfg, &p.weights, &obs.tokens, &state);
+                let t: Vec<f32> = (0..steps)
+                    .map(|s| (steps - s) as f32 / steps as f32)
+                    .collect();
+                let tables = TimeTables::new(cfg, &p.weights, &t);
+                let block_len = match cfg.family {
+                    Family::Pi05 => h,
+                    Family::Smolvla => 1,
+                };
+                for s in 0..steps {
+                    let spec = SuffixSpec {
+                        levels: vec![s as u32; h],
+                        block_len,
+                        suffix_valid: h,
+                    };
+                    let v = reference::expert(cfg, &p.weights, &tables, &prefix, &x, &spec);
+                    let dt = 1.0 / steps as f32;
+                    for (xi, vi) in x.iter_mut().zip(&v) {
+                        *xi -= dt * vi;
+                    }
+                }
+                x
+            }
+        };
+        Ok(p.un_normalize(&x))
     }
 }
 
@@ -156,44 +243,69 @@ fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     Ok(n)
 }
 
-/// One episode's streaming state.
-pub struct Streamer<'p> {
-    policy: &'p Policy,
-    tables: TimeTables,
-    seed: u64,
-    buffer: Vec<f32>,
-    /// Ticks since `reset()`.
-    ticks: u32,
-    prefix: Option<PrefixCache>,
-    raw_state: Vec<f32>,
-    next_noise: Option<Vec<f32>>,
+enum Engine {
+    Cpu {
+        tables: TimeTables,
+        buffer: Vec<f32>,
+        prefix: Option<PrefixCache>,
+    },
+    Gpu(GpuDecoder),
 }
 
-impl Streamer<'_> {
+/// One episode's streaming state.
+pub struct Streamer<'p, 'g> {
+    policy: &'p Policy<'g>,
+    engine: Engine,
+    seed: u64,
+    /// Ticks since `reset()`.
+    ticks: u32,
+    observed: bool,
+    raw_state: Vec<f32>,
+    next_noise: Option<Vec<f32>>,
+    /// Readback target for the popped chunk (reused every tick).
+    popped: Vec<f32>,
+}
+
+impl Streamer<'_, '_> {
     fn slot_len(&self) -> usize {
         self.policy.config.stream.chunk_size * self.policy.config.max_action_dim
     }
 
     /// Starts a new episode: the buffer is zero but for slot 0, which holds fresh noise.
-    pub fn reset(&mut self) {
+    pub fn reset(&mut self) -> Result<()> {
         let n = self.policy.config.stream.num_slots;
         let sl = self.slot_len();
-        self.buffer = vec![0.0; n * sl];
-        self.buffer[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl));
+        let mut init = vec![0.0; n * sl];
+        init[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl));
+        match (&mut self.engine, &self.policy.gpu) {
+            (Engine::Gpu(dec), Some((gpu, _))) => dec.set_buffer(gpu, &init)?,
+            (Engine::Cpu { buffer, .. }, _) => *buffer = init,
+            _ => unreachable!("the engine follows the policy's backend"),
+        }
         self.ticks = 0;
+        Ok(())
     }
 
     /// Feeds the latest observation: runs the VLM prefill once; every tick until the next
     /// observation reuses its K/V.
     pub fn observe(&mut self, obs: &Observation) -> Result<()> {
-        let cfg = &self.policy.config;
-        let state = prepare_state(cfg, obs)?;
-        self.prefix = Some(reference::prefill(
-            cfg,
-            &self.policy.weights,
-            &obs.tokens,
-            &state,
-        ));
+        let p = self.policy;
+        let state = prepare_state(&p.config, obs)?;
+        match (&mut self.engine, &p.gpu) {
+            (Engine::Gpu(dec), Some((gpu, gw))) => {
+                dec.observe(gpu, &p.config, gw, &obs.tokens, &state)?
+            }
+            (Engine::Cpu { prefix, .. }, _) => {
+                *prefix = Some(reference::prefill(
+                    &p.config,
+                    &p.weights,
+                    &obs.tokens,
+                    &state,
+                ))
+            }
+            _ => unreachable!("the engine follows the policy's backend"),
+        }
+        self.observed = true;
         self.raw_state = obs.state.clone();
         Ok(())
     }
@@ -212,54 +324,73 @@ impl Streamer<'_> {
 
     /// One tick: an expert pass over the whole buffer and a flow step.
     pub fn step(&mut self) -> Result<Step> {
-        let cfg = &self.policy.config;
-        let prefix = self
-            .prefix
-            .as_ref()
-            .ok_or_else(|| Error::Input("step() before the first observe()".into()))?;
+        if !self.observed {
+            return Err(Error::Input("step() before the first observe()".into()));
+        }
+        let p = self.policy;
+        let cfg = &p.config;
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
         let cold = self.is_cold();
         let real = if cold { self.ticks as usize + 1 } else { n };
         // Slot i of `real` sits at t = (n − real + 1 + i)/n, i.e. level n − real + i; padding slots
-        // take the last level (their values never reach a real token and are zeroed after).
+        // take the last level (chunk-wise causal attention keeps them from every real token, and
+        // the flow step zeroes them).
         let levels: Vec<u32> = (0..n * c)
             .map(|tok| {
                 let slot = tok / c;
                 (if slot < real { n - real + slot } else { n - 1 }) as u32
             })
             .collect();
-        let spec = SuffixSpec {
-            levels,
-            block_len: c,
-            suffix_valid: real * c,
-        };
-        let v = reference::expert(
-            cfg,
-            &self.policy.weights,
-            &self.tables,
-            prefix,
-            &self.buffer,
-            &spec,
-        );
         let tick = self.ticks + 1;
         let state = if cold {
             FlowState::cold(self.seed, tick, real as u32)
         } else {
             FlowState::steady(self.seed, tick, n as u32)
         };
-        let delta = vec![1.0 / n as f32; n];
         let noise = self.next_noise.take();
-        let mode = match &noise {
-            Some(b) => FlowMode::Shift(Noise::Buffer(&b[..])),
-            None => FlowMode::Shift(Noise::Philox),
-        };
-        let (next, popped) = flow_step_ref(&self.buffer, &v, &delta, n, mode, &state);
-        self.buffer = next;
+        match (&mut self.engine, &p.gpu) {
+            (Engine::Gpu(dec), Some((gpu, _))) => {
+                dec.tick(
+                    gpu,
+                    &levels,
+                    &state,
+                    noise.as_deref(),
+                    (!cold).then_some(&mut self.popped[..]),
+                )?;
+            }
+            (
+                Engine::Cpu {
+                    tables,
+                    buffer,
+                    prefix,
+                },
+                _,
+            ) => {
+                let prefix = prefix.as_ref().expect("observed");
+                let spec = SuffixSpec {
+                    levels,
+                    block_len: c,
+                    suffix_valid: n * c,
+                };
+                let v = reference::expert(cfg, &p.weights, tables, prefix, buffer, &spec);
+                let delta = vec![1.0 / n as f32; n];
+                let mode = match &noise {
+                    Some(b) => FlowMode::Shift(Noise::Buffer(&b[..])),
+                    None => FlowMode::Shift(Noise::Philox),
+                };
+                let (next, popped) = flow_step_ref(buffer, &v, &delta, n, mode, &state);
+                *buffer = next;
+                if !cold {
+                    self.popped.copy_from_slice(&popped);
+                }
+            }
+            _ => unreachable!("the engine follows the policy's backend"),
+        }
         self.ticks += 1;
         if cold {
             Ok(Step::Hold(self.hold_chunk()))
         } else {
-            Ok(Step::Chunk(self.policy.un_normalize(&popped)))
+            Ok(Step::Chunk(p.un_normalize(&self.popped)))
         }
     }
 
@@ -278,7 +409,19 @@ impl Streamer<'_> {
     }
 
     /// The raw buffer (normalised actions, `[N·C, max_action_dim]`), for tests and inspection.
-    pub fn buffer(&self) -> &[f32] {
-        &self.buffer
+    pub fn buffer(&self) -> Result<Vec<f32>> {
+        match (&self.engine, &self.policy.gpu) {
+            (Engine::Gpu(dec), Some((gpu, _))) => dec.read_buffer(gpu),
+            (Engine::Cpu { buffer, .. }, _) => Ok(buffer.clone()),
+            _ => unreachable!("the engine follows the policy's backend"),
+        }
+    }
+
+    /// Dispatches one tick encodes (GPU backend; 0 on the CPU backend).
+    pub fn dispatches_per_tick(&self) -> usize {
+        match &self.engine {
+            Engine::Gpu(dec) => dec.dispatches_per_tick(),
+            Engine::Cpu { .. } => 0,
+        }
     }
 }

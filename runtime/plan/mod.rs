@@ -1,0 +1,898 @@
+//! The GPU step plan ("graph replay" in wgpu): every buffer, pipeline and bind group of a policy's
+//! prefill and expert pass is created once; a tick re-encodes the same dispatch list into one
+//! compute pass and submits once. What changes per tick — the tokens' noise levels and the flow
+//! step's state (mode, tick, valid slots) — goes into fixed buffers through `queue.write_buffer`.
+//!
+//! The action buffer ping-pongs between two tensors (the flow step moves slots, so it cannot work
+//! in place): the plan holds the expert input and flow dispatches for both directions and shares
+//! everything in between. Dispatches depend on the prefix length P (attention extents,
+//! positions), so they are rebuilt when an observation's P differs from the last one; the action
+//! buffer survives that.
+
+use crate::error::{Error, Result};
+use crate::gpu::{DType, Gpu, Tensor};
+use crate::kernels::attention::{self, AttentionShape, View};
+use crate::kernels::flow::{self, FlowMode, FlowState, FlowStateBuffer, FlowStep, Noise};
+use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
+use crate::kernels::norm::{self, Modulation, Norm, NormKind, WeightMode};
+use crate::kernels::rope::{self, Rope, RopeTable};
+use crate::kernels::{embed, Dispatch, LevelTable};
+use crate::model::config::{Activation, NormStyle, PolicyConfig, StackConfig, TimeConditioning};
+use crate::model::weights::is_cross_layer;
+use crate::model::{norm_sites, HostWeights, TimeTables};
+use std::collections::HashMap;
+
+/// The policy's weights on the device: matrices in their stored precision (bf16 stays bf16),
+/// vectors in f32.
+pub struct GpuWeights {
+    map: HashMap<String, Tensor>,
+}
+
+impl GpuWeights {
+    pub fn upload(gpu: &Gpu, host: &HostWeights) -> Result<GpuWeights> {
+        let mut map = HashMap::new();
+        for (name, shape, stored) in host.entries() {
+            let data = host.get(&name);
+            let t = if shape.len() == 2 {
+                // f16 needs SHADER_F16; without it f32 holds the same values exactly.
+                let dt = match stored {
+                    DType::F16 if !gpu.caps.f16 => DType::F32,
+                    d => d,
+                };
+                gpu.upload_weight(data, &shape, dt)?
+            } else {
+                gpu.upload(data, &shape)?
+            };
+            map.insert(name, t);
+        }
+        Ok(GpuWeights { map })
+    }
+    fn get(&self, name: &str) -> &Tensor {
+        self.map
+            .get(name)
+            .unwrap_or_else(|| panic!("weight {name} was validated at load"))
+    }
+}
+
+fn glu(s: &StackConfig) -> Epilogue {
+    match s.activation {
+        Activation::GeluTanh => Epilogue::GeGlu,
+        Activation::Silu => Epilogue::SwiGlu,
+    }
+}
+
+fn weight_mode(s: &StackConfig) -> WeightMode {
+    match s.norm {
+        NormStyle::Gemma => WeightMode::OnePlus,
+        NormStyle::Llama => WeightMode::Plain,
+    }
+}
+
+/// Builds dispatches into a list, allocating their outputs.
+struct Builder<'g> {
+    gpu: &'g Gpu,
+    list: Vec<Dispatch>,
+}
+
+impl<'g> Builder<'g> {
+    fn lin(
+        &mut self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        epi: Epilogue,
+        rows: usize,
+    ) -> Result<Tensor> {
+        let out = self.gpu.zeros(&[x.shape[0], rows])?;
+        self.lin_into(x, None, w, bias, epi, None, None, &out)?;
+        Ok(out)
+    }
+    #[allow(clippy::too_many_arguments)]
+    fn lin_into(
+        &mut self,
+        x: &Tensor,
+        x_cols: Option<(usize, usize)>,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        epi: Epilogue,
+        gate: Option<LevelTable>,
+        level_bias: Option<LevelTable>,
+        out: &Tensor,
+    ) -> Result<()> {
+        let d = linear::linear(
+            self.gpu,
+            &Linear {
+                x,
+                w,
+                bias,
+                out,
+                epilogue: epi,
+                gate,
+                level_bias,
+                x_cols,
+            },
+            LinearPath::Auto,
+        )?;
+        self.list.push(d);
+        Ok(())
+    }
+    fn norm(
+        &mut self,
+        x: &Tensor,
+        wm: WeightMode,
+        weight: Option<&Tensor>,
+        modulation: Option<Modulation>,
+        eps: f32,
+    ) -> Result<Tensor> {
+        let out = self.gpu.zeros(&x.shape)?;
+        let d = norm::norm(
+            self.gpu,
+            &Norm {
+                x,
+                out: &out,
+                kind: NormKind::Rms,
+                weight_mode: wm,
+                weight,
+                bias: None,
+                modulation,
+                eps,
+            },
+        )?;
+        self.list.push(d);
+        Ok(out)
+    }
+    fn rope(
+        &mut self,
+        x: &Tensor,
+        positions: &Tensor,
+        table: &RopeTable,
+        n_heads: usize,
+    ) -> Result<()> {
+        let d = rope::rope(
+            self.gpu,
+            &Rope {
+                x,
+                positions,
+                table,
+                n_rows: x.shape[0],
+                head_dim: table.head_dim,
+                n_heads,
+                head_start: 0,
+                col_offset: 0,
+            },
+        )?;
+        self.list.push(d);
+        Ok(())
+    }
+    fn attention(&mut self, a: attention::Attention) -> Result<()> {
+        let d = attention::attention(self.gpu, &a)?;
+        self.list.push(d);
+        Ok(())
+    }
+}
+
+/// The prefix's per-layer K/V as the expert reads them: views into the VLM layer's packed QKV
+/// output (self/joint layers) or the expert's projections of them (cross layers).
+struct PrefixKv {
+    k: Tensor,
+    k_off: usize,
+    v: Tensor,
+    v_off: usize,
+    stride: usize,
+}
+
+/// The prefill: per observation, from token ids (and the state) to every expert layer's prefix K/V.
+struct Prefill {
+    len: usize,
+    ids: Tensor,
+    state_rows: Option<Tensor>,
+    dispatches: Vec<Dispatch>,
+    kv: Vec<PrefixKv>,
+    /// Kept alive with the dispatches that bind them.
+    _keep: Vec<Tensor>,
+}
+
+impl Prefill {
+    fn build(gpu: &Gpu, cfg: &PolicyConfig, w: &GpuWeights, p: usize) -> Result<Prefill> {
+        let s = &cfg.vlm;
+        let (width, hq, hkv, d) = (s.width, s.num_heads, s.num_kv_heads, s.head_dim);
+        let stride = (hq + 2 * hkv) * d;
+        let mut b = Builder {
+            gpu,
+            list: Vec::new(),
+        };
+        let mut keep = Vec::new();
+        let ids = gpu.upload_u32(&vec![0; p], &[p])?;
+        let h = gpu.zeros(&[p, width])?;
+        // Tokens ×√width; the state row's id is out of range, so the gather writes zeros there
+        // and the state projection then adds into that row alone.
+        b.list.push(embed::gather(
+            gpu,
+            &ids,
+            w.get("vlm.embed_tokens.weight"),
+            (width as f32).sqrt(),
+            &h,
+        )?);
+        let mut state_rows = None;
+        if cfg.state_token {
+            let rows = gpu.zeros(&[p, cfg.max_state_dim])?;
+            let mut tbl = vec![0.0; width];
+            tbl.extend(gpu.read(w.get("state_proj.bias"))?);
+            let table = gpu.upload(&tbl, &[2, width])?;
+            let lv: Vec<u32> = (0..p).map(|i| u32::from(i + 1 == p)).collect();
+            let levels = gpu.upload_u32(&lv, &[p])?;
+            let lb = LevelTable {
+                table: &table,
+                levels: &levels,
+                row_stride: width,
+                col_offset: 0,
+            };
+            b.lin_into(
+                &rows,
+                None,
+                w.get("state_proj.weight"),
+                None,
+                Epilogue::Residual,
+                None,
+                Some(lb),
+                &h,
+            )?;
+            keep.extend([table, levels]);
+            state_rows = Some(rows);
+        }
+        let positions = gpu.upload_u32(&(0..p as u32).collect::<Vec<_>>(), &[p])?;
+        let table = RopeTable::new(gpu, s.rope_theta, d, p.max(1))?;
+        let shape = AttentionShape {
+            n_heads: hq,
+            n_kv_heads: hkv,
+            head_dim: d,
+            prefix_len: p,
+            prefix_valid: p,
+            suffix_len: 0,
+            suffix_valid: 0,
+            block_len: 1,
+            suffix_block_base: 1,
+            prefix_tail_block1: cfg.state_token,
+            drop_suffix_keys: false,
+            queries_are_prefix: true,
+            scale: 1.0 / (d as f32).sqrt(),
+        };
+        let mut kv = Vec::new();
+        for i in 0..cfg.expert.depth {
+            let pre = format!("vlm.layers.{i}");
+            let x = b.norm(
+                &h,
+                weight_mode(s),
+                Some(w.get(&format!("{pre}.input_layernorm.weight"))),
+                None,
+                s.rms_norm_eps,
+            )?;
+            let qkv = b.lin(
+                &x,
+                w.get(&format!("{pre}.self_attn.qkv.weight")),
+                None,
+                Epilogue::None,
+                stride,
+            )?;
+            b.rope(&qkv, &positions, &table, hq + hkv)?;
+            if is_cross_layer(cfg, i) {
+                let ex = format!("expert.layers.{i}.self_attn");
+                let ck = gpu.zeros(&[p, hkv * d])?;
+                let cv = gpu.zeros(&[p, hkv * d])?;
+                b.lin_into(
+                    &qkv,
+                    Some((hq * d, hkv * d)),
+                    w.get(&format!("{ex}.k_proj.weight")),
+                    None,
+                    Epilogue::None,
+                    None,
+                    None,
+                    &ck,
+                )?;
+                b.lin_into(
+                    &qkv,
+                    Some(((hq + hkv) * d, hkv * d)),
+                    w.get(&format!("{ex}.v_proj.weight")),
+                    None,
+                    Epilogue::None,
+                    None,
+                    None,
+                    &cv,
+                )?;
+                kv.push(PrefixKv {
+                    k: ck,
+                    k_off: 0,
+                    v: cv,
+                    v_off: 0,
+                    stride: hkv * d,
+                });
+            } else {
+                kv.push(PrefixKv {
+                    k: qkv.clone(),
+                    k_off: hq * d,
+                    v: qkv.clone(),
+                    v_off: (hq + hkv) * d,
+                    stride,
+                });
+            }
+            if i + 1 < cfg.expert.depth {
+                let attn = gpu.zeros(&[p, hq * d])?;
+                let view = |off| View {
+                    tensor: &qkv,
+                    offset: off,
+                    stride,
+                };
+                b.attention(attention::Attention {
+                    q: view(0),
+                    prefix_k: Some(view(hq * d)),
+                    prefix_v: Some(view((hq + hkv) * d)),
+                    suffix_k: None,
+                    suffix_v: None,
+                    out: &attn,
+                    shape,
+                })?;
+                b.lin_into(
+                    &attn,
+                    None,
+                    w.get(&format!("{pre}.self_attn.o_proj.weight")),
+                    None,
+                    Epilogue::Residual,
+                    None,
+                    None,
+                    &h,
+                )?;
+                let x = b.norm(
+                    &h,
+                    weight_mode(s),
+                    Some(w.get(&format!("{pre}.post_attention_layernorm.weight"))),
+                    None,
+                    s.rms_norm_eps,
+                )?;
+                let m = b.lin(
+                    &x,
+                    w.get(&format!("{pre}.mlp.gate_up.weight")),
+                    None,
+                    glu(s),
+                    s.mlp_dim,
+                )?;
+                b.lin_into(
+                    &m,
+                    None,
+                    w.get(&format!("{pre}.mlp.down_proj.weight")),
+                    None,
+                    Epilogue::Residual,
+                    None,
+                    None,
+                    &h,
+                )?;
+            }
+        }
+        keep.extend([h, positions, table.cos_sin.clone()]);
+        Ok(Prefill {
+            len: p,
+            ids,
+            state_rows,
+            dispatches: b.list,
+            kv,
+            _keep: keep,
+        })
+    }
+}
+
+/// Which suffix mask and how many tokens: the streaming buffer or the isolated chunk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DecodeKind {
+    Streaming,
+    Isolated,
+}
+
+/// P-independent state of a decoder: the ping-pong action buffer, per-tick inputs, tables.
+struct Buffers {
+    tokens: usize,
+    n_slots: usize,
+    x: [Tensor; 2],
+    popped: Tensor,
+    levels: Tensor,
+    delta: Tensor,
+    noise: Tensor,
+    state: FlowStateBuffer,
+    norm_table: Option<Tensor>,
+    action_time_bias: Option<Tensor>,
+    site_stride: usize,
+    block_len: usize,
+    staging: wgpu::Buffer,
+}
+
+/// The expert pass + flow step dispatches for one prefix length.
+struct ExpertPass {
+    /// Expert input for the buffer in x[0] / x[1].
+    first: [Dispatch; 2],
+    middle: Vec<Dispatch>,
+    /// Flow step x[0]→x[1] / x[1]→x[0], with Philox or caller noise.
+    flow_philox: [Dispatch; 2],
+    flow_noise: [Dispatch; 2],
+    _keep: Vec<Tensor>,
+}
+
+/// A policy's decoder on the GPU: prefill + expert pass + flow step, replayed per tick.
+pub struct GpuDecoder {
+    kind: DecodeKind,
+    bufs: Buffers,
+    prefill: Option<Prefill>,
+    pass: Option<ExpertPass>,
+    cur: usize,
+}
+
+impl GpuDecoder {
+    pub fn new(
+        gpu: &Gpu,
+        cfg: &PolicyConfig,
+        host: &HostWeights,
+        kind: DecodeKind,
+    ) -> Result<GpuDecoder> {
+        let a = cfg.max_action_dim;
+        let (tokens, n_slots, t_levels, block_len, delta) = match kind {
+            DecodeKind::Streaming => {
+                let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
+                let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
+                (n * c, n, t, c, vec![1.0 / n as f32; n])
+            }
+            DecodeKind::Isolated => {
+                let (h, s) = (cfg.isolated.chunk_size, cfg.isolated.num_steps);
+                let t: Vec<f32> = (0..s).map(|i| (s - i) as f32 / s as f32).collect();
+                let block_len = match cfg.family {
+                    crate::model::config::Family::Pi05 => h,
+                    crate::model::config::Family::Smolvla => 1,
+                };
+                (h, 1, t, block_len, vec![1.0 / s as f32])
+            }
+        };
+        let tables = TimeTables::new(cfg, host, &t_levels);
+        let slot = tokens / n_slots * a;
+        let bytes = (slot * 4) as u64;
+        let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("popped readback"),
+            size: bytes.max(16).max((tokens * a * 4) as u64),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let n_levels = t_levels.len();
+        let bufs = Buffers {
+            tokens,
+            n_slots,
+            x: [gpu.zeros(&[tokens, a])?, gpu.zeros(&[tokens, a])?],
+            popped: gpu.zeros(&[tokens / n_slots, a])?,
+            levels: gpu.upload_u32(&vec![0; tokens], &[tokens])?,
+            delta: gpu.upload(&delta, &[n_slots])?,
+            noise: gpu.zeros(&[tokens / n_slots, a])?,
+            state: FlowStateBuffer::try_new(gpu, &FlowState::euler(0, 0, n_slots as u32))?,
+            norm_table: (tables.site_stride > 0)
+                .then(|| gpu.upload(&tables.norm, &[n_levels, tables.norm.len() / n_levels]))
+                .transpose()?,
+            action_time_bias: (!tables.action_time_bias.is_empty())
+                .then(|| gpu.upload(&tables.action_time_bias, &[n_levels, cfg.expert.width]))
+                .transpose()?,
+            site_stride: tables.site_stride,
+            block_len,
+            staging,
+        };
+        Ok(GpuDecoder {
+            kind,
+            bufs,
+            prefill: None,
+            pass: None,
+            cur: 0,
+        })
+    }
+
+    /// Writes the observation's ids (and state) and runs the prefill; rebuilds the dispatches
+    /// first when the prefix length changed.
+    pub fn observe(
+        &mut self,
+        gpu: &Gpu,
+        cfg: &PolicyConfig,
+        w: &GpuWeights,
+        tokens: &[u32],
+        state: &[f32],
+    ) -> Result<()> {
+        let p = tokens.len() + usize::from(cfg.state_token);
+        if self.prefill.as_ref().map(|pf| pf.len) != Some(p) {
+            let pf = Prefill::build(gpu, cfg, w, p)?;
+            self.pass = Some(self.build_pass(gpu, cfg, w, &pf)?);
+            self.prefill = Some(pf);
+        }
+        let pf = self.prefill.as_ref().expect("built above");
+        let mut ids = tokens.to_vec();
+        if cfg.state_token {
+            ids.push(u32::MAX); // out of range: the gather writes a zero row for the state token
+            let mut rows = vec![0.0; p * cfg.max_state_dim];
+            rows[(p - 1) * cfg.max_state_dim..].copy_from_slice(state);
+            gpu.write(pf.state_rows.as_ref().expect("state token"), &rows)?;
+        }
+        gpu.queue
+            .write_buffer(&pf.ids.buffer, 0, bytemuck::cast_slice(&ids));
+        let refs: Vec<&Dispatch> = pf.dispatches.iter().collect();
+        gpu.run(&refs)
+    }
+
+    fn build_pass(
+        &self,
+        gpu: &Gpu,
+        cfg: &PolicyConfig,
+        w: &GpuWeights,
+        pf: &Prefill,
+    ) -> Result<ExpertPass> {
+        let s = &cfg.expert;
+        let bufs = &self.bufs;
+        let (width, hq, hkv, d, t) = (
+            s.width,
+            s.num_heads,
+            s.num_kv_heads,
+            s.head_dim,
+            bufs.tokens,
+        );
+        let mut b = Builder {
+            gpu,
+            list: Vec::new(),
+        };
+        let mut keep = Vec::new();
+        let h = gpu.zeros(&[t, width])?;
+        let first = [0, 1].map(|i| {
+            linear::linear(
+                gpu,
+                &Linear {
+                    x: &bufs.x[i],
+                    w: w.get("action_in_proj.weight"),
+                    bias: Some(w.get("action_in_proj.bias")),
+                    out: &h,
+                    epilogue: Epilogue::None,
+                    gate: None,
+                    level_bias: None,
+                    x_cols: None,
+                },
+                LinearPath::Auto,
+            )
+        });
+        let [f0, f1] = first;
+        let first = [f0?, f1?];
+        let adarms = cfg.time_conditioning == TimeConditioning::AdaRms;
+        let hs = if adarms {
+            h.clone()
+        } else {
+            let atb = bufs.action_time_bias.as_ref().expect("smolvla table");
+            let lb = LevelTable {
+                table: atb,
+                levels: &bufs.levels,
+                row_stride: width,
+                col_offset: 0,
+            };
+            let h1 = gpu.zeros(&[t, width])?;
+            b.lin_into(
+                &h,
+                None,
+                w.get("action_time_mlp_in.action.weight"),
+                None,
+                Epilogue::Silu,
+                None,
+                Some(lb),
+                &h1,
+            )?;
+            let out = b.lin(
+                &h1,
+                w.get("action_time_mlp_out.weight"),
+                Some(w.get("action_time_mlp_out.bias")),
+                Epilogue::None,
+                width,
+            )?;
+            keep.push(h1);
+            out
+        };
+        let row_stride = norm_sites(cfg).len() * bufs.site_stride;
+        let modulation = |site: usize| {
+            bufs.norm_table.as_ref().map(|tbl| Modulation {
+                table: tbl,
+                levels: &bufs.levels,
+                row_stride,
+                scale_offset: site * bufs.site_stride,
+                shift_offset: site * bufs.site_stride + width,
+            })
+        };
+        let gate = |site: usize| {
+            bufs.norm_table.as_ref().map(|tbl| LevelTable {
+                table: tbl,
+                levels: &bufs.levels,
+                row_stride,
+                col_offset: site * bufs.site_stride + 2 * width,
+            })
+        };
+        let res = if adarms {
+            Epilogue::GatedResidual
+        } else {
+            Epilogue::Residual
+        };
+        let norm_w = |name: &str| {
+            if adarms {
+                (WeightMode::None, None)
+            } else {
+                (weight_mode(s), Some(w.get(&format!("{name}.weight"))))
+            }
+        };
+        let positions = gpu.upload_u32(
+            &(0..t as u32).map(|i| pf.len as u32 + i).collect::<Vec<_>>(),
+            &[t],
+        )?;
+        let cross_positions = gpu.upload_u32(&(0..t as u32).collect::<Vec<_>>(), &[t])?;
+        let table = RopeTable::new(gpu, s.rope_theta, d, pf.len + t)?;
+        let base = AttentionShape {
+            n_heads: hq,
+            n_kv_heads: hkv,
+            head_dim: d,
+            prefix_len: pf.len,
+            prefix_valid: pf.len,
+            suffix_len: t,
+            suffix_valid: t,
+            block_len: bufs.block_len,
+            suffix_block_base: if cfg.state_token { 2 } else { 1 },
+            prefix_tail_block1: cfg.state_token,
+            drop_suffix_keys: false,
+            queries_are_prefix: false,
+            scale: 1.0 / (d as f32).sqrt(),
+        };
+        let attn = gpu.zeros(&[t, hq * d])?;
+        for i in 0..s.depth {
+            let pre = format!("expert.layers.{i}");
+            let (wm, nw) = norm_w(&format!("{pre}.input_layernorm"));
+            let x = b.norm(&hs, wm, nw, modulation(2 * i), s.rms_norm_eps)?;
+            let kv = &pf.kv[i];
+            let pk = View {
+                tensor: &kv.k,
+                offset: kv.k_off,
+                stride: kv.stride,
+            };
+            let pv = View {
+                tensor: &kv.v,
+                offset: kv.v_off,
+                stride: kv.stride,
+            };
+            if is_cross_layer(cfg, i) {
+                let q = b.lin(
+                    &x,
+                    w.get(&format!("{pre}.self_attn.q_proj.weight")),
+                    None,
+                    Epilogue::None,
+                    hq * d,
+                )?;
+                b.rope(&q, &cross_positions, &table, hq)?;
+                let shape = AttentionShape {
+                    drop_suffix_keys: true,
+                    ..base
+                };
+                b.attention(attention::Attention {
+                    q: View {
+                        tensor: &q,
+                        offset: 0,
+                        stride: hq * d,
+                    },
+                    prefix_k: Some(pk),
+                    prefix_v: Some(pv),
+                    suffix_k: None,
+                    suffix_v: None,
+                    out: &attn,
+                    shape,
+                })?;
+                keep.push(q);
+            } else {
+                let stride = (hq + 2 * hkv) * d;
+                let qkv = b.lin(
+                    &x,
+                    w.get(&format!("{pre}.self_attn.qkv.weight")),
+                    None,
+                    Epilogue::None,
+                    stride,
+                )?;
+                b.rope(&qkv, &positions, &table, hq + hkv)?;
+                let view = |off| View {
+                    tensor: &qkv,
+                    offset: off,
+                    stride,
+                };
+                b.attention(attention::Attention {
+                    q: view(0),
+                    prefix_k: Some(pk),
+                    prefix_v: Some(pv),
+                    suffix_k: Some(view(hq * d)),
+                    suffix_v: Some(view((hq + hkv) * d)),
+                    out: &attn,
+                    shape: base,
+                })?;
+                keep.push(qkv);
+            }
+            b.lin_into(
+                &attn,
+                None,
+                w.get(&format!("{pre}.self_attn.o_proj.weight")),
+                None,
+                res,
+                gate(2 * i),
+                None,
+                &hs,
+            )?;
+            let (wm, nw) = norm_w(&format!("{pre}.post_attention_layernorm"));
+            let x = b.norm(&hs, wm, nw, modulation(2 * i + 1), s.rms_norm_eps)?;
+            let m = b.lin(
+                &x,
+                w.get(&format!("{pre}.mlp.gate_up.weight")),
+                None,
+                glu(s),
+                s.mlp_dim,
+            )?;
+            b.lin_into(
+                &m,
+                None,
+                w.get(&format!("{pre}.mlp.down_proj.weight")),
+                None,
+                res,
+                gate(2 * i + 1),
+                None,
+                &hs,
+            )?;
+        }
+        let (wm, nw) = norm_w("expert.norm");
+        let x = b.norm(&hs, wm, nw, modulation(2 * s.depth), s.rms_norm_eps)?;
+        let v = b.lin(
+            &x,
+            w.get("action_out_proj.weight"),
+            Some(w.get("action_out_proj.bias")),
+            Epilogue::None,
+            cfg.max_action_dim,
+        )?;
+        let flow = |from: usize, mode: FlowMode<&Tensor>| {
+            flow::flow_step(
+                gpu,
+                &FlowStep {
+                    x_in: &bufs.x[from],
+                    v: &v,
+                    delta: &bufs.delta,
+                    x_out: &bufs.x[1 - from],
+                    popped: Some(&bufs.popped),
+                    n_slots: bufs.n_slots,
+                    mode,
+                    state: &bufs.state,
+                },
+            )
+        };
+        let flow_philox = [
+            flow(0, FlowMode::Shift(Noise::Philox))?,
+            flow(1, FlowMode::Shift(Noise::Philox))?,
+        ];
+        let flow_noise = [
+            flow(0, FlowMode::Shift(Noise::Buffer(&bufs.noise)))?,
+            flow(1, FlowMode::Shift(Noise::Buffer(&bufs.noise)))?,
+        ];
+        keep.extend([
+            h,
+            hs,
+            positions,
+            cross_positions,
+            table.cos_sin.clone(),
+            attn,
+            v,
+        ]);
+        Ok(ExpertPass {
+            first,
+            middle: b.list,
+            flow_philox,
+            flow_noise,
+            _keep: keep,
+        })
+    }
+
+    /// Replaces the action buffer (`[tokens, max_action_dim]`).
+    pub fn set_buffer(&mut self, gpu: &Gpu, data: &[f32]) -> Result<()> {
+        gpu.write(&self.bufs.x[self.cur], data)
+    }
+
+    pub fn read_buffer(&self, gpu: &Gpu) -> Result<Vec<f32>> {
+        gpu.read(&self.bufs.x[self.cur])
+    }
+
+    /// Number of dispatches one tick encodes.
+    pub fn dispatches_per_tick(&self) -> usize {
+        self.pass.as_ref().map_or(0, |p| p.middle.len() + 2)
+    }
+
+    /// One tick: writes the levels and flow state, encodes the pass, submits once; when the
+    /// state pops, reads the popped chunk back (`out`, `[C · max_action_dim]`).
+    pub fn tick(
+        &mut self,
+        gpu: &Gpu,
+        levels: &[u32],
+        state: &FlowState,
+        noise: Option<&[f32]>,
+        out: Option<&mut [f32]>,
+    ) -> Result<()> {
+        let pass = self
+            .pass
+            .as_ref()
+            .ok_or_else(|| Error::Input("step() before the first observe()".into()))?;
+        debug_assert_eq!(levels.len(), self.bufs.tokens);
+        gpu.queue
+            .write_buffer(&self.bufs.levels.buffer, 0, bytemuck::cast_slice(levels));
+        self.bufs.state.write(gpu, state)?;
+        if let Some(n) = noise {
+            gpu.queue
+                .write_buffer(&self.bufs.noise.buffer, 0, bytemuck::cast_slice(n));
+        }
+        let flows = if noise.is_some() {
+            &pass.flow_noise
+        } else {
+            &pass.flow_philox
+        };
+        let bytes = self.bufs.popped.bytes();
+        let idx = gpu.scoped("tick", || {
+            let mut enc = gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("tick"),
+                });
+            {
+                let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+                pass.first[self.cur].encode(&mut cp);
+                for d in &pass.middle {
+                    d.encode(&mut cp);
+                }
+                flows[self.cur].encode(&mut cp);
+            }
+            if out.is_some() {
+                enc.copy_buffer_to_buffer(
+                    &self.bufs.popped.buffer,
+                    0,
+                    &self.bufs.staging,
+                    0,
+                    bytes,
+                );
+            }
+            gpu.queue.submit([enc.finish()])
+        })?;
+        self.cur = 1 - self.cur;
+        gpu.wait(idx)?;
+        if let Some(out) = out {
+            let slice = self.bufs.staging.slice(..bytes);
+            let (tx, rx) = std::sync::mpsc::channel();
+            slice.map_async(wgpu::MapMode::Read, move |r| {
+                let _ = tx.send(r);
+            });
+            gpu.device
+                .poll(wgpu::PollType::Wait {
+                    submission_index: None,
+                    timeout: None,
+                })
+                .map_err(|e| Error::Gpu {
+                    context: "readback".into(),
+                    message: e.to_string(),
+                })?;
+            rx.recv()
+                .map_err(|e| Error::Gpu {
+                    context: "readback".into(),
+                    message: e.to_string(),
+                })?
+                .map_err(|e| Error::Gpu {
+                    context: "readback".into(),
+                    message: e.to_string(),
+                })?;
+            {
+                let view = slice.get_mapped_range().map_err(|e| Error::Gpu {
+                    context: "readback".into(),
+                    message: format!("{e:?}"),
+                })?;
+                out.copy_from_slice(bytemuck::cast_slice(&view));
+            }
+            self.bufs.staging.unmap();
+        }
+        Ok(())
+    }
+
+    pub fn kind(&self) -> DecodeKind {
+        self.kind
+    }
+}
