@@ -11,7 +11,11 @@ use std::path::PathBuf;
 
 /// Every test runs on both backends: the CPU twins and the GPU step plan (lavapipe in CI).
 fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType, on_gpu: bool) -> Policy<'static> {
-    let dir = std::env::temp_dir().join(format!("flashvla-test-{name}-{}", std::process::id()));
+    // A directory per call: tests run in parallel, and rewriting a file another test has mapped
+    // would pull the pages from under it.
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = std::env::temp_dir().join(format!("flashvla-test-{name}-{}-{k}", std::process::id()));
     write_random(&dir, cfg, 42, dtype).unwrap();
     if on_gpu {
         Policy::load_on(common::gpu(), &dir).unwrap()
