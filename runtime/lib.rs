@@ -11,6 +11,7 @@
 //! be encoded any number of times. That is what makes a replayed per-tick step plan possible: wgpu
 //! has no reusable command buffers, so the plan keeps its dispatches and re-encodes them each tick.
 
+pub mod bench;
 pub mod check;
 pub mod error;
 pub mod gpu;

@@ -33,6 +33,8 @@ enum Command {
     Run(RunArgs),
     /// Regenerate the demo checkpoint (deterministic random weights).
     MakeDemo(DemoArgs),
+    /// Streaming vs isolated action decoding, tick latency, host encode+submit, in one run.
+    Bench(BenchArgs),
 }
 
 fn main() -> ExitCode {
@@ -42,6 +44,7 @@ fn main() -> ExitCode {
         Command::Check => check(),
         Command::Run(a) => run(a),
         Command::MakeDemo(a) => make_demo(a),
+        Command::Bench(a) => bench(a),
     };
     match result {
         Ok(code) => code,
@@ -315,5 +318,81 @@ fn make_demo(a: DemoArgs) -> flashvla::Result<ExitCode> {
     let cfg = flashvla::model::demo::smolvla_flashvla_tiny();
     flashvla::model::demo::write_random(&a.out, &cfg, a.seed, flashvla::DType::F32)?;
     println!("wrote {} (seed {})", a.out.display(), a.seed);
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+struct BenchArgs {
+    /// A random-weight policy at real expert dimensions: smolvla-expert or pi05-expert.
+    #[arg(long, conflicts_with = "model")]
+    preset: Option<String>,
+    /// A checkpoint directory instead of a preset (default: the demo policy).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
+    backend: BackendArg,
+    /// Steady streaming ticks to time.
+    #[arg(long, default_value_t = 10)]
+    ticks: usize,
+    /// Isolated decodes to time.
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
+    let gpu_holder;
+    let gpu = match a.backend {
+        BackendArg::Gpu => {
+            gpu_holder = Gpu::from_env()?;
+            Some(&gpu_holder)
+        }
+        BackendArg::Cpu => None,
+    };
+    let (name, policy) = match &a.preset {
+        Some(p) => match flashvla::bench::preset_policy(gpu, p)? {
+            Some(pol) => (p.clone(), pol),
+            None => {
+                return Err(flashvla::Error::Input(format!(
+                    "unknown preset {p:?}; presets: {}",
+                    flashvla::bench::PRESETS.join(", ")
+                )))
+            }
+        },
+        None => {
+            let dir = a.model.clone().unwrap_or_else(demo_dir);
+            let pol = match gpu {
+                Some(g) => Policy::load_on(g, &dir)?,
+                None => Policy::load(&dir)?,
+            };
+            (dir.display().to_string(), pol)
+        }
+    };
+    let adapter = gpu
+        .map(|g| g.describe())
+        .unwrap_or_else(|| "cpu twins".into());
+    let r = flashvla::bench::run(&policy, &adapter, a.ticks, a.reps)?;
+    if a.json {
+        println!("{}", serde_json::json!({ "policy": name, "report": r }));
+    } else {
+        println!("policy {name} on {adapter}");
+        println!(
+            "  prefix {} tokens; streaming {} tokens per tick vs isolated {} tokens x {} steps",
+            r.prefix_tokens, r.stream_tokens, r.isolated_tokens, r.isolated_steps
+        );
+        println!(
+            "  action decoding: streaming {:.2} ms per tick, isolated {:.2} ms per chunk -> {:.1}x",
+            r.streaming_decode_ms, r.isolated_decode_ms, r.speedup
+        );
+        println!(
+            "  end-to-end tick (prefill + decode): {:.2} ms (prefill {:.2} ms)",
+            r.tick_ms, r.prefill_ms
+        );
+        println!(
+            "  host encode+submit per tick: {:.1} us for {} dispatches ({:.2} us per dispatch), {} submit per tick",
+            r.encode_submit_us, r.dispatches_per_tick, r.encode_submit_us_per_dispatch, r.submits_per_tick
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -44,6 +44,37 @@ impl HostWeights {
         Ok(w)
     }
 
+    /// Weights from in-memory tensors (e.g. random ones for benchmarks), each rounded to and
+    /// recorded as `stored`, exactly as if read from a checkpoint holding that dtype.
+    pub fn from_tensors(
+        cfg: &PolicyConfig,
+        tensors: std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+        stored: DType,
+    ) -> Result<HostWeights> {
+        let mut map = HashMap::new();
+        for (name, shape) in weights::schema(cfg) {
+            let (s, mut data) = tensors
+                .get(&name)
+                .cloned()
+                .ok_or_else(|| Error::Input(format!("missing tensor {name}")))?;
+            if s != shape {
+                return Err(Error::Input(format!("{name} is {s:?}, expected {shape:?}")));
+            }
+            data.iter_mut().for_each(|v| *v = stored.round(*v));
+            map.insert(
+                name,
+                HostTensor {
+                    shape,
+                    data,
+                    stored,
+                },
+            );
+        }
+        let mut w = HostWeights { map };
+        w.pack(cfg);
+        Ok(w)
+    }
+
     fn pack(&mut self, cfg: &PolicyConfig) {
         let cat = |m: &HashMap<String, HostTensor>, names: &[String]| -> HostTensor {
             let rows: usize = names.iter().map(|n| m[n].shape[0]).sum();

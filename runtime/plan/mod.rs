@@ -421,6 +421,8 @@ pub struct GpuDecoder {
     prefill: Option<Prefill>,
     pass: Option<ExpertPass>,
     cur: usize,
+    /// Host time of the last tick's encode + submit.
+    pub last_encode_submit: std::time::Duration,
 }
 
 impl GpuDecoder {
@@ -482,6 +484,7 @@ impl GpuDecoder {
             prefill: None,
             pass: None,
             cur: 0,
+            last_encode_submit: Default::default(),
         })
     }
 
@@ -829,7 +832,8 @@ impl GpuDecoder {
             &pass.flow_philox
         };
         let bytes = self.bufs.popped.bytes();
-        let idx = gpu.scoped("tick", || {
+        let (idx, encode_submit) = gpu.scoped("tick", || {
+            let started = std::time::Instant::now();
             let mut enc = gpu
                 .device
                 .create_command_encoder(&wgpu::CommandEncoderDescriptor {
@@ -852,8 +856,10 @@ impl GpuDecoder {
                     bytes,
                 );
             }
-            gpu.queue.submit([enc.finish()])
+            let idx = gpu.queue.submit([enc.finish()]);
+            (idx, started.elapsed())
         })?;
+        self.last_encode_submit = encode_submit;
         self.cur = 1 - self.cur;
         gpu.wait(idx)?;
         if let Some(out) = out {

@@ -19,6 +19,7 @@ use crate::model::weights::Checkpoint;
 use crate::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
 use crate::plan::{DecodeKind, GpuDecoder, GpuWeights};
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 /// Un-normalised actions, `[chunk][action_dim]`.
 pub type Chunk = Vec<Vec<f32>>;
@@ -71,6 +72,24 @@ impl Policy<'static> {
 }
 
 impl<'g> Policy<'g> {
+    /// A policy from weights already in memory, on `gpu` or (None) on the CPU twins.
+    pub fn from_weights(
+        gpu: Option<&'g Gpu>,
+        config: PolicyConfig,
+        weights: HostWeights,
+    ) -> Result<Policy<'g>> {
+        config.validate()?;
+        let gpu = match gpu {
+            Some(g) => Some((g, GpuWeights::upload(g, &weights)?)),
+            None => None,
+        };
+        Ok(Policy {
+            config,
+            weights,
+            gpu,
+        })
+    }
+
     /// Loads `dir` onto `gpu`: weights uploaded once, matrices in their stored precision.
     pub fn load_on(gpu: &'g Gpu, dir: impl AsRef<Path>) -> Result<Policy<'g>> {
         let ck = Checkpoint::open(dir)?;
@@ -157,7 +176,12 @@ impl<'g> Policy<'g> {
             )?),
             None => None,
         };
-        Ok(IsolatedDecoder { policy: self, gpu })
+        Ok(IsolatedDecoder {
+            policy: self,
+            gpu,
+            last_prefill: Duration::ZERO,
+            last_decode: Duration::ZERO,
+        })
     }
 }
 
@@ -165,6 +189,9 @@ impl<'g> Policy<'g> {
 pub struct IsolatedDecoder<'p, 'g> {
     policy: &'p Policy<'g>,
     gpu: Option<GpuDecoder>,
+    /// Phases of the last `decode`: the prefill, and the S denoising steps (action decoding).
+    pub last_prefill: Duration,
+    pub last_decode: Duration,
 }
 
 impl IsolatedDecoder<'_, '_> {
@@ -187,8 +214,11 @@ impl IsolatedDecoder<'_, '_> {
         let x = match (&mut self.gpu, &p.gpu) {
             (Some(dec), Some((gpu, gw))) => {
                 dec.set_buffer(gpu, &x0)?;
+                let t0 = Instant::now();
                 dec.observe(gpu, cfg, gw, &obs.tokens, &state)?;
+                self.last_prefill = t0.elapsed();
                 let levels: Vec<Vec<u32>> = (0..steps).map(|s| vec![s as u32; h]).collect();
+                let t1 = Instant::now();
                 for (s, lv) in levels.iter().enumerate() {
                     dec.tick(
                         gpu,
@@ -198,11 +228,16 @@ impl IsolatedDecoder<'_, '_> {
                         None,
                     )?;
                 }
-                dec.read_buffer(gpu)?
+                let x = dec.read_buffer(gpu)?;
+                self.last_decode = t1.elapsed();
+                x
             }
             _ => {
                 let mut x = x0;
+                let t0 = Instant::now();
                 let prefix = reference::prefill(cfg, &p.weights, &obs.tokens, &state);
+                self.last_prefill = t0.elapsed();
+                let t1 = Instant::now();
                 let t: Vec<f32> = (0..steps)
                     .map(|s| (steps - s) as f32 / steps as f32)
                     .collect();
@@ -223,6 +258,7 @@ impl IsolatedDecoder<'_, '_> {
                         *xi -= dt * vi;
                     }
                 }
+                self.last_decode = t1.elapsed();
                 x
             }
         };
@@ -414,6 +450,14 @@ impl Streamer<'_, '_> {
             (Engine::Gpu(dec), Some((gpu, _))) => dec.read_buffer(gpu),
             (Engine::Cpu { buffer, .. }, _) => Ok(buffer.clone()),
             _ => unreachable!("the engine follows the policy's backend"),
+        }
+    }
+
+    /// Host time the last tick spent encoding its pass and submitting it (GPU backend).
+    pub fn last_encode_submit(&self) -> Option<Duration> {
+        match &self.engine {
+            Engine::Gpu(dec) => Some(dec.last_encode_submit),
+            Engine::Cpu { .. } => None,
         }
     }
 

@@ -1,0 +1,253 @@
+//! `flashvla bench`: streaming vs isolated action decoding on one policy, measured in one run.
+//!
+//! Presets are random-weight policies at the real action experts' dimensions (the VLM in front of
+//! them is shrunk: only its per-layer K/V width must match, and prefill is not action decoding).
+
+use crate::error::Result;
+use crate::model::config::*;
+use crate::model::demo::random_tensors;
+use crate::model::{HostWeights, Observation};
+use crate::stream::{Policy, StreamOptions};
+use crate::DType;
+use std::time::{Duration, Instant};
+
+fn stack(
+    width: usize,
+    depth: usize,
+    heads: usize,
+    kv: usize,
+    head_dim: usize,
+    mlp: usize,
+    act: Activation,
+    norm: NormStyle,
+    eps: f32,
+    theta: f32,
+) -> StackConfig {
+    StackConfig {
+        width,
+        depth,
+        num_heads: heads,
+        num_kv_heads: kv,
+        head_dim,
+        mlp_dim: mlp,
+        activation: act,
+        norm,
+        rms_norm_eps: eps,
+        rope_theta: theta,
+    }
+}
+
+fn identity_stats() -> NormStats {
+    NormStats {
+        mode: NormMode::Identity,
+        mean: vec![],
+        std: vec![],
+        q01: vec![],
+        q99: vec![],
+    }
+}
+
+pub const PRESETS: [&str; 2] = ["smolvla-expert", "pi05-expert"];
+
+/// The preset's config: streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
+pub fn preset(name: &str) -> Option<PolicyConfig> {
+    let (family, vlm, expert, coupling, tc, state_token, vocab) = match name {
+        // SmolVLA: expert 720 wide, 16 layers, 15/5 heads of 64, MLP 2048, cross-attention every
+        // other layer; a VLM with the same K/V width (5 × 64).
+        "smolvla-expert" => (
+            Family::Smolvla,
+            stack(
+                320,
+                16,
+                5,
+                5,
+                64,
+                640,
+                Activation::Silu,
+                NormStyle::Llama,
+                1e-5,
+                100_000.0,
+            ),
+            stack(
+                720,
+                16,
+                15,
+                5,
+                64,
+                2048,
+                Activation::Silu,
+                NormStyle::Llama,
+                1e-5,
+                100_000.0,
+            ),
+            Coupling::Cross {
+                self_attn_every_n: 2,
+            },
+            TimeConditioning::ConcatFilm,
+            true,
+            512,
+        ),
+        // π0.5: expert 1024 wide, 18 layers, 8/1 heads of 256, MLP 4096, adaRMS.
+        "pi05-expert" => (
+            Family::Pi05,
+            stack(
+                256,
+                18,
+                1,
+                1,
+                256,
+                512,
+                Activation::GeluTanh,
+                NormStyle::Gemma,
+                1e-6,
+                10_000.0,
+            ),
+            stack(
+                1024,
+                18,
+                8,
+                1,
+                256,
+                4096,
+                Activation::GeluTanh,
+                NormStyle::Gemma,
+                1e-6,
+                10_000.0,
+            ),
+            Coupling::Joint,
+            TimeConditioning::AdaRms,
+            false,
+            512,
+        ),
+        _ => return None,
+    };
+    Some(PolicyConfig {
+        family,
+        vlm,
+        vocab_size: vocab,
+        expert,
+        coupling,
+        time_conditioning: tc,
+        action_dim: 7,
+        state_dim: 8,
+        max_action_dim: 32,
+        max_state_dim: 32,
+        state_token,
+        streaming: true,
+        stream: StreamConfig {
+            chunk_size: 10,
+            num_slots: 4,
+        },
+        isolated: IsolatedConfig {
+            chunk_size: 50,
+            num_steps: 10,
+        },
+        cold_start: ColdStartHold::ZeroDelta,
+        action_norm: identity_stats(),
+        state_norm: identity_stats(),
+        min_period: 4e-3,
+        max_period: 4.0,
+    })
+}
+
+/// A preset policy with bf16 random weights.
+pub fn preset_policy<'g>(gpu: Option<&'g crate::Gpu>, name: &str) -> Result<Option<Policy<'g>>> {
+    let Some(cfg) = preset(name) else {
+        return Ok(None);
+    };
+    let w = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 1), DType::Bf16)?;
+    Policy::from_weights(gpu, cfg, w).map(Some)
+}
+
+/// Everything `flashvla bench` reports, from one run.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BenchReport {
+    pub backend: String,
+    pub adapter: String,
+    pub prefix_tokens: usize,
+    pub stream_tokens: usize,
+    pub isolated_tokens: usize,
+    pub isolated_steps: usize,
+    /// Median action-decoding latency of one steady streaming tick (expert pass, flow step, readback).
+    pub streaming_decode_ms: f64,
+    /// Median action-decoding latency of one isolated chunk (S expert passes, no prefill).
+    pub isolated_decode_ms: f64,
+    pub speedup: f64,
+    /// Median observe + steady tick.
+    pub tick_ms: f64,
+    pub prefill_ms: f64,
+    /// Median host encode + submit per tick, and per dispatch.
+    pub encode_submit_us: f64,
+    pub encode_submit_us_per_dispatch: f64,
+    pub dispatches_per_tick: usize,
+    pub submits_per_tick: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+/// Runs `ticks` steady streaming ticks and `reps` isolated decodes on `policy`.
+pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<BenchReport> {
+    let cfg = &policy.config;
+    let obs = Observation {
+        tokens: (0..15u32).map(|i| i % cfg.vocab_size as u32).collect(),
+        state: vec![0.1; cfg.state_dim],
+    };
+    let mut s = policy.streamer(StreamOptions { seed: 1 })?;
+    s.observe(&obs)?;
+    while s.is_cold() {
+        s.step()?;
+    }
+    s.step()?; // warm-up
+    let (mut decode, mut tick, mut prefill, mut enc) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..ticks.max(1) {
+        let t0 = Instant::now();
+        s.observe(&obs)?;
+        let t1 = Instant::now();
+        s.step()?;
+        let t2 = Instant::now();
+        prefill.push((t1 - t0).as_secs_f64() * 1e3);
+        decode.push((t2 - t1).as_secs_f64() * 1e3);
+        tick.push((t2 - t0).as_secs_f64() * 1e3);
+        enc.push(
+            s.last_encode_submit()
+                .unwrap_or(Duration::ZERO)
+                .as_secs_f64()
+                * 1e6,
+        );
+    }
+    let mut iso = policy.isolated_decoder()?;
+    iso.decode(&obs, None, 0)?; // warm-up
+    let mut iso_ms = Vec::new();
+    for r in 0..reps.max(1) {
+        iso.decode(&obs, None, r as u64)?;
+        iso_ms.push(iso.last_decode.as_secs_f64() * 1e3);
+    }
+    let (sd, id) = (median(decode), median(iso_ms));
+    let dispatches = s.dispatches_per_tick();
+    let enc_us = median(enc);
+    Ok(BenchReport {
+        backend: policy.backend().into(),
+        adapter: adapter.into(),
+        prefix_tokens: obs.tokens.len() + usize::from(cfg.state_token),
+        stream_tokens: cfg.stream.num_slots * cfg.stream.chunk_size,
+        isolated_tokens: cfg.isolated.chunk_size,
+        isolated_steps: cfg.isolated.num_steps,
+        streaming_decode_ms: sd,
+        isolated_decode_ms: id,
+        speedup: id / sd,
+        tick_ms: median(tick),
+        prefill_ms: median(prefill),
+        encode_submit_us: enc_us,
+        encode_submit_us_per_dispatch: if dispatches > 0 {
+            enc_us / dispatches as f64
+        } else {
+            f64::NAN
+        },
+        dispatches_per_tick: dispatches,
+        submits_per_tick: usize::from(dispatches > 0),
+    })
+}
