@@ -179,6 +179,9 @@ pub struct BenchReport {
     /// Median host encode + submit per tick, and per dispatch.
     pub encode_submit_us: f64,
     pub encode_submit_us_per_dispatch: f64,
+    /// The same without the submit (encoding alone).
+    pub encode_us: f64,
+    pub encode_us_per_dispatch: f64,
     pub dispatches_per_tick: usize,
     pub submits_per_tick: usize,
 }
@@ -201,8 +204,8 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         s.step()?;
     }
     s.step()?; // warm-up
-    let (mut decode, mut tick, mut prefill, mut enc) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut decode, mut tick, mut prefill) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut enc, mut enc_only) = (Vec::new(), Vec::new());
     for _ in 0..ticks.max(1) {
         let t0 = Instant::now();
         s.observe(&obs)?;
@@ -212,12 +215,11 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         prefill.push((t1 - t0).as_secs_f64() * 1e3);
         decode.push((t2 - t1).as_secs_f64() * 1e3);
         tick.push((t2 - t0).as_secs_f64() * 1e3);
-        enc.push(
-            s.last_encode_submit()
-                .unwrap_or(Duration::ZERO)
-                .as_secs_f64()
-                * 1e6,
-        );
+        let (e, es) = s
+            .last_encode_submit()
+            .unwrap_or((Duration::ZERO, Duration::ZERO));
+        enc_only.push(e.as_secs_f64() * 1e6);
+        enc.push(es.as_secs_f64() * 1e6);
     }
     let mut iso = policy.isolated_decoder()?;
     iso.decode(&obs, None, 0)?; // warm-up
@@ -229,6 +231,7 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     let (sd, id) = (median(decode), median(iso_ms));
     let dispatches = s.dispatches_per_tick();
     let enc_us = median(enc);
+    let enc_only_us = median(enc_only);
     Ok(BenchReport {
         backend: policy.backend().into(),
         adapter: adapter.into(),
@@ -244,6 +247,12 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         encode_submit_us: enc_us,
         encode_submit_us_per_dispatch: if dispatches > 0 {
             enc_us / dispatches as f64
+        } else {
+            f64::NAN
+        },
+        encode_us: enc_only_us,
+        encode_us_per_dispatch: if dispatches > 0 {
+            enc_only_us / dispatches as f64
         } else {
             f64::NAN
         },

@@ -39,7 +39,14 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command.unwrap_or(Command::Check) {
+    // No subcommand: the main job, streaming the shipped demo policy.
+    let command =
+        cli.command
+            .unwrap_or_else(|| match Cli::parse_from(["flashvla", "run"]).command {
+                Some(c) => c,
+                None => unreachable!("`run` parses"),
+            });
+    let result = match command {
         Command::Info => info(),
         Command::Check => check(),
         Command::Run(a) => run(a),
@@ -392,6 +399,10 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
         println!(
             "  host encode+submit per tick: {:.1} us for {} dispatches ({:.2} us per dispatch), {} submit per tick",
             r.encode_submit_us, r.dispatches_per_tick, r.encode_submit_us_per_dispatch, r.submits_per_tick
+        );
+        println!(
+            "  of which encoding: {:.1} us ({:.2} us per dispatch)",
+            r.encode_us, r.encode_us_per_dispatch
         );
     }
     Ok(ExitCode::SUCCESS)

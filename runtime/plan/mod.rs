@@ -421,7 +421,8 @@ pub struct GpuDecoder {
     prefill: Option<Prefill>,
     pass: Option<ExpertPass>,
     cur: usize,
-    /// Host time of the last tick's encode + submit.
+    /// Host time of the last tick's encoding alone, and of encoding + submit.
+    pub last_encode: std::time::Duration,
     pub last_encode_submit: std::time::Duration,
 }
 
@@ -484,6 +485,7 @@ impl GpuDecoder {
             prefill: None,
             pass: None,
             cur: 0,
+            last_encode: Default::default(),
             last_encode_submit: Default::default(),
         })
     }
@@ -856,10 +858,12 @@ impl GpuDecoder {
                     bytes,
                 );
             }
-            let idx = gpu.queue.submit([enc.finish()]);
-            (idx, started.elapsed())
+            let cmd = enc.finish();
+            let encoded = started.elapsed();
+            let idx = gpu.queue.submit([cmd]);
+            (idx, (encoded, started.elapsed()))
         })?;
-        self.last_encode_submit = encode_submit;
+        (self.last_encode, self.last_encode_submit) = encode_submit;
         self.cur = 1 - self.cur;
         gpu.wait(idx)?;
         if let Some(out) = out {

@@ -139,6 +139,9 @@ impl<'g> Policy<'g> {
             raw_state: Vec::new(),
             next_noise: None,
             popped,
+            level_patterns: (1..=n)
+                .map(|real| level_pattern(n, self.config.stream.chunk_size, real))
+                .collect(),
         };
         s.reset()?;
         Ok(s)
@@ -266,6 +269,16 @@ impl IsolatedDecoder<'_, '_> {
     }
 }
 
+/// The noise level of each of the `n · c` buffer tokens when the first `real` slots are real.
+fn level_pattern(n: usize, c: usize, real: usize) -> Vec<u32> {
+    (0..n * c)
+        .map(|tok| {
+            let slot = tok / c;
+            (if slot < real { n - real + slot } else { n - 1 }) as u32
+        })
+        .collect()
+}
+
 fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     if n.len() != len {
         return Err(Error::Input(format!(
@@ -300,6 +313,10 @@ pub struct Streamer<'p, 'g> {
     next_noise: Option<Vec<f32>>,
     /// Readback target for the popped chunk (reused every tick).
     popped: Vec<f32>,
+    /// Token → noise-level index with `r` real slots, at index r − 1: slot i of r sits at
+    /// t = (n − r + 1 + i)/n, i.e. level n − r + i; padding slots take the last level (chunk-wise
+    /// causal attention keeps them from every real token, and the flow step zeroes them).
+    level_patterns: Vec<Vec<u32>>,
 }
 
 impl Streamer<'_, '_> {
@@ -360,23 +377,36 @@ impl Streamer<'_, '_> {
 
     /// One tick: an expert pass over the whole buffer and a flow step.
     pub fn step(&mut self) -> Result<Step> {
+        let cfg = &self.policy.config;
+        let mut out = vec![0.0; cfg.stream.chunk_size * cfg.action_dim];
+        let chunk = self.step_into(&mut out)?;
+        let rows = out.chunks(cfg.action_dim).map(<[f32]>::to_vec).collect();
+        Ok(if chunk {
+            Step::Chunk(rows)
+        } else {
+            Step::Hold(rows)
+        })
+    }
+
+    /// [`Streamer::step`] into a caller's `[C · action_dim]` buffer (un-normalised actions):
+    /// returns `true` for an executable chunk, `false` for the cold-start hold. On the GPU backend
+    /// this is the allocation-light path a control loop calls every tick.
+    pub fn step_into(&mut self, out: &mut [f32]) -> Result<bool> {
         if !self.observed {
             return Err(Error::Input("step() before the first observe()".into()));
         }
         let p = self.policy;
         let cfg = &p.config;
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
+        if out.len() != c * cfg.action_dim {
+            return Err(Error::Input(format!(
+                "step output holds {} values, expected {}",
+                out.len(),
+                c * cfg.action_dim
+            )));
+        }
         let cold = self.is_cold();
         let real = if cold { self.ticks as usize + 1 } else { n };
-        // Slot i of `real` sits at t = (n − real + 1 + i)/n, i.e. level n − real + i; padding slots
-        // take the last level (chunk-wise causal attention keeps them from every real token, and
-        // the flow step zeroes them).
-        let levels: Vec<u32> = (0..n * c)
-            .map(|tok| {
-                let slot = tok / c;
-                (if slot < real { n - real + slot } else { n - 1 }) as u32
-            })
-            .collect();
         let tick = self.ticks + 1;
         let state = if cold {
             FlowState::cold(self.seed, tick, real as u32)
@@ -384,11 +414,12 @@ impl Streamer<'_, '_> {
             FlowState::steady(self.seed, tick, n as u32)
         };
         let noise = self.next_noise.take();
+        let levels = &self.level_patterns[real - 1];
         match (&mut self.engine, &p.gpu) {
             (Engine::Gpu(dec), Some((gpu, _))) => {
                 dec.tick(
                     gpu,
-                    &levels,
+                    levels,
                     &state,
                     noise.as_deref(),
                     (!cold).then_some(&mut self.popped[..]),
@@ -404,7 +435,7 @@ impl Streamer<'_, '_> {
             ) => {
                 let prefix = prefix.as_ref().expect("observed");
                 let spec = SuffixSpec {
-                    levels,
+                    levels: levels.clone(),
                     block_len: c,
                     suffix_valid: n * c,
                 };
@@ -423,25 +454,27 @@ impl Streamer<'_, '_> {
             _ => unreachable!("the engine follows the policy's backend"),
         }
         self.ticks += 1;
-        if cold {
-            Ok(Step::Hold(self.hold_chunk()))
-        } else {
-            Ok(Step::Chunk(p.un_normalize(&self.popped)))
+        let (a, dim) = (cfg.max_action_dim, cfg.action_dim);
+        for (row, o) in out.chunks_mut(dim).enumerate() {
+            for (i, v) in o.iter_mut().enumerate() {
+                *v = if cold {
+                    self.hold_value(i)
+                } else {
+                    cfg.action_norm.unnormalize(i, self.popped[row * a + i])
+                };
+            }
         }
+        Ok(!cold)
     }
 
-    /// The hold action (un-normalised), repeated for a chunk.
-    fn hold_chunk(&self) -> Chunk {
-        let cfg = &self.policy.config;
-        let action: Vec<f32> = match cfg.cold_start {
+    /// Dim `i` of the hold action (un-normalised).
+    fn hold_value(&self, i: usize) -> f32 {
+        match self.policy.config.cold_start {
             // The normalised action that un-normalises to zero is, un-normalised, zero.
-            ColdStartHold::ZeroDelta => vec![0.0; cfg.action_dim],
+            ColdStartHold::ZeroDelta => 0.0,
             // The state mapped into action space (its first action_dim dims, in raw units).
-            ColdStartHold::CurrentState => (0..cfg.action_dim)
-                .map(|i| self.raw_state.get(i).copied().unwrap_or(0.0))
-                .collect(),
-        };
-        vec![action; cfg.stream.chunk_size]
+            ColdStartHold::CurrentState => self.raw_state.get(i).copied().unwrap_or(0.0),
+        }
     }
 
     /// The raw buffer (normalised actions, `[N·C, max_action_dim]`), for tests and inspection.
@@ -453,10 +486,10 @@ impl Streamer<'_, '_> {
         }
     }
 
-    /// Host time the last tick spent encoding its pass and submitting it (GPU backend).
-    pub fn last_encode_submit(&self) -> Option<Duration> {
+    /// Host time the last tick spent encoding its pass, and encoding + submitting it (GPU backend).
+    pub fn last_encode_submit(&self) -> Option<(Duration, Duration)> {
         match &self.engine {
-            Engine::Gpu(dec) => Some(dec.last_encode_submit),
+            Engine::Gpu(dec) => Some((dec.last_encode, dec.last_encode_submit)),
             Engine::Cpu { .. } => None,
         }
     }
