@@ -5,37 +5,11 @@
 
 use crate::error::Result;
 use crate::model::config::*;
-use crate::model::demo::random_tensors;
+use crate::model::demo::{random_tensors, stack};
 use crate::model::{HostWeights, Observation};
 use crate::stream::{Policy, StreamOptions};
 use crate::DType;
 use std::time::{Duration, Instant};
-
-fn stack(
-    width: usize,
-    depth: usize,
-    heads: usize,
-    kv: usize,
-    head_dim: usize,
-    mlp: usize,
-    act: Activation,
-    norm: NormStyle,
-    eps: f32,
-    theta: f32,
-) -> StackConfig {
-    StackConfig {
-        width,
-        depth,
-        num_heads: heads,
-        num_kv_heads: kv,
-        head_dim,
-        mlp_dim: mlp,
-        activation: act,
-        norm,
-        rms_norm_eps: eps,
-        rope_theta: theta,
-    }
-}
 
 fn identity_stats() -> NormStats {
     NormStats {

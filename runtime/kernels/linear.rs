@@ -162,20 +162,6 @@ pub fn choose_path(m: usize, is_cpu_adapter: bool) -> LinearPath {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn auto_path_choice() {
-        assert_eq!(choose_path(1, false), LinearPath::SmallM);
-        assert_eq!(choose_path(8, false), LinearPath::SmallM);
-        assert_eq!(choose_path(9, false), LinearPath::Tiled);
-        assert_eq!(choose_path(1, true), LinearPath::Tiled);
-        assert_eq!(choose_path(50, true), LinearPath::Tiled);
-    }
-}
-
 /// Validates `a` and builds the dispatch.
 pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let x = a.x;
@@ -392,5 +378,19 @@ pub fn linear_ref(
                 Epilogue::GatedResidual => *o + gate.expect("gate table").at(r, c) * y,
             };
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_path_choice() {
+        assert_eq!(choose_path(1, false), LinearPath::SmallM);
+        assert_eq!(choose_path(8, false), LinearPath::SmallM);
+        assert_eq!(choose_path(9, false), LinearPath::Tiled);
+        assert_eq!(choose_path(1, true), LinearPath::Tiled);
+        assert_eq!(choose_path(50, true), LinearPath::Tiled);
     }
 }

@@ -442,6 +442,26 @@ impl LevelTableCpu<'_> {
     }
 }
 
+/// Every (name, preprocessed WGSL) variant the launchers can produce, for validation.
+pub fn all_variants() -> Vec<(String, String)> {
+    let mut specs = Vec::new();
+    specs.extend(linear::variants());
+    specs.extend(norm::variants());
+    specs.extend(attention::variants());
+    specs.extend(rope::variants());
+    specs.extend(embed::variants());
+    specs.extend(flow::variants());
+    specs.extend(roofline::variants());
+    specs
+        .into_iter()
+        .map(|s| {
+            let name = format!("{}::{} {:?}", s.family, s.entry, s.defines);
+            let src = s.source().unwrap_or_else(|e| panic!("{e}"));
+            (name, src)
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -468,24 +488,4 @@ mod tests {
         }
         assert!(n >= 20, "only {n} variants enumerated");
     }
-}
-
-/// Every (name, preprocessed WGSL) variant the launchers can produce, for validation.
-pub fn all_variants() -> Vec<(String, String)> {
-    let mut specs = Vec::new();
-    specs.extend(linear::variants());
-    specs.extend(norm::variants());
-    specs.extend(attention::variants());
-    specs.extend(rope::variants());
-    specs.extend(embed::variants());
-    specs.extend(flow::variants());
-    specs.extend(roofline::variants());
-    specs
-        .into_iter()
-        .map(|s| {
-            let name = format!("{}::{} {:?}", s.family, s.entry, s.defines);
-            let src = s.source().unwrap_or_else(|e| panic!("{e}"));
-            (name, src)
-        })
-        .collect()
 }

@@ -9,7 +9,9 @@ use crate::util::SplitMix;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-fn stack(
+/// A transformer stack's dims (shared with the bench presets).
+#[allow(clippy::too_many_arguments)]
+pub fn stack(
     width: usize,
     depth: usize,
     heads: usize,
