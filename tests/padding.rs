@@ -51,7 +51,6 @@ fn padded_slots_never_matter() {
             let spec = SuffixSpec {
                 levels: levels.clone(),
                 block_len: c,
-                suffix_valid: n * c,
             };
             let v0 = reference::expert(&cfg, &host, &tables, &prefix, &clean, &spec);
             let v1 = reference::expert(&cfg, &host, &tables, &prefix, &dirty, &spec);

@@ -9,6 +9,7 @@ pub mod weights;
 
 use crate::error::{Error, Result};
 use crate::gpu::DType;
+use crate::kernels::attention::AttentionShape;
 use crate::kernels::{embed, linear};
 use config::{Family, PolicyConfig, TimeConditioning};
 use std::collections::HashMap;
@@ -259,12 +260,12 @@ impl TimeTables {
 }
 
 /// What one expert pass is asked to do, beyond the weights: which noise level each suffix token is
-/// at, the block length of the suffix mask, and how many suffix tokens are real.
+/// at, and the block length of the suffix mask. Every suffix token is attended as valid: padded
+/// (cold-start) slots come after the real ones, so chunk-wise causality already hides them.
 #[derive(Clone, Debug)]
 pub struct SuffixSpec {
     pub levels: Vec<u32>,
     pub block_len: usize,
-    pub suffix_valid: usize,
 }
 
 /// A tokenised observation for the prefix: prompt token ids and the raw state.
@@ -298,4 +299,70 @@ pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> 
         .collect();
     s.resize(cfg.max_state_dim, 0.0);
     Ok(s)
+}
+
+/// The prefix self-attention of the VLM prefill: bidirectional over `p` tokens, except that
+/// SmolVLA's trailing state token sits in a block of its own (it sees the prompt; the prompt does
+/// not see it).
+pub fn prefill_attention(cfg: &PolicyConfig, p: usize) -> AttentionShape {
+    let s = &cfg.vlm;
+    AttentionShape {
+        n_heads: s.num_heads,
+        n_kv_heads: s.num_kv_heads,
+        head_dim: s.head_dim,
+        prefix_len: p,
+        prefix_valid: p,
+        suffix_len: 0,
+        suffix_valid: 0,
+        block_len: 1,
+        suffix_block_base: 1,
+        prefix_tail_block1: cfg.state_token,
+        drop_suffix_keys: false,
+        queries_are_prefix: true,
+        scale: 1.0 / (s.head_dim as f32).sqrt(),
+    }
+}
+
+/// An expert self/joint layer's attention: `t` suffix tokens in blocks of `block_len` after a
+/// `p`-token prefix. Cross layers use the same shape with `drop_suffix_keys`.
+pub fn expert_attention(
+    cfg: &PolicyConfig,
+    p: usize,
+    t: usize,
+    block_len: usize,
+) -> AttentionShape {
+    let s = &cfg.expert;
+    AttentionShape {
+        n_heads: s.num_heads,
+        n_kv_heads: s.num_kv_heads,
+        head_dim: s.head_dim,
+        prefix_len: p,
+        prefix_valid: p,
+        suffix_len: t,
+        suffix_valid: t,
+        block_len,
+        suffix_block_base: if cfg.state_token { 2 } else { 1 },
+        prefix_tail_block1: cfg.state_token,
+        drop_suffix_keys: false,
+        queries_are_prefix: false,
+        scale: 1.0 / (s.head_dim as f32).sqrt(),
+    }
+}
+
+impl config::StackConfig {
+    /// The gated MLP's epilogue.
+    pub fn glu(&self) -> linear::Epilogue {
+        match self.activation {
+            config::Activation::GeluTanh => linear::Epilogue::GeGlu,
+            config::Activation::Silu => linear::Epilogue::SwiGlu,
+        }
+    }
+
+    /// How this stack's RMSNorm applies its weight.
+    pub fn norm_weight_mode(&self) -> crate::kernels::norm::WeightMode {
+        match self.norm {
+            config::NormStyle::Gemma => crate::kernels::norm::WeightMode::OnePlus,
+            config::NormStyle::Llama => crate::kernels::norm::WeightMode::Plain,
+        }
+    }
 }

@@ -1,6 +1,6 @@
 //! The whole policy on the kernels' CPU twins, op for op in the order the GPU plan runs them.
 
-use super::config::{NormStyle, PolicyConfig, StackConfig, TimeConditioning};
+use super::config::{PolicyConfig, TimeConditioning};
 use super::{weights::is_cross_layer, HostWeights, SuffixSpec, TimeTables};
 use crate::kernels::attention::{attention_ref, AttentionCpu, AttentionShape, ViewCpu};
 use crate::kernels::linear::{linear_ref, Epilogue};
@@ -22,20 +22,6 @@ fn lin(x: &[f32], rows: usize, w: &[f32], bias: Option<&[f32]>, epi: Epilogue) -
     let mut out = vec![0.0; m * rows];
     linear_ref(x, w, bias, m, k, epi, None, None, &mut out);
     out
-}
-
-fn glu(s: &StackConfig) -> Epilogue {
-    match s.activation {
-        super::config::Activation::GeluTanh => Epilogue::GeGlu,
-        super::config::Activation::Silu => Epilogue::SwiGlu,
-    }
-}
-
-fn weight_mode(s: &StackConfig) -> WeightMode {
-    match s.norm {
-        NormStyle::Gemma => WeightMode::OnePlus,
-        NormStyle::Llama => WeightMode::Plain,
-    }
 }
 
 /// VLM prefill: token embeddings ×√width (and SmolVLA's state token), then the layers whose K/V
@@ -62,21 +48,7 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
     let positions: Vec<u32> = (0..p as u32).collect();
     let (hq, hkv, d) = (s.num_heads, s.num_kv_heads, s.head_dim);
     let stride = (hq + 2 * hkv) * d;
-    let shape = AttentionShape {
-        n_heads: hq,
-        n_kv_heads: hkv,
-        head_dim: d,
-        prefix_len: p,
-        prefix_valid: p,
-        suffix_len: 0,
-        suffix_valid: 0,
-        block_len: 1,
-        suffix_block_base: 1,
-        prefix_tail_block1: cfg.state_token,
-        drop_suffix_keys: false,
-        queries_are_prefix: true,
-        scale: 1.0 / (d as f32).sqrt(),
-    };
+    let shape = crate::model::prefill_attention(cfg, p);
     let mut cache = PrefixCache {
         len: p,
         k: Vec::new(),
@@ -88,7 +60,7 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
             &h,
             width,
             NormKind::Rms,
-            weight_mode(s),
+            s.norm_weight_mode(),
             Some(w.get(&format!("{pre}.input_layernorm.weight"))),
             None,
             None,
@@ -180,7 +152,7 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
             &h,
             width,
             NormKind::Rms,
-            weight_mode(s),
+            s.norm_weight_mode(),
             Some(w.get(&format!("{pre}.post_attention_layernorm.weight"))),
             None,
             None,
@@ -191,7 +163,7 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
             s.mlp_dim,
             w.get(&format!("{pre}.mlp.gate_up.weight")),
             None,
-            glu(s),
+            s.glu(),
         );
         linear_ref(
             &m,
@@ -280,7 +252,7 @@ pub fn expert(
         let (wm, weight) = if adarms {
             (WeightMode::None, None)
         } else {
-            (weight_mode(s), Some(w.get(&format!("{name}.weight"))))
+            (s.norm_weight_mode(), Some(w.get(&format!("{name}.weight"))))
         };
         norm_ref(
             h,
@@ -302,21 +274,7 @@ pub fn expert(
     };
     let positions: Vec<u32> = (0..t as u32).map(|i| prefix.len as u32 + i).collect();
     let cross_positions: Vec<u32> = (0..t as u32).collect();
-    let base = AttentionShape {
-        n_heads: hq,
-        n_kv_heads: hkv,
-        head_dim: d,
-        prefix_len: prefix.len,
-        prefix_valid: prefix.len,
-        suffix_len: t,
-        suffix_valid: spec.suffix_valid,
-        block_len: spec.block_len,
-        suffix_block_base: if cfg.state_token { 2 } else { 1 },
-        prefix_tail_block1: cfg.state_token,
-        drop_suffix_keys: false,
-        queries_are_prefix: false,
-        scale: 1.0 / (d as f32).sqrt(),
-    };
+    let base = crate::model::expert_attention(cfg, prefix.len, t, spec.block_len);
     for i in 0..s.depth {
         let pre = format!("expert.layers.{i}");
         let x = norm(&h, 2 * i, &format!("{pre}.input_layernorm"));
@@ -413,7 +371,7 @@ pub fn expert(
             s.mlp_dim,
             w.get(&format!("{pre}.mlp.gate_up.weight")),
             None,
-            glu(s),
+            s.glu(),
         );
         let (epi, g) = residual(2 * i + 1);
         linear_ref(

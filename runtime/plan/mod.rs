@@ -17,7 +17,7 @@ use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
 use crate::kernels::norm::{self, Modulation, Norm, NormKind, WeightMode};
 use crate::kernels::rope::{self, Rope, RopeTable};
 use crate::kernels::{embed, Dispatch, LevelTable};
-use crate::model::config::{Activation, NormStyle, PolicyConfig, StackConfig, TimeConditioning};
+use crate::model::config::{PolicyConfig, TimeConditioning};
 use crate::model::weights::is_cross_layer;
 use crate::model::{norm_sites, HostWeights, TimeTables};
 use std::collections::HashMap;
@@ -51,20 +51,6 @@ impl GpuWeights {
         self.map
             .get(name)
             .unwrap_or_else(|| panic!("weight {name} was validated at load"))
-    }
-}
-
-fn glu(s: &StackConfig) -> Epilogue {
-    match s.activation {
-        Activation::GeluTanh => Epilogue::GeGlu,
-        Activation::Silu => Epilogue::SwiGlu,
-    }
-}
-
-fn weight_mode(s: &StackConfig) -> WeightMode {
-    match s.norm {
-        NormStyle::Gemma => WeightMode::OnePlus,
-        NormStyle::Llama => WeightMode::Plain,
     }
 }
 
@@ -242,27 +228,13 @@ impl Prefill {
         }
         let positions = gpu.upload_u32(&(0..p as u32).collect::<Vec<_>>(), &[p])?;
         let table = RopeTable::new(gpu, s.rope_theta, d, p.max(1))?;
-        let shape = AttentionShape {
-            n_heads: hq,
-            n_kv_heads: hkv,
-            head_dim: d,
-            prefix_len: p,
-            prefix_valid: p,
-            suffix_len: 0,
-            suffix_valid: 0,
-            block_len: 1,
-            suffix_block_base: 1,
-            prefix_tail_block1: cfg.state_token,
-            drop_suffix_keys: false,
-            queries_are_prefix: true,
-            scale: 1.0 / (d as f32).sqrt(),
-        };
+        let shape = crate::model::prefill_attention(cfg, p);
         let mut kv = Vec::new();
         for i in 0..cfg.expert.depth {
             let pre = format!("vlm.layers.{i}");
             let x = b.norm(
                 &h,
-                weight_mode(s),
+                s.norm_weight_mode(),
                 Some(w.get(&format!("{pre}.input_layernorm.weight"))),
                 None,
                 s.rms_norm_eps,
@@ -343,7 +315,7 @@ impl Prefill {
                 )?;
                 let x = b.norm(
                     &h,
-                    weight_mode(s),
+                    s.norm_weight_mode(),
                     Some(w.get(&format!("{pre}.post_attention_layernorm.weight"))),
                     None,
                     s.rms_norm_eps,
@@ -352,7 +324,7 @@ impl Prefill {
                     &x,
                     w.get(&format!("{pre}.mlp.gate_up.weight")),
                     None,
-                    glu(s),
+                    s.glu(),
                     s.mlp_dim,
                 )?;
                 b.lin_into(
@@ -619,7 +591,7 @@ impl GpuDecoder {
             if adarms {
                 (WeightMode::None, None)
             } else {
-                (weight_mode(s), Some(w.get(&format!("{name}.weight"))))
+                (s.norm_weight_mode(), Some(w.get(&format!("{name}.weight"))))
             }
         };
         let positions = gpu.upload_u32(
@@ -628,21 +600,7 @@ impl GpuDecoder {
         )?;
         let cross_positions = gpu.upload_u32(&(0..t as u32).collect::<Vec<_>>(), &[t])?;
         let table = RopeTable::new(gpu, s.rope_theta, d, pf.len + t)?;
-        let base = AttentionShape {
-            n_heads: hq,
-            n_kv_heads: hkv,
-            head_dim: d,
-            prefix_len: pf.len,
-            prefix_valid: pf.len,
-            suffix_len: t,
-            suffix_valid: t,
-            block_len: bufs.block_len,
-            suffix_block_base: if cfg.state_token { 2 } else { 1 },
-            prefix_tail_block1: cfg.state_token,
-            drop_suffix_keys: false,
-            queries_are_prefix: false,
-            scale: 1.0 / (d as f32).sqrt(),
-        };
+        let base = crate::model::expert_attention(cfg, pf.len, t, bufs.block_len);
         let attn = gpu.zeros(&[t, hq * d])?;
         for i in 0..s.depth {
             let pre = format!("expert.layers.{i}");
@@ -728,7 +686,7 @@ impl GpuDecoder {
                 &x,
                 w.get(&format!("{pre}.mlp.gate_up.weight")),
                 None,
-                glu(s),
+                s.glu(),
                 s.mlp_dim,
             )?;
             b.lin_into(

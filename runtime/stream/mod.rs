@@ -253,7 +253,6 @@ impl IsolatedDecoder<'_, '_> {
                     let spec = SuffixSpec {
                         levels: vec![s as u32; h],
                         block_len,
-                        suffix_valid: h,
                     };
                     let v = reference::expert(cfg, &p.weights, &tables, &prefix, &x, &spec);
                     let dt = 1.0 / steps as f32;
@@ -437,7 +436,6 @@ impl Streamer<'_, '_> {
                 let spec = SuffixSpec {
                     levels: levels.clone(),
                     block_len: c,
-                    suffix_valid: n * c,
                 };
                 let v = reference::expert(cfg, &p.weights, tables, prefix, buffer, &spec);
                 let delta = vec![1.0 / n as f32; n];
