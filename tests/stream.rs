@@ -394,3 +394,30 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+#[test]
+fn pipelined_ticks_equal_synchronous_ticks() {
+    for (name, p) in families() {
+        let (c, dim) = (p.config.stream.chunk_size, p.config.action_dim);
+        let n = p.config.stream.num_slots;
+        let mut sync = p.streamer(StreamOptions { seed: 4 }).unwrap();
+        let mut piped = p.streamer(StreamOptions { seed: 4 }).unwrap();
+        let o = obs(&p, 2);
+        sync.observe(&o).unwrap();
+        piped.observe(&o).unwrap();
+        let want: Vec<Vec<f32>> = (0..3 * n)
+            .map(|_| sync.step().unwrap().actions().concat())
+            .collect();
+        // Submit tick k + 1 before collecting tick k: two ticks in flight, two readback slots.
+        let mut got = Vec::new();
+        let mut pending = Some(piped.submit().unwrap());
+        for _ in 0..3 * n {
+            let next = (got.len() + 1 < 3 * n).then(|| piped.submit().unwrap());
+            let mut out = vec![0.0; c * dim];
+            piped.collect(pending.take().unwrap(), &mut out).unwrap();
+            got.push(out);
+            pending = next;
+        }
+        assert_eq!(got, want, "{name}");
+    }
+}

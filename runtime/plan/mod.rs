@@ -372,7 +372,21 @@ struct Buffers {
     action_time_bias: Option<Tensor>,
     site_stride: usize,
     block_len: usize,
-    staging: wgpu::Buffer,
+    /// Readback ring: tick k copies its popped chunk into slot k % RING, so the host can read
+    /// tick k while tick k + 1 runs.
+    staging: Vec<wgpu::Buffer>,
+    in_use: Vec<bool>,
+}
+
+/// Readback slots (ticks that may be in flight with a pending readback).
+pub const RING: usize = 2;
+
+/// A submitted tick whose popped chunk (if any) has not been read yet.
+#[must_use = "collect the tick to read its chunk and free its readback slot"]
+pub struct Ticket {
+    slot: usize,
+    submission: wgpu::SubmissionIndex,
+    pops: bool,
 }
 
 /// The expert pass + flow step dispatches for one prefix length.
@@ -393,6 +407,8 @@ pub struct GpuDecoder {
     prefill: Option<Prefill>,
     pass: Option<ExpertPass>,
     cur: usize,
+    /// Ticks submitted so far (picks the readback slot).
+    submitted: usize,
     /// Host time of the last tick's encoding alone, and of encoding + submit.
     pub last_encode: std::time::Duration,
     pub last_encode_submit: std::time::Duration,
@@ -425,12 +441,16 @@ impl GpuDecoder {
         let tables = TimeTables::new(cfg, host, &t_levels);
         let slot = tokens / n_slots * a;
         let bytes = (slot * 4) as u64;
-        let staging = gpu.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("popped readback"),
-            size: bytes.max(16).max((tokens * a * 4) as u64),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let staging = (0..RING)
+            .map(|_| {
+                gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("popped readback"),
+                    size: bytes.max(16),
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                })
+            })
+            .collect();
         let n_levels = t_levels.len();
         let bufs = Buffers {
             tokens,
@@ -450,6 +470,7 @@ impl GpuDecoder {
             site_stride: tables.site_stride,
             block_len,
             staging,
+            in_use: vec![false; RING],
         };
         Ok(GpuDecoder {
             kind,
@@ -457,6 +478,7 @@ impl GpuDecoder {
             prefill: None,
             pass: None,
             cur: 0,
+            submitted: 0,
             last_encode: Default::default(),
             last_encode_submit: Default::default(),
         })
@@ -764,8 +786,7 @@ impl GpuDecoder {
         self.pass.as_ref().map_or(0, |p| p.middle.len() + 2)
     }
 
-    /// One tick: writes the levels and flow state, encodes the pass, submits once; when the
-    /// state pops, reads the popped chunk back (`out`, `[C · max_action_dim]`).
+    /// One tick, synchronously: [`GpuDecoder::submit`] then [`GpuDecoder::collect`].
     pub fn tick(
         &mut self,
         gpu: &Gpu,
@@ -774,11 +795,38 @@ impl GpuDecoder {
         noise: Option<&[f32]>,
         out: Option<&mut [f32]>,
     ) -> Result<()> {
+        let t = self.submit(gpu, levels, state, noise, out.is_some())?;
+        self.collect(gpu, t, out)
+    }
+
+    /// Writes the tick's levels and flow state, encodes the pass and submits it once, without
+    /// waiting. With `pop`, the popped chunk is copied into the next readback slot; at most
+    /// [`RING`] such ticks may be outstanding.
+    pub fn submit(
+        &mut self,
+        gpu: &Gpu,
+        levels: &[u32],
+        state: &FlowState,
+        noise: Option<&[f32]>,
+        pop: bool,
+    ) -> Result<Ticket> {
         let pass = self
             .pass
             .as_ref()
             .ok_or_else(|| Error::Input("step() before the first observe()".into()))?;
-        debug_assert_eq!(levels.len(), self.bufs.tokens);
+        if levels.len() != self.bufs.tokens {
+            return Err(Error::Input(format!(
+                "{} token levels for {} tokens",
+                levels.len(),
+                self.bufs.tokens
+            )));
+        }
+        let slot = self.submitted % RING;
+        if pop && self.bufs.in_use[slot] {
+            return Err(Error::Input(format!(
+                "more than {RING} ticks with an uncollected chunk"
+            )));
+        }
         gpu.queue
             .write_buffer(&self.bufs.levels.buffer, 0, bytemuck::cast_slice(levels));
         self.bufs.state.write(gpu, state)?;
@@ -792,7 +840,8 @@ impl GpuDecoder {
             &pass.flow_philox
         };
         let bytes = self.bufs.popped.bytes();
-        let (idx, encode_submit) = gpu.scoped("tick", || {
+        let staging = &self.bufs.staging[slot];
+        let (submission, times) = gpu.scoped("tick", || {
             let started = std::time::Instant::now();
             let mut enc = gpu
                 .device
@@ -807,56 +856,61 @@ impl GpuDecoder {
                 }
                 flows[self.cur].encode(&mut cp);
             }
-            if out.is_some() {
-                enc.copy_buffer_to_buffer(
-                    &self.bufs.popped.buffer,
-                    0,
-                    &self.bufs.staging,
-                    0,
-                    bytes,
-                );
+            if pop {
+                enc.copy_buffer_to_buffer(&self.bufs.popped.buffer, 0, staging, 0, bytes);
             }
             let cmd = enc.finish();
             let encoded = started.elapsed();
             let idx = gpu.queue.submit([cmd]);
             (idx, (encoded, started.elapsed()))
         })?;
-        (self.last_encode, self.last_encode_submit) = encode_submit;
+        (self.last_encode, self.last_encode_submit) = times;
         self.cur = 1 - self.cur;
-        gpu.wait(idx)?;
-        if let Some(out) = out {
-            let slice = self.bufs.staging.slice(..bytes);
-            let (tx, rx) = std::sync::mpsc::channel();
-            slice.map_async(wgpu::MapMode::Read, move |r| {
-                let _ = tx.send(r);
-            });
-            gpu.device
-                .poll(wgpu::PollType::Wait {
-                    submission_index: None,
-                    timeout: None,
-                })
-                .map_err(|e| Error::Gpu {
-                    context: "readback".into(),
-                    message: e.to_string(),
-                })?;
-            rx.recv()
-                .map_err(|e| Error::Gpu {
-                    context: "readback".into(),
-                    message: e.to_string(),
-                })?
-                .map_err(|e| Error::Gpu {
-                    context: "readback".into(),
-                    message: e.to_string(),
-                })?;
-            {
-                let view = slice.get_mapped_range().map_err(|e| Error::Gpu {
-                    context: "readback".into(),
-                    message: format!("{e:?}"),
-                })?;
-                out.copy_from_slice(bytemuck::cast_slice(&view));
-            }
-            self.bufs.staging.unmap();
+        self.submitted += 1;
+        if pop {
+            self.bufs.in_use[slot] = true;
         }
+        Ok(Ticket {
+            slot,
+            submission,
+            pops: pop,
+        })
+    }
+
+    /// Waits for `t` and, if it popped, reads its chunk (`[C · max_action_dim]`) into `out`.
+    pub fn collect(&mut self, gpu: &Gpu, t: Ticket, out: Option<&mut [f32]>) -> Result<()> {
+        gpu.wait(t.submission.clone())?;
+        if !t.pops {
+            return Ok(());
+        }
+        self.bufs.in_use[t.slot] = false;
+        let Some(out) = out else { return Ok(()) };
+        let gpu_err = |e: String| Error::Gpu {
+            context: "readback".into(),
+            message: e,
+        };
+        let staging = &self.bufs.staging[t.slot];
+        let slice = staging.slice(..self.bufs.popped.bytes());
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        gpu.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(t.submission),
+                timeout: None,
+            })
+            .map_err(|e| gpu_err(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| gpu_err(e.to_string()))?
+            .map_err(|e| gpu_err(e.to_string()))?;
+        {
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| gpu_err(format!("{e:?}")))?;
+            out.copy_from_slice(bytemuck::cast_slice(&view));
+        }
+        staging.unmap();
         Ok(())
     }
 

@@ -291,6 +291,15 @@ fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     Ok(n)
 }
 
+/// A submitted, not yet collected tick.
+#[must_use = "collect the tick to get its chunk"]
+pub struct PendingStep {
+    ticket: Option<crate::plan::Ticket>,
+    /// CPU backend: the popped chunk, computed at submit.
+    popped: Option<Vec<f32>>,
+    chunk: bool,
+}
+
 enum Engine {
     Cpu {
         tables: TimeTables,
@@ -391,19 +400,20 @@ impl Streamer<'_, '_> {
     /// returns `true` for an executable chunk, `false` for the cold-start hold. On the GPU backend
     /// this is the allocation-light path a control loop calls every tick.
     pub fn step_into(&mut self, out: &mut [f32]) -> Result<bool> {
+        let pending = self.submit()?;
+        self.collect(pending, out)
+    }
+
+    /// Starts the next tick without waiting for it: on the GPU the pass is submitted and its
+    /// chunk will land in a readback slot, so the caller can collect tick k while tick k + 1
+    /// runs (submit k+1 before collecting k). At most [`crate::plan::RING`] ticks may be pending.
+    pub fn submit(&mut self) -> Result<PendingStep> {
         if !self.observed {
             return Err(Error::Input("step() before the first observe()".into()));
         }
         let p = self.policy;
         let cfg = &p.config;
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
-        if out.len() != c * cfg.action_dim {
-            return Err(Error::Input(format!(
-                "step output holds {} values, expected {}",
-                out.len(),
-                c * cfg.action_dim
-            )));
-        }
         let cold = self.is_cold();
         let real = if cold { self.ticks as usize + 1 } else { n };
         let tick = self.ticks + 1;
@@ -414,16 +424,11 @@ impl Streamer<'_, '_> {
         };
         let noise = self.next_noise.take();
         let levels = &self.level_patterns[real - 1];
-        match (&mut self.engine, &p.gpu) {
-            (Engine::Gpu(dec), Some((gpu, _))) => {
-                dec.tick(
-                    gpu,
-                    levels,
-                    &state,
-                    noise.as_deref(),
-                    (!cold).then_some(&mut self.popped[..]),
-                )?;
-            }
+        let ticket = match (&mut self.engine, &p.gpu) {
+            (Engine::Gpu(dec), Some((gpu, _))) => (
+                Some(dec.submit(gpu, levels, &state, noise.as_deref(), !cold)?),
+                None,
+            ),
             (
                 Engine::Cpu {
                     tables,
@@ -445,24 +450,48 @@ impl Streamer<'_, '_> {
                 };
                 let (next, popped) = flow_step_ref(buffer, &v, &delta, n, mode, &state);
                 *buffer = next;
-                if !cold {
-                    self.popped.copy_from_slice(&popped);
-                }
+                (None, (!cold).then_some(popped))
             }
             _ => unreachable!("the engine follows the policy's backend"),
-        }
+        };
         self.ticks += 1;
-        let (a, dim) = (cfg.max_action_dim, cfg.action_dim);
+        Ok(PendingStep {
+            ticket: ticket.0,
+            popped: ticket.1,
+            chunk: !cold,
+        })
+    }
+
+    /// Finishes a [`Streamer::submit`]ted tick into `out` (`[C · action_dim]`, un-normalised):
+    /// `true` for an executable chunk, `false` for the cold-start hold.
+    pub fn collect(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
+        let cfg = &self.policy.config;
+        let (c, a, dim) = (cfg.stream.chunk_size, cfg.max_action_dim, cfg.action_dim);
+        if out.len() != c * dim {
+            return Err(Error::Input(format!(
+                "step output holds {} values, expected {}",
+                out.len(),
+                c * dim
+            )));
+        }
+        if let (Some(t), Engine::Gpu(dec), Some((gpu, _))) =
+            (pending.ticket, &mut self.engine, &self.policy.gpu)
+        {
+            dec.collect(gpu, t, pending.chunk.then_some(&mut self.popped[..]))?;
+        }
+        if let Some(p) = pending.popped {
+            self.popped = p;
+        }
         for (row, o) in out.chunks_mut(dim).enumerate() {
             for (i, v) in o.iter_mut().enumerate() {
-                *v = if cold {
-                    self.hold_value(i)
-                } else {
+                *v = if pending.chunk {
                     cfg.action_norm.unnormalize(i, self.popped[row * a + i])
+                } else {
+                    self.hold_value(i)
                 };
             }
         }
-        Ok(!cold)
+        Ok(pending.chunk)
     }
 
     /// Dim `i` of the hold action (un-normalised).
