@@ -421,3 +421,35 @@ fn pipelined_ticks_equal_synchronous_ticks() {
         assert_eq!(got, want, "{name}");
     }
 }
+
+#[test]
+fn caller_noise_at_reset_and_per_tick_reproduces_the_philox_stream() {
+    // Feeding the Philox values themselves as caller noise must give the very same stream.
+    for (name, p) in families() {
+        let (n, c, a) = (
+            p.config.stream.num_slots,
+            p.config.stream.chunk_size,
+            p.config.max_action_dim,
+        );
+        let seed = 6;
+        let mut philox = p.streamer(StreamOptions { seed }).unwrap();
+        let mut fed = p.streamer(StreamOptions { seed: 999 }).unwrap();
+        fed.reset_with_noise(Some(&flashvla::kernels::flow::gaussian_ref(seed, 0, c * a)))
+            .unwrap();
+        let o = obs(&p, 1);
+        philox.observe(&o).unwrap();
+        fed.observe(&o).unwrap();
+        for k in 0..2 * n {
+            fed.set_next_noise(&flashvla::kernels::flow::gaussian_ref(
+                seed,
+                k as u32 + 1,
+                c * a,
+            ))
+            .unwrap();
+            let (x, y) = (philox.step().unwrap(), fed.step().unwrap());
+            let (fx, fy) = (x.actions().concat(), y.actions().concat());
+            flashvla::util::assert_close(&format!("{name} tick {k}"), &fy, &fx, 1e-5, 1e-5);
+        }
+        assert!(fed.reset_with_noise(Some(&[0.0; 2])).is_err());
+    }
+}

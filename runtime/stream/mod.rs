@@ -334,10 +334,19 @@ impl Streamer<'_, '_> {
 
     /// Starts a new episode: the buffer is zero but for slot 0, which holds fresh noise.
     pub fn reset(&mut self) -> Result<()> {
+        self.reset_with_noise(None)
+    }
+
+    /// [`Streamer::reset`] with slot 0's noise (`[C, max_action_dim]`) supplied by the caller, for
+    /// parity checks against other implementations; `None` draws it from Philox at tick 0.
+    pub fn reset_with_noise(&mut self, noise: Option<&[f32]>) -> Result<()> {
         let n = self.policy.config.stream.num_slots;
         let sl = self.slot_len();
         let mut init = vec![0.0; n * sl];
-        init[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl));
+        match noise {
+            Some(z) => init[..sl].copy_from_slice(check_noise(z, sl)?),
+            None => init[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl)),
+        }
         match (&mut self.engine, &self.policy.gpu) {
             (Engine::Gpu(dec), Some((gpu, _))) => dec.set_buffer(gpu, &init)?,
             (Engine::Cpu { buffer, .. }, _) => *buffer = init,
