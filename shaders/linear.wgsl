@@ -122,14 +122,56 @@ fn store(row: u32, col: u32, acc: f32, acc_up: f32) {
     }
 }
 
+#if SGX
+// Subgroup-shared x (CPU adapters with a fixed subgroup size SG ≤ 16): the 16 x values a 4-row
+// block needs per K step are the same for every lane of a subgroup (lanes share rows), so each
+// lane loads 16 / SG of them and shuffles hand them round, instead of every lane gathering all 16.
+const SG: u32 = ${SG}u;
+const PER: u32 = 16u / SG;
+
+struct SgX {
+    base: array<u32, PER>,  // vec4 index of this lane's values' rows (at k4 = 0)
+    comp: array<u32, PER>,  // component within the vec4
+}
+
+fn sgx_setup(row0: u32, sid: u32) -> SgX {
+    var g: SgX;
+    for (var q = 0u; q < PER; q++) {
+        let c = sid + q * SG;
+        let r = min(row0 + c / 4u, p.m - 1u);
+        g.base[q] = (r * p.x_stride + p.x_offset) / 4u;
+        g.comp[q] = c % 4u;
+    }
+    return g;
+}
+
+// x rows row0..row0+3 at step k4, as the columns of a matrix.
+fn sgx_load(g: SgX, k4: u32) -> mat4x4<f32> {
+    var mine: array<f32, PER>;
+    for (var q = 0u; q < PER; q++) {
+        mine[q] = x4[g.base[q] + k4][g.comp[q]];
+    }
+    var out: mat4x4<f32>;
+    for (var c = 0u; c < 16u; c++) {
+        out[c / 4u][c % 4u] = subgroupShuffle(mine[c / SG], c % SG);
+    }
+    return out;
+}
+#endif
+
 // ---- tiled: 64 invocations = 16 (N) × 4 (M). Each invocation owns 4 rows × two groups of 4
 // weight rows: for GLU the gate and up rows of 4 output columns, otherwise 8 output columns.
 // Output tile: 16 rows × 128 columns (64 for GLU). ----
 const COLS_PER_THREAD: u32 = select(8u, 4u, GLU);
 
 @compute @workgroup_size(64)
+#if SGX
+fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+         @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) sid: u32) {
+#else
 fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
          @builtin(local_invocation_index) lid: u32) {
+#endif
     let t = wid.x + wid.y * nwg.x;
     let tile_n = t % p.tiles_n;
     let tile_m = t / p.tiles_n;
@@ -137,9 +179,18 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     // lavapipe than spreading adjacent invocations over rows).
     let row0 = tile_m * 16u + (lid / 16u) * 4u;
     let col0 = (tile_n * 16u + lid % 16u) * COLS_PER_THREAD;
+#if SGX
+    // Lanes of a subgroup share their rows, so this exit keeps whole subgroups together; columns
+    // past the edge stay in (clamped, not stored) because the x shuffles need every lane.
+    if (row0 >= p.m) {
+        return;
+    }
+    let sgx = sgx_setup(row0, sid);
+#else
     if (row0 >= p.m || col0 >= p.n) {
         return;
     }
+#endif
     // Rows/columns past the edge are clamped to valid ones: computed, then not stored.
     // Written out by hand (no private arrays): CPU adapters turn dynamically indexed private
     // arrays into memory, which costs more than the arithmetic.
@@ -147,7 +198,7 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let r1 = min(row0 + 1u, p.m - 1u);
     let r2 = min(row0 + 2u, p.m - 1u);
     let r3 = min(row0 + 3u, p.m - 1u);
-    let a0 = col0;
+    let a0 = min(col0, p.n - 1u);
     let a1 = min(col0 + 1u, p.n - 1u);
     let a2 = min(col0 + 2u, p.n - 1u);
     let a3 = min(col0 + 3u, p.n - 1u);
@@ -172,10 +223,18 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     var acc_b2 = vec4<f32>(0.0);
     var acc_b3 = vec4<f32>(0.0);
     for (var k4 = 0u; k4 < p.k4; k4++) {
+#if SGX
+        let xs = sgx_load(sgx, k4);
+        let x0 = xs[0];
+        let x1 = xs[1];
+        let x2 = xs[2];
+        let x3 = xs[3];
+#else
         let x0 = load_x4(r0, k4);
         let x1 = load_x4(r1, k4);
         let x2 = load_x4(r2, k4);
         let x3 = load_x4(r3, k4);
+#endif
         let wa0 = load_w4(a0, k4);
         let wa1 = load_w4(a1, k4);
         let wa2 = load_w4(a2, k4);

@@ -112,7 +112,7 @@ struct Params {
     _pad: [u32; 2],
 }
 
-fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue) -> ShaderSpec<'static> {
+fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue, sgx: Option<u32>) -> ShaderSpec<'static> {
     let wdef = match wdtype {
         DType::F16 => "W_F16",
         DType::Bf16 => "W_BF16",
@@ -121,6 +121,10 @@ fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue) -> Shad
     let mut defines = vec![(wdef, "1".to_string()), ("EPI", epi.code().to_string())];
     if vec4_x {
         defines.push(("VEC4_X", "1".into()));
+    }
+    if let Some(sg) = sgx {
+        defines.push(("SGX", "1".into()));
+        defines.push(("SG", sg.to_string()));
     }
     ShaderSpec {
         family: KERNEL,
@@ -138,12 +142,29 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
         for dt in [DType::F32, DType::F16, DType::Bf16] {
             for vec4 in [false, true] {
                 for epi in Epilogue::ALL {
-                    v.push(spec(entry, dt, vec4, epi));
+                    v.push(spec(entry, dt, vec4, epi, None));
+                    if entry == "tiled" && vec4 {
+                        for sg in SGX_SIZES {
+                            v.push(spec(entry, dt, vec4, epi, Some(sg)));
+                        }
+                    }
                 }
             }
         }
     }
     v
+}
+
+/// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
+const SGX_SIZES: [u32; 3] = [4, 8, 16];
+
+/// The subgroup size for `tiled`'s shared-x variant, when it applies: a CPU adapter (where every
+/// per-lane load is a gather) with subgroups of one fixed size that divides 16.
+/// `FLASHVLA_LINEAR_SGX=0` turns it off (for A/B timing).
+fn sgx_size(gpu: &Gpu) -> Option<u32> {
+    let c = &gpu.caps;
+    let off = std::env::var("FLASHVLA_LINEAR_SGX").is_ok_and(|v| v == "0");
+    (!off && c.is_cpu && c.subgroup && c.subgroup_min_size == c.subgroup_max_size && SGX_SIZES.contains(&c.subgroup_min_size)).then_some(c.subgroup_min_size)
 }
 
 /// The most rows the small-M path takes.
@@ -264,7 +285,8 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     }
     let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
     let entry = if small { "small_m" } else { "tiled" };
-    let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue))?;
+    let sgx = (entry == "tiled" && vec4_x).then(|| sgx_size(gpu)).flatten();
+    let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue, sgx))?;
     // Tiled: 16 rows × 128 columns per workgroup (64 for GLU); small-M: 8 columns.
     let tiles_n = n.div_ceil(if glu { 64 } else { 128 });
     let count = if small {
