@@ -112,7 +112,13 @@ struct Params {
     _pad: [u32; 2],
 }
 
-fn spec(entry: &'static str, wdtype: DType, vec4_x: bool, epi: Epilogue, sgx: Option<u32>) -> ShaderSpec<'static> {
+fn spec(
+    entry: &'static str,
+    wdtype: DType,
+    vec4_x: bool,
+    epi: Epilogue,
+    sgx: Option<u32>,
+) -> ShaderSpec<'static> {
     let wdef = match wdtype {
         DType::F16 => "W_F16",
         DType::Bf16 => "W_BF16",
@@ -164,7 +170,12 @@ const SGX_SIZES: [u32; 3] = [4, 8, 16];
 fn sgx_size(gpu: &Gpu) -> Option<u32> {
     let c = &gpu.caps;
     let off = std::env::var("FLASHVLA_LINEAR_SGX").is_ok_and(|v| v == "0");
-    (!off && c.is_cpu && c.subgroup && c.subgroup_min_size == c.subgroup_max_size && SGX_SIZES.contains(&c.subgroup_min_size)).then_some(c.subgroup_min_size)
+    (!off
+        && c.is_cpu
+        && c.subgroup
+        && c.subgroup_min_size == c.subgroup_max_size
+        && SGX_SIZES.contains(&c.subgroup_min_size))
+    .then_some(c.subgroup_min_size)
 }
 
 /// The most rows the small-M path takes.
@@ -285,7 +296,9 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     }
     let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
     let entry = if small { "small_m" } else { "tiled" };
-    let sgx = (entry == "tiled" && vec4_x).then(|| sgx_size(gpu)).flatten();
+    let sgx = (entry == "tiled" && vec4_x)
+        .then(|| sgx_size(gpu))
+        .flatten();
     let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue, sgx))?;
     // Tiled: 16 rows × 128 columns per workgroup (64 for GLU); small-M: 8 columns.
     let tiles_n = n.div_ceil(if glu { 64 } else { 128 });
