@@ -16,6 +16,37 @@ pub struct PrefixCache {
     pub v: Vec<Vec<f32>>,
 }
 
+/// The gated MLP of layer `pre` on normed `x`, added into the residual stream `h` (plain or
+/// gated residual, as `epi`/`gate` say).
+fn mlp(
+    x: &[f32],
+    w: &HostWeights,
+    pre: &str,
+    s: &super::config::StackConfig,
+    epi: Epilogue,
+    gate: Option<LevelTableCpu>,
+    h: &mut [f32],
+) {
+    let m = lin(
+        x,
+        s.mlp_dim,
+        w.get(&format!("{pre}.mlp.gate_up.weight")),
+        None,
+        s.glu(),
+    );
+    linear_ref(
+        &m,
+        w.get(&format!("{pre}.mlp.down_proj.weight")),
+        None,
+        x.len() / s.width,
+        s.mlp_dim,
+        epi,
+        gate,
+        None,
+        h,
+    );
+}
+
 fn lin(x: &[f32], rows: usize, w: &[f32], bias: Option<&[f32]>, epi: Epilogue) -> Vec<f32> {
     let k = w.len() / (if epi.is_glu() { 2 * rows } else { rows });
     let m = x.len() / k;
@@ -158,24 +189,7 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
             None,
             s.rms_norm_eps,
         );
-        let m = lin(
-            &x,
-            s.mlp_dim,
-            w.get(&format!("{pre}.mlp.gate_up.weight")),
-            None,
-            s.glu(),
-        );
-        linear_ref(
-            &m,
-            w.get(&format!("{pre}.mlp.down_proj.weight")),
-            None,
-            p,
-            s.mlp_dim,
-            Epilogue::Residual,
-            None,
-            None,
-            &mut h,
-        );
+        mlp(&x, w, &pre, s, Epilogue::Residual, None, &mut h);
     }
     cache
 }
@@ -366,25 +380,8 @@ pub fn expert(
             &mut h,
         );
         let x = norm(&h, 2 * i + 1, &format!("{pre}.post_attention_layernorm"));
-        let m = lin(
-            &x,
-            s.mlp_dim,
-            w.get(&format!("{pre}.mlp.gate_up.weight")),
-            None,
-            s.glu(),
-        );
         let (epi, g) = residual(2 * i + 1);
-        linear_ref(
-            &m,
-            w.get(&format!("{pre}.mlp.down_proj.weight")),
-            None,
-            t,
-            s.mlp_dim,
-            epi,
-            g,
-            None,
-            &mut h,
-        );
+        mlp(&x, w, &pre, s, epi, g, &mut h);
     }
     let x = norm(&h, 2 * s.depth, "expert.norm");
     lin(

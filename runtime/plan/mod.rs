@@ -61,6 +61,38 @@ struct Builder<'g> {
 }
 
 impl<'g> Builder<'g> {
+    /// The gated MLP of layer `pre` on normed `x`, added into the residual stream `h` (through
+    /// `epi`/`gate`: plain or gated residual).
+    #[allow(clippy::too_many_arguments)]
+    fn mlp(
+        &mut self,
+        x: &Tensor,
+        w: &GpuWeights,
+        pre: &str,
+        s: &crate::model::config::StackConfig,
+        epi: Epilogue,
+        gate: Option<LevelTable>,
+        h: &Tensor,
+    ) -> Result<()> {
+        let m = self.lin(
+            x,
+            w.get(&format!("{pre}.mlp.gate_up.weight")),
+            None,
+            s.glu(),
+            s.mlp_dim,
+        )?;
+        self.lin_into(
+            &m,
+            None,
+            w.get(&format!("{pre}.mlp.down_proj.weight")),
+            None,
+            epi,
+            gate,
+            None,
+            h,
+        )
+    }
+
     fn lin(
         &mut self,
         x: &Tensor,
@@ -320,23 +352,7 @@ impl Prefill {
                     None,
                     s.rms_norm_eps,
                 )?;
-                let m = b.lin(
-                    &x,
-                    w.get(&format!("{pre}.mlp.gate_up.weight")),
-                    None,
-                    s.glu(),
-                    s.mlp_dim,
-                )?;
-                b.lin_into(
-                    &m,
-                    None,
-                    w.get(&format!("{pre}.mlp.down_proj.weight")),
-                    None,
-                    Epilogue::Residual,
-                    None,
-                    None,
-                    &h,
-                )?;
+                b.mlp(&x, w, &pre, s, Epilogue::Residual, None, &h)?;
             }
         }
         keep.extend([h, positions, table.cos_sin.clone()]);
@@ -704,23 +720,7 @@ impl GpuDecoder {
             )?;
             let (wm, nw) = norm_w(&format!("{pre}.post_attention_layernorm"));
             let x = b.norm(&hs, wm, nw, modulation(2 * i + 1), s.rms_norm_eps)?;
-            let m = b.lin(
-                &x,
-                w.get(&format!("{pre}.mlp.gate_up.weight")),
-                None,
-                s.glu(),
-                s.mlp_dim,
-            )?;
-            b.lin_into(
-                &m,
-                None,
-                w.get(&format!("{pre}.mlp.down_proj.weight")),
-                None,
-                res,
-                gate(2 * i + 1),
-                None,
-                &hs,
-            )?;
+            b.mlp(&x, w, &pre, s, res, gate(2 * i + 1), &hs)?;
         }
         let (wm, nw) = norm_w("expert.norm");
         let x = b.norm(&hs, wm, nw, modulation(2 * s.depth), s.rms_norm_eps)?;
