@@ -153,9 +153,11 @@ pub struct BenchReport {
     /// Median host encode + submit per tick, and per dispatch.
     pub encode_submit_us: f64,
     pub encode_submit_us_per_dispatch: f64,
-    /// The same without the submit (encoding alone).
+    /// The same without the submit (encoding alone, inside the tick).
     pub encode_us: f64,
     pub encode_us_per_dispatch: f64,
+    /// Encoding alone measured in isolation (best of 20, nothing submitted), per dispatch.
+    pub encode_isolated_us_per_dispatch: f64,
     pub dispatches_per_tick: usize,
     pub submits_per_tick: usize,
 }
@@ -195,6 +197,9 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         enc_only.push(e.as_secs_f64() * 1e6);
         enc.push(es.as_secs_f64() * 1e6);
     }
+    let enc_isolated = s
+        .measure_encode(20)?
+        .map_or(f64::NAN, |d| d.as_secs_f64() * 1e6);
     let mut iso = policy.isolated_decoder()?;
     iso.decode(&obs, None, 0)?; // warm-up
     let mut iso_ms = Vec::new();
@@ -225,6 +230,11 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
             f64::NAN
         },
         encode_us: enc_only_us,
+        encode_isolated_us_per_dispatch: if dispatches > 0 {
+            enc_isolated / dispatches as f64
+        } else {
+            f64::NAN
+        },
         encode_us_per_dispatch: if dispatches > 0 {
             enc_only_us / dispatches as f64
         } else {

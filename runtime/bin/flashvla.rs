@@ -401,8 +401,10 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             r.encode_submit_us, r.dispatches_per_tick, r.encode_submit_us_per_dispatch, r.submits_per_tick
         );
         println!(
-            "  of which encoding: {:.1} us ({:.2} us per dispatch)",
-            r.encode_us, r.encode_us_per_dispatch
+            "  of which encoding: {:.1} us ({:.2} us per dispatch); encoding alone, measured apart: {:.2} us per dispatch",
+            r.encode_us,
+            r.encode_us_per_dispatch,
+            r.encode_isolated_us_per_dispatch
         );
     }
     Ok(ExitCode::SUCCESS)

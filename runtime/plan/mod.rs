@@ -914,6 +914,37 @@ impl GpuDecoder {
         Ok(())
     }
 
+    /// Host cost of encoding one tick's pass alone, best of `reps` (encoded, never submitted):
+    /// separates flashvla's + wgpu's encoding from the submit and from a CPU adapter's worker
+    /// threads still winding down after the previous tick.
+    pub fn measure_encode(&self, gpu: &Gpu, reps: usize) -> Result<std::time::Duration> {
+        let pass = self
+            .pass
+            .as_ref()
+            .ok_or_else(|| Error::Input("no plan built yet: observe() first".into()))?;
+        let mut best = std::time::Duration::MAX;
+        for _ in 0..reps.max(1) {
+            let started = std::time::Instant::now();
+            let mut enc = gpu
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("encode probe"),
+                });
+            {
+                let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+                pass.first[self.cur].encode(&mut cp);
+                for d in &pass.middle {
+                    d.encode(&mut cp);
+                }
+                pass.flow_philox[self.cur].encode(&mut cp);
+            }
+            let cmd = enc.finish();
+            best = best.min(started.elapsed());
+            drop(cmd);
+        }
+        Ok(best)
+    }
+
     pub fn kind(&self) -> DecodeKind {
         self.kind
     }

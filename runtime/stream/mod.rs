@@ -530,6 +530,14 @@ impl Streamer<'_, '_> {
         }
     }
 
+    /// Best-of-`reps` host time to encode one tick's pass without submitting it (GPU backend).
+    pub fn measure_encode(&self, reps: usize) -> Result<Option<Duration>> {
+        match (&self.engine, &self.policy.gpu) {
+            (Engine::Gpu(dec), Some((gpu, _))) => dec.measure_encode(gpu, reps).map(Some),
+            _ => Ok(None),
+        }
+    }
+
     /// Dispatches one tick encodes (GPU backend; 0 on the CPU backend).
     pub fn dispatches_per_tick(&self) -> usize {
         match &self.engine {
