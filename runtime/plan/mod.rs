@@ -416,6 +416,22 @@ struct ExpertPass {
     _keep: Vec<Tensor>,
 }
 
+impl ExpertPass {
+    /// The tick's dispatch list for the buffer in x[`cur`], with caller noise or Philox.
+    fn encode(&self, cp: &mut wgpu::ComputePass<'_>, cur: usize, caller_noise: bool) {
+        self.first[cur].encode(cp);
+        for d in &self.middle {
+            d.encode(cp);
+        }
+        let flows = if caller_noise {
+            &self.flow_noise
+        } else {
+            &self.flow_philox
+        };
+        flows[cur].encode(cp);
+    }
+}
+
 /// A policy's decoder on the GPU: prefill + expert pass + flow step, replayed per tick.
 pub struct GpuDecoder {
     kind: DecodeKind,
@@ -834,11 +850,6 @@ impl GpuDecoder {
             gpu.queue
                 .write_buffer(&self.bufs.noise.buffer, 0, bytemuck::cast_slice(n));
         }
-        let flows = if noise.is_some() {
-            &pass.flow_noise
-        } else {
-            &pass.flow_philox
-        };
         let bytes = self.bufs.popped.bytes();
         let staging = &self.bufs.staging[slot];
         let (submission, times) = gpu.scoped("tick", || {
@@ -850,11 +861,7 @@ impl GpuDecoder {
                 });
             {
                 let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-                pass.first[self.cur].encode(&mut cp);
-                for d in &pass.middle {
-                    d.encode(&mut cp);
-                }
-                flows[self.cur].encode(&mut cp);
+                pass.encode(&mut cp, self.cur, noise.is_some());
             }
             if pop {
                 enc.copy_buffer_to_buffer(&self.bufs.popped.buffer, 0, staging, 0, bytes);
@@ -932,11 +939,7 @@ impl GpuDecoder {
                 });
             {
                 let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-                pass.first[self.cur].encode(&mut cp);
-                for d in &pass.middle {
-                    d.encode(&mut cp);
-                }
-                pass.flow_philox[self.cur].encode(&mut cp);
+                pass.encode(&mut cp, self.cur, false);
             }
             let cmd = enc.finish();
             best = best.min(started.elapsed());
