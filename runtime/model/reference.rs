@@ -47,6 +47,28 @@ fn mlp(
     );
 }
 
+/// Layer `pre`'s packed Q|K|V projection of normed `x`, with RoPE applied to the q and k heads
+/// at `positions`.
+fn qkv_rope(
+    x: &[f32],
+    w: &HostWeights,
+    pre: &str,
+    s: &super::config::StackConfig,
+    positions: &[u32],
+) -> Vec<f32> {
+    let (hq, hkv, d) = (s.num_heads, s.num_kv_heads, s.head_dim);
+    let stride = (hq + 2 * hkv) * d;
+    let mut qkv = lin(
+        x,
+        stride,
+        w.get(&format!("{pre}.self_attn.qkv.weight")),
+        None,
+        Epilogue::None,
+    );
+    rope_ref(&mut qkv, stride, positions, s.rope_theta, d, hq + hkv, 0, 0);
+    qkv
+}
+
 fn lin(x: &[f32], rows: usize, w: &[f32], bias: Option<&[f32]>, epi: Epilogue) -> Vec<f32> {
     let k = w.len() / (if epi.is_glu() { 2 * rows } else { rows });
     let m = x.len() / k;
@@ -97,23 +119,7 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
             None,
             s.rms_norm_eps,
         );
-        let mut qkv = lin(
-            &x,
-            stride,
-            w.get(&format!("{pre}.self_attn.qkv.weight")),
-            None,
-            Epilogue::None,
-        );
-        rope_ref(
-            &mut qkv,
-            stride,
-            &positions,
-            s.rope_theta,
-            d,
-            hq + hkv,
-            0,
-            0,
-        );
+        let qkv = qkv_rope(&x, w, &pre, s, &positions);
         let k: Vec<f32> = (0..p)
             .flat_map(|r| {
                 qkv[r * stride + hq * d..r * stride + (hq + hkv) * d]
@@ -333,23 +339,7 @@ pub fn expert(
             );
         } else {
             let stride = (hq + 2 * hkv) * d;
-            let mut qkv = lin(
-                &x,
-                stride,
-                w.get(&format!("{pre}.self_attn.qkv.weight")),
-                None,
-                Epilogue::None,
-            );
-            rope_ref(
-                &mut qkv,
-                stride,
-                &positions,
-                s.rope_theta,
-                d,
-                hq + hkv,
-                0,
-                0,
-            );
+            let qkv = qkv_rope(&x, w, &pre, s, &positions);
             let view = |off| ViewCpu {
                 data: &qkv[..],
                 offset: off,

@@ -61,6 +61,29 @@ struct Builder<'g> {
 }
 
 impl<'g> Builder<'g> {
+    /// Layer `pre`'s packed Q|K|V projection of normed `x`, with RoPE applied to the q and k heads
+    /// at `positions`.
+    fn qkv(
+        &mut self,
+        x: &Tensor,
+        w: &GpuWeights,
+        pre: &str,
+        s: &crate::model::config::StackConfig,
+        positions: &Tensor,
+        table: &RopeTable,
+    ) -> Result<Tensor> {
+        let stride = (s.num_heads + 2 * s.num_kv_heads) * s.head_dim;
+        let qkv = self.lin(
+            x,
+            w.get(&format!("{pre}.self_attn.qkv.weight")),
+            None,
+            Epilogue::None,
+            stride,
+        )?;
+        self.rope(&qkv, positions, table, s.num_heads + s.num_kv_heads)?;
+        Ok(qkv)
+    }
+
     /// The gated MLP of layer `pre` on normed `x`, added into the residual stream `h` (through
     /// `epi`/`gate`: plain or gated residual).
     #[allow(clippy::too_many_arguments)]
@@ -271,14 +294,7 @@ impl Prefill {
                 None,
                 s.rms_norm_eps,
             )?;
-            let qkv = b.lin(
-                &x,
-                w.get(&format!("{pre}.self_attn.qkv.weight")),
-                None,
-                Epilogue::None,
-                stride,
-            )?;
-            b.rope(&qkv, &positions, &table, hq + hkv)?;
+            let qkv = b.qkv(&x, w, &pre, s, &positions, &table)?;
             if is_cross_layer(cfg, i) {
                 let ex = format!("expert.layers.{i}.self_attn");
                 let ck = gpu.zeros(&[p, hkv * d])?;
@@ -700,14 +716,7 @@ impl GpuDecoder {
                 keep.push(q);
             } else {
                 let stride = (hq + 2 * hkv) * d;
-                let qkv = b.lin(
-                    &x,
-                    w.get(&format!("{pre}.self_attn.qkv.weight")),
-                    None,
-                    Epilogue::None,
-                    stride,
-                )?;
-                b.rope(&qkv, &positions, &table, hq + hkv)?;
+                let qkv = b.qkv(&x, w, &pre, s, &positions, &table)?;
                 let view = |off| View {
                     tensor: &qkv,
                     offset: off,
