@@ -244,3 +244,76 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         submits_per_tick: usize::from(dispatches > 0),
     })
 }
+
+/// Server overhead on loopback, `flashvla bench-serve`: the client's round trip minus the
+/// policy's own `infer_ms`, for a LIBERO-sized observation (two 224×224×3 u8 views + state +
+/// prompt). Everything else — msgpack both ways, websocket framing, the hop to the worker thread
+/// and back — is what the server adds.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ServeOverheadReport {
+    pub requests: usize,
+    pub frame_bytes: usize,
+    pub round_trip_ms: crate::control::Percentiles,
+    pub infer_ms: crate::control::Percentiles,
+    pub overhead_ms: crate::control::Percentiles,
+}
+
+pub fn serve_overhead(
+    worker: std::sync::Arc<crate::control::worker::PolicyWorker>,
+    requests: usize,
+    warmup: usize,
+) -> Result<ServeOverheadReport> {
+    use crate::serve::{client, keys::KeyMap, msgpack, ServeOptions, Server};
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let opts = ServeOptions {
+            log: false,
+            ..ServeOptions::default()
+        };
+        let state_dim = worker.info().state_dim;
+        let server = Server::bind("127.0.0.1:0", worker, opts).await?;
+        let url = format!("ws://{}", server.local_addr()?);
+        tokio::spawn(server.run());
+        let mut c = client::PolicyClient::connect(&url).await?;
+        let state: Vec<f32> = (0..state_dim).map(|i| 0.1 * i as f32).collect();
+        let obs = client::example_observation(&KeyMap::libero(), &state, "pick up the bowl");
+        let frame = msgpack::encode(&obs);
+        let h =
+            || hdrhistogram::Histogram::<u64>::new_with_bounds(1, 60_000_000, 3).expect("bounds");
+        let (mut rtt, mut inf, mut over) = (h(), h(), h());
+        for i in 0..warmup + requests {
+            let t = Instant::now();
+            let r = c.infer_bytes(frame.clone()).await?;
+            let total_us = t.elapsed().as_secs_f64() * 1e6;
+            let infer_ms = r
+                .as_map()
+                .and_then(|m| msgpack::get(m, "policy_timing"))
+                .and_then(|p| p.as_map())
+                .and_then(|m| msgpack::get(m, "infer_ms"))
+                .and_then(msgpack::as_number)
+                .ok_or_else(|| {
+                    crate::Error::Request("result without policy_timing.infer_ms".into())
+                })?;
+            if i >= warmup {
+                let inf_us = infer_ms * 1e3;
+                rtt.saturating_record(total_us as u64);
+                inf.saturating_record(inf_us as u64);
+                over.saturating_record((total_us - inf_us).max(1.0) as u64);
+            }
+        }
+        c.close().await;
+        let p = |h: &hdrhistogram::Histogram<u64>| {
+            crate::control::Percentiles::of(h).expect("at least one request")
+        };
+        Ok(ServeOverheadReport {
+            requests,
+            frame_bytes: frame.len(),
+            round_trip_ms: p(&rtt),
+            infer_ms: p(&inf),
+            overhead_ms: p(&over),
+        })
+    })
+}

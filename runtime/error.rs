@@ -33,6 +33,12 @@ pub enum Error {
     /// Invalid input data (NaN/Inf, out-of-range ids, wrong lengths...).
     #[error("invalid input: {0}")]
     Input(String),
+    /// The inference worker thread is gone (it failed to start, or a job panicked).
+    #[error("inference worker: {0}")]
+    Worker(String),
+    /// A policy-server request that does not follow the openpi protocol or the key map.
+    #[error("bad request: {0}")]
+    Request(String),
     #[error("I/O error: {0}")]
     Io(#[from] std::io::Error),
 }

@@ -10,6 +10,8 @@
 //! - [`plan`]: the GPU step plan — prefill, expert pass and flow step as prebuilt dispatch lists.
 //! - [`stream`]: the public API — [`stream::Policy`], [`stream::Streamer`] (FlashVLA streaming:
 //!   cold start, steady ticks), the isolated baseline decoder.
+//! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
+//! - [`serve`]: the openpi-protocol websocket policy server and a Rust client for it.
 //! - [`check`] and [`bench`]: the kernel self-test a user runs on a new GPU, and `flashvla bench`.
 //!
 //! ```
@@ -40,11 +42,13 @@
 
 pub mod bench;
 pub mod check;
+pub mod control;
 pub mod error;
 pub mod gpu;
 pub mod kernels;
 pub mod model;
 pub mod plan;
+pub mod serve;
 pub mod stream;
 pub mod util;
 

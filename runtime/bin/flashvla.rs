@@ -3,14 +3,17 @@
 
 use clap::{Parser, Subcommand};
 use flashvla::check::run_checks;
+use flashvla::control::worker::{Backend, DecodeMode, PolicySource, PolicyWorker, WorkerOptions};
+use flashvla::control::{ActionSource, ControlOptions, Controller};
 use flashvla::gpu::{wanted_features, AdapterReport};
-use flashvla::model::config::PolicyConfig;
 use flashvla::model::Observation;
+use flashvla::serve::keys::KeyChoice;
+use flashvla::serve::{ServeOptions, Server};
 use flashvla::stream::{Policy, StreamOptions};
 use flashvla::{Gpu, GpuOptions};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 #[derive(Parser)]
 #[command(
@@ -35,6 +38,10 @@ enum Command {
     MakeDemo(DemoArgs),
     /// Streaming vs isolated action decoding, tick latency, host encode+submit, in one run.
     Bench(BenchArgs),
+    /// Serve a policy over openpi's websocket protocol (openpi-client, LIBERO/ALOHA/DROID examples).
+    Serve(ServeArgs),
+    /// Server overhead on loopback: round trip minus infer_ms for a LIBERO-sized observation.
+    BenchServe(BenchServeArgs),
 }
 
 fn main() -> ExitCode {
@@ -52,6 +59,8 @@ fn main() -> ExitCode {
         Command::Run(a) => run(a),
         Command::MakeDemo(a) => make_demo(a),
         Command::Bench(a) => bench(a),
+        Command::Serve(a) => serve(a),
+        Command::BenchServe(a) => bench_serve(a),
     };
     match result {
         Ok(code) => code,
@@ -173,6 +182,25 @@ struct RunArgs {
     /// One JSON object per tick, then a summary object.
     #[arg(long)]
     json: bool,
+    /// Drive the policy like a robot: an async controller on a simulated robot clock (`--ticks`
+    /// control steps at `--hz`), inference on its own thread; prints the controller's metrics.
+    #[arg(long = "async")]
+    run_async: bool,
+    /// Control rate of the simulated robot (with --async).
+    #[arg(long, default_value_t = 30.0)]
+    hz: f64,
+    /// E: actions executed per chunk (with --async; default: the policy's chunk).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// d: actions executed from the current chunk while the next is inferred (with --async).
+    #[arg(long, default_value_t = 1)]
+    delay: usize,
+    /// Consume each new chunk from row d (FlashVLA's skip_stale_actions, with --async).
+    #[arg(long)]
+    skip_stale: bool,
+    /// Extra latency added to every inference, to see deadline handling (with --async).
+    #[arg(long, default_value_t = 0.0)]
+    extra_latency_ms: f64,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -197,11 +225,11 @@ fn demo_dir() -> PathBuf {
 }
 
 /// The synthetic observation stream: a fixed prompt and a slowly moving state.
-fn synthetic_observation(cfg: &PolicyConfig, tick: usize) -> Observation {
+fn synthetic_observation(vocab_size: usize, state_dim: usize, tick: usize) -> Observation {
     let tokens = (0..12u32)
-        .map(|i| (7 * i + 3) % cfg.vocab_size as u32)
+        .map(|i| (7 * i + 3) % vocab_size as u32)
         .collect();
-    let state = (0..cfg.state_dim)
+    let state = (0..state_dim)
         .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
         .collect();
     Observation { tokens, state }
@@ -215,6 +243,9 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
+    if a.run_async {
+        return run_async(a);
+    }
     let dir = a.model.clone().unwrap_or_else(demo_dir);
     let gpu_holder;
     let t0 = Instant::now();
@@ -255,7 +286,7 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
     let mut isolated = policy.isolated_decoder()?;
     let started = Instant::now();
     for tick in 0..a.ticks {
-        let obs = synthetic_observation(&cfg, tick);
+        let obs = synthetic_observation(cfg.vocab_size, cfg.state_dim, tick);
         let t = Instant::now();
         let (phase, actions) = if a.mode == ModeArg::Streaming {
             streamer.observe(&obs)?;
@@ -406,6 +437,237 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             r.encode_us_per_dispatch,
             r.encode_isolated_us_per_dispatch
         );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn worker_backend(b: BackendArg) -> Backend {
+    match b {
+        BackendArg::Gpu => Backend::Gpu,
+        BackendArg::Cpu => Backend::Cpu,
+    }
+}
+
+fn fmt_pct(p: &Option<flashvla::control::Percentiles>) -> String {
+    match p {
+        Some(p) => format!(
+            "p50 {:.2}  p90 {:.2}  p99 {:.2}  max {:.2} ms",
+            p.p50, p.p90, p.p99, p.max
+        ),
+        None => "-".into(),
+    }
+}
+
+/// `run --async`: the demo (or `--model`) policy driven by the async controller at `--hz`, with a
+/// sleep-to-deadline loop standing in for the robot.
+fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
+    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let mut opts = WorkerOptions::new(PolicySource::Dir(dir.clone()), worker_backend(a.backend));
+    opts.mode = Some(match a.mode {
+        ModeArg::Streaming => DecodeMode::Streaming,
+        ModeArg::Isolated => DecodeMode::Isolated,
+    });
+    opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms.max(0.0) / 1e3);
+    if !(a.hz > 0.0 && a.hz.is_finite()) {
+        return Err(flashvla::Error::Input(format!(
+            "--hz {} must be positive",
+            a.hz
+        )));
+    }
+    let worker = PolicyWorker::spawn(opts)?;
+    let info = worker.info().clone();
+    let horizon = a.horizon.unwrap_or(info.chunk_rows);
+    let period = Duration::from_secs_f64(1.0 / a.hz);
+    let mut copts = ControlOptions::new(horizon, a.delay);
+    copts.skip_stale = a.skip_stale;
+    copts.period = Some(period);
+    copts.seed = a.seed;
+    let mut ctl = Controller::new(&worker, copts)?;
+    if !a.json {
+        println!(
+            "policy {} ({}, {:?}) on {}; async control at {} Hz, E = {horizon}, d = {}{}, {} steps",
+            dir.display(),
+            info.family,
+            info.mode,
+            info.adapter,
+            a.hz,
+            a.delay,
+            if a.skip_stale { ", skip stale" } else { "" },
+            a.ticks
+        );
+    }
+    // Warm the pipelines outside the timed episode (first dispatches compile shaders), then reset.
+    let obs_at = |step| synthetic_observation(info.vocab_size, info.state_dim, step);
+    ctl.act(&obs_at(0))?;
+    ctl.reset()?;
+    let copts = ctl.options().clone();
+    drop(ctl);
+    let mut ctl = Controller::new(&worker, copts)?;
+    let mut sources = std::collections::BTreeMap::<&str, u64>::new();
+    let start = Instant::now();
+    for step in 0..a.ticks {
+        let deadline = start + period * step as u32;
+        if let Some(wait) = deadline.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        let obs = obs_at(step);
+        let act = ctl.act(&obs)?;
+        let name = match act.source {
+            ActionSource::Policy => "policy",
+            ActionSource::ColdHold => "cold_hold",
+            ActionSource::DeadlineMiss => "deadline_miss",
+        };
+        *sources.entry(name).or_default() += 1;
+        if a.json {
+            println!(
+                "{}",
+                serde_json::json!({"step": step, "source": act.source, "action": act.values})
+            );
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let r = ctl.metrics().report();
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"summary": {
+                "steps": a.ticks, "hz_target": a.hz, "hz": a.ticks as f64 / wall,
+                "horizon": horizon, "delay": a.delay, "skip_stale": a.skip_stale,
+                "backend": info.backend, "mode": format!("{:?}", info.mode).to_lowercase(),
+                "actions": sources, "control": r,
+            }})
+        );
+    } else {
+        println!(
+            "{} steps in {:.2} s ({:.1} Hz); actions: {:?}",
+            a.ticks,
+            wall,
+            a.ticks as f64 / wall,
+            sources
+        );
+        println!(
+            "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {}",
+            r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors
+        );
+        println!("  inference latency     {}", fmt_pct(&r.inference_ms));
+        println!("  control step (act)    {}", fmt_pct(&r.act_ms));
+        println!("  tick jitter           {}", fmt_pct(&r.jitter_ms));
+        println!(
+            "  time to first action  {}",
+            fmt_pct(&r.time_to_first_action_ms)
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Checkpoint directory; default: the shipped demo policy.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// 0 picks a free port (printed on the first line).
+    #[arg(long, default_value_t = 8000)]
+    port: u16,
+    /// Observation key set: auto, libero, aloha, droid, or a JSON key-map file.
+    #[arg(long, default_value = "auto")]
+    keys: String,
+    #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
+    backend: BackendArg,
+    /// Noise seed of every connection's stream.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Largest observation frame accepted, MiB.
+    #[arg(long, default_value_t = 64)]
+    max_message_mb: usize,
+    /// Connections served at once (each holds its own decoder state).
+    #[arg(long, default_value_t = 16)]
+    max_connections: usize,
+}
+
+fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
+    let dir = a.checkpoint.clone().unwrap_or_else(demo_dir);
+    let mut wopts = WorkerOptions::new(PolicySource::Dir(dir.clone()), worker_backend(a.backend));
+    wopts.max_sessions = a.max_connections.max(1);
+    let worker = PolicyWorker::spawn(wopts)?;
+    let opts = ServeOptions {
+        keys: KeyChoice::parse(&a.keys)?,
+        max_message_bytes: a.max_message_mb.max(1) << 20,
+        seed: a.seed,
+        log: true,
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let info = worker.info().clone();
+        let server = Server::bind(&format!("{}:{}", a.host, a.port), worker, opts).await?;
+        let addr = server.local_addr()?;
+        println!("listening on ws://{addr}");
+        println!(
+            "policy {} ({}, {:?}, {} x {} actions per request) on {}",
+            dir.display(),
+            info.family,
+            info.mode,
+            info.chunk_rows,
+            info.action_dim,
+            info.adapter
+        );
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        tokio::select! {
+            r = server.run() => r,
+            _ = tokio::signal::ctrl_c() => {
+                println!("interrupted, shutting down");
+                Ok(())
+            }
+        }
+    })?;
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+struct BenchServeArgs {
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
+    backend: BackendArg,
+    #[arg(long, default_value_t = 500)]
+    requests: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+fn bench_serve(a: BenchServeArgs) -> flashvla::Result<ExitCode> {
+    let dir = a.checkpoint.clone().unwrap_or_else(demo_dir);
+    let worker = PolicyWorker::spawn(WorkerOptions::new(
+        PolicySource::Dir(dir.clone()),
+        worker_backend(a.backend),
+    ))?;
+    let adapter = worker.info().adapter.clone();
+    let r = flashvla::bench::serve_overhead(worker, a.requests, 20)?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"policy": dir.display().to_string(), "adapter": adapter, "report": r})
+        );
+    } else {
+        println!(
+            "policy {} on {adapter}; {} requests of {} bytes (LIBERO: two 224x224x3 u8 views + state + prompt) over loopback",
+            dir.display(),
+            r.requests,
+            r.frame_bytes
+        );
+        let row = |name: &str, p: &flashvla::control::Percentiles| {
+            println!(
+                "  {name:<22} p50 {:>7.3} ms  p99 {:>7.3} ms  max {:>7.3} ms",
+                p.p50, p.p99, p.max
+            )
+        };
+        row("round trip", &r.round_trip_ms);
+        row("policy infer_ms", &r.infer_ms);
+        row("server overhead", &r.overhead_ms);
     }
     Ok(ExitCode::SUCCESS)
 }

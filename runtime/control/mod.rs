@@ -1,0 +1,489 @@
+//! Asynchronous action execution for a robot control loop: horizon E, delay d.
+//!
+//! The robot loop calls [`Controller::act`] once per control step. Inference runs on the
+//! [`worker`] thread; a step never waits for the GPU except when nothing at all is running
+//! (the first step of an episode, or d = 0, which is synchronous by definition).
+//!
+//! Semantics (FlashVLA's async manager, `flashvla-reference.md` §7):
+//! - A chunk is executed for E steps. After E − d of them, the next inference is launched with
+//!   *that step's* observation, so the last d actions execute while the GPU works; the new chunk
+//!   replaces the current one after E actions. d = 0 launches at the boundary and waits.
+//! - `skip_stale` ("RTC realignment"): a promoted chunk is consumed over rows [d, d + E), since
+//!   its first d rows were planned for the launch time, d steps ago. Needs d + E ≤ chunk rows.
+//! - A chunk that is not ready when needed is a deadline miss: the step returns the hold action
+//!   (the last executed action, or a fixed safe action) and the controller tries again next step.
+//! - A cold-start inference (the streaming policy's first N − 1 after reset) yields a chunk of the
+//!   policy's hold action, executed like any chunk: (N − 1)·E hold steps per episode.
+
+pub mod worker;
+
+use crate::error::{Error, Result};
+use crate::model::Observation;
+use hdrhistogram::Histogram;
+use serde::Serialize;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use worker::{InferReply, InferRequest, Pending, PolicyInfo, PolicyWorker, Session};
+
+/// What a deadline miss executes.
+#[derive(Clone, Debug, PartialEq)]
+pub enum HoldAction {
+    /// Repeat the last executed action (position-controlled arms then stay put).
+    Last,
+    /// A fixed safe action, `[action_dim]`, un-normalised.
+    Fixed(Vec<f32>),
+}
+
+#[derive(Clone, Debug)]
+pub struct ControlOptions {
+    /// E: actions executed from each chunk.
+    pub horizon: usize,
+    /// d: actions still executed from the current chunk while the next one is inferred (0 ≤ d ≤ E).
+    pub delay: usize,
+    pub skip_stale: bool,
+    pub on_miss: HoldAction,
+    /// The loop's nominal period, for jitter (deviation of step intervals from it).
+    pub period: Option<Duration>,
+    /// Seed of the session's noise stream.
+    pub seed: u64,
+}
+
+impl ControlOptions {
+    pub fn new(horizon: usize, delay: usize) -> ControlOptions {
+        ControlOptions {
+            horizon,
+            delay,
+            skip_stale: false,
+            on_miss: HoldAction::Last,
+            period: None,
+            seed: 0,
+        }
+    }
+}
+
+/// Where a step's action came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActionSource {
+    /// A row of an executable chunk.
+    Policy,
+    /// A row of a cold-start hold chunk.
+    ColdHold,
+    /// No chunk was ready at the boundary: the hold action.
+    DeadlineMiss,
+}
+
+/// One step's action.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Action {
+    pub values: Vec<f32>,
+    pub source: ActionSource,
+}
+
+struct InFlight {
+    pending: Pending<InferReply>,
+    launched: Instant,
+}
+
+struct Current {
+    reply: InferReply,
+    /// First row executed (d with `skip_stale`, else 0).
+    offset: usize,
+}
+
+/// Latency and event counters a deployment logs. Latencies in microseconds.
+pub struct ControlMetrics {
+    /// Launch to reply ready, queueing included.
+    pub inference_us: Histogram<u64>,
+    /// The worker's own time per inference.
+    pub worker_us: Histogram<u64>,
+    /// Time spent inside `act` (the control step's cost; stays small unless it had to wait).
+    pub act_us: Histogram<u64>,
+    /// Interval between consecutive `act` calls.
+    pub interval_us: Histogram<u64>,
+    /// |interval − period| when a period is configured.
+    pub jitter_us: Histogram<u64>,
+    /// First `act` of an episode to its first policy (non-hold) action.
+    pub first_action_us: Histogram<u64>,
+    pub steps: u64,
+    pub inferences: u64,
+    pub chunks: u64,
+    pub hold_chunks: u64,
+    pub deadline_misses: u64,
+    pub errors: u64,
+}
+
+fn histogram() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, 3_600_000_000, 3).expect("valid histogram bounds")
+}
+
+fn micros(d: Duration) -> u64 {
+    d.as_micros().min(u64::MAX as u128) as u64
+}
+
+impl ControlMetrics {
+    fn new() -> ControlMetrics {
+        ControlMetrics {
+            inference_us: histogram(),
+            worker_us: histogram(),
+            act_us: histogram(),
+            interval_us: histogram(),
+            jitter_us: histogram(),
+            first_action_us: histogram(),
+            steps: 0,
+            inferences: 0,
+            chunks: 0,
+            hold_chunks: 0,
+            deadline_misses: 0,
+            errors: 0,
+        }
+    }
+
+    pub fn report(&self) -> ControlReport {
+        ControlReport {
+            steps: self.steps,
+            inferences: self.inferences,
+            chunks: self.chunks,
+            hold_chunks: self.hold_chunks,
+            deadline_misses: self.deadline_misses,
+            errors: self.errors,
+            inference_ms: Percentiles::of(&self.inference_us),
+            worker_ms: Percentiles::of(&self.worker_us),
+            act_ms: Percentiles::of(&self.act_us),
+            interval_ms: Percentiles::of(&self.interval_us),
+            jitter_ms: Percentiles::of(&self.jitter_us),
+            time_to_first_action_ms: Percentiles::of(&self.first_action_us),
+        }
+    }
+}
+
+/// p50/p90/p99/max/mean of a microsecond histogram, in milliseconds (`None` when empty).
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct Percentiles {
+    pub count: u64,
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+    pub mean: f64,
+}
+
+impl Percentiles {
+    pub fn of(h: &Histogram<u64>) -> Option<Percentiles> {
+        (h.len() > 0).then(|| Percentiles {
+            count: h.len(),
+            p50: h.value_at_quantile(0.5) as f64 / 1e3,
+            p90: h.value_at_quantile(0.9) as f64 / 1e3,
+            p99: h.value_at_quantile(0.99) as f64 / 1e3,
+            max: h.max() as f64 / 1e3,
+            mean: h.mean() / 1e3,
+        })
+    }
+}
+
+/// [`ControlMetrics`] as plain numbers (what `--json` prints).
+#[derive(Clone, Debug, Serialize)]
+pub struct ControlReport {
+    pub steps: u64,
+    pub inferences: u64,
+    pub chunks: u64,
+    pub hold_chunks: u64,
+    pub deadline_misses: u64,
+    pub errors: u64,
+    pub inference_ms: Option<Percentiles>,
+    pub worker_ms: Option<Percentiles>,
+    pub act_ms: Option<Percentiles>,
+    pub interval_ms: Option<Percentiles>,
+    pub jitter_ms: Option<Percentiles>,
+    pub time_to_first_action_ms: Option<Percentiles>,
+}
+
+/// The robot-side controller: one episode at a time on one worker session.
+pub struct Controller {
+    session: Session,
+    info: PolicyInfo,
+    opts: ControlOptions,
+    current: Option<Current>,
+    /// Rows executed from `current`.
+    executed: usize,
+    in_flight: Option<InFlight>,
+    /// A finished inference waiting for the chunk boundary.
+    ready: Option<InferReply>,
+    last_action: Option<Vec<f32>>,
+    episode_start: Option<Instant>,
+    first_action_seen: bool,
+    last_act: Option<Instant>,
+    metrics: ControlMetrics,
+}
+
+impl Controller {
+    pub fn new(worker: &Arc<PolicyWorker>, opts: ControlOptions) -> Result<Controller> {
+        let info = worker.info().clone();
+        let (e, d, rows) = (opts.horizon, opts.delay, info.chunk_rows);
+        if e == 0 {
+            return Err(Error::Config("horizon E must be at least 1".into()));
+        }
+        if e > rows {
+            return Err(Error::Config(format!(
+                "horizon E = {e} exceeds the policy's chunk of {rows} actions"
+            )));
+        }
+        if d > e {
+            return Err(Error::Config(format!(
+                "delay d = {d} exceeds the horizon E = {e} (need 0 ≤ d ≤ E)"
+            )));
+        }
+        if opts.skip_stale && d + e > rows {
+            return Err(Error::Config(format!(
+                "skip_stale consumes rows [d, d + E) = [{d}, {}) but a chunk has {rows}",
+                d + e
+            )));
+        }
+        if let HoldAction::Fixed(a) = &opts.on_miss {
+            if a.len() != info.action_dim || a.iter().any(|v| !v.is_finite()) {
+                return Err(Error::Config(format!(
+                    "the fixed hold action needs {} finite values, got {}",
+                    info.action_dim,
+                    a.len()
+                )));
+            }
+        }
+        Ok(Controller {
+            session: worker.session(opts.seed),
+            info,
+            opts,
+            current: None,
+            executed: 0,
+            in_flight: None,
+            ready: None,
+            last_action: None,
+            episode_start: None,
+            first_action_seen: false,
+            last_act: None,
+            metrics: ControlMetrics::new(),
+        })
+    }
+
+    pub fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+
+    pub fn options(&self) -> &ControlOptions {
+        &self.opts
+    }
+
+    pub fn metrics(&self) -> &ControlMetrics {
+        &self.metrics
+    }
+
+    /// Whether an inference is running (launched, its reply not yet taken).
+    pub fn in_flight(&self) -> bool {
+        self.in_flight.is_some()
+    }
+
+    /// Takes a finished inference's reply if there is one (never blocks); returns whether a chunk
+    /// now waits for the next boundary. An inference that failed reports its error here.
+    pub fn poll_ready(&mut self) -> Result<bool> {
+        self.poll()?;
+        Ok(self.ready.is_some())
+    }
+
+    /// Whether the next `act` will launch an inference, i.e. reads its observation (a simulator
+    /// may skip rendering otherwise and pass a stale one).
+    pub fn needs_observation(&self) -> bool {
+        let (e, d) = (self.opts.horizon, self.opts.delay);
+        let boundary = self.current.is_none() || self.executed >= e;
+        let idle = self.in_flight.is_none() && self.ready.is_none();
+        (boundary && idle) || (boundary && d == e) || (d > 0 && self.executed == e - d && idle)
+    }
+
+    /// One control step: the action to execute now.
+    pub fn act(&mut self, obs: &Observation) -> Result<Action> {
+        let mut values = vec![0.0; self.info.action_dim];
+        let source = self.act_into(obs, &mut values)?;
+        Ok(Action { values, source })
+    }
+
+    /// [`Controller::act`] into a caller's `[action_dim]` buffer.
+    pub fn act_into(&mut self, obs: &Observation, out: &mut [f32]) -> Result<ActionSource> {
+        if out.len() != self.info.action_dim {
+            return Err(Error::Input(format!(
+                "action buffer holds {} values, the policy has {} action dims",
+                out.len(),
+                self.info.action_dim
+            )));
+        }
+        self.validate(obs)?;
+        let now = Instant::now();
+        if let Some(prev) = self.last_act.replace(now) {
+            let dt = now - prev;
+            self.metrics.interval_us.saturating_record(micros(dt));
+            if let Some(p) = self.opts.period {
+                let dev = if dt > p { dt - p } else { p - dt };
+                self.metrics.jitter_us.saturating_record(micros(dev));
+            }
+        }
+        self.episode_start.get_or_insert(now);
+        self.metrics.steps += 1;
+        let r = self.step(obs, out);
+        self.metrics.act_us.saturating_record(micros(now.elapsed()));
+        if let Ok(src) = r {
+            self.last_action = Some(out.to_vec());
+            if src == ActionSource::Policy && !self.first_action_seen {
+                self.first_action_seen = true;
+                let t = self.episode_start.expect("set above").elapsed();
+                self.metrics.first_action_us.saturating_record(micros(t));
+            }
+        }
+        r
+    }
+
+    /// Ends the episode: drops the chunk and any in-flight result, resets the policy's stream
+    /// (waits for the worker to take the reset, i.e. for an in-flight inference to end).
+    pub fn reset(&mut self) -> Result<()> {
+        self.in_flight = None;
+        self.ready = None;
+        self.current = None;
+        self.executed = 0;
+        self.last_action = None;
+        self.episode_start = None;
+        self.first_action_seen = false;
+        self.last_act = None;
+        self.session.reset().wait()
+    }
+
+    /// Rejects what the policy would reject, before it can disturb the schedule.
+    fn validate(&self, obs: &Observation) -> Result<()> {
+        if obs.state.len() != self.info.state_dim {
+            return Err(Error::Input(format!(
+                "state has {} values, the policy expects {}",
+                obs.state.len(),
+                self.info.state_dim
+            )));
+        }
+        if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
+            return Err(Error::Input(format!("state[{i}] is {}", obs.state[i])));
+        }
+        if obs.tokens.is_empty() {
+            return Err(Error::Input("the prompt has no tokens".into()));
+        }
+        if let Some(&t) = obs
+            .tokens
+            .iter()
+            .find(|&&t| t as usize >= self.info.vocab_size)
+        {
+            return Err(Error::Input(format!(
+                "token id {t} is outside the vocabulary ({})",
+                self.info.vocab_size
+            )));
+        }
+        Ok(())
+    }
+
+    fn launch(&mut self, obs: &Observation) {
+        self.metrics.inferences += 1;
+        self.in_flight = Some(InFlight {
+            pending: self.session.infer(InferRequest {
+                obs: obs.clone(),
+                noise: None,
+            }),
+            launched: Instant::now(),
+        });
+    }
+
+    fn finish(&mut self, r: Result<InferReply>, launched: Instant) -> Result<()> {
+        match r {
+            Ok(reply) => {
+                let lat = reply.finished.saturating_duration_since(launched);
+                self.metrics.inference_us.saturating_record(micros(lat));
+                self.metrics
+                    .worker_us
+                    .saturating_record(micros(reply.infer));
+                self.ready = Some(reply);
+                Ok(())
+            }
+            Err(e) => {
+                self.metrics.errors += 1;
+                Err(e)
+            }
+        }
+    }
+
+    /// Moves a finished in-flight inference to `ready` (errors surface here, once).
+    fn poll(&mut self) -> Result<()> {
+        if let Some(f) = &mut self.in_flight {
+            if let Some(r) = f.pending.try_take() {
+                let launched = f.launched;
+                self.in_flight = None;
+                self.finish(r, launched)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn wait_in_flight(&mut self) -> Result<()> {
+        if let Some(f) = self.in_flight.take() {
+            let r = f.pending.wait();
+            self.finish(r, f.launched)?;
+        }
+        Ok(())
+    }
+
+    fn step(&mut self, obs: &Observation, out: &mut [f32]) -> Result<ActionSource> {
+        let (e, d) = (self.opts.horizon, self.opts.delay);
+        self.poll()?;
+        if self.current.is_none() || self.executed >= e {
+            let idle = self.in_flight.is_none() && self.ready.is_none();
+            if idle {
+                // Nothing running: launch now and wait (episode start, d = 0, after an error).
+                self.launch(obs);
+            }
+            if idle || d == 0 {
+                self.wait_in_flight()?;
+            }
+            match self.ready.take() {
+                Some(reply) => self.promote(reply),
+                None => {
+                    self.metrics.deadline_misses += 1;
+                    self.hold_into(out);
+                    return Ok(ActionSource::DeadlineMiss);
+                }
+            }
+        }
+        if d > 0 && self.executed == e - d && self.in_flight.is_none() && self.ready.is_none() {
+            self.launch(obs);
+        }
+        let cur = self.current.as_ref().expect("promoted above");
+        out.copy_from_slice(cur.reply.row(cur.offset + self.executed));
+        self.executed += 1;
+        Ok(if cur.reply.hold {
+            ActionSource::ColdHold
+        } else {
+            ActionSource::Policy
+        })
+    }
+
+    fn promote(&mut self, reply: InferReply) {
+        if reply.hold {
+            self.metrics.hold_chunks += 1;
+        } else {
+            self.metrics.chunks += 1;
+        }
+        let offset = if self.opts.skip_stale {
+            self.opts.delay
+        } else {
+            0
+        };
+        self.current = Some(Current { reply, offset });
+        self.executed = 0;
+    }
+
+    fn hold_into(&self, out: &mut [f32]) {
+        match (&self.opts.on_miss, &self.last_action) {
+            (HoldAction::Fixed(a), _) => out.copy_from_slice(a),
+            (HoldAction::Last, Some(a)) => out.copy_from_slice(a),
+            // Unreachable in practice: a miss needs a chunk already executed.
+            (HoldAction::Last, None) => out.fill(0.0),
+        }
+    }
+}

@@ -1,0 +1,573 @@
+//! The inference worker: one OS thread that owns the GPU device, the loaded policy and every
+//! session's decoder state, fed through a job queue.
+//!
+//! Why a dedicated thread rather than tokio tasks: GPU work here is blocking (submit, then map the
+//! readback), and a [`Streamer`] borrows its [`Policy`], which borrows its [`Gpu`]; keeping all three
+//! on one thread's stack gives the borrow checker a simple story and keeps the control loop and the
+//! sockets free of GPU stalls. Replies travel on tokio oneshot channels, so a synchronous robot loop
+//! can poll them (`try_take`) and the async server can `.await` them.
+//!
+//! Sessions are created lazily by their first inference: a control loop or a server connection
+//! gets a [`Session`] handle at once, and a policy that fails to build a decoder reports it on that
+//! first request. Jobs run in arrival order, so sessions share the GPU fairly.
+
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::model::config::PolicyConfig;
+use crate::model::{HostWeights, Observation};
+use crate::stream::{IsolatedDecoder, Policy, StreamOptions, Streamer};
+use std::collections::HashMap;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use tokio::sync::oneshot;
+
+/// One client's decoder state inside the worker (a control loop's episode, a server connection).
+pub type SessionId = u64;
+
+/// Where the worker gets its policy.
+pub enum PolicySource {
+    /// A checkpoint directory (`config.json` + `model.safetensors`).
+    Dir(PathBuf),
+    /// A policy already in memory (tests, benchmarks with random weights).
+    Weights(Box<(PolicyConfig, HostWeights)>),
+}
+
+/// Which kernels run the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// The replayed GPU step plan on the adapter `Gpu::from_env` picks.
+    Gpu,
+    /// The kernels' CPU twins: exact and slow.
+    Cpu,
+}
+
+/// How each inference decodes its chunk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DecodeMode {
+    /// FlashVLA streaming: one expert pass per inference, N − 1 cold (hold) inferences after reset.
+    Streaming,
+    /// The stock decoder: a whole chunk from pure noise in S steps, every inference.
+    Isolated,
+}
+
+pub struct WorkerOptions {
+    pub source: PolicySource,
+    pub backend: Backend,
+    /// `None`: streaming for FlashVLA checkpoints, isolated for stock ones.
+    pub mode: Option<DecodeMode>,
+    /// Sessions allowed at once (each holds a decoder's buffers on the GPU).
+    pub max_sessions: usize,
+    /// Added to every inference (simulates a slower policy, to exercise deadline handling).
+    pub extra_latency: Duration,
+}
+
+impl WorkerOptions {
+    pub fn new(source: PolicySource, backend: Backend) -> WorkerOptions {
+        WorkerOptions {
+            source,
+            backend,
+            mode: None,
+            max_sessions: 64,
+            extra_latency: Duration::ZERO,
+        }
+    }
+}
+
+/// What a client needs to know about the policy behind a worker.
+#[derive(Clone, Debug)]
+pub struct PolicyInfo {
+    /// `smolvla` or `pi05` (or a test backend's name).
+    pub family: String,
+    pub mode: DecodeMode,
+    /// Rows of every reply's chunk (C streaming, H isolated).
+    pub chunk_rows: usize,
+    pub action_dim: usize,
+    pub state_dim: usize,
+    pub max_action_dim: usize,
+    pub vocab_size: usize,
+    /// Inferences after a reset that return the hold chunk (N − 1 streaming, 0 isolated).
+    pub cold_inferences: usize,
+    /// `gpu` or `cpu`.
+    pub backend: String,
+    /// The adapter's description, or `cpu twins`.
+    pub adapter: String,
+}
+
+/// One inference's input.
+#[derive(Clone, Debug)]
+pub struct InferRequest {
+    pub obs: Observation,
+    /// Caller noise, `[rows, max_action_dim]`: the fresh slot's noise when streaming, the whole
+    /// chunk's when isolated. `None` draws it from the session's Philox stream.
+    pub noise: Option<Vec<f32>>,
+}
+
+/// One inference's output.
+#[derive(Clone, Debug)]
+pub struct InferReply {
+    /// Un-normalised actions, `[rows][action_dim]` row-major.
+    pub actions: Vec<f32>,
+    pub rows: usize,
+    pub action_dim: usize,
+    /// A cold-start inference: `actions` repeats the policy's hold action.
+    pub hold: bool,
+    /// Inferences in this session since its last reset, this one included.
+    pub index: u64,
+    /// Time the worker spent on it (prefill, decode, readback).
+    pub infer: Duration,
+    /// When the worker finished it (for launch-to-ready latency).
+    pub finished: Instant,
+}
+
+impl InferReply {
+    pub fn row(&self, r: usize) -> &[f32] {
+        &self.actions[r * self.action_dim..(r + 1) * self.action_dim]
+    }
+}
+
+/// What a worker thread serves. [`PolicySessions`] is the real one; tests plug in scripted ones
+/// through [`PolicyWorker::spawn_custom`].
+pub trait Sessions {
+    /// Runs one inference for `id`, creating the session (seeded with `seed`) on first use.
+    fn infer(&mut self, id: SessionId, seed: u64, req: &InferRequest) -> Result<InferReply>;
+    /// Starts a new episode for `id` (no-op for a session not created yet).
+    fn reset(&mut self, id: SessionId) -> Result<()>;
+    fn close(&mut self, id: SessionId);
+}
+
+enum Job {
+    Infer {
+        id: SessionId,
+        seed: u64,
+        req: Box<InferRequest>,
+        reply: oneshot::Sender<Result<InferReply>>,
+    },
+    Reset {
+        id: SessionId,
+        reply: oneshot::Sender<Result<()>>,
+    },
+    Close {
+        id: SessionId,
+    },
+}
+
+/// A reply that has not been taken yet.
+pub struct Pending<T> {
+    rx: oneshot::Receiver<Result<T>>,
+}
+
+impl<T> Pending<T> {
+    /// The reply if it is ready; never blocks (what a control step calls).
+    pub fn try_take(&mut self) -> Option<Result<T>> {
+        match self.rx.try_recv() {
+            Ok(r) => Some(r),
+            Err(oneshot::error::TryRecvError::Empty) => None,
+            Err(oneshot::error::TryRecvError::Closed) => Some(Err(worker_gone())),
+        }
+    }
+
+    /// Blocks until the reply comes. Not for use inside an async task (use [`Pending::recv`]).
+    pub fn wait(self) -> Result<T> {
+        self.rx
+            .blocking_recv()
+            .unwrap_or_else(|_| Err(worker_gone()))
+    }
+
+    pub async fn recv(self) -> Result<T> {
+        self.rx.await.unwrap_or_else(|_| Err(worker_gone()))
+    }
+}
+
+fn worker_gone() -> Error {
+    Error::Worker("the inference worker has stopped".into())
+}
+
+/// Handle to the worker thread. Share it with `Arc`; it stops when the last handle is dropped.
+pub struct PolicyWorker {
+    tx: Option<mpsc::Sender<Job>>,
+    info: PolicyInfo,
+    next_session: AtomicU64,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl PolicyWorker {
+    /// Loads the policy on a new worker thread; returns once it is loaded (or failed to load).
+    pub fn spawn(opts: WorkerOptions) -> Result<Arc<PolicyWorker>> {
+        let (tx, rx) = mpsc::channel::<Job>();
+        let (ready_tx, ready_rx) = mpsc::channel::<Result<PolicyInfo>>();
+        let thread = std::thread::Builder::new()
+            .name("flashvla-infer".into())
+            .spawn(move || {
+                let gpu = match opts.backend {
+                    Backend::Gpu => match Gpu::from_env() {
+                        Ok(g) => Some(g),
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                            return;
+                        }
+                    },
+                    Backend::Cpu => None,
+                };
+                let policy = match load_policy(gpu.as_ref(), opts.source) {
+                    Ok(p) => p,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                let adapter = gpu
+                    .as_ref()
+                    .map(Gpu::describe)
+                    .unwrap_or_else(|| "cpu twins".into());
+                let mut sessions = match PolicySessions::new(
+                    &policy,
+                    opts.mode,
+                    opts.max_sessions,
+                    opts.extra_latency,
+                ) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                let _ = ready_tx.send(Ok(sessions.info(adapter)));
+                serve_jobs(&rx, &mut sessions);
+            })?;
+        match ready_rx.recv() {
+            Ok(Ok(info)) => Ok(Arc::new(PolicyWorker {
+                tx: Some(tx),
+                info,
+                next_session: AtomicU64::new(1),
+                thread: Some(thread),
+            })),
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                Err(e)
+            }
+            Err(_) => {
+                let _ = thread.join();
+                Err(Error::Worker(
+                    "the inference worker died while loading the policy".into(),
+                ))
+            }
+        }
+    }
+
+    /// A worker over any [`Sessions`] built on its thread by `make` (scripted backends in tests).
+    pub fn spawn_custom<S, F>(info: PolicyInfo, make: F) -> Result<Arc<PolicyWorker>>
+    where
+        S: Sessions,
+        F: FnOnce() -> S + Send + 'static,
+    {
+        let (tx, rx) = mpsc::channel::<Job>();
+        let thread = std::thread::Builder::new()
+            .name("flashvla-infer".into())
+            .spawn(move || {
+                let mut s = make();
+                serve_jobs(&rx, &mut s);
+            })?;
+        Ok(Arc::new(PolicyWorker {
+            tx: Some(tx),
+            info,
+            next_session: AtomicU64::new(1),
+            thread: Some(thread),
+        }))
+    }
+
+    pub fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+
+    /// A new session (episode state is created on its first inference). Dropping it frees it.
+    pub fn session(self: &Arc<Self>, seed: u64) -> Session {
+        Session {
+            worker: Arc::clone(self),
+            id: self.next_session.fetch_add(1, Ordering::Relaxed),
+            seed,
+        }
+    }
+
+    fn send(&self, job: Job) -> Result<()> {
+        self.tx
+            .as_ref()
+            .ok_or_else(worker_gone)?
+            .send(job)
+            .map_err(|_| worker_gone())
+    }
+}
+
+impl Drop for PolicyWorker {
+    fn drop(&mut self) {
+        // Closing the queue ends the thread's loop once it has finished the jobs it holds.
+        self.tx.take();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// One client's handle on the worker.
+pub struct Session {
+    worker: Arc<PolicyWorker>,
+    id: SessionId,
+    seed: u64,
+}
+
+impl Session {
+    pub fn id(&self) -> SessionId {
+        self.id
+    }
+
+    pub fn worker(&self) -> &Arc<PolicyWorker> {
+        &self.worker
+    }
+
+    /// Queues one inference; the reply arrives on the returned [`Pending`].
+    pub fn infer(&self, req: InferRequest) -> Pending<InferReply> {
+        let (reply, rx) = oneshot::channel();
+        let job = Job::Infer {
+            id: self.id,
+            seed: self.seed,
+            req: Box::new(req),
+            reply,
+        };
+        // A failed send drops `reply`, and the Pending reports the worker as gone.
+        let _ = self.worker.send(job);
+        Pending { rx }
+    }
+
+    /// Queues an episode reset (runs after the inferences queued before it).
+    pub fn reset(&self) -> Pending<()> {
+        let (reply, rx) = oneshot::channel();
+        let _ = self.worker.send(Job::Reset { id: self.id, reply });
+        Pending { rx }
+    }
+}
+
+impl Drop for Session {
+    fn drop(&mut self) {
+        let _ = self.worker.send(Job::Close { id: self.id });
+    }
+}
+
+fn load_policy(gpu: Option<&Gpu>, source: PolicySource) -> Result<Policy<'_>> {
+    match (source, gpu) {
+        (PolicySource::Dir(d), Some(g)) => Policy::load_on(g, d),
+        (PolicySource::Dir(d), None) => Policy::load(d),
+        (PolicySource::Weights(w), g) => {
+            let (config, weights) = *w;
+            Policy::from_weights(g, config, weights)
+        }
+    }
+}
+
+fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions) {
+    while let Ok(job) = rx.recv() {
+        match job {
+            Job::Infer {
+                id,
+                seed,
+                req,
+                reply,
+            } => {
+                // A client that went away leaves a closed reply channel: skip its queued work.
+                if reply.is_closed() {
+                    continue;
+                }
+                let r = guarded(sessions, id, |s| s.infer(id, seed, &req));
+                let _ = reply.send(r);
+            }
+            Job::Reset { id, reply } => {
+                let r = guarded(sessions, id, |s| s.reset(id));
+                let _ = reply.send(r);
+            }
+            Job::Close { id } => sessions.close(id),
+        }
+    }
+}
+
+/// Runs one job; a panic (a bug) fails that job and drops its session instead of the worker.
+fn guarded<T>(
+    sessions: &mut dyn Sessions,
+    id: SessionId,
+    f: impl FnOnce(&mut dyn Sessions) -> Result<T>,
+) -> Result<T> {
+    match catch_unwind(AssertUnwindSafe(|| f(&mut *sessions))) {
+        Ok(r) => r,
+        Err(p) => {
+            sessions.close(id);
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(Error::Worker(format!(
+                "inference panicked ({msg}); the session was dropped"
+            )))
+        }
+    }
+}
+
+enum Decoder<'p, 'g> {
+    Streaming(Streamer<'p, 'g>),
+    Isolated {
+        decoder: IsolatedDecoder<'p, 'g>,
+        seed: u64,
+    },
+}
+
+struct SessionState<'p, 'g> {
+    decoder: Decoder<'p, 'g>,
+    inferences: u64,
+}
+
+/// The real [`Sessions`]: one streamer (or isolated decoder) per session over one policy.
+pub struct PolicySessions<'p, 'g> {
+    policy: &'p Policy<'g>,
+    mode: DecodeMode,
+    max_sessions: usize,
+    extra_latency: Duration,
+    sessions: HashMap<SessionId, SessionState<'p, 'g>>,
+}
+
+impl<'p, 'g> PolicySessions<'p, 'g> {
+    pub fn new(
+        policy: &'p Policy<'g>,
+        mode: Option<DecodeMode>,
+        max_sessions: usize,
+        extra_latency: Duration,
+    ) -> Result<Self> {
+        let streaming = policy.config.streaming;
+        let mode = mode.unwrap_or(if streaming {
+            DecodeMode::Streaming
+        } else {
+            DecodeMode::Isolated
+        });
+        if mode == DecodeMode::Streaming && !streaming {
+            return Err(Error::Config(
+                "streaming needs a FlashVLA checkpoint (`streaming: true`); this stock policy decodes isolated".into(),
+            ));
+        }
+        if max_sessions == 0 {
+            return Err(Error::Config("max_sessions must be at least 1".into()));
+        }
+        Ok(PolicySessions {
+            policy,
+            mode,
+            max_sessions,
+            extra_latency,
+            sessions: HashMap::new(),
+        })
+    }
+
+    pub fn info(&self, adapter: String) -> PolicyInfo {
+        let c = &self.policy.config;
+        let streaming = self.mode == DecodeMode::Streaming;
+        PolicyInfo {
+            family: format!("{:?}", c.family).to_lowercase(),
+            mode: self.mode,
+            chunk_rows: if streaming {
+                c.stream.chunk_size
+            } else {
+                c.isolated.chunk_size
+            },
+            action_dim: c.action_dim,
+            state_dim: c.state_dim,
+            max_action_dim: c.max_action_dim,
+            vocab_size: c.vocab_size,
+            cold_inferences: if streaming { c.stream.num_slots - 1 } else { 0 },
+            backend: self.policy.backend().into(),
+            adapter,
+        }
+    }
+
+    fn state(&mut self, id: SessionId, seed: u64) -> Result<&mut SessionState<'p, 'g>> {
+        if !self.sessions.contains_key(&id) {
+            if self.sessions.len() >= self.max_sessions {
+                return Err(Error::Worker(format!(
+                    "too many open sessions ({}); close one first",
+                    self.max_sessions
+                )));
+            }
+            let decoder = match self.mode {
+                DecodeMode::Streaming => {
+                    Decoder::Streaming(self.policy.streamer(StreamOptions { seed })?)
+                }
+                DecodeMode::Isolated => Decoder::Isolated {
+                    decoder: self.policy.isolated_decoder()?,
+                    seed,
+                },
+            };
+            self.sessions.insert(
+                id,
+                SessionState {
+                    decoder,
+                    inferences: 0,
+                },
+            );
+        }
+        Ok(self.sessions.get_mut(&id).expect("inserted above"))
+    }
+}
+
+impl Sessions for PolicySessions<'_, '_> {
+    fn infer(&mut self, id: SessionId, seed: u64, req: &InferRequest) -> Result<InferReply> {
+        let cfg = &self.policy.config;
+        let t0 = Instant::now();
+        let extra = self.extra_latency;
+        let st = self.state(id, seed)?;
+        let (actions, rows, hold) = match &mut st.decoder {
+            Decoder::Streaming(s) => {
+                s.observe(&req.obs)?;
+                if let Some(n) = &req.noise {
+                    s.set_next_noise(n)?;
+                }
+                let rows = cfg.stream.chunk_size;
+                let mut out = vec![0.0; rows * cfg.action_dim];
+                let chunk = s.step_into(&mut out)?;
+                (out, rows, !chunk)
+            }
+            Decoder::Isolated { decoder, seed } => {
+                let chunk = decoder.decode(
+                    &req.obs,
+                    req.noise.as_deref(),
+                    seed.wrapping_add(st.inferences),
+                )?;
+                let rows = chunk.len();
+                (chunk.concat(), rows, false)
+            }
+        };
+        st.inferences += 1;
+        if !extra.is_zero() {
+            std::thread::sleep(extra);
+        }
+        Ok(InferReply {
+            actions,
+            rows,
+            action_dim: cfg.action_dim,
+            hold,
+            index: st.inferences,
+            infer: t0.elapsed(),
+            finished: Instant::now(),
+        })
+    }
+
+    fn reset(&mut self, id: SessionId) -> Result<()> {
+        if let Some(st) = self.sessions.get_mut(&id) {
+            if let Decoder::Streaming(s) = &mut st.decoder {
+                s.reset()?;
+            }
+            st.inferences = 0;
+        }
+        Ok(())
+    }
+
+    fn close(&mut self, id: SessionId) {
+        self.sessions.remove(&id);
+    }
+}

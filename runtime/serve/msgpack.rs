@@ -1,0 +1,280 @@
+//! openpi's msgpack-numpy convention over `rmpv` values.
+//!
+//! An ndarray travels as a 4-entry map whose keys are msgpack **bin** (not str): `__ndarray__` →
+//! true, `data` → the raw C-order bytes, `dtype` → a numpy descriptor (`"<f4"`, `"|u1"`…),
+//! `shape` → array of ints. A numpy scalar is `{__npgeneric__: true, data: number, dtype}`.
+//! Decoding accepts str keys too (other clients are less careful); encoding always writes bin,
+//! which is what openpi's decoder matches.
+
+use crate::error::{Error, Result};
+use rmpv::Value;
+
+/// Nesting beyond this is refused while decoding (a hostile frame cannot blow the stack).
+pub const MAX_DEPTH: usize = 32;
+
+pub fn decode(bytes: &[u8]) -> Result<Value> {
+    let mut rd = bytes;
+    let v = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
+        .map_err(|e| Error::Request(format!("the frame is not valid msgpack: {e}")))?;
+    if !rd.is_empty() {
+        return Err(Error::Request(format!(
+            "the frame holds {} bytes after its msgpack value",
+            rd.len()
+        )));
+    }
+    Ok(v)
+}
+
+pub fn encode(v: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, v).expect("writing to a Vec cannot fail");
+    out
+}
+
+/// The element types the server reads. Numpy descriptors are `<kind><bytes>` with a byte-order
+/// prefix; big-endian data is refused rather than silently misread.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NpDtype {
+    F16,
+    F32,
+    F64,
+    U8,
+    I8,
+    U16,
+    I16,
+    U32,
+    I32,
+    U64,
+    I64,
+    Bool,
+}
+
+impl NpDtype {
+    pub fn parse(descr: &str) -> Result<NpDtype> {
+        let (order, body) = match descr.chars().next() {
+            Some(c @ ('<' | '>' | '|' | '=')) => (c, &descr[1..]),
+            _ => ('=', descr),
+        };
+        let t = match body {
+            "f2" => NpDtype::F16,
+            "f4" => NpDtype::F32,
+            "f8" => NpDtype::F64,
+            "u1" => NpDtype::U8,
+            "i1" => NpDtype::I8,
+            "u2" => NpDtype::U16,
+            "i2" => NpDtype::I16,
+            "u4" => NpDtype::U32,
+            "i4" => NpDtype::I32,
+            "u8" => NpDtype::U64,
+            "i8" => NpDtype::I64,
+            "b1" => NpDtype::Bool,
+            _ => {
+                return Err(Error::Request(format!(
+                    "unsupported array dtype {descr:?} (numbers and bools only)"
+                )))
+            }
+        };
+        if order == '>' && t.size() > 1 {
+            return Err(Error::Request(format!(
+                "big-endian arrays ({descr:?}) are not supported; send little-endian"
+            )));
+        }
+        Ok(t)
+    }
+
+    pub fn size(self) -> usize {
+        match self {
+            NpDtype::U8 | NpDtype::I8 | NpDtype::Bool => 1,
+            NpDtype::F16 | NpDtype::U16 | NpDtype::I16 => 2,
+            NpDtype::F32 | NpDtype::U32 | NpDtype::I32 => 4,
+            NpDtype::F64 | NpDtype::U64 | NpDtype::I64 => 8,
+        }
+    }
+
+    pub fn is_float(self) -> bool {
+        matches!(self, NpDtype::F16 | NpDtype::F32 | NpDtype::F64)
+    }
+
+    pub fn descr(self) -> &'static str {
+        match self {
+            NpDtype::F16 => "<f2",
+            NpDtype::F32 => "<f4",
+            NpDtype::F64 => "<f8",
+            NpDtype::U8 => "|u1",
+            NpDtype::I8 => "|i1",
+            NpDtype::U16 => "<u2",
+            NpDtype::I16 => "<i2",
+            NpDtype::U32 => "<u4",
+            NpDtype::I32 => "<i4",
+            NpDtype::U64 => "<u8",
+            NpDtype::I64 => "<i8",
+            NpDtype::Bool => "|b1",
+        }
+    }
+}
+
+/// A decoded array, borrowing the frame's bytes.
+#[derive(Clone, Debug)]
+pub struct NdArray<'a> {
+    pub dtype: NpDtype,
+    pub shape: Vec<usize>,
+    pub data: &'a [u8],
+}
+
+fn key_is(k: &Value, name: &str) -> bool {
+    match k {
+        Value::Binary(b) => b == name.as_bytes(),
+        Value::String(s) => s.as_str() == Some(name),
+        _ => false,
+    }
+}
+
+/// `map[name]` for a map with str or bin keys.
+pub fn get<'a>(map: &'a [(Value, Value)], name: &str) -> Option<&'a Value> {
+    map.iter().find(|(k, _)| key_is(k, name)).map(|(_, v)| v)
+}
+
+/// A numeric value (or `__npgeneric__` scalar) as f64.
+pub fn as_number(v: &Value) -> Option<f64> {
+    match v {
+        Value::F32(x) => Some(*x as f64),
+        Value::F64(x) => Some(*x),
+        Value::Integer(i) => i.as_f64(),
+        Value::Boolean(b) => Some(f64::from(u8::from(*b))),
+        Value::Map(m) if get(m, "__npgeneric__").is_some() => get(m, "data").and_then(as_number),
+        _ => None,
+    }
+}
+
+impl<'a> NdArray<'a> {
+    /// `Some` if `v` is an ndarray map (then `Err` if it is a malformed one), `None` otherwise.
+    pub fn from_value(v: &'a Value, what: &str) -> Option<Result<NdArray<'a>>> {
+        let m = v.as_map()?;
+        get(m, "__ndarray__")?;
+        Some(Self::parse(m, what))
+    }
+
+    fn parse(m: &'a [(Value, Value)], what: &str) -> Result<NdArray<'a>> {
+        let bad = |msg: String| Error::Request(format!("{what}: {msg}"));
+        let data = match get(m, "data") {
+            Some(Value::Binary(b)) => &b[..],
+            Some(_) => return Err(bad("ndarray `data` is not bytes".into())),
+            None => return Err(bad("ndarray has no `data`".into())),
+        };
+        let descr = match get(m, "dtype") {
+            Some(Value::String(s)) => s
+                .as_str()
+                .ok_or_else(|| bad("ndarray `dtype` is not UTF-8".into()))?,
+            _ => return Err(bad("ndarray has no `dtype` string".into())),
+        };
+        let dtype = NpDtype::parse(descr).map_err(|e| bad(e.to_string()))?;
+        let shape: Vec<usize> = match get(m, "shape") {
+            Some(Value::Array(a)) => a
+                .iter()
+                .map(|d| d.as_u64().map(|x| x as usize))
+                .collect::<Option<_>>()
+                .ok_or_else(|| bad("ndarray `shape` holds a non-integer".into()))?,
+            _ => return Err(bad("ndarray has no `shape` array".into())),
+        };
+        let bytes = shape
+            .iter()
+            .try_fold(dtype.size(), |acc, &d| acc.checked_mul(d))
+            .ok_or_else(|| bad(format!("shape {shape:?} overflows")))?;
+        if bytes != data.len() {
+            return Err(bad(format!(
+                "shape {shape:?} of {descr} needs {bytes} bytes, `data` has {}",
+                data.len()
+            )));
+        }
+        Ok(NdArray { dtype, shape, data })
+    }
+
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The elements as f32 (any numeric dtype).
+    pub fn to_f32(&self) -> Vec<f32> {
+        let n = self.dtype.size();
+        self.data
+            .chunks_exact(n)
+            .map(|b| match self.dtype {
+                NpDtype::F16 => half::f16::from_le_bytes([b[0], b[1]]).to_f32(),
+                NpDtype::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+                NpDtype::F64 => f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
+                NpDtype::U8 | NpDtype::Bool => b[0] as f32,
+                NpDtype::I8 => b[0] as i8 as f32,
+                NpDtype::U16 => u16::from_le_bytes([b[0], b[1]]) as f32,
+                NpDtype::I16 => i16::from_le_bytes([b[0], b[1]]) as f32,
+                NpDtype::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
+                NpDtype::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
+                NpDtype::U64 => u64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
+                NpDtype::I64 => i64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
+            })
+            .collect()
+    }
+
+    /// The elements as i64, for integer dtypes only.
+    pub fn to_i64(&self) -> Option<Vec<i64>> {
+        if self.dtype.is_float() {
+            return None;
+        }
+        Some(self.ints())
+    }
+
+    fn ints(&self) -> Vec<i64> {
+        let n = self.dtype.size();
+        self.data
+            .chunks_exact(n)
+            .map(|b| match self.dtype {
+                NpDtype::U8 | NpDtype::Bool => b[0] as i64,
+                NpDtype::I8 => b[0] as i8 as i64,
+                NpDtype::U16 => u16::from_le_bytes([b[0], b[1]]) as i64,
+                NpDtype::I16 => i16::from_le_bytes([b[0], b[1]]) as i64,
+                NpDtype::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64,
+                NpDtype::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64,
+                NpDtype::U64 => u64::from_le_bytes(b.try_into().expect("8 bytes")) as i64,
+                NpDtype::I64 => i64::from_le_bytes(b.try_into().expect("8 bytes")),
+                NpDtype::F16 | NpDtype::F32 | NpDtype::F64 => unreachable!("integer dtypes only"),
+            })
+            .collect()
+    }
+}
+
+/// An f32 ndarray value, `shape` in C order.
+pub fn ndarray_f32(shape: &[usize], data: &[f32]) -> Value {
+    debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+    ndarray_bytes(NpDtype::F32, shape, bytemuck::cast_slice(data).to_vec())
+}
+
+/// A u8 ndarray value (images).
+pub fn ndarray_u8(shape: &[usize], data: &[u8]) -> Value {
+    ndarray_bytes(NpDtype::U8, shape, data.to_vec())
+}
+
+fn ndarray_bytes(dtype: NpDtype, shape: &[usize], bytes: Vec<u8>) -> Value {
+    let bin = |s: &str| Value::Binary(s.as_bytes().to_vec());
+    Value::Map(vec![
+        (bin("__ndarray__"), Value::Boolean(true)),
+        (bin("data"), Value::Binary(bytes)),
+        (bin("dtype"), Value::from(dtype.descr())),
+        (
+            bin("shape"),
+            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        ),
+    ])
+}
+
+/// A str-keyed map value.
+pub fn map(entries: Vec<(&str, Value)>) -> Value {
+    Value::Map(
+        entries
+            .into_iter()
+            .map(|(k, v)| (Value::from(k), v))
+            .collect(),
+    )
+}
