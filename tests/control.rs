@@ -416,3 +416,81 @@ fn demo_policy_through_the_controller_matches_a_direct_streamer() {
         }
     }
 }
+
+/// Stock decoding through the worker: every inference is a whole chunk from pure noise, equal to
+/// `decode_isolated` with the session's seed plus its inference count; and the session limit.
+#[test]
+fn isolated_sessions_and_the_session_limit() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/weights/demo");
+    let mut o = WorkerOptions::new(PolicySource::Dir(dir.into()), Backend::Cpu);
+    o.mode = Some(DecodeMode::Isolated);
+    o.max_sessions = 1;
+    let worker = PolicyWorker::spawn(o).unwrap();
+    assert_eq!(worker.info().cold_inferences, 0);
+    let policy = Policy::load(dir).unwrap();
+    let s = worker.session(5);
+    let ob = Observation {
+        tokens: vec![4, 8, 15],
+        state: vec![0.25; 8],
+    };
+    for k in 0..2u64 {
+        let r = s
+            .infer(InferRequest {
+                obs: ob.clone(),
+                noise: None,
+            })
+            .wait()
+            .unwrap();
+        assert!(!r.hold);
+        assert_eq!(r.rows, policy.config.isolated.chunk_size);
+        let want = policy.decode_isolated(&ob, None, 5 + k).unwrap().concat();
+        assert_eq!(r.actions, want, "inference {k}");
+    }
+    let second = worker.session(6);
+    let req = InferRequest {
+        obs: ob.clone(),
+        noise: None,
+    };
+    let e = second.infer(req.clone()).wait().unwrap_err().to_string();
+    assert!(e.contains("too many open sessions (1)"), "{e}");
+    drop(s);
+    assert!(second.infer(req).wait().is_ok());
+}
+
+struct Panicky;
+impl Sessions for Panicky {
+    fn infer(&mut self, _: SessionId, _: u64, req: &InferRequest) -> Result<InferReply> {
+        if req.obs.state[0] > 0.0 {
+            panic!("scripted bug");
+        }
+        Ok(InferReply {
+            actions: vec![0.0; ROWS * DIM],
+            rows: ROWS,
+            action_dim: DIM,
+            hold: false,
+            index: 1,
+            infer: Duration::ZERO,
+            finished: Instant::now(),
+        })
+    }
+    fn reset(&mut self, _: SessionId) -> Result<()> {
+        Ok(())
+    }
+    fn close(&mut self, _: SessionId) {}
+}
+
+#[test]
+fn a_panicking_inference_fails_its_request_not_the_worker() {
+    let worker = PolicyWorker::spawn_custom(info(), || Panicky).unwrap();
+    let s = worker.session(0);
+    let req = |x: f32| InferRequest {
+        obs: Observation {
+            tokens: vec![1],
+            state: vec![x, 0.0],
+        },
+        noise: None,
+    };
+    let e = s.infer(req(1.0)).wait().unwrap_err().to_string();
+    assert!(e.contains("panicked (scripted bug)"), "{e}");
+    assert!(s.infer(req(0.0)).wait().is_ok());
+}

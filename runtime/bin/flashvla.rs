@@ -549,7 +549,15 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {}",
             r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors
         );
+        if a.delay > 0 {
+            println!(
+                "  inferences over their budget of d periods ({:.1} ms): {}",
+                a.delay as f64 * 1e3 / a.hz,
+                r.over_budget
+            );
+        }
         println!("  inference latency     {}", fmt_pct(&r.inference_ms));
+        println!("  worker time           {}", fmt_pct(&r.worker_ms));
         println!("  control step (act)    {}", fmt_pct(&r.act_ms));
         println!("  tick jitter           {}", fmt_pct(&r.jitter_ms));
         println!(
@@ -591,6 +599,20 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     let mut wopts = WorkerOptions::new(PolicySource::Dir(dir.clone()), worker_backend(a.backend));
     wopts.max_sessions = a.max_connections.max(1);
     let worker = PolicyWorker::spawn(wopts)?;
+    // Compile every pipeline before the first client arrives (the first inference is otherwise
+    // hundreds of milliseconds slower): one inference on a throwaway session.
+    {
+        let info = worker.info();
+        let warm = worker.session(a.seed);
+        warm.infer(flashvla::control::worker::InferRequest {
+            obs: Observation {
+                tokens: flashvla::serve::keys::encode_prompt(info, "warm up")?,
+                state: vec![0.0; info.state_dim],
+            },
+            noise: None,
+        })
+        .wait()?;
+    }
     let opts = ServeOptions {
         keys: KeyChoice::parse(&a.keys)?,
         max_message_bytes: a.max_message_mb.max(1) << 20,

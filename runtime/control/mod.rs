@@ -110,6 +110,9 @@ pub struct ControlMetrics {
     pub chunks: u64,
     pub hold_chunks: u64,
     pub deadline_misses: u64,
+    /// Inferences slower than their budget, d control periods (needs `period`; d ≥ 1). Deadline
+    /// misses come only from these.
+    pub over_budget: u64,
     pub errors: u64,
 }
 
@@ -135,6 +138,7 @@ impl ControlMetrics {
             chunks: 0,
             hold_chunks: 0,
             deadline_misses: 0,
+            over_budget: 0,
             errors: 0,
         }
     }
@@ -146,6 +150,7 @@ impl ControlMetrics {
             chunks: self.chunks,
             hold_chunks: self.hold_chunks,
             deadline_misses: self.deadline_misses,
+            over_budget: self.over_budget,
             errors: self.errors,
             inference_ms: Percentiles::of(&self.inference_us),
             worker_ms: Percentiles::of(&self.worker_us),
@@ -189,6 +194,7 @@ pub struct ControlReport {
     pub chunks: u64,
     pub hold_chunks: u64,
     pub deadline_misses: u64,
+    pub over_budget: u64,
     pub errors: u64,
     pub inference_ms: Option<Percentiles>,
     pub worker_ms: Option<Percentiles>,
@@ -396,6 +402,12 @@ impl Controller {
             Ok(reply) => {
                 let lat = reply.finished.saturating_duration_since(launched);
                 self.metrics.inference_us.saturating_record(micros(lat));
+                if let Some(p) = self.opts.period {
+                    let d = self.opts.delay as u32;
+                    if d > 0 && lat > p * d {
+                        self.metrics.over_budget += 1;
+                    }
+                }
                 self.metrics
                     .worker_us
                     .saturating_record(micros(reply.infer));
