@@ -505,11 +505,16 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
     let mut ctl = Controller::new(&worker, copts)?;
     let mut sources = std::collections::BTreeMap::<&str, u64>::new();
     let start = Instant::now();
+    // Sleep to the next tick; a late tick moves the schedule instead of being caught up with
+    // back-to-back steps (what LeRobot's and openpi's loops do: a robot cannot replay lost time).
+    let mut next_tick = start;
     for step in 0..a.ticks {
-        let deadline = start + period * step as u32;
-        if let Some(wait) = deadline.checked_duration_since(Instant::now()) {
-            std::thread::sleep(wait);
+        let now = Instant::now();
+        match next_tick.checked_duration_since(now) {
+            Some(wait) => std::thread::sleep(wait),
+            None => next_tick = now,
         }
+        next_tick += period;
         let obs = obs_at(step);
         let act = ctl.act(&obs)?;
         let name = match act.source {
