@@ -24,7 +24,7 @@ use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tokio::io::AsyncWriteExt;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
@@ -312,9 +312,19 @@ async fn episode(mut ws: WebSocketStream<TcpStream>, session: &Session, shared: 
                 reason: "Internal server error. The error is in the previous frame.".into(),
             })))
             .await;
-        // Give the client a moment to answer the close, then drop the socket.
-        let _ = tokio::time::timeout(Duration::from_secs(1), async {
-            while let Some(Ok(_)) = ws.next().await {}
+        // Lingering close: stop writing, then read and discard what the client still sends (the
+        // rest of an oversized frame, its close reply) until it hangs up or 2 s pass. Dropping a
+        // socket with unread input would reset the connection under the client's feet, and the
+        // client might never see the error frame.
+        let tcp = ws.get_mut();
+        let _ = tcp.shutdown().await;
+        let mut sink = vec![0u8; 64 << 10];
+        let _ = tokio::time::timeout(Duration::from_secs(2), async {
+            while let Ok(n) = tcp.read(&mut sink).await {
+                if n == 0 {
+                    break;
+                }
+            }
         })
         .await;
     }
