@@ -121,6 +121,7 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         state_norm: identity_stats(),
         min_period: 4e-3,
         max_period: 4.0,
+        vision: None,
     })
 }
 

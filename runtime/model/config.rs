@@ -153,6 +153,10 @@ pub struct PolicyConfig {
     pub min_period: f64,
     #[serde(default = "default_max_period")]
     pub max_period: f64,
+    /// The SigLIP tower and connector that turn camera images into prefix tokens (none: a
+    /// policy without cameras, like the demo).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vision: Option<super::vision::VisionConfig>,
 }
 
 fn default_min_period() -> f64 {
@@ -263,6 +267,19 @@ impl PolicyConfig {
 
     pub fn validate(&self) -> Result<()> {
         self.vlm.validate("vlm")?;
+        if let Some(v) = &self.vision {
+            v.validate()?;
+            if v.connector.out_dim() != self.vlm.width {
+                return Err(field(
+                    "vision.connector.out_dim",
+                    format!(
+                        "{} must equal the VLM width {}: image tokens join the text tokens",
+                        v.connector.out_dim(),
+                        self.vlm.width
+                    ),
+                ));
+            }
+        }
         self.expert.validate("expert")?;
         let (v, e) = (&self.vlm, &self.expert);
         if e.num_kv_heads * e.head_dim != v.num_kv_heads * v.head_dim {

@@ -113,6 +113,7 @@ pub fn smolvla_flashvla_tiny() -> PolicyConfig {
         state_norm: stats(NormMode::MeanStd, 8, 2),
         min_period: 4e-3,
         max_period: 4.0,
+        vision: None,
     }
 }
 
@@ -166,6 +167,7 @@ pub fn pi05_flashvla_tiny() -> PolicyConfig {
         state_norm: stats(NormMode::Quantiles, 6, 4),
         min_period: 4e-3,
         max_period: 4.0,
+        vision: None,
     }
 }
 
@@ -177,7 +179,9 @@ pub fn random_tensors(cfg: &PolicyConfig, seed: u64) -> BTreeMap<String, (Vec<us
     for (name, shape) in schema(cfg) {
         let n: usize = shape.iter().product();
         let fan_in = *shape.last().unwrap() as f32;
-        let data: Vec<f32> = if name.ends_with("layernorm.weight") || name.ends_with("norm.weight")
+        let data: Vec<f32> = if name.ends_with("layernorm.weight")
+            || name.ends_with("norm.weight")
+            || name.contains(".layer_norm") && name.ends_with(".weight")
         {
             let gemma = name.starts_with("vlm") && cfg.vlm.norm == NormStyle::Gemma
                 || name.starts_with("expert") && cfg.expert.norm == NormStyle::Gemma;

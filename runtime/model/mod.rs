@@ -5,6 +5,7 @@
 pub mod config;
 pub mod demo;
 pub mod reference;
+pub mod vision;
 pub mod weights;
 
 use crate::error::{Error, Result};
@@ -106,6 +107,43 @@ impl HostWeights {
                 }
                 packed.push((format!("{p}.mlp.gate_up.weight"), cat(&self.map, &gu)));
             }
+        }
+        if let Some(v) = &cfg.vision {
+            let d = v.hidden_size;
+            for l in 0..v.num_hidden_layers {
+                let p = format!("vision.layers.{l}.self_attn");
+                let part = |x: &str, kind: &str| format!("{p}.{x}_proj.{kind}");
+                let ws: Vec<String> = ["q", "k", "v"].iter().map(|x| part(x, "weight")).collect();
+                packed.push((format!("{p}.qkv.weight"), cat(&self.map, &ws)));
+                let bias = HostTensor {
+                    shape: vec![3 * d],
+                    data: ["q", "k", "v"]
+                        .iter()
+                        .flat_map(|x| self.map[&part(x, "bias")].data.iter().copied())
+                        .collect(),
+                    stored: self.map[&part("q", "bias")].stored,
+                };
+                packed.push((format!("{p}.qkv.bias"), bias));
+            }
+            // The patch convolution as a GEMM: [D, 3, p, p] viewed as [D, 3·p·p] (im2col order).
+            let conv = &self.map["vision.patch_embedding.weight"];
+            packed.push((
+                "vision.patch_matrix.weight".into(),
+                HostTensor {
+                    shape: vec![d, conv.data.len() / d],
+                    data: conv.data.clone(),
+                    stored: conv.stored,
+                },
+            ));
+            let b = &self.map["vision.patch_embedding.bias"];
+            packed.push((
+                "vision.patch_matrix.bias".into(),
+                HostTensor {
+                    shape: b.shape.clone(),
+                    data: b.data.clone(),
+                    stored: b.stored,
+                },
+            ));
         }
         if cfg.family == Family::Smolvla {
             // action_time_mlp_in acts on [action ‖ time]: split its columns so the action half is a

@@ -98,6 +98,9 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
             v.push((format!("{n}.bias"), vec![w]));
         }
     }
+    if let Some(vision) = &cfg.vision {
+        v.extend(vision.schema());
+    }
     v
 }
 

@@ -9,6 +9,8 @@
 //! positions), so they are rebuilt when an observation's P differs from the last one; the action
 //! buffer survives that.
 
+pub mod vision;
+
 use crate::error::{Error, Result};
 use crate::gpu::{DType, Gpu, Tensor};
 use crate::kernels::attention::{self, AttentionShape, View};
@@ -176,6 +178,30 @@ impl<'g> Builder<'g> {
                 weight,
                 bias: None,
                 modulation,
+                eps,
+            },
+        )?;
+        self.list.push(d);
+        Ok(out)
+    }
+    fn layer_norm(
+        &mut self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        eps: f32,
+    ) -> Result<Tensor> {
+        let out = self.gpu.zeros(&x.shape)?;
+        let d = norm::norm(
+            self.gpu,
+            &Norm {
+                x,
+                out: &out,
+                kind: NormKind::Layer,
+                weight_mode: WeightMode::Plain,
+                weight: Some(weight),
+                bias: Some(bias),
+                modulation: None,
                 eps,
             },
         )?;

@@ -1,0 +1,186 @@
+//! The SigLIP vision tower + connector on the GPU against its CPU twin, for both families'
+//! connectors, f32 and bf16 weights, awkward sizes (head_dim 12, an odd patch grid), and bad input.
+
+mod common;
+use flashvla::model::config::PolicyConfig;
+use flashvla::model::demo::{random_tensors, smolvla_flashvla_tiny};
+use flashvla::model::vision::{encode_ref, Connector, VisionConfig};
+use flashvla::model::HostWeights;
+use flashvla::plan::vision::VisionEncoder;
+use flashvla::plan::GpuWeights;
+use flashvla::{DType, Error};
+
+fn with_vision(v: VisionConfig) -> PolicyConfig {
+    let mut cfg = smolvla_flashvla_tiny();
+    cfg.vision = Some(v);
+    cfg.validate().unwrap();
+    cfg
+}
+
+fn smol_tiny() -> VisionConfig {
+    VisionConfig {
+        hidden_size: 32,
+        intermediate_size: 48,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        patch_size: 4,
+        image_size: 16,
+        layer_norm_eps: 1e-6,
+        connector: Connector::PixelShuffle {
+            scale: 2,
+            out_dim: 64,
+        },
+    }
+}
+
+fn pi_tiny() -> VisionConfig {
+    VisionConfig {
+        hidden_size: 24,
+        intermediate_size: 40,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        patch_size: 3,
+        image_size: 15,
+        layer_norm_eps: 1e-6,
+        connector: Connector::Linear { out_dim: 64 },
+    }
+}
+
+fn image(v: &VisionConfig, seed: u32) -> Vec<f32> {
+    let n = 3 * v.image_size * v.image_size;
+    (0..n)
+        .map(|i| (((i as u32).wrapping_mul(2654435761) ^ seed) % 2001) as f32 / 1000.0 - 1.0)
+        .collect()
+}
+
+#[test]
+fn gpu_tower_matches_its_cpu_twin() {
+    let gpu = common::gpu();
+    for (name, v) in [("smolvla", smol_tiny()), ("pi05", pi_tiny())] {
+        for dtype in [DType::F32, DType::Bf16] {
+            let cfg = with_vision(v.clone());
+            let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), dtype).unwrap();
+            let gw = GpuWeights::upload(gpu, &hw).unwrap();
+            let enc = VisionEncoder::new(gpu, &v, &gw).unwrap();
+            for seed in [1, 2] {
+                let img = image(&v, seed);
+                let want = encode_ref(&v, &hw, &img).unwrap();
+                let got = enc.encode(gpu, &img).unwrap();
+                assert_eq!(got.len(), v.tokens() * 64, "{name}");
+                assert_eq!(want.len(), got.len());
+                let scale = want.iter().fold(1f32, |m, x| m.max(x.abs()));
+                let err = want
+                    .iter()
+                    .zip(&got)
+                    .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(
+                    err <= common::F32_TOL * scale,
+                    "{name} {dtype:?} image {seed}: max abs err {err} (scale {scale})"
+                );
+                assert!(
+                    want.iter().any(|x| x.abs() > 1e-3),
+                    "{name}: trivial output"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_configs_and_images_are_errors() {
+    let gpu = common::gpu();
+    let mut v = smol_tiny();
+    v.num_attention_heads = 3;
+    assert!(matches!(v.validate(), Err(Error::Config(_))));
+    let mut v = smol_tiny();
+    v.patch_size = 5;
+    assert!(v.validate().unwrap_err().to_string().contains("image_size"));
+    let mut v = smol_tiny();
+    v.connector = Connector::PixelShuffle {
+        scale: 3,
+        out_dim: 64,
+    };
+    assert!(v.validate().unwrap_err().to_string().contains("grid"));
+    let mut cfg = smolvla_flashvla_tiny();
+    let mut v = pi_tiny();
+    v.connector = Connector::Linear { out_dim: 65 };
+    cfg.vision = Some(v);
+    assert!(cfg
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("VLM width"));
+
+    let v = smol_tiny();
+    let cfg = with_vision(v.clone());
+    let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
+    let gw = GpuWeights::upload(gpu, &hw).unwrap();
+    let enc = VisionEncoder::new(gpu, &v, &gw).unwrap();
+    let short = vec![0.0; 10];
+    assert!(matches!(enc.encode(gpu, &short), Err(Error::Input(_))));
+    let mut nan = image(&v, 1);
+    nan[7] = f32::NAN;
+    assert!(matches!(encode_ref(&v, &hw, &nan), Err(Error::Input(_))));
+    assert!(matches!(enc.encode(gpu, &nan), Err(Error::Input(_))));
+    // Still usable afterwards.
+    assert!(enc.encode(gpu, &image(&v, 1)).is_ok());
+}
+
+/// Against Hugging Face transformers' own `SiglipVisionModel` + `Idefics3Connector` (SmolVLA) and
+/// + PaliGemma's linear projector (π0.5): fixtures made by `tools/make_vision_fixtures.py`.
+#[test]
+fn tower_matches_hugging_face_transformers() {
+    let gpu = common::gpu();
+    for kind in ["smolvla", "pi05"] {
+        let path = format!(
+            "{}/tests/fixtures/vision_{kind}.safetensors",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let bytes = std::fs::read(&path).unwrap();
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = meta.metadata().as_ref().expect("fixture metadata");
+        let v: VisionConfig = serde_json::from_str(&meta["vision_config"]).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let f32s = |name: &str| -> (Vec<usize>, Vec<f32>) {
+            let t = st.tensor(name).unwrap();
+            let data = t
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            (t.shape().to_vec(), data)
+        };
+        let cfg = with_vision(v.clone());
+        let mut tensors = random_tensors(&cfg, 0);
+        for (name, _) in v.schema() {
+            let (shape, data) = f32s(&name);
+            assert_eq!(shape, tensors[&name].0, "{kind}: {name}");
+            tensors.insert(name, (shape, data));
+        }
+        let hw = HostWeights::from_tensors(&cfg, tensors, DType::F32).unwrap();
+        let gw = GpuWeights::upload(gpu, &hw).unwrap();
+        let (_, img) = f32s("input.image");
+        let (shape, want) = f32s("expected.tokens");
+        assert_eq!(shape, vec![v.tokens(), 64]);
+        let cpu = encode_ref(&v, &hw, &img).unwrap();
+        let got = VisionEncoder::new(gpu, &v, &gw)
+            .unwrap()
+            .encode(gpu, &img)
+            .unwrap();
+        let scale = want.iter().fold(1f32, |m, x| m.max(x.abs()));
+        assert!(
+            want.iter().any(|x| x.abs() > 0.05),
+            "{kind}: trivial reference"
+        );
+        for (what, out) in [("cpu twin", &cpu), ("gpu", &got)] {
+            let err = want
+                .iter()
+                .zip(out.iter())
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= common::F32_TOL * scale,
+                "{kind} {what}: max abs err {err} against transformers (scale {scale})"
+            );
+        }
+    }
+}
