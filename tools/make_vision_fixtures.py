@@ -100,6 +100,30 @@ def build(kind):
     print(f"wrote {path}: {len(tensors)} tensors, tokens {tuple(tokens.shape)}")
 
 
+def preprocessing():
+    """LeRobot's own image preparation: SmolVLA's `resize_with_pad` (left/top) and pi0.5's
+    `resize_with_pad_torch` (centred, clamped), each followed by x*2-1, at model sizes 16 and 15."""
+    from lerobot.policies.common.vla_utils import resize_with_pad, resize_with_pad_torch
+
+    gen = torch.Generator().manual_seed(77)
+    inputs = {
+        "in.f32": torch.rand((3, 37, 23), generator=gen),
+        "in.small": torch.rand((3, 7, 5), generator=gen),
+        "in.u8": torch.randint(0, 256, (30, 50, 3), generator=gen, dtype=torch.uint8),
+    }
+    out = dict(inputs)
+    for name, x in inputs.items():
+        chw = x.permute(2, 0, 1).float() / 255.0 if x.dtype == torch.uint8 else x
+        smol = resize_with_pad(chw[None], 16, 16, pad_value=0)[0] * 2.0 - 1.0
+        pi = resize_with_pad_torch(chw.permute(1, 2, 0)[None], 15, 15)[0].permute(2, 0, 1) * 2.0 - 1.0
+        out[f"smolvla.{name.removeprefix('in.')}"] = smol.contiguous()
+        out[f"pi05.{name.removeprefix('in.')}"] = pi.contiguous()
+    path = os.path.join(OUT, "image_prep.safetensors")
+    save_file({k: v.contiguous() for k, v in out.items()}, path,
+              metadata={"generator": "tools/make_vision_fixtures.py", "torch": torch.__version__})
+    print(f"wrote {path}")
+
+
 if __name__ == "__main__":
-    for kind in sys.argv[1:] or ["smolvla", "pi05"]:
-        build(kind)
+    for kind in sys.argv[1:] or ["smolvla", "pi05", "preprocessing"]:
+        preprocessing() if kind == "preprocessing" else build(kind)

@@ -4,6 +4,7 @@
 
 pub mod config;
 pub mod demo;
+pub mod image;
 pub mod reference;
 pub mod vision;
 pub mod weights;
