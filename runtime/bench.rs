@@ -12,13 +12,7 @@ use crate::DType;
 use std::time::{Duration, Instant};
 
 fn identity_stats() -> NormStats {
-    NormStats {
-        mode: NormMode::Identity,
-        mean: vec![],
-        std: vec![],
-        q01: vec![],
-        q99: vec![],
-    }
+    NormStats::identity()
 }
 
 pub const PRESETS: [&str; 2] = ["smolvla-expert", "pi05-expert"];

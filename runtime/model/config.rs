@@ -90,15 +90,24 @@ pub enum ColdStartHold {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum NormMode {
-    /// z = (x − mean) / std
+    /// z = (x − mean) / (std + eps); x = z · std + mean
     MeanStd,
-    /// z = 2 (x − q01) / (q99 − q01) − 1
+    /// z = 2 (x − q01) / (q99 − q01) − 1 (a zero range becomes eps)
     Quantiles,
+    /// z = 2 (x − q10) / (q90 − q10) − 1 (a zero range becomes eps)
+    Quantile10,
+    /// z = 2 (x − min) / (max − min) − 1 (a zero range becomes eps)
+    MinMax,
     /// z = x
     Identity,
 }
 
-/// Per-feature normalisation statistics (length = the feature's real dim).
+fn default_norm_eps() -> f32 {
+    1e-8
+}
+
+/// Per-feature normalisation statistics (length = the feature's real dim), with LeRobot's
+/// `NormalizerProcessorStep` arithmetic exactly.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NormStats {
     pub mode: NormMode,
@@ -110,6 +119,53 @@ pub struct NormStats {
     pub q01: Vec<f32>,
     #[serde(default)]
     pub q99: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub q10: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub q90: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub min: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub max: Vec<f32>,
+    #[serde(default = "default_norm_eps")]
+    pub eps: f32,
+}
+
+impl NormStats {
+    pub fn identity() -> NormStats {
+        NormStats {
+            mode: NormMode::Identity,
+            mean: vec![],
+            std: vec![],
+            q01: vec![],
+            q99: vec![],
+            q10: vec![],
+            q90: vec![],
+            min: vec![],
+            max: vec![],
+            eps: default_norm_eps(),
+        }
+    }
+
+    /// The (low, high) pair of a range mode, for feature `i`.
+    fn range(&self, i: usize) -> (f32, f32) {
+        let (lo, hi) = match self.mode {
+            NormMode::Quantiles => (&self.q01, &self.q99),
+            NormMode::Quantile10 => (&self.q10, &self.q90),
+            NormMode::MinMax => (&self.min, &self.max),
+            NormMode::MeanStd | NormMode::Identity => unreachable!("not a range mode"),
+        };
+        (lo[i], hi[i])
+    }
+
+    fn denom(&self, lo: f32, hi: f32) -> f32 {
+        let d = hi - lo;
+        if d == 0.0 {
+            self.eps
+        } else {
+            d
+        }
+    }
 }
 
 /// The streaming buffer: `num_slots` chunks of `chunk_size` actions.
@@ -214,6 +270,8 @@ impl NormStats {
         let need: &[(&str, &Vec<f32>)] = match self.mode {
             NormMode::MeanStd => &[("mean", &self.mean), ("std", &self.std)],
             NormMode::Quantiles => &[("q01", &self.q01), ("q99", &self.q99)],
+            NormMode::Quantile10 => &[("q10", &self.q10), ("q90", &self.q90)],
+            NormMode::MinMax => &[("min", &self.min), ("max", &self.max)],
             NormMode::Identity => &[],
         };
         for (f, v) in need {
@@ -227,28 +285,33 @@ impl NormStats {
                 return Err(field(&format!("{name}.{f}"), "contains NaN or Inf"));
             }
         }
+        if !(self.eps >= 0.0 && self.eps.is_finite()) {
+            return Err(field(&format!("{name}.eps"), "must be finite and ≥ 0"));
+        }
         Ok(())
     }
 
     /// Normalised value of raw feature `i`.
     pub fn normalize(&self, i: usize, x: f32) -> f32 {
         match self.mode {
-            NormMode::MeanStd => (x - self.mean[i]) / self.std[i].max(1e-8),
-            NormMode::Quantiles => {
-                2.0 * (x - self.q01[i]) / (self.q99[i] - self.q01[i]).max(1e-8) - 1.0
-            }
+            NormMode::MeanStd => (x - self.mean[i]) / (self.std[i] + self.eps),
             NormMode::Identity => x,
+            _ => {
+                let (lo, hi) = self.range(i);
+                2.0 * (x - lo) / self.denom(lo, hi) - 1.0
+            }
         }
     }
 
     /// Raw value of normalised feature `i`.
     pub fn unnormalize(&self, i: usize, z: f32) -> f32 {
         match self.mode {
-            NormMode::MeanStd => z * self.std[i].max(1e-8) + self.mean[i],
-            NormMode::Quantiles => {
-                (z + 1.0) / 2.0 * (self.q99[i] - self.q01[i]).max(1e-8) + self.q01[i]
-            }
+            NormMode::MeanStd => z * self.std[i] + self.mean[i],
             NormMode::Identity => z,
+            _ => {
+                let (lo, hi) = self.range(i);
+                (z + 1.0) * self.denom(lo, hi) / 2.0 + lo
+            }
         }
     }
 }

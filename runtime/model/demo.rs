@@ -41,10 +41,7 @@ fn stats(mode: NormMode, dim: usize, seed: u64) -> NormStats {
     let mut r = SplitMix::new(seed);
     let mut s = NormStats {
         mode,
-        mean: vec![],
-        std: vec![],
-        q01: vec![],
-        q99: vec![],
+        ..NormStats::identity()
     };
     match mode {
         NormMode::MeanStd => {
@@ -54,6 +51,14 @@ fn stats(mode: NormMode, dim: usize, seed: u64) -> NormStats {
         NormMode::Quantiles => {
             s.q01 = (0..dim).map(|_| r.uniform(-1.5, -0.5)).collect();
             s.q99 = (0..dim).map(|_| r.uniform(0.5, 1.5)).collect();
+        }
+        NormMode::Quantile10 => {
+            s.q10 = (0..dim).map(|_| r.uniform(-1.5, -0.5)).collect();
+            s.q90 = (0..dim).map(|_| r.uniform(0.5, 1.5)).collect();
+        }
+        NormMode::MinMax => {
+            s.min = (0..dim).map(|_| r.uniform(-1.5, -0.5)).collect();
+            s.max = (0..dim).map(|_| r.uniform(0.5, 1.5)).collect();
         }
         NormMode::Identity => {}
     }

@@ -5,6 +5,7 @@
 pub mod config;
 pub mod demo;
 pub mod image;
+pub mod processor;
 pub mod reference;
 pub mod vision;
 pub mod weights;
