@@ -6,6 +6,7 @@ pub mod config;
 pub mod demo;
 pub mod image;
 pub mod processor;
+pub mod prompt;
 pub mod reference;
 pub mod vision;
 pub mod weights;
