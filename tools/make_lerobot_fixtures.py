@@ -156,6 +156,133 @@ def prompts():
     print(f"wrote {d}: {sorted(os.listdir(d))}")
 
 
+def _randomize(module, gen):
+    """Non-trivial weights everywhere (LeRobot zero-inits some layers): norms near identity,
+    everything else U(±1/√fan_in)."""
+    with torch.no_grad():
+        for name, p in module.named_parameters():
+            if "norm" in name and name.endswith("weight"):
+                p.copy_(1.0 + 0.2 * (torch.rand(p.shape, generator=gen) - 0.5))
+            elif "norm" in name:
+                p.copy_(0.1 * (torch.rand(p.shape, generator=gen) - 0.5))
+            else:
+                fan_in = p.shape[-1] if p.dim() > 1 else p.shape[0]
+                p.copy_((torch.rand(p.shape, generator=gen) * 2 - 1) / fan_in**0.5)
+
+
+def _cache_kv(cache):
+    """Per layer (K, V) of an HF cache object, copied."""
+    if hasattr(cache, "layers"):
+        return [(l.keys.detach().clone(), l.values.detach().clone()) for l in cache.layers]
+    return [(k.detach().clone(), v.detach().clone()) for k, v in zip(cache.key_cache, cache.value_cache)]
+
+
+def smolvla_policy():
+    """A tiny random SmolVLA built by LeRobot from a local SmolVLM config (no hub), saved with
+    save_pretrained, and run through LeRobot's preprocessor -> predict_action_chunk(noise) ->
+    postprocessor. Writes the checkpoint directory (with the VLM config and tokenizer in
+    `tiny_smolvlm/`, which `vlm_model_name` names), `inputs.safetensors` in `flashvla predict`'s
+    format (metadata `task`), and `outputs.safetensors`: `action`, `action.normalized`, the
+    prefix K/V of every VLM layer (`prefix.{i}.k/v`, [kv_heads, P, head_dim], post-RoPE) and the
+    first Euler step's velocity (`v0`)."""
+    import types
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+    from transformers import PreTrainedTokenizerFast, SmolVLMConfig
+
+    d = os.path.join(OUT, "smolvla_tiny")
+    shutil.rmtree(d, ignore_errors=True)
+    vlm_dir = os.path.join(d, "tiny_smolvlm")
+    os.makedirs(vlm_dir)
+    SmolVLMConfig(
+        vision_config=dict(hidden_size=32, intermediate_size=48, num_hidden_layers=2,
+                           num_attention_heads=2, patch_size=4, image_size=16),
+        text_config=dict(hidden_size=64, intermediate_size=128, num_hidden_layers=4,
+                         num_attention_heads=4, num_key_value_heads=2, head_dim=16,
+                         vocab_size=300, rms_norm_eps=1e-5, max_position_embeddings=512),
+        scale_factor=2,
+    ).save_pretrained(vlm_dir)
+    tok_path = os.path.join(vlm_dir, "tokenizer.json")
+    tiny_tokenizer(tok_path)
+    hf_tok = PreTrainedTokenizerFast(tokenizer_file=tok_path, bos_token="<bos>", eos_token="<eos>",
+                                     pad_token="<pad>", unk_token="<unk>")
+    transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
+    # SmolVLA reads two special-token ids off the processor; nothing else of it is used.
+    transformers.AutoProcessor.from_pretrained = lambda *a, **k: types.SimpleNamespace(
+        tokenizer=types.SimpleNamespace(fake_image_token_id=298, global_image_token_id=299))
+
+    cwd = os.getcwd()
+    os.chdir(d)  # vlm_model_name is relative to the checkpoint, as flashvla resolves it
+    try:
+        cfg = SmolVLAConfig(
+            vlm_model_name="tiny_smolvlm", load_vlm_weights=False, num_vlm_layers=4,
+            self_attn_every_n_layers=2, expert_width_multiplier=0.75, resize_imgs_with_padding=(16, 16),
+            chunk_size=6, n_action_steps=6, max_state_dim=8, max_action_dim=8, num_steps=3, device="cpu",
+            input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
+                            "observation.images.top": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 20, 12))},
+            output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})
+        gen = torch.Generator().manual_seed(2026)
+        policy = SmolVLAPolicy(cfg).eval()
+        _randomize(policy, gen)
+        stats = {"observation.state": {"mean": torch.randn(5, generator=gen) * 0.2, "std": 0.5 + torch.rand(5, generator=gen)},
+                 "action": {"mean": torch.randn(4, generator=gen) * 0.2, "std": 0.5 + torch.rand(4, generator=gen)}}
+        pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=stats)
+        policy.save_pretrained(d)
+        pre.save_pretrained(d)
+        post.save_pretrained(d)
+
+        image = torch.rand((3, 20, 12), generator=gen)
+        state = torch.randn(5, generator=gen)
+        task = "pick up the black bowl"
+        noise = torch.randn((1, cfg.chunk_size, cfg.max_action_dim), generator=gen)
+
+        captured = {}
+        model = policy.model
+        fwd = model.vlm_with_expert.forward
+
+        def spy_forward(*a, **k):
+            out = fwd(*a, **k)
+            if "prefix" not in captured and k.get("inputs_embeds", [None])[0] is not None:
+                captured["prefix"] = _cache_kv(out[1])
+            return out
+
+        model.vlm_with_expert.forward = spy_forward
+        step = model.denoise_step
+
+        def spy_step(*a, **k):
+            v = step(*a, **k)
+            captured.setdefault("v0", v.detach().clone())
+            return v
+
+        model.denoise_step = spy_step
+        batch = pre({"observation.images.top": image.clone(), "observation.state": state.clone(), "task": task})
+        with torch.no_grad():
+            normalized = policy.predict_action_chunk(batch, noise=noise.clone())
+        action = post(normalized)
+    finally:
+        os.chdir(cwd)
+
+    ids = batch["observation.language.tokens"][0]
+    save_file({"observation.images.top": image, "observation.state": state,
+               "observation.language.tokens": ids.to(torch.int64).contiguous(),
+               "observation.language.attention_mask": batch["observation.language.attention_mask"][0].to(torch.int64).contiguous(),
+               "noise": noise[0].contiguous()},
+              os.path.join(d, "inputs.safetensors"), metadata={"task": task})
+    out = {"action": action[0].contiguous(), "action.normalized": normalized[0].contiguous(),
+           "v0": captured["v0"][0].contiguous()}
+    for i, (k, v) in enumerate(captured["prefix"]):
+        out[f"prefix.{i}.k"] = k[0].contiguous()
+        out[f"prefix.{i}.v"] = v[0].contiguous()
+    save_file(out, os.path.join(d, "outputs.safetensors"),
+              metadata={"generator": "tools/make_lerobot_fixtures.py smolvla",
+                        "lerobot": __import__("lerobot").__version__, "torch": torch.__version__})
+    print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}")
+
+
 if __name__ == "__main__":
-    for what in sys.argv[1:] or ["processors", "prompts"]:
-        {"processors": processors, "prompts": prompts}[what]()
+    jobs = {"processors": processors, "prompts": prompts, "smolvla": smolvla_policy}
+    for what in sys.argv[1:] or list(jobs):
+        jobs[what]()
