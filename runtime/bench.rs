@@ -116,6 +116,7 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         min_period: 4e-3,
         max_period: 4.0,
         vision: None,
+        cameras: vec![],
     })
 }
 
@@ -166,6 +167,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<BenchReport> {
     let cfg = &policy.config;
     let obs = Observation {
+        images: Vec::new(),
         tokens: (0..15u32).map(|i| i % cfg.vocab_size as u32).collect(),
         state: vec![0.1; cfg.state_dim],
     };

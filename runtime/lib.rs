@@ -24,7 +24,7 @@
 //! let mut stream = policy.streamer(StreamOptions { seed: 0 })?;
 //! let n = policy.config.stream.num_slots;
 //! for tick in 0..n + 2 {
-//!     let obs = Observation { tokens: vec![5, 17, 42], state: vec![0.1 * tick as f32; 8] };
+//!     let obs = Observation { images: Vec::new(), tokens: vec![5, 17, 42], state: vec![0.1 * tick as f32; 8] };
 //!     stream.observe(&obs)?;
 //!     match stream.step()? {
 //!         // N − 1 cold ticks return the hold action, then every tick returns a chunk.

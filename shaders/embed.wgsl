@@ -61,6 +61,7 @@ struct Params {
     stride: u32,
     total: u32, // m · dim
     scale: f32,
+    accumulate: u32, // 1: out += row (image tokens into a prefix the text gather wrote)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -97,7 +98,11 @@ fn gather(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     if (id < p.vocab) {
         v = load(id * p.stride + i % p.dim) * p.scale;
     }
-    out[i] = v;
+    if (p.accumulate != 0u) {
+        out[i] = out[i] + v;
+    } else {
+        out[i] = v;
+    }
 }
 #endif
 

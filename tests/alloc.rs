@@ -46,6 +46,7 @@ fn allocations_per_tick(cfg: &flashvla::model::config::PolicyConfig, name: &str)
     let p = Policy::load_on(common::gpu(), &dir).unwrap();
     let mut s = p.streamer(StreamOptions::default()).unwrap();
     let obs = Observation {
+        images: Vec::new(),
         tokens: vec![1, 2, 3],
         state: vec![0.0; cfg.state_dim],
     };

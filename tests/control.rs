@@ -108,6 +108,7 @@ fn rig(cold: u64, gated: bool) -> Rig {
 
 fn obs(id: usize) -> Observation {
     Observation {
+        images: Vec::new(),
         tokens: vec![1, 2, 3],
         state: vec![id as f32, 0.0],
     }
@@ -301,17 +302,20 @@ fn bad_options_and_bad_observations_are_errors_and_the_controller_stays_usable()
 
     let mut c = Controller::new(&r.worker, ControlOptions::new(2, 1)).unwrap();
     let nan = Observation {
+        images: Vec::new(),
         tokens: vec![1],
         state: vec![f32::NAN, 0.0],
     };
     let e = c.act(&nan).unwrap_err().to_string();
     assert!(e.contains("state[0] is NaN"), "{e}");
     let short = Observation {
+        images: Vec::new(),
         tokens: vec![1],
         state: vec![1.0],
     };
     assert!(c.act(&short).unwrap_err().to_string().contains("expects 2"));
     let oov = Observation {
+        images: Vec::new(),
         tokens: vec![999],
         state: vec![1.0, 0.0],
     };
@@ -329,6 +333,7 @@ fn a_failed_inference_reports_once_then_the_loop_recovers() {
     c.act(&obs(0)).unwrap();
     // Step 1 launches with an observation the scripted policy rejects.
     let poisoned = Observation {
+        images: Vec::new(),
         tokens: vec![1],
         state: vec![1.0, -1.0],
     };
@@ -382,6 +387,7 @@ fn demo_policy_through_the_controller_matches_a_direct_streamer() {
     o.seed = 11;
     let mut c = Controller::new(&worker, o).unwrap();
     let demo_obs = |s: usize| Observation {
+        images: Vec::new(),
         tokens: vec![3, 10, 17, (s % 200) as u32],
         state: (0..info.state_dim)
             .map(|i| (0.3 * s as f32 + i as f32).sin())
@@ -430,6 +436,7 @@ fn isolated_sessions_and_the_session_limit() {
     let policy = Policy::load(dir).unwrap();
     let s = worker.session(5);
     let ob = Observation {
+        images: Vec::new(),
         tokens: vec![4, 8, 15],
         state: vec![0.25; 8],
     };
@@ -485,6 +492,7 @@ fn a_panicking_inference_fails_its_request_not_the_worker() {
     let s = worker.session(0);
     let req = |x: f32| InferRequest {
         obs: Observation {
+            images: Vec::new(),
             tokens: vec![1],
             state: vec![x, 0.0],
         },

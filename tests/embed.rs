@@ -70,6 +70,26 @@ fn dtypes() -> Vec<DType> {
     v
 }
 
+/// The accumulating gather (image tokens added into a prefix): out += table[id]·scale, and ids
+/// past the table add nothing.
+#[test]
+fn gather_accumulates_onto_existing_rows() {
+    let g = gpu();
+    let mut rng = SplitMix::new(23);
+    let (vocab, dim) = (9, 21);
+    let table = rng.vec(vocab * dim, 1.0);
+    let ids: Vec<u32> = vec![u32::MAX, 3, 0, 8, u32::MAX, 2];
+    let base = rng.vec(ids.len() * dim, 1.0);
+    let tt = g.upload(&table, &[vocab, dim]).unwrap();
+    let it = g.upload_u32(&ids, &[ids.len()]).unwrap();
+    let out = g.upload(&base, &[ids.len(), dim]).unwrap();
+    let d = flashvla::kernels::embed::gather_into(g, &it, &tt, 1.5, &out, true).unwrap();
+    g.run(&[&d]).unwrap();
+    let add = gather_ref(&ids, &table, dim, 1.5);
+    let want: Vec<f32> = base.iter().zip(&add).map(|(a, b)| a + b).collect();
+    assert_close("gather +=", &g.read(&out).unwrap(), &want, F32_TOL, F32_TOL);
+}
+
 #[test]
 fn gather_every_dtype_and_out_of_range_ids() {
     let g = gpu();

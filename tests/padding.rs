@@ -23,13 +23,14 @@ fn padded_slots_never_matter() {
         );
         let sl = c * a;
         let obs = Observation {
+            images: Vec::new(),
             tokens: vec![4, 8, 15, 16, 23],
             state: vec![0.2; cfg.state_dim],
         };
         let state = prepare_state(&cfg, &obs).unwrap();
         let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
         let tables = TimeTables::new(&cfg, &host, &t);
-        let prefix = reference::prefill(&cfg, &host, &obs.tokens, &state);
+        let prefix = reference::prefill(&cfg, &host, &obs.images, &obs.tokens, &state);
         let mut rng = SplitMix::new(8);
         for real in 1..n {
             let levels: Vec<u32> = (0..n * c)
@@ -63,7 +64,8 @@ fn padded_slots_never_matter() {
             // GPU plan: a cold tick leaves the same real slots (and zeroes the padding either way).
             let run = |buf: &[f32]| {
                 let mut dec = GpuDecoder::new(g, &cfg, &host, DecodeKind::Streaming).unwrap();
-                dec.observe(g, &cfg, &gw, &obs.tokens, &state).unwrap();
+                dec.observe(g, &cfg, &gw, &obs.images, &obs.tokens, &state)
+                    .unwrap();
                 dec.set_buffer(g, buf).unwrap();
                 dec.tick(g, &levels, &FlowState::cold(1, 5, real as u32), None, None)
                     .unwrap();

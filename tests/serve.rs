@@ -120,6 +120,7 @@ async fn results_match_a_direct_streamer_and_carry_openpi_fields() {
     let mut s = policy.streamer(StreamOptions { seed: 0 }).unwrap();
     for (k, r) in results.iter().enumerate() {
         let obs = Observation {
+            images: Vec::new(),
             tokens: encode_prompt(&info, prompt).unwrap(),
             state: state8(k),
         };

@@ -43,6 +43,7 @@ fn families() -> Vec<(String, Policy<'static>)> {
 fn obs(p: &Policy, k: usize) -> Observation {
     let c = &p.config;
     Observation {
+        images: Vec::new(),
         tokens: (0..9u32)
             .map(|i| (5 * i + k as u32) % c.vocab_size as u32)
             .collect(),
@@ -243,6 +244,7 @@ fn bad_input_is_an_error_and_the_streamer_keeps_working() {
             "{name}"
         );
         let empty = Observation {
+            images: Vec::new(),
             tokens: vec![],
             state: good.state.clone(),
         };

@@ -13,6 +13,7 @@ use flashvla::{DType, Error};
 fn with_vision(v: VisionConfig) -> PolicyConfig {
     let mut cfg = smolvla_flashvla_tiny();
     cfg.vision = Some(v);
+    cfg.cameras = vec!["observation.images.top".into()];
     cfg.validate().unwrap();
     cfg
 }
@@ -105,6 +106,7 @@ fn bad_configs_and_images_are_errors() {
     let mut v = pi_tiny();
     v.connector = Connector::Linear { out_dim: 65 };
     cfg.vision = Some(v);
+    cfg.cameras = vec!["top".into()];
     assert!(cfg
         .validate()
         .unwrap_err()

@@ -232,7 +232,11 @@ fn synthetic_observation(vocab_size: usize, state_dim: usize, tick: usize) -> Ob
     let state = (0..state_dim)
         .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
         .collect();
-    Observation { tokens, state }
+    Observation {
+        images: Vec::new(),
+        tokens,
+        state,
+    }
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -611,6 +615,7 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
         let warm = worker.session(a.seed);
         warm.infer(flashvla::control::worker::InferRequest {
             obs: Observation {
+                images: Vec::new(),
                 tokens: flashvla::serve::keys::encode_prompt(info, "warm up")?,
                 state: vec![0.0; info.state_dim],
             },

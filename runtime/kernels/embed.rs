@@ -211,6 +211,7 @@ struct GatherParams {
     stride: u32,
     total: u32,
     scale: f32,
+    accumulate: u32,
 }
 
 /// `out [M, D] = table[ids[m], :] · scale` for u32 `ids [M]` and `table [V, D]` (f32, f16 or bf16,
@@ -221,6 +222,19 @@ pub fn gather(
     table: &Tensor,
     scale: f32,
     out: &Tensor,
+) -> Result<Dispatch> {
+    gather_into(gpu, ids, table, scale, out, false)
+}
+
+/// [`gather`], or with `accumulate` `out[m, :] += table[ids[m], :] · scale` (ids ≥ V add
+/// nothing): how image tokens join a prefix whose text rows a first gather wrote.
+pub fn gather_into(
+    gpu: &Gpu,
+    ids: &Tensor,
+    table: &Tensor,
+    scale: f32,
+    out: &Tensor,
+    accumulate: bool,
 ) -> Result<Dispatch> {
     if table.shape.len() != 2 || !matches!(table.dtype, DType::F32 | DType::F16 | DType::Bf16) {
         return Err(Error::launch(
@@ -253,6 +267,7 @@ pub fn gather(
         stride: table.row_stride as u32,
         total: (m * dim) as u32,
         scale,
+        accumulate: u32::from(accumulate),
     };
     let mut d = build(
         gpu,
@@ -263,7 +278,11 @@ pub fn gather(
         &[Bind::Tensor(ids), Bind::Tensor(table), Bind::Tensor(out)],
         grid(KERNEL, gpu, (m * dim).div_ceil(64) as u64)?,
     )?;
-    d.label = format!("embed[gather {m}x{dim} {}]", table.dtype.name());
+    d.label = format!(
+        "embed[gather{} {m}x{dim} {}]",
+        if accumulate { "+=" } else { "" },
+        table.dtype.name()
+    );
     d.flops = (m * dim) as f64;
     d.bytes = (4 * m + m * dim * (table.dtype.size() + 4)) as f64;
     Ok(d)

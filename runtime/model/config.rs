@@ -213,6 +213,9 @@ pub struct PolicyConfig {
     /// policy without cameras, like the demo).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vision: Option<super::vision::VisionConfig>,
+    /// The image inputs, in prefix order (LeRobot's `observation.images.*` feature names).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cameras: Vec<String>,
 }
 
 fn default_min_period() -> f64 {
@@ -330,6 +333,18 @@ impl PolicyConfig {
 
     pub fn validate(&self) -> Result<()> {
         self.vlm.validate("vlm")?;
+        if self.vision.is_some() && self.cameras.is_empty() {
+            return Err(field(
+                "cameras",
+                "a policy with a vision tower needs at least one camera",
+            ));
+        }
+        if self.vision.is_none() && !self.cameras.is_empty() {
+            return Err(field(
+                "cameras",
+                "cameras listed but there is no vision tower",
+            ));
+        }
         if let Some(v) = &self.vision {
             v.validate()?;
             if v.connector.out_dim() != self.vlm.width {

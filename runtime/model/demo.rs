@@ -119,6 +119,7 @@ pub fn smolvla_flashvla_tiny() -> PolicyConfig {
         min_period: 4e-3,
         max_period: 4.0,
         vision: None,
+        cameras: vec![],
     }
 }
 
@@ -173,6 +174,7 @@ pub fn pi05_flashvla_tiny() -> PolicyConfig {
         min_period: 4e-3,
         max_period: 4.0,
         vision: None,
+        cameras: vec![],
     }
 }
 

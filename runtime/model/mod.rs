@@ -5,6 +5,7 @@
 pub mod config;
 pub mod demo;
 pub mod image;
+pub mod layouts;
 pub mod processor;
 pub mod prompt;
 pub mod reference;
@@ -312,6 +313,9 @@ pub struct SuffixSpec {
 /// A tokenised observation for the prefix: prompt token ids and the raw state.
 #[derive(Clone, Debug, Default)]
 pub struct Observation {
+    /// Model-ready camera images, `[3, S, S]` in [−1, 1] each, in the policy's camera order
+    /// (see [`image::prepare`]); empty for policies without a vision tower.
+    pub images: Vec<Vec<f32>>,
     pub tokens: Vec<u32>,
     pub state: Vec<f32>,
 }
@@ -330,6 +334,29 @@ pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> 
     }
     if obs.tokens.is_empty() {
         return Err(Error::Input("the prompt has no tokens".into()));
+    }
+    match &cfg.vision {
+        None if !obs.images.is_empty() => {
+            return Err(Error::Input(format!(
+                "{} images given, but this policy has no vision tower",
+                obs.images.len()
+            )))
+        }
+        Some(v) => {
+            if obs.images.len() != cfg.cameras.len() {
+                return Err(Error::Input(format!(
+                    "{} images given, the policy takes {} ({})",
+                    obs.images.len(),
+                    cfg.cameras.len(),
+                    cfg.cameras.join(", ")
+                )));
+            }
+            for (img, cam) in obs.images.iter().zip(&cfg.cameras) {
+                vision::check_image(v, img)
+                    .map_err(|e| Error::Input(format!("camera {cam}: {e}")))?;
+            }
+        }
+        None => {}
     }
     embed::check_ids(&obs.tokens, cfg.vocab_size)?;
     let mut s: Vec<f32> = obs

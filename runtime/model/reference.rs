@@ -14,6 +14,9 @@ pub struct PrefixCache {
     pub len: usize,
     pub k: Vec<Vec<f32>>,
     pub v: Vec<Vec<f32>>,
+    /// Each VLM layer's own post-RoPE K/V, `[P, kv_heads·head_dim]` (what LeRobot caches).
+    pub vlm_k: Vec<Vec<f32>>,
+    pub vlm_v: Vec<Vec<f32>>,
 }
 
 /// The gated MLP of layer `pre` on normed `x`, added into the residual stream `h` (plain or
@@ -79,15 +82,30 @@ fn lin(x: &[f32], rows: usize, w: &[f32], bias: Option<&[f32]>, epi: Epilogue) -
 
 /// VLM prefill: token embeddings ×√width (and SmolVLA's state token), then the layers whose K/V
 /// the expert reads. `state` is normalised and padded to max_state_dim.
-pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32]) -> PrefixCache {
+pub fn prefill(
+    cfg: &PolicyConfig,
+    w: &HostWeights,
+    images: &[Vec<f32>],
+    tokens: &[u32],
+    state: &[f32],
+) -> PrefixCache {
     let s = &cfg.vlm;
     let width = s.width;
-    let mut h = embed::gather_ref(
+    // [image tokens of each camera, × the family's scale][text tokens × √width][state].
+    let mut h = Vec::new();
+    if let Some(v) = &cfg.vision {
+        let scale = v.connector.output_scale();
+        for img in images {
+            let t = super::vision::encode_ref(v, w, img).expect("images are checked at observe");
+            h.extend(t.iter().map(|x| x * scale));
+        }
+    }
+    h.extend(embed::gather_ref(
         tokens,
         w.get("vlm.embed_tokens.weight"),
         width,
         (width as f32).sqrt(),
-    );
+    ));
     if cfg.state_token {
         h.extend(lin(
             state,
@@ -106,6 +124,8 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
         len: p,
         k: Vec::new(),
         v: Vec::new(),
+        vlm_k: Vec::new(),
+        vlm_v: Vec::new(),
     };
     for i in 0..cfg.expert.depth {
         let pre = format!("vlm.layers.{i}");
@@ -134,6 +154,8 @@ pub fn prefill(cfg: &PolicyConfig, w: &HostWeights, tokens: &[u32], state: &[f32
                     .copied()
             })
             .collect();
+        cache.vlm_k.push(k.clone());
+        cache.vlm_v.push(v.clone());
         if is_cross_layer(cfg, i) {
             let ex = format!("expert.layers.{i}.self_attn");
             cache.k.push(lin(

@@ -129,6 +129,8 @@ struct Entry {
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub config: PolicyConfig,
+    /// For layouts translated from LeRobot: how its prompts are built.
+    pub prompt: Option<super::layouts::PromptInfo>,
     map: memmap2::Mmap,
     entries: HashMap<String, Entry>,
 }
@@ -145,7 +147,22 @@ impl Checkpoint {
         let dir = dir.as_ref().to_path_buf();
         let cfg_path = dir.join("config.json");
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| ckpt_err(&cfg_path, e))?;
-        let config = PolicyConfig::from_json(&text)?;
+        let raw: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| ckpt_err(&cfg_path, format!("not JSON: {e}")))?;
+        // LeRobot's draccus configs carry a `type`; flashvla's canonical ones a `family`.
+        let (config, prompt, lerobot) = match raw.get("type").and_then(|t| t.as_str()) {
+            Some("smolvla") => {
+                let (c, p) = super::layouts::lerobot_smolvla(&dir, &raw)?;
+                (c, Some(p), true)
+            }
+            Some(other) => {
+                return Err(ckpt_err(
+                    &cfg_path,
+                    format!("policy type {other:?} is not supported yet (smolvla, or flashvla's canonical config)"),
+                ))
+            }
+            None => (PolicyConfig::from_json(&text)?, None, false),
+        };
         let st_path = dir.join("model.safetensors");
         let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
         // SAFETY: the file is opened read-only; a checkpoint rewritten while mapped is the
@@ -155,7 +172,13 @@ impl Checkpoint {
             .map_err(|e| ckpt_err(&st_path, format!("not a valid safetensors file ({e:?})")))?;
         let data_start = 8 + header;
         let mut entries = HashMap::new();
-        for (name, info) in meta.tensors() {
+        for (stored, info) in meta.tensors() {
+            // Unknown LeRobot names keep their stored name and are reported as unexpected.
+            let name = if lerobot {
+                super::layouts::canonical_name(&stored).unwrap_or(stored)
+            } else {
+                stored
+            };
             let dtype = match info.dtype {
                 safetensors::Dtype::F32 => DType::F32,
                 safetensors::Dtype::BF16 => DType::Bf16,
@@ -203,9 +226,22 @@ impl Checkpoint {
                 },
             );
         }
+        // A tied embedding may be stored only as the LM head.
+        if !entries.contains_key("vlm.embed_tokens.weight") {
+            if let Some(e) = entries.get("vlm.lm_head.weight") {
+                let alias = Entry {
+                    dtype: e.dtype,
+                    shape: e.shape.clone(),
+                    start: e.start,
+                    end: e.end,
+                };
+                entries.insert("vlm.embed_tokens.weight".into(), alias);
+            }
+        }
         let ck = Checkpoint {
             dir,
             config,
+            prompt,
             map,
             entries,
         };

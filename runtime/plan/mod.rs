@@ -251,8 +251,15 @@ struct PrefixKv {
 /// The prefill: per observation, from token ids (and the state) to every expert layer's prefix K/V.
 struct Prefill {
     len: usize,
+    /// Rows of image tokens at the front of the prefix (all cameras).
+    image_rows: usize,
     ids: Tensor,
     state_rows: Option<Tensor>,
+    /// Text gather (+ the state row): writes every prefix row, zeros where images go.
+    embed: Vec<Dispatch>,
+    /// Per camera: its tower output added into its rows (run after the tower, per image).
+    image_gathers: Vec<Dispatch>,
+    /// The VLM layers.
     dispatches: Vec<Dispatch>,
     kv: Vec<PrefixKv>,
     /// Kept alive with the dispatches that bind them.
@@ -260,7 +267,13 @@ struct Prefill {
 }
 
 impl Prefill {
-    fn build(gpu: &Gpu, cfg: &PolicyConfig, w: &GpuWeights, p: usize) -> Result<Prefill> {
+    fn build(
+        gpu: &Gpu,
+        cfg: &PolicyConfig,
+        w: &GpuWeights,
+        p: usize,
+        vision: Option<&vision::VisionEncoder>,
+    ) -> Result<Prefill> {
         let s = &cfg.vlm;
         let (width, hq, hkv, d) = (s.width, s.num_heads, s.num_kv_heads, s.head_dim);
         let stride = (hq + 2 * hkv) * d;
@@ -306,6 +319,36 @@ impl Prefill {
             )?;
             keep.extend([table, levels]);
             state_rows = Some(rows);
+        }
+        let embed = std::mem::take(&mut b.list);
+        // Image tokens: camera c's rows [c·T, (c+1)·T) take its tower output, × the family's
+        // scale, added onto the zeros the text gather left there.
+        let mut image_gathers = Vec::new();
+        let mut image_rows = 0;
+        if let (Some(vc), Some(enc)) = (&cfg.vision, vision) {
+            let t = vc.tokens();
+            for c in 0..cfg.cameras.len() {
+                let ids: Vec<u32> = (0..p)
+                    .map(|r| {
+                        if r >= c * t && r < (c + 1) * t {
+                            (r - c * t) as u32
+                        } else {
+                            u32::MAX
+                        }
+                    })
+                    .collect();
+                let ids = gpu.upload_u32(&ids, &[p])?;
+                image_gathers.push(embed::gather_into(
+                    gpu,
+                    &ids,
+                    enc.output(),
+                    vc.connector.output_scale(),
+                    &h,
+                    true,
+                )?);
+                keep.push(ids);
+            }
+            image_rows = t * cfg.cameras.len();
         }
         let positions = gpu.upload_u32(&(0..p as u32).collect::<Vec<_>>(), &[p])?;
         let table = RopeTable::new(gpu, s.rope_theta, d, p.max(1))?;
@@ -400,8 +443,11 @@ impl Prefill {
         keep.extend([h, positions, table.cos_sin.clone()]);
         Ok(Prefill {
             len: p,
+            image_rows,
             ids,
             state_rows,
+            embed,
+            image_gathers,
             dispatches: b.list,
             kv,
             _keep: keep,
@@ -479,6 +525,8 @@ pub struct GpuDecoder {
     kind: DecodeKind,
     bufs: Buffers,
     prefill: Option<Prefill>,
+    /// The vision tower (built at the first observation of a policy with cameras).
+    vision: Option<vision::VisionEncoder>,
     pass: Option<ExpertPass>,
     cur: usize,
     /// Ticks submitted so far (picks the readback slot).
@@ -550,6 +598,7 @@ impl GpuDecoder {
             kind,
             bufs,
             prefill: None,
+            vision: None,
             pass: None,
             cur: 0,
             submitted: 0,
@@ -558,32 +607,50 @@ impl GpuDecoder {
         })
     }
 
-    /// Writes the observation's ids (and state) and runs the prefill; rebuilds the dispatches
-    /// first when the prefix length changed.
+    /// Writes the observation's ids (and state), runs the vision tower per camera and the
+    /// prefill; rebuilds the dispatches first when the prefix length changed.
+    #[allow(clippy::too_many_arguments)]
     pub fn observe(
         &mut self,
         gpu: &Gpu,
         cfg: &PolicyConfig,
         w: &GpuWeights,
+        images: &[Vec<f32>],
         tokens: &[u32],
         state: &[f32],
     ) -> Result<()> {
-        let p = tokens.len() + usize::from(cfg.state_token);
+        if let (Some(vc), None) = (&cfg.vision, &self.vision) {
+            self.vision = Some(vision::VisionEncoder::new(gpu, vc, w)?);
+        }
+        let image_rows = cfg
+            .vision
+            .as_ref()
+            .map_or(0, |v| v.tokens() * cfg.cameras.len());
+        let p = image_rows + tokens.len() + usize::from(cfg.state_token);
         if self.prefill.as_ref().map(|pf| pf.len) != Some(p) {
-            let pf = Prefill::build(gpu, cfg, w, p)?;
+            let pf = Prefill::build(gpu, cfg, w, p, self.vision.as_ref())?;
             self.pass = Some(self.build_pass(gpu, cfg, w, &pf)?);
             self.prefill = Some(pf);
         }
         let pf = self.prefill.as_ref().expect("built above");
-        let mut ids = tokens.to_vec();
+        // Out-of-range ids: the gather writes zero rows for the images and the state token.
+        let mut ids = vec![u32::MAX; pf.image_rows];
+        ids.extend_from_slice(tokens);
         if cfg.state_token {
-            ids.push(u32::MAX); // out of range: the gather writes a zero row for the state token
+            ids.push(u32::MAX);
             let mut rows = vec![0.0; p * cfg.max_state_dim];
             rows[(p - 1) * cfg.max_state_dim..].copy_from_slice(state);
             gpu.write(pf.state_rows.as_ref().expect("state token"), &rows)?;
         }
         gpu.queue
             .write_buffer(&pf.ids.buffer, 0, bytemuck::cast_slice(&ids));
+        let embed: Vec<&Dispatch> = pf.embed.iter().collect();
+        gpu.run(&embed)?;
+        if let Some(enc) = &self.vision {
+            for (img, add) in images.iter().zip(&pf.image_gathers) {
+                enc.run_with(gpu, img, &[add])?;
+            }
+        }
         let refs: Vec<&Dispatch> = pf.dispatches.iter().collect();
         gpu.run(&refs)
     }

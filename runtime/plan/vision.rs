@@ -166,6 +166,16 @@ impl VisionEncoder {
         self.dispatches.len()
     }
 
+    /// Runs the tower on one model-ready image, then `after` (e.g. the prefix's image gather)
+    /// in the same submission.
+    pub fn run_with(&self, gpu: &Gpu, image: &[f32], after: &[&Dispatch]) -> Result<()> {
+        check_image(&self.cfg, image)?;
+        gpu.write(&self.image, image)?;
+        let mut list: Vec<&Dispatch> = self.dispatches.iter().collect();
+        list.extend_from_slice(after);
+        gpu.run(&list)
+    }
+
     /// Encodes one model-ready image (`[3, S, S]`, finite) and reads the tokens back.
     pub fn encode(&self, gpu: &Gpu, image: &[f32]) -> Result<Vec<f32>> {
         check_image(&self.cfg, image)?;

@@ -354,7 +354,11 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
     Ok(WireRequest {
         keys: keys.name,
         request: InferRequest {
-            obs: Observation { tokens, state },
+            obs: Observation {
+                images: Vec::new(),
+                tokens,
+                state,
+            },
             noise,
         },
         images,

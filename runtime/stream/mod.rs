@@ -218,7 +218,7 @@ impl IsolatedDecoder<'_, '_> {
             (Some(dec), Some((gpu, gw))) => {
                 dec.set_buffer(gpu, &x0)?;
                 let t0 = Instant::now();
-                dec.observe(gpu, cfg, gw, &obs.tokens, &state)?;
+                dec.observe(gpu, cfg, gw, &obs.images, &obs.tokens, &state)?;
                 self.last_prefill = t0.elapsed();
                 let levels: Vec<Vec<u32>> = (0..steps).map(|s| vec![s as u32; h]).collect();
                 let t1 = Instant::now();
@@ -238,7 +238,7 @@ impl IsolatedDecoder<'_, '_> {
             _ => {
                 let mut x = x0;
                 let t0 = Instant::now();
-                let prefix = reference::prefill(cfg, &p.weights, &obs.tokens, &state);
+                let prefix = reference::prefill(cfg, &p.weights, &obs.images, &obs.tokens, &state);
                 self.last_prefill = t0.elapsed();
                 let t1 = Instant::now();
                 let t: Vec<f32> = (0..steps)
@@ -363,12 +363,13 @@ impl Streamer<'_, '_> {
         let state = prepare_state(&p.config, obs)?;
         match (&mut self.engine, &p.gpu) {
             (Engine::Gpu(dec), Some((gpu, gw))) => {
-                dec.observe(gpu, &p.config, gw, &obs.tokens, &state)?
+                dec.observe(gpu, &p.config, gw, &obs.images, &obs.tokens, &state)?
             }
             (Engine::Cpu { prefix, .. }, _) => {
                 *prefix = Some(reference::prefill(
                     &p.config,
                     &p.weights,
+                    &obs.images,
                     &obs.tokens,
                     &state,
                 ))

@@ -1,0 +1,292 @@
+//! Checkpoint layouts other than flashvla's canonical one, mapped onto the canonical schema.
+//!
+//! A LeRobot policy directory (`config.json` with a `"type"`, `model.safetensors`, processor
+//! files) is recognised by its config. Its draccus config is translated into a
+//! [`PolicyConfig`] (dims from the VLM's HF config that `vlm_model_name` names, or from a
+//! built-in table for the public variants), and every stored tensor name is rewritten to the
+//! canonical one by [`canonical_name`], so strict coverage checking works unchanged.
+//!
+//! Supported so far: LeRobot `smolvla` (cross-attention mode). π0.5 and the FlashVLA key
+//! generations come next.
+
+use super::config::*;
+use super::processor;
+use super::vision::{Connector, VisionConfig};
+use crate::error::{Error, Result};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// What the translation learnt beyond the model config: how prompts are built.
+#[derive(Clone, Debug, Default)]
+pub struct PromptInfo {
+    pub tokenizer_max_length: usize,
+    /// The VLM's name or local directory (where a `tokenizer.json` may be).
+    pub vlm_dir: Option<PathBuf>,
+}
+
+fn bad(path: &Path, msg: impl std::fmt::Display) -> Error {
+    Error::Checkpoint {
+        path: path.display().to_string(),
+        message: msg.to_string(),
+    }
+}
+
+fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
+    v[key]
+        .as_u64()
+        .map(|x| x as usize)
+        .ok_or_else(|| bad(path, format!("`{key}` is missing or not a count")))
+}
+
+/// `int(2·w/3)·4` rounded up to a multiple of 256: LeRobot's expert MLP size.
+fn smolvla_expert_mlp(width: usize) -> usize {
+    let h = 4 * (2 * width / 3);
+    h.div_ceil(256) * 256
+}
+
+/// The SmolVLM2 text and vision dims: from `<dir>/config.json` (HF SmolVLM/Idefics3), or the
+/// built-in table for the public model.
+fn smolvlm_config(ckpt: &Path, name: &str) -> Result<(Value, Option<PathBuf>)> {
+    let candidates = [ckpt.join(name), PathBuf::from(name)];
+    for d in &candidates {
+        let f = d.join("config.json");
+        if f.is_file() {
+            let text = std::fs::read_to_string(&f)?;
+            let v: Value =
+                serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
+            return Ok((v, Some(d.clone())));
+        }
+    }
+    if name == "HuggingFaceTB/SmolVLM2-500M-Video-Instruct" {
+        let v = serde_json::json!({
+            "scale_factor": 4,
+            "text_config": {"hidden_size": 960, "intermediate_size": 2560, "num_hidden_layers": 32,
+                "num_attention_heads": 15, "num_key_value_heads": 5, "head_dim": 64,
+                "vocab_size": 49280, "rms_norm_eps": 1e-5},
+            "vision_config": {"hidden_size": 768, "intermediate_size": 3072, "num_hidden_layers": 12,
+                "num_attention_heads": 12, "patch_size": 16, "image_size": 512},
+        });
+        return Ok((v, None));
+    }
+    Err(bad(
+        ckpt,
+        format!(
+            "vlm_model_name {name:?} is neither a built-in variant nor a local directory with an HF \
+             config.json (looked in {} and {}); put the VLM's config.json there",
+            candidates[0].display(),
+            candidates[1].display()
+        ),
+    ))
+}
+
+fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
+    let mut out = Vec::new();
+    for key in ["input_features", "output_features"] {
+        if let Some(m) = v[key].as_object() {
+            for (name, spec) in m {
+                if spec["type"] == kind {
+                    let shape = spec["shape"]
+                        .as_array()
+                        .map(|a| {
+                            a.iter()
+                                .filter_map(|x| x.as_u64())
+                                .map(|x| x as usize)
+                                .collect()
+                        })
+                        .unwrap_or_default();
+                    out.push((name.clone(), shape));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A LeRobot `smolvla` config.json → the canonical config.
+pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    let cfg_path = dir.join("config.json");
+    let name = v["vlm_model_name"]
+        .as_str()
+        .unwrap_or("HuggingFaceTB/SmolVLM2-500M-Video-Instruct");
+    let (vlm, vlm_dir) = smolvlm_config(dir, name)?;
+    let tc = &vlm["text_config"];
+    let vc = &vlm["vision_config"];
+    let width = get_usize(tc, "hidden_size", &cfg_path)?;
+    let heads = get_usize(tc, "num_attention_heads", &cfg_path)?;
+    let head_dim = tc["head_dim"]
+        .as_u64()
+        .map(|x| x as usize)
+        .unwrap_or(width / heads);
+    let kv = tc["num_key_value_heads"]
+        .as_u64()
+        .map(|x| x as usize)
+        .unwrap_or(heads);
+    let total_layers = get_usize(tc, "num_hidden_layers", &cfg_path)?;
+    let vlm_layers = match v["num_vlm_layers"].as_i64() {
+        Some(n) if n > 0 => n as usize,
+        _ => total_layers,
+    };
+    if let Some(n) = v["num_expert_layers"].as_i64() {
+        if n > 0 && n as usize != vlm_layers {
+            return Err(bad(
+                &cfg_path,
+                format!("num_expert_layers = {n} differs from num_vlm_layers = {vlm_layers}; only one expert layer per VLM layer is supported"),
+            ));
+        }
+    }
+    let mode = v["attention_mode"].as_str().unwrap_or("cross_attn");
+    if mode != "cross_attn" {
+        return Err(bad(
+            &cfg_path,
+            format!("attention_mode {mode:?} is not supported (cross_attn only)"),
+        ));
+    }
+    let every = v["self_attn_every_n_layers"].as_i64().unwrap_or(2).max(1) as usize;
+    let mult = v["expert_width_multiplier"].as_f64().unwrap_or(0.75);
+    let ex_width = (width as f64 * mult) as usize;
+    // LeRobot applies its own RoPE with base 10 000 to both stacks, whatever the VLM config says.
+    let stack = |w: usize, mlp: usize| StackConfig {
+        width: w,
+        depth: vlm_layers,
+        num_heads: heads,
+        num_kv_heads: kv,
+        head_dim,
+        mlp_dim: mlp,
+        activation: Activation::Silu,
+        norm: NormStyle::Llama,
+        rms_norm_eps: tc["rms_norm_eps"].as_f64().unwrap_or(1e-5) as f32,
+        rope_theta: 10000.0,
+    };
+    let image = v["resize_imgs_with_padding"]
+        .as_array()
+        .and_then(|a| a.first())
+        .and_then(|x| x.as_u64())
+        .map(|x| x as usize);
+    let vision = VisionConfig {
+        hidden_size: get_usize(vc, "hidden_size", &cfg_path)?,
+        intermediate_size: get_usize(vc, "intermediate_size", &cfg_path)?,
+        num_hidden_layers: get_usize(vc, "num_hidden_layers", &cfg_path)?,
+        num_attention_heads: get_usize(vc, "num_attention_heads", &cfg_path)?,
+        patch_size: get_usize(vc, "patch_size", &cfg_path)?,
+        image_size: get_usize(vc, "image_size", &cfg_path)?,
+        layer_norm_eps: vc["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        connector: Connector::PixelShuffle {
+            scale: vlm["scale_factor"].as_u64().unwrap_or(4) as usize,
+            out_dim: width,
+        },
+    };
+    if let Some(s) = image {
+        if s != vision.image_size {
+            return Err(bad(
+                &cfg_path,
+                format!(
+                    "resize_imgs_with_padding {s} differs from the vision tower's image_size {}",
+                    vision.image_size
+                ),
+            ));
+        }
+    }
+    let state = features(v, "STATE");
+    let action = features(v, "ACTION");
+    let dim = |f: &[(String, Vec<usize>)], what: &str| -> Result<usize> {
+        f.first()
+            .and_then(|(_, s)| s.first().copied())
+            .ok_or_else(|| bad(&cfg_path, format!("no {what} feature in the config")))
+    };
+    let cameras: Vec<String> = features(v, "VISUAL").into_iter().map(|(n, _)| n).collect();
+    if v["empty_cameras"].as_u64().unwrap_or(0) > 0 {
+        return Err(bad(&cfg_path, "empty_cameras > 0 is not supported yet"));
+    }
+    let chunk = get_usize(v, "chunk_size", &cfg_path)?;
+    let norm = processor::load_lerobot(dir)?;
+    let (state_norm, action_norm) = match norm {
+        Some(n) => (n.state, n.action),
+        None => (NormStats::identity(), NormStats::identity()),
+    };
+    let config = PolicyConfig {
+        family: Family::Smolvla,
+        vlm: stack(width, get_usize(tc, "intermediate_size", &cfg_path)?),
+        vocab_size: get_usize(tc, "vocab_size", &cfg_path)?,
+        expert: stack(ex_width, smolvla_expert_mlp(ex_width)),
+        coupling: Coupling::Cross {
+            self_attn_every_n: every,
+        },
+        time_conditioning: TimeConditioning::Concat,
+        action_dim: dim(&action, "ACTION")?,
+        state_dim: dim(&state, "STATE")?,
+        max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
+        max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
+        state_token: true,
+        streaming: false,
+        stream: StreamConfig {
+            chunk_size: chunk,
+            num_slots: 2,
+        },
+        isolated: IsolatedConfig {
+            chunk_size: chunk,
+            num_steps: get_usize(v, "num_steps", &cfg_path)?,
+        },
+        cold_start: ColdStartHold::ZeroDelta,
+        action_norm,
+        state_norm,
+        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
+        max_period: v["max_period"].as_f64().unwrap_or(4.0),
+        vision: Some(vision),
+        cameras,
+    };
+    config.validate()?;
+    let prompt = PromptInfo {
+        tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(48) as usize,
+        vlm_dir,
+    };
+    Ok((config, prompt))
+}
+
+/// A stored LeRobot SmolVLA tensor name → the canonical name (`None`: a name flashvla does not
+/// know, reported as unexpected).
+pub fn canonical_name(stored: &str) -> Option<String> {
+    let n = stored.strip_prefix("model.").unwrap_or(stored);
+    let rules: [(&str, &str); 9] = [
+        (
+            "vlm_with_expert.vlm.model.vision_model.embeddings.",
+            "vision.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.vision_model.encoder.layers.",
+            "vision.layers.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.vision_model.post_layernorm.",
+            "vision.post_layernorm.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.connector.modality_projection.proj.",
+            "vision.connector.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.text_model.embed_tokens.",
+            "vlm.embed_tokens.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.text_model.layers.",
+            "vlm.layers.",
+        ),
+        ("vlm_with_expert.vlm.model.text_model.norm.", "vlm.norm."),
+        ("vlm_with_expert.vlm.lm_head.", "vlm.lm_head."),
+        ("vlm_with_expert.lm_expert.", "expert."),
+    ];
+    for (from, to) in rules {
+        if let Some(rest) = n.strip_prefix(from) {
+            return Some(format!("{to}{rest}"));
+        }
+    }
+    const TOP: [&str; 6] = [
+        "state_proj.",
+        "action_in_proj.",
+        "action_out_proj.",
+        "action_time_mlp_in.",
+        "action_time_mlp_out.",
+        "time_mlp_",
+    ];
+    TOP.iter().any(|p| n.starts_with(p)).then(|| n.to_string())
+}

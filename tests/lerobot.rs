@@ -1,0 +1,148 @@
+//! Parity with LeRobot's own PyTorch SmolVLA: a tiny random policy built and run by LeRobot
+//! (`tools/make_lerobot_fixtures.py smolvla`), loaded here from its `save_pretrained` directory
+//! as-is. The prefix K/V of every layer and the first velocity are checked too, so a mismatch
+//! points at its layer.
+
+mod common;
+use flashvla::model::config::Family;
+use flashvla::model::image::{prepare, Frame, Padding};
+use flashvla::model::reference;
+use flashvla::model::weights::Checkpoint;
+use flashvla::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
+use flashvla::stream::Policy;
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/smolvla_tiny")
+}
+
+struct Tensors(HashMap<String, (Vec<usize>, Vec<f32>)>);
+
+fn load(path: PathBuf) -> Tensors {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut m = HashMap::new();
+    for (name, t) in st.tensors() {
+        let d = t.data();
+        let v: Vec<f32> = match t.dtype() {
+            safetensors::Dtype::I64 => d
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes(b.try_into().unwrap()) as f32)
+                .collect(),
+            _ => d
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+        };
+        m.insert(name, (t.shape().to_vec(), v));
+    }
+    Tensors(m)
+}
+
+impl Tensors {
+    fn get(&self, n: &str) -> &(Vec<usize>, Vec<f32>) {
+        self.0.get(n).unwrap_or_else(|| panic!("fixture lacks {n}"))
+    }
+}
+
+fn max_err(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+}
+
+fn observation(inp: &Tensors) -> (Observation, Vec<f32>) {
+    let (ishape, img) = inp.get("observation.images.top");
+    let image = prepare(
+        &Frame::F32Chw {
+            height: ishape[1],
+            width: ishape[2],
+            data: img,
+        },
+        16,
+        Padding::LeftTop,
+    )
+    .unwrap();
+    let (_, ids) = inp.get("observation.language.tokens");
+    let (_, mask) = inp.get("observation.language.attention_mask");
+    let tokens = ids
+        .iter()
+        .zip(mask)
+        .filter(|(_, &m)| m != 0.0)
+        .map(|(&t, _)| t as u32)
+        .collect();
+    let obs = Observation {
+        images: vec![image],
+        tokens,
+        state: inp.get("observation.state").1.clone(),
+    };
+    (obs, inp.get("noise").1.clone())
+}
+
+#[test]
+fn smolvla_checkpoint_loads_as_is() {
+    let ck = Checkpoint::open(dir()).unwrap();
+    let c = &ck.config;
+    assert_eq!(c.family, Family::Smolvla);
+    assert_eq!(
+        (c.vlm.width, c.vlm.depth, c.expert.width, c.expert.mlp_dim),
+        (64, 4, 48, 256)
+    );
+    assert_eq!((c.action_dim, c.state_dim, c.max_action_dim), (4, 5, 8));
+    assert_eq!(c.cameras, vec!["observation.images.top".to_string()]);
+    assert_eq!(ck.prompt.as_ref().unwrap().tokenizer_max_length, 48);
+}
+
+#[test]
+fn smolvla_matches_lerobot_intermediates_and_actions_on_the_cpu_twins() {
+    let inp = load(dir().join("inputs.safetensors"));
+    let out = load(dir().join("outputs.safetensors"));
+    let (obs, noise) = observation(&inp);
+    let ck = Checkpoint::open(dir()).unwrap();
+    let cfg = ck.config.clone();
+    let w = HostWeights::load(&ck).unwrap();
+    let state = prepare_state(&cfg, &obs).unwrap();
+    let prefix = reference::prefill(&cfg, &w, &obs.images, &obs.tokens, &state);
+    let (kv, d) = (cfg.vlm.num_kv_heads, cfg.vlm.head_dim);
+    for i in 0..cfg.vlm.depth {
+        for (what, ours) in [("k", &prefix.vlm_k[i]), ("v", &prefix.vlm_v[i])] {
+            let (shape, theirs) = out.get(&format!("prefix.{i}.{what}"));
+            assert_eq!(shape, &vec![kv, prefix.len, d], "layer {i} {what}");
+            // LeRobot: [kv_heads, P, head_dim]; ours: [P, kv_heads·head_dim].
+            let t: Vec<f32> = (0..prefix.len)
+                .flat_map(|p| (0..kv).flat_map(move |h| (0..d).map(move |j| (h, p, j))))
+                .map(|(h, p, j)| theirs[(h * prefix.len + p) * d + j])
+                .collect();
+            let e = max_err(ours, &t);
+            assert!(e <= 1e-4, "prefix layer {i} {what}: max abs err {e}");
+        }
+    }
+    let (h, steps) = (cfg.isolated.chunk_size, cfg.isolated.num_steps);
+    let t: Vec<f32> = (0..steps)
+        .map(|s| (steps - s) as f32 / steps as f32)
+        .collect();
+    let tables = TimeTables::new(&cfg, &w, &t);
+    let spec = SuffixSpec {
+        levels: vec![0; h],
+        block_len: 1,
+    };
+    let v0 = reference::expert(&cfg, &w, &tables, &prefix, &noise, &spec);
+    let e = max_err(&v0, &out.get("v0").1);
+    assert!(e <= 1e-4, "first velocity: max abs err {e}");
+
+    let policy = Policy::load(dir()).unwrap();
+    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
+    let e = max_err(&chunk.concat(), &out.get("action").1);
+    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
+}
+
+#[test]
+fn smolvla_matches_lerobot_actions_on_the_gpu() {
+    let inp = load(dir().join("inputs.safetensors"));
+    let out = load(dir().join("outputs.safetensors"));
+    let (obs, noise) = observation(&inp);
+    let policy = Policy::load_on(common::gpu(), dir()).unwrap();
+    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
+    let e = max_err(&chunk.concat(), &out.get("action").1);
+    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
+}
