@@ -48,6 +48,7 @@ pub mod gpu;
 pub mod kernels;
 pub mod model;
 pub mod plan;
+pub mod predict;
 pub mod serve;
 pub mod stream;
 pub mod util;

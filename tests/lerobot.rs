@@ -146,3 +146,149 @@ fn smolvla_matches_lerobot_actions_on_the_gpu() {
     let e = max_err(&chunk.concat(), &out.get("action").1);
     assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
 }
+
+/// Rewrites the fixture's IN with `edit` applied to its tensors and metadata.
+fn edited_inputs(
+    tag: &str,
+    edit: impl FnOnce(
+        &mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
+        &mut HashMap<String, String>,
+    ),
+) -> PathBuf {
+    let bytes = std::fs::read(dir().join("inputs.safetensors")).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = meta.metadata().clone().unwrap_or_default();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut ts: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
+        .collect();
+    edit(&mut ts, &mut meta);
+    let views: Vec<(String, safetensors::tensor::TensorView)> = ts
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    let path = std::env::temp_dir().join(format!(
+        "flashvla-in-{tag}-{}.safetensors",
+        std::process::id()
+    ));
+    safetensors::serialize_to_file(views, Some(meta), &path).unwrap();
+    path
+}
+
+fn predict_args(inputs: PathBuf, tag: &str) -> flashvla::predict::PredictArgs {
+    flashvla::predict::PredictArgs {
+        checkpoint: dir(),
+        inputs,
+        out: std::env::temp_dir().join(format!(
+            "flashvla-out-{tag}-{}.safetensors",
+            std::process::id()
+        )),
+        mode: None,
+        ticks: None,
+        tokenizer: None,
+        seed: 0,
+    }
+}
+
+#[test]
+fn predict_reproduces_lerobot_from_tokens_or_from_the_task_string() {
+    let out = load(dir().join("outputs.safetensors"));
+    let gpu = common::gpu();
+    // As LeRobot's preprocessor left it: tokens + attention mask.
+    let a = predict_args(dir().join("inputs.safetensors"), "tokens");
+    let r = flashvla::predict::predict(Some(gpu), &a).unwrap();
+    assert!(max_err(&r.action, &out.get("action").1) <= 1e-4);
+    assert!(max_err(&r.action_normalized, &out.get("action.normalized").1) <= 1e-4);
+    let written = load(a.out.clone());
+    assert_eq!(written.get("action").0, vec![6, 4]);
+    // Only the task string: tokenised here with the tokenizer.json in vlm_model_name's directory.
+    let task_only = edited_inputs("task", |ts, _| {
+        ts.retain(|(n, ..)| !n.starts_with("observation.language"))
+    });
+    let r = flashvla::predict::predict(Some(gpu), &predict_args(task_only, "task")).unwrap();
+    assert!(max_err(&r.action, &out.get("action").1) <= 1e-4);
+}
+
+#[test]
+fn predict_rejects_bad_inputs_by_name() {
+    let cases: Vec<(&str, PathBuf, &str)> = vec![
+        (
+            "no camera",
+            edited_inputs("nocam", |ts, _| {
+                ts.retain(|(n, ..)| !n.starts_with("observation.images"))
+            }),
+            "missing camera `observation.images.top`",
+        ),
+        (
+            "unknown camera",
+            edited_inputs("extracam", |ts, _| {
+                let top = ts
+                    .iter()
+                    .find(|(n, ..)| n == "observation.images.top")
+                    .unwrap()
+                    .clone();
+                ts.push(("observation.images.wrist".into(), top.1, top.2, top.3));
+            }),
+            "`observation.images.wrist` is not one this policy knows",
+        ),
+        (
+            "no state",
+            edited_inputs("nostate", |ts, _| {
+                ts.retain(|(n, ..)| n != "observation.state")
+            }),
+            "missing `observation.state`",
+        ),
+        (
+            "no prompt",
+            edited_inputs("noprompt", |ts, meta| {
+                ts.retain(|(n, ..)| !n.starts_with("observation.language"));
+                meta.clear();
+            }),
+            "nor a `task`",
+        ),
+        (
+            "image as i64",
+            edited_inputs("badimg", |ts, _| {
+                for t in ts
+                    .iter_mut()
+                    .filter(|(n, ..)| n == "observation.images.top")
+                {
+                    t.1 = safetensors::Dtype::I32;
+                }
+            }),
+            "expected f32 [3, H, W] or u8 [H, W, 3]",
+        ),
+    ];
+    for (what, path, needle) in cases {
+        let e = flashvla::predict::predict(None, &predict_args(path, what))
+            .err()
+            .unwrap_or_else(|| panic!("{what}: accepted"))
+            .to_string();
+        assert!(e.contains(needle), "{what}: {e}");
+    }
+}
+
+#[test]
+fn predict_cli_writes_the_chunk() {
+    let out = std::env::temp_dir().join(format!("flashvla-cli-{}.safetensors", std::process::id()));
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_flashvla"))
+        .args(["predict", "--checkpoint"])
+        .arg(dir())
+        .arg("--inputs")
+        .arg(dir().join("inputs.safetensors"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--backend", "cpu"])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let want = load(dir().join("outputs.safetensors"));
+    assert!(max_err(&load(out).get("action").1, &want.get("action").1) <= 1e-4);
+}

@@ -42,6 +42,8 @@ enum Command {
     Serve(ServeArgs),
     /// Server overhead on loopback: round trip minus infer_ms for a LIBERO-sized observation.
     BenchServe(BenchServeArgs),
+    /// One observation file (LeRobot's names) in, one action chunk out: LeRobot checkpoints as-is.
+    Predict(PredictCliArgs),
 }
 
 fn main() -> ExitCode {
@@ -61,6 +63,7 @@ fn main() -> ExitCode {
         Command::Bench(a) => bench(a),
         Command::Serve(a) => serve(a),
         Command::BenchServe(a) => bench_serve(a),
+        Command::Predict(a) => predict(a),
     };
     match result {
         Ok(code) => code,
@@ -701,5 +704,70 @@ fn bench_serve(a: BenchServeArgs) -> flashvla::Result<ExitCode> {
         row("policy infer_ms", &r.infer_ms);
         row("server overhead", &r.overhead_ms);
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+struct PredictCliArgs {
+    /// A LeRobot smolvla directory (config.json + model.safetensors + processor files) or a
+    /// flashvla canonical checkpoint.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Observation safetensors: observation.images.<camera>, observation.state, and
+    /// observation.language.tokens (+ attention_mask) or the metadata key `task`; optional noise.
+    #[arg(long)]
+    inputs: PathBuf,
+    /// Output safetensors: action [chunk, action_dim] (un-normalised) and action.normalized.
+    #[arg(long)]
+    out: PathBuf,
+    /// Default: streaming for FlashVLA checkpoints, isolated for stock ones.
+    #[arg(long, value_enum)]
+    mode: Option<ModeArg>,
+    /// Streaming: ticks to run on the observation (at least the cold start + 1).
+    #[arg(long)]
+    ticks: Option<usize>,
+    /// A tokenizer.json (or a directory holding one), when neither the checkpoint nor
+    /// vlm_model_name's directory has it.
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
+    backend: BackendArg,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
+    use flashvla::predict::{PredictArgs, PredictMode};
+    let gpu_holder;
+    let gpu = match a.backend {
+        BackendArg::Gpu => {
+            gpu_holder = Gpu::from_env()?;
+            Some(&gpu_holder)
+        }
+        BackendArg::Cpu => None,
+    };
+    let args = PredictArgs {
+        checkpoint: a.checkpoint,
+        inputs: a.inputs,
+        out: a.out.clone(),
+        mode: a.mode.map(|m| match m {
+            ModeArg::Streaming => PredictMode::Streaming,
+            ModeArg::Isolated => PredictMode::Isolated,
+        }),
+        ticks: a.ticks,
+        tokenizer: a.tokenizer,
+        seed: a.seed,
+    };
+    let t = Instant::now();
+    let r = flashvla::predict::predict(gpu, &args)?;
+    println!(
+        "wrote {} ({:?}: {} x {} actions) in {:.1} ms; first action {:.4?}",
+        a.out.display(),
+        r.mode,
+        r.rows,
+        r.action_dim,
+        t.elapsed().as_secs_f64() * 1e3,
+        &r.action[..r.action_dim]
+    );
     Ok(ExitCode::SUCCESS)
 }

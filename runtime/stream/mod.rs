@@ -202,6 +202,18 @@ impl IsolatedDecoder<'_, '_> {
     /// steps t = 1, 1 − 1/S, …, 1/S, with the family's own suffix mask (π0.5 bidirectional,
     /// SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`.
     pub fn decode(&mut self, obs: &Observation, noise: Option<&[f32]>, seed: u64) -> Result<Chunk> {
+        let x = self.decode_normalized(obs, noise, seed)?;
+        Ok(self.policy.un_normalize(&x))
+    }
+
+    /// [`IsolatedDecoder::decode`] before un-normalisation: `[H, max_action_dim]` as the model
+    /// emits it (LeRobot's `action` before its postprocessor).
+    pub fn decode_normalized(
+        &mut self,
+        obs: &Observation,
+        noise: Option<&[f32]>,
+        seed: u64,
+    ) -> Result<Vec<f32>> {
         let p = self.policy;
         let cfg = &p.config;
         let (h, steps, a) = (
@@ -264,7 +276,7 @@ impl IsolatedDecoder<'_, '_> {
                 x
             }
         };
-        Ok(p.un_normalize(&x))
+        Ok(x)
     }
 }
 

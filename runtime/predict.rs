@@ -1,0 +1,320 @@
+//! `flashvla predict`: one observation file in LeRobot's names, one action chunk out.
+//!
+//! IN (safetensors, batch 1): `observation.images.<camera>` (f32 `[3, H, W]` in [0, 1] or u8
+//! `[H, W, 3]`), `observation.state` (f32, raw), either `observation.language.tokens` (i64 `[L]`)
+//! with `observation.language.attention_mask` (`[L]`) or the task string in the metadata key
+//! `task`, and optionally `noise` (f32 `[chunk, max_action_dim]`).
+//! OUT: `action` (f32 `[chunk, action_dim]`, un-normalised) and `action.normalized`.
+
+use crate::error::{Error, Result};
+use crate::model::config::Family;
+use crate::model::image::{prepare, Frame, Padding};
+use crate::model::prompt::{find_tokenizer, smolvla_prompt, PromptTokenizer};
+use crate::model::weights::Checkpoint;
+use crate::model::Observation;
+use crate::stream::{Policy, StreamOptions};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PredictMode {
+    Isolated,
+    Streaming,
+}
+
+pub struct PredictArgs {
+    pub checkpoint: PathBuf,
+    pub inputs: PathBuf,
+    pub out: PathBuf,
+    /// `None`: streaming for FlashVLA checkpoints, isolated otherwise.
+    pub mode: Option<PredictMode>,
+    /// Streaming: ticks to run on the observation (the last one's chunk is written); at least
+    /// the cold start plus one.
+    pub ticks: Option<usize>,
+    pub tokenizer: Option<PathBuf>,
+    pub seed: u64,
+}
+
+/// What `predict` produced.
+pub struct Prediction {
+    pub rows: usize,
+    pub action_dim: usize,
+    pub action: Vec<f32>,
+    pub action_normalized: Vec<f32>,
+    pub mode: PredictMode,
+}
+
+fn bad_input(path: &Path, msg: impl std::fmt::Display) -> Error {
+    Error::Input(format!("{}: {msg}", path.display()))
+}
+
+struct InputTensor {
+    shape: Vec<usize>,
+    dtype: safetensors::Dtype,
+    data: Vec<u8>,
+}
+
+impl InputTensor {
+    fn f32s(&self, name: &str, path: &Path) -> Result<Vec<f32>> {
+        match self.dtype {
+            safetensors::Dtype::F32 => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect()),
+            safetensors::Dtype::F64 => Ok(self
+                .data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
+                .collect()),
+            d => Err(bad_input(path, format!("`{name}` is {d:?}; expected f32"))),
+        }
+    }
+
+    fn ints(&self, name: &str, path: &Path) -> Result<Vec<i64>> {
+        match self.dtype {
+            safetensors::Dtype::I64 => Ok(self
+                .data
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")))
+                .collect()),
+            safetensors::Dtype::I32 => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64)
+                .collect()),
+            safetensors::Dtype::BOOL | safetensors::Dtype::U8 => {
+                Ok(self.data.iter().map(|&b| b as i64).collect())
+            }
+            d => Err(bad_input(
+                path,
+                format!("`{name}` is {d:?}; expected integers"),
+            )),
+        }
+    }
+}
+
+fn read_inputs(path: &Path) -> Result<(HashMap<String, InputTensor>, HashMap<String, String>)> {
+    let bytes = std::fs::read(path).map_err(|e| bad_input(path, e))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad_input(path, format!("not a safetensors file: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad_input(path, format!("not a safetensors file: {e}")))?;
+    let mut m = HashMap::new();
+    for (name, t) in st.tensors() {
+        m.insert(
+            name,
+            InputTensor {
+                shape: t.shape().to_vec(),
+                dtype: t.dtype(),
+                data: t.data().to_vec(),
+            },
+        );
+    }
+    Ok((m, meta.metadata().clone().unwrap_or_default()))
+}
+
+/// Loads the checkpoint (on `gpu`, or the CPU twins), decodes IN, writes OUT.
+pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> {
+    let ck = Checkpoint::open(&a.checkpoint)?;
+    let cfg = ck.config.clone();
+    let (inputs, meta) = read_inputs(&a.inputs)?;
+    let p = &a.inputs;
+    // Images, in the policy's camera order; unknown cameras are an error.
+    let mut images = Vec::new();
+    if let Some(v) = &cfg.vision {
+        let padding = match cfg.family {
+            Family::Smolvla => Padding::LeftTop,
+            Family::Pi05 => Padding::Centered,
+        };
+        for cam in &cfg.cameras {
+            let t = inputs.get(cam).ok_or_else(|| {
+                bad_input(
+                    p,
+                    format!(
+                        "missing camera `{cam}` (the policy takes {})",
+                        cfg.cameras.join(", ")
+                    ),
+                )
+            })?;
+            let frame_data;
+            let frame =
+                match (t.dtype, &t.shape[..]) {
+                    (safetensors::Dtype::U8, &[h, w, 3]) => Frame::U8Hwc {
+                        height: h,
+                        width: w,
+                        data: &t.data,
+                    },
+                    (safetensors::Dtype::F32, &[3, h, w]) => {
+                        frame_data = t.f32s(cam, p)?;
+                        Frame::F32Chw {
+                            height: h,
+                            width: w,
+                            data: &frame_data,
+                        }
+                    }
+                    (d, s) => return Err(bad_input(
+                        p,
+                        format!(
+                            "camera `{cam}` is {d:?} {s:?}; expected f32 [3, H, W] or u8 [H, W, 3]"
+                        ),
+                    )),
+                };
+            images.push(
+                prepare(&frame, v.image_size, padding)
+                    .map_err(|e| bad_input(p, format!("camera `{cam}`: {e}")))?,
+            );
+        }
+    }
+    for name in inputs.keys() {
+        if name.starts_with("observation.images.") && !cfg.cameras.contains(name) {
+            return Err(bad_input(
+                p,
+                format!(
+                    "camera `{name}` is not one this policy knows ({})",
+                    cfg.cameras.join(", ")
+                ),
+            ));
+        }
+    }
+    let state = inputs
+        .get("observation.state")
+        .ok_or_else(|| bad_input(p, "missing `observation.state`"))?
+        .f32s("observation.state", p)?;
+    let tokens: Vec<u32> = match inputs.get("observation.language.tokens") {
+        Some(t) => {
+            let ids = t.ints("observation.language.tokens", p)?;
+            let mask = match inputs.get("observation.language.attention_mask") {
+                Some(m) => m.ints("observation.language.attention_mask", p)?,
+                None => vec![1; ids.len()],
+            };
+            if mask.len() != ids.len() {
+                return Err(bad_input(p, "tokens and attention_mask differ in length"));
+            }
+            // Padding leaves the prefix: exact, since positions skip pads.
+            ids.iter()
+                .zip(&mask)
+                .filter(|(_, &m)| m != 0)
+                .map(|(&t, _)| {
+                    u32::try_from(t).map_err(|_| bad_input(p, format!("token id {t} is negative")))
+                })
+                .collect::<Result<_>>()?
+        }
+        None => {
+            let task = meta.get("task").ok_or_else(|| {
+                bad_input(
+                    p,
+                    "neither `observation.language.tokens` nor a `task` metadata entry",
+                )
+            })?;
+            let prompt = ck.prompt.clone().unwrap_or_default();
+            let path = find_tokenizer(
+                &a.checkpoint,
+                prompt.vlm_dir.as_deref().and_then(|d| d.to_str()),
+                a.tokenizer.as_deref(),
+            )?;
+            let tok = PromptTokenizer::load(&path, prompt.tokenizer_max_length.max(1))?;
+            match cfg.family {
+                Family::Smolvla => tok.encode(&smolvla_prompt(task))?,
+                Family::Pi05 => {
+                    return Err(Error::Input(
+                        "π0.5 prompts from a task string are not wired yet; pass observation.language.tokens".into(),
+                    ))
+                }
+            }
+        }
+    };
+    let noise = inputs
+        .get("noise")
+        .map(|t| t.f32s("noise", p))
+        .transpose()?;
+    drop(ck);
+    let obs = Observation {
+        images,
+        tokens,
+        state,
+    };
+    let policy = match gpu {
+        Some(g) => Policy::load_on(g, &a.checkpoint)?,
+        None => Policy::load(&a.checkpoint)?,
+    };
+    let mode = a.mode.unwrap_or(if cfg.streaming {
+        PredictMode::Streaming
+    } else {
+        PredictMode::Isolated
+    });
+    let (dim, amax) = (cfg.action_dim, cfg.max_action_dim);
+    let (rows, action, normalized) = match mode {
+        PredictMode::Isolated => {
+            let x = policy
+                .isolated_decoder()?
+                .decode_normalized(&obs, noise.as_deref(), a.seed)?;
+            let rows = cfg.isolated.chunk_size;
+            let norm: Vec<f32> = (0..rows)
+                .flat_map(|r| x[r * amax..r * amax + dim].to_vec())
+                .collect();
+            let raw = norm
+                .chunks(dim)
+                .flat_map(|r| {
+                    r.iter()
+                        .enumerate()
+                        .map(|(i, &z)| cfg.action_norm.unnormalize(i, z))
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            (rows, raw, norm)
+        }
+        PredictMode::Streaming => {
+            if !cfg.streaming {
+                return Err(Error::Input(
+                    "this is a stock checkpoint: it decodes isolated (--mode isolated)".into(),
+                ));
+            }
+            let n = cfg.stream.num_slots;
+            let ticks = a.ticks.unwrap_or(n).max(n);
+            let mut s = policy.streamer(StreamOptions { seed: a.seed })?;
+            if let Some(z) = &noise {
+                s.reset_with_noise(Some(z))?;
+            }
+            let rows = cfg.stream.chunk_size;
+            let mut out = vec![0.0; rows * dim];
+            for _ in 0..ticks {
+                s.observe(&obs)?;
+                s.step_into(&mut out)?;
+            }
+            let norm = out
+                .chunks(dim)
+                .flat_map(|r| {
+                    r.iter()
+                        .enumerate()
+                        .map(|(i, &x)| cfg.action_norm.normalize(i, x))
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            (rows, out, norm)
+        }
+    };
+    write_outputs(&a.out, rows, dim, &action, &normalized)?;
+    Ok(Prediction {
+        rows,
+        action_dim: dim,
+        action,
+        action_normalized: normalized,
+        mode,
+    })
+}
+
+fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f32]) -> Result<()> {
+    let a: Vec<u8> = action.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let n: Vec<u8> = norm.iter().flat_map(|x| x.to_le_bytes()).collect();
+    fn view(b: &[u8], rows: usize, dim: usize) -> Result<safetensors::tensor::TensorView<'_>> {
+        safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![rows, dim], b)
+            .map_err(|e| Error::Input(format!("output: {e:?}")))
+    }
+    let views = vec![
+        ("action".to_string(), view(&a, rows, dim)?),
+        ("action.normalized".to_string(), view(&n, rows, dim)?),
+    ];
+    safetensors::serialize_to_file(views, None, path)
+        .map_err(|e| Error::Input(format!("cannot write {}: {e:?}", path.display())))
+}
