@@ -138,28 +138,29 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                 )
             })?;
             let frame_data;
-            let frame =
-                match (t.dtype, &t.shape[..]) {
-                    (safetensors::Dtype::U8, &[h, w, 3]) => Frame::U8Hwc {
+            let frame = match (t.dtype, &t.shape[..]) {
+                (safetensors::Dtype::U8, &[h, w, 3]) => Frame::U8Hwc {
+                    height: h,
+                    width: w,
+                    data: &t.data,
+                },
+                (safetensors::Dtype::F32, &[3, h, w]) => {
+                    frame_data = t.f32s(cam, p)?;
+                    Frame::F32Chw {
                         height: h,
                         width: w,
-                        data: &t.data,
-                    },
-                    (safetensors::Dtype::F32, &[3, h, w]) => {
-                        frame_data = t.f32s(cam, p)?;
-                        Frame::F32Chw {
-                            height: h,
-                            width: w,
-                            data: &frame_data,
-                        }
+                        data: &frame_data,
                     }
-                    (d, s) => return Err(bad_input(
+                }
+                (d, s) => {
+                    return Err(bad_input(
                         p,
                         format!(
                             "camera `{cam}` is {d:?} {s:?}; expected f32 [3, H, W] or u8 [H, W, 3]"
                         ),
-                    )),
-                };
+                    ))
+                }
+            };
             images.push(
                 prepare(&frame, v.image_size, padding)
                     .map_err(|e| bad_input(p, format!("camera `{cam}`: {e}")))?,

@@ -292,3 +292,34 @@ fn predict_cli_writes_the_chunk() {
     let want = load(dir().join("outputs.safetensors"));
     assert!(max_err(&load(out).get("action").1, &want.get("action").1) <= 1e-4);
 }
+
+/// LeRobot's mixed-precision load (the VLM in bf16, the expert and projections in f32): the
+/// bf16 tensors stay bf16 here too, and the chunk matches LeRobot's bf16 run to ~5e-2.
+#[test]
+fn smolvla_bf16_mixed_precision_matches_lerobot() {
+    let d =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/smolvla_tiny_bf16");
+    let ck = Checkpoint::open(&d).unwrap();
+    use flashvla::DType;
+    assert_eq!(
+        ck.dtype("vlm.layers.0.self_attn.q_proj.weight").unwrap(),
+        DType::Bf16
+    );
+    assert_eq!(
+        ck.dtype("vision.layers.0.mlp.fc1.weight").unwrap(),
+        DType::Bf16
+    );
+    assert_eq!(
+        ck.dtype("expert.layers.0.self_attn.q_proj.weight").unwrap(),
+        DType::F32
+    );
+    let out = load(d.join("outputs.safetensors"));
+    let mut a = predict_args(d.join("inputs.safetensors"), "bf16");
+    a.checkpoint = d.clone();
+    let r = flashvla::predict::predict(Some(common::gpu()), &a).unwrap();
+    let e = max_err(&r.action, &out.get("action").1);
+    assert!(
+        e <= 5e-2,
+        "bf16 actions: max abs err {e} against LeRobot's bf16 run"
+    );
+}

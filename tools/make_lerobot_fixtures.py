@@ -177,7 +177,7 @@ def _cache_kv(cache):
     return [(k.detach().clone(), v.detach().clone()) for k, v in zip(cache.key_cache, cache.value_cache)]
 
 
-def smolvla_policy():
+def smolvla_policy(bf16=False):
     """A tiny random SmolVLA built by LeRobot from a local SmolVLM config (no hub), saved with
     save_pretrained, and run through LeRobot's preprocessor -> predict_action_chunk(noise) ->
     postprocessor. Writes the checkpoint directory (with the VLM config and tokenizer in
@@ -193,7 +193,7 @@ def smolvla_policy():
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
     from transformers import PreTrainedTokenizerFast, SmolVLMConfig
 
-    d = os.path.join(OUT, "smolvla_tiny")
+    d = os.path.join(OUT, "smolvla_tiny_bf16" if bf16 else "smolvla_tiny")
     shutil.rmtree(d, ignore_errors=True)
     vlm_dir = os.path.join(d, "tiny_smolvlm")
     os.makedirs(vlm_dir)
@@ -227,6 +227,10 @@ def smolvla_policy():
         gen = torch.Generator().manual_seed(2026)
         policy = SmolVLAPolicy(cfg).eval()
         _randomize(policy, gen)
+        if bf16:
+            # LeRobot's mixed-precision load: the pretrained VLM (vision tower, connector, text
+            # model) comes in as bf16 (`torch_dtype="bfloat16"`), the expert and projections f32.
+            policy.model.vlm_with_expert.vlm.to(torch.bfloat16)
         stats = {"observation.state": {"mean": torch.randn(5, generator=gen) * 0.2, "std": 0.5 + torch.rand(5, generator=gen)},
                  "action": {"mean": torch.randn(4, generator=gen) * 0.2, "std": 0.5 + torch.rand(4, generator=gen)}}
         pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=stats)
@@ -283,6 +287,7 @@ def smolvla_policy():
 
 
 if __name__ == "__main__":
-    jobs = {"processors": processors, "prompts": prompts, "smolvla": smolvla_policy}
+    jobs = {"processors": processors, "prompts": prompts, "smolvla": smolvla_policy,
+            "smolvla_bf16": lambda: smolvla_policy(bf16=True)}
     for what in sys.argv[1:] or list(jobs):
         jobs[what]()
