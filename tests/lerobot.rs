@@ -323,3 +323,50 @@ fn smolvla_bf16_mixed_precision_matches_lerobot() {
         "bf16 actions: max abs err {e} against LeRobot's bf16 run"
     );
 }
+
+/// A checkpoint whose VLM config is not at hand: `flashvla.json`'s `"architecture"` supplies the
+/// dims (openpi gemma names for the VLM, HF SigLIP names for the vision tower), and the result
+/// is the same policy.
+#[test]
+fn flashvla_json_architecture_completes_a_checkpoint() {
+    let tmp = std::env::temp_dir().join(format!("flashvla-arch-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(tmp.join("tiny_smolvlm")).unwrap();
+    for e in std::fs::read_dir(dir()).unwrap() {
+        let e = e.unwrap();
+        if e.path().is_file() {
+            std::fs::copy(e.path(), tmp.join(e.file_name())).unwrap();
+        }
+    }
+    std::fs::copy(
+        dir().join("tiny_smolvlm/tokenizer.json"),
+        tmp.join("tiny_smolvlm/tokenizer.json"),
+    )
+    .unwrap();
+    // Without the VLM's config.json the checkpoint cannot be read...
+    let e = Checkpoint::open(&tmp).err().unwrap().to_string();
+    assert!(e.contains("put the VLM's config.json there"), "{e}");
+    // ...until flashvla.json describes the architecture.
+    std::fs::write(
+        tmp.join("flashvla.json"),
+        r#"{"architecture": {
+            "vlm": {"width": 64, "depth": 4, "mlp_dim": 128, "num_heads": 4, "num_kv_heads": 2,
+                    "head_dim": 16, "vocab_size": 300, "rms_norm_eps": 1e-5},
+            "vision": {"hidden_size": 32, "intermediate_size": 48, "num_hidden_layers": 2,
+                       "num_attention_heads": 2, "patch_size": 4, "image_size": 16, "scale_factor": 2}}}"#,
+    )
+    .unwrap();
+    let out = load(dir().join("outputs.safetensors"));
+    let mut a = predict_args(tmp.join("inputs.safetensors"), "arch");
+    a.checkpoint = tmp.clone();
+    let r = flashvla::predict::predict(None, &a).unwrap();
+    assert!(max_err(&r.action, &out.get("action").1) <= 1e-4);
+    // An unknown key is named.
+    std::fs::write(
+        tmp.join("flashvla.json"),
+        r#"{"architecture": {"vlm": {"widht": 64}}}"#,
+    )
+    .unwrap();
+    let e = Checkpoint::open(&tmp).err().unwrap().to_string();
+    assert!(e.contains("unknown key \"widht\""), "{e}");
+}

@@ -102,13 +102,105 @@ fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
     out
 }
 
-/// A LeRobot `smolvla` config.json → the canonical config.
+/// `<dir>/flashvla.json`'s `"architecture"` object, if the checkpoint carries one.
+fn architecture(dir: &Path) -> Result<Option<Value>> {
+    let f = dir.join("flashvla.json");
+    if !f.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&f)?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
+    match v.get("architecture") {
+        Some(a) if a.is_object() => Ok(Some(a.clone())),
+        Some(_) => Err(bad(&f, "`architecture` must be an object")),
+        None => Ok(None),
+    }
+}
+
+/// openpi's gemma names (flashvla.json) → HF text-config names.
+const GEMMA_TO_HF: [(&str, &str); 9] = [
+    ("width", "hidden_size"),
+    ("depth", "num_hidden_layers"),
+    ("mlp_dim", "intermediate_size"),
+    ("num_heads", "num_attention_heads"),
+    ("num_kv_heads", "num_key_value_heads"),
+    ("head_dim", "head_dim"),
+    ("vocab_size", "vocab_size"),
+    ("rms_norm_eps", "rms_norm_eps"),
+    ("rope_theta", "rope_theta"),
+];
+
+fn merge_into(
+    target: &mut Value,
+    over: &Value,
+    names: &[(&str, &str)],
+    path: &Path,
+    what: &str,
+) -> Result<()> {
+    let Some(o) = over.as_object() else {
+        return Err(bad(
+            path,
+            format!("flashvla.json architecture.{what} must be an object"),
+        ));
+    };
+    if !target.is_object() {
+        *target = Value::Object(Default::default());
+    }
+    for (k, val) in o {
+        let key = names
+            .iter()
+            .find(|(from, _)| from == k)
+            .map(|(_, to)| *to)
+            .ok_or_else(|| {
+                bad(
+                    path,
+                    format!("flashvla.json architecture.{what}: unknown key {k:?}"),
+                )
+            })?;
+        target[key] = val.clone();
+    }
+    Ok(())
+}
+
+/// A LeRobot `smolvla` config.json → the canonical config. Dims come from the VLM's HF config
+/// (`vlm_model_name`: a local directory, or the built-in SmolVLM2 table), completed or
+/// overridden by the checkpoint's `flashvla.json` `"architecture"` (`vlm` and `expert` in
+/// openpi's gemma names, `vision` in HF SiglipVisionConfig names).
 pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
     let cfg_path = dir.join("config.json");
+    let arch_path = dir.join("flashvla.json");
     let name = v["vlm_model_name"]
         .as_str()
         .unwrap_or("HuggingFaceTB/SmolVLM2-500M-Video-Instruct");
-    let (vlm, vlm_dir) = smolvlm_config(dir, name)?;
+    let arch = architecture(dir)?;
+    let (mut vlm, vlm_dir) = match (smolvlm_config(dir, name), &arch) {
+        (Ok(x), _) => x,
+        (Err(_), Some(_)) => (serde_json::json!({}), None),
+        (Err(e), None) => return Err(e),
+    };
+    if let Some(a) = &arch {
+        if let Some(o) = a.get("vlm") {
+            merge_into(&mut vlm["text_config"], o, &GEMMA_TO_HF, &arch_path, "vlm")?;
+        }
+        if let Some(o) = a.get("vision") {
+            // SmolVLM keeps its pixel-shuffle factor beside the vision config.
+            let mut o = o.clone();
+            if let Some(sf) = o.as_object_mut().and_then(|m| m.remove("scale_factor")) {
+                vlm["scale_factor"] = sf;
+            }
+            let o = &o;
+            const SIGLIP: [(&str, &str); 7] = [
+                ("hidden_size", "hidden_size"),
+                ("intermediate_size", "intermediate_size"),
+                ("num_hidden_layers", "num_hidden_layers"),
+                ("num_attention_heads", "num_attention_heads"),
+                ("patch_size", "patch_size"),
+                ("image_size", "image_size"),
+                ("layer_norm_eps", "layer_norm_eps"),
+            ];
+            merge_into(&mut vlm["vision_config"], o, &SIGLIP, &arch_path, "vision")?;
+        }
+    }
     let tc = &vlm["text_config"];
     let vc = &vlm["vision_config"];
     let width = get_usize(tc, "hidden_size", &cfg_path)?;
@@ -234,6 +326,35 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         vision: Some(vision),
         cameras,
     };
+    let mut config = config;
+    if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
+        let mut e = serde_json::json!({});
+        merge_into(&mut e, o, &GEMMA_TO_HF, &arch_path, "expert")?;
+        let x = &mut config.expert;
+        let set = |f: &mut usize, k: &str| {
+            if let Some(n) = e[k].as_u64() {
+                *f = n as usize;
+            }
+        };
+        set(&mut x.width, "hidden_size");
+        set(&mut x.depth, "num_hidden_layers");
+        set(&mut x.mlp_dim, "intermediate_size");
+        set(&mut x.num_heads, "num_attention_heads");
+        set(&mut x.num_kv_heads, "num_key_value_heads");
+        set(&mut x.head_dim, "head_dim");
+        if let Some(f) = e["rms_norm_eps"].as_f64() {
+            x.rms_norm_eps = f as f32;
+        }
+    }
+    if let Some(t) = arch
+        .as_ref()
+        .and_then(|a| a.get("vlm"))
+        .and_then(|o| o.get("rope_theta"))
+        .and_then(|t| t.as_f64())
+    {
+        config.vlm.rope_theta = t as f32;
+        config.expert.rope_theta = t as f32;
+    }
     config.validate()?;
     let prompt = PromptInfo {
         tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(48) as usize,
