@@ -78,6 +78,9 @@ fn info() -> PolicyInfo {
         cold_inferences: 0,
         backend: "none".into(),
         adapter: "none".into(),
+        cameras: vec![],
+        image: None,
+        tokenizer: None,
     }
 }
 

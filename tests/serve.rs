@@ -552,6 +552,9 @@ fn scripted(delay: Option<Duration>) -> (Arc<PolicyWorker>, Arc<Mutex<Vec<Observ
         cold_inferences: 0,
         backend: "none".into(),
         adapter: "none".into(),
+        cameras: vec![],
+        image: None,
+        tokenizer: None,
     };
     let w = PolicyWorker::spawn_custom(info, move || Echo {
         delay,
@@ -560,4 +563,72 @@ fn scripted(delay: Option<Duration>) -> (Arc<PolicyWorker>, Arc<Mutex<Vec<Observ
     })
     .unwrap();
     (w, seen)
+}
+
+/// A real LeRobot SmolVLA checkpoint behind the server: the request's image goes through the
+/// vision tower and the prompt through the checkpoint's tokenizer, and the actions equal what
+/// LeRobot itself produced for the same observation and noise.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_a_lerobot_smolvla_checkpoint_with_images_and_its_tokenizer() {
+    let dir = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/lerobot/smolvla_tiny"
+    );
+    let worker = PolicyWorker::spawn(WorkerOptions::new(
+        PolicySource::Dir(dir.into()),
+        Backend::Gpu,
+    ))
+    .unwrap();
+    assert!(worker.info().tokenizer.is_some());
+    let keys = KeyMap {
+        name: "tiny".into(),
+        state: vec!["state".into()],
+        images: vec![flashvla::serve::keys::ImageKey {
+            key: "cam".into(),
+            camera: "top".into(),
+        }],
+        prompt: "prompt".into(),
+        default_prompt: None,
+        noise: "noise".into(),
+    };
+    let (url, _) = start(worker, quiet(KeyChoice::Fixed(keys))).await;
+    let f32s = |file: &str, name: &str| -> (Vec<usize>, Vec<f32>) {
+        let bytes = std::fs::read(format!("{dir}/{file}")).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let t = st.tensor(name).unwrap();
+        let v = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        (t.shape().to_vec(), v)
+    };
+    let (ishape, img) = f32s("inputs.safetensors", "observation.images.top");
+    let (_, state) = f32s("inputs.safetensors", "observation.state");
+    let (nshape, noise) = f32s("inputs.safetensors", "noise");
+    let obs = msgpack::map(vec![
+        ("cam", msgpack::ndarray_f32(&ishape, &img)),
+        ("state", msgpack::ndarray_f32(&[state.len()], &state)),
+        ("prompt", Value::from("pick up the black bowl")),
+        ("noise", msgpack::ndarray_f32(&nshape, &noise)),
+    ]);
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    assert_eq!(field(&c.metadata, "uses_images").as_bool(), Some(true));
+    let r = c.infer(&obs).await.unwrap();
+    let (shape, got) = actions(&r);
+    assert_eq!(shape, vec![6, 4]);
+    let (_, want) = f32s("outputs.safetensors", "action");
+    let err = got
+        .iter()
+        .zip(&want)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(err <= 1e-4, "served actions vs LeRobot: max abs err {err}");
+    // Without the image the request fails by name.
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let no_img = msgpack::map(vec![
+        ("state", msgpack::ndarray_f32(&[state.len()], &state)),
+        ("prompt", Value::from("x")),
+    ]);
+    let e = c.infer(&no_img).await.unwrap_err().to_string();
+    assert!(e.contains("missing camera `observation.images.top`"), "{e}");
 }

@@ -95,6 +95,12 @@ pub struct PolicyInfo {
     pub backend: String,
     /// The adapter's description, or `cpu twins`.
     pub adapter: String,
+    /// The image inputs in prefix order (empty: no vision tower).
+    pub cameras: Vec<String>,
+    /// Side of the square image the vision tower takes, and how the family pads to it.
+    pub image: Option<(usize, crate::model::image::Padding)>,
+    /// The checkpoint's tokenizer (None: byte-level prompts, for the demo-sized policies).
+    pub tokenizer: Option<std::sync::Arc<crate::model::prompt::PromptTokenizer>>,
 }
 
 /// One inference's input.
@@ -223,6 +229,13 @@ impl PolicyWorker {
                     .as_ref()
                     .map(Gpu::describe)
                     .unwrap_or_else(|| "cpu twins".into());
+                let tokenizer = match tokenizer_for(&policy) {
+                    Ok(t) => t,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
                 let mut sessions = match PolicySessions::new(
                     &policy,
                     opts.mode,
@@ -235,7 +248,9 @@ impl PolicyWorker {
                         return;
                     }
                 };
-                let _ = ready_tx.send(Ok(sessions.info(adapter)));
+                let mut info = sessions.info(adapter);
+                info.tokenizer = tokenizer;
+                let _ = ready_tx.send(Ok(info));
                 serve_jobs(&rx, &mut sessions);
             })?;
         match ready_rx.recv() {
@@ -352,6 +367,22 @@ impl Session {
 impl Drop for Session {
     fn drop(&mut self) {
         let _ = self.worker.send(Job::Close { id: self.id });
+    }
+}
+
+/// A LeRobot checkpoint's tokenizer (it must be found); none for flashvla's canonical ones,
+/// whose prompts are byte-tokenised.
+fn tokenizer_for(policy: &Policy) -> Result<Option<Arc<crate::model::prompt::PromptTokenizer>>> {
+    use crate::model::prompt::{find_tokenizer, PromptTokenizer};
+    match &policy.source {
+        Some((dir, Some(p))) => {
+            let path = find_tokenizer(dir, p.vlm_dir.as_deref().and_then(|d| d.to_str()), None)?;
+            Ok(Some(Arc::new(PromptTokenizer::load(
+                &path,
+                p.tokenizer_max_length.max(1),
+            )?)))
+        }
+        _ => Ok(None),
     }
 }
 
@@ -483,6 +514,15 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
             cold_inferences: if streaming { c.stream.num_slots - 1 } else { 0 },
             backend: self.policy.backend().into(),
             adapter,
+            cameras: c.cameras.clone(),
+            image: c.vision.as_ref().map(|v| {
+                let pad = match c.family {
+                    crate::model::config::Family::Smolvla => crate::model::image::Padding::LeftTop,
+                    crate::model::config::Family::Pi05 => crate::model::image::Padding::Centered,
+                };
+                (v.image_size, pad)
+            }),
+            tokenizer: None,
         }
     }
 

@@ -41,10 +41,22 @@ pub fn pi05_prompt(task: &str, normalized_state: &[f32]) -> String {
 }
 
 /// A loaded `tokenizer.json` with the family's length limit.
+#[derive(Clone)]
 pub struct PromptTokenizer {
     tokenizer: tokenizers::Tokenizer,
     pub path: PathBuf,
     pub max_length: usize,
+}
+
+impl std::fmt::Debug for PromptTokenizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "PromptTokenizer({}, max {})",
+            self.path.display(),
+            self.max_length
+        )
+    }
 }
 
 impl PromptTokenizer {

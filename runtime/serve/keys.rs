@@ -215,6 +215,15 @@ pub const MAX_PROMPT_TOKENS: usize = 48;
 /// vocabulary is the 256 byte values): the UTF-8 bytes of `prompt + "\n"` (SmolVLA's task
 /// format), cut to [`MAX_PROMPT_TOKENS`].
 pub fn encode_prompt(info: &PolicyInfo, prompt: &str) -> Result<Vec<u32>> {
+    if let Some(tok) = &info.tokenizer {
+        // The checkpoint's own tokenizer, with the family's prompt format.
+        return match info.family.as_str() {
+            "smolvla" => tok.encode(&crate::model::prompt::smolvla_prompt(prompt)),
+            other => Err(Error::Config(format!(
+                "prompts for {other} policies are not served yet (they need the normalised state)"
+            ))),
+        };
+    }
     if info.vocab_size < 256 {
         return Err(Error::Config(format!(
             "this policy has no tokenizer and a {}-token vocabulary, too small for byte-level prompts",
@@ -246,6 +255,67 @@ fn numbers(v: &Value, key: &str) -> Result<Vec<f32>> {
         return Err(bad(&format!("element {i} is {}", out[i])));
     }
     Ok(out)
+}
+
+/// A wire image as a model-ready `[3, S, S]` input: u8 or float (taken as [0, 1]), HWC or CHW.
+fn prepare_image(
+    v: &Value,
+    key: &str,
+    size: usize,
+    pad: crate::model::image::Padding,
+) -> Result<Vec<f32>> {
+    use crate::model::image::{prepare, Frame};
+    let what = format!("image `{key}`");
+    let a = NdArray::from_value(v, &what)
+        .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
+    let (chw, h, w) = match a.shape[..] {
+        [h, w, 3] => (false, h, w),
+        [3, h, w] => (true, h, w),
+        _ => {
+            return Err(Error::Request(format!(
+                "{what} has shape {:?}; expected [H, W, 3] or [3, H, W]",
+                a.shape
+            )))
+        }
+    };
+    let err = |e: Error| Error::Request(format!("{what}: {e}"));
+    if a.dtype == msgpack::NpDtype::U8 {
+        let hwc: Vec<u8> = if chw {
+            (0..h * w)
+                .flat_map(|p| (0..3).map(move |c| (c, p)))
+                .map(|(c, p)| a.data[c * h * w + p])
+                .collect()
+        } else {
+            a.data.to_vec()
+        };
+        let f = Frame::U8Hwc {
+            height: h,
+            width: w,
+            data: &hwc,
+        };
+        return prepare(&f, size, pad).map_err(err);
+    }
+    if !a.dtype.is_float() {
+        return Err(Error::Request(format!(
+            "{what} has dtype {}; expected uint8 or float",
+            a.dtype.descr()
+        )));
+    }
+    let x = a.to_f32();
+    let data: Vec<f32> = if chw {
+        x
+    } else {
+        (0..3)
+            .flat_map(|c| (0..h * w).map(move |p| (c, p)))
+            .map(|(c, p)| x[p * 3 + c])
+            .collect()
+    };
+    let f = Frame::F32Chw {
+        height: h,
+        width: w,
+        data: &data,
+    };
+    prepare(&f, size, pad).map_err(err)
 }
 
 fn check_image(v: &Value, key: &str, camera: &str) -> Result<ImageSeen> {
@@ -328,9 +398,35 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
         })?,
     };
     let mut images = Vec::new();
+    let mut present = Vec::new();
     for ik in &keys.images {
         if let Some(v) = lookup(root, &ik.key) {
             images.push(check_image(v, &ik.key, &ik.camera)?);
+            present.push((ik, v));
+        }
+    }
+    // A policy with cameras: each takes the image whose camera name matches it (in full or after
+    // `observation.images.`), else the present images in key-map order.
+    let mut model_images = Vec::new();
+    if let Some((size, pad)) = info.image {
+        for (j, cam) in info.cameras.iter().enumerate() {
+            let short = cam.strip_prefix("observation.images.").unwrap_or(cam);
+            let pick = present
+                .iter()
+                .find(|(ik, _)| ik.camera == *cam || ik.camera == short)
+                .or_else(|| present.get(j))
+                .ok_or_else(|| {
+                    Error::Request(format!(
+                        "missing camera `{cam}`: the key set {} maps no image onto it (images: {})",
+                        keys.name,
+                        keys.images
+                            .iter()
+                            .map(|i| i.key.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                })?;
+            model_images.push(prepare_image(pick.1, &pick.0.key, size, pad)?);
         }
     }
     let noise = match lookup(root, &keys.noise) {
@@ -355,7 +451,7 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
         keys: keys.name,
         request: InferRequest {
             obs: Observation {
-                images: Vec::new(),
+                images: model_images,
                 tokens,
                 state,
             },

@@ -95,8 +95,12 @@ pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
         ("state_dim", Value::from(i.state_dim as u64)),
         ("cold_start_requests", Value::from(i.cold_inferences as u64)),
         ("keys", Value::from(opts.keys.name())),
-        // No vision tower in this policy: images are checked, then not used.
-        ("uses_images", Value::from(false)),
+        // Without a vision tower images are checked, then not used.
+        ("uses_images", Value::from(!i.cameras.is_empty())),
+        (
+            "cameras",
+            Value::Array(i.cameras.iter().map(|c| Value::from(c.as_str())).collect()),
+        ),
         ("backend", Value::from(i.backend.as_str())),
         ("adapter", Value::from(i.adapter.as_str())),
     ])

@@ -48,6 +48,11 @@ impl Step {
 /// CPU twins ([`Policy::load`], `--backend cpu`: slow, exact, the GPU path's oracle).
 pub struct Policy<'g> {
     pub config: PolicyConfig,
+    /// Where it was loaded from, and (LeRobot layouts) how its prompts are built.
+    pub source: Option<(
+        std::path::PathBuf,
+        Option<crate::model::layouts::PromptInfo>,
+    )>,
     weights: HostWeights,
     gpu: Option<(&'g Gpu, GpuWeights)>,
 }
@@ -64,6 +69,7 @@ impl Policy<'static> {
         let ck = Checkpoint::open(dir)?;
         let weights = HostWeights::load(&ck)?;
         Ok(Policy {
+            source: Some((ck.dir.clone(), ck.prompt.clone())),
             config: ck.config,
             weights,
             gpu: None,
@@ -85,6 +91,7 @@ impl<'g> Policy<'g> {
         };
         Ok(Policy {
             config,
+            source: None,
             weights,
             gpu,
         })
@@ -96,6 +103,7 @@ impl<'g> Policy<'g> {
         let weights = HostWeights::load(&ck)?;
         let gw = GpuWeights::upload(gpu, &weights)?;
         Ok(Policy {
+            source: Some((ck.dir.clone(), ck.prompt.clone())),
             config: ck.config,
             weights,
             gpu: Some((gpu, gw)),
