@@ -15,7 +15,7 @@ fn identity_stats() -> NormStats {
     NormStats::identity()
 }
 
-pub const PRESETS: [&str; 2] = ["smolvla-expert", "pi05-expert"];
+pub const PRESETS: [&str; 3] = ["smolvla-expert", "pi05-expert", "smolvla-full"];
 
 /// The preset's config: streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
 pub fn preset(name: &str) -> Option<PolicyConfig> {
@@ -87,8 +87,45 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
             false,
             512,
         ),
+        // The whole SmolVLA(-FlashVLA): SigLIP-B/16 at 512² + ×4 pixel shuffle (64 tokens per
+        // camera), the 16 kept SmolVLM2 layers (960 wide, 15/5 heads of 64, MLP 2560, vocab
+        // 49280), the 720-wide expert.
+        "smolvla-full" => (
+            Family::Smolvla,
+            stack(
+                960,
+                16,
+                15,
+                5,
+                64,
+                2560,
+                Activation::Silu,
+                NormStyle::Llama,
+                1e-5,
+                10_000.0,
+            ),
+            stack(
+                720,
+                16,
+                15,
+                5,
+                64,
+                2048,
+                Activation::Silu,
+                NormStyle::Llama,
+                1e-5,
+                10_000.0,
+            ),
+            Coupling::Cross {
+                self_attn_every_n: 2,
+            },
+            TimeConditioning::ConcatFilm,
+            true,
+            49280,
+        ),
         _ => return None,
     };
+    let full = name == "smolvla-full";
     Some(PolicyConfig {
         family,
         vlm,
@@ -115,8 +152,12 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         state_norm: identity_stats(),
         min_period: 4e-3,
         max_period: 4.0,
-        vision: None,
-        cameras: vec![],
+        vision: full.then(crate::model::vision::VisionConfig::smolvla),
+        cameras: if full {
+            vec!["observation.images.top".into()]
+        } else {
+            vec![]
+        },
     })
 }
 
@@ -156,6 +197,12 @@ pub struct BenchReport {
     pub encode_isolated_us_per_dispatch: f64,
     pub dispatches_per_tick: usize,
     pub submits_per_tick: usize,
+    /// Per observation (GPU): the vision towers (all cameras) and the VLM prefill, medians.
+    pub vision_ms: Option<f64>,
+    pub vlm_prefill_ms: Option<f64>,
+    pub cameras: usize,
+    /// Weights resident on the GPU.
+    pub gpu_weight_mb: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -166,8 +213,21 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Runs `ticks` steady streaming ticks and `reps` isolated decodes on `policy`.
 pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<BenchReport> {
     let cfg = &policy.config;
+    let images = match &cfg.vision {
+        Some(v) => cfg
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(c, _)| {
+                (0..3 * v.image_size * v.image_size)
+                    .map(|i| ((i * 7 + c * 13) % 200) as f32 / 100.0 - 1.0)
+                    .collect()
+            })
+            .collect(),
+        None => Vec::new(),
+    };
     let obs = Observation {
-        images: Vec::new(),
+        images,
         tokens: (0..15u32).map(|i| i % cfg.vocab_size as u32).collect(),
         state: vec![0.1; cfg.state_dim],
     };
@@ -179,10 +239,15 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     s.step()?; // warm-up
     let (mut decode, mut tick, mut prefill) = (Vec::new(), Vec::new(), Vec::new());
     let (mut enc, mut enc_only) = (Vec::new(), Vec::new());
+    let (mut vision, mut vlm) = (Vec::new(), Vec::new());
     for _ in 0..ticks.max(1) {
         let t0 = Instant::now();
         s.observe(&obs)?;
         let t1 = Instant::now();
+        if let Some((v, p)) = s.last_observe_phases() {
+            vision.push(v.as_secs_f64() * 1e3);
+            vlm.push(p.as_secs_f64() * 1e3);
+        }
         s.step()?;
         let t2 = Instant::now();
         prefill.push((t1 - t0).as_secs_f64() * 1e3);
@@ -211,7 +276,12 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     Ok(BenchReport {
         backend: policy.backend().into(),
         adapter: adapter.into(),
-        prefix_tokens: obs.tokens.len() + usize::from(cfg.state_token),
+        prefix_tokens: obs.tokens.len()
+            + usize::from(cfg.state_token)
+            + cfg
+                .vision
+                .as_ref()
+                .map_or(0, |v| v.tokens() * cfg.cameras.len()),
         stream_tokens: cfg.stream.num_slots * cfg.stream.chunk_size,
         isolated_tokens: cfg.isolated.chunk_size,
         isolated_steps: cfg.isolated.num_steps,
@@ -239,6 +309,10 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         },
         dispatches_per_tick: dispatches,
         submits_per_tick: usize::from(dispatches > 0),
+        vision_ms: (cfg.vision.is_some() && !vision.is_empty()).then(|| median(vision)),
+        vlm_prefill_ms: (!vlm.is_empty()).then(|| median(vlm)),
+        cameras: cfg.cameras.len(),
+        gpu_weight_mb: policy.gpu_weight_bytes() as f64 / (1 << 20) as f64,
     })
 }
 

@@ -434,6 +434,17 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             "  end-to-end tick (prefill + decode): {:.2} ms (prefill {:.2} ms)",
             r.tick_ms, r.prefill_ms
         );
+        if let Some(v) = r.vision_ms {
+            println!(
+                "  per observation: vision {v:.1} ms ({} camera{}), VLM prefill {:.1} ms",
+                r.cameras,
+                if r.cameras == 1 { "" } else { "s" },
+                r.vlm_prefill_ms.unwrap_or(f64::NAN)
+            );
+        }
+        if r.gpu_weight_mb > 0.0 {
+            println!("  weights on the GPU: {:.1} MiB", r.gpu_weight_mb);
+        }
         println!(
             "  host encode+submit per tick: {:.1} us for {} dispatches ({:.2} us per dispatch), {} submit per tick",
             r.encode_submit_us, r.dispatches_per_tick, r.encode_submit_us_per_dispatch, r.submits_per_tick

@@ -49,6 +49,11 @@ impl GpuWeights {
         }
         Ok(GpuWeights { map })
     }
+    /// Bytes held on the GPU, all weight tensors (packed copies included).
+    pub fn bytes(&self) -> u64 {
+        self.map.values().map(|t| t.bytes()).sum()
+    }
+
     fn get(&self, name: &str) -> &Tensor {
         self.map
             .get(name)
@@ -534,6 +539,9 @@ pub struct GpuDecoder {
     /// Host time of the last tick's encoding alone, and of encoding + submit.
     pub last_encode: std::time::Duration,
     pub last_encode_submit: std::time::Duration,
+    /// Wall time of the last observation's vision towers (all cameras) and of its VLM prefill.
+    pub last_vision: std::time::Duration,
+    pub last_prefill: std::time::Duration,
 }
 
 impl GpuDecoder {
@@ -604,6 +612,8 @@ impl GpuDecoder {
             submitted: 0,
             last_encode: Default::default(),
             last_encode_submit: Default::default(),
+            last_vision: Default::default(),
+            last_prefill: Default::default(),
         })
     }
 
@@ -644,6 +654,7 @@ impl GpuDecoder {
         }
         gpu.queue
             .write_buffer(&pf.ids.buffer, 0, bytemuck::cast_slice(&ids));
+        let t0 = std::time::Instant::now();
         let embed: Vec<&Dispatch> = pf.embed.iter().collect();
         gpu.run(&embed)?;
         if let Some(enc) = &self.vision {
@@ -651,8 +662,12 @@ impl GpuDecoder {
                 enc.run_with(gpu, img, &[add])?;
             }
         }
+        let t1 = std::time::Instant::now();
         let refs: Vec<&Dispatch> = pf.dispatches.iter().collect();
-        gpu.run(&refs)
+        gpu.run(&refs)?;
+        self.last_vision = t1 - t0;
+        self.last_prefill = t1.elapsed();
+        Ok(())
     }
 
     fn build_pass(

@@ -110,6 +110,11 @@ impl<'g> Policy<'g> {
         })
     }
 
+    /// Bytes of weights on the GPU (0 on the CPU backend).
+    pub fn gpu_weight_bytes(&self) -> u64 {
+        self.gpu.as_ref().map_or(0, |(_, w)| w.bytes())
+    }
+
     pub fn backend(&self) -> &'static str {
         if self.gpu.is_some() {
             "gpu"
@@ -547,6 +552,14 @@ impl Streamer<'_, '_> {
     pub fn last_encode_submit(&self) -> Option<(Duration, Duration)> {
         match &self.engine {
             Engine::Gpu(dec) => Some((dec.last_encode, dec.last_encode_submit)),
+            Engine::Cpu { .. } => None,
+        }
+    }
+
+    /// Wall time of the last observation's vision towers and of its VLM prefill (GPU backend).
+    pub fn last_observe_phases(&self) -> Option<(Duration, Duration)> {
+        match &self.engine {
+            Engine::Gpu(dec) => Some((dec.last_vision, dec.last_prefill)),
             Engine::Cpu { .. } => None,
         }
     }
