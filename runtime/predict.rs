@@ -10,7 +10,6 @@ use crate::error::{Error, Result};
 use crate::model::config::Family;
 use crate::model::image::{prepare, Frame, Padding};
 use crate::model::prompt::{find_tokenizer, smolvla_prompt, PromptTokenizer};
-use crate::model::weights::Checkpoint;
 use crate::model::Observation;
 use crate::stream::{Policy, StreamOptions};
 use std::collections::HashMap;
@@ -56,19 +55,12 @@ struct InputTensor {
 
 impl InputTensor {
     fn f32s(&self, name: &str, path: &Path) -> Result<Vec<f32>> {
-        match self.dtype {
-            safetensors::Dtype::F32 => Ok(self
-                .data
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect()),
-            safetensors::Dtype::F64 => Ok(self
-                .data
-                .chunks_exact(8)
-                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
-                .collect()),
-            d => Err(bad_input(path, format!("`{name}` is {d:?}; expected f32"))),
-        }
+        crate::model::weights::decode_floats(self.dtype, &self.data).ok_or_else(|| {
+            bad_input(
+                path,
+                format!("`{name}` is {:?}; expected floats", self.dtype),
+            )
+        })
     }
 
     fn ints(&self, name: &str, path: &Path) -> Result<Vec<i64>> {
@@ -116,8 +108,12 @@ fn read_inputs(path: &Path) -> Result<(HashMap<String, InputTensor>, HashMap<Str
 
 /// Loads the checkpoint (on `gpu`, or the CPU twins), decodes IN, writes OUT.
 pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> {
-    let ck = Checkpoint::open(&a.checkpoint)?;
-    let cfg = ck.config.clone();
+    // One load: the policy carries its config and (LeRobot layouts) its prompt settings.
+    let policy = match gpu {
+        Some(g) => Policy::load_on(g, &a.checkpoint)?,
+        None => Policy::load(&a.checkpoint)?,
+    };
+    let cfg = policy.config.clone();
     let (inputs, meta) = read_inputs(&a.inputs)?;
     let p = &a.inputs;
     // Images, in the policy's camera order; unknown cameras are an error.
@@ -208,7 +204,11 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                     "neither `observation.language.tokens` nor a `task` metadata entry",
                 )
             })?;
-            let prompt = ck.prompt.clone().unwrap_or_default();
+            let prompt = policy
+                .source
+                .as_ref()
+                .and_then(|(_, p)| p.clone())
+                .unwrap_or_default();
             let path = find_tokenizer(
                 &a.checkpoint,
                 prompt.vlm_dir.as_deref().and_then(|d| d.to_str()),
@@ -229,15 +229,10 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
         .get("noise")
         .map(|t| t.f32s("noise", p))
         .transpose()?;
-    drop(ck);
     let obs = Observation {
         images,
         tokens,
         state,
-    };
-    let policy = match gpu {
-        Some(g) => Policy::load_on(g, &a.checkpoint)?,
-        None => Policy::load(&a.checkpoint)?,
     };
     let mode = a.mode.unwrap_or(if cfg.streaming {
         PredictMode::Streaming

@@ -387,14 +387,8 @@ struct BenchArgs {
 }
 
 fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
-    let gpu_holder;
-    let gpu = match a.backend {
-        BackendArg::Gpu => {
-            gpu_holder = Gpu::from_env()?;
-            Some(&gpu_holder)
-        }
-        BackendArg::Cpu => None,
-    };
+    let gpu_holder = open_gpu(a.backend)?;
+    let gpu = gpu_holder.as_ref();
     let (name, policy) = match &a.preset {
         Some(p) => match flashvla::bench::preset_policy(gpu, p)? {
             Some(pol) => (p.clone(), pol),
@@ -457,6 +451,14 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The adapter for `--backend gpu`, none for `--backend cpu` (the CPU twins).
+fn open_gpu(b: BackendArg) -> flashvla::Result<Option<Gpu>> {
+    match b {
+        BackendArg::Gpu => Gpu::from_env().map(Some),
+        BackendArg::Cpu => Ok(None),
+    }
 }
 
 fn worker_backend(b: BackendArg) -> Backend {
@@ -749,14 +751,8 @@ struct PredictCliArgs {
 
 fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
     use flashvla::predict::{PredictArgs, PredictMode};
-    let gpu_holder;
-    let gpu = match a.backend {
-        BackendArg::Gpu => {
-            gpu_holder = Gpu::from_env()?;
-            Some(&gpu_holder)
-        }
-        BackendArg::Cpu => None,
-    };
+    let gpu_holder = open_gpu(a.backend)?;
+    let gpu = gpu_holder.as_ref();
     let args = PredictArgs {
         checkpoint: a.checkpoint,
         inputs: a.inputs,

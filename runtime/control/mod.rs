@@ -360,30 +360,7 @@ impl Controller {
 
     /// Rejects what the policy would reject, before it can disturb the schedule.
     fn validate(&self, obs: &Observation) -> Result<()> {
-        if obs.state.len() != self.info.state_dim {
-            return Err(Error::Input(format!(
-                "state has {} values, the policy expects {}",
-                obs.state.len(),
-                self.info.state_dim
-            )));
-        }
-        if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
-            return Err(Error::Input(format!("state[{i}] is {}", obs.state[i])));
-        }
-        if obs.tokens.is_empty() {
-            return Err(Error::Input("the prompt has no tokens".into()));
-        }
-        if let Some(&t) = obs
-            .tokens
-            .iter()
-            .find(|&&t| t as usize >= self.info.vocab_size)
-        {
-            return Err(Error::Input(format!(
-                "token id {t} is outside the vocabulary ({})",
-                self.info.vocab_size
-            )));
-        }
-        Ok(())
+        crate::model::check_state_and_tokens(self.info.state_dim, self.info.vocab_size, obs)
     }
 
     fn launch(&mut self, obs: &Observation) {

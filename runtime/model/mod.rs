@@ -320,13 +320,18 @@ pub struct Observation {
     pub state: Vec<f32>,
 }
 
-/// Checks an observation against the config; returns the normalised, zero-padded state.
-pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> {
-    if obs.state.len() != cfg.state_dim {
+/// The state and prompt checks every entry point shares (the policy, the async controller before
+/// it launches anything): state length and finiteness, a non-empty in-vocabulary prompt.
+pub fn check_state_and_tokens(
+    state_dim: usize,
+    vocab_size: usize,
+    obs: &Observation,
+) -> Result<()> {
+    if obs.state.len() != state_dim {
         return Err(Error::Input(format!(
             "state has {} values, the policy expects {}",
             obs.state.len(),
-            cfg.state_dim
+            state_dim
         )));
     }
     if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
@@ -335,6 +340,12 @@ pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> 
     if obs.tokens.is_empty() {
         return Err(Error::Input("the prompt has no tokens".into()));
     }
+    embed::check_ids(&obs.tokens, vocab_size)
+}
+
+/// Checks an observation against the config; returns the normalised, zero-padded state.
+pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> {
+    check_state_and_tokens(cfg.state_dim, cfg.vocab_size, obs)?;
     match &cfg.vision {
         None if !obs.images.is_empty() => {
             return Err(Error::Input(format!(
@@ -358,7 +369,6 @@ pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> 
         }
         None => {}
     }
-    embed::check_ids(&obs.tokens, cfg.vocab_size)?;
     let mut s: Vec<f32> = obs
         .state
         .iter()

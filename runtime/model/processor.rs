@@ -81,26 +81,9 @@ fn read_stats(path: &Path) -> Result<std::collections::HashMap<String, Vec<f32>>
         .map_err(|e| bad(path, format!("not a safetensors file: {e}")))?;
     let mut out = std::collections::HashMap::new();
     for (name, t) in st.tensors() {
-        let d = t.data();
-        let v: Vec<f32> = match t.dtype() {
-            safetensors::Dtype::F32 => d
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-            safetensors::Dtype::F64 => d
-                .chunks_exact(8)
-                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
-                .collect(),
-            safetensors::Dtype::BF16 => d
-                .chunks_exact(2)
-                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-            safetensors::Dtype::F16 => d
-                .chunks_exact(2)
-                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-            // Counts and the like: not statistics.
-            _ => continue,
+        // Counts and the like (integer dtypes) are not statistics.
+        let Some(v) = super::weights::decode_floats(t.dtype(), t.data()) else {
+            continue;
         };
         out.insert(name, v);
     }

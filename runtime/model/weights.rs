@@ -305,22 +305,13 @@ impl Checkpoint {
     /// `name` converted to f32 (exact for every stored dtype).
     pub fn f32(&self, name: &str) -> Result<Vec<f32>> {
         let e = self.entry(name)?;
-        let b = &self.map[e.start..e.end];
-        let v: Vec<f32> = match e.dtype {
-            DType::F32 => b
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            DType::Bf16 => b
-                .chunks_exact(2)
-                .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            DType::F16 => b
-                .chunks_exact(2)
-                .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
+        let st = match e.dtype {
+            DType::F32 => safetensors::Dtype::F32,
+            DType::Bf16 => safetensors::Dtype::BF16,
+            DType::F16 => safetensors::Dtype::F16,
             DType::U32 => unreachable!("rejected at open"),
         };
+        let v = decode_floats(st, &self.map[e.start..e.end]).expect("a float dtype");
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
             return Err(ckpt_err(
                 &self.dir,
@@ -329,6 +320,30 @@ impl Checkpoint {
         }
         Ok(v)
     }
+}
+
+/// Little-endian safetensors bytes of a float dtype as f32 (exact for f16/bf16/f32; f64 rounds);
+/// `None` for non-float dtypes. The one decoder checkpoints, stats files and `predict` inputs share.
+pub fn decode_floats(dtype: safetensors::Dtype, b: &[u8]) -> Option<Vec<f32>> {
+    Some(match dtype {
+        safetensors::Dtype::F32 => b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        safetensors::Dtype::F64 => b
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
+            .collect(),
+        safetensors::Dtype::BF16 => b
+            .chunks_exact(2)
+            .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        safetensors::Dtype::F16 => b
+            .chunks_exact(2)
+            .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        _ => return None,
+    })
 }
 
 /// Writes a canonical checkpoint: `config.json` and `model.safetensors` with every tensor stored

@@ -164,11 +164,36 @@ impl<'g> Builder<'g> {
         self.list.push(d);
         Ok(())
     }
+    /// An RMS norm (Llama/Gemma weight, optional FiLM/adaRMS modulation) into a new tensor.
     fn norm(
         &mut self,
         x: &Tensor,
         wm: WeightMode,
         weight: Option<&Tensor>,
+        modulation: Option<Modulation>,
+        eps: f32,
+    ) -> Result<Tensor> {
+        self.norm_op(x, NormKind::Rms, wm, weight, None, modulation, eps)
+    }
+    /// A LayerNorm with weight and bias (SigLIP) into a new tensor.
+    fn layer_norm(
+        &mut self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        eps: f32,
+    ) -> Result<Tensor> {
+        let wm = WeightMode::Plain;
+        self.norm_op(x, NormKind::Layer, wm, Some(weight), Some(bias), None, eps)
+    }
+    #[allow(clippy::too_many_arguments)]
+    fn norm_op(
+        &mut self,
+        x: &Tensor,
+        kind: NormKind,
+        weight_mode: WeightMode,
+        weight: Option<&Tensor>,
+        bias: Option<&Tensor>,
         modulation: Option<Modulation>,
         eps: f32,
     ) -> Result<Tensor> {
@@ -178,35 +203,11 @@ impl<'g> Builder<'g> {
             &Norm {
                 x,
                 out: &out,
-                kind: NormKind::Rms,
-                weight_mode: wm,
+                kind,
+                weight_mode,
                 weight,
-                bias: None,
+                bias,
                 modulation,
-                eps,
-            },
-        )?;
-        self.list.push(d);
-        Ok(out)
-    }
-    fn layer_norm(
-        &mut self,
-        x: &Tensor,
-        weight: &Tensor,
-        bias: &Tensor,
-        eps: f32,
-    ) -> Result<Tensor> {
-        let out = self.gpu.zeros(&x.shape)?;
-        let d = norm::norm(
-            self.gpu,
-            &Norm {
-                x,
-                out: &out,
-                kind: NormKind::Layer,
-                weight_mode: WeightMode::Plain,
-                weight: Some(weight),
-                bias: Some(bias),
-                modulation: None,
                 eps,
             },
         )?;

@@ -257,99 +257,89 @@ fn numbers(v: &Value, key: &str) -> Result<Vec<f32>> {
     Ok(out)
 }
 
-/// A wire image as a model-ready `[3, S, S]` input: u8 or float (taken as [0, 1]), HWC or CHW.
-fn prepare_image(
-    v: &Value,
-    key: &str,
-    size: usize,
-    pad: crate::model::image::Padding,
-) -> Result<Vec<f32>> {
-    use crate::model::image::{prepare, Frame};
+/// A wire image, checked once: an ndarray of u8 or finite floats, `[H, W, 3]` or `[3, H, W]`.
+struct WireImage<'a> {
+    key: &'a str,
+    array: NdArray<'a>,
+    chw: bool,
+    height: usize,
+    width: usize,
+}
+
+fn wire_image<'a>(v: &'a Value, key: &'a str) -> Result<WireImage<'a>> {
     let what = format!("image `{key}`");
-    let a = NdArray::from_value(v, &what)
+    let array = NdArray::from_value(v, &what)
         .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
-    let (chw, h, w) = match a.shape[..] {
+    let (chw, height, width) = match array.shape[..] {
         [h, w, 3] => (false, h, w),
         [3, h, w] => (true, h, w),
         _ => {
             return Err(Error::Request(format!(
                 "{what} has shape {:?}; expected [H, W, 3] or [3, H, W]",
-                a.shape
+                array.shape
             )))
         }
     };
-    let err = |e: Error| Error::Request(format!("{what}: {e}"));
-    if a.dtype == msgpack::NpDtype::U8 {
-        let hwc: Vec<u8> = if chw {
-            (0..h * w)
-                .flat_map(|p| (0..3).map(move |c| (c, p)))
-                .map(|(c, p)| a.data[c * h * w + p])
-                .collect()
-        } else {
-            a.data.to_vec()
-        };
-        let f = Frame::U8Hwc {
-            height: h,
-            width: w,
-            data: &hwc,
-        };
-        return prepare(&f, size, pad).map_err(err);
-    }
-    if !a.dtype.is_float() {
-        return Err(Error::Request(format!(
-            "{what} has dtype {}; expected uint8 or float",
-            a.dtype.descr()
-        )));
-    }
-    let x = a.to_f32();
-    let data: Vec<f32> = if chw {
-        x
-    } else {
-        (0..3)
-            .flat_map(|c| (0..h * w).map(move |p| (c, p)))
-            .map(|(c, p)| x[p * 3 + c])
-            .collect()
-    };
-    let f = Frame::F32Chw {
-        height: h,
-        width: w,
-        data: &data,
-    };
-    prepare(&f, size, pad).map_err(err)
-}
-
-fn check_image(v: &Value, key: &str, camera: &str) -> Result<ImageSeen> {
-    let what = format!("image `{key}`");
-    let a = NdArray::from_value(v, &what)
-        .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
-    let (h, w) = match a.shape[..] {
-        [h, w, 3] => (h, w),
-        [3, h, w] => (h, w),
-        _ => {
-            return Err(Error::Request(format!(
-                "{what} has shape {:?}; expected [H, W, 3] or [3, H, W]",
-                a.shape
-            )))
-        }
-    };
-    if h == 0 || w == 0 {
+    if height == 0 || width == 0 {
         return Err(Error::Request(format!("{what} is empty")));
     }
-    if a.dtype.is_float() {
-        if a.to_f32().iter().any(|x| !x.is_finite()) {
+    if array.dtype.is_float() {
+        if array.to_f32().iter().any(|x| !x.is_finite()) {
             return Err(Error::Request(format!("{what} holds NaN or Inf")));
         }
-    } else if a.dtype != msgpack::NpDtype::U8 {
+    } else if array.dtype != msgpack::NpDtype::U8 {
         return Err(Error::Request(format!(
             "{what} has dtype {}; expected uint8 or float",
-            a.dtype.descr()
+            array.dtype.descr()
         )));
     }
-    Ok(ImageSeen {
-        camera: camera.into(),
-        height: h,
-        width: w,
+    Ok(WireImage {
+        key,
+        array,
+        chw,
+        height,
+        width,
     })
+}
+
+impl WireImage<'_> {
+    /// The model-ready `[3, S, S]` input (floats are taken as [0, 1]).
+    fn prepare(&self, size: usize, pad: crate::model::image::Padding) -> Result<Vec<f32>> {
+        use crate::model::image::{prepare, Frame};
+        let (a, h, w) = (&self.array, self.height, self.width);
+        let err = |e: Error| Error::Request(format!("image `{}`: {e}", self.key));
+        if a.dtype == msgpack::NpDtype::U8 {
+            let hwc: Vec<u8> = if self.chw {
+                (0..h * w)
+                    .flat_map(|p| (0..3).map(move |c| (c, p)))
+                    .map(|(c, p)| a.data[c * h * w + p])
+                    .collect()
+            } else {
+                a.data.to_vec()
+            };
+            let f = Frame::U8Hwc {
+                height: h,
+                width: w,
+                data: &hwc,
+            };
+            return prepare(&f, size, pad).map_err(err);
+        }
+        let x = a.to_f32();
+        let data: Vec<f32> = if self.chw {
+            x
+        } else {
+            (0..3)
+                .flat_map(|c| (0..h * w).map(move |p| (c, p)))
+                .map(|(c, p)| x[p * 3 + c])
+                .collect()
+        };
+        let f = Frame::F32Chw {
+            height: h,
+            width: w,
+            data: &data,
+        };
+        prepare(&f, size, pad).map_err(err)
+    }
 }
 
 /// Decodes one observation map into a policy request.
@@ -401,8 +391,13 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
     let mut present = Vec::new();
     for ik in &keys.images {
         if let Some(v) = lookup(root, &ik.key) {
-            images.push(check_image(v, &ik.key, &ik.camera)?);
-            present.push((ik, v));
+            let img = wire_image(v, &ik.key)?;
+            images.push(ImageSeen {
+                camera: ik.camera.clone(),
+                height: img.height,
+                width: img.width,
+            });
+            present.push((ik, img));
         }
     }
     // A policy with cameras: each takes the image whose camera name matches it (in full or after
@@ -411,7 +406,7 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
     if let Some((size, pad)) = info.image {
         for (j, cam) in info.cameras.iter().enumerate() {
             let short = cam.strip_prefix("observation.images.").unwrap_or(cam);
-            let pick = present
+            let (_, img) = present
                 .iter()
                 .find(|(ik, _)| ik.camera == *cam || ik.camera == short)
                 .or_else(|| present.get(j))
@@ -426,7 +421,7 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
                             .join(", ")
                     ))
                 })?;
-            model_images.push(prepare_image(pick.1, &pick.0.key, size, pad)?);
+            model_images.push(img.prepare(size, pad)?);
         }
     }
     let noise = match lookup(root, &keys.noise) {
