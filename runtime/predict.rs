@@ -9,7 +9,7 @@
 use crate::error::{Error, Result};
 use crate::model::config::Family;
 use crate::model::image::{prepare, Frame, Padding};
-use crate::model::prompt::{find_tokenizer, smolvla_prompt, PromptTokenizer};
+use crate::model::prompt::{find_tokenizer, PromptFormat, PromptTokenizer};
 use crate::model::Observation;
 use crate::stream::{Policy, StreamOptions};
 use std::collections::HashMap;
@@ -215,14 +215,8 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                 a.tokenizer.as_deref(),
             )?;
             let tok = PromptTokenizer::load(&path, prompt.tokenizer_max_length.max(1))?;
-            match cfg.family {
-                Family::Smolvla => tok.encode(&smolvla_prompt(task))?,
-                Family::Pi05 => {
-                    return Err(Error::Input(
-                        "π0.5 prompts from a task string are not wired yet; pass observation.language.tokens".into(),
-                    ))
-                }
-            }
+            let text = PromptFormat::of(&cfg).text(task, &state)?;
+            tok.encode(&text)?
         }
     };
     let noise = inputs

@@ -80,6 +80,7 @@ fn info() -> PolicyInfo {
         adapter: "none".into(),
         cameras: vec![],
         image: None,
+        prompt: flashvla::model::prompt::PromptFormat::Smolvla,
         tokenizer: None,
     }
 }

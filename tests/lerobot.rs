@@ -1,10 +1,10 @@
-//! Parity with LeRobot's own PyTorch SmolVLA: a tiny random policy built and run by LeRobot
-//! (`tools/make_lerobot_fixtures.py smolvla`), loaded here from its `save_pretrained` directory
-//! as-is. The prefix K/V of every layer and the first velocity are checked too, so a mismatch
-//! points at its layer.
+//! Parity with LeRobot's own PyTorch SmolVLA and π0.5: tiny random policies built and run by
+//! LeRobot (`tools/make_lerobot_fixtures.py smolvla pi05 ...`), loaded here from their
+//! `save_pretrained` directories as-is. The prefix K/V of every layer and the first velocity are
+//! checked too, so a mismatch points at its layer.
 
 mod common;
-use flashvla::model::config::Family;
+use flashvla::model::config::{Family, PolicyConfig};
 use flashvla::model::image::{prepare, Frame, Padding};
 use flashvla::model::reference;
 use flashvla::model::weights::Checkpoint;
@@ -13,8 +13,14 @@ use flashvla::stream::Policy;
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/lerobot")
+        .join(name)
+}
+
 fn dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/smolvla_tiny")
+    fixture("smolvla_tiny")
 }
 
 struct Tensors(HashMap<String, (Vec<usize>, Vec<f32>)>);
@@ -51,18 +57,27 @@ fn max_err(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
 }
 
-fn observation(inp: &Tensors) -> (Observation, Vec<f32>) {
-    let (ishape, img) = inp.get("observation.images.top");
-    let image = prepare(
-        &Frame::F32Chw {
-            height: ishape[1],
-            width: ishape[2],
-            data: img,
-        },
-        16,
-        Padding::LeftTop,
-    )
-    .unwrap();
+/// The fixture's inputs as flashvla's model-ready observation (images prepared as the family
+/// does it, the preprocessor's padding dropped from the prompt) and the noise.
+fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>) {
+    let size = cfg.vision.as_ref().unwrap().image_size;
+    let padding = match cfg.family {
+        Family::Smolvla => Padding::LeftTop,
+        Family::Pi05 => Padding::Centered,
+    };
+    let images = cfg
+        .cameras
+        .iter()
+        .map(|cam| {
+            let (shape, img) = inp.get(cam);
+            let frame = Frame::F32Chw {
+                height: shape[1],
+                width: shape[2],
+                data: img,
+            };
+            prepare(&frame, size, padding).unwrap()
+        })
+        .collect();
     let (_, ids) = inp.get("observation.language.tokens");
     let (_, mask) = inp.get("observation.language.attention_mask");
     let tokens = ids
@@ -72,11 +87,69 @@ fn observation(inp: &Tensors) -> (Observation, Vec<f32>) {
         .map(|(&t, _)| t as u32)
         .collect();
     let obs = Observation {
-        images: vec![image],
+        images,
         tokens,
         state: inp.get("observation.state").1.clone(),
     };
     (obs, inp.get("noise").1.clone())
+}
+
+/// Prefix K/V of every layer, the first velocity and the actions on the CPU twins, against
+/// LeRobot's. LeRobot's prefix may carry the prompt's padding after the valid tokens; flashvla's
+/// drops it, so the first `prefix.len` positions are compared.
+fn check_intermediates_and_actions(dir: &PathBuf) {
+    let inp = load(dir.join("inputs.safetensors"));
+    let out = load(dir.join("outputs.safetensors"));
+    let ck = Checkpoint::open(dir).unwrap();
+    let cfg = ck.config.clone();
+    let (obs, noise) = observation(&cfg, &inp);
+    let w = HostWeights::load(&ck).unwrap();
+    let state = prepare_state(&cfg, &obs).unwrap();
+    let prefix = reference::prefill(&cfg, &w, &obs.images, &obs.tokens, &state);
+    let (kv, d) = (cfg.vlm.num_kv_heads, cfg.vlm.head_dim);
+    for i in 0..cfg.vlm.depth {
+        for (what, ours) in [("k", &prefix.vlm_k[i]), ("v", &prefix.vlm_v[i])] {
+            let (shape, theirs) = out.get(&format!("prefix.{i}.{what}"));
+            let p_theirs = shape[1];
+            assert_eq!((shape[0], shape[2]), (kv, d), "layer {i} {what}");
+            assert!(p_theirs >= prefix.len, "layer {i} {what}: {shape:?}");
+            // LeRobot: [kv_heads, P, head_dim]; ours: [P, kv_heads·head_dim].
+            let t: Vec<f32> = (0..prefix.len)
+                .flat_map(|p| (0..kv).flat_map(move |h| (0..d).map(move |j| (h, p, j))))
+                .map(|(h, p, j)| theirs[(h * p_theirs + p) * d + j])
+                .collect();
+            let e = max_err(ours, &t);
+            assert!(e <= 1e-4, "prefix layer {i} {what}: max abs err {e}");
+        }
+    }
+    let (h, steps) = (cfg.isolated.chunk_size, cfg.isolated.num_steps);
+    let t: Vec<f32> = (0..steps)
+        .map(|s| (steps - s) as f32 / steps as f32)
+        .collect();
+    let tables = TimeTables::new(&cfg, &w, &t);
+    // The family's own isolated mask: SmolVLA token-causal, π0.5 bidirectional.
+    let spec = SuffixSpec {
+        levels: vec![0; h],
+        block_len: if cfg.family == Family::Pi05 { h } else { 1 },
+    };
+    let v0 = reference::expert(&cfg, &w, &tables, &prefix, &noise, &spec);
+    let e = max_err(&v0, &out.get("v0").1);
+    assert!(e <= 1e-4, "first velocity: max abs err {e}");
+
+    let policy = Policy::load(dir).unwrap();
+    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
+    let e = max_err(&chunk.concat(), &out.get("action").1);
+    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
+}
+
+fn check_gpu_actions(d: &PathBuf) {
+    let inp = load(d.join("inputs.safetensors"));
+    let out = load(d.join("outputs.safetensors"));
+    let policy = Policy::load_on(common::gpu(), d).unwrap();
+    let (obs, noise) = observation(&policy.config, &inp);
+    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
+    let e = max_err(&chunk.concat(), &out.get("action").1);
+    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
 }
 
 #[test]
@@ -95,56 +168,93 @@ fn smolvla_checkpoint_loads_as_is() {
 
 #[test]
 fn smolvla_matches_lerobot_intermediates_and_actions_on_the_cpu_twins() {
-    let inp = load(dir().join("inputs.safetensors"));
-    let out = load(dir().join("outputs.safetensors"));
-    let (obs, noise) = observation(&inp);
-    let ck = Checkpoint::open(dir()).unwrap();
-    let cfg = ck.config.clone();
-    let w = HostWeights::load(&ck).unwrap();
-    let state = prepare_state(&cfg, &obs).unwrap();
-    let prefix = reference::prefill(&cfg, &w, &obs.images, &obs.tokens, &state);
-    let (kv, d) = (cfg.vlm.num_kv_heads, cfg.vlm.head_dim);
-    for i in 0..cfg.vlm.depth {
-        for (what, ours) in [("k", &prefix.vlm_k[i]), ("v", &prefix.vlm_v[i])] {
-            let (shape, theirs) = out.get(&format!("prefix.{i}.{what}"));
-            assert_eq!(shape, &vec![kv, prefix.len, d], "layer {i} {what}");
-            // LeRobot: [kv_heads, P, head_dim]; ours: [P, kv_heads·head_dim].
-            let t: Vec<f32> = (0..prefix.len)
-                .flat_map(|p| (0..kv).flat_map(move |h| (0..d).map(move |j| (h, p, j))))
-                .map(|(h, p, j)| theirs[(h * prefix.len + p) * d + j])
-                .collect();
-            let e = max_err(ours, &t);
-            assert!(e <= 1e-4, "prefix layer {i} {what}: max abs err {e}");
-        }
-    }
-    let (h, steps) = (cfg.isolated.chunk_size, cfg.isolated.num_steps);
-    let t: Vec<f32> = (0..steps)
-        .map(|s| (steps - s) as f32 / steps as f32)
-        .collect();
-    let tables = TimeTables::new(&cfg, &w, &t);
-    let spec = SuffixSpec {
-        levels: vec![0; h],
-        block_len: 1,
-    };
-    let v0 = reference::expert(&cfg, &w, &tables, &prefix, &noise, &spec);
-    let e = max_err(&v0, &out.get("v0").1);
-    assert!(e <= 1e-4, "first velocity: max abs err {e}");
-
-    let policy = Policy::load(dir()).unwrap();
-    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
-    let e = max_err(&chunk.concat(), &out.get("action").1);
-    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
+    check_intermediates_and_actions(&dir());
 }
 
 #[test]
 fn smolvla_matches_lerobot_actions_on_the_gpu() {
-    let inp = load(dir().join("inputs.safetensors"));
-    let out = load(dir().join("outputs.safetensors"));
-    let (obs, noise) = observation(&inp);
-    let policy = Policy::load_on(common::gpu(), dir()).unwrap();
-    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
-    let e = max_err(&chunk.concat(), &out.get("action").1);
+    check_gpu_actions(&dir());
+}
+
+#[test]
+fn pi05_checkpoint_loads_as_is() {
+    let ck = Checkpoint::open(fixture("pi05_tiny")).unwrap();
+    let c = &ck.config;
+    assert_eq!(c.family, Family::Pi05);
+    // The variants say gemma_2b / gemma_300m; flashvla.json's architecture shrinks them.
+    assert_eq!(
+        (
+            c.vlm.width,
+            c.vlm.depth,
+            c.vlm.num_kv_heads,
+            c.expert.width,
+            c.expert.mlp_dim
+        ),
+        (64, 3, 1, 32, 64)
+    );
+    assert_eq!((c.action_dim, c.state_dim, c.max_action_dim), (4, 5, 8));
+    assert!(!c.state_token);
+    // The config's camera order, not alphabetical: it is the prefix order.
+    assert_eq!(
+        c.cameras,
+        vec![
+            "observation.images.top".to_string(),
+            "observation.images.side".to_string()
+        ]
+    );
+    assert_eq!(c.isolated.num_steps, 3);
+    assert_eq!(ck.prompt.as_ref().unwrap().tokenizer_max_length, 40);
+}
+
+#[test]
+fn pi05_matches_lerobot_intermediates_and_actions_on_the_cpu_twins() {
+    check_intermediates_and_actions(&fixture("pi05_tiny"));
+}
+
+#[test]
+fn pi05_matches_lerobot_actions_on_the_gpu() {
+    check_gpu_actions(&fixture("pi05_tiny"));
+}
+
+/// π0.5 from the task string alone: the state is normalised with the checkpoint's quantile
+/// statistics, binned into the prompt, and tokenised with the tokenizer.json beside it.
+#[test]
+fn pi05_predict_builds_the_prompt_from_the_task_and_state() {
+    let d = fixture("pi05_tiny");
+    let out = load(d.join("outputs.safetensors"));
+    let path = edited_inputs_of(&d, "pi05task", |ts, _| {
+        ts.retain(|(n, ..)| !n.starts_with("observation.language"))
+    });
+    let mut a = predict_args(path, "pi05task");
+    a.checkpoint = d.clone();
+    let r = flashvla::predict::predict(Some(common::gpu()), &a).unwrap();
+    let e = max_err(&r.action, &out.get("action").1);
     assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
+}
+
+/// LeRobot's `dtype="bfloat16"` π0.5: bf16 Gemma weights, f32 vision path and norms.
+#[test]
+fn pi05_bf16_mixed_precision_matches_lerobot() {
+    let d = fixture("pi05_tiny_bf16");
+    let ck = Checkpoint::open(&d).unwrap();
+    use flashvla::DType;
+    for (name, want) in [
+        ("vlm.layers.0.mlp.gate_proj.weight", DType::Bf16),
+        ("expert.layers.0.self_attn.q_proj.weight", DType::Bf16),
+        ("expert.layers.0.input_layernorm.dense.weight", DType::F32),
+        ("vision.layers.0.mlp.fc1.weight", DType::F32),
+    ] {
+        assert_eq!(ck.dtype(name).unwrap(), want, "{name}");
+    }
+    let out = load(d.join("outputs.safetensors"));
+    let mut a = predict_args(d.join("inputs.safetensors"), "pi05bf16");
+    a.checkpoint = d.clone();
+    let r = flashvla::predict::predict(Some(common::gpu()), &a).unwrap();
+    let e = max_err(&r.action, &out.get("action").1);
+    assert!(
+        e <= 5e-2,
+        "bf16 actions: max abs err {e} against LeRobot's bf16 run"
+    );
 }
 
 /// Rewrites the fixture's IN with `edit` applied to its tensors and metadata.
@@ -155,7 +265,18 @@ fn edited_inputs(
         &mut HashMap<String, String>,
     ),
 ) -> PathBuf {
-    let bytes = std::fs::read(dir().join("inputs.safetensors")).unwrap();
+    edited_inputs_of(&dir(), tag, edit)
+}
+
+fn edited_inputs_of(
+    d: &PathBuf,
+    tag: &str,
+    edit: impl FnOnce(
+        &mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
+        &mut HashMap<String, String>,
+    ),
+) -> PathBuf {
+    let bytes = std::fs::read(d.join("inputs.safetensors")).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let mut meta = meta.metadata().clone().unwrap_or_default();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -297,8 +418,7 @@ fn predict_cli_writes_the_chunk() {
 /// bf16 tensors stay bf16 here too, and the chunk matches LeRobot's bf16 run to ~5e-2.
 #[test]
 fn smolvla_bf16_mixed_precision_matches_lerobot() {
-    let d =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot/smolvla_tiny_bf16");
+    let d = fixture("smolvla_tiny_bf16");
     let ck = Checkpoint::open(&d).unwrap();
     use flashvla::DType;
     assert_eq!(

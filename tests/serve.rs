@@ -121,7 +121,7 @@ async fn results_match_a_direct_streamer_and_carry_openpi_fields() {
     for (k, r) in results.iter().enumerate() {
         let obs = Observation {
             images: Vec::new(),
-            tokens: encode_prompt(&info, prompt).unwrap(),
+            tokens: encode_prompt(&info, prompt, &state8(k)).unwrap(),
             state: state8(k),
         };
         s.observe(&obs).unwrap();
@@ -554,6 +554,7 @@ fn scripted(delay: Option<Duration>) -> (Arc<PolicyWorker>, Arc<Mutex<Vec<Observ
         adapter: "none".into(),
         cameras: vec![],
         image: None,
+        prompt: flashvla::model::prompt::PromptFormat::Smolvla,
         tokenizer: None,
     };
     let w = PolicyWorker::spawn_custom(info, move || Echo {
@@ -565,17 +566,17 @@ fn scripted(delay: Option<Duration>) -> (Arc<PolicyWorker>, Arc<Mutex<Vec<Observ
     (w, seen)
 }
 
-/// A real LeRobot SmolVLA checkpoint behind the server: the request's image goes through the
-/// vision tower and the prompt through the checkpoint's tokenizer, and the actions equal what
-/// LeRobot itself produced for the same observation and noise.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn serves_a_lerobot_smolvla_checkpoint_with_images_and_its_tokenizer() {
-    let dir = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/fixtures/lerobot/smolvla_tiny"
+/// A real LeRobot checkpoint behind the server: the request's images go through the vision
+/// tower and the task through the checkpoint's tokenizer (for π0.5 with the normalised state
+/// binned into the prompt), and the actions equal what LeRobot itself produced for the same
+/// observation and noise.
+async fn serves_a_lerobot_fixture(name: &str, cameras: &[&str]) {
+    let dir = format!(
+        "{}/tests/fixtures/lerobot/{name}",
+        env!("CARGO_MANIFEST_DIR")
     );
     let worker = PolicyWorker::spawn(WorkerOptions::new(
-        PolicySource::Dir(dir.into()),
+        PolicySource::Dir(dir.clone().into()),
         Backend::Gpu,
     ))
     .unwrap();
@@ -583,18 +584,21 @@ async fn serves_a_lerobot_smolvla_checkpoint_with_images_and_its_tokenizer() {
     let keys = KeyMap {
         name: "tiny".into(),
         state: vec!["state".into()],
-        images: vec![flashvla::serve::keys::ImageKey {
-            key: "cam".into(),
-            camera: "top".into(),
-        }],
+        images: cameras
+            .iter()
+            .map(|c| flashvla::serve::keys::ImageKey {
+                key: format!("cam_{c}"),
+                camera: c.to_string(),
+            })
+            .collect(),
         prompt: "prompt".into(),
         default_prompt: None,
         noise: "noise".into(),
     };
     let (url, _) = start(worker, quiet(KeyChoice::Fixed(keys))).await;
-    let f32s = |file: &str, name: &str| -> (Vec<usize>, Vec<f32>) {
-        let bytes = std::fs::read(format!("{dir}/{file}")).unwrap();
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let read = |file: &str| std::fs::read(format!("{dir}/{file}")).unwrap();
+    let f32s = |bytes: &[u8], name: &str| -> (Vec<usize>, Vec<f32>) {
+        let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
         let t = st.tensor(name).unwrap();
         let v = t
             .data()
@@ -603,32 +607,60 @@ async fn serves_a_lerobot_smolvla_checkpoint_with_images_and_its_tokenizer() {
             .collect();
         (t.shape().to_vec(), v)
     };
-    let (ishape, img) = f32s("inputs.safetensors", "observation.images.top");
-    let (_, state) = f32s("inputs.safetensors", "observation.state");
-    let (nshape, noise) = f32s("inputs.safetensors", "noise");
-    let obs = msgpack::map(vec![
-        ("cam", msgpack::ndarray_f32(&ishape, &img)),
-        ("state", msgpack::ndarray_f32(&[state.len()], &state)),
-        ("prompt", Value::from("pick up the black bowl")),
-        ("noise", msgpack::ndarray_f32(&nshape, &noise)),
-    ]);
+    let inputs = read("inputs.safetensors");
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&inputs).unwrap();
+    let task = meta.metadata().as_ref().unwrap()["task"].clone();
+    let (_, state) = f32s(&inputs, "observation.state");
+    let (nshape, noise) = f32s(&inputs, "noise");
+    let mut fields = vec![
+        (
+            "state".to_string(),
+            msgpack::ndarray_f32(&[state.len()], &state),
+        ),
+        ("prompt".to_string(), Value::from(task.as_str())),
+        ("noise".to_string(), msgpack::ndarray_f32(&nshape, &noise)),
+    ];
+    for c in cameras {
+        let (shape, img) = f32s(&inputs, &format!("observation.images.{c}"));
+        fields.push((format!("cam_{c}"), msgpack::ndarray_f32(&shape, &img)));
+    }
+    let obs = Value::Map(
+        fields
+            .into_iter()
+            .map(|(k, v)| (Value::from(k), v))
+            .collect(),
+    );
     let mut c = PolicyClient::connect(&url).await.unwrap();
     assert_eq!(field(&c.metadata, "uses_images").as_bool(), Some(true));
     let r = c.infer(&obs).await.unwrap();
     let (shape, got) = actions(&r);
     assert_eq!(shape, vec![6, 4]);
-    let (_, want) = f32s("outputs.safetensors", "action");
+    let (_, want) = f32s(&read("outputs.safetensors"), "action");
     let err = got
         .iter()
         .zip(&want)
         .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    assert!(err <= 1e-4, "served actions vs LeRobot: max abs err {err}");
-    // Without the image the request fails by name.
+    assert!(
+        err <= 1e-4,
+        "{name}: served actions vs LeRobot: max abs err {err}"
+    );
+    // Without the images the request fails by name.
     let mut c = PolicyClient::connect(&url).await.unwrap();
     let no_img = msgpack::map(vec![
         ("state", msgpack::ndarray_f32(&[state.len()], &state)),
         ("prompt", Value::from("x")),
     ]);
     let e = c.infer(&no_img).await.unwrap_err().to_string();
-    assert!(e.contains("missing camera `observation.images.top`"), "{e}");
+    let want = format!("missing camera `observation.images.{}`", cameras[0]);
+    assert!(e.contains(&want), "{e}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_a_lerobot_smolvla_checkpoint_with_images_and_its_tokenizer() {
+    serves_a_lerobot_fixture("smolvla_tiny", &["top"]).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_a_lerobot_pi05_checkpoint_with_two_cameras_and_the_state_in_the_prompt() {
+    serves_a_lerobot_fixture("pi05_tiny", &["top", "side"]).await;
 }

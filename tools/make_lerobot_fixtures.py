@@ -286,8 +286,158 @@ def smolvla_policy(bf16=False):
     print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}")
 
 
+# Tiny π0.5 dims. LeRobot builds π0.5 from two named Gemma variants (gemma_2b, gemma_300m) and a
+# PaliGemma config whose vocab, vision MLP and projector width it hard-codes to the real model's;
+# the generator swaps in these dims so the fixture stays small. The checkpoint then says
+# gemma_2b / gemma_300m, and carries a flashvla.json "architecture" that gives the real dims, as
+# any shrunken variant would.
+PI05_VLM = dict(width=64, depth=3, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16)
+PI05_EXPERT = dict(width=32, depth=3, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=16)
+PI05_VISION = dict(hidden_size=32, intermediate_size=48, num_hidden_layers=2, num_attention_heads=2,
+                   patch_size=4, image_size=16)
+PI05_VOCAB = 300
+
+
+def _pinned(cfg, values):
+    """`cfg` with `values` set and later writes to those attributes ignored (LeRobot overwrites
+    them with the full-size model's numbers right after making the config)."""
+    for k, v in values.items():
+        setattr(cfg, k, v)
+    base = type(cfg)
+
+    class Pinned(base):
+        def __setattr__(self, k, v):
+            super().__setattr__(k, values.get(k, v))
+
+    Pinned.__name__ = base.__name__
+    cfg.__class__ = Pinned
+    return cfg
+
+
+def _tiny_pi05_factories():
+    from lerobot.policies.pi05 import modeling_pi05 as m
+    from transformers import GemmaConfig, PaliGemmaConfig
+    from transformers.models.auto import CONFIG_MAPPING
+
+    def paligemma():
+        c = CONFIG_MAPPING["paligemma"]()
+        _pinned(c.text_config, {"vocab_size": PI05_VOCAB})
+        _pinned(c.vision_config, {**PI05_VISION, "projection_dim": PI05_VLM["width"]})
+        _pinned(c, {"_vocab_size": PI05_VOCAB, "image_token_index": PI05_VOCAB - 1})
+        return c
+
+    def gemma(**kw):
+        return CONFIG_MAPPING["gemma"](**{**kw, "vocab_size": PI05_VOCAB})
+
+    m.CONFIG_MAPPING = {"paligemma": paligemma, "gemma": gemma}
+    real = m.get_gemma_config
+    m.get_gemma_config = lambda v: m.GemmaConfig(**(PI05_VLM if v == "gemma_2b" else PI05_EXPERT))
+    return real
+
+
+def pi05_policy(bf16=False):
+    """A tiny random π0.5 built by LeRobot (`PI05Policy`, dims shrunk as above), saved with
+    save_pretrained, and run through LeRobot's preprocessor (quantile normalisation, the
+    state-in-prompt step, the tokenizer with padding to `tokenizer_max_length`) ->
+    predict_action_chunk(noise) -> postprocessor. Two cameras, the second narrower than tall, so
+    both of π0.5's centred paddings are exercised. Same outputs as the SmolVLA job: `action`,
+    `action.normalized`, `prefix.{i}.k/v` ([kv_heads, P, head_dim], LeRobot's padded prefix:
+    images then the padded prompt) and `v0`. With `bf16`, LeRobot's own `dtype="bfloat16"`
+    load: everything bf16 but the vision path and the norms."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+    from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors
+    from transformers import PreTrainedTokenizerFast
+    import json
+
+    d = os.path.join(OUT, "pi05_tiny_bf16" if bf16 else "pi05_tiny")
+    shutil.rmtree(d, ignore_errors=True)
+    os.makedirs(d)
+    tok_path = os.path.join(d, "tokenizer.json")
+    tiny_tokenizer(tok_path)
+    hf_tok = PreTrainedTokenizerFast(tokenizer_file=tok_path, bos_token="<bos>", eos_token="<eos>",
+                                     pad_token="<pad>", unk_token="<unk>")
+    transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
+    _tiny_pi05_factories()
+    cfg = PI05Config(
+        dtype="bfloat16" if bf16 else "float32", chunk_size=6, n_action_steps=6, max_state_dim=8,
+        max_action_dim=8, num_inference_steps=3, image_resolution=(16, 16), tokenizer_max_length=40,
+        device="cpu",
+        input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
+                        "observation.images.top": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 20, 12)),
+                        "observation.images.side": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 10, 18))},
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})
+    gen = torch.Generator().manual_seed(2027)
+    policy = PI05Policy(cfg).eval()
+    _randomize(policy, gen)
+    if bf16:
+        # _randomize wrote f32 values into bf16 parameters: redo LeRobot's own split.
+        policy.model.paligemma_with_expert.to_bfloat16_for_selected_params("bfloat16")
+    lo = -1 - torch.rand(5, generator=gen)
+    stats = {"observation.state": {"q01": lo, "q99": lo + 2 + torch.rand(5, generator=gen),
+                                   "mean": torch.zeros(5), "std": torch.ones(5)},
+             "action": {"q01": -1 - torch.rand(4, generator=gen), "q99": 1 + torch.rand(4, generator=gen),
+                        "mean": torch.zeros(4), "std": torch.ones(4)}}
+    pre, post = make_pi05_pre_post_processors(cfg, dataset_stats=stats)
+    policy.save_pretrained(d)
+    pre.save_pretrained(d)
+    post.save_pretrained(d)
+    with open(os.path.join(d, "flashvla.json"), "w") as f:
+        json.dump({"architecture": {"vlm": {**PI05_VLM, "vocab_size": PI05_VOCAB},
+                                    "expert": PI05_EXPERT, "vision": PI05_VISION}}, f, indent=1)
+
+    images = {"observation.images.top": torch.rand((3, 20, 12), generator=gen),
+              "observation.images.side": torch.rand((3, 10, 18), generator=gen)}
+    state = torch.randn(5, generator=gen) * 1.5
+    task = "put_the cream cheese\nin the bowl "
+    noise = torch.randn((1, cfg.chunk_size, cfg.max_action_dim), generator=gen)
+
+    captured = {}
+    model = policy.model
+    fwd = model.paligemma_with_expert.forward
+
+    def spy_forward(*a, **k):
+        out = fwd(*a, **k)
+        if "prefix" not in captured and k.get("inputs_embeds", [None])[0] is not None:
+            captured["prefix"] = _cache_kv(out[1])
+        return out
+
+    model.paligemma_with_expert.forward = spy_forward
+    step = model.denoise_step
+
+    def spy_step(*a, **k):
+        v = step(*a, **k)
+        captured.setdefault("v0", v.detach().clone())
+        return v
+
+    model.denoise_step = spy_step
+    batch = pre({**{k: v.clone() for k, v in images.items()}, "observation.state": state.clone(), "task": task})
+    with torch.no_grad():
+        normalized = policy.predict_action_chunk(batch, noise=noise.clone())
+    action = post(normalized)
+
+    ids = batch["observation.language.tokens"][0]
+    mask = batch["observation.language.attention_mask"][0]
+    save_file({**images, "observation.state": state,
+               "observation.language.tokens": ids.to(torch.int64).contiguous(),
+               "observation.language.attention_mask": mask.to(torch.int64).contiguous(),
+               "noise": noise[0].contiguous()},
+              os.path.join(d, "inputs.safetensors"), metadata={"task": task})
+    out = {"action": action[0].contiguous(), "action.normalized": normalized[0].contiguous(),
+           "v0": captured["v0"][0].float().contiguous()}
+    for i, (k, v) in enumerate(captured["prefix"]):
+        out[f"prefix.{i}.k"] = k[0].float().contiguous()
+        out[f"prefix.{i}.v"] = v[0].float().contiguous()
+    save_file(out, os.path.join(d, "outputs.safetensors"),
+              metadata={"generator": "tools/make_lerobot_fixtures.py pi05", "prompt_valid": str(int(mask.sum())),
+                        "lerobot": __import__("lerobot").__version__, "torch": torch.__version__})
+    print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}; prompt {int(mask.sum())}/{mask.shape[0]}")
+
+
 if __name__ == "__main__":
     jobs = {"processors": processors, "prompts": prompts, "smolvla": smolvla_policy,
-            "smolvla_bf16": lambda: smolvla_policy(bf16=True)}
+            "smolvla_bf16": lambda: smolvla_policy(bf16=True), "pi05": pi05_policy,
+            "pi05_bf16": lambda: pi05_policy(bf16=True)}
     for what in sys.argv[1:] or list(jobs):
         jobs[what]()

@@ -632,7 +632,11 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
         warm.infer(flashvla::control::worker::InferRequest {
             obs: Observation {
                 images: Vec::new(),
-                tokens: flashvla::serve::keys::encode_prompt(info, "warm up")?,
+                tokens: flashvla::serve::keys::encode_prompt(
+                    info,
+                    "warm up",
+                    &vec![0.0; info.state_dim],
+                )?,
                 state: vec![0.0; info.state_dim],
             },
             noise: None,
@@ -722,7 +726,7 @@ fn bench_serve(a: BenchServeArgs) -> flashvla::Result<ExitCode> {
 
 #[derive(clap::Args)]
 struct PredictCliArgs {
-    /// A LeRobot smolvla directory (config.json + model.safetensors + processor files) or a
+    /// A LeRobot smolvla or pi05 directory (config.json + model.safetensors + processor files) or a
     /// flashvla canonical checkpoint.
     #[arg(long)]
     checkpoint: PathBuf,

@@ -99,6 +99,8 @@ pub struct PolicyInfo {
     pub cameras: Vec<String>,
     /// Side of the square image the vision tower takes, and how the family pads to it.
     pub image: Option<(usize, crate::model::image::Padding)>,
+    /// How a task becomes prompt text (π0.5 bins the normalised state into it).
+    pub prompt: crate::model::prompt::PromptFormat,
     /// The checkpoint's tokenizer (None: byte-level prompts, for the demo-sized policies).
     pub tokenizer: Option<std::sync::Arc<crate::model::prompt::PromptTokenizer>>,
 }
@@ -522,6 +524,7 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
                 };
                 (v.image_size, pad)
             }),
+            prompt: crate::model::prompt::PromptFormat::of(c),
             tokenizer: None,
         }
     }

@@ -6,8 +6,8 @@
 //! built-in table for the public variants), and every stored tensor name is rewritten to the
 //! canonical one by [`canonical_name`], so strict coverage checking works unchanged.
 //!
-//! Supported so far: LeRobot `smolvla` (cross-attention mode). π0.5 and the FlashVLA key
-//! generations come next.
+//! Supported: LeRobot `smolvla` (cross-attention mode) and `pi05` (also openpi's PyTorch
+//! conversions, whose names lack the `model.` prefix).
 
 use super::config::*;
 use super::processor;
@@ -130,6 +130,17 @@ const GEMMA_TO_HF: [(&str, &str); 9] = [
     ("rope_theta", "rope_theta"),
 ];
 
+/// flashvla.json `architecture.vision` keys: HF SiglipVisionConfig names.
+const SIGLIP: [(&str, &str); 7] = [
+    ("hidden_size", "hidden_size"),
+    ("intermediate_size", "intermediate_size"),
+    ("num_hidden_layers", "num_hidden_layers"),
+    ("num_attention_heads", "num_attention_heads"),
+    ("patch_size", "patch_size"),
+    ("image_size", "image_size"),
+    ("layer_norm_eps", "layer_norm_eps"),
+];
+
 fn merge_into(
     target: &mut Value,
     over: &Value,
@@ -188,17 +199,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             if let Some(sf) = o.as_object_mut().and_then(|m| m.remove("scale_factor")) {
                 vlm["scale_factor"] = sf;
             }
-            let o = &o;
-            const SIGLIP: [(&str, &str); 7] = [
-                ("hidden_size", "hidden_size"),
-                ("intermediate_size", "intermediate_size"),
-                ("num_hidden_layers", "num_hidden_layers"),
-                ("num_attention_heads", "num_attention_heads"),
-                ("patch_size", "patch_size"),
-                ("image_size", "image_size"),
-                ("layer_norm_eps", "layer_norm_eps"),
-            ];
-            merge_into(&mut vlm["vision_config"], o, &SIGLIP, &arch_path, "vision")?;
+            merge_into(&mut vlm["vision_config"], &o, &SIGLIP, &arch_path, "vision")?;
         }
     }
     let tc = &vlm["text_config"];
@@ -278,23 +279,8 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             ));
         }
     }
-    let state = features(v, "STATE");
-    let action = features(v, "ACTION");
-    let dim = |f: &[(String, Vec<usize>)], what: &str| -> Result<usize> {
-        f.first()
-            .and_then(|(_, s)| s.first().copied())
-            .ok_or_else(|| bad(&cfg_path, format!("no {what} feature in the config")))
-    };
-    let cameras: Vec<String> = features(v, "VISUAL").into_iter().map(|(n, _)| n).collect();
-    if v["empty_cameras"].as_u64().unwrap_or(0) > 0 {
-        return Err(bad(&cfg_path, "empty_cameras > 0 is not supported yet"));
-    }
+    let robot = robot_side(dir, v)?;
     let chunk = get_usize(v, "chunk_size", &cfg_path)?;
-    let norm = processor::load_lerobot(dir)?;
-    let (state_norm, action_norm) = match norm {
-        Some(n) => (n.state, n.action),
-        None => (NormStats::identity(), NormStats::identity()),
-    };
     let config = PolicyConfig {
         family: Family::Smolvla,
         vlm: stack(width, get_usize(tc, "intermediate_size", &cfg_path)?),
@@ -304,8 +290,8 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             self_attn_every_n: every,
         },
         time_conditioning: TimeConditioning::Concat,
-        action_dim: dim(&action, "ACTION")?,
-        state_dim: dim(&state, "STATE")?,
+        action_dim: robot.action_dim,
+        state_dim: robot.state_dim,
         max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
         max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
         state_token: true,
@@ -319,12 +305,12 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             num_steps: get_usize(v, "num_steps", &cfg_path)?,
         },
         cold_start: ColdStartHold::ZeroDelta,
-        action_norm,
-        state_norm,
+        action_norm: robot.action_norm,
+        state_norm: robot.state_norm,
         min_period: v["min_period"].as_f64().unwrap_or(4e-3),
         max_period: v["max_period"].as_f64().unwrap_or(4.0),
         vision: Some(vision),
-        cameras,
+        cameras: robot.cameras,
     };
     let mut config = config;
     if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
@@ -363,9 +349,285 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     Ok((config, prompt))
 }
 
-/// A stored LeRobot SmolVLA tensor name → the canonical name (`None`: a name flashvla does not
-/// know, reported as unexpected).
-pub fn canonical_name(stored: &str) -> Option<String> {
+/// openpi's Gemma variants (`gemma.py: get_config`), in HF text-config names.
+fn gemma_variant(name: &str, path: &Path) -> Result<Value> {
+    let (w, depth, mlp) = match name {
+        "gemma_2b" => (2048, 18, 16384),
+        "gemma_300m" => (1024, 18, 4096),
+        other => {
+            return Err(bad(
+                path,
+                format!("unknown Gemma variant {other:?} (gemma_2b, gemma_300m)"),
+            ))
+        }
+    };
+    Ok(serde_json::json!({
+        "hidden_size": w, "num_hidden_layers": depth, "intermediate_size": mlp,
+        "num_attention_heads": 8, "num_key_value_heads": 1, "head_dim": 256,
+        "vocab_size": 257152, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
+    }))
+}
+
+fn gemma_stack(hf: &Value, path: &Path) -> Result<StackConfig> {
+    Ok(StackConfig {
+        width: get_usize(hf, "hidden_size", path)?,
+        depth: get_usize(hf, "num_hidden_layers", path)?,
+        num_heads: get_usize(hf, "num_attention_heads", path)?,
+        num_kv_heads: get_usize(hf, "num_key_value_heads", path)?,
+        head_dim: get_usize(hf, "head_dim", path)?,
+        mlp_dim: get_usize(hf, "intermediate_size", path)?,
+        activation: Activation::GeluTanh,
+        norm: NormStyle::Gemma,
+        rms_norm_eps: hf["rms_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        rope_theta: hf["rope_theta"].as_f64().unwrap_or(10000.0) as f32,
+    })
+}
+
+/// The robot-facing part every LeRobot config shares: real state/action dims, cameras (in the
+/// config's order, which is the prefix order), the normalisation from the processor files.
+struct RobotSide {
+    action_dim: usize,
+    state_dim: usize,
+    cameras: Vec<String>,
+    state_norm: NormStats,
+    action_norm: NormStats,
+}
+
+fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
+    let cfg_path = dir.join("config.json");
+    let dim = |kind: &str| -> Result<usize> {
+        features(v, kind)
+            .first()
+            .and_then(|(_, s)| s.first().copied())
+            .ok_or_else(|| bad(&cfg_path, format!("no {kind} feature in the config")))
+    };
+    if v["empty_cameras"].as_u64().unwrap_or(0) > 0 {
+        return Err(bad(&cfg_path, "empty_cameras > 0 is not supported yet"));
+    }
+    let (state_norm, action_norm) = match processor::load_lerobot(dir)? {
+        Some(n) => (n.state, n.action),
+        None => (NormStats::identity(), NormStats::identity()),
+    };
+    Ok(RobotSide {
+        action_dim: dim("ACTION")?,
+        state_dim: dim("STATE")?,
+        cameras: features(v, "VISUAL").into_iter().map(|(n, _)| n).collect(),
+        state_norm,
+        action_norm,
+    })
+}
+
+/// A LeRobot `pi05` config.json → the canonical config. The VLM and expert dims come from the
+/// named Gemma variants (`paligemma_variant`, `action_expert_variant`), the vision tower is
+/// PaliGemma's SigLIP So400m/14 at `image_resolution`; `flashvla.json` `"architecture"`
+/// overrides any of them (`vlm`/`expert` in openpi's gemma names, `vision` in SiglipVisionConfig
+/// names). π0.5 has no state token: the state reaches the model through the prompt.
+pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    let cfg_path = dir.join("config.json");
+    let arch_path = dir.join("flashvla.json");
+    let arch = architecture(dir)?;
+    let variant =
+        |key: &str, default: &str| gemma_variant(v[key].as_str().unwrap_or(default), &cfg_path);
+    let mut vlm = variant("paligemma_variant", "gemma_2b")?;
+    let mut ex = variant("action_expert_variant", "gemma_300m")?;
+    let resolution = v["image_resolution"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect::<Vec<_>>())
+        .unwrap_or_else(|| vec![224, 224]);
+    if resolution.len() != 2 || resolution[0] != resolution[1] {
+        return Err(bad(
+            &cfg_path,
+            format!("image_resolution {resolution:?} must be square"),
+        ));
+    }
+    let so400m = VisionConfig::pi05();
+    let mut vc = serde_json::json!({
+        "hidden_size": so400m.hidden_size, "intermediate_size": so400m.intermediate_size,
+        "num_hidden_layers": so400m.num_hidden_layers,
+        "num_attention_heads": so400m.num_attention_heads, "patch_size": so400m.patch_size,
+        "image_size": resolution[0], "layer_norm_eps": so400m.layer_norm_eps,
+    });
+    if let Some(a) = &arch {
+        if let Some(o) = a.get("vlm") {
+            merge_into(&mut vlm, o, &GEMMA_TO_HF, &arch_path, "vlm")?;
+        }
+        if let Some(o) = a.get("expert") {
+            merge_into(&mut ex, o, &GEMMA_TO_HF, &arch_path, "expert")?;
+        }
+        if let Some(o) = a.get("vision") {
+            merge_into(&mut vc, o, &SIGLIP, &arch_path, "vision")?;
+        }
+    }
+    let vlm_stack = gemma_stack(&vlm, &arch_path)?;
+    let mut ex_stack = gemma_stack(&ex, &arch_path)?;
+    // One RoPE table serves the joint attention: the VLM's.
+    ex_stack.rope_theta = vlm_stack.rope_theta;
+    let vision = VisionConfig {
+        hidden_size: get_usize(&vc, "hidden_size", &arch_path)?,
+        intermediate_size: get_usize(&vc, "intermediate_size", &arch_path)?,
+        num_hidden_layers: get_usize(&vc, "num_hidden_layers", &arch_path)?,
+        num_attention_heads: get_usize(&vc, "num_attention_heads", &arch_path)?,
+        patch_size: get_usize(&vc, "patch_size", &arch_path)?,
+        image_size: get_usize(&vc, "image_size", &arch_path)?,
+        layer_norm_eps: vc["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        connector: Connector::Linear {
+            out_dim: vlm_stack.width,
+        },
+    };
+    if vision.image_size as u64 != resolution[0] {
+        return Err(bad(
+            &cfg_path,
+            format!(
+                "image_resolution {} differs from the vision tower's image_size {}",
+                resolution[0], vision.image_size
+            ),
+        ));
+    }
+    if ex_stack.depth != vlm_stack.depth {
+        return Err(bad(
+            &cfg_path,
+            format!(
+                "the expert has {} layers and the VLM {}: π0.5 pairs them one to one",
+                ex_stack.depth, vlm_stack.depth
+            ),
+        ));
+    }
+    if v["use_relative_actions"].as_bool() == Some(true) {
+        return Err(bad(
+            &cfg_path,
+            "use_relative_actions is not supported (actions relative to the state)",
+        ));
+    }
+    let robot = robot_side(dir, v)?;
+    let chunk = get_usize(v, "chunk_size", &cfg_path)?;
+    let config = PolicyConfig {
+        family: Family::Pi05,
+        vocab_size: get_usize(&vlm, "vocab_size", &arch_path)?,
+        vlm: vlm_stack,
+        expert: ex_stack,
+        coupling: Coupling::Joint,
+        time_conditioning: TimeConditioning::AdaRms,
+        action_dim: robot.action_dim,
+        state_dim: robot.state_dim,
+        max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
+        max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
+        state_token: false,
+        streaming: false,
+        stream: StreamConfig {
+            chunk_size: chunk,
+            num_slots: 2,
+        },
+        isolated: IsolatedConfig {
+            chunk_size: chunk,
+            num_steps: get_usize(v, "num_inference_steps", &cfg_path)?,
+        },
+        cold_start: ColdStartHold::ZeroDelta,
+        action_norm: robot.action_norm,
+        state_norm: robot.state_norm,
+        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
+        max_period: v["max_period"].as_f64().unwrap_or(4.0),
+        vision: Some(vision),
+        cameras: robot.cameras,
+    };
+    config.validate()?;
+    let prompt = PromptInfo {
+        tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(200) as usize,
+        vlm_dir: tokenizer_name(dir).map(PathBuf::from),
+    };
+    Ok((config, prompt))
+}
+
+/// The tokenizer the preprocessor names (`tokenizer_processor.tokenizer_name`), if any: a hub
+/// name, or a local directory that may hold its `tokenizer.json`.
+fn tokenizer_name(dir: &Path) -> Option<String> {
+    let f = std::fs::read_dir(dir).ok()?.flatten().find(|e| {
+        let n = e.file_name().to_string_lossy().to_string();
+        n.starts_with("policy_preprocessor") && n.ends_with(".json")
+    })?;
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(f.path()).ok()?).ok()?;
+    v["steps"]
+        .as_array()?
+        .iter()
+        .find(|s| s["registry_name"] == "tokenizer_processor")?["config"]["tokenizer_name"]
+        .as_str()
+        .map(str::to_string)
+}
+
+/// Which stored naming a checkpoint uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// flashvla's own names.
+    Canonical,
+    /// LeRobot `smolvla` (and `smolvla-flashvla`).
+    LerobotSmolvla,
+    /// LeRobot `pi05` / openpi PyTorch conversions (no `model.` prefix) / FlashVLA's newest.
+    LerobotPi05,
+}
+
+/// A stored tensor name → the canonical name (`None`: a name flashvla does not know, reported
+/// as unexpected).
+pub fn canonical_name(layout: Layout, stored: &str) -> Option<String> {
+    match layout {
+        Layout::Canonical => Some(stored.to_string()),
+        Layout::LerobotSmolvla => smolvla_name(stored),
+        Layout::LerobotPi05 => pi05_name(stored),
+    }
+}
+
+fn rename(n: &str, rules: &[(&str, &str)], top: &[&str]) -> Option<String> {
+    for (from, to) in rules {
+        if let Some(rest) = n.strip_prefix(from) {
+            return Some(format!("{to}{rest}"));
+        }
+    }
+    top.iter().any(|p| n.starts_with(p)).then(|| n.to_string())
+}
+
+/// LeRobot / openpi π0.5 names. `state_proj` (π0's state token) is dropped as LeRobot drops it.
+fn pi05_name(stored: &str) -> Option<String> {
+    let n = stored.strip_prefix("model.").unwrap_or(stored);
+    if n.starts_with("state_proj.") {
+        return Some(format!("unused.{n}"));
+    }
+    let Some(inner) = n.strip_prefix("paligemma_with_expert.") else {
+        let top = [
+            "action_in_proj.",
+            "action_out_proj.",
+            "time_mlp_in.",
+            "time_mlp_out.",
+        ];
+        return rename(n, &[], &top);
+    };
+    rename(
+        inner,
+        &[
+            (
+                "paligemma.model.vision_tower.vision_model.embeddings.",
+                "vision.",
+            ),
+            (
+                "paligemma.model.vision_tower.vision_model.encoder.layers.",
+                "vision.layers.",
+            ),
+            (
+                "paligemma.model.vision_tower.vision_model.post_layernorm.",
+                "vision.post_layernorm.",
+            ),
+            (
+                "paligemma.model.multi_modal_projector.linear.",
+                "vision.connector.",
+            ),
+            ("paligemma.model.language_model.", "vlm."),
+            ("paligemma.lm_head.", "vlm.lm_head."),
+            ("gemma_expert.model.", "expert."),
+            ("gemma_expert.lm_head.", "expert.lm_head."),
+        ],
+        &[],
+    )
+}
+
+/// LeRobot SmolVLA names.
+fn smolvla_name(stored: &str) -> Option<String> {
     let n = stored.strip_prefix("model.").unwrap_or(stored);
     let rules: [(&str, &str); 9] = [
         (
@@ -396,11 +658,6 @@ pub fn canonical_name(stored: &str) -> Option<String> {
         ("vlm_with_expert.vlm.lm_head.", "vlm.lm_head."),
         ("vlm_with_expert.lm_expert.", "expert."),
     ];
-    for (from, to) in rules {
-        if let Some(rest) = n.strip_prefix(from) {
-            return Some(format!("{to}{rest}"));
-        }
-    }
     const TOP: [&str; 6] = [
         "state_proj.",
         "action_in_proj.",
@@ -409,5 +666,5 @@ pub fn canonical_name(stored: &str) -> Option<String> {
         "action_time_mlp_out.",
         "time_mlp_",
     ];
-    TOP.iter().any(|p| n.starts_with(p)).then(|| n.to_string())
+    rename(n, &rules, &TOP)
 }

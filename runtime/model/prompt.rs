@@ -40,6 +40,57 @@ pub fn pi05_prompt(task: &str, normalized_state: &[f32]) -> String {
     format!("Task: {cleaned}, State: {};\nAction: ", bins.join(" "))
 }
 
+/// How a family turns a task (and, for π0.5, the state) into prompt text.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PromptFormat {
+    /// `task + "\n"`.
+    Smolvla,
+    /// `Task: …, State: <bins>;\nAction: `, from the raw state normalised with these statistics.
+    Pi05 {
+        state_dim: usize,
+        state_norm: crate::model::config::NormStats,
+    },
+}
+
+impl PromptFormat {
+    pub fn of(cfg: &crate::model::config::PolicyConfig) -> PromptFormat {
+        match cfg.family {
+            crate::model::config::Family::Smolvla => PromptFormat::Smolvla,
+            crate::model::config::Family::Pi05 => PromptFormat::Pi05 {
+                state_dim: cfg.state_dim,
+                state_norm: cfg.state_norm.clone(),
+            },
+        }
+    }
+
+    /// The prompt text LeRobot's preprocessor builds from a task and the *raw* state.
+    pub fn text(&self, task: &str, raw_state: &[f32]) -> Result<String> {
+        match self {
+            PromptFormat::Smolvla => Ok(smolvla_prompt(task)),
+            PromptFormat::Pi05 {
+                state_dim,
+                state_norm,
+            } => {
+                if raw_state.len() != *state_dim {
+                    return Err(Error::Input(format!(
+                        "state has {} values, the policy expects {state_dim}",
+                        raw_state.len()
+                    )));
+                }
+                if let Some(i) = raw_state.iter().position(|x| !x.is_finite()) {
+                    return Err(Error::Input(format!("state[{i}] is {}", raw_state[i])));
+                }
+                let z: Vec<f32> = raw_state
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &x)| state_norm.normalize(i, x))
+                    .collect();
+                Ok(pi05_prompt(task, &z))
+            }
+        }
+    }
+}
+
 /// A loaded `tokenizer.json` with the family's length limit.
 #[derive(Clone)]
 pub struct PromptTokenizer {

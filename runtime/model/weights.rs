@@ -115,7 +115,7 @@ pub fn is_cross_layer(cfg: &PolicyConfig, i: usize) -> bool {
 
 /// Tensors a checkpoint may carry that flashvla knowingly ignores.
 fn known_unused(name: &str) -> bool {
-    name.ends_with("lm_head.weight") || name == "vlm.norm.weight"
+    name.ends_with("lm_head.weight") || name == "vlm.norm.weight" || name.starts_with("unused.")
 }
 
 struct Entry {
@@ -150,18 +150,23 @@ impl Checkpoint {
         let raw: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| ckpt_err(&cfg_path, format!("not JSON: {e}")))?;
         // LeRobot's draccus configs carry a `type`; flashvla's canonical ones a `family`.
-        let (config, prompt, lerobot) = match raw.get("type").and_then(|t| t.as_str()) {
+        use super::layouts::{self, Layout};
+        let (config, prompt, layout) = match raw.get("type").and_then(|t| t.as_str()) {
             Some("smolvla") => {
-                let (c, p) = super::layouts::lerobot_smolvla(&dir, &raw)?;
-                (c, Some(p), true)
+                let (c, p) = layouts::lerobot_smolvla(&dir, &raw)?;
+                (c, Some(p), Layout::LerobotSmolvla)
+            }
+            Some("pi05") => {
+                let (c, p) = layouts::lerobot_pi05(&dir, &raw)?;
+                (c, Some(p), Layout::LerobotPi05)
             }
             Some(other) => {
                 return Err(ckpt_err(
                     &cfg_path,
-                    format!("policy type {other:?} is not supported yet (smolvla, or flashvla's canonical config)"),
+                    format!("policy type {other:?} is not supported (smolvla, pi05, or flashvla's canonical config)"),
                 ))
             }
-            None => (PolicyConfig::from_json(&text)?, None, false),
+            None => (PolicyConfig::from_json(&text)?, None, Layout::Canonical),
         };
         let st_path = dir.join("model.safetensors");
         let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
@@ -174,11 +179,7 @@ impl Checkpoint {
         let mut entries = HashMap::new();
         for (stored, info) in meta.tensors() {
             // Unknown LeRobot names keep their stored name and are reported as unexpected.
-            let name = if lerobot {
-                super::layouts::canonical_name(&stored).unwrap_or(stored)
-            } else {
-                stored
-            };
+            let name = layouts::canonical_name(layout, &stored).unwrap_or(stored);
             let dtype = match info.dtype {
                 safetensors::Dtype::F32 => DType::F32,
                 safetensors::Dtype::BF16 => DType::Bf16,

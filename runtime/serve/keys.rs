@@ -214,15 +214,11 @@ pub const MAX_PROMPT_TOKENS: usize = 48;
 /// Prompt → token ids for policies that ship no tokenizer (the demo and test policies, whose
 /// vocabulary is the 256 byte values): the UTF-8 bytes of `prompt + "\n"` (SmolVLA's task
 /// format), cut to [`MAX_PROMPT_TOKENS`].
-pub fn encode_prompt(info: &PolicyInfo, prompt: &str) -> Result<Vec<u32>> {
+pub fn encode_prompt(info: &PolicyInfo, prompt: &str, raw_state: &[f32]) -> Result<Vec<u32>> {
     if let Some(tok) = &info.tokenizer {
         // The checkpoint's own tokenizer, with the family's prompt format.
-        return match info.family.as_str() {
-            "smolvla" => tok.encode(&crate::model::prompt::smolvla_prompt(prompt)),
-            other => Err(Error::Config(format!(
-                "prompts for {other} policies are not served yet (they need the normalised state)"
-            ))),
-        };
+        let text = info.prompt.text(prompt, raw_state)?;
+        return tok.encode(&text);
     }
     if info.vocab_size < 256 {
         return Err(Error::Config(format!(
@@ -441,7 +437,7 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
             Some(numbers(v, &keys.noise)?)
         }
     };
-    let tokens = encode_prompt(info, &prompt)?;
+    let tokens = encode_prompt(info, &prompt, &state)?;
     Ok(WireRequest {
         keys: keys.name,
         request: InferRequest {
