@@ -490,3 +490,82 @@ fn flashvla_json_architecture_completes_a_checkpoint() {
     let e = Checkpoint::open(&tmp).err().unwrap().to_string();
     assert!(e.contains("unknown key \"widht\""), "{e}");
 }
+
+/// FlashVLA's streaming fine-tunes against the PyTorch reference tick built from LeRobot's
+/// modules (`tools/make_lerobot_fixtures.py pi05_flashvla smolvla_flashvla`): from a reset with
+/// the fixture's slot-0 noise and its fresh noise each tick, every tick's velocity over the real
+/// slots (recovered from the buffer before and after the Euler step) and every popped chunk match.
+fn check_streaming(policy: &Policy, d: &PathBuf) {
+    let inp = load(d.join("inputs.safetensors"));
+    let out = load(d.join("outputs.safetensors"));
+    let cfg = policy.config.clone();
+    assert!(cfg.streaming);
+    let (n, c, a) = (
+        cfg.stream.num_slots,
+        cfg.stream.chunk_size,
+        cfg.max_action_dim,
+    );
+    let (obs, noise0) = observation(&cfg, &inp);
+    let (fshape, fresh) = out.get("noise.fresh");
+    let ticks = fshape[0];
+    let sl = c * a;
+    let mut s = policy
+        .streamer(flashvla::stream::StreamOptions { seed: 0 })
+        .unwrap();
+    s.reset_with_noise(Some(&noise0)).unwrap();
+    s.observe(&obs).unwrap();
+    for k in 0..ticks {
+        s.set_next_noise(&fresh[k * sl..(k + 1) * sl]).unwrap();
+        let before = s.buffer().unwrap();
+        let step = s.step().unwrap();
+        let after = s.buffer().unwrap();
+        let (_, v) = out.get(&format!("tick.{k}.v"));
+        let real = (k + 1).min(n);
+        // v = (x − x′)·N, where x′ is the same slot after the step (cold) or one slot to the left
+        // (steady, after the shift). The popped slot 0 is checked through the chunk below.
+        let first = if real < n { 0 } else { 1 };
+        for slot in first..real {
+            let to = if real < n { slot } else { slot - 1 };
+            let ours: Vec<f32> = (0..sl)
+                .map(|j| (before[slot * sl + j] - after[to * sl + j]) * n as f32)
+                .collect();
+            let e = max_err(&ours, &v[slot * sl..(slot + 1) * sl]);
+            assert!(e <= 1e-4, "tick {k} slot {slot}: velocity max abs err {e}");
+        }
+        match out.0.get(&format!("tick.{k}.action")) {
+            Some((_, want)) => {
+                assert!(!step.is_hold(), "tick {k}: expected a chunk");
+                let e = max_err(&step.actions().concat(), want);
+                assert!(
+                    e <= 1e-4,
+                    "tick {k}: actions max abs err {e} against the reference"
+                );
+            }
+            None => assert!(step.is_hold(), "tick {k}: expected the cold-start hold"),
+        }
+    }
+}
+
+#[test]
+fn pi05_flashvla_streams_as_the_reference_tick_on_the_cpu_twins() {
+    let d = fixture("pi05_flashvla_tiny");
+    check_streaming(&Policy::load(&d).unwrap(), &d);
+}
+
+#[test]
+fn pi05_flashvla_streams_as_the_reference_tick_on_the_gpu() {
+    let d = fixture("pi05_flashvla_tiny");
+    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d);
+}
+
+#[test]
+fn smolvla_flashvla_streams_as_the_reference_tick_on_the_cpu_twins() {
+    let d = fixture("smolvla_flashvla_tiny");
+    check_streaming(&Policy::load(&d).unwrap(), &d);
+}
+
+#[test]
+fn smolvla_flashvla_streams_as_the_reference_tick_on_the_gpu() {
+    let d = fixture("smolvla_flashvla_tiny");
+    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d);
+}

@@ -20,6 +20,7 @@ import shutil
 import sys
 
 import torch
+import torch.nn.functional as F
 import transformers
 from safetensors.torch import save_file
 
@@ -177,14 +178,75 @@ def _cache_kv(cache):
     return [(k.detach().clone(), v.detach().clone()) for k, v in zip(cache.key_cache, cache.value_cache)]
 
 
-def smolvla_policy(bf16=False):
+def _spy(model, forward_owner):
+    """Captures the prefix K/V of every layer (the first forward with prefix embeddings) and the
+    first velocity (`v0`) while LeRobot runs."""
+    captured = {}
+    fwd = forward_owner.forward
+
+    def spy_forward(*a, **k):
+        out = fwd(*a, **k)
+        if "prefix" not in captured and k.get("inputs_embeds", [None])[0] is not None:
+            captured["prefix"] = _cache_kv(out[1])
+        return out
+
+    forward_owner.forward = spy_forward
+    step = model.denoise_step
+
+    def spy_step(*a, **k):
+        v = step(*a, **k)
+        captured.setdefault("v0", v.detach().clone())
+        return v
+
+    model.denoise_step = spy_step
+
+    def undo():
+        forward_owner.forward = fwd
+        model.denoise_step = step
+
+    return captured, undo
+
+
+def _save_inputs(d, batch, images, state, task, noise):
+    ids = batch["observation.language.tokens"][0]
+    mask = batch["observation.language.attention_mask"][0]
+    save_file({**images, "observation.state": state,
+               "observation.language.tokens": ids.to(torch.int64).contiguous(),
+               "observation.language.attention_mask": mask.to(torch.int64).contiguous(),
+               "noise": noise[0].contiguous()},
+              os.path.join(d, "inputs.safetensors"), metadata={"task": task})
+    return int(mask.sum())
+
+
+def _meta(job, **extra):
+    return {"generator": f"tools/make_lerobot_fixtures.py {job}", "lerobot": __import__("lerobot").__version__,
+            "torch": torch.__version__, **{k: str(v) for k, v in extra.items()}}
+
+
+def _run_isolated(job, d, policy, forward_owner, pre, post, images, state, task, noise):
+    """LeRobot's preprocessor -> predict_action_chunk(noise) -> postprocessor, with the prefix
+    K/V of every layer ([kv_heads, P, head_dim], post-RoPE, LeRobot's prefix including any prompt
+    padding) and the first velocity captured on the way."""
+    captured, undo = _spy(policy.model, forward_owner)
+    batch = pre({**{k: v.clone() for k, v in images.items()}, "observation.state": state.clone(), "task": task})
+    with torch.no_grad():
+        normalized = policy.predict_action_chunk(batch, noise=noise.clone())
+    undo()
+    action = post(normalized)
+    valid = _save_inputs(d, batch, images, state, task, noise)
+    out = {"action": action[0].contiguous(), "action.normalized": normalized[0].contiguous(),
+           "v0": captured["v0"][0].float().contiguous()}
+    for i, (k, v) in enumerate(captured["prefix"]):
+        out[f"prefix.{i}.k"] = k[0].float().contiguous()
+        out[f"prefix.{i}.v"] = v[0].float().contiguous()
+    save_file(out, os.path.join(d, "outputs.safetensors"), metadata=_meta(job, prompt_valid=valid))
+    print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}")
+
+
+def _smolvla(d, bf16=False, chunk=6, film=False):
     """A tiny random SmolVLA built by LeRobot from a local SmolVLM config (no hub), saved with
-    save_pretrained, and run through LeRobot's preprocessor -> predict_action_chunk(noise) ->
-    postprocessor. Writes the checkpoint directory (with the VLM config and tokenizer in
-    `tiny_smolvlm/`, which `vlm_model_name` names), `inputs.safetensors` in `flashvla predict`'s
-    format (metadata `task`), and `outputs.safetensors`: `action`, `action.normalized`, the
-    prefix K/V of every VLM layer (`prefix.{i}.k/v`, [kv_heads, P, head_dim], post-RoPE) and the
-    first Euler step's velocity (`v0`)."""
+    save_pretrained (the VLM config and tokenizer in `tiny_smolvlm/`, which `vlm_model_name`
+    names). With `film`, FlashVLA's additions are installed first (see `_install_film`)."""
     import types
 
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -193,7 +255,6 @@ def smolvla_policy(bf16=False):
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
     from transformers import PreTrainedTokenizerFast, SmolVLMConfig
 
-    d = os.path.join(OUT, "smolvla_tiny_bf16" if bf16 else "smolvla_tiny")
     shutil.rmtree(d, ignore_errors=True)
     vlm_dir = os.path.join(d, "tiny_smolvlm")
     os.makedirs(vlm_dir)
@@ -220,70 +281,46 @@ def smolvla_policy(bf16=False):
         cfg = SmolVLAConfig(
             vlm_model_name="tiny_smolvlm", load_vlm_weights=False, num_vlm_layers=4,
             self_attn_every_n_layers=2, expert_width_multiplier=0.75, resize_imgs_with_padding=(16, 16),
-            chunk_size=6, n_action_steps=6, max_state_dim=8, max_action_dim=8, num_steps=3, device="cpu",
+            chunk_size=chunk, n_action_steps=chunk, max_state_dim=8, max_action_dim=8, num_steps=3,
+            device="cpu",
             input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
                             "observation.images.top": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 20, 12))},
             output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})
         gen = torch.Generator().manual_seed(2026)
         policy = SmolVLAPolicy(cfg).eval()
-        _randomize(policy, gen)
-        if bf16:
-            # LeRobot's mixed-precision load: the pretrained VLM (vision tower, connector, text
-            # model) comes in as bf16 (`torch_dtype="bfloat16"`), the expert and projections f32.
-            policy.model.vlm_with_expert.vlm.to(torch.bfloat16)
-        stats = {"observation.state": {"mean": torch.randn(5, generator=gen) * 0.2, "std": 0.5 + torch.rand(5, generator=gen)},
-                 "action": {"mean": torch.randn(4, generator=gen) * 0.2, "std": 0.5 + torch.rand(4, generator=gen)}}
-        pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=stats)
-        policy.save_pretrained(d)
-        pre.save_pretrained(d)
-        post.save_pretrained(d)
-
-        image = torch.rand((3, 20, 12), generator=gen)
-        state = torch.randn(5, generator=gen)
-        task = "pick up the black bowl"
-        noise = torch.randn((1, cfg.chunk_size, cfg.max_action_dim), generator=gen)
-
-        captured = {}
-        model = policy.model
-        fwd = model.vlm_with_expert.forward
-
-        def spy_forward(*a, **k):
-            out = fwd(*a, **k)
-            if "prefix" not in captured and k.get("inputs_embeds", [None])[0] is not None:
-                captured["prefix"] = _cache_kv(out[1])
-            return out
-
-        model.vlm_with_expert.forward = spy_forward
-        step = model.denoise_step
-
-        def spy_step(*a, **k):
-            v = step(*a, **k)
-            captured.setdefault("v0", v.detach().clone())
-            return v
-
-        model.denoise_step = spy_step
-        batch = pre({"observation.images.top": image.clone(), "observation.state": state.clone(), "task": task})
-        with torch.no_grad():
-            normalized = policy.predict_action_chunk(batch, noise=noise.clone())
-        action = post(normalized)
     finally:
         os.chdir(cwd)
+    film_state = _install_film(policy) if film else None
+    _randomize(policy, gen)
+    if bf16:
+        # LeRobot's mixed-precision load: the pretrained VLM (vision tower, connector, text
+        # model) comes in as bf16 (`torch_dtype="bfloat16"`), the expert and projections f32.
+        policy.model.vlm_with_expert.vlm.to(torch.bfloat16)
+    stats = {"observation.state": {"mean": torch.randn(5, generator=gen) * 0.2, "std": 0.5 + torch.rand(5, generator=gen)},
+             "action": {"mean": torch.randn(4, generator=gen) * 0.2, "std": 0.5 + torch.rand(4, generator=gen)}}
+    pre, post = make_smolvla_pre_post_processors(cfg, dataset_stats=stats)
+    policy.save_pretrained(d)
+    pre.save_pretrained(d)
+    post.save_pretrained(d)
+    images = {"observation.images.top": torch.rand((3, 20, 12), generator=gen)}
+    state = torch.randn(5, generator=gen)
+    return policy, cfg, pre, post, images, state, gen, film_state
 
-    ids = batch["observation.language.tokens"][0]
-    save_file({"observation.images.top": image, "observation.state": state,
-               "observation.language.tokens": ids.to(torch.int64).contiguous(),
-               "observation.language.attention_mask": batch["observation.language.attention_mask"][0].to(torch.int64).contiguous(),
-               "noise": noise[0].contiguous()},
-              os.path.join(d, "inputs.safetensors"), metadata={"task": task})
-    out = {"action": action[0].contiguous(), "action.normalized": normalized[0].contiguous(),
-           "v0": captured["v0"][0].contiguous()}
-    for i, (k, v) in enumerate(captured["prefix"]):
-        out[f"prefix.{i}.k"] = k[0].contiguous()
-        out[f"prefix.{i}.v"] = v[0].contiguous()
-    save_file(out, os.path.join(d, "outputs.safetensors"),
-              metadata={"generator": "tools/make_lerobot_fixtures.py smolvla",
-                        "lerobot": __import__("lerobot").__version__, "torch": torch.__version__})
-    print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}")
+
+def smolvla_policy(bf16=False):
+    """The tiny SmolVLA through LeRobot's whole isolated pipeline. Writes the checkpoint,
+    `inputs.safetensors` in `flashvla predict`'s format (metadata `task`), and
+    `outputs.safetensors`: `action`, `action.normalized`, `prefix.{i}.k/v` and `v0`."""
+    d = os.path.join(OUT, "smolvla_tiny_bf16" if bf16 else "smolvla_tiny")
+    policy, cfg, pre, post, images, state, gen, _ = _smolvla(d, bf16)
+    noise = torch.randn((1, cfg.chunk_size, cfg.max_action_dim), generator=gen)
+    cwd = os.getcwd()
+    os.chdir(d)
+    try:
+        _run_isolated("smolvla", d, policy, policy.model.vlm_with_expert, pre, post, images, state,
+                      "pick up the black bowl", noise)
+    finally:
+        os.chdir(cwd)
 
 
 # Tiny π0.5 dims. LeRobot builds π0.5 from two named Gemma variants (gemma_2b, gemma_300m) and a
@@ -316,7 +353,6 @@ def _pinned(cfg, values):
 
 def _tiny_pi05_factories():
     from lerobot.policies.pi05 import modeling_pi05 as m
-    from transformers import GemmaConfig, PaliGemmaConfig
     from transformers.models.auto import CONFIG_MAPPING
 
     def paligemma():
@@ -330,28 +366,23 @@ def _tiny_pi05_factories():
         return CONFIG_MAPPING["gemma"](**{**kw, "vocab_size": PI05_VOCAB})
 
     m.CONFIG_MAPPING = {"paligemma": paligemma, "gemma": gemma}
-    real = m.get_gemma_config
     m.get_gemma_config = lambda v: m.GemmaConfig(**(PI05_VLM if v == "gemma_2b" else PI05_EXPERT))
-    return real
 
 
-def pi05_policy(bf16=False):
-    """A tiny random π0.5 built by LeRobot (`PI05Policy`, dims shrunk as above), saved with
-    save_pretrained, and run through LeRobot's preprocessor (quantile normalisation, the
-    state-in-prompt step, the tokenizer with padding to `tokenizer_max_length`) ->
-    predict_action_chunk(noise) -> postprocessor. Two cameras, the second narrower than tall, so
-    both of π0.5's centred paddings are exercised. Same outputs as the SmolVLA job: `action`,
-    `action.normalized`, `prefix.{i}.k/v` ([kv_heads, P, head_dim], LeRobot's padded prefix:
-    images then the padded prompt) and `v0`. With `bf16`, LeRobot's own `dtype="bfloat16"`
-    load: everything bf16 but the vision path and the norms."""
+def _pi05(d, bf16=False, chunk=6):
+    """A tiny random π0.5 built by LeRobot (`PI05Policy`, dims shrunk as above) and saved with
+    save_pretrained, plus the flashvla.json that describes the shrunken dims. Two cameras, listed
+    out of alphabetical order, the second wider than tall, so both of π0.5's centred paddings and
+    the camera order are exercised. With `bf16`, LeRobot's own `dtype="bfloat16"` load:
+    everything bf16 but the vision path and the norms."""
+    import json
+
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
     from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors
     from transformers import PreTrainedTokenizerFast
-    import json
 
-    d = os.path.join(OUT, "pi05_tiny_bf16" if bf16 else "pi05_tiny")
     shutil.rmtree(d, ignore_errors=True)
     os.makedirs(d)
     tok_path = os.path.join(d, "tokenizer.json")
@@ -361,7 +392,7 @@ def pi05_policy(bf16=False):
     transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
     _tiny_pi05_factories()
     cfg = PI05Config(
-        dtype="bfloat16" if bf16 else "float32", chunk_size=6, n_action_steps=6, max_state_dim=8,
+        dtype="bfloat16" if bf16 else "float32", chunk_size=chunk, n_action_steps=chunk, max_state_dim=8,
         max_action_dim=8, num_inference_steps=3, image_resolution=(16, 16), tokenizer_max_length=40,
         device="cpu",
         input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
@@ -386,58 +417,262 @@ def pi05_policy(bf16=False):
     with open(os.path.join(d, "flashvla.json"), "w") as f:
         json.dump({"architecture": {"vlm": {**PI05_VLM, "vocab_size": PI05_VOCAB},
                                     "expert": PI05_EXPERT, "vision": PI05_VISION}}, f, indent=1)
-
     images = {"observation.images.top": torch.rand((3, 20, 12), generator=gen),
               "observation.images.side": torch.rand((3, 10, 18), generator=gen)}
     state = torch.randn(5, generator=gen) * 1.5
-    task = "put_the cream cheese\nin the bowl "
+    return policy, cfg, pre, post, images, state, gen
+
+
+PI05_TASK = "put_the cream cheese\nin the bowl "
+
+
+def pi05_policy(bf16=False):
+    """The tiny π0.5 through LeRobot's whole isolated pipeline (quantile normalisation, the
+    state-in-prompt step, the tokenizer padding to `tokenizer_max_length`); the same outputs as
+    the SmolVLA job."""
+    d = os.path.join(OUT, "pi05_tiny_bf16" if bf16 else "pi05_tiny")
+    policy, cfg, pre, post, images, state, gen = _pi05(d, bf16)
     noise = torch.randn((1, cfg.chunk_size, cfg.max_action_dim), generator=gen)
+    _run_isolated("pi05", d, policy, policy.model.paligemma_with_expert, pre, post, images, state,
+                  PI05_TASK, noise)
 
-    captured = {}
-    model = policy.model
-    fwd = model.paligemma_with_expert.forward
 
-    def spy_forward(*a, **k):
-        out = fwd(*a, **k)
-        if "prefix" not in captured and k.get("inputs_embeds", [None])[0] is not None:
-            captured["prefix"] = _cache_kv(out[1])
-        return out
+# ---------------------------------------------------------------------------------------------
+# FlashVLA streaming: a PyTorch reference of the streaming tick, built from LeRobot's modules.
+#
+# One tick advances N slots of C actions together: slot i at its own time t_i, all N·C tokens in
+# one expert pass under the chunk-wise causal mask (block mark 1 on each slot's first token), per
+# token time conditioning, padded slots zeroed and masked; Euler x <- x - v/N; then (cold start,
+# tick k < N-1, k+1 real slots) fresh noise into slot k+1, or (steady) pop slot 0, shift left,
+# fresh noise into slot N-1. The prefix (images, prompt, state) is LeRobot's own prefill.
 
-    model.paligemma_with_expert.forward = spy_forward
-    step = model.denoise_step
 
-    def spy_step(*a, **k):
-        v = step(*a, **k)
-        captured.setdefault("v0", v.detach().clone())
-        return v
+def _per_token_adarms():
+    """LeRobot's adaRMS norm takes one condition per sample and broadcasts it; FlashVLA feeds one
+    per token ([B, T, D]). Same formula, the modulation just is not unsqueezed."""
+    from lerobot.policies.pi_gemma import PiGemmaRMSNorm
 
-    model.denoise_step = spy_step
+    if getattr(PiGemmaRMSNorm, "_per_token", False):
+        return
+    broadcast = PiGemmaRMSNorm.forward
+
+    def forward(self, x, cond=None):
+        if cond is None or self.dense is None or cond.dim() != 3:
+            return broadcast(self, x, cond)
+        scale, shift, gate = self.dense(cond).chunk(3, dim=-1)
+        normed = self._norm(x) * (1 + scale.float()) + shift.float()
+        return normed.to(x.dtype), gate.to(x.dtype)
+
+    PiGemmaRMSNorm.forward = forward
+    PiGemmaRMSNorm._per_token = True
+
+
+class _FiLMNorm(torch.nn.Module):
+    """SmolVLA-FlashVLA's expert norm: the pretrained RMSNorm (`weight`) followed by FiLM from the
+    time condition, y = rms(x)·w·(1 + scale) + shift, [scale, shift] = dense(cond); no gate. The
+    condition (one per token) is set on the shared `state` before each expert pass."""
+
+    def __init__(self, base, state):
+        super().__init__()
+        self.weight = base.weight
+        self.eps = getattr(base, "variance_epsilon", getattr(base, "eps", 1e-6))
+        self.base = [base]  # not a submodule: its weight is this module's `weight`
+        self.dense = torch.nn.Linear(base.weight.shape[0], 2 * base.weight.shape[0])
+        self.state = state
+
+    def forward(self, x):
+        y = self.base[0](x)
+        cond = self.state["cond"]
+        scale, shift = self.dense(cond).chunk(2, dim=-1)
+        return (y.float() * (1 + scale.float()) + shift.float()).to(y.dtype)
+
+
+def _install_film(policy):
+    """FlashVLA's additions to SmolVLA (`use_adarms_time_cond`): `time_mlp_in/out` and a FiLM
+    `dense` in every expert norm (both per-layer norms and the final one)."""
+    m = policy.model
+    w = m.vlm_with_expert.expert_hidden_size
+    state = {"cond": None}
+    m.time_mlp_in = torch.nn.Linear(w, w)
+    m.time_mlp_out = torch.nn.Linear(w, w)
+    ex = m.vlm_with_expert.lm_expert
+    for layer in ex.layers:
+        layer.input_layernorm = _FiLMNorm(layer.input_layernorm, state)
+        layer.post_attention_layernorm = _FiLMNorm(layer.post_attention_layernorm, state)
+    ex.norm = _FiLMNorm(ex.norm, state)
+    return state
+
+
+def _capture_prefix(policy, modeling, batch):
+    """LeRobot's own prefill for `batch`: runs predict_action_chunk with the Euler loop swapped
+    for a single call that records the denoise step's prefix arguments."""
+    got = {}
+    real_step, real_euler = policy.model.denoise_step, modeling.euler_integrate
+
+    def record(**k):
+        got.update(k)
+        return torch.zeros_like(k["x_t"])
+
+    def once(denoise, noise, num_steps, **kw):
+        denoise(noise, torch.ones(noise.shape[0]))
+        return noise
+
+    policy.model.denoise_step = record
+    modeling.euler_integrate = once
+    try:
+        with torch.no_grad():
+            policy.predict_action_chunk(batch, noise=torch.zeros(1, policy.config.chunk_size, policy.config.max_action_dim))
+    finally:
+        policy.model.denoise_step, modeling.euler_integrate = real_step, real_euler
+    return got["prefix_pad_masks"], got["past_key_values"]
+
+
+def _velocity(family, policy, prefix_pad, past_kv, x, t_tok, pad_tok, film_state):
+    """One expert pass over the whole buffer with per-token times and the chunk-wise causal mask."""
+    from lerobot.policies.common.vla_utils import (clone_past_key_values, create_sinusoidal_pos_embedding,
+                                                   make_att_2d_masks, prepare_attention_masks_4d)
+
+    m, cfg = policy.model, policy.config
+    C = cfg.chunk_size
+    nc = x.shape[1]
+    pad = pad_tok[None]  # [1, NC] bool
+    keep = pad[..., None].to(x.dtype)
+    width = m.action_in_proj.out_features
+    emb = create_sinusoidal_pos_embedding(t_tok, width, cfg.min_period, cfg.max_period, device=x.device)
+    emb = emb.to(x.dtype)[None]  # [1, NC, W]
+    cond = F.silu(m.time_mlp_out(F.silu(m.time_mlp_in(emb)))) * keep
+    act = m.action_in_proj(x)
+    if family == "smolvla":
+        tokens = m.action_time_mlp_out(F.silu(m.action_time_mlp_in(torch.cat([act, emb], dim=2)))) * keep
+        film_state["cond"] = cond
+    else:
+        tokens = act * keep
+    marks = torch.tensor([[1 if i % C == 0 else 0 for i in range(nc)]])
+    p = prefix_pad.shape[1]
+    full = torch.cat([prefix_pad[:, None, :].expand(1, nc, p), make_att_2d_masks(pad, marks)], dim=2)
+    pos = prefix_pad.sum(-1)[:, None] + torch.cumsum(pad.long(), dim=1) - 1
+    if family == "smolvla":
+        out, _ = m.vlm_with_expert.forward(attention_mask=full, position_ids=pos, past_key_values=past_kv,
+                                           inputs_embeds=[None, tokens], use_cache=cfg.use_cache)
+        if past_kv is not None:
+            past_kv.crop(p)
+    else:
+        m.paligemma_with_expert.gemma_expert.model.config._attn_implementation = "eager"
+        out, _ = m.paligemma_with_expert.forward(
+            attention_mask=prepare_attention_masks_4d(full), position_ids=pos,
+            past_key_values=clone_past_key_values(past_kv), inputs_embeds=[None, tokens], use_cache=False,
+            adarms_cond=[None, cond])
+    return m.action_out_proj(out[1].to(torch.float32))
+
+
+def _stream(family, policy, modeling, batch, n, noise0, fresh, ticks, film_state=None):
+    """`ticks` streaming ticks from a reset whose slot 0 holds `noise0`; tick k's fresh slot takes
+    `fresh[k]`. Returns the velocity of every tick and the chunks popped (None while cold)."""
+    cfg = policy.config
+    C, A = cfg.chunk_size, cfg.max_action_dim
+    prefix_pad, past_kv = _capture_prefix(policy, modeling, batch)
+    x = torch.zeros(1, n * C, A)
+    x[:, :C] = noise0
+    vs, chunks = [], []
+    for k in range(ticks):
+        real = min(k + 1, n)
+        if real < n:  # cold start: the first k+1 slots are real, at the reference's times
+            t_slot = [(n - real + 1 + i) / n if i < real else 1.0 for i in range(n)]
+        else:
+            t_slot = [(i + 1) / n for i in range(n)]
+        t_tok = torch.tensor([t_slot[i // C] for i in range(n * C)], dtype=torch.float32)
+        pad_tok = torch.tensor([i // C < real for i in range(n * C)])
+        with torch.no_grad():
+            v = _velocity(family, policy, prefix_pad, past_kv, x, t_tok, pad_tok, film_state)
+        vs.append(v[0].clone())
+        x = x - v / n
+        if real < n:
+            x[:, (real + 1) * C:] = 0
+            x[:, real * C:(real + 1) * C] = fresh[k]
+            chunks.append(None)
+        else:
+            chunks.append(x[0, :C].clone())
+            nxt = torch.zeros_like(x)
+            nxt[:, :(n - 1) * C] = x[:, C:]
+            nxt[:, (n - 1) * C:] = fresh[k]
+            x = nxt
+    return vs, chunks
+
+
+def _flashvla_config(d, kind, n, cold_start="zero_delta", extra=None):
+    """The saved LeRobot config, re-typed as FlashVLA's streaming variant."""
+    import json
+
+    p = os.path.join(d, "config.json")
+    with open(p) as f:
+        c = json.load(f)
+    c["type"] = kind
+    c["num_buffer_slots"] = n
+    c["cold_start_mode"] = cold_start
+    c.update(extra or {})
+    with open(p, "w") as f:
+        json.dump(c, f, indent=4)
+
+
+def _run_streaming(job, d, family, policy, modeling, pre, post, images, state, task, gen, n, film_state=None):
+    cfg = policy.config
+    C, A = cfg.chunk_size, cfg.max_action_dim
+    ticks = n + 1  # the cold start, the first chunk, one shift
+    noise0 = torch.randn((C, A), generator=gen)
+    fresh = torch.randn((ticks, C, A), generator=gen)
     batch = pre({**{k: v.clone() for k, v in images.items()}, "observation.state": state.clone(), "task": task})
-    with torch.no_grad():
-        normalized = policy.predict_action_chunk(batch, noise=noise.clone())
-    action = post(normalized)
+    vs, chunks = _stream(family, policy, modeling, batch, n, noise0, fresh, ticks, film_state)
+    dim = cfg.output_features["action"].shape[0]
+    _save_inputs(d, batch, images, state, task, noise0[None])
+    out = {"noise.fresh": fresh.contiguous()}
+    for k, v in enumerate(vs):
+        out[f"tick.{k}.v"] = v.contiguous()
+    for k, c in enumerate(chunks):
+        if c is not None:
+            normalized = c[:, :dim].contiguous()
+            out[f"tick.{k}.action.normalized"] = normalized
+            out[f"tick.{k}.action"] = post(normalized[None])[0].contiguous()
+    save_file(out, os.path.join(d, "outputs.safetensors"), metadata=_meta(job, slots=n, ticks=ticks))
+    print(f"wrote {d}: {sorted(os.listdir(d))}; {ticks} ticks, chunks at {[k for k, c in enumerate(chunks) if c is not None]}")
 
-    ids = batch["observation.language.tokens"][0]
-    mask = batch["observation.language.attention_mask"][0]
-    save_file({**images, "observation.state": state,
-               "observation.language.tokens": ids.to(torch.int64).contiguous(),
-               "observation.language.attention_mask": mask.to(torch.int64).contiguous(),
-               "noise": noise[0].contiguous()},
-              os.path.join(d, "inputs.safetensors"), metadata={"task": task})
-    out = {"action": action[0].contiguous(), "action.normalized": normalized[0].contiguous(),
-           "v0": captured["v0"][0].float().contiguous()}
-    for i, (k, v) in enumerate(captured["prefix"]):
-        out[f"prefix.{i}.k"] = k[0].float().contiguous()
-        out[f"prefix.{i}.v"] = v[0].float().contiguous()
-    save_file(out, os.path.join(d, "outputs.safetensors"),
-              metadata={"generator": "tools/make_lerobot_fixtures.py pi05", "prompt_valid": str(int(mask.sum())),
-                        "lerobot": __import__("lerobot").__version__, "torch": torch.__version__})
-    print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}; prompt {int(mask.sum())}/{mask.shape[0]}")
+
+def pi05_flashvla():
+    """A `pi05-flashvla` checkpoint (FlashVLA adds no tensors to π0.5: it reuses time_mlp_* and the
+    adaRMS dense layers with per-token times) and the reference stream: `noise` (slot 0 at
+    reset) in the inputs, `noise.fresh` [ticks, C, A] and per tick `tick.{k}.v` (the velocity over
+    the whole buffer) and, from tick N−1 on, `tick.{k}.action(.normalized)`."""
+    from lerobot.policies.pi05 import modeling_pi05
+
+    d = os.path.join(OUT, "pi05_flashvla_tiny")
+    n = 3
+    policy, cfg, pre, post, images, state, gen = _pi05(d, chunk=4)
+    _per_token_adarms()
+    _flashvla_config(d, "pi05-flashvla", n, extra={"state_cond": False})
+    _run_streaming("pi05_flashvla", d, "pi05", policy, modeling_pi05, pre, post, images, state, PI05_TASK, gen, n)
+
+
+def smolvla_flashvla():
+    """A `smolvla-flashvla` checkpoint (SmolVLA + time_mlp_* + a FiLM dense in every expert norm)
+    and its reference stream, as `pi05_flashvla`."""
+    from lerobot.policies.smolvla import modeling_smolvla
+
+    d = os.path.join(OUT, "smolvla_flashvla_tiny")
+    n = 3
+    policy, cfg, pre, post, images, state, gen, film = _smolvla(d, chunk=4, film=True)
+    _flashvla_config(d, "smolvla-flashvla", n, extra={"use_adarms_time_cond": True})
+    cwd = os.getcwd()
+    os.chdir(d)
+    try:
+        _run_streaming("smolvla_flashvla", d, "smolvla", policy, modeling_smolvla, pre, post, images, state,
+                       "pick up the black bowl", gen, n, film)
+    finally:
+        os.chdir(cwd)
 
 
 if __name__ == "__main__":
     jobs = {"processors": processors, "prompts": prompts, "smolvla": smolvla_policy,
             "smolvla_bf16": lambda: smolvla_policy(bf16=True), "pi05": pi05_policy,
-            "pi05_bf16": lambda: pi05_policy(bf16=True)}
+            "pi05_bf16": lambda: pi05_policy(bf16=True), "pi05_flashvla": pi05_flashvla,
+            "smolvla_flashvla": smolvla_flashvla}
     for what in sys.argv[1:] or list(jobs):
         jobs[what]()

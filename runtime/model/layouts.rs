@@ -7,7 +7,9 @@
 //! canonical one by [`canonical_name`], so strict coverage checking works unchanged.
 //!
 //! Supported: LeRobot `smolvla` (cross-attention mode) and `pi05` (also openpi's PyTorch
-//! conversions, whose names lack the `model.` prefix).
+//! conversions, whose names lack the `model.` prefix), and FlashVLA's streaming fine-tunes of
+//! both (`smolvla-flashvla`, `pi05-flashvla`): the same layouts, plus the buffer settings and
+//! SmolVLA-FlashVLA's time MLP and FiLM layers.
 
 use super::config::*;
 use super::processor;
@@ -281,6 +283,13 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     }
     let robot = robot_side(dir, v)?;
     let chunk = get_usize(v, "chunk_size", &cfg_path)?;
+    let streaming = flashvla_stream(v, &cfg_path)?;
+    // FlashVLA's SmolVLA adds a time MLP and FiLM in every expert norm.
+    let time_conditioning = if v["use_adarms_time_cond"].as_bool() == Some(true) {
+        TimeConditioning::ConcatFilm
+    } else {
+        TimeConditioning::Concat
+    };
     let config = PolicyConfig {
         family: Family::Smolvla,
         vlm: stack(width, get_usize(tc, "intermediate_size", &cfg_path)?),
@@ -289,22 +298,25 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         coupling: Coupling::Cross {
             self_attn_every_n: every,
         },
-        time_conditioning: TimeConditioning::Concat,
+        time_conditioning,
         action_dim: robot.action_dim,
         state_dim: robot.state_dim,
         max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
         max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
         state_token: true,
-        streaming: false,
-        stream: StreamConfig {
-            chunk_size: chunk,
-            num_slots: 2,
-        },
+        streaming: streaming.is_some(),
+        stream: streaming
+            .as_ref()
+            .map(|s| s.0.clone())
+            .unwrap_or(StreamConfig {
+                chunk_size: chunk,
+                num_slots: 2,
+            }),
         isolated: IsolatedConfig {
             chunk_size: chunk,
             num_steps: get_usize(v, "num_steps", &cfg_path)?,
         },
-        cold_start: ColdStartHold::ZeroDelta,
+        cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
         action_norm: robot.action_norm,
         state_norm: robot.state_norm,
         min_period: v["min_period"].as_f64().unwrap_or(4e-3),
@@ -417,6 +429,31 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
     })
 }
 
+/// FlashVLA's streaming settings from a `*-flashvla` config: `num_buffer_slots` N (chunk size C
+/// is `chunk_size`) and `cold_start_mode`. `None` for stock checkpoints.
+fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdStartHold)>> {
+    let kind = v["type"].as_str().unwrap_or("");
+    if !kind.ends_with("-flashvla") {
+        return Ok(None);
+    }
+    let slots = v["num_buffer_slots"].as_u64().unwrap_or(5) as usize;
+    let cold = match v["cold_start_mode"].as_str().unwrap_or("zero_delta") {
+        "zero_delta" => ColdStartHold::ZeroDelta,
+        "current_state" => ColdStartHold::CurrentState,
+        other => {
+            return Err(bad(
+                path,
+                format!("cold_start_mode {other:?} is not one of zero_delta, current_state"),
+            ))
+        }
+    };
+    let stream = StreamConfig {
+        chunk_size: get_usize(v, "chunk_size", path)?,
+        num_slots: slots,
+    };
+    Ok(Some((stream, cold)))
+}
+
 /// A LeRobot `pi05` config.json → the canonical config. The VLM and expert dims come from the
 /// named Gemma variants (`paligemma_variant`, `action_expert_variant`), the vision tower is
 /// PaliGemma's SigLIP So400m/14 at `image_resolution`; `flashvla.json` `"architecture"`
@@ -498,8 +535,15 @@ pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)>
             "use_relative_actions is not supported (actions relative to the state)",
         ));
     }
+    if v["state_cond"].as_bool() == Some(true) {
+        return Err(bad(
+            &cfg_path,
+            "state_cond = true (the state added to the time condition) is not supported",
+        ));
+    }
     let robot = robot_side(dir, v)?;
     let chunk = get_usize(v, "chunk_size", &cfg_path)?;
+    let streaming = flashvla_stream(v, &cfg_path)?;
     let config = PolicyConfig {
         family: Family::Pi05,
         vocab_size: get_usize(&vlm, "vocab_size", &arch_path)?,
@@ -512,16 +556,19 @@ pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)>
         max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
         max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
         state_token: false,
-        streaming: false,
-        stream: StreamConfig {
-            chunk_size: chunk,
-            num_slots: 2,
-        },
+        streaming: streaming.is_some(),
+        stream: streaming
+            .as_ref()
+            .map(|s| s.0.clone())
+            .unwrap_or(StreamConfig {
+                chunk_size: chunk,
+                num_slots: 2,
+            }),
         isolated: IsolatedConfig {
             chunk_size: chunk,
             num_steps: get_usize(v, "num_inference_steps", &cfg_path)?,
         },
-        cold_start: ColdStartHold::ZeroDelta,
+        cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
         action_norm: robot.action_norm,
         state_norm: robot.state_norm,
         min_period: v["min_period"].as_f64().unwrap_or(4e-3),

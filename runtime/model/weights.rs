@@ -152,18 +152,18 @@ impl Checkpoint {
         // LeRobot's draccus configs carry a `type`; flashvla's canonical ones a `family`.
         use super::layouts::{self, Layout};
         let (config, prompt, layout) = match raw.get("type").and_then(|t| t.as_str()) {
-            Some("smolvla") => {
+            Some("smolvla") | Some("smolvla-flashvla") => {
                 let (c, p) = layouts::lerobot_smolvla(&dir, &raw)?;
                 (c, Some(p), Layout::LerobotSmolvla)
             }
-            Some("pi05") => {
+            Some("pi05") | Some("pi05-flashvla") => {
                 let (c, p) = layouts::lerobot_pi05(&dir, &raw)?;
                 (c, Some(p), Layout::LerobotPi05)
             }
             Some(other) => {
                 return Err(ckpt_err(
                     &cfg_path,
-                    format!("policy type {other:?} is not supported (smolvla, pi05, or flashvla's canonical config)"),
+                    format!("policy type {other:?} is not supported (smolvla, pi05, smolvla-flashvla, pi05-flashvla, or flashvla's canonical config)"),
                 ))
             }
             None => (PolicyConfig::from_json(&text)?, None, Layout::Canonical),
