@@ -494,8 +494,9 @@ fn flashvla_json_architecture_completes_a_checkpoint() {
 /// FlashVLA's streaming fine-tunes against the PyTorch reference tick built from LeRobot's
 /// modules (`tools/make_lerobot_fixtures.py pi05_flashvla smolvla_flashvla`): from a reset with
 /// the fixture's slot-0 noise and its fresh noise each tick, every tick's velocity over the real
-/// slots (recovered from the buffer before and after the Euler step) and every popped chunk match.
-fn check_streaming(policy: &Policy, d: &PathBuf) {
+/// slots (recovered from the buffer before and after the Euler step) and every popped chunk match
+/// to `tol`.
+fn check_streaming(policy: &Policy, d: &PathBuf, tol: f32) {
     let inp = load(d.join("inputs.safetensors"));
     let out = load(d.join("outputs.safetensors"));
     let cfg = policy.config.clone();
@@ -530,14 +531,14 @@ fn check_streaming(policy: &Policy, d: &PathBuf) {
                 .map(|j| (before[slot * sl + j] - after[to * sl + j]) * n as f32)
                 .collect();
             let e = max_err(&ours, &v[slot * sl..(slot + 1) * sl]);
-            assert!(e <= 1e-4, "tick {k} slot {slot}: velocity max abs err {e}");
+            assert!(e <= tol, "tick {k} slot {slot}: velocity max abs err {e}");
         }
         match out.0.get(&format!("tick.{k}.action")) {
             Some((_, want)) => {
                 assert!(!step.is_hold(), "tick {k}: expected a chunk");
                 let e = max_err(&step.actions().concat(), want);
                 assert!(
-                    e <= 1e-4,
+                    e <= tol,
                     "tick {k}: actions max abs err {e} against the reference"
                 );
             }
@@ -549,23 +550,30 @@ fn check_streaming(policy: &Policy, d: &PathBuf) {
 #[test]
 fn pi05_flashvla_streams_as_the_reference_tick_on_the_cpu_twins() {
     let d = fixture("pi05_flashvla_tiny");
-    check_streaming(&Policy::load(&d).unwrap(), &d);
+    check_streaming(&Policy::load(&d).unwrap(), &d, 1e-4);
 }
 
 #[test]
 fn pi05_flashvla_streams_as_the_reference_tick_on_the_gpu() {
     let d = fixture("pi05_flashvla_tiny");
-    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d);
+    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d, 1e-4);
 }
 
 #[test]
 fn smolvla_flashvla_streams_as_the_reference_tick_on_the_cpu_twins() {
     let d = fixture("smolvla_flashvla_tiny");
-    check_streaming(&Policy::load(&d).unwrap(), &d);
+    check_streaming(&Policy::load(&d).unwrap(), &d, 1e-4);
 }
 
 #[test]
 fn smolvla_flashvla_streams_as_the_reference_tick_on_the_gpu() {
     let d = fixture("smolvla_flashvla_tiny");
-    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d);
+    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d, 1e-4);
+}
+
+/// The streaming fine-tune in LeRobot's bf16 mixed precision: same bar as the isolated bf16 runs.
+#[test]
+fn pi05_flashvla_bf16_streams_as_the_reference_tick() {
+    let d = fixture("pi05_flashvla_tiny_bf16");
+    check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d, 5e-2);
 }

@@ -636,16 +636,17 @@ def _run_streaming(job, d, family, policy, modeling, pre, post, images, state, t
     print(f"wrote {d}: {sorted(os.listdir(d))}; {ticks} ticks, chunks at {[k for k, c in enumerate(chunks) if c is not None]}")
 
 
-def pi05_flashvla():
+def pi05_flashvla(bf16=False):
     """A `pi05-flashvla` checkpoint (FlashVLA adds no tensors to π0.5: it reuses time_mlp_* and the
     adaRMS dense layers with per-token times) and the reference stream: `noise` (slot 0 at
     reset) in the inputs, `noise.fresh` [ticks, C, A] and per tick `tick.{k}.v` (the velocity over
-    the whole buffer) and, from tick N−1 on, `tick.{k}.action(.normalized)`."""
+    the whole buffer) and, from tick N−1 on, `tick.{k}.action(.normalized)`. With `bf16`,
+    LeRobot's `dtype="bfloat16"` load, as `pi05_bf16`."""
     from lerobot.policies.pi05 import modeling_pi05
 
-    d = os.path.join(OUT, "pi05_flashvla_tiny")
+    d = os.path.join(OUT, "pi05_flashvla_tiny_bf16" if bf16 else "pi05_flashvla_tiny")
     n = 3
-    policy, cfg, pre, post, images, state, gen = _pi05(d, chunk=4)
+    policy, cfg, pre, post, images, state, gen = _pi05(d, bf16=bf16, chunk=4)
     _per_token_adarms()
     _flashvla_config(d, "pi05-flashvla", n, extra={"state_cond": False})
     _run_streaming("pi05_flashvla", d, "pi05", policy, modeling_pi05, pre, post, images, state, PI05_TASK, gen, n)
@@ -673,6 +674,7 @@ if __name__ == "__main__":
     jobs = {"processors": processors, "prompts": prompts, "smolvla": smolvla_policy,
             "smolvla_bf16": lambda: smolvla_policy(bf16=True), "pi05": pi05_policy,
             "pi05_bf16": lambda: pi05_policy(bf16=True), "pi05_flashvla": pi05_flashvla,
+            "pi05_flashvla_bf16": lambda: pi05_flashvla(bf16=True),
             "smolvla_flashvla": smolvla_flashvla}
     for what in sys.argv[1:] or list(jobs):
         jobs[what]()
