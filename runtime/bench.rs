@@ -158,6 +158,7 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         } else {
             vec![]
         },
+        empty_cameras: 0,
     })
 }
 

@@ -123,16 +123,10 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
             Family::Smolvla => Padding::LeftTop,
             Family::Pi05 => Padding::Centered,
         };
-        for cam in &cfg.cameras {
-            let t = inputs.get(cam).ok_or_else(|| {
-                bad_input(
-                    p,
-                    format!(
-                        "missing camera `{cam}` (the policy takes {})",
-                        cfg.cameras.join(", ")
-                    ),
-                )
-            })?;
+        images = crate::model::select_cameras(&cfg.cameras, cfg.empty_cameras, |cam| {
+            let Some(t) = inputs.get(cam) else {
+                return Ok(None);
+            };
             let frame_data;
             let frame = match (t.dtype, &t.shape[..]) {
                 (safetensors::Dtype::U8, &[h, w, 3]) => Frame::U8Hwc {
@@ -157,11 +151,10 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                     ))
                 }
             };
-            images.push(
-                prepare(&frame, v.image_size, padding)
-                    .map_err(|e| bad_input(p, format!("camera `{cam}`: {e}")))?,
-            );
-        }
+            prepare(&frame, v.image_size, padding)
+                .map(Some)
+                .map_err(|e| bad_input(p, format!("camera `{cam}`: {e}")))
+        })?;
     }
     for name in inputs.keys() {
         if name.starts_with("observation.images.") && !cfg.cameras.contains(name) {

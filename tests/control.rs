@@ -79,6 +79,7 @@ fn info() -> PolicyInfo {
         backend: "none".into(),
         adapter: "none".into(),
         cameras: vec![],
+        empty_cameras: 0,
         image: None,
         prompt: flashvla::model::prompt::PromptFormat::Smolvla,
         tokenizer: None,

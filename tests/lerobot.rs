@@ -8,7 +8,9 @@ use flashvla::model::config::{Family, PolicyConfig};
 use flashvla::model::image::{prepare, Frame, Padding};
 use flashvla::model::reference;
 use flashvla::model::weights::Checkpoint;
-use flashvla::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
+use flashvla::model::{
+    prepare_state, select_cameras, HostWeights, Observation, SuffixSpec, TimeTables,
+};
 use flashvla::stream::Policy;
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -65,19 +67,17 @@ fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>) {
         Family::Smolvla => Padding::LeftTop,
         Family::Pi05 => Padding::Centered,
     };
-    let images = cfg
-        .cameras
-        .iter()
-        .map(|cam| {
-            let (shape, img) = inp.get(cam);
+    let images = select_cameras(&cfg.cameras, cfg.empty_cameras, |cam| {
+        Ok(inp.0.get(cam).map(|(shape, img)| {
             let frame = Frame::F32Chw {
                 height: shape[1],
                 width: shape[2],
                 data: img,
             };
             prepare(&frame, size, padding).unwrap()
-        })
-        .collect();
+        }))
+    })
+    .unwrap();
     let (_, ids) = inp.get("observation.language.tokens");
     let (_, mask) = inp.get("observation.language.attention_mask");
     let tokens = ids
@@ -95,8 +95,8 @@ fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>) {
 }
 
 /// Prefix K/V of every layer, the first velocity and the actions on the CPU twins, against
-/// LeRobot's. LeRobot's prefix may carry the prompt's padding after the valid tokens; flashvla's
-/// drops it, so the first `prefix.len` positions are compared.
+/// LeRobot's. LeRobot's prefix also carries masked tokens (the prompt's padding, empty cameras'
+/// images) that flashvla leaves out; its valid positions (`prefix.valid`) are compared.
 fn check_intermediates_and_actions(dir: &PathBuf) {
     let inp = load(dir.join("inputs.safetensors"));
     let out = load(dir.join("outputs.safetensors"));
@@ -107,15 +107,20 @@ fn check_intermediates_and_actions(dir: &PathBuf) {
     let state = prepare_state(&cfg, &obs).unwrap();
     let prefix = reference::prefill(&cfg, &w, &obs.images, &obs.tokens, &state);
     let (kv, d) = (cfg.vlm.num_kv_heads, cfg.vlm.head_dim);
+    let valid: Vec<usize> = (out.get("prefix.valid").1.iter().enumerate())
+        .filter(|(_, &m)| m != 0.0)
+        .map(|(p, _)| p)
+        .collect();
+    assert_eq!(valid.len(), prefix.len, "valid prefix tokens");
     for i in 0..cfg.vlm.depth {
         for (what, ours) in [("k", &prefix.vlm_k[i]), ("v", &prefix.vlm_v[i])] {
             let (shape, theirs) = out.get(&format!("prefix.{i}.{what}"));
             let p_theirs = shape[1];
             assert_eq!((shape[0], shape[2]), (kv, d), "layer {i} {what}");
-            assert!(p_theirs >= prefix.len, "layer {i} {what}: {shape:?}");
-            // LeRobot: [kv_heads, P, head_dim]; ours: [P, kv_heads·head_dim].
-            let t: Vec<f32> = (0..prefix.len)
-                .flat_map(|p| (0..kv).flat_map(move |h| (0..d).map(move |j| (h, p, j))))
+            // LeRobot: [kv_heads, P, head_dim]; ours: [P_valid, kv_heads·head_dim].
+            let t: Vec<f32> = valid
+                .iter()
+                .flat_map(|&p| (0..kv).flat_map(move |h| (0..d).map(move |j| (h, p, j))))
                 .map(|(h, p, j)| theirs[(h * p_theirs + p) * d + j])
                 .collect();
             let e = max_err(ours, &t);
@@ -195,6 +200,8 @@ fn pi05_checkpoint_loads_as_is() {
     assert_eq!((c.action_dim, c.state_dim, c.max_action_dim), (4, 5, 8));
     assert!(!c.state_token);
     // The config's camera order, not alphabetical: it is the prefix order.
+    // LeRobot's `empty_camera_0` placeholder is not a camera; empty_cameras = 1 lets one of
+    // these be absent.
     assert_eq!(
         c.cameras,
         vec![
@@ -202,6 +209,7 @@ fn pi05_checkpoint_loads_as_is() {
             "observation.images.side".to_string()
         ]
     );
+    assert_eq!(c.empty_cameras, 1);
     assert_eq!(c.isolated.num_steps, 3);
     assert_eq!(ck.prompt.as_ref().unwrap().tokenizer_max_length, 40);
 }
@@ -576,4 +584,36 @@ fn smolvla_flashvla_streams_as_the_reference_tick_on_the_gpu() {
 fn pi05_flashvla_bf16_streams_as_the_reference_tick() {
     let d = fixture("pi05_flashvla_tiny_bf16");
     check_streaming(&Policy::load_on(common::gpu(), &d).unwrap(), &d, 5e-2);
+}
+
+/// An absent camera (within `empty_cameras`) is LeRobot's empty image with its mask off: the
+/// chunk equals LeRobot's run without that camera, on both backends; two absent cameras are one
+/// too many and the error names them.
+#[test]
+fn pi05_absent_camera_matches_lerobot_empty_image() {
+    let d = fixture("pi05_tiny");
+    let out = load(d.join("outputs.safetensors"));
+    let no_side = edited_inputs_of(&d, "noside", |ts, _| {
+        ts.retain(|(n, ..)| n != "observation.images.side")
+    });
+    for gpu in [None, Some(common::gpu())] {
+        let mut a = predict_args(no_side.clone(), "noside");
+        a.checkpoint = d.clone();
+        let r = flashvla::predict::predict(gpu, &a).unwrap();
+        let e = max_err(&r.action, &out.get("no_side.action").1);
+        assert!(e <= 1e-4, "gpu {}: max abs err {e}", gpu.is_some());
+    }
+    let none = edited_inputs_of(&d, "nocams", |ts, _| {
+        ts.retain(|(n, ..)| !n.starts_with("observation.images"))
+    });
+    let mut a = predict_args(none, "nocams");
+    a.checkpoint = d.clone();
+    let e = flashvla::predict::predict(None, &a)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("missing camera `observation.images.top`, `observation.images.side`"),
+        "{e}"
+    );
 }

@@ -553,6 +553,7 @@ fn scripted(delay: Option<Duration>) -> (Arc<PolicyWorker>, Arc<Mutex<Vec<Observ
         backend: "none".into(),
         adapter: "none".into(),
         cameras: vec![],
+        empty_cameras: 0,
         image: None,
         prompt: flashvla::model::prompt::PromptFormat::Smolvla,
         tokenizer: None,
@@ -644,6 +645,33 @@ async fn serves_a_lerobot_fixture(name: &str, cameras: &[&str]) {
         err <= 1e-4,
         "{name}: served actions vs LeRobot: max abs err {err}"
     );
+    // The fixture's LeRobot run without its side camera (empty_cameras = 1): the same request
+    // without that image gives LeRobot's chunk for its empty image.
+    if let Ok(want) = safetensors::SafeTensors::deserialize(&read("outputs.safetensors"))
+        .unwrap()
+        .tensor("no_side.action")
+        .map(|t| {
+            t.data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect::<Vec<f32>>()
+        })
+    {
+        let Value::Map(mut m) = obs.clone() else {
+            unreachable!()
+        };
+        m.retain(|(k, _)| k.as_str() != Some("cam_side"));
+        let r = c.infer(&Value::Map(m)).await.unwrap();
+        let (_, got) = actions(&r);
+        let err = got
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            err <= 1e-4,
+            "{name} without the side camera: max abs err {err}"
+        );
+    }
     // Without the images the request fails by name.
     let mut c = PolicyClient::connect(&url).await.unwrap();
     let no_img = msgpack::map(vec![

@@ -179,8 +179,9 @@ def _cache_kv(cache):
 
 
 def _spy(model, forward_owner):
-    """Captures the prefix K/V of every layer (the first forward with prefix embeddings) and the
-    first velocity (`v0`) while LeRobot runs."""
+    """Captures the prefix K/V of every layer (the first forward with prefix embeddings), which
+    prefix tokens are valid (masked: prompt padding, empty cameras) and the first velocity (`v0`)
+    while LeRobot runs."""
     captured = {}
     fwd = forward_owner.forward
 
@@ -199,10 +200,19 @@ def _spy(model, forward_owner):
         return v
 
     model.denoise_step = spy_step
+    embed = model.embed_prefix
+
+    def spy_embed(*a, **k):
+        out = embed(*a, **k)
+        captured.setdefault("prefix_pad", out[1][0].detach().clone())
+        return out
+
+    model.embed_prefix = spy_embed
 
     def undo():
         forward_owner.forward = fwd
         model.denoise_step = step
+        model.embed_prefix = embed
 
     return captured, undo
 
@@ -225,8 +235,9 @@ def _meta(job, **extra):
 
 def _run_isolated(job, d, policy, forward_owner, pre, post, images, state, task, noise):
     """LeRobot's preprocessor -> predict_action_chunk(noise) -> postprocessor, with the prefix
-    K/V of every layer ([kv_heads, P, head_dim], post-RoPE, LeRobot's prefix including any prompt
-    padding) and the first velocity captured on the way."""
+    K/V of every layer ([kv_heads, P, head_dim], post-RoPE, LeRobot's whole prefix including any
+    masked tokens; `prefix.valid` [P] marks the valid ones) and the first velocity captured on the
+    way."""
     captured, undo = _spy(policy.model, forward_owner)
     batch = pre({**{k: v.clone() for k, v in images.items()}, "observation.state": state.clone(), "task": task})
     with torch.no_grad():
@@ -235,7 +246,8 @@ def _run_isolated(job, d, policy, forward_owner, pre, post, images, state, task,
     action = post(normalized)
     valid = _save_inputs(d, batch, images, state, task, noise)
     out = {"action": action[0].contiguous(), "action.normalized": normalized[0].contiguous(),
-           "v0": captured["v0"][0].float().contiguous()}
+           "v0": captured["v0"][0].float().contiguous(),
+           "prefix.valid": captured["prefix_pad"].to(torch.int64).contiguous()}
     for i, (k, v) in enumerate(captured["prefix"]):
         out[f"prefix.{i}.k"] = k[0].float().contiguous()
         out[f"prefix.{i}.v"] = v[0].float().contiguous()
@@ -246,7 +258,9 @@ def _run_isolated(job, d, policy, forward_owner, pre, post, images, state, task,
 def _smolvla(d, bf16=False, chunk=6, film=False):
     """A tiny random SmolVLA built by LeRobot from a local SmolVLM config (no hub), saved with
     save_pretrained (the VLM config and tokenizer in `tiny_smolvlm/`, which `vlm_model_name`
-    names). With `film`, FlashVLA's additions are installed first (see `_install_film`)."""
+    names). One real camera plus `empty_cameras=1`: LeRobot adds an `empty_camera_0` feature that
+    is never sent, and fills it with its masked empty image. With `film`, FlashVLA's additions are
+    installed first (see `_install_film`)."""
     import types
 
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -282,7 +296,7 @@ def _smolvla(d, bf16=False, chunk=6, film=False):
             vlm_model_name="tiny_smolvlm", load_vlm_weights=False, num_vlm_layers=4,
             self_attn_every_n_layers=2, expert_width_multiplier=0.75, resize_imgs_with_padding=(16, 16),
             chunk_size=chunk, n_action_steps=chunk, max_state_dim=8, max_action_dim=8, num_steps=3,
-            device="cpu",
+            device="cpu", empty_cameras=1,
             input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
                             "observation.images.top": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 20, 12))},
             output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})
@@ -394,7 +408,7 @@ def _pi05(d, bf16=False, chunk=6):
     cfg = PI05Config(
         dtype="bfloat16" if bf16 else "float32", chunk_size=chunk, n_action_steps=chunk, max_state_dim=8,
         max_action_dim=8, num_inference_steps=3, image_resolution=(16, 16), tokenizer_max_length=40,
-        device="cpu",
+        device="cpu", empty_cameras=1,
         input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(5,)),
                         "observation.images.top": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 20, 12)),
                         "observation.images.side": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 10, 18))},
@@ -435,6 +449,18 @@ def pi05_policy(bf16=False):
     noise = torch.randn((1, cfg.chunk_size, cfg.max_action_dim), generator=gen)
     _run_isolated("pi05", d, policy, policy.model.paligemma_with_expert, pre, post, images, state,
                   PI05_TASK, noise)
+    # The side camera absent (empty_cameras = 1): LeRobot's empty image, mask off.
+    batch = pre({"observation.images.top": images["observation.images.top"].clone(),
+                 "observation.state": state.clone(), "task": PI05_TASK})
+    with torch.no_grad():
+        normalized = policy.predict_action_chunk(batch, noise=noise.clone())
+    extra = {"no_side.action": post(normalized)[0].contiguous()}
+    path = os.path.join(d, "outputs.safetensors")
+    from safetensors.torch import load_file
+    from safetensors import safe_open
+    with safe_open(path, "pt") as f:
+        meta = f.metadata()
+    save_file({**load_file(path), **extra}, path, metadata=meta)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -97,6 +97,8 @@ pub struct PolicyInfo {
     pub adapter: String,
     /// The image inputs in prefix order (empty: no vision tower).
     pub cameras: Vec<String>,
+    /// How many of them a request may leave out.
+    pub empty_cameras: usize,
     /// Side of the square image the vision tower takes, and how the family pads to it.
     pub image: Option<(usize, crate::model::image::Padding)>,
     /// How a task becomes prompt text (π0.5 bins the normalised state into it).
@@ -517,6 +519,7 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
             backend: self.policy.backend().into(),
             adapter,
             cameras: c.cameras.clone(),
+            empty_cameras: c.empty_cameras,
             image: c.vision.as_ref().map(|v| {
                 let pad = match c.family {
                     crate::model::config::Family::Smolvla => crate::model::image::Padding::LeftTop,

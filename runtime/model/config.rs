@@ -216,6 +216,14 @@ pub struct PolicyConfig {
     /// The image inputs, in prefix order (LeRobot's `observation.images.*` feature names).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub cameras: Vec<String>,
+    /// How many of `cameras` an observation may leave out (LeRobot's `empty_cameras`); at least
+    /// one must be present.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub empty_cameras: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 fn default_min_period() -> f64 {

@@ -120,6 +120,7 @@ pub fn smolvla_flashvla_tiny() -> PolicyConfig {
         max_period: 4.0,
         vision: None,
         cameras: vec![],
+        empty_cameras: 0,
     }
 }
 
@@ -175,6 +176,7 @@ pub fn pi05_flashvla_tiny() -> PolicyConfig {
         max_period: 4.0,
         vision: None,
         cameras: vec![],
+        empty_cameras: 0,
     }
 }
 

@@ -323,6 +323,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         max_period: v["max_period"].as_f64().unwrap_or(4.0),
         vision: Some(vision),
         cameras: robot.cameras,
+        empty_cameras: robot.empty_cameras,
     };
     let mut config = config;
     if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
@@ -401,8 +402,14 @@ struct RobotSide {
     action_dim: usize,
     state_dim: usize,
     cameras: Vec<String>,
+    empty_cameras: usize,
     state_norm: NormStats,
     action_norm: NormStats,
+}
+
+fn is_placeholder_camera(name: &str) -> bool {
+    name.strip_prefix("observation.images.empty_camera_")
+        .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()))
 }
 
 fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
@@ -413,9 +420,6 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
             .and_then(|(_, s)| s.first().copied())
             .ok_or_else(|| bad(&cfg_path, format!("no {kind} feature in the config")))
     };
-    if v["empty_cameras"].as_u64().unwrap_or(0) > 0 {
-        return Err(bad(&cfg_path, "empty_cameras > 0 is not supported yet"));
-    }
     let (state_norm, action_norm) = match processor::load_lerobot(dir)? {
         Some(n) => (n.state, n.action),
         None => (NormStats::identity(), NormStats::identity()),
@@ -423,7 +427,14 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
     Ok(RobotSide {
         action_dim: dim("ACTION")?,
         state_dim: dim("STATE")?,
-        cameras: features(v, "VISUAL").into_iter().map(|(n, _)| n).collect(),
+        // LeRobot lists `empty_cameras` placeholders (`…empty_camera_<i>`) among the features;
+        // they are never sent and add no tokens, so they are not cameras here.
+        cameras: features(v, "VISUAL")
+            .into_iter()
+            .map(|(n, _)| n)
+            .filter(|n| !is_placeholder_camera(n))
+            .collect(),
+        empty_cameras: v["empty_cameras"].as_u64().unwrap_or(0) as usize,
         state_norm,
         action_norm,
     })
@@ -575,6 +586,7 @@ pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)>
         max_period: v["max_period"].as_f64().unwrap_or(4.0),
         vision: Some(vision),
         cameras: robot.cameras,
+        empty_cameras: robot.empty_cameras,
     };
     config.validate()?;
     let prompt = PromptInfo {

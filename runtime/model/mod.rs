@@ -313,11 +313,48 @@ pub struct SuffixSpec {
 /// A tokenised observation for the prefix: prompt token ids and the raw state.
 #[derive(Clone, Debug, Default)]
 pub struct Observation {
-    /// Model-ready camera images, `[3, S, S]` in [−1, 1] each, in the policy's camera order
-    /// (see [`image::prepare`]); empty for policies without a vision tower.
+    /// Model-ready camera images, `[3, S, S]` in [−1, 1] each (see [`image::prepare`]), of the
+    /// cameras present, in the policy's camera order; empty for policies without a vision tower.
+    /// Up to `empty_cameras` cameras may be absent ([`select_cameras`]).
     pub images: Vec<Vec<f32>>,
     pub tokens: Vec<u32>,
     pub state: Vec<f32>,
+}
+
+/// Picks the observation's images in the policy's camera order: `find(camera)` gives a camera's
+/// image or `None` when it is absent. Up to `empty_cameras` may be absent: LeRobot fills them
+/// with an empty image whose mask is off, so no other token sees its tokens and, as positions
+/// skip masked tokens, leaving them out of the prefix is exact. More absent cameras, or none
+/// present, is an error naming them.
+pub fn select_cameras<T>(
+    cameras: &[String],
+    empty_cameras: usize,
+    mut find: impl FnMut(&str) -> Result<Option<T>>,
+) -> Result<Vec<T>> {
+    let mut out = Vec::new();
+    let mut missing = Vec::new();
+    for cam in cameras {
+        match find(cam)? {
+            Some(x) => out.push(x),
+            None => missing.push(cam.as_str()),
+        }
+    }
+    if missing.len() > empty_cameras || out.is_empty() {
+        let list = missing
+            .iter()
+            .map(|c| format!("`{c}`"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        return Err(Error::Input(format!(
+            "missing camera {list} (the policy takes {}; {})",
+            cameras.join(", "),
+            match empty_cameras {
+                0 => "every one is required".to_string(),
+                k => format!("up to {k} may be absent (empty_cameras), at least one present"),
+            }
+        )));
+    }
+    Ok(out)
 }
 
 /// The state and prompt checks every entry point shares (the policy, the async controller before
@@ -354,17 +391,24 @@ pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> 
             )))
         }
         Some(v) => {
-            if obs.images.len() != cfg.cameras.len() {
+            let n = cfg.cameras.len();
+            if obs.images.len() > n
+                || obs.images.len() + cfg.empty_cameras < n
+                || obs.images.is_empty()
+            {
                 return Err(Error::Input(format!(
-                    "{} images given, the policy takes {} ({})",
+                    "{} images given, the policy takes {n} ({}){}",
                     obs.images.len(),
-                    cfg.cameras.len(),
-                    cfg.cameras.join(", ")
+                    cfg.cameras.join(", "),
+                    if cfg.empty_cameras > 0 {
+                        format!(", of which up to {} may be absent", cfg.empty_cameras)
+                    } else {
+                        String::new()
+                    }
                 )));
             }
-            for (img, cam) in obs.images.iter().zip(&cfg.cameras) {
-                vision::check_image(v, img)
-                    .map_err(|e| Error::Input(format!("camera {cam}: {e}")))?;
+            for (i, img) in obs.images.iter().enumerate() {
+                vision::check_image(v, img).map_err(|e| Error::Input(format!("image {i}: {e}")))?;
             }
         }
         None => {}

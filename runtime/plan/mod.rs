@@ -257,7 +257,7 @@ struct PrefixKv {
 /// The prefill: per observation, from token ids (and the state) to every expert layer's prefix K/V.
 struct Prefill {
     len: usize,
-    /// Rows of image tokens at the front of the prefix (all cameras).
+    /// Rows of image tokens at the front of the prefix (the cameras present).
     image_rows: usize,
     ids: Tensor,
     state_rows: Option<Tensor>,
@@ -279,6 +279,7 @@ impl Prefill {
         w: &GpuWeights,
         p: usize,
         vision: Option<&vision::VisionEncoder>,
+        cameras: usize,
     ) -> Result<Prefill> {
         let s = &cfg.vlm;
         let (width, hq, hkv, d) = (s.width, s.num_heads, s.num_kv_heads, s.head_dim);
@@ -327,13 +328,13 @@ impl Prefill {
             state_rows = Some(rows);
         }
         let embed = std::mem::take(&mut b.list);
-        // Image tokens: camera c's rows [c·T, (c+1)·T) take its tower output, × the family's
-        // scale, added onto the zeros the text gather left there.
+        // Image tokens: present camera c's rows [c·T, (c+1)·T) take its tower output, × the
+        // family's scale, added onto the zeros the text gather left there.
         let mut image_gathers = Vec::new();
         let mut image_rows = 0;
         if let (Some(vc), Some(enc)) = (&cfg.vision, vision) {
             let t = vc.tokens();
-            for c in 0..cfg.cameras.len() {
+            for c in 0..cameras {
                 let ids: Vec<u32> = (0..p)
                     .map(|r| {
                         if r >= c * t && r < (c + 1) * t {
@@ -354,7 +355,7 @@ impl Prefill {
                 )?);
                 keep.push(ids);
             }
-            image_rows = t * cfg.cameras.len();
+            image_rows = t * cameras;
         }
         let positions = gpu.upload_u32(&(0..p as u32).collect::<Vec<_>>(), &[p])?;
         let table = RopeTable::new(gpu, s.rope_theta, d, p.max(1))?;
@@ -633,13 +634,11 @@ impl GpuDecoder {
         if let (Some(vc), None) = (&cfg.vision, &self.vision) {
             self.vision = Some(vision::VisionEncoder::new(gpu, vc, w)?);
         }
-        let image_rows = cfg
-            .vision
-            .as_ref()
-            .map_or(0, |v| v.tokens() * cfg.cameras.len());
+        // An absent camera's tokens leave the prefix, so its layout follows the images given.
+        let image_rows = cfg.vision.as_ref().map_or(0, |v| v.tokens() * images.len());
         let p = image_rows + tokens.len() + usize::from(cfg.state_token);
-        if self.prefill.as_ref().map(|pf| pf.len) != Some(p) {
-            let pf = Prefill::build(gpu, cfg, w, p, self.vision.as_ref())?;
+        if self.prefill.as_ref().map(|pf| (pf.len, pf.image_rows)) != Some((p, image_rows)) {
+            let pf = Prefill::build(gpu, cfg, w, p, self.vision.as_ref(), images.len())?;
             self.pass = Some(self.build_pass(gpu, cfg, w, &pf)?);
             self.prefill = Some(pf);
         }

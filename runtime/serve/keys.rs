@@ -397,28 +397,43 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
         }
     }
     // A policy with cameras: each takes the image whose camera name matches it (in full or after
-    // `observation.images.`), else the present images in key-map order.
+    // `observation.images.`); when no image names a policy camera, the present images in
+    // key-map order. Up to `empty_cameras` may be absent (model::select_cameras).
     let mut model_images = Vec::new();
     if let Some((size, pad)) = info.image {
-        for (j, cam) in info.cameras.iter().enumerate() {
-            let short = cam.strip_prefix("observation.images.").unwrap_or(cam);
-            let (_, img) = present
+        let short = |cam: &str| {
+            cam.strip_prefix("observation.images.")
+                .unwrap_or(cam)
+                .to_string()
+        };
+        let named = present.iter().any(|(ik, _)| {
+            info.cameras
                 .iter()
-                .find(|(ik, _)| ik.camera == *cam || ik.camera == short)
-                .or_else(|| present.get(j))
-                .ok_or_else(|| {
-                    Error::Request(format!(
-                        "missing camera `{cam}`: the key set {} maps no image onto it (images: {})",
-                        keys.name,
-                        keys.images
-                            .iter()
-                            .map(|i| i.key.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ))
-                })?;
-            model_images.push(img.prepare(size, pad)?);
-        }
+                .any(|c| ik.camera == *c || ik.camera == short(c))
+        });
+        let mut order = 0;
+        model_images = crate::model::select_cameras(&info.cameras, info.empty_cameras, |cam| {
+            let found = if named {
+                present
+                    .iter()
+                    .find(|(ik, _)| ik.camera == cam || ik.camera == short(cam))
+            } else {
+                order += 1;
+                present.get(order - 1)
+            };
+            found.map(|(_, img)| img.prepare(size, pad)).transpose()
+        })
+        .map_err(|e| {
+            Error::Request(format!(
+                "{e}: the key set {} maps no image onto it (images: {})",
+                keys.name,
+                keys.images
+                    .iter()
+                    .map(|i| i.key.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        })?;
     }
     let noise = match lookup(root, &keys.noise) {
         None | Some(Value::Nil) => None,
