@@ -13,7 +13,7 @@ use flashvla::model::{
 };
 use flashvla::stream::Policy;
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -97,7 +97,7 @@ fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>) {
 /// Prefix K/V of every layer, the first velocity and the actions on the CPU twins, against
 /// LeRobot's. LeRobot's prefix also carries masked tokens (the prompt's padding, empty cameras'
 /// images) that flashvla leaves out; its valid positions (`prefix.valid`) are compared.
-fn check_intermediates_and_actions(dir: &PathBuf) {
+fn check_intermediates_and_actions(dir: &Path) {
     let inp = load(dir.join("inputs.safetensors"));
     let out = load(dir.join("outputs.safetensors"));
     let ck = Checkpoint::open(dir).unwrap();
@@ -147,7 +147,7 @@ fn check_intermediates_and_actions(dir: &PathBuf) {
     assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
 }
 
-fn check_gpu_actions(d: &PathBuf) {
+fn check_gpu_actions(d: &Path) {
     let inp = load(d.join("inputs.safetensors"));
     let out = load(d.join("outputs.safetensors"));
     let policy = Policy::load_on(common::gpu(), d).unwrap();
@@ -277,7 +277,7 @@ fn edited_inputs(
 }
 
 fn edited_inputs_of(
-    d: &PathBuf,
+    d: &Path,
     tag: &str,
     edit: impl FnOnce(
         &mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
@@ -504,7 +504,7 @@ fn flashvla_json_architecture_completes_a_checkpoint() {
 /// the fixture's slot-0 noise and its fresh noise each tick, every tick's velocity over the real
 /// slots (recovered from the buffer before and after the Euler step) and every popped chunk match
 /// to `tol`.
-fn check_streaming(policy: &Policy, d: &PathBuf, tol: f32) {
+fn check_streaming(policy: &Policy, d: &Path, tol: f32) {
     let inp = load(d.join("inputs.safetensors"));
     let out = load(d.join("outputs.safetensors"));
     let cfg = policy.config.clone();
@@ -616,4 +616,167 @@ fn pi05_absent_camera_matches_lerobot_empty_image() {
         e.contains("missing camera `observation.images.top`, `observation.images.side`"),
         "{e}"
     );
+}
+
+/// A stored π0.5 name in LeRobot's tree → the names FlashVLA's older layouts store it under
+/// (reference §6): `single_owner` (joint layers own the decoder layers) or the alias era
+/// (backbone names, VLM layers also under the joint layers, the embedding also as
+/// `prefix_embedder.lang_embedder`).
+fn flashvla_names(name: &str, single_owner: bool) -> Vec<String> {
+    const VLM: &str = "model.paligemma_with_expert.paligemma.model.language_model.layers.";
+    const EXP: &str = "model.paligemma_with_expert.gemma_expert.model.layers.";
+    let joint = |rest: &str, attn: &str, mlp: &str, norm: &str| -> String {
+        let (n, tail) = rest.split_once('.').unwrap();
+        let tail = if let Some(t) = tail.strip_prefix("self_attn.") {
+            format!("self_attn.{attn}.{t}")
+        } else if let Some(t) = tail.strip_prefix("mlp.") {
+            format!("mlp.{mlp}.{t}")
+        } else {
+            let (ln, t) = tail.split_once('.').unwrap();
+            format!("{ln}.{norm}.{t}")
+        };
+        format!("model.layers.{n}.{tail}")
+    };
+    let backbone = name
+        .replace("model.paligemma_with_expert.paligemma.", "model.vlm.")
+        .replace(
+            "model.paligemma_with_expert.gemma_expert.",
+            "model.action_expert.",
+        );
+    if let Some(rest) = name.strip_prefix(VLM) {
+        let j = joint(rest, "vlm_attention", "vlm_mlp", "0");
+        return if single_owner {
+            vec![j]
+        } else {
+            vec![backbone, j]
+        };
+    }
+    if let Some(rest) = name.strip_prefix(EXP) {
+        let j = joint(rest, "action_expert_attention", "action_expert_mlp", "1");
+        return vec![if single_owner { j } else { backbone }];
+    }
+    for top in ["action_in_proj.", "time_mlp_in.", "time_mlp_out."] {
+        if let Some(rest) = name.strip_prefix(&format!("model.{top}")) {
+            return vec![format!("model.suffix_embedder.{top}{rest}")];
+        }
+    }
+    if name.ends_with("language_model.embed_tokens.weight") && !single_owner {
+        return vec![
+            backbone,
+            "model.prefix_embedder.lang_embedder.weight".into(),
+        ];
+    }
+    vec![backbone]
+}
+
+/// Writes a copy of checkpoint `d` whose model.safetensors holds `rename(name)` for each stored
+/// tensor (none: dropped), plus `extra`.
+fn relayout(
+    d: &Path,
+    tag: &str,
+    rename: impl Fn(&str) -> Vec<String>,
+    extra: Vec<(String, Vec<usize>, Vec<f32>)>,
+) -> PathBuf {
+    let tmp = std::env::temp_dir().join(format!("flashvla-layout-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).unwrap();
+    for e in std::fs::read_dir(d).unwrap() {
+        let e = e.unwrap();
+        if e.path().is_file() && e.file_name() != "model.safetensors" {
+            std::fs::copy(e.path(), tmp.join(e.file_name())).unwrap();
+        }
+    }
+    let bytes = std::fs::read(d.join("model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut out: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (name, t) in st.tensors() {
+        for n in rename(&name) {
+            out.push((n, t.dtype(), t.shape().to_vec(), t.data().to_vec()));
+        }
+    }
+    for (n, shape, v) in extra {
+        let b = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        out.push((n, safetensors::Dtype::F32, shape, b));
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView)> = out
+        .iter()
+        .map(|(n, dt, s, b)| {
+            let view = safetensors::tensor::TensorView::new(*dt, s.clone(), b).unwrap();
+            (n.clone(), view)
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None, &tmp.join("model.safetensors")).unwrap();
+    tmp
+}
+
+/// FlashVLA's three π0.5 key generations (reference §6) load as one policy: the alias era (with
+/// its duplicate names), the single-owner era, and the released robotwin export (single-owner,
+/// no lm_heads, the dead expert embedding) give the same tensors as LeRobot's tree, and stream
+/// as the reference tick. Aliases that disagree are an error naming both.
+#[test]
+fn pi05_flashvla_key_generations_load_as_one_policy() {
+    let d = fixture("pi05_flashvla_tiny");
+    let want = HostWeights::load(&Checkpoint::open(&d).unwrap()).unwrap();
+    let (vocab, ew) = (300, 32);
+    let expert_embed = vec![(
+        "model.action_expert.model.embed_tokens.weight".to_string(),
+        vec![vocab, ew],
+        vec![0.5; vocab * ew],
+    )];
+    let layouts = [
+        (
+            "alias",
+            relayout(&d, "alias", |n| flashvla_names(n, false), vec![]),
+        ),
+        (
+            "owner",
+            relayout(&d, "owner", |n| flashvla_names(n, true), vec![]),
+        ),
+        (
+            "robotwin",
+            relayout(
+                &d,
+                "robotwin",
+                |n| {
+                    if n.ends_with("lm_head.weight") {
+                        vec![]
+                    } else {
+                        flashvla_names(n, true)
+                    }
+                },
+                expert_embed,
+            ),
+        ),
+    ];
+    for (what, dir) in &layouts {
+        let ck = Checkpoint::open(dir).unwrap_or_else(|e| panic!("{what}: {e}"));
+        let got = HostWeights::load(&ck).unwrap();
+        for (name, shape, _) in want.entries() {
+            assert_eq!(got.get(&name), want.get(&name), "{what}: {name} {shape:?}");
+        }
+    }
+    check_streaming(&Policy::load(&layouts[0].1).unwrap(), &layouts[0].1, 1e-4);
+    // Two copies of one tensor that differ.
+    let lang = "model.prefix_embedder.lang_embedder.weight";
+    let bad = relayout(
+        &d,
+        "conflict",
+        |n| {
+            let mut v = flashvla_names(n, false);
+            v.retain(|x| x != lang);
+            v
+        },
+        vec![(lang.into(), vec![vocab, 64], vec![0.0; vocab * 64])],
+    );
+    let e = Checkpoint::open(&bad).err().unwrap().to_string();
+    assert!(
+        e.contains(lang)
+            && e.contains("model.vlm.model.language_model.embed_tokens.weight")
+            && e.contains("different values"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(bad);
+    for (_, dir) in layouts {
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }

@@ -642,47 +642,123 @@ fn rename(n: &str, rules: &[(&str, &str)], top: &[&str]) -> Option<String> {
     top.iter().any(|p| n.starts_with(p)).then(|| n.to_string())
 }
 
-/// LeRobot / openpi π0.5 names. `state_proj` (π0's state token) is dropped as LeRobot drops it.
+/// π0.5 names, in every generation a checkpoint may use:
+/// - LeRobot's tree (`[model.]paligemma_with_expert.…`; openpi conversions lack `model.`), which
+///   is also FlashVLA's newest layout. `state_proj` (π0's state token) is dropped as LeRobot
+///   drops it.
+/// - FlashVLA's alias era: `model.vlm.…`, `model.action_expert.…`, `model.suffix_embedder.…`,
+///   with the VLM embedding possibly as `model.prefix_embedder.lang_embedder` and the decoder
+///   layers possibly (also) under the joint layers below.
+/// - FlashVLA's single-owner era: joint layers `model.layers.N.self_attn.{vlm,action_expert}_
+///   attention.…`, `model.layers.N.mlp.{vlm,action_expert}_mlp.…`, norms `….0.` (VLM) and
+///   `….1.` (expert); the rest as in the alias era.
+///
+/// Several stored names may land on one canonical name (aliases of one tensor); the loader
+/// requires them to hold the same values.
 fn pi05_name(stored: &str) -> Option<String> {
     let n = stored.strip_prefix("model.").unwrap_or(stored);
     if n.starts_with("state_proj.") {
         return Some(format!("unused.{n}"));
     }
-    let Some(inner) = n.strip_prefix("paligemma_with_expert.") else {
-        let top = [
-            "action_in_proj.",
-            "action_out_proj.",
-            "time_mlp_in.",
-            "time_mlp_out.",
-        ];
-        return rename(n, &[], &top);
-    };
+    if let Some(inner) = n.strip_prefix("paligemma_with_expert.") {
+        return rename(
+            inner,
+            &[("paligemma.", "@vlm."), ("gemma_expert.", "@expert.")],
+            &[],
+        )
+        .and_then(|x| pi05_backbone(&x));
+    }
+    if let Some(rest) = n.strip_prefix("layers.") {
+        return joint_layer(rest);
+    }
+    if let Some(rest) = n.strip_prefix("suffix_embedder.") {
+        let top = ["action_in_proj.", "time_mlp_in.", "time_mlp_out."];
+        return rename(rest, &[], &top);
+    }
+    if n.starts_with("action_expert.model.embed_tokens.") {
+        // The alias era's dead expert embedding (the expert reads no tokens).
+        return Some(format!("unused.{n}"));
+    }
+    let native = rename(
+        n,
+        &[
+            ("vlm.", "@vlm."),
+            ("action_expert.", "@expert."),
+            ("prefix_embedder.lang_embedder.", "vlm.embed_tokens."),
+        ],
+        &[],
+    );
+    if let Some(x) = native {
+        return if x.starts_with('@') {
+            pi05_backbone(&x)
+        } else {
+            Some(x)
+        };
+    }
+    let top = [
+        "action_in_proj.",
+        "action_out_proj.",
+        "time_mlp_in.",
+        "time_mlp_out.",
+    ];
+    rename(n, &[], &top)
+}
+
+/// `@vlm.` / `@expert.` + a PaliGemma / Gemma module path → canonical.
+fn pi05_backbone(x: &str) -> Option<String> {
     rename(
-        inner,
+        x,
         &[
             (
-                "paligemma.model.vision_tower.vision_model.embeddings.",
+                "@vlm.model.vision_tower.vision_model.embeddings.",
                 "vision.",
             ),
             (
-                "paligemma.model.vision_tower.vision_model.encoder.layers.",
+                "@vlm.model.vision_tower.vision_model.encoder.layers.",
                 "vision.layers.",
             ),
             (
-                "paligemma.model.vision_tower.vision_model.post_layernorm.",
+                "@vlm.model.vision_tower.vision_model.post_layernorm.",
                 "vision.post_layernorm.",
             ),
             (
-                "paligemma.model.multi_modal_projector.linear.",
+                "@vlm.model.multi_modal_projector.linear.",
                 "vision.connector.",
             ),
-            ("paligemma.model.language_model.", "vlm."),
-            ("paligemma.lm_head.", "vlm.lm_head."),
-            ("gemma_expert.model.", "expert."),
-            ("gemma_expert.lm_head.", "expert.lm_head."),
+            ("@vlm.model.language_model.", "vlm."),
+            ("@vlm.lm_head.", "vlm.lm_head."),
+            ("@expert.model.layers.", "expert.layers."),
+            ("@expert.model.norm.", "expert.norm."),
+            ("@expert.lm_head.", "expert.lm_head."),
         ],
         &[],
     )
+}
+
+/// A FlashVLA joint layer `N.<rest>` → the VLM's or the expert's layer N.
+fn joint_layer(rest: &str) -> Option<String> {
+    let (layer, rest) = rest.split_once('.')?;
+    layer.parse::<usize>().ok()?;
+    let (stack, tail) = if let Some(t) = rest.strip_prefix("self_attn.vlm_attention.") {
+        ("vlm", format!("self_attn.{t}"))
+    } else if let Some(t) = rest.strip_prefix("self_attn.action_expert_attention.") {
+        ("expert", format!("self_attn.{t}"))
+    } else if let Some(t) = rest.strip_prefix("mlp.vlm_mlp.") {
+        ("vlm", format!("mlp.{t}"))
+    } else if let Some(t) = rest.strip_prefix("mlp.action_expert_mlp.") {
+        ("expert", format!("mlp.{t}"))
+    } else {
+        let (norm, t) = rest.split_once('.')?;
+        if norm != "input_layernorm" && norm != "post_attention_layernorm" {
+            return None;
+        }
+        match t.split_once('.')? {
+            ("0", t) => ("vlm", format!("{norm}.{t}")),
+            ("1", t) => ("expert", format!("{norm}.{t}")),
+            _ => return None,
+        }
+    };
+    Some(format!("{stack}.layers.{layer}.{tail}"))
 }
 
 /// LeRobot SmolVLA names.

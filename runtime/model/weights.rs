@@ -177,9 +177,10 @@ impl Checkpoint {
             .map_err(|e| ckpt_err(&st_path, format!("not a valid safetensors file ({e:?})")))?;
         let data_start = 8 + header;
         let mut entries = HashMap::new();
+        let mut stored_as: HashMap<String, String> = HashMap::new();
         for (stored, info) in meta.tensors() {
             // Unknown LeRobot names keep their stored name and are reported as unexpected.
-            let name = layouts::canonical_name(layout, &stored).unwrap_or(stored);
+            let name = layouts::canonical_name(layout, &stored).unwrap_or_else(|| stored.clone());
             let dtype = match info.dtype {
                 safetensors::Dtype::F32 => DType::F32,
                 safetensors::Dtype::BF16 => DType::Bf16,
@@ -217,6 +218,25 @@ impl Checkpoint {
                     ),
                 ));
             }
+            // Aliases (FlashVLA's older layouts store one tensor under several names) must
+            // agree: one copy is kept.
+            if let Some((first, e)) = stored_as.get(&name).zip(entries.get(&name)) {
+                let e: &Entry = e;
+                if e.dtype != dtype
+                    || e.shape != info.shape
+                    || map[e.start..e.end] != map[start..end]
+                {
+                    return Err(ckpt_err(
+                        &st_path,
+                        format!(
+                            "{first} and {stored} both hold {name}, with different values: \
+                             re-export the checkpoint from one copy"
+                        ),
+                    ));
+                }
+                continue;
+            }
+            stored_as.insert(name.clone(), stored.clone());
             entries.insert(
                 name,
                 Entry {
