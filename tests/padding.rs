@@ -15,7 +15,7 @@ fn padded_slots_never_matter() {
     let g = common::gpu();
     for cfg in [smolvla_flashvla_tiny(), pi05_flashvla_tiny()] {
         let host = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
-        let gw = GpuWeights::upload(g, &host).unwrap();
+        let gw = GpuWeights::upload(g, &cfg, &host).unwrap();
         let (n, c, a) = (
             cfg.stream.num_slots,
             cfg.stream.chunk_size,
@@ -64,7 +64,7 @@ fn padded_slots_never_matter() {
             // GPU plan: a cold tick leaves the same real slots (and zeroes the padding either way).
             let run = |buf: &[f32]| {
                 let mut dec = GpuDecoder::new(g, &cfg, &host, DecodeKind::Streaming).unwrap();
-                dec.observe(g, &cfg, &gw, &obs.images, &obs.tokens, &state)
+                dec.observe(g, &cfg, &gw, &host, &obs.images, &obs.tokens, &state)
                     .unwrap();
                 dec.set_buffer(g, buf).unwrap();
                 dec.tick(g, &levels, &FlowState::cold(1, 5, real as u32), None, None)

@@ -61,7 +61,7 @@ fn gpu_tower_matches_its_cpu_twin() {
         for dtype in [DType::F32, DType::Bf16] {
             let cfg = with_vision(v.clone());
             let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), dtype).unwrap();
-            let gw = GpuWeights::upload(gpu, &hw).unwrap();
+            let gw = GpuWeights::upload(gpu, &cfg, &hw).unwrap();
             let enc = VisionEncoder::new(gpu, &v, &gw).unwrap();
             for seed in [1, 2] {
                 let img = image(&v, seed);
@@ -116,7 +116,7 @@ fn bad_configs_and_images_are_errors() {
     let v = smol_tiny();
     let cfg = with_vision(v.clone());
     let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
-    let gw = GpuWeights::upload(gpu, &hw).unwrap();
+    let gw = GpuWeights::upload(gpu, &cfg, &hw).unwrap();
     let enc = VisionEncoder::new(gpu, &v, &gw).unwrap();
     let short = vec![0.0; 10];
     assert!(matches!(enc.encode(gpu, &short), Err(Error::Input(_))));
@@ -160,7 +160,7 @@ fn tower_matches_hugging_face_transformers() {
             tensors.insert(name, (shape, data));
         }
         let hw = HostWeights::from_tensors(&cfg, tensors, DType::F32).unwrap();
-        let gw = GpuWeights::upload(gpu, &hw).unwrap();
+        let gw = GpuWeights::upload(gpu, &cfg, &hw).unwrap();
         let (_, img) = f32s("input.image");
         let (shape, want) = f32s("expected.tokens");
         assert_eq!(shape, vec![v.tokens(), 64]);

@@ -186,33 +186,80 @@ pub fn random_tensors(cfg: &PolicyConfig, seed: u64) -> BTreeMap<String, (Vec<us
     let mut rng = SplitMix::new(seed);
     let mut out = BTreeMap::new();
     for (name, shape) in schema(cfg) {
-        let n: usize = shape.iter().product();
-        let fan_in = *shape.last().unwrap() as f32;
-        let data: Vec<f32> = if name.ends_with("layernorm.weight")
-            || name.ends_with("norm.weight")
-            || name.contains(".layer_norm") && name.ends_with(".weight")
-        {
-            let gemma = name.starts_with("vlm") && cfg.vlm.norm == NormStyle::Gemma
-                || name.starts_with("expert") && cfg.expert.norm == NormStyle::Gemma;
-            (0..n)
-                .map(|_| {
-                    if gemma {
-                        rng.uniform(-0.1, 0.1)
-                    } else {
-                        rng.uniform(0.9, 1.1)
-                    }
-                })
-                .collect()
-        } else if name.contains(".dense.") {
-            rng.vec(n, 0.05)
-        } else if name == "vlm.embed_tokens.weight" {
-            rng.vec(n, 0.1)
-        } else {
-            rng.vec(n, 1.0 / fan_in.sqrt())
-        };
+        let data = random_values(cfg, &name, &shape, &mut rng);
         out.insert(name, (shape, data));
     }
     out
+}
+
+/// One tensor's random values: norms near identity (in the stack's convention), small dense
+/// (adaRMS/FiLM) layers, everything else U(±1/√fan_in).
+fn random_values(cfg: &PolicyConfig, name: &str, shape: &[usize], rng: &mut SplitMix) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    let fan_in = *shape.last().unwrap() as f32;
+    if name.ends_with("layernorm.weight")
+        || name.ends_with("norm.weight")
+        || name.contains(".layer_norm") && name.ends_with(".weight")
+    {
+        let gemma = name.starts_with("vlm") && cfg.vlm.norm == NormStyle::Gemma
+            || name.starts_with("expert") && cfg.expert.norm == NormStyle::Gemma;
+        (0..n)
+            .map(|_| {
+                if gemma {
+                    rng.uniform(-0.1, 0.1)
+                } else {
+                    rng.uniform(0.9, 1.1)
+                }
+            })
+            .collect()
+    } else if name.contains(".dense.") {
+        rng.vec(n, 0.05)
+    } else if name == "vlm.embed_tokens.weight" {
+        rng.vec(n, 0.1)
+    } else {
+        rng.vec(n, 1.0 / fan_in.sqrt())
+    }
+}
+
+/// Random weights generated on demand, one tensor at a time (each from its own stream, keyed by
+/// the seed and the tensor's name), rounded to `stored`: full-size benchmark policies without
+/// ever holding every tensor at once.
+pub struct RandomWeights {
+    cfg: PolicyConfig,
+    shapes: std::collections::HashMap<String, Vec<usize>>,
+    seed: u64,
+    stored: DType,
+}
+
+impl RandomWeights {
+    pub fn new(cfg: &PolicyConfig, seed: u64, stored: DType) -> RandomWeights {
+        RandomWeights {
+            cfg: cfg.clone(),
+            shapes: schema(cfg).into_iter().collect(),
+            seed,
+            stored,
+        }
+    }
+}
+
+impl crate::model::WeightSource for RandomWeights {
+    fn values(&self, name: &str) -> Result<Vec<f32>> {
+        let shape = self
+            .shapes
+            .get(name)
+            .ok_or_else(|| crate::Error::Input(format!("missing tensor {name}")))?;
+        // FNV-1a of the name, mixed with the seed: every tensor its own reproducible stream.
+        let h = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
+        let mut rng = SplitMix::new(h ^ self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut v = random_values(&self.cfg, name, shape, &mut rng);
+        v.iter_mut().for_each(|x| *x = self.stored.round(*x));
+        Ok(v)
+    }
+    fn stored(&self, _: &str) -> Result<DType> {
+        Ok(self.stored)
+    }
 }
 
 /// Writes a random-weight checkpoint for `cfg` into `dir`.

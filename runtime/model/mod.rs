@@ -20,8 +20,179 @@ use config::{Family, PolicyConfig, TimeConditioning};
 use std::collections::HashMap;
 use weights::Checkpoint;
 
+/// Where weights come from, one tensor at a time: a checkpoint (memory-mapped), in-memory
+/// tensors, or a deterministic random generator (benchmarks). Loading goes through it tensor by
+/// tensor, so a 3.4 B-parameter policy never sits in host memory as f32 all at once.
+pub trait WeightSource {
+    /// The tensor's values in f32, exactly as stored (its shape is the schema's).
+    fn values(&self, name: &str) -> Result<Vec<f32>>;
+    /// How the tensor is stored (the GPU keeps that precision).
+    fn stored(&self, name: &str) -> Result<DType>;
+}
+
+impl WeightSource for Checkpoint {
+    fn values(&self, name: &str) -> Result<Vec<f32>> {
+        self.f32(name)
+    }
+    fn stored(&self, name: &str) -> Result<DType> {
+        self.dtype(name)
+    }
+}
+
+/// A matrix the kernels want in another arrangement than the checkpoint's, built from stored
+/// tensors.
+enum Pack {
+    /// Rows of the parts, in order (Q|K|V in one matrix, gate|up in one: one dispatch each).
+    Rows(Vec<String>),
+    /// The same values under another shape (the patch convolution as an im2col GEMM matrix).
+    Same(String),
+    /// Columns `from..to` of a matrix (SmolVLA's action_time_mlp_in: its action half is a GEMM,
+    /// its time half folds into a per-level bias).
+    Columns { of: String, from: usize, to: usize },
+}
+
+impl Pack {
+    fn parts(&self) -> Vec<&str> {
+        match self {
+            Pack::Rows(p) => p.iter().map(String::as_str).collect(),
+            Pack::Same(n) | Pack::Columns { of: n, .. } => vec![n],
+        }
+    }
+}
+
+/// Every packed tensor of `cfg`: (name, shape, how).
+fn packs(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>, Pack)> {
+    let shapes: HashMap<String, Vec<usize>> = weights::schema(cfg).into_iter().collect();
+    let rows = |names: Vec<String>| -> (Vec<usize>, Pack) {
+        let r: usize = names.iter().map(|n| shapes[n][0]).sum();
+        let mut shape = shapes[&names[0]].clone();
+        shape[0] = r;
+        (shape, Pack::Rows(names))
+    };
+    let mut out = Vec::new();
+    for stack in ["vlm", "expert"] {
+        for i in 0..cfg.expert.depth {
+            let p = format!("{stack}.layers.{i}");
+            if !(stack == "expert" && weights::is_cross_layer(cfg, i)) {
+                let qkv = ["q", "k", "v"].map(|x| format!("{p}.self_attn.{x}_proj.weight"));
+                let (shape, pack) = rows(qkv.to_vec());
+                out.push((format!("{p}.self_attn.qkv.weight"), shape, pack));
+            }
+            let gu = ["gate", "up"].map(|x| format!("{p}.mlp.{x}_proj.weight"));
+            let (shape, pack) = rows(gu.to_vec());
+            out.push((format!("{p}.mlp.gate_up.weight"), shape, pack));
+        }
+    }
+    if let Some(v) = &cfg.vision {
+        let d = v.hidden_size;
+        for l in 0..v.num_hidden_layers {
+            let p = format!("vision.layers.{l}.self_attn");
+            for kind in ["weight", "bias"] {
+                let parts = ["q", "k", "v"].map(|x| format!("{p}.{x}_proj.{kind}"));
+                let (shape, pack) = rows(parts.to_vec());
+                out.push((format!("{p}.qkv.{kind}"), shape, pack));
+            }
+        }
+        // The patch convolution as a GEMM: [D, 3, p, p] viewed as [D, 3·p·p] (im2col order).
+        let conv = &shapes["vision.patch_embedding.weight"];
+        let cols = conv.iter().product::<usize>() / d;
+        out.push((
+            "vision.patch_matrix.weight".into(),
+            vec![d, cols],
+            Pack::Same("vision.patch_embedding.weight".into()),
+        ));
+        out.push((
+            "vision.patch_matrix.bias".into(),
+            vec![d],
+            Pack::Same("vision.patch_embedding.bias".into()),
+        ));
+    }
+    if cfg.family == Family::Smolvla {
+        let w = cfg.expert.width;
+        for (half, from) in [("action", 0), ("time", w)] {
+            out.push((
+                format!("action_time_mlp_in.{half}.weight"),
+                vec![w, w],
+                Pack::Columns {
+                    of: "action_time_mlp_in.weight".into(),
+                    from,
+                    to: from + w,
+                },
+            ));
+        }
+    }
+    out
+}
+
+fn pack_values(src: &dyn WeightSource, shape: &[usize], pack: &Pack) -> Result<Vec<f32>> {
+    Ok(match pack {
+        Pack::Rows(parts) => {
+            let mut v = Vec::with_capacity(shape.iter().product());
+            for p in parts {
+                v.extend(src.values(p)?);
+            }
+            v
+        }
+        Pack::Same(n) => src.values(n)?,
+        Pack::Columns { of, from, to } => {
+            let full = src.values(of)?;
+            let cols = full.len() / shape[0];
+            (0..shape[0])
+                .flat_map(|r| full[r * cols + from..r * cols + to].to_vec())
+                .collect()
+        }
+    })
+}
+
+/// Tensors only the host reads: the time conditioning, folded into [`TimeTables`] at load, and
+/// the token table, whose prompt rows each observation gathers and uploads.
+fn host_only(name: &str) -> bool {
+    name.starts_with("time_mlp_")
+        || name.contains(".dense.")
+        || name == "action_time_mlp_in.time.weight"
+        || name == "action_time_mlp_in.bias"
+        || name == "vlm.embed_tokens.weight"
+}
+
+/// What a [`HostWeights`] holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HostScope {
+    /// Every tensor and every packed matrix: the CPU-twin backend.
+    All,
+    /// Only what the host itself reads when the GPU holds the model: the time conditioning and
+    /// the token table.
+    HostSide,
+}
+
+/// Visits, one at a time, every tensor a GPU holds for `cfg` — (name, shape, stored dtype,
+/// values) — reading each from `src` only when it is visited. Packed matrices replace their
+/// parts, and the host-only tensors stay off it, so nothing is uploaded twice.
+pub fn for_each_gpu_tensor(
+    cfg: &PolicyConfig,
+    src: &dyn WeightSource,
+    mut visit: impl FnMut(&str, &[usize], DType, Vec<f32>) -> Result<()>,
+) -> Result<()> {
+    let packs = packs(cfg);
+    let consumed: std::collections::HashSet<&str> =
+        packs.iter().flat_map(|(_, _, p)| p.parts()).collect();
+    for (name, shape) in weights::schema(cfg) {
+        if consumed.contains(name.as_str()) || host_only(&name) {
+            continue;
+        }
+        visit(&name, &shape, src.stored(&name)?, src.values(&name)?)?;
+    }
+    for (name, shape, pack) in &packs {
+        if host_only(name) {
+            continue;
+        }
+        let stored = src.stored(pack.parts()[0])?;
+        visit(name, shape, stored, pack_values(src, shape, pack)?)?;
+    }
+    Ok(())
+}
+
 /// Weights on the host in f32 (exactly the stored values), plus the packed matrices the kernels
-/// want: Q|K|V rows in one matrix and gate|up rows in one matrix, so each is one dispatch.
+/// want (see [`Pack`]), for `scope`.
 pub struct HostWeights {
     map: HashMap<String, HostTensor>,
 }
@@ -33,21 +204,82 @@ struct HostTensor {
     stored: DType,
 }
 
+impl WeightSource for HostWeights {
+    fn values(&self, name: &str) -> Result<Vec<f32>> {
+        self.map
+            .get(name)
+            .map(|t| t.data.clone())
+            .ok_or_else(|| Error::Input(format!("missing tensor {name}")))
+    }
+    fn stored(&self, name: &str) -> Result<DType> {
+        self.map
+            .get(name)
+            .map(|t| t.stored)
+            .ok_or_else(|| Error::Input(format!("missing tensor {name}")))
+    }
+}
+
+/// In-memory tensors rounded to one stored dtype (random weights for tests and the demo).
+struct TensorMap<'a> {
+    tensors: &'a std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    stored: DType,
+}
+
+impl WeightSource for TensorMap<'_> {
+    fn values(&self, name: &str) -> Result<Vec<f32>> {
+        let (_, v) = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| Error::Input(format!("missing tensor {name}")))?;
+        Ok(v.iter().map(|&x| self.stored.round(x)).collect())
+    }
+    fn stored(&self, _: &str) -> Result<DType> {
+        Ok(self.stored)
+    }
+}
+
 impl HostWeights {
     pub fn load(ck: &Checkpoint) -> Result<HostWeights> {
-        let cfg = &ck.config;
+        HostWeights::from_source(&ck.config, ck, HostScope::All)
+    }
+
+    /// The tensors of `scope` from `src`, each read once.
+    pub fn from_source(
+        cfg: &PolicyConfig,
+        src: &dyn WeightSource,
+        scope: HostScope,
+    ) -> Result<HostWeights> {
+        let keep = |name: &str| scope == HostScope::All || host_only(name);
         let mut map = HashMap::new();
         for (name, shape) in weights::schema(cfg) {
-            let t = HostTensor {
-                data: ck.f32(&name)?,
-                stored: ck.dtype(&name)?,
-                shape,
-            };
-            map.insert(name, t);
+            if keep(&name) {
+                let data = src.values(&name)?;
+                let stored = src.stored(&name)?;
+                map.insert(
+                    name,
+                    HostTensor {
+                        shape,
+                        data,
+                        stored,
+                    },
+                );
+            }
         }
-        let mut w = HostWeights { map };
-        w.pack(cfg);
-        Ok(w)
+        for (name, shape, pack) in packs(cfg) {
+            if keep(&name) {
+                let stored = src.stored(pack.parts()[0])?;
+                let data = pack_values(src, &shape, &pack)?;
+                map.insert(
+                    name,
+                    HostTensor {
+                        shape,
+                        data,
+                        stored,
+                    },
+                );
+            }
+        }
+        Ok(HostWeights { map })
     }
 
     /// Weights from in-memory tensors (e.g. random ones for benchmarks), each rounded to and
@@ -57,127 +289,19 @@ impl HostWeights {
         tensors: std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>,
         stored: DType,
     ) -> Result<HostWeights> {
-        let mut map = HashMap::new();
         for (name, shape) in weights::schema(cfg) {
-            let (s, mut data) = tensors
+            let (s, _) = tensors
                 .get(&name)
-                .cloned()
                 .ok_or_else(|| Error::Input(format!("missing tensor {name}")))?;
-            if s != shape {
+            if *s != shape {
                 return Err(Error::Input(format!("{name} is {s:?}, expected {shape:?}")));
             }
-            data.iter_mut().for_each(|v| *v = stored.round(*v));
-            map.insert(
-                name,
-                HostTensor {
-                    shape,
-                    data,
-                    stored,
-                },
-            );
         }
-        let mut w = HostWeights { map };
-        w.pack(cfg);
-        Ok(w)
-    }
-
-    fn pack(&mut self, cfg: &PolicyConfig) {
-        let cat = |m: &HashMap<String, HostTensor>, names: &[String]| -> HostTensor {
-            let rows: usize = names.iter().map(|n| m[n].shape[0]).sum();
-            let first = &m[&names[0]];
-            HostTensor {
-                shape: vec![rows, first.shape[1]],
-                data: names
-                    .iter()
-                    .flat_map(|n| m[n].data.iter().copied())
-                    .collect(),
-                stored: first.stored,
-            }
+        let src = TensorMap {
+            tensors: &tensors,
+            stored,
         };
-        let mut packed = Vec::new();
-        for stack in ["vlm", "expert"] {
-            for i in 0..cfg.expert.depth {
-                let p = format!("{stack}.layers.{i}");
-                let qkv: Vec<String> = ["q", "k", "v"]
-                    .iter()
-                    .map(|x| format!("{p}.self_attn.{x}_proj.weight"))
-                    .collect();
-                let gu: Vec<String> = ["gate", "up"]
-                    .iter()
-                    .map(|x| format!("{p}.mlp.{x}_proj.weight"))
-                    .collect();
-                if !(stack == "expert" && weights::is_cross_layer(cfg, i)) {
-                    packed.push((format!("{p}.self_attn.qkv.weight"), cat(&self.map, &qkv)));
-                }
-                packed.push((format!("{p}.mlp.gate_up.weight"), cat(&self.map, &gu)));
-            }
-        }
-        if let Some(v) = &cfg.vision {
-            let d = v.hidden_size;
-            for l in 0..v.num_hidden_layers {
-                let p = format!("vision.layers.{l}.self_attn");
-                let part = |x: &str, kind: &str| format!("{p}.{x}_proj.{kind}");
-                let ws: Vec<String> = ["q", "k", "v"].iter().map(|x| part(x, "weight")).collect();
-                packed.push((format!("{p}.qkv.weight"), cat(&self.map, &ws)));
-                let bias = HostTensor {
-                    shape: vec![3 * d],
-                    data: ["q", "k", "v"]
-                        .iter()
-                        .flat_map(|x| self.map[&part(x, "bias")].data.iter().copied())
-                        .collect(),
-                    stored: self.map[&part("q", "bias")].stored,
-                };
-                packed.push((format!("{p}.qkv.bias"), bias));
-            }
-            // The patch convolution as a GEMM: [D, 3, p, p] viewed as [D, 3·p·p] (im2col order).
-            let conv = &self.map["vision.patch_embedding.weight"];
-            packed.push((
-                "vision.patch_matrix.weight".into(),
-                HostTensor {
-                    shape: vec![d, conv.data.len() / d],
-                    data: conv.data.clone(),
-                    stored: conv.stored,
-                },
-            ));
-            let b = &self.map["vision.patch_embedding.bias"];
-            packed.push((
-                "vision.patch_matrix.bias".into(),
-                HostTensor {
-                    shape: b.shape.clone(),
-                    data: b.data.clone(),
-                    stored: b.stored,
-                },
-            ));
-        }
-        if cfg.family == Family::Smolvla {
-            // action_time_mlp_in acts on [action ‖ time]: split its columns so the action half is a
-            // GEMM and the time half folds into a per-level bias (see TimeTables).
-            let w = cfg.expert.width;
-            let full = &self.map["action_time_mlp_in.weight"];
-            let (mut a, mut t) = (Vec::with_capacity(w * w), Vec::with_capacity(w * w));
-            for r in 0..w {
-                a.extend_from_slice(&full.data[r * 2 * w..r * 2 * w + w]);
-                t.extend_from_slice(&full.data[r * 2 * w + w..(r + 1) * 2 * w]);
-            }
-            let stored = full.stored;
-            packed.push((
-                "action_time_mlp_in.action.weight".into(),
-                HostTensor {
-                    shape: vec![w, w],
-                    data: a,
-                    stored,
-                },
-            ));
-            packed.push((
-                "action_time_mlp_in.time.weight".into(),
-                HostTensor {
-                    shape: vec![w, w],
-                    data: t,
-                    stored,
-                },
-            ));
-        }
-        self.map.extend(packed);
+        HostWeights::from_source(cfg, &src, HostScope::All)
     }
 
     pub fn get(&self, name: &str) -> &[f32] {

@@ -21,7 +21,7 @@ use crate::kernels::rope::{self, Rope, RopeTable};
 use crate::kernels::{embed, Dispatch, LevelTable};
 use crate::model::config::{PolicyConfig, TimeConditioning};
 use crate::model::weights::is_cross_layer;
-use crate::model::{norm_sites, HostWeights, TimeTables};
+use crate::model::{norm_sites, HostWeights, TimeTables, WeightSource};
 use std::collections::HashMap;
 
 /// The policy's weights on the device: matrices in their stored precision (bf16 stays bf16),
@@ -31,25 +31,26 @@ pub struct GpuWeights {
 }
 
 impl GpuWeights {
-    pub fn upload(gpu: &Gpu, host: &HostWeights) -> Result<GpuWeights> {
+    /// Uploads `cfg`'s GPU tensors from `src`, one at a time, matrices in their stored precision.
+    pub fn upload(gpu: &Gpu, cfg: &PolicyConfig, src: &dyn WeightSource) -> Result<GpuWeights> {
         let mut map = HashMap::new();
-        for (name, shape, stored) in host.entries() {
-            let data = host.get(&name);
+        crate::model::for_each_gpu_tensor(cfg, src, |name, shape, stored, data| {
             let t = if shape.len() == 2 {
                 // f16 needs SHADER_F16; without it f32 holds the same values exactly.
                 let dt = match stored {
                     DType::F16 if !gpu.caps.f16 => DType::F32,
                     d => d,
                 };
-                gpu.upload_weight(data, &shape, dt)?
+                gpu.upload_weight(&data, shape, dt)?
             } else {
-                gpu.upload(data, &shape)?
+                gpu.upload(&data, shape)?
             };
-            map.insert(name, t);
-        }
+            map.insert(name.to_string(), t);
+            Ok(())
+        })?;
         Ok(GpuWeights { map })
     }
-    /// Bytes held on the GPU, all weight tensors (packed copies included).
+    /// Bytes held on the GPU, all weight tensors.
     pub fn bytes(&self) -> u64 {
         self.map.values().map(|t| t.bytes()).sum()
     }
@@ -259,7 +260,8 @@ struct Prefill {
     len: usize,
     /// Rows of image tokens at the front of the prefix (the cameras present).
     image_rows: usize,
-    ids: Tensor,
+    /// The prompt's token-embedding rows, written per observation from the host's table.
+    prompt_rows: Tensor,
     state_rows: Option<Tensor>,
     /// Text gather (+ the state row): writes every prefix row, zeros where images go.
     embed: Vec<Dispatch>,
@@ -289,14 +291,32 @@ impl Prefill {
             list: Vec::new(),
         };
         let mut keep = Vec::new();
-        let ids = gpu.upload_u32(&vec![0; p], &[p])?;
+        // The token table stays on the host (π0.5's is 1 GB, more than one storage binding on
+        // many adapters): each observation writes its prompt's rows into `prompt_rows`, and a
+        // fixed gather places them ×√width after the image rows. Image and state rows get
+        // out-of-range ids, so the gather writes zeros there; the tower outputs and the state
+        // projection then add into those rows.
+        let image_rows = match (&cfg.vision, vision) {
+            (Some(vc), Some(_)) => vc.tokens() * cameras,
+            _ => 0,
+        };
+        let text_rows = p - image_rows - usize::from(cfg.state_token);
+        let ids: Vec<u32> = (0..p)
+            .map(|r| {
+                if r >= image_rows && r < image_rows + text_rows {
+                    (r - image_rows) as u32
+                } else {
+                    u32::MAX
+                }
+            })
+            .collect();
+        let ids = gpu.upload_u32(&ids, &[p])?;
+        let prompt_rows = gpu.zeros(&[text_rows.max(1), width])?;
         let h = gpu.zeros(&[p, width])?;
-        // Tokens ×√width; the state row's id is out of range, so the gather writes zeros there
-        // and the state projection then adds into that row alone.
         b.list.push(embed::gather(
             gpu,
             &ids,
-            w.get("vlm.embed_tokens.weight"),
+            &prompt_rows,
             (width as f32).sqrt(),
             &h,
         )?);
@@ -331,7 +351,6 @@ impl Prefill {
         // Image tokens: present camera c's rows [c·T, (c+1)·T) take its tower output, × the
         // family's scale, added onto the zeros the text gather left there.
         let mut image_gathers = Vec::new();
-        let mut image_rows = 0;
         if let (Some(vc), Some(enc)) = (&cfg.vision, vision) {
             let t = vc.tokens();
             for c in 0..cameras {
@@ -355,7 +374,6 @@ impl Prefill {
                 )?);
                 keep.push(ids);
             }
-            image_rows = t * cameras;
         }
         let positions = gpu.upload_u32(&(0..p as u32).collect::<Vec<_>>(), &[p])?;
         let table = RopeTable::new(gpu, s.rope_theta, d, p.max(1))?;
@@ -447,11 +465,11 @@ impl Prefill {
                 b.mlp(&x, w, &pre, s, Epilogue::Residual, None, &h)?;
             }
         }
-        keep.extend([h, positions, table.cos_sin.clone()]);
+        keep.extend([h, positions, table.cos_sin.clone(), ids]);
         Ok(Prefill {
             len: p,
             image_rows,
-            ids,
+            prompt_rows,
             state_rows,
             embed,
             image_gathers,
@@ -619,14 +637,16 @@ impl GpuDecoder {
         })
     }
 
-    /// Writes the observation's ids (and state), runs the vision tower per camera and the
-    /// prefill; rebuilds the dispatches first when the prefix length changed.
+    /// Writes the observation's prompt rows (gathered from the host's token table) and state,
+    /// runs the vision tower per camera and the prefill; rebuilds the dispatches first when the
+    /// prefix layout changed.
     #[allow(clippy::too_many_arguments)]
     pub fn observe(
         &mut self,
         gpu: &Gpu,
         cfg: &PolicyConfig,
         w: &GpuWeights,
+        host: &HostWeights,
         images: &[Vec<f32>],
         tokens: &[u32],
         state: &[f32],
@@ -643,17 +663,20 @@ impl GpuDecoder {
             self.prefill = Some(pf);
         }
         let pf = self.prefill.as_ref().expect("built above");
-        // Out-of-range ids: the gather writes zero rows for the images and the state token.
-        let mut ids = vec![u32::MAX; pf.image_rows];
-        ids.extend_from_slice(tokens);
+        let table = host.get("vlm.embed_tokens.weight");
+        let width = cfg.vlm.width;
+        let mut rows = Vec::with_capacity(tokens.len() * width);
+        for &t in tokens {
+            // Ids were checked against the vocabulary with the rest of the observation.
+            rows.extend_from_slice(&table[t as usize * width..(t as usize + 1) * width]);
+        }
+        gpu.queue
+            .write_buffer(&pf.prompt_rows.buffer, 0, bytemuck::cast_slice(&rows));
         if cfg.state_token {
-            ids.push(u32::MAX);
             let mut rows = vec![0.0; p * cfg.max_state_dim];
             rows[(p - 1) * cfg.max_state_dim..].copy_from_slice(state);
             gpu.write(pf.state_rows.as_ref().expect("state token"), &rows)?;
         }
-        gpu.queue
-            .write_buffer(&pf.ids.buffer, 0, bytemuck::cast_slice(&ids));
         let t0 = std::time::Instant::now();
         let embed: Vec<&Dispatch> = pf.embed.iter().collect();
         gpu.run(&embed)?;

@@ -16,7 +16,9 @@ use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noi
 use crate::model::config::{ColdStartHold, Family, PolicyConfig};
 use crate::model::reference::{self, PrefixCache};
 use crate::model::weights::Checkpoint;
-use crate::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
+use crate::model::{
+    prepare_state, HostScope, HostWeights, Observation, SuffixSpec, TimeTables, WeightSource,
+};
 use crate::plan::{DecodeKind, GpuDecoder, GpuWeights};
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -86,7 +88,7 @@ impl<'g> Policy<'g> {
     ) -> Result<Policy<'g>> {
         config.validate()?;
         let gpu = match gpu {
-            Some(g) => Some((g, GpuWeights::upload(g, &weights)?)),
+            Some(g) => Some((g, GpuWeights::upload(g, &config, &weights)?)),
             None => None,
         };
         Ok(Policy {
@@ -97,16 +99,39 @@ impl<'g> Policy<'g> {
         })
     }
 
-    /// Loads `dir` onto `gpu`: weights uploaded once, matrices in their stored precision.
+    /// Loads `dir` onto `gpu`: weights streamed from the mapped file and uploaded once, matrices
+    /// in their stored precision; the host keeps only the time conditioning and token table.
     pub fn load_on(gpu: &'g Gpu, dir: impl AsRef<Path>) -> Result<Policy<'g>> {
         let ck = Checkpoint::open(dir)?;
-        let weights = HostWeights::load(&ck)?;
-        let gw = GpuWeights::upload(gpu, &weights)?;
+        let mut p = Policy::from_source(Some(gpu), ck.config.clone(), &ck)?;
+        p.source = Some((ck.dir.clone(), ck.prompt.clone()));
+        Ok(p)
+    }
+
+    /// A policy whose weights come from `src` one tensor at a time: on `gpu` (the host keeping
+    /// only the time conditioning and token table) or, with `None`, all on the host for the CPU
+    /// twins.
+    pub fn from_source(
+        gpu: Option<&'g Gpu>,
+        config: PolicyConfig,
+        src: &dyn WeightSource,
+    ) -> Result<Policy<'g>> {
+        config.validate()?;
+        let (weights, gpu) = match gpu {
+            Some(g) => (
+                HostWeights::from_source(&config, src, HostScope::HostSide)?,
+                Some((g, GpuWeights::upload(g, &config, src)?)),
+            ),
+            None => (
+                HostWeights::from_source(&config, src, HostScope::All)?,
+                None,
+            ),
+        };
         Ok(Policy {
-            source: Some((ck.dir.clone(), ck.prompt.clone())),
-            config: ck.config,
+            config,
+            source: None,
             weights,
-            gpu: Some((gpu, gw)),
+            gpu,
         })
     }
 
@@ -243,7 +268,7 @@ impl IsolatedDecoder<'_, '_> {
             (Some(dec), Some((gpu, gw))) => {
                 dec.set_buffer(gpu, &x0)?;
                 let t0 = Instant::now();
-                dec.observe(gpu, cfg, gw, &obs.images, &obs.tokens, &state)?;
+                dec.observe(gpu, cfg, gw, &p.weights, &obs.images, &obs.tokens, &state)?;
                 self.last_prefill = t0.elapsed();
                 let levels: Vec<Vec<u32>> = (0..steps).map(|s| vec![s as u32; h]).collect();
                 let t1 = Instant::now();
@@ -387,9 +412,15 @@ impl Streamer<'_, '_> {
         let p = self.policy;
         let state = prepare_state(&p.config, obs)?;
         match (&mut self.engine, &p.gpu) {
-            (Engine::Gpu(dec), Some((gpu, gw))) => {
-                dec.observe(gpu, &p.config, gw, &obs.images, &obs.tokens, &state)?
-            }
+            (Engine::Gpu(dec), Some((gpu, gw))) => dec.observe(
+                gpu,
+                &p.config,
+                gw,
+                &p.weights,
+                &obs.images,
+                &obs.tokens,
+                &state,
+            )?,
             (Engine::Cpu { prefix, .. }, _) => {
                 *prefix = Some(reference::prefill(
                     &p.config,
