@@ -5,8 +5,8 @@
 
 use crate::error::Result;
 use crate::model::config::*;
-use crate::model::demo::{random_tensors, stack};
-use crate::model::{HostWeights, Observation};
+use crate::model::demo::{stack, RandomWeights};
+use crate::model::Observation;
 use crate::stream::{Policy, StreamOptions};
 use crate::DType;
 use std::time::{Duration, Instant};
@@ -15,7 +15,7 @@ fn identity_stats() -> NormStats {
     NormStats::identity()
 }
 
-pub const PRESETS: [&str; 3] = ["smolvla-expert", "pi05-expert", "smolvla-full"];
+pub const PRESETS: [&str; 4] = ["smolvla-expert", "pi05-expert", "smolvla-full", "pi05-full"];
 
 /// The preset's config: streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
 pub fn preset(name: &str) -> Option<PolicyConfig> {
@@ -123,9 +123,43 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
             true,
             49280,
         ),
+        // The whole π0.5: SigLIP So400m/14 at 224² + projector (256 tokens per camera), Gemma-2B
+        // (18 layers, 2048 wide, 8/1 heads of 256, MLP 16384, vocab 257152), Gemma-300M expert
+        // with adaRMS.
+        "pi05-full" => (
+            Family::Pi05,
+            stack(
+                2048,
+                18,
+                8,
+                1,
+                256,
+                16384,
+                Activation::GeluTanh,
+                NormStyle::Gemma,
+                1e-6,
+                10_000.0,
+            ),
+            stack(
+                1024,
+                18,
+                8,
+                1,
+                256,
+                4096,
+                Activation::GeluTanh,
+                NormStyle::Gemma,
+                1e-6,
+                10_000.0,
+            ),
+            Coupling::Joint,
+            TimeConditioning::AdaRms,
+            false,
+            257152,
+        ),
         _ => return None,
     };
-    let full = name == "smolvla-full";
+    let full = name.ends_with("-full");
     Some(PolicyConfig {
         family,
         vlm,
@@ -152,7 +186,10 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         state_norm: identity_stats(),
         min_period: 4e-3,
         max_period: 4.0,
-        vision: full.then(crate::model::vision::VisionConfig::smolvla),
+        vision: full.then(|| match family {
+            Family::Smolvla => crate::model::vision::VisionConfig::smolvla(),
+            Family::Pi05 => crate::model::vision::VisionConfig::pi05(),
+        }),
         cameras: if full {
             vec!["observation.images.top".into()]
         } else {
@@ -162,13 +199,14 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
     })
 }
 
-/// A preset policy with bf16 random weights.
+/// A preset policy with bf16 random weights, generated one tensor at a time (π0.5 at full size
+/// is 3.4 B parameters).
 pub fn preset_policy<'g>(gpu: Option<&'g crate::Gpu>, name: &str) -> Result<Option<Policy<'g>>> {
     let Some(cfg) = preset(name) else {
         return Ok(None);
     };
-    let w = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 1), DType::Bf16)?;
-    Policy::from_weights(gpu, cfg, w).map(Some)
+    let src = RandomWeights::new(&cfg, 1, DType::Bf16);
+    Policy::from_source(gpu, cfg, &src).map(Some)
 }
 
 /// Everything `flashvla bench` reports, from one run.
@@ -204,6 +242,9 @@ pub struct BenchReport {
     pub cameras: usize,
     /// Weights resident on the GPU.
     pub gpu_weight_mb: f64,
+    /// The most storage (weights + every plan's activations and buffers) the GPU held at once
+    /// since the device was opened: load, streaming and isolated decoders together.
+    pub peak_gpu_mb: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -314,6 +355,9 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         vlm_prefill_ms: (!vlm.is_empty()).then(|| median(vlm)),
         cameras: cfg.cameras.len(),
         gpu_weight_mb: policy.gpu_weight_bytes() as f64 / (1 << 20) as f64,
+        peak_gpu_mb: policy
+            .gpu()
+            .map_or(0.0, |g| g.memory.peak() as f64 / (1 << 20) as f64),
     })
 }
 

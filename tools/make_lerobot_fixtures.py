@@ -11,6 +11,19 @@ zero-range features, which take `eps`).
 Tokenizers are not fetched: the tokenizer step is built around a stand-in (its JSON only stores
 the tokenizer's name), and the steps exercised here never call it.
 
+`prompts`: prompt ids through each family's whole preprocessor, with a tiny local tokenizer.
+
+`smolvla`, `smolvla_bf16`, `pi05`, `pi05_bf16`: tiny random policies built by LeRobot, saved with
+`save_pretrained` and run through preprocessor -> predict_action_chunk(noise) -> postprocessor,
+with the prefix K/V of every layer and the first velocity captured (see `_run_isolated`).
+
+`pi05_flashvla`, `pi05_flashvla_bf16`, `smolvla_flashvla`: FlashVLA's streaming fine-tunes of
+those policies and a PyTorch reference of its streaming tick built from LeRobot's modules (see
+`_stream`), run for N + 1 ticks with fixed noise.
+
+Run one job or several: `python tools/make_lerobot_fixtures.py pi05 pi05_flashvla`; all by
+default. Outputs land in tests/fixtures/lerobot/.
+
 Needs Python >= 3.12: `pip install "lerobot[smolvla,pi]==0.6.1" "torch<2.12"`.
 """
 

@@ -437,7 +437,10 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             );
         }
         if r.gpu_weight_mb > 0.0 {
-            println!("  weights on the GPU: {:.1} MiB", r.gpu_weight_mb);
+            println!(
+                "  weights on the GPU: {:.1} MiB; peak GPU storage (weights + both decoders): {:.1} MiB",
+                r.gpu_weight_mb, r.peak_gpu_mb
+            );
         }
         println!(
             "  host encode+submit per tick: {:.1} us for {} dispatches ({:.2} us per dispatch), {} submit per tick",

@@ -64,6 +64,8 @@ pub struct Gpu {
     pub(crate) layouts: Mutex<HashMap<String, Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
     /// A small zeroed storage buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
+    /// Storage-tensor bytes held now and at most (see `Gpu::memory`).
+    pub memory: Arc<tensor::MemoryStats>,
 }
 
 fn parse_backend(name: &str) -> Result<wgpu::Backends> {
@@ -273,6 +275,7 @@ impl Gpu {
             info,
             caps,
             pipelines: Mutex::new(HashMap::new()),
+            memory: Arc::default(),
             layouts: Mutex::new(HashMap::new()),
             dummy,
         })

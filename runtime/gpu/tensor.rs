@@ -46,11 +46,67 @@ impl DType {
 /// (`row_stride ≥ shape.last()`), which weights use so that vec4 loads never straddle rows.
 #[derive(Clone, Debug)]
 pub struct Tensor {
-    pub buffer: Arc<wgpu::Buffer>,
+    pub buffer: Arc<TrackedBuffer>,
     pub shape: Vec<usize>,
     pub dtype: DType,
     /// Elements between the starts of consecutive rows (of the last dimension).
     pub row_stride: usize,
+}
+
+/// A storage buffer counted in its device's [`MemoryStats`] while it lives.
+#[derive(Debug)]
+pub struct TrackedBuffer {
+    buffer: wgpu::Buffer,
+    bytes: u64,
+    stats: Arc<MemoryStats>,
+}
+
+impl std::ops::Deref for TrackedBuffer {
+    type Target = wgpu::Buffer;
+    fn deref(&self) -> &wgpu::Buffer {
+        &self.buffer
+    }
+}
+
+impl PartialEq for TrackedBuffer {
+    fn eq(&self, other: &Self) -> bool {
+        self.buffer == other.buffer
+    }
+}
+
+impl Drop for TrackedBuffer {
+    fn drop(&mut self) {
+        self.stats
+            .live
+            .fetch_sub(self.bytes, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+/// Bytes of storage tensors (weights and activations) a device holds now, and the most it has
+/// held at once. Uniforms and readback staging buffers (a few KiB) are not counted.
+#[derive(Debug, Default)]
+pub struct MemoryStats {
+    live: std::sync::atomic::AtomicU64,
+    peak: std::sync::atomic::AtomicU64,
+}
+
+impl MemoryStats {
+    pub fn live(&self) -> u64 {
+        self.live.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    pub fn peak(&self) -> u64 {
+        self.peak.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    /// Starts a new peak measurement from what is live now.
+    pub fn reset_peak(&self) {
+        self.peak
+            .store(self.live(), std::sync::atomic::Ordering::Relaxed);
+    }
+    fn add(&self, bytes: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let now = self.live.fetch_add(bytes, Relaxed) + bytes;
+        self.peak.fetch_max(now, Relaxed);
+    }
 }
 
 fn round_up(x: usize, m: usize) -> usize {
@@ -93,7 +149,7 @@ fn storage_bytes(mut bytes: Vec<u8>) -> Vec<u8> {
 }
 
 impl Gpu {
-    fn make_buffer(&self, label: &str, bytes: Vec<u8>) -> Result<Arc<wgpu::Buffer>> {
+    fn make_buffer(&self, label: &str, bytes: Vec<u8>) -> Result<Arc<TrackedBuffer>> {
         let bytes = storage_bytes(bytes);
         if bytes.len() as u64 > self.device.limits().max_buffer_size {
             return Err(Error::Gpu {
@@ -113,7 +169,13 @@ impl Gpu {
                     usage: usage(),
                 })
         })?;
-        Ok(Arc::new(buf))
+        let n = bytes.len() as u64;
+        self.memory.add(n);
+        Ok(Arc::new(TrackedBuffer {
+            buffer: buf,
+            bytes: n,
+            stats: self.memory.clone(),
+        }))
     }
 
     /// An f32 activation tensor holding `data` (row-major, no padding).

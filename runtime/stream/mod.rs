@@ -135,6 +135,11 @@ impl<'g> Policy<'g> {
         })
     }
 
+    /// The device the policy runs on (None: the CPU twins).
+    pub fn gpu(&self) -> Option<&'g Gpu> {
+        self.gpu.as_ref().map(|(g, _)| *g)
+    }
+
     /// Bytes of weights on the GPU (0 on the CPU backend).
     pub fn gpu_weight_bytes(&self) -> u64 {
         self.gpu.as_ref().map_or(0, |(_, w)| w.bytes())
