@@ -780,3 +780,74 @@ fn pi05_flashvla_key_generations_load_as_one_policy() {
         let _ = std::fs::remove_dir_all(dir);
     }
 }
+
+/// openpi's PyTorch conversion of the same π0.5: LeRobot's names without `model.`, openpi's
+/// small config.json, `assets/<robot>/norm_stats.json` holding the same statistics. flashvla.json
+/// supplies the tiny architecture and the fixture's cameras and step count; the chunk equals
+/// LeRobot's.
+#[test]
+fn pi05_openpi_conversion_loads_as_is() {
+    let d = fixture("pi05_tiny");
+    let tmp = relayout(
+        &d,
+        "openpi",
+        |n| vec![n.strip_prefix("model.").unwrap_or(n).to_string()],
+        vec![],
+    );
+    for f in std::fs::read_dir(&tmp).unwrap() {
+        let p = f.unwrap().path();
+        let n = p.file_name().unwrap().to_string_lossy().to_string();
+        if n.starts_with("policy_") || n == "config.json" || n == "flashvla.json" {
+            std::fs::remove_file(p).unwrap();
+        }
+    }
+    std::fs::write(
+        tmp.join("config.json"),
+        r#"{"action_dim": 8, "action_horizon": 6, "paligemma_variant": "gemma_2b",
+            "action_expert_variant": "gemma_300m", "precision": "float32"}"#,
+    )
+    .unwrap();
+    let stats = load(d.join("policy_postprocessor_step_0_unnormalizer_processor.safetensors"));
+    let list = |k: &str| format!("{:?}", stats.get(k).1);
+    let ns = format!(
+        r#"{{"norm_stats": {{"state": {{"q01": {}, "q99": {}, "mean": {}, "std": {}}},
+                             "actions": {{"q01": {}, "q99": {}, "mean": {}, "std": {}}}}}}}"#,
+        list("observation.state.q01"),
+        list("observation.state.q99"),
+        list("observation.state.mean"),
+        list("observation.state.std"),
+        list("action.q01"),
+        list("action.q99"),
+        list("action.mean"),
+        list("action.std"),
+    );
+    std::fs::create_dir_all(tmp.join("assets/tiny")).unwrap();
+    std::fs::write(tmp.join("assets/tiny/norm_stats.json"), ns).unwrap();
+    let arch = std::fs::read_to_string(d.join("flashvla.json")).unwrap();
+    let arch: serde_json::Value = serde_json::from_str(&arch).unwrap();
+    let fj = serde_json::json!({
+        "architecture": arch["architecture"],
+        "openpi": {"cameras": ["observation.images.top", "observation.images.side"],
+                   "empty_cameras": 1, "num_steps": 3},
+    });
+    std::fs::write(tmp.join("flashvla.json"), fj.to_string()).unwrap();
+    let ck = Checkpoint::open(&tmp).unwrap();
+    assert_eq!(ck.config.family, Family::Pi05);
+    assert_eq!((ck.config.action_dim, ck.config.state_dim), (4, 5));
+    let out = load(d.join("outputs.safetensors"));
+    let mut a = predict_args(d.join("inputs.safetensors"), "openpi");
+    a.checkpoint = tmp.clone();
+    let r = flashvla::predict::predict(None, &a).unwrap();
+    let e = max_err(&r.action, &out.get("action").1);
+    assert!(e <= 1e-4, "openpi layout: max abs err {e} against LeRobot");
+    // Two statistics files and none named: the error lists them.
+    std::fs::create_dir_all(tmp.join("assets/other")).unwrap();
+    std::fs::copy(
+        tmp.join("assets/tiny/norm_stats.json"),
+        tmp.join("assets/other/norm_stats.json"),
+    )
+    .unwrap();
+    let e = Checkpoint::open(&tmp).err().unwrap().to_string();
+    assert!(e.contains("several statistics files"), "{e}");
+    let _ = std::fs::remove_dir_all(tmp);
+}

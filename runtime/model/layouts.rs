@@ -471,6 +471,12 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
 /// overrides any of them (`vlm`/`expert` in openpi's gemma names, `vision` in SiglipVisionConfig
 /// names). π0.5 has no state token: the state reaches the model through the prompt.
 pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    pi05_config(dir, v, robot_side(dir, v)?)
+}
+
+/// The π0.5 translation shared by LeRobot configs and openpi conversions: `v` in LeRobot's
+/// names, the robot side already read.
+fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig, PromptInfo)> {
     let cfg_path = dir.join("config.json");
     let arch_path = dir.join("flashvla.json");
     let arch = architecture(dir)?;
@@ -552,7 +558,6 @@ pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)>
             "state_cond = true (the state added to the time condition) is not supported",
         ));
     }
-    let robot = robot_side(dir, v)?;
     let chunk = get_usize(v, "chunk_size", &cfg_path)?;
     let streaming = flashvla_stream(v, &cfg_path)?;
     let config = PolicyConfig {
@@ -593,6 +598,126 @@ pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)>
         tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(200) as usize,
         vlm_dir: tokenizer_name(dir).map(PathBuf::from),
     };
+    Ok((config, prompt))
+}
+
+/// openpi's PyTorch conversion (`examples/convert_jax_model_to_pytorch.py`): a small
+/// `config.json` (`action_dim` — the padded model dim —, `action_horizon`, `paligemma_variant`,
+/// `action_expert_variant`, `precision`), `model.safetensors` in LeRobot's names without the
+/// `model.` prefix, and `assets/<robot>/norm_stats.json`. openpi's conventions fill the rest:
+/// quantile normalisation, the real dims from the statistics, the state binned into the prompt
+/// (`discrete_state_input`), 10 steps, prompts up to 200 tokens, cameras `base_0_rgb`,
+/// `left_wrist_0_rgb`, `right_wrist_0_rgb` of which any two may be absent. `flashvla.json` may
+/// set `"openpi": {"norm_stats", "cameras", "empty_cameras", "num_steps"}` (and
+/// `"architecture"`, as for every layout).
+pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    let cfg_path = dir.join("config.json");
+    let fj = dir.join("flashvla.json");
+    let over: Value = if fj.is_file() {
+        let v: Value = serde_json::from_str(&std::fs::read_to_string(&fj)?)
+            .map_err(|e| bad(&fj, format!("not JSON: {e}")))?;
+        v.get("openpi").cloned().unwrap_or(Value::Null)
+    } else {
+        Value::Null
+    };
+    if let Some(o) = over.as_object() {
+        for k in o.keys() {
+            if !["norm_stats", "cameras", "empty_cameras", "num_steps"].contains(&k.as_str()) {
+                return Err(bad(&fj, format!("flashvla.json openpi: unknown key {k:?}")));
+            }
+        }
+    }
+    if v["pi05"].as_bool() == Some(false) {
+        return Err(bad(
+            &cfg_path,
+            "this is an openpi π0 checkpoint; only π0.5 is supported",
+        ));
+    }
+    if v["discrete_state_input"].as_bool() == Some(false) {
+        return Err(bad(
+            &cfg_path,
+            "discrete_state_input = false (a prompt without the state) is not supported",
+        ));
+    }
+    // The statistics: the one assets/*/norm_stats.json, or the one flashvla.json names.
+    let stats = match over["norm_stats"].as_str() {
+        Some(p) => dir.join(p),
+        None => {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(dir.join("assets"))
+                .map(|rd| {
+                    rd.flatten()
+                        .map(|e| e.path().join("norm_stats.json"))
+                        .filter(|p| p.is_file())
+                        .collect()
+                })
+                .unwrap_or_default();
+            if dir.join("norm_stats.json").is_file() {
+                found.push(dir.join("norm_stats.json"));
+            }
+            match found.len() {
+                1 => found.pop().expect("one"),
+                0 => {
+                    return Err(bad(
+                        dir,
+                        "no assets/<robot>/norm_stats.json: openpi checkpoints carry their statistics there",
+                    ))
+                }
+                _ => {
+                    return Err(bad(
+                        dir,
+                        format!(
+                            "several statistics files ({}); name one in flashvla.json: {{\"openpi\": {{\"norm_stats\": \"assets/<robot>/norm_stats.json\"}}}}",
+                            found
+                                .iter()
+                                .map(|p| p.display().to_string())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ))
+                }
+            }
+        }
+    };
+    let norm = processor::load_openpi(&stats, NormMode::Quantiles)?;
+    let cameras: Vec<String> = match over["cameras"].as_array() {
+        Some(a) => a
+            .iter()
+            .map(|c| c.as_str().map(str::to_string))
+            .collect::<Option<_>>()
+            .ok_or_else(|| bad(&fj, "openpi.cameras must be a list of names"))?,
+        None => ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"]
+            .iter()
+            .map(|c| format!("observation.images.{c}"))
+            .collect(),
+    };
+    let empty = over["empty_cameras"]
+        .as_u64()
+        .map_or(cameras.len().saturating_sub(1), |n| n as usize);
+    let robot = RobotSide {
+        action_dim: norm.action.q01.len(),
+        state_dim: norm.state.q01.len(),
+        cameras,
+        empty_cameras: empty,
+        state_norm: norm.state,
+        action_norm: norm.action,
+    };
+    let pad = get_usize(v, "action_dim", &cfg_path)?;
+    // openpi's images are 224²; a shrunken tower in flashvla.json sets its own size.
+    let side = architecture(dir)?
+        .and_then(|a| a["vision"]["image_size"].as_u64())
+        .unwrap_or(224);
+    let lerobot_like = serde_json::json!({
+        "type": "pi05",
+        "paligemma_variant": v["paligemma_variant"].as_str().unwrap_or("gemma_2b"),
+        "action_expert_variant": v["action_expert_variant"].as_str().unwrap_or("gemma_300m"),
+        "chunk_size": get_usize(v, "action_horizon", &cfg_path)?,
+        "max_action_dim": pad,
+        "max_state_dim": pad,
+        "num_inference_steps": over["num_steps"].as_u64().unwrap_or(10),
+        "tokenizer_max_length": v["max_token_len"].as_u64().unwrap_or(200),
+        "image_resolution": [side, side],
+    });
+    let (config, prompt) = pi05_config(dir, &lerobot_like, robot)?;
     Ok((config, prompt))
 }
 

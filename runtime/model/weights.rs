@@ -166,6 +166,11 @@ impl Checkpoint {
                     format!("policy type {other:?} is not supported (smolvla, pi05, smolvla-flashvla, pi05-flashvla, or flashvla's canonical config)"),
                 ))
             }
+            // openpi's PyTorch conversions carry a small config of their own.
+            None if raw.get("action_horizon").is_some() && raw.get("family").is_none() => {
+                let (c, p) = layouts::openpi_pi05(&dir, &raw)?;
+                (c, Some(p), Layout::LerobotPi05)
+            }
             None => (PolicyConfig::from_json(&text)?, None, Layout::Canonical),
         };
         let st_path = dir.join("model.safetensors");
