@@ -17,6 +17,22 @@ fn identity_stats() -> NormStats {
 
 pub const PRESETS: [&str; 4] = ["smolvla-expert", "pi05-expert", "smolvla-full", "pi05-full"];
 
+/// An 18-layer Gemma stack with one KV head of 256 (π0.5's VLM and expert shapes).
+fn gemma(width: usize, heads: usize, mlp: usize) -> StackConfig {
+    stack(
+        width,
+        18,
+        heads,
+        1,
+        256,
+        mlp,
+        Activation::GeluTanh,
+        NormStyle::Gemma,
+        1e-6,
+        10_000.0,
+    )
+}
+
 /// The preset's config: streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
 pub fn preset(name: &str) -> Option<PolicyConfig> {
     let (family, vlm, expert, coupling, tc, state_token, vocab) = match name {
@@ -58,30 +74,8 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         // π0.5: expert 1024 wide, 18 layers, 8/1 heads of 256, MLP 4096, adaRMS.
         "pi05-expert" => (
             Family::Pi05,
-            stack(
-                256,
-                18,
-                1,
-                1,
-                256,
-                512,
-                Activation::GeluTanh,
-                NormStyle::Gemma,
-                1e-6,
-                10_000.0,
-            ),
-            stack(
-                1024,
-                18,
-                8,
-                1,
-                256,
-                4096,
-                Activation::GeluTanh,
-                NormStyle::Gemma,
-                1e-6,
-                10_000.0,
-            ),
+            gemma(256, 1, 512),
+            gemma(1024, 8, 4096),
             Coupling::Joint,
             TimeConditioning::AdaRms,
             false,
@@ -128,30 +122,8 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         // with adaRMS.
         "pi05-full" => (
             Family::Pi05,
-            stack(
-                2048,
-                18,
-                8,
-                1,
-                256,
-                16384,
-                Activation::GeluTanh,
-                NormStyle::Gemma,
-                1e-6,
-                10_000.0,
-            ),
-            stack(
-                1024,
-                18,
-                8,
-                1,
-                256,
-                4096,
-                Activation::GeluTanh,
-                NormStyle::Gemma,
-                1e-6,
-                10_000.0,
-            ),
+            gemma(2048, 8, 16384),
+            gemma(1024, 8, 4096),
             Coupling::Joint,
             TimeConditioning::AdaRms,
             false,

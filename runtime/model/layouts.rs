@@ -282,49 +282,30 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         }
     }
     let robot = robot_side(dir, v)?;
-    let chunk = get_usize(v, "chunk_size", &cfg_path)?;
-    let streaming = flashvla_stream(v, &cfg_path)?;
     // FlashVLA's SmolVLA adds a time MLP and FiLM in every expert norm.
     let time_conditioning = if v["use_adarms_time_cond"].as_bool() == Some(true) {
         TimeConditioning::ConcatFilm
     } else {
         TimeConditioning::Concat
     };
-    let config = PolicyConfig {
-        family: Family::Smolvla,
-        vlm: stack(width, get_usize(tc, "intermediate_size", &cfg_path)?),
-        vocab_size: get_usize(tc, "vocab_size", &cfg_path)?,
-        expert: stack(ex_width, smolvla_expert_mlp(ex_width)),
-        coupling: Coupling::Cross {
-            self_attn_every_n: every,
+    let config = assemble(
+        v,
+        &cfg_path,
+        robot,
+        FamilyParts {
+            family: Family::Smolvla,
+            vlm: stack(width, get_usize(tc, "intermediate_size", &cfg_path)?),
+            vocab_size: get_usize(tc, "vocab_size", &cfg_path)?,
+            expert: stack(ex_width, smolvla_expert_mlp(ex_width)),
+            coupling: Coupling::Cross {
+                self_attn_every_n: every,
+            },
+            time_conditioning,
+            state_token: true,
+            vision,
+            steps_key: "num_steps",
         },
-        time_conditioning,
-        action_dim: robot.action_dim,
-        state_dim: robot.state_dim,
-        max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
-        max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
-        state_token: true,
-        streaming: streaming.is_some(),
-        stream: streaming
-            .as_ref()
-            .map(|s| s.0.clone())
-            .unwrap_or(StreamConfig {
-                chunk_size: chunk,
-                num_slots: 2,
-            }),
-        isolated: IsolatedConfig {
-            chunk_size: chunk,
-            num_steps: get_usize(v, "num_steps", &cfg_path)?,
-        },
-        cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
-        action_norm: robot.action_norm,
-        state_norm: robot.state_norm,
-        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
-        max_period: v["max_period"].as_f64().unwrap_or(4.0),
-        vision: Some(vision),
-        cameras: robot.cameras,
-        empty_cameras: robot.empty_cameras,
-    };
+    )?;
     let mut config = config;
     if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
         let mut e = serde_json::json!({});
@@ -405,6 +386,60 @@ struct RobotSide {
     empty_cameras: usize,
     state_norm: NormStats,
     action_norm: NormStats,
+}
+
+/// What differs between the families' translations; [`assemble`] adds the shared rest.
+struct FamilyParts {
+    family: Family,
+    vlm: StackConfig,
+    vocab_size: usize,
+    expert: StackConfig,
+    coupling: Coupling,
+    time_conditioning: TimeConditioning,
+    state_token: bool,
+    vision: VisionConfig,
+    /// The config key of the isolated decoder's step count.
+    steps_key: &'static str,
+}
+
+/// The canonical config from a family's parts and the LeRobot fields every family shares:
+/// padded dims, chunk size and steps, FlashVLA's stream settings, time-embedding periods.
+fn assemble(v: &Value, cfg_path: &Path, robot: RobotSide, f: FamilyParts) -> Result<PolicyConfig> {
+    let chunk = get_usize(v, "chunk_size", cfg_path)?;
+    let streaming = flashvla_stream(v, cfg_path)?;
+    Ok(PolicyConfig {
+        family: f.family,
+        vlm: f.vlm,
+        vocab_size: f.vocab_size,
+        expert: f.expert,
+        coupling: f.coupling,
+        time_conditioning: f.time_conditioning,
+        action_dim: robot.action_dim,
+        state_dim: robot.state_dim,
+        max_action_dim: get_usize(v, "max_action_dim", cfg_path)?,
+        max_state_dim: get_usize(v, "max_state_dim", cfg_path)?,
+        state_token: f.state_token,
+        streaming: streaming.is_some(),
+        stream: streaming
+            .as_ref()
+            .map(|s| s.0.clone())
+            .unwrap_or(StreamConfig {
+                chunk_size: chunk,
+                num_slots: 2,
+            }),
+        isolated: IsolatedConfig {
+            chunk_size: chunk,
+            num_steps: get_usize(v, f.steps_key, cfg_path)?,
+        },
+        cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
+        action_norm: robot.action_norm,
+        state_norm: robot.state_norm,
+        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
+        max_period: v["max_period"].as_f64().unwrap_or(4.0),
+        vision: Some(f.vision),
+        cameras: robot.cameras,
+        empty_cameras: robot.empty_cameras,
+    })
 }
 
 fn is_placeholder_camera(name: &str) -> bool {
@@ -558,41 +593,22 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
             "state_cond = true (the state added to the time condition) is not supported",
         ));
     }
-    let chunk = get_usize(v, "chunk_size", &cfg_path)?;
-    let streaming = flashvla_stream(v, &cfg_path)?;
-    let config = PolicyConfig {
-        family: Family::Pi05,
-        vocab_size: get_usize(&vlm, "vocab_size", &arch_path)?,
-        vlm: vlm_stack,
-        expert: ex_stack,
-        coupling: Coupling::Joint,
-        time_conditioning: TimeConditioning::AdaRms,
-        action_dim: robot.action_dim,
-        state_dim: robot.state_dim,
-        max_action_dim: get_usize(v, "max_action_dim", &cfg_path)?,
-        max_state_dim: get_usize(v, "max_state_dim", &cfg_path)?,
-        state_token: false,
-        streaming: streaming.is_some(),
-        stream: streaming
-            .as_ref()
-            .map(|s| s.0.clone())
-            .unwrap_or(StreamConfig {
-                chunk_size: chunk,
-                num_slots: 2,
-            }),
-        isolated: IsolatedConfig {
-            chunk_size: chunk,
-            num_steps: get_usize(v, "num_inference_steps", &cfg_path)?,
+    let config = assemble(
+        v,
+        &cfg_path,
+        robot,
+        FamilyParts {
+            family: Family::Pi05,
+            vocab_size: get_usize(&vlm, "vocab_size", &arch_path)?,
+            vlm: vlm_stack,
+            expert: ex_stack,
+            coupling: Coupling::Joint,
+            time_conditioning: TimeConditioning::AdaRms,
+            state_token: false,
+            vision,
+            steps_key: "num_inference_steps",
         },
-        cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
-        action_norm: robot.action_norm,
-        state_norm: robot.state_norm,
-        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
-        max_period: v["max_period"].as_f64().unwrap_or(4.0),
-        vision: Some(vision),
-        cameras: robot.cameras,
-        empty_cameras: robot.empty_cameras,
-    };
+    )?;
     config.validate()?;
     let prompt = PromptInfo {
         tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(200) as usize,

@@ -251,33 +251,27 @@ impl HostWeights {
     ) -> Result<HostWeights> {
         let keep = |name: &str| scope == HostScope::All || host_only(name);
         let mut map = HashMap::new();
-        for (name, shape) in weights::schema(cfg) {
-            if keep(&name) {
-                let data = src.values(&name)?;
-                let stored = src.stored(&name)?;
-                map.insert(
-                    name,
-                    HostTensor {
-                        shape,
-                        data,
-                        stored,
-                    },
-                );
+        let tensors: Vec<(String, Vec<usize>, Option<Pack>)> = weights::schema(cfg)
+            .into_iter()
+            .map(|(n, s)| (n, s, None))
+            .chain(packs(cfg).into_iter().map(|(n, s, p)| (n, s, Some(p))))
+            .collect();
+        for (name, shape, pack) in tensors {
+            if !keep(&name) {
+                continue;
             }
-        }
-        for (name, shape, pack) in packs(cfg) {
-            if keep(&name) {
-                let stored = src.stored(pack.parts()[0])?;
-                let data = pack_values(src, &shape, &pack)?;
-                map.insert(
-                    name,
-                    HostTensor {
-                        shape,
-                        data,
-                        stored,
-                    },
-                );
-            }
+            let (data, stored) = match &pack {
+                None => (src.values(&name)?, src.stored(&name)?),
+                Some(p) => (pack_values(src, &shape, p)?, src.stored(p.parts()[0])?),
+            };
+            map.insert(
+                name,
+                HostTensor {
+                    shape,
+                    data,
+                    stored,
+                },
+            );
         }
         Ok(HostWeights { map })
     }
