@@ -851,3 +851,37 @@ fn pi05_openpi_conversion_loads_as_is() {
     assert!(e.contains("several statistics files"), "{e}");
     let _ = std::fs::remove_dir_all(tmp);
 }
+
+/// The CLI runs a camera policy end to end: `flashvla run` feeds synthetic images, and
+/// `flashvla serve` warms up on one before it listens (a LeRobot checkpoint, not the demo).
+#[test]
+fn cli_runs_and_serves_a_camera_policy() {
+    let d = fixture("pi05_flashvla_tiny");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_flashvla"))
+        .args(["run", "--ticks", "4", "--backend", "cpu", "--model"])
+        .arg(&d)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("tick    3 steady"), "{text}");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_flashvla"))
+        .args(["serve", "--backend", "cpu", "--port", "0", "--checkpoint"])
+        .arg(fixture("pi05_tiny"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    use std::io::BufRead;
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(line.starts_with("listening on ws://"), "{line}");
+}

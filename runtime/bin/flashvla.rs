@@ -227,16 +227,59 @@ fn demo_dir() -> PathBuf {
     }
 }
 
-/// The synthetic observation stream: a fixed prompt and a slowly moving state.
-fn synthetic_observation(vocab_size: usize, state_dim: usize, tick: usize) -> Observation {
+/// What a synthetic observation must look like for a policy.
+#[derive(Clone, Copy)]
+struct ObsShape {
+    vocab_size: usize,
+    state_dim: usize,
+    /// Cameras and the side of their model-ready images (0 cameras: no vision tower).
+    cameras: usize,
+    image_size: usize,
+}
+
+impl ObsShape {
+    fn of_config(c: &flashvla::model::config::PolicyConfig) -> ObsShape {
+        ObsShape {
+            vocab_size: c.vocab_size,
+            state_dim: c.state_dim,
+            cameras: c.cameras.len(),
+            image_size: c.vision.as_ref().map_or(0, |v| v.image_size),
+        }
+    }
+
+    fn of_info(i: &flashvla::control::worker::PolicyInfo) -> ObsShape {
+        ObsShape {
+            vocab_size: i.vocab_size,
+            state_dim: i.state_dim,
+            cameras: if i.image.is_some() {
+                i.cameras.len()
+            } else {
+                0
+            },
+            image_size: i.image.map_or(0, |(s, _)| s),
+        }
+    }
+}
+
+/// The synthetic observation stream: a fixed prompt, a slowly moving state and, for policies
+/// with cameras, slowly drifting model-ready images.
+fn synthetic_observation(shape: ObsShape, tick: usize) -> Observation {
     let tokens = (0..12u32)
-        .map(|i| (7 * i + 3) % vocab_size as u32)
+        .map(|i| (7 * i + 3) % shape.vocab_size as u32)
         .collect();
-    let state = (0..state_dim)
+    let state = (0..shape.state_dim)
         .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
         .collect();
+    let n = 3 * shape.image_size * shape.image_size;
+    let images = (0..shape.cameras)
+        .map(|c| {
+            (0..n)
+                .map(|i| ((i as f32 * 0.013) + c as f32 + 0.05 * tick as f32).sin() * 0.8)
+                .collect()
+        })
+        .collect();
     Observation {
-        images: Vec::new(),
+        images,
         tokens,
         state,
     }
@@ -293,7 +336,7 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
     let mut isolated = policy.isolated_decoder()?;
     let started = Instant::now();
     for tick in 0..a.ticks {
-        let obs = synthetic_observation(cfg.vocab_size, cfg.state_dim, tick);
+        let obs = synthetic_observation(ObsShape::of_config(&cfg), tick);
         let t = Instant::now();
         let (phase, actions) = if a.mode == ModeArg::Streaming {
             streamer.observe(&obs)?;
@@ -520,7 +563,8 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
         );
     }
     // Warm the pipelines outside the timed episode (first dispatches compile shaders), then reset.
-    let obs_at = |step| synthetic_observation(info.vocab_size, info.state_dim, step);
+    let shape = ObsShape::of_info(&info);
+    let obs_at = |step| synthetic_observation(shape, step);
     ctl.act(&obs_at(0))?;
     ctl.reset()?;
     let copts = ctl.options().clone();
@@ -632,19 +676,10 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     {
         let info = worker.info();
         let warm = worker.session(a.seed);
-        warm.infer(flashvla::control::worker::InferRequest {
-            obs: Observation {
-                images: Vec::new(),
-                tokens: flashvla::serve::keys::encode_prompt(
-                    info,
-                    "warm up",
-                    &vec![0.0; info.state_dim],
-                )?,
-                state: vec![0.0; info.state_dim],
-            },
-            noise: None,
-        })
-        .wait()?;
+        let mut obs = synthetic_observation(ObsShape::of_info(info), 0);
+        obs.tokens = flashvla::serve::keys::encode_prompt(info, "warm up", &obs.state)?;
+        warm.infer(flashvla::control::worker::InferRequest { obs, noise: None })
+            .wait()?;
     }
     let opts = ServeOptions {
         keys: KeyChoice::parse(&a.keys)?,
