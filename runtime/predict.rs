@@ -3,7 +3,9 @@
 //! IN (safetensors, batch 1): `observation.images.<camera>` (f32 `[3, H, W]` in [0, 1] or u8
 //! `[H, W, 3]`), `observation.state` (f32, raw), either `observation.language.tokens` (i64 `[L]`)
 //! with `observation.language.attention_mask` (`[L]`) or the task string in the metadata key
-//! `task`, and optionally `noise` (f32 `[chunk, max_action_dim]`).
+//! `task`, and optionally `noise` (f32 `[chunk, max_action_dim]`: the chunk's noise when isolated,
+//! slot 0's at the reset when streaming) and, streaming, `noise.fresh` (f32 `[ticks, C,
+//! max_action_dim]`: each tick's fresh slot), so a reference stream is reproduced exactly.
 //! OUT: `action` (f32 `[chunk, action_dim]`, un-normalised) and `action.normalized`.
 
 use crate::error::{Error, Result};
@@ -259,9 +261,30 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
             if let Some(z) = &noise {
                 s.reset_with_noise(Some(z))?;
             }
+            let fresh = inputs
+                .get("noise.fresh")
+                .map(|t| t.f32s("noise.fresh", p))
+                .transpose()?;
+            let slot = cfg.stream.chunk_size * amax;
+            if let Some(f) = &fresh {
+                if f.len() < ticks * slot {
+                    return Err(bad_input(
+                        p,
+                        format!(
+                            "`noise.fresh` holds {} values; {ticks} ticks of [{}, {amax}] need {}",
+                            f.len(),
+                            cfg.stream.chunk_size,
+                            ticks * slot
+                        ),
+                    ));
+                }
+            }
             let rows = cfg.stream.chunk_size;
             let mut out = vec![0.0; rows * dim];
-            for _ in 0..ticks {
+            for k in 0..ticks {
+                if let Some(f) = &fresh {
+                    s.set_next_noise(&f[k * slot..(k + 1) * slot])?;
+                }
                 s.observe(&obs)?;
                 s.step_into(&mut out)?;
             }

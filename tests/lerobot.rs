@@ -885,3 +885,39 @@ fn cli_runs_and_serves_a_camera_policy() {
     let _ = child.wait();
     assert!(line.starts_with("listening on ws://"), "{line}");
 }
+
+/// `flashvla predict --mode streaming` reproduces the reference stream when IN carries slot 0's
+/// noise and each tick's fresh noise (`noise.fresh`): the last tick's chunk is the reference's.
+#[test]
+fn predict_streams_the_reference_with_its_noise() {
+    let d = fixture("pi05_flashvla_tiny");
+    let out = load(d.join("outputs.safetensors"));
+    let (fshape, fresh) = out.get("noise.fresh").clone();
+    let ticks = fshape[0];
+    let bytes: Vec<u8> = fresh.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let path = edited_inputs_of(&d, "fresh", |ts, _| {
+        ts.push((
+            "noise.fresh".into(),
+            safetensors::Dtype::F32,
+            fshape.clone(),
+            bytes.clone(),
+        ))
+    });
+    let mut a = predict_args(path, "fresh");
+    a.checkpoint = d.clone();
+    a.ticks = Some(ticks);
+    let r = flashvla::predict::predict(Some(common::gpu()), &a).unwrap();
+    assert_eq!(r.mode, flashvla::predict::PredictMode::Streaming);
+    let e = max_err(&r.action, &out.get(&format!("tick.{}.action", ticks - 1)).1);
+    assert!(
+        e <= 1e-4,
+        "streamed chunk: max abs err {e} against the reference"
+    );
+    // Too little fresh noise for the ticks asked: named.
+    a.ticks = Some(ticks + 2);
+    let e = flashvla::predict::predict(None, &a)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("`noise.fresh` holds"), "{e}");
+}
