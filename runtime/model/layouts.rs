@@ -288,7 +288,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     } else {
         TimeConditioning::Concat
     };
-    let config = assemble(
+    let mut config = assemble(
         v,
         &cfg_path,
         robot,
@@ -306,7 +306,6 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             steps_key: "num_steps",
         },
     )?;
-    let mut config = config;
     if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
         let mut e = serde_json::json!({});
         merge_into(&mut e, o, &GEMMA_TO_HF, &arch_path, "expert")?;
