@@ -290,12 +290,7 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     Ok(BenchReport {
         backend: policy.backend().into(),
         adapter: adapter.into(),
-        prefix_tokens: obs.tokens.len()
-            + usize::from(cfg.state_token)
-            + cfg
-                .vision
-                .as_ref()
-                .map_or(0, |v| v.tokens() * cfg.cameras.len()),
+        prefix_tokens: crate::model::PrefixLayout::new(cfg, obs.images.len(), obs.tokens.len()).len,
         stream_tokens: cfg.stream.num_slots * cfg.stream.chunk_size,
         isolated_tokens: cfg.isolated.chunk_size,
         isolated_steps: cfg.isolated.num_steps,

@@ -238,15 +238,7 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
             let norm: Vec<f32> = (0..rows)
                 .flat_map(|r| x[r * amax..r * amax + dim].to_vec())
                 .collect();
-            let raw = norm
-                .chunks(dim)
-                .flat_map(|r| {
-                    r.iter()
-                        .enumerate()
-                        .map(|(i, &z)| cfg.action_norm.unnormalize(i, z))
-                        .collect::<Vec<_>>()
-                })
-                .collect();
+            let raw = per_feature(&norm, dim, |i, z| cfg.action_norm.unnormalize(i, z));
             (rows, raw, norm)
         }
         PredictMode::Streaming => {
@@ -288,15 +280,7 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                 s.observe(&obs)?;
                 s.step_into(&mut out)?;
             }
-            let norm = out
-                .chunks(dim)
-                .flat_map(|r| {
-                    r.iter()
-                        .enumerate()
-                        .map(|(i, &x)| cfg.action_norm.normalize(i, x))
-                        .collect::<Vec<_>>()
-                })
-                .collect();
+            let norm = per_feature(&out, dim, |i, x| cfg.action_norm.normalize(i, x));
             (rows, out, norm)
         }
     };
@@ -308,6 +292,11 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
         action_normalized: normalized,
         mode,
     })
+}
+
+/// `f(feature, value)` over rows of `dim` features.
+fn per_feature(v: &[f32], dim: usize, f: impl Fn(usize, f32) -> f32) -> Vec<f32> {
+    v.iter().enumerate().map(|(j, &x)| f(j % dim, x)).collect()
 }
 
 fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f32]) -> Result<()> {

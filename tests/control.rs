@@ -67,23 +67,7 @@ impl Sessions for Scripted {
 }
 
 fn info() -> PolicyInfo {
-    PolicyInfo {
-        family: "scripted".into(),
-        mode: DecodeMode::Streaming,
-        chunk_rows: ROWS,
-        action_dim: DIM,
-        state_dim: 2,
-        max_action_dim: DIM,
-        vocab_size: 256,
-        cold_inferences: 0,
-        backend: "none".into(),
-        adapter: "none".into(),
-        cameras: vec![],
-        empty_cameras: 0,
-        image: None,
-        prompt: flashvla::model::prompt::PromptFormat::Smolvla,
-        tokenizer: None,
-    }
+    PolicyInfo::custom("scripted", ROWS, DIM, 2)
 }
 
 struct Rig {

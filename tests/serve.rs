@@ -4,8 +4,8 @@
 //! inference, clients vanishing mid-request, per-connection episodes, and a 5,000-request soak.
 
 use flashvla::control::worker::{
-    Backend, DecodeMode, InferReply, InferRequest, PolicyInfo, PolicySource, PolicyWorker,
-    SessionId, Sessions, WorkerOptions,
+    Backend, InferReply, InferRequest, PolicyInfo, PolicySource, PolicyWorker, SessionId, Sessions,
+    WorkerOptions,
 };
 use flashvla::model::Observation;
 use flashvla::serve::client::{example_observation, PolicyClient};
@@ -541,23 +541,7 @@ impl Sessions for Echo {
 fn scripted(delay: Option<Duration>) -> (Arc<PolicyWorker>, Arc<Mutex<Vec<Observation>>>) {
     let seen = Arc::new(Mutex::new(Vec::new()));
     let s = Arc::clone(&seen);
-    let info = PolicyInfo {
-        family: "echo".into(),
-        mode: DecodeMode::Streaming,
-        chunk_rows: 8,
-        action_dim: 2,
-        state_dim: 8,
-        max_action_dim: 2,
-        vocab_size: 256,
-        cold_inferences: 0,
-        backend: "none".into(),
-        adapter: "none".into(),
-        cameras: vec![],
-        empty_cameras: 0,
-        image: None,
-        prompt: flashvla::model::prompt::PromptFormat::Smolvla,
-        tokenizer: None,
-    };
+    let info = PolicyInfo::custom("echo", 8, 2, 8);
     let w = PolicyWorker::spawn_custom(info, move || Echo {
         delay,
         seen: s,

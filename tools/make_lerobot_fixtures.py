@@ -119,6 +119,17 @@ def tiny_tokenizer(path):
     tok.save(path)
 
 
+def use_tiny_tokenizer(path):
+    """Writes the tiny tokenizer to `path` and makes it the one every LeRobot step loads."""
+    from transformers import PreTrainedTokenizerFast
+
+    tiny_tokenizer(path)
+    hf_tok = PreTrainedTokenizerFast(tokenizer_file=path, bos_token="<bos>", eos_token="<eos>",
+                                     pad_token="<pad>", unk_token="<unk>")
+    transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
+    return hf_tok
+
+
 def prompts():
     """Prompt token ids through LeRobot's whole preprocessor for each family (normalizer, pi0.5's
     state-in-prompt step, newline step, tokenizer step), with a tiny local tokenizer standing in
@@ -128,16 +139,12 @@ def prompts():
     from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
-    from transformers import PreTrainedTokenizerFast
 
     d = os.path.join(OUT, "prompts")
     shutil.rmtree(d, ignore_errors=True)
     os.makedirs(d)
     tok_path = os.path.join(d, "tokenizer.json")
-    tiny_tokenizer(tok_path)
-    hf_tok = PreTrainedTokenizerFast(tokenizer_file=tok_path, bos_token="<bos>", eos_token="<eos>",
-                                     pad_token="<pad>", unk_token="<unk>")
-    transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
+    use_tiny_tokenizer(tok_path)
     feats_in = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,))}
     feats_out = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))}
     # Quantile stats chosen so the normalised state hits the bin edges and both ends.
@@ -280,7 +287,7 @@ def _smolvla(d, bf16=False, chunk=6, film=False):
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
-    from transformers import PreTrainedTokenizerFast, SmolVLMConfig
+    from transformers import SmolVLMConfig
 
     shutil.rmtree(d, ignore_errors=True)
     vlm_dir = os.path.join(d, "tiny_smolvlm")
@@ -294,10 +301,7 @@ def _smolvla(d, bf16=False, chunk=6, film=False):
         scale_factor=2,
     ).save_pretrained(vlm_dir)
     tok_path = os.path.join(vlm_dir, "tokenizer.json")
-    tiny_tokenizer(tok_path)
-    hf_tok = PreTrainedTokenizerFast(tokenizer_file=tok_path, bos_token="<bos>", eos_token="<eos>",
-                                     pad_token="<pad>", unk_token="<unk>")
-    transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
+    use_tiny_tokenizer(tok_path)
     # SmolVLA reads two special-token ids off the processor; nothing else of it is used.
     transformers.AutoProcessor.from_pretrained = lambda *a, **k: types.SimpleNamespace(
         tokenizer=types.SimpleNamespace(fake_image_token_id=298, global_image_token_id=299))
@@ -408,15 +412,11 @@ def _pi05(d, bf16=False, chunk=6):
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
     from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors
-    from transformers import PreTrainedTokenizerFast
 
     shutil.rmtree(d, ignore_errors=True)
     os.makedirs(d)
     tok_path = os.path.join(d, "tokenizer.json")
-    tiny_tokenizer(tok_path)
-    hf_tok = PreTrainedTokenizerFast(tokenizer_file=tok_path, bos_token="<bos>", eos_token="<eos>",
-                                     pad_token="<pad>", unk_token="<unk>")
-    transformers.AutoTokenizer.from_pretrained = lambda *a, **k: hf_tok
+    use_tiny_tokenizer(tok_path)
     _tiny_pi05_factories()
     cfg = PI05Config(
         dtype="bfloat16" if bf16 else "float32", chunk_size=chunk, n_action_steps=chunk, max_state_dim=8,

@@ -107,6 +107,36 @@ pub struct PolicyInfo {
     pub tokenizer: Option<std::sync::Arc<crate::model::prompt::PromptTokenizer>>,
 }
 
+impl PolicyInfo {
+    /// The description of a custom [`Sessions`] backend (see [`PolicyWorker::spawn_custom`]):
+    /// streaming chunks of `chunk_rows` × `action_dim`, a `state_dim` state, byte-level prompts,
+    /// no cameras, no cold start.
+    pub fn custom(
+        family: &str,
+        chunk_rows: usize,
+        action_dim: usize,
+        state_dim: usize,
+    ) -> PolicyInfo {
+        PolicyInfo {
+            family: family.into(),
+            mode: DecodeMode::Streaming,
+            chunk_rows,
+            action_dim,
+            state_dim,
+            max_action_dim: action_dim,
+            vocab_size: 256,
+            cold_inferences: 0,
+            backend: "none".into(),
+            adapter: "none".into(),
+            cameras: vec![],
+            empty_cameras: 0,
+            image: None,
+            prompt: crate::model::prompt::PromptFormat::Smolvla,
+            tokenizer: None,
+        }
+    }
+}
+
 /// One inference's input.
 #[derive(Clone, Debug)]
 pub struct InferRequest {

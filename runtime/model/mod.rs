@@ -439,6 +439,29 @@ pub struct Observation {
     pub state: Vec<f32>,
 }
 
+/// Where each part of a prefix goes: the image tokens of the cameras present, then the prompt,
+/// then (SmolVLA) the state token. An absent camera's tokens are left out, so the layout follows
+/// the observation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PrefixLayout {
+    pub cameras: usize,
+    pub image_rows: usize,
+    pub text_rows: usize,
+    pub len: usize,
+}
+
+impl PrefixLayout {
+    pub fn new(cfg: &PolicyConfig, cameras: usize, text_tokens: usize) -> PrefixLayout {
+        let image_rows = cfg.vision.as_ref().map_or(0, |v| v.tokens() * cameras);
+        PrefixLayout {
+            cameras,
+            image_rows,
+            text_rows: text_tokens,
+            len: image_rows + text_tokens + usize::from(cfg.state_token),
+        }
+    }
+}
+
 /// Picks the observation's images in the policy's camera order: `find(camera)` gives a camera's
 /// image or `None` when it is absent. Up to `empty_cameras` may be absent: LeRobot fills them
 /// with an empty image whose mask is off, so no other token sees its tokens and, as positions
@@ -475,6 +498,20 @@ pub fn select_cameras<T>(
     Ok(out)
 }
 
+/// The raw state's length and finiteness.
+pub fn check_state(state_dim: usize, state: &[f32]) -> Result<()> {
+    if state.len() != state_dim {
+        return Err(Error::Input(format!(
+            "state has {} values, the policy expects {state_dim}",
+            state.len()
+        )));
+    }
+    if let Some(i) = state.iter().position(|x| !x.is_finite()) {
+        return Err(Error::Input(format!("state[{i}] is {}", state[i])));
+    }
+    Ok(())
+}
+
 /// The state and prompt checks every entry point shares (the policy, the async controller before
 /// it launches anything): state length and finiteness, a non-empty in-vocabulary prompt.
 pub fn check_state_and_tokens(
@@ -482,16 +519,7 @@ pub fn check_state_and_tokens(
     vocab_size: usize,
     obs: &Observation,
 ) -> Result<()> {
-    if obs.state.len() != state_dim {
-        return Err(Error::Input(format!(
-            "state has {} values, the policy expects {}",
-            obs.state.len(),
-            state_dim
-        )));
-    }
-    if let Some(i) = obs.state.iter().position(|x| !x.is_finite()) {
-        return Err(Error::Input(format!("state[{i}] is {}", obs.state[i])));
-    }
+    check_state(state_dim, &obs.state)?;
     if obs.tokens.is_empty() {
         return Err(Error::Input("the prompt has no tokens".into()));
     }

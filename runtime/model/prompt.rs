@@ -71,15 +71,7 @@ impl PromptFormat {
                 state_dim,
                 state_norm,
             } => {
-                if raw_state.len() != *state_dim {
-                    return Err(Error::Input(format!(
-                        "state has {} values, the policy expects {state_dim}",
-                        raw_state.len()
-                    )));
-                }
-                if let Some(i) = raw_state.iter().position(|x| !x.is_finite()) {
-                    return Err(Error::Input(format!("state[{i}] is {}", raw_state[i])));
-                }
+                crate::model::check_state(*state_dim, raw_state)?;
                 let z: Vec<f32> = raw_state
                     .iter()
                     .enumerate()

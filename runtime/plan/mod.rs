@@ -21,7 +21,7 @@ use crate::kernels::rope::{self, Rope, RopeTable};
 use crate::kernels::{embed, Dispatch, LevelTable};
 use crate::model::config::{PolicyConfig, TimeConditioning};
 use crate::model::weights::is_cross_layer;
-use crate::model::{norm_sites, HostWeights, TimeTables, WeightSource};
+use crate::model::{norm_sites, HostWeights, PrefixLayout, TimeTables, WeightSource};
 use std::collections::HashMap;
 
 /// The policy's weights on the device: matrices in their stored precision (bf16 stays bf16),
@@ -257,9 +257,7 @@ struct PrefixKv {
 
 /// The prefill: per observation, from token ids (and the state) to every expert layer's prefix K/V.
 struct Prefill {
-    len: usize,
-    /// Rows of image tokens at the front of the prefix (the cameras present).
-    image_rows: usize,
+    layout: PrefixLayout,
     /// The prompt's token-embedding rows, written per observation from the host's table.
     prompt_rows: Tensor,
     state_rows: Option<Tensor>,
@@ -279,10 +277,10 @@ impl Prefill {
         gpu: &Gpu,
         cfg: &PolicyConfig,
         w: &GpuWeights,
-        p: usize,
+        layout: PrefixLayout,
         vision: Option<&vision::VisionEncoder>,
-        cameras: usize,
     ) -> Result<Prefill> {
+        let p = layout.len;
         let s = &cfg.vlm;
         let (width, hq, hkv, d) = (s.width, s.num_heads, s.num_kv_heads, s.head_dim);
         let stride = (hq + 2 * hkv) * d;
@@ -296,11 +294,7 @@ impl Prefill {
         // fixed gather places them ×√width after the image rows. Image and state rows get
         // out-of-range ids, so the gather writes zeros there; the tower outputs and the state
         // projection then add into those rows.
-        let image_rows = match (&cfg.vision, vision) {
-            (Some(vc), Some(_)) => vc.tokens() * cameras,
-            _ => 0,
-        };
-        let text_rows = p - image_rows - usize::from(cfg.state_token);
+        let (image_rows, text_rows) = (layout.image_rows, layout.text_rows);
         let ids: Vec<u32> = (0..p)
             .map(|r| {
                 if r >= image_rows && r < image_rows + text_rows {
@@ -353,7 +347,7 @@ impl Prefill {
         let mut image_gathers = Vec::new();
         if let (Some(vc), Some(enc)) = (&cfg.vision, vision) {
             let t = vc.tokens();
-            for c in 0..cameras {
+            for c in 0..layout.cameras {
                 let ids: Vec<u32> = (0..p)
                     .map(|r| {
                         if r >= c * t && r < (c + 1) * t {
@@ -467,8 +461,7 @@ impl Prefill {
         }
         keep.extend([h, positions, table.cos_sin.clone(), ids]);
         Ok(Prefill {
-            len: p,
-            image_rows,
+            layout,
             prompt_rows,
             state_rows,
             embed,
@@ -654,11 +647,10 @@ impl GpuDecoder {
         if let (Some(vc), None) = (&cfg.vision, &self.vision) {
             self.vision = Some(vision::VisionEncoder::new(gpu, vc, w)?);
         }
-        // An absent camera's tokens leave the prefix, so its layout follows the images given.
-        let image_rows = cfg.vision.as_ref().map_or(0, |v| v.tokens() * images.len());
-        let p = image_rows + tokens.len() + usize::from(cfg.state_token);
-        if self.prefill.as_ref().map(|pf| (pf.len, pf.image_rows)) != Some((p, image_rows)) {
-            let pf = Prefill::build(gpu, cfg, w, p, self.vision.as_ref(), images.len())?;
+        let layout = PrefixLayout::new(cfg, images.len(), tokens.len());
+        let p = layout.len;
+        if self.prefill.as_ref().map(|pf| pf.layout) != Some(layout) {
+            let pf = Prefill::build(gpu, cfg, w, layout, self.vision.as_ref())?;
             self.pass = Some(self.build_pass(gpu, cfg, w, &pf)?);
             self.prefill = Some(pf);
         }
@@ -796,12 +788,14 @@ impl GpuDecoder {
             }
         };
         let positions = gpu.upload_u32(
-            &(0..t as u32).map(|i| pf.len as u32 + i).collect::<Vec<_>>(),
+            &(0..t as u32)
+                .map(|i| pf.layout.len as u32 + i)
+                .collect::<Vec<_>>(),
             &[t],
         )?;
         let cross_positions = gpu.upload_u32(&(0..t as u32).collect::<Vec<_>>(), &[t])?;
-        let table = RopeTable::new(gpu, s.rope_theta, d, pf.len + t)?;
-        let base = crate::model::expert_attention(cfg, pf.len, t, bufs.block_len);
+        let table = RopeTable::new(gpu, s.rope_theta, d, pf.layout.len + t)?;
+        let base = crate::model::expert_attention(cfg, pf.layout.len, t, bufs.block_len);
         let attn = gpu.zeros(&[t, hq * d])?;
         for i in 0..s.depth {
             let pre = format!("expert.layers.{i}");

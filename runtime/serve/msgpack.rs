@@ -200,22 +200,19 @@ impl<'a> NdArray<'a> {
     /// The elements as f32 (any numeric dtype).
     pub fn to_f32(&self) -> Vec<f32> {
         let n = self.dtype.size();
-        self.data
-            .chunks_exact(n)
-            .map(|b| match self.dtype {
-                NpDtype::F16 => half::f16::from_le_bytes([b[0], b[1]]).to_f32(),
-                NpDtype::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
-                NpDtype::F64 => f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
-                NpDtype::U8 | NpDtype::Bool => b[0] as f32,
-                NpDtype::I8 => b[0] as i8 as f32,
-                NpDtype::U16 => u16::from_le_bytes([b[0], b[1]]) as f32,
-                NpDtype::I16 => i16::from_le_bytes([b[0], b[1]]) as f32,
-                NpDtype::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
-                NpDtype::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32,
-                NpDtype::U64 => u64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
-                NpDtype::I64 => i64::from_le_bytes(b.try_into().expect("8 bytes")) as f32,
-            })
-            .collect()
+        let floats = self.data.chunks_exact(n);
+        match self.dtype {
+            NpDtype::F16 => floats
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            NpDtype::F32 => floats
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+            NpDtype::F64 => floats
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
+                .collect(),
+            _ => self.ints().into_iter().map(|v| v as f32).collect(),
+        }
     }
 
     /// The elements as i64, for integer dtypes only.
