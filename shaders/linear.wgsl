@@ -24,10 +24,10 @@ struct Params {
     gate_stride: u32, // level table (gate or per-token bias): row stride, column offset, levels
     gate_offset: u32,
     n_levels: u32,
-    tiles_n: u32,     // tiled: workgroup tiles along N
+    row_blocks: u32,  // tiled: ceil(M / 4), the 4-row blocks of one column strip
     level_bias: u32,  // 1: add the level-table row to acc before the epilogue (per-token bias)
     x_offset: u32,    // column of x's row where this layer's input starts (a view into a wider row)
-    _pad1: u32,
+    strips: u32,      // tiled: ceil(N / 128) column strips (64 wide for GLU)
     _pad2: u32,
 }
 
@@ -159,10 +159,16 @@ fn sgx_load(g: SgX, k4: u32) -> mat4x4<f32> {
 }
 #endif
 
-// ---- tiled: 64 invocations = 16 (N) × 4 (M). Each invocation owns 4 rows × two groups of 4
-// weight rows: for GLU the gate and up rows of 4 output columns, otherwise 8 output columns.
-// Output tile: 16 rows × 128 columns (64 for GLU). ----
+// ---- tiled: each invocation owns 4 rows × two groups of 4 weight rows: for GLU the gate and up
+// rows of 4 output columns, otherwise 8 output columns. The work is a flat list of such blocks,
+// ordered column strip (16 blocks wide: 128 columns, 64 for GLU) → 4-row block → block in strip,
+// cut into workgroups of 64 regardless of where strips and row blocks end. Why flat: a fixed
+// 16-row workgroup tile wasted 17% of the arithmetic at M = 40 (48 rows computed) and 22% at
+// M = 50 (64 rows), the expert's token counts; here only whole 4-row blocks round up (40 → 40,
+// 50 → 52). Consecutive workgroups walk one strip's rows, so that strip's weights are read from
+// memory once and then hit cache for every row block. ----
 const COLS_PER_THREAD: u32 = select(8u, 4u, GLU);
+const STRIP_BLOCKS: u32 = 16u;
 
 @compute @workgroup_size(64)
 #if SGX
@@ -172,22 +178,24 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
 fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
          @builtin(local_invocation_index) lid: u32) {
 #endif
-    let t = wid.x + wid.y * nwg.x;
-    let tile_n = t % p.tiles_n;
-    let tile_m = t / p.tiles_n;
+    let item = (wid.x + wid.y * nwg.x) * 64u + lid;
+    let per_strip = p.row_blocks * STRIP_BLOCKS;
+    let strip = item / per_strip;
+    let in_strip = item % per_strip;
     // Adjacent invocations take adjacent column groups of the same rows (measured faster on
-    // lavapipe than spreading adjacent invocations over rows).
-    let row0 = tile_m * 16u + (lid / 16u) * 4u;
-    let col0 = (tile_n * 16u + lid % 16u) * COLS_PER_THREAD;
+    // lavapipe than spreading adjacent invocations over rows). A run of 16 shares its rows, so
+    // a subgroup (≤ 16 lanes, aligned) always does.
+    let row0 = (in_strip / STRIP_BLOCKS) * 4u;
+    let col0 = (strip * STRIP_BLOCKS + in_strip % STRIP_BLOCKS) * COLS_PER_THREAD;
 #if SGX
-    // Lanes of a subgroup share their rows, so this exit keeps whole subgroups together; columns
-    // past the edge stay in (clamped, not stored) because the x shuffles need every lane.
-    if (row0 >= p.m) {
+    // Past the last strip whole runs of 16 exit together; columns past the edge stay in
+    // (clamped, not stored) because the x shuffles need every lane of the subgroup.
+    if (strip >= p.strips) {
         return;
     }
     let sgx = sgx_setup(row0, sid);
 #else
-    if (row0 >= p.m || col0 >= p.n) {
+    if (strip >= p.strips || col0 >= p.n) {
         return;
     }
 #endif

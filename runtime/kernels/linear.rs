@@ -106,10 +106,11 @@ struct Params {
     gate_stride: u32,
     gate_offset: u32,
     n_levels: u32,
-    tiles_n: u32,
+    row_blocks: u32,
     level_bias: u32,
     x_offset: u32,
-    _pad: [u32; 2],
+    strips: u32,
+    _pad: u32,
 }
 
 fn spec(
@@ -300,12 +301,14 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         .then(|| sgx_size(gpu))
         .flatten();
     let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue, sgx))?;
-    // Tiled: 16 rows × 128 columns per workgroup (64 for GLU); small-M: 8 columns.
-    let tiles_n = n.div_ceil(if glu { 64 } else { 128 });
+    // Tiled: a flat list of 4-row × 8-column blocks (4 for GLU), 16 blocks per column strip,
+    // 64 blocks per workgroup (see the shader); small-M: 8 columns per workgroup.
+    let strips = n.div_ceil(if glu { 64 } else { 128 });
+    let row_blocks = m.div_ceil(4);
     let count = if small {
         n.div_ceil(8)
     } else {
-        tiles_n * m.div_ceil(16)
+        (strips * row_blocks * 16).div_ceil(64)
     };
     let params = Params {
         m: m as u32,
@@ -319,10 +322,11 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         gate_stride: gate_stride as u32,
         gate_offset: gate_offset as u32,
         n_levels: n_levels as u32,
-        tiles_n: tiles_n as u32,
+        row_blocks: row_blocks as u32,
         level_bias: (a.epilogue != Epilogue::GatedResidual && a.level_bias.is_some()) as u32,
         x_offset: x_offset as u32,
-        _pad: [0; 2],
+        strips: strips as u32,
+        _pad: 0,
     };
     let gate_binds = match &table {
         Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],
