@@ -208,6 +208,12 @@ pub struct BenchReport {
     pub encode_isolated_us_per_dispatch: f64,
     pub dispatches_per_tick: usize,
     pub submits_per_tick: usize,
+    /// How the ticks above reached the GPU: "vulkan-native" (recorded once, replayed) or "wgpu".
+    pub replay: String,
+    /// The same steady ticks re-encoded through wgpu every tick, in this run (for comparison;
+    /// equal to the above where wgpu is the only path): decode latency and encode+submit.
+    pub wgpu_decode_ms: f64,
+    pub wgpu_encode_submit_us_per_dispatch: f64,
     /// Per observation (GPU): the vision towers (all cameras) and the VLM prefill, medians.
     pub vision_ms: Option<f64>,
     pub vlm_prefill_ms: Option<f64>,
@@ -276,6 +282,25 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     let enc_isolated = s
         .measure_encode(20)?
         .map_or(f64::NAN, |d| d.as_secs_f64() * 1e6);
+    let replay = s.replay().unwrap_or("cpu").to_string();
+    // The wgpu path on the same observation, for the native replay's comparison.
+    let (mut wgpu_decode, mut wgpu_enc) = (Vec::new(), Vec::new());
+    if replay == "vulkan-native" {
+        let mut w = policy.streamer(StreamOptions { seed: 1 })?;
+        w.set_native_replay(false);
+        w.observe(&obs)?;
+        while w.is_cold() {
+            w.step()?;
+        }
+        w.step()?;
+        for _ in 0..ticks.max(1) {
+            let t0 = Instant::now();
+            w.step()?;
+            wgpu_decode.push(t0.elapsed().as_secs_f64() * 1e3);
+            let (_, es) = w.last_encode_submit().unwrap_or_default();
+            wgpu_enc.push(es.as_secs_f64() * 1e6);
+        }
+    }
     let mut iso = policy.isolated_decoder()?;
     iso.decode(&obs, None, 0)?; // warm-up
     let mut iso_ms = Vec::new();
@@ -287,6 +312,18 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     let dispatches = s.dispatches_per_tick();
     let enc_us = median(enc);
     let enc_only_us = median(enc_only);
+    let per_dispatch = |us: f64| {
+        if dispatches > 0 {
+            us / dispatches as f64
+        } else {
+            f64::NAN
+        }
+    };
+    let (wgpu_decode_ms, wgpu_encode_submit_us_per_dispatch) = if wgpu_enc.is_empty() {
+        (sd, per_dispatch(enc_us))
+    } else {
+        (median(wgpu_decode), per_dispatch(median(wgpu_enc)))
+    };
     Ok(BenchReport {
         backend: policy.backend().into(),
         adapter: adapter.into(),
@@ -300,24 +337,15 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         tick_ms: median(tick),
         prefill_ms: median(prefill),
         encode_submit_us: enc_us,
-        encode_submit_us_per_dispatch: if dispatches > 0 {
-            enc_us / dispatches as f64
-        } else {
-            f64::NAN
-        },
+        encode_submit_us_per_dispatch: per_dispatch(enc_us),
         encode_us: enc_only_us,
-        encode_isolated_us_per_dispatch: if dispatches > 0 {
-            enc_isolated / dispatches as f64
-        } else {
-            f64::NAN
-        },
-        encode_us_per_dispatch: if dispatches > 0 {
-            enc_only_us / dispatches as f64
-        } else {
-            f64::NAN
-        },
+        encode_isolated_us_per_dispatch: per_dispatch(enc_isolated),
+        encode_us_per_dispatch: per_dispatch(enc_only_us),
         dispatches_per_tick: dispatches,
         submits_per_tick: usize::from(dispatches > 0),
+        replay,
+        wgpu_decode_ms,
+        wgpu_encode_submit_us_per_dispatch,
         vision_ms: (cfg.vision.is_some() && !vision.is_empty()).then(|| median(vision)),
         vlm_prefill_ms: (!vlm.is_empty()).then(|| median(vlm)),
         cameras: cfg.cameras.len(),

@@ -1,11 +1,12 @@
 //! Host heap allocations of a steady streaming tick, counted by a global allocator.
 //!
-//! flashvla's own per-tick path allocates nothing (level patterns are precomputed, the popped
-//! chunk lands in reused buffers, `step_into` writes the caller's slice), but wgpu 30 allocates
-//! inside every command encoder, compute pass, submit and `map_async`, and offers no way to reuse
-//! them. Until it does, this test pins the count so a regression in our code shows up: the
-//! number must not depend on the model's size (dispatch count) beyond wgpu's per-dispatch
-//! bookkeeping, and must stay under the bound measured when it was written.
+//! On Vulkan a tick is replayed from command buffers recorded once (`gpu::native`): its inputs
+//! are copied into mapped memory, one `vkQueueSubmit`, one fence wait, the popped chunk copied
+//! out of mapped memory into the caller's slice — **zero** allocations, asserted here. flashvla's
+//! own per-tick path allocates nothing either way (level patterns are precomputed, `step_into`
+//! writes the caller's slice); the wgpu fallback (Metal, DX12, GL) allocates inside wgpu's
+//! command encoder, compute pass, submit and `map_async`, and that count is pinned so it cannot
+//! grow with anything of ours.
 
 mod common;
 use flashvla::model::demo::{smolvla_flashvla_tiny, write_random};
@@ -13,26 +14,32 @@ use flashvla::model::Observation;
 use flashvla::stream::{Policy, StreamOptions};
 use flashvla::DType;
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::cell::Cell;
 
 struct Counting;
-static COUNT: AtomicUsize = AtomicUsize::new(0);
-static ON: AtomicBool = AtomicBool::new(false);
+thread_local! {
+    static COUNT: Cell<usize> = const { Cell::new(0) };
+    // Counting is per thread: the tests run in parallel, and a tick runs on its caller's thread
+    // (wgpu has no worker threads; lavapipe's are C and never reach this allocator).
+    static ON: Cell<bool> = const { Cell::new(false) };
+}
+
+fn count_one() {
+    if ON.try_with(Cell::get).unwrap_or(false) {
+        let _ = COUNT.try_with(|c| c.set(c.get() + 1));
+    }
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if ON.load(Ordering::Relaxed) {
-            COUNT.fetch_add(1, Ordering::Relaxed);
-        }
+        count_one();
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if ON.load(Ordering::Relaxed) {
-            COUNT.fetch_add(1, Ordering::Relaxed);
-        }
+        count_one();
         unsafe { System.realloc(p, l, n) }
     }
 }
@@ -40,11 +47,16 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static A: Counting = Counting;
 
-fn allocations_per_tick(cfg: &flashvla::model::config::PolicyConfig, name: &str) -> (f64, usize) {
+fn allocations_per_tick(
+    cfg: &flashvla::model::config::PolicyConfig,
+    name: &str,
+    native: bool,
+) -> (f64, usize) {
     let dir = std::env::temp_dir().join(format!("flashvla-alloc-{name}-{}", std::process::id()));
     write_random(&dir, cfg, 1, DType::F32).unwrap();
     let p = Policy::load_on(common::gpu(), &dir).unwrap();
     let mut s = p.streamer(StreamOptions::default()).unwrap();
+    s.set_native_replay(native);
     let obs = Observation {
         images: Vec::new(),
         tokens: vec![1, 2, 3],
@@ -56,28 +68,49 @@ fn allocations_per_tick(cfg: &flashvla::model::config::PolicyConfig, name: &str)
         s.step_into(&mut out).unwrap();
     }
     let ticks = 20;
-    COUNT.store(0, Ordering::SeqCst);
-    ON.store(true, Ordering::SeqCst);
+    ON.set(true);
+    let before = COUNT.get();
     for _ in 0..ticks {
         assert!(s.step_into(&mut out).unwrap());
     }
-    ON.store(false, Ordering::SeqCst);
-    (
-        COUNT.load(Ordering::SeqCst) as f64 / ticks as f64,
-        s.dispatches_per_tick(),
-    )
+    ON.set(false);
+    let counted = COUNT.get() - before;
+    let want = if native { "vulkan-native" } else { "wgpu" };
+    assert_eq!(s.replay(), Some(want), "{name}");
+    (counted as f64 / ticks as f64, s.dispatches_per_tick())
 }
 
-#[test]
-fn steady_tick_allocations_are_bounded() {
+fn configs() -> [flashvla::model::config::PolicyConfig; 2] {
     let small = smolvla_flashvla_tiny();
     let mut deep = small.clone();
     deep.vlm.depth = 8;
     deep.expert.depth = 8;
-    let (a_small, d_small) = allocations_per_tick(&small, "small");
-    let (a_deep, d_deep) = allocations_per_tick(&deep, "deep");
+    [small, deep]
+}
+
+#[test]
+fn a_replayed_steady_tick_allocates_nothing() {
+    // CI runs on lavapipe, a Vulkan device: the native replay must be what runs there.
+    assert_eq!(
+        common::gpu().info.backend,
+        wgpu::Backend::Vulkan,
+        "this test needs a Vulkan adapter (set FLASHVLA_BACKEND=vulkan)"
+    );
+    let [small, deep] = configs();
+    let (a_small, d_small) = allocations_per_tick(&small, "native-small", true);
+    let (a_deep, d_deep) = allocations_per_tick(&deep, "native-deep", true);
+    eprintln!("native replay: {a_small} allocations per tick for {d_small} dispatches, {a_deep} for {d_deep}");
+    assert_eq!(a_small, 0.0);
+    assert_eq!(a_deep, 0.0);
+}
+
+#[test]
+fn wgpu_path_allocations_are_bounded() {
+    let [small, deep] = configs();
+    let (a_small, d_small) = allocations_per_tick(&small, "small", false);
+    let (a_deep, d_deep) = allocations_per_tick(&deep, "deep", false);
     eprintln!(
-        "allocations per steady tick: {a_small} for {d_small} dispatches, {a_deep} for {d_deep}"
+        "wgpu path: allocations per steady tick: {a_small} for {d_small} dispatches, {a_deep} for {d_deep}"
     );
     assert!(d_deep > d_small);
     // Measured at 149 for 38 dispatches when written (wgpu-core's encoder, pass, submit, map).

@@ -353,6 +353,7 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
         let n = cfg.stream.num_slots;
         let mut sc = cpu.streamer(StreamOptions { seed: 21 }).unwrap();
         let mut sg = gpu.streamer(StreamOptions { seed: 21 }).unwrap();
+        assert_eq!(sg.replay(), Some("wgpu"), "no tick yet, nothing recorded");
         let mut worst = 0f32;
         for k in 0..3 * n + 1 {
             // A new observation every other tick, and one prompt length change (a plan rebuild).
@@ -365,6 +366,7 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
                 sg.observe(&o).unwrap();
             }
             let (a, b) = (sc.step().unwrap(), sg.step().unwrap());
+            assert_eq!(sg.replay(), Some(expected_replay()), "{name} tick {k}");
             assert_eq!(a.is_hold(), b.is_hold(), "{name} tick {k}");
             let (fa, fb): (Vec<f32>, Vec<f32>) = (a.actions().concat(), b.actions().concat());
             // f32 tolerance over the whole policy and N Euler steps (measured: under 1e-6).
@@ -394,6 +396,72 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
             1e-3,
         );
         let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+/// What `Streamer::replay` must report on this adapter once a tick has run: the native Vulkan
+/// replay wherever the device is on Vulkan (lavapipe in CI), unless turned off.
+fn expected_replay() -> &'static str {
+    let off = std::env::var("FLASHVLA_REPLAY").is_ok_and(|v| v == "wgpu");
+    if common::gpu().info.backend == wgpu::Backend::Vulkan && !off {
+        "vulkan-native"
+    } else {
+        "wgpu"
+    }
+}
+
+#[test]
+fn native_replay_equals_the_wgpu_path_and_is_used() {
+    // The same stream through the recorded Vulkan command buffers and through wgpu's per-tick
+    // encoding: observations between ticks, a prefix-length change (a plan rebuild, so a new
+    // recording), caller noise on some ticks (the other recorded variant), a reset.
+    for (name, cfg, dtype) in [
+        ("smolvla", smolvla_flashvla_tiny(), DType::F32),
+        ("pi05", pi05_flashvla_tiny(), DType::Bf16),
+    ] {
+        let p = tiny(name, &cfg, dtype, true);
+        let (n, c, a) = (
+            cfg.stream.num_slots,
+            cfg.stream.chunk_size,
+            cfg.max_action_dim,
+        );
+        let mut native = p.streamer(StreamOptions { seed: 8 }).unwrap();
+        let mut wgpu_path = p.streamer(StreamOptions { seed: 8 }).unwrap();
+        wgpu_path.set_native_replay(false);
+        let mut worst = 0f32;
+        for k in 0..4 * n {
+            if k % 3 == 0 {
+                let mut o = obs(&p, k);
+                if k >= 2 * n {
+                    o.tokens.push(1);
+                }
+                native.observe(&o).unwrap();
+                wgpu_path.observe(&o).unwrap();
+            }
+            if k % 4 == 1 {
+                let noise = flashvla::kernels::flow::gaussian_ref(77, k as u32, c * a);
+                native.set_next_noise(&noise).unwrap();
+                wgpu_path.set_next_noise(&noise).unwrap();
+            }
+            if k == 3 * n {
+                native.reset().unwrap();
+                wgpu_path.reset().unwrap();
+            }
+            let (x, y) = (native.step().unwrap(), wgpu_path.step().unwrap());
+            assert_eq!(x.is_hold(), y.is_hold(), "{name} tick {k}");
+            let (fx, fy) = (x.actions().concat(), y.actions().concat());
+            // The same WGSL and options on the same device: equal up to float reassociation
+            // the SPIR-V compilers might do (measured: bit-identical on lavapipe).
+            flashvla::util::assert_close(&format!("{name} tick {k}"), &fx, &fy, 1e-6, 1e-6);
+            let (bx, by) = (native.buffer().unwrap(), wgpu_path.buffer().unwrap());
+            worst = bx
+                .iter()
+                .zip(&by)
+                .fold(worst, |m, (u, v)| m.max((u - v).abs()));
+            assert_eq!(native.replay(), Some(expected_replay()), "{name} tick {k}");
+            assert_eq!(wgpu_path.replay(), Some("wgpu"));
+        }
+        eprintln!("{name}: worst buffer difference native vs wgpu replay: {worst:e}");
     }
 }
 

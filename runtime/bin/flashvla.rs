@@ -486,15 +486,24 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             );
         }
         println!(
-            "  host encode+submit per tick: {:.1} us for {} dispatches ({:.2} us per dispatch), {} submit per tick",
-            r.encode_submit_us, r.dispatches_per_tick, r.encode_submit_us_per_dispatch, r.submits_per_tick
+            "  host encode+submit per tick ({}): {:.1} us for {} dispatches ({:.2} us per dispatch), {} submit per tick",
+            r.replay, r.encode_submit_us, r.dispatches_per_tick, r.encode_submit_us_per_dispatch, r.submits_per_tick
         );
-        println!(
-            "  of which encoding: {:.1} us ({:.2} us per dispatch); encoding alone, measured apart: {:.2} us per dispatch",
-            r.encode_us,
-            r.encode_us_per_dispatch,
-            r.encode_isolated_us_per_dispatch
-        );
+        if r.replay == "vulkan-native" {
+            println!(
+                "  the same ticks re-encoded through wgpu: decode {:.2} ms, encode+submit {:.2} us per dispatch; wgpu encoding alone, measured apart: {:.2} us per dispatch",
+                r.wgpu_decode_ms,
+                r.wgpu_encode_submit_us_per_dispatch,
+                r.encode_isolated_us_per_dispatch
+            );
+        } else {
+            println!(
+                "  of which encoding: {:.1} us ({:.2} us per dispatch); encoding alone, measured apart: {:.2} us per dispatch",
+                r.encode_us,
+                r.encode_us_per_dispatch,
+                r.encode_isolated_us_per_dispatch
+            );
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -4,6 +4,7 @@
 //! offers them; every kernel has a path that works without them, and [`Caps`] tells launchers which
 //! path they may take.
 
+pub mod native;
 mod tensor;
 mod timing;
 
@@ -60,12 +61,18 @@ pub struct Gpu {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub caps: Caps,
-    pub(crate) pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
+    pub(crate) pipelines: Mutex<HashMap<String, Arc<crate::kernels::Pipeline>>>,
     pub(crate) layouts: Mutex<HashMap<String, Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
     /// A small zeroed storage buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
     /// Storage-tensor bytes held now and at most (see `Gpu::memory`).
     pub memory: Arc<tensor::MemoryStats>,
+    /// Held around every queue submission (wgpu's and the native replay's share one queue).
+    pub(crate) submit_lock: Mutex<()>,
+    /// Set when wgpu may hold uploads not yet submitted (created or written buffers).
+    queued_writes: std::sync::atomic::AtomicBool,
+    /// The Vulkan device under wgpu, for the native replay (see [`native`]).
+    native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
 }
 
 fn parse_backend(name: &str) -> Result<wgpu::Backends> {
@@ -278,6 +285,9 @@ impl Gpu {
             memory: Arc::default(),
             layouts: Mutex::new(HashMap::new()),
             dummy,
+            submit_lock: Mutex::new(()),
+            queued_writes: Default::default(),
+            native: Default::default(),
         })
     }
 
@@ -310,6 +320,51 @@ impl Gpu {
         }
     }
 
+    /// Submits to the queue (under the submit lock); also flushes wgpu's queued uploads.
+    pub fn submit(
+        &self,
+        cmds: impl IntoIterator<Item = wgpu::CommandBuffer>,
+    ) -> wgpu::SubmissionIndex {
+        let _queue = self.submit_lock.lock().unwrap();
+        self.queued_writes
+            .store(false, std::sync::atomic::Ordering::SeqCst);
+        self.queue.submit(cmds)
+    }
+
+    /// `queue.write_buffer`, remembered so the native replay flushes it before its next tick.
+    pub fn write_buffer(&self, buffer: &wgpu::Buffer, offset: u64, data: &[u8]) {
+        self.queue.write_buffer(buffer, offset, data);
+        self.note_queued_write();
+    }
+
+    /// Records that wgpu may hold an upload that only its next submission performs (buffers
+    /// created with contents are uploaded that way too).
+    pub(crate) fn note_queued_write(&self) {
+        self.queued_writes
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// Makes wgpu submit the uploads it still holds (an empty submission), if there may be any.
+    pub(crate) fn flush_queued_writes(&self) {
+        if self.queued_writes.load(std::sync::atomic::Ordering::SeqCst) {
+            self.submit(std::iter::empty());
+        }
+    }
+
+    /// The native Vulkan replay context, when the device is on Vulkan and
+    /// `FLASHVLA_REPLAY` is not `wgpu`.
+    pub fn native(&self) -> Option<Arc<native::NativeContext>> {
+        self.native
+            .get_or_init(|| {
+                let off = std::env::var("FLASHVLA_REPLAY").is_ok_and(|v| v == "wgpu");
+                if off || self.info.backend != wgpu::Backend::Vulkan {
+                    return None;
+                }
+                native::NativeContext::new(&self.device, self.caps.subgroup).map(Arc::new)
+            })
+            .clone()
+    }
+
     /// Encodes `dispatches` into one compute pass, submits once and waits for completion.
     pub fn run(&self, dispatches: &[&Dispatch]) -> Result<()> {
         self.scoped("run", || {
@@ -322,7 +377,7 @@ impl Gpu {
                     d.encode(&mut pass);
                 }
             }
-            self.queue.submit([enc.finish()])
+            self.submit([enc.finish()])
         })
         .and_then(|idx| self.wait(idx))
     }

@@ -169,6 +169,7 @@ impl Gpu {
                     usage: usage(),
                 })
         })?;
+        self.note_queued_write();
         let n = bytes.len() as u64;
         self.memory.add(n);
         Ok(Arc::new(TrackedBuffer {
@@ -283,8 +284,7 @@ impl Gpu {
                 t.shape_str()
             )));
         }
-        self.queue
-            .write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
+        self.write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
         Ok(())
     }
 
@@ -300,7 +300,7 @@ impl Gpu {
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.copy_buffer_to_buffer(buf, 0, &staging, 0, size);
-        let idx = self.queue.submit([enc.finish()]);
+        let idx = self.submit([enc.finish()]);
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {

@@ -49,7 +49,7 @@ impl Gpu {
                 enc.resolve_query_set(qs, 0..2, resolve, 0);
                 enc.copy_buffer_to_buffer(resolve, 0, readback, 0, 16);
             }
-            self.queue.submit([enc.finish()])
+            self.submit([enc.finish()])
         })?;
         self.wait(idx)
     }

@@ -213,8 +213,7 @@ impl FlowStateBuffer {
     /// [`FlowState::check`] is refused and the buffer keeps its previous value.
     pub fn write(&self, gpu: &Gpu, state: &FlowState) -> Result<()> {
         state.check()?;
-        gpu.queue
-            .write_buffer(&self.buffer, 0, bytemuck::bytes_of(state));
+        gpu.write_buffer(&self.buffer, 0, bytemuck::bytes_of(state));
         Ok(())
     }
 }

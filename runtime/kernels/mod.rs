@@ -186,7 +186,7 @@ impl Gpu {
     }
 
     /// The pipeline for `spec`, compiled once per device and cached.
-    pub fn pipeline(&self, spec: &ShaderSpec) -> Result<Arc<wgpu::ComputePipeline>> {
+    pub fn pipeline(&self, spec: &ShaderSpec) -> Result<Arc<Pipeline>> {
         let key = spec.key();
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return Ok(p.clone());
@@ -217,13 +217,28 @@ impl Gpu {
                     cache: None,
                 })
         })?;
-        let p = Arc::new(pipeline);
+        let p = Arc::new(Pipeline {
+            wgpu: pipeline,
+            source: PipelineSource {
+                key: key.clone(),
+                name,
+                wgsl: src,
+                entry: spec.entry,
+                constants: spec
+                    .constants
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), *v))
+                    .collect(),
+                layout: spec.layout.to_vec(),
+            },
+        });
         self.pipelines.lock().unwrap().insert(key, p.clone());
         Ok(p)
     }
 
     /// A uniform buffer holding `params`.
     pub(crate) fn uniform<T: bytemuck::Pod>(&self, params: &T) -> wgpu::Buffer {
+        self.note_queued_write();
         self.device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some("params"),
@@ -233,12 +248,33 @@ impl Gpu {
     }
 }
 
+/// A compiled kernel variant, and the source it came from.
+pub struct Pipeline {
+    pub(crate) wgpu: wgpu::ComputePipeline,
+    pub(crate) source: PipelineSource,
+}
+
+/// What compiling a kernel variant took: enough for [`crate::gpu::native`] to compile the same
+/// kernel for its own replay, with the same constants and binding layout.
+pub(crate) struct PipelineSource {
+    /// The spec's cache key (family, entry, defines, constants, layout).
+    pub key: String,
+    pub name: String,
+    /// The WGSL after preprocessing.
+    pub wgsl: String,
+    pub entry: &'static str,
+    pub constants: Vec<(String, f64)>,
+    pub layout: Vec<Access>,
+}
+
 /// A resolved unit of GPU work: pipeline, bind group and grid, encodable any number of times.
 /// The buffers it binds stay alive as long as it does.
 pub struct Dispatch {
     pub label: String,
-    pipeline: Arc<wgpu::ComputePipeline>,
+    pub(crate) pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
+    /// The bound buffers in binding order (0 = `params`), for a native replay's descriptor sets.
+    pub(crate) bindings: Vec<wgpu::Buffer>,
     workgroups: [u32; 3],
     /// The dispatch's own parameter block; exposed so a step plan can rewrite it between ticks.
     pub params: Option<wgpu::Buffer>,
@@ -249,7 +285,7 @@ pub struct Dispatch {
 
 impl Dispatch {
     pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
-        pass.set_pipeline(&self.pipeline);
+        pass.set_pipeline(&self.pipeline.wgpu);
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
     }
@@ -290,7 +326,7 @@ pub(crate) fn grid(kernel: &'static str, gpu: &Gpu, count: u64) -> Result<[u32; 
 pub(crate) fn build<P: bytemuck::Pod>(
     gpu: &Gpu,
     kernel: &'static str,
-    pipeline: Arc<wgpu::ComputePipeline>,
+    pipeline: Arc<Pipeline>,
     layout: &[Access],
     params: &P,
     binds: &[Bind],
@@ -316,21 +352,20 @@ pub(crate) fn build<P: bytemuck::Pod>(
     }
     let ubuf = gpu.uniform(params);
     let layout_objs = gpu.layout(layout);
-    let mut entries = vec![wgpu::BindGroupEntry {
-        binding: 0,
-        resource: ubuf.as_entire_binding(),
-    }];
-    for (i, b) in binds.iter().enumerate() {
-        let buf: &wgpu::Buffer = match b {
-            Bind::Tensor(t) => &t.buffer,
-            Bind::Buffer(b) => b,
-            Bind::Dummy => &gpu.dummy,
-        };
-        entries.push(wgpu::BindGroupEntry {
-            binding: i as u32 + 1,
+    let mut bindings = vec![ubuf.clone()];
+    bindings.extend(binds.iter().map(|b| match b {
+        Bind::Tensor(t) => wgpu::Buffer::clone(&t.buffer),
+        Bind::Buffer(b) => wgpu::Buffer::clone(b),
+        Bind::Dummy => gpu.dummy.clone(),
+    }));
+    let entries: Vec<wgpu::BindGroupEntry> = bindings
+        .iter()
+        .enumerate()
+        .map(|(i, buf)| wgpu::BindGroupEntry {
+            binding: i as u32,
             resource: buf.as_entire_binding(),
-        });
-    }
+        })
+        .collect();
     let bind_group = gpu.scoped(kernel, || {
         gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(kernel),
@@ -342,6 +377,7 @@ pub(crate) fn build<P: bytemuck::Pod>(
         label: kernel.to_string(),
         pipeline,
         bind_group,
+        bindings,
         workgroups,
         params: Some(ubuf),
         flops: 0.0,

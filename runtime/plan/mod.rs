@@ -507,7 +507,8 @@ pub const RING: usize = 2;
 #[must_use = "collect the tick to read its chunk and free its readback slot"]
 pub struct Ticket {
     slot: usize,
-    submission: wgpu::SubmissionIndex,
+    /// The wgpu submission, or `None` for a natively replayed tick (its slot names its fence).
+    submission: Option<wgpu::SubmissionIndex>,
     pops: bool,
 }
 
@@ -546,6 +547,10 @@ pub struct GpuDecoder {
     /// The vision tower (built at the first observation of a policy with cameras).
     vision: Option<vision::VisionEncoder>,
     pass: Option<ExpertPass>,
+    /// The pass recorded for native Vulkan replay (built at the first tick after the pass).
+    native: Option<crate::gpu::native::Replay>,
+    /// The native replay failed to build once: stay on the wgpu path.
+    native_off: bool,
     cur: usize,
     /// Ticks submitted so far (picks the readback slot).
     submitted: usize,
@@ -621,6 +626,8 @@ impl GpuDecoder {
             prefill: None,
             vision: None,
             pass: None,
+            native: None,
+            native_off: false,
             cur: 0,
             submitted: 0,
             last_encode: Default::default(),
@@ -650,6 +657,8 @@ impl GpuDecoder {
         let layout = PrefixLayout::new(cfg, images.len(), tokens.len());
         let p = layout.len;
         if self.prefill.as_ref().map(|pf| pf.layout) != Some(layout) {
+            // The replay binds the old pass's buffers: drop it first (it waits for its ticks).
+            self.native = None;
             let pf = Prefill::build(gpu, cfg, w, layout, self.vision.as_ref())?;
             self.pass = Some(self.build_pass(gpu, cfg, w, &pf)?);
             self.prefill = Some(pf);
@@ -662,8 +671,7 @@ impl GpuDecoder {
             // Ids were checked against the vocabulary with the rest of the observation.
             rows.extend_from_slice(&table[t as usize * width..(t as usize + 1) * width]);
         }
-        gpu.queue
-            .write_buffer(&pf.prompt_rows.buffer, 0, bytemuck::cast_slice(&rows));
+        gpu.write_buffer(&pf.prompt_rows.buffer, 0, bytemuck::cast_slice(&rows));
         if cfg.state_token {
             let mut rows = vec![0.0; p * cfg.max_state_dim];
             rows[(p - 1) * cfg.max_state_dim..].copy_from_slice(state);
@@ -960,10 +968,9 @@ impl GpuDecoder {
         noise: Option<&[f32]>,
         pop: bool,
     ) -> Result<Ticket> {
-        let pass = self
-            .pass
-            .as_ref()
-            .ok_or_else(|| Error::Input("step() before the first observe()".into()))?;
+        if self.pass.is_none() {
+            return Err(Error::Input("step() before the first observe()".into()));
+        }
         if levels.len() != self.bufs.tokens {
             return Err(Error::Input(format!(
                 "{} token levels for {} tokens",
@@ -971,18 +978,58 @@ impl GpuDecoder {
                 self.bufs.tokens
             )));
         }
-        let slot = self.submitted % RING;
+        if self.native.is_none() && !self.native_off && gpu.native().is_some() {
+            match self.record_native(gpu) {
+                Ok(r) => self.native = Some(r),
+                Err(e) => {
+                    eprintln!("flashvla: native Vulkan replay unavailable ({e}); using wgpu");
+                    self.native_off = true;
+                }
+            }
+        }
+        let pass = self.pass.as_ref().expect("checked above");
+        // The native replay keys its inputs, readback and fence by the ping-pong parity.
+        let slot = if self.native.is_some() {
+            self.cur
+        } else {
+            self.submitted % RING
+        };
         if pop && self.bufs.in_use[slot] {
             return Err(Error::Input(format!(
                 "more than {RING} ticks with an uncollected chunk"
             )));
         }
-        gpu.queue
-            .write_buffer(&self.bufs.levels.buffer, 0, bytemuck::cast_slice(levels));
+        if let Some(r) = &mut self.native {
+            state.check()?;
+            let started = std::time::Instant::now();
+            r.submit(
+                gpu,
+                slot,
+                [
+                    Some(bytemuck::cast_slice(levels)),
+                    Some(bytemuck::bytes_of(state)),
+                    noise.map(bytemuck::cast_slice),
+                ],
+                noise.is_some(),
+                pop,
+            )?;
+            self.last_encode = std::time::Duration::ZERO;
+            self.last_encode_submit = started.elapsed();
+            self.cur = 1 - self.cur;
+            self.submitted += 1;
+            if pop {
+                self.bufs.in_use[slot] = true;
+            }
+            return Ok(Ticket {
+                slot,
+                submission: None,
+                pops: pop,
+            });
+        }
+        gpu.write_buffer(&self.bufs.levels.buffer, 0, bytemuck::cast_slice(levels));
         self.bufs.state.write(gpu, state)?;
         if let Some(n) = noise {
-            gpu.queue
-                .write_buffer(&self.bufs.noise.buffer, 0, bytemuck::cast_slice(n));
+            gpu.write_buffer(&self.bufs.noise.buffer, 0, bytemuck::cast_slice(n));
         }
         let bytes = self.bufs.popped.bytes();
         let staging = &self.bufs.staging[slot];
@@ -1002,7 +1049,7 @@ impl GpuDecoder {
             }
             let cmd = enc.finish();
             let encoded = started.elapsed();
-            let idx = gpu.queue.submit([cmd]);
+            let idx = gpu.submit([cmd]);
             (idx, (encoded, started.elapsed()))
         })?;
         (self.last_encode, self.last_encode_submit) = times;
@@ -1013,14 +1060,81 @@ impl GpuDecoder {
         }
         Ok(Ticket {
             slot,
-            submission,
+            submission: Some(submission),
             pops: pop,
         })
     }
 
+    /// Records the current pass for native replay: per parity and noise source, the same
+    /// dispatch list [`ExpertPass::encode`] encodes.
+    fn record_native(&self, gpu: &Gpu) -> Result<crate::gpu::native::Replay> {
+        use crate::gpu::native::{Input, Replay, ReplaySpec};
+        let pass = self.pass.as_ref().expect("a pass before the first tick");
+        let list = |cur: usize, caller_noise: bool| -> Vec<&Dispatch> {
+            let flows = if caller_noise {
+                &pass.flow_noise
+            } else {
+                &pass.flow_philox
+            };
+            std::iter::once(&pass.first[cur])
+                .chain(&pass.middle)
+                .chain(std::iter::once(&flows[cur]))
+                .collect()
+        };
+        Replay::new(
+            gpu,
+            &ReplaySpec {
+                lists: [
+                    [list(0, false), list(0, true)],
+                    [list(1, false), list(1, true)],
+                ],
+                inputs: [
+                    (&self.bufs.levels.buffer, Input::Levels),
+                    (&self.bufs.state.buffer, Input::State),
+                    (&self.bufs.noise.buffer, Input::Noise),
+                ],
+                popped: &self.bufs.popped.buffer,
+                popped_bytes: self.bufs.popped.bytes(),
+            },
+        )
+    }
+
+    /// How ticks reach the GPU: `"vulkan-native"` (recorded once, replayed) or `"wgpu"`
+    /// (re-encoded every tick). Native replay starts at the first tick on a Vulkan device.
+    pub fn replay(&self) -> &'static str {
+        if self.native.is_some() {
+            "vulkan-native"
+        } else {
+            "wgpu"
+        }
+    }
+
+    /// Allows (the default) or forbids native replay; call between ticks. Forbidding it makes
+    /// every later tick re-encode through wgpu (for comparison and for debugging).
+    pub fn allow_native(&mut self, on: bool) {
+        self.native_off = !on;
+        if !on {
+            self.native = None;
+        }
+    }
+
     /// Waits for `t` and, if it popped, reads its chunk (`[C · max_action_dim]`) into `out`.
     pub fn collect(&mut self, gpu: &Gpu, t: Ticket, out: Option<&mut [f32]>) -> Result<()> {
-        gpu.wait(t.submission.clone())?;
+        let Some(submission) = t.submission else {
+            // Natively replayed: its fence, its mapped readback.
+            let r = self.native.as_mut().ok_or_else(|| {
+                Error::Input("a tick was collected after observe() rebuilt the plan".into())
+            })?;
+            r.wait(t.slot)?;
+            if t.pops {
+                self.bufs.in_use[t.slot] = false;
+                if let Some(out) = out {
+                    r.read(t.slot, out)?;
+                }
+            }
+            return Ok(());
+        };
+        gpu.wait(submission.clone())?;
         if !t.pops {
             return Ok(());
         }
@@ -1038,7 +1152,7 @@ impl GpuDecoder {
         });
         gpu.device
             .poll(wgpu::PollType::Wait {
-                submission_index: Some(t.submission),
+                submission_index: Some(submission),
                 timeout: None,
             })
             .map_err(|e| gpu_err(e.to_string()))?;

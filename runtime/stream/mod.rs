@@ -608,6 +608,24 @@ impl Streamer<'_, '_> {
         }
     }
 
+    /// How ticks reach the GPU (GPU backend): `"vulkan-native"` — recorded once into Vulkan
+    /// command buffers and replayed, zero host allocations — or `"wgpu"`, re-encoded per tick.
+    /// Before the first tick a Vulkan streamer still reports `"wgpu"`.
+    pub fn replay(&self) -> Option<&'static str> {
+        match &self.engine {
+            Engine::Gpu(dec) => Some(dec.replay()),
+            Engine::Cpu { .. } => None,
+        }
+    }
+
+    /// Allows (default) or forbids native Vulkan replay for this streamer; call between ticks.
+    /// `FLASHVLA_REPLAY=wgpu` forbids it process-wide.
+    pub fn set_native_replay(&mut self, on: bool) {
+        if let Engine::Gpu(dec) = &mut self.engine {
+            dec.allow_native(on);
+        }
+    }
+
     /// Dispatches one tick encodes (GPU backend; 0 on the CPU backend).
     pub fn dispatches_per_tick(&self) -> usize {
         match &self.engine {
