@@ -27,8 +27,8 @@ struct Params {
     row_blocks: u32,  // tiled: ceil(M / 4), the 4-row blocks of one column strip
     level_bias: u32,  // 1: add the level-table row to acc before the epilogue (per-token bias)
     x_offset: u32,    // column of x's row where this layer's input starts (a view into a wider row)
-    strips: u32,      // tiled: ceil(N / 128) column strips (64 wide for GLU)
-    _pad2: u32,
+    strips: u32,      // tiled: column strips of strip_blocks blocks
+    strip_blocks: u32, // tiled: blocks per strip, a multiple of 16 or of the subgroup size
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -168,7 +168,6 @@ fn sgx_load(g: SgX, k4: u32) -> mat4x4<f32> {
 // 50 → 52). Consecutive workgroups walk one strip's rows, so that strip's weights are read from
 // memory once and then hit cache for every row block. ----
 const COLS_PER_THREAD: u32 = select(8u, 4u, GLU);
-const STRIP_BLOCKS: u32 = 16u;
 
 @compute @workgroup_size(64)
 #if SGX
@@ -179,14 +178,14 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
          @builtin(local_invocation_index) lid: u32) {
 #endif
     let item = (wid.x + wid.y * nwg.x) * 64u + lid;
-    let per_strip = p.row_blocks * STRIP_BLOCKS;
+    let per_strip = p.row_blocks * p.strip_blocks;
     let strip = item / per_strip;
     let in_strip = item % per_strip;
     // Adjacent invocations take adjacent column groups of the same rows (measured faster on
     // lavapipe than spreading adjacent invocations over rows). A run of 16 shares its rows, so
     // a subgroup (≤ 16 lanes, aligned) always does.
-    let row0 = (in_strip / STRIP_BLOCKS) * 4u;
-    let col0 = (strip * STRIP_BLOCKS + in_strip % STRIP_BLOCKS) * COLS_PER_THREAD;
+    let row0 = (in_strip / p.strip_blocks) * 4u;
+    let col0 = (strip * p.strip_blocks + in_strip % p.strip_blocks) * COLS_PER_THREAD;
 #if SGX
     // Past the last strip whole runs of 16 exit together; columns past the edge stay in
     // (clamped, not stored) because the x shuffles need every lane of the subgroup.

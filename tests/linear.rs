@@ -182,6 +182,32 @@ fn random_awkward_shapes() {
 }
 
 #[test]
+fn long_k_takes_narrow_strips() {
+    // K long enough that a 128-column strip of weights passes 512 KiB: CPU adapters cut the
+    // strips to 64 columns (linear::strip_blocks). Awkward M and N, GLU and not, both 16-bit and
+    // f32 weights, so the narrow-strip indexing meets every edge.
+    let mut rng = SplitMix::new(5);
+    for (m, n, k, epi, dtype) in [
+        (13, 150, 1100, Epilogue::None, DType::F32),
+        (41, 77, 2300, Epilogue::SwiGlu, DType::Bf16),
+        (6, 200, 2100, Epilogue::GatedResidual, DType::Bf16),
+    ] {
+        run_case(
+            &Case {
+                m,
+                n,
+                k,
+                epi,
+                dtype,
+                path: LinearPath::Tiled,
+                bias: true,
+            },
+            &mut rng,
+        );
+    }
+}
+
+#[test]
 fn expert_sized_projection() {
     // SmolVLA expert QKV (720 → 15·64 + 2·5·64 = 1600) at a streaming tick's 40 tokens.
     let mut rng = SplitMix::new(3);

@@ -110,7 +110,7 @@ struct Params {
     level_bias: u32,
     x_offset: u32,
     strips: u32,
-    _pad: u32,
+    strip_blocks: u32,
 }
 
 fn spec(
@@ -160,6 +160,19 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
         }
     }
     v
+}
+
+/// Blocks per column strip of `tiled`: 16 (128 columns), or 8 when a strip's weights would not
+/// stay in a CPU core's cache next to x while every row block walks it (long K: on lavapipe
+/// K = 4096 bf16 went from 47–49% to 54–59% of the FMA peak at M = 40–50). Lanes of a subgroup
+/// must share their rows, so 8 only where subgroups are at most 8 wide.
+fn strip_blocks(gpu: &Gpu, k: usize, dtype: DType) -> usize {
+    let strip_bytes = 128 * k * dtype.size();
+    if gpu.caps.is_cpu && gpu.caps.subgroup_max_size <= 8 && strip_bytes > 512 << 10 {
+        8
+    } else {
+        16
+    }
 }
 
 /// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
@@ -303,12 +316,13 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue, sgx))?;
     // Tiled: a flat list of 4-row × 8-column blocks (4 for GLU), 16 blocks per column strip,
     // 64 blocks per workgroup (see the shader); small-M: 8 columns per workgroup.
-    let strips = n.div_ceil(if glu { 64 } else { 128 });
+    let strip_blocks = strip_blocks(gpu, k, w.dtype);
+    let strips = n.div_ceil(strip_blocks * if glu { 4 } else { 8 });
     let row_blocks = m.div_ceil(4);
     let count = if small {
         n.div_ceil(8)
     } else {
-        (strips * row_blocks * 16).div_ceil(64)
+        (strips * row_blocks * strip_blocks).div_ceil(64)
     };
     let params = Params {
         m: m as u32,
@@ -326,7 +340,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         level_bias: (a.epilogue != Epilogue::GatedResidual && a.level_bias.is_some()) as u32,
         x_offset: x_offset as u32,
         strips: strips as u32,
-        _pad: 0,
+        strip_blocks: strip_blocks as u32,
     };
     let gate_binds = match &table {
         Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],

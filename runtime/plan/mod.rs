@@ -503,7 +503,10 @@ struct Buffers {
 /// Readback slots (ticks that may be in flight with a pending readback).
 pub const RING: usize = 2;
 // The native replay keys readback slots by the ping-pong parity of the action buffer.
-const _: () = assert!(RING == 2, "gpu::native::Replay assumes two slots, one per parity");
+const _: () = assert!(
+    RING == 2,
+    "gpu::native::Replay assumes two slots, one per parity"
+);
 
 /// A submitted tick whose popped chunk (if any) has not been read yet.
 #[must_use = "collect the tick to read its chunk and free its readback slot"]
