@@ -251,12 +251,18 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         tokens: (0..15u32).map(|i| i % cfg.vocab_size as u32).collect(),
         state: vec![0.1; cfg.state_dim],
     };
-    let mut s = policy.streamer(StreamOptions { seed: 1 })?;
-    s.observe(&obs)?;
-    while s.is_cold() {
+    // Observed, through the cold start and one warm-up tick.
+    let warm_streamer = |native: bool| -> Result<_> {
+        let mut s = policy.streamer(StreamOptions { seed: 1 })?;
+        s.set_native_replay(native);
+        s.observe(&obs)?;
+        while s.is_cold() {
+            s.step()?;
+        }
         s.step()?;
-    }
-    s.step()?; // warm-up
+        Ok(s)
+    };
+    let mut s = warm_streamer(true)?;
     let (mut decode, mut tick, mut prefill) = (Vec::new(), Vec::new(), Vec::new());
     let (mut enc, mut enc_only) = (Vec::new(), Vec::new());
     let (mut vision, mut vlm) = (Vec::new(), Vec::new());
@@ -286,13 +292,7 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
     // The wgpu path on the same observation, for the native replay's comparison.
     let (mut wgpu_decode, mut wgpu_enc) = (Vec::new(), Vec::new());
     if replay == "vulkan-native" {
-        let mut w = policy.streamer(StreamOptions { seed: 1 })?;
-        w.set_native_replay(false);
-        w.observe(&obs)?;
-        while w.is_cold() {
-            w.step()?;
-        }
-        w.step()?;
+        let mut w = warm_streamer(false)?;
         for _ in 0..ticks.max(1) {
             let t0 = Instant::now();
             w.step()?;

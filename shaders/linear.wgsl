@@ -161,7 +161,8 @@ fn sgx_load(g: SgX, k4: u32) -> mat4x4<f32> {
 
 // ---- tiled: each invocation owns 4 rows × two groups of 4 weight rows: for GLU the gate and up
 // rows of 4 output columns, otherwise 8 output columns. The work is a flat list of such blocks,
-// ordered column strip (16 blocks wide: 128 columns, 64 for GLU) → 4-row block → block in strip,
+// ordered column strip (`strip_blocks` blocks wide: 16, i.e. 128 columns or 64 for GLU; 8 for long K
+// on CPU adapters, see linear::strip_blocks) → 4-row block → block in strip,
 // cut into workgroups of 64 regardless of where strips and row blocks end. Why flat: a fixed
 // 16-row workgroup tile wasted 17% of the arithmetic at M = 40 (48 rows computed) and 22% at
 // M = 50 (64 rows), the expert's token counts; here only whole 4-row blocks round up (40 → 40,
@@ -182,12 +183,12 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let strip = item / per_strip;
     let in_strip = item % per_strip;
     // Adjacent invocations take adjacent column groups of the same rows (measured faster on
-    // lavapipe than spreading adjacent invocations over rows). A run of 16 shares its rows, so
-    // a subgroup (≤ 16 lanes, aligned) always does.
+    // lavapipe than spreading adjacent invocations over rows). A run of `strip_blocks` shares
+    // its rows, and the launcher keeps that a multiple of the subgroup size, so a subgroup does.
     let row0 = (in_strip / p.strip_blocks) * 4u;
     let col0 = (strip * p.strip_blocks + in_strip % p.strip_blocks) * COLS_PER_THREAD;
 #if SGX
-    // Past the last strip whole runs of 16 exit together; columns past the edge stay in
+    // Past the last strip whole runs exit together; columns past the edge stay in
     // (clamped, not stored) because the x shuffles need every lane of the subgroup.
     if (strip >= p.strips) {
         return;

@@ -23,7 +23,7 @@
 
 use super::Gpu;
 use crate::error::{Error, Result};
-use crate::kernels::{Access, Dispatch, PipelineSource};
+use crate::kernels::{parse_wgsl, Access, Dispatch, PipelineSource};
 use ash::vk;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -50,8 +50,15 @@ pub struct NativeContext {
 
 #[derive(Default)]
 struct Cache {
-    layouts: HashMap<String, (vk::DescriptorSetLayout, vk::PipelineLayout)>,
+    layouts: HashMap<String, Layout>,
     pipelines: HashMap<String, vk::Pipeline>,
+}
+
+/// A binding layout: its descriptor set layout and the pipeline layout of that one set.
+#[derive(Clone, Copy)]
+struct Layout {
+    set: vk::DescriptorSetLayout,
+    pipeline: vk::PipelineLayout,
 }
 
 impl NativeContext {
@@ -129,10 +136,10 @@ impl NativeContext {
         })
     }
 
-    fn layout(&self, cache: &mut Cache, access: &[Access]) -> Result<vk::PipelineLayout> {
+    fn layout(&self, cache: &mut Cache, access: &[Access]) -> Result<Layout> {
         let key = format!("{access:?}");
         if let Some(l) = cache.layouts.get(&key) {
-            return Ok(l.1);
+            return Ok(*l);
         }
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = access
             .iter()
@@ -160,18 +167,13 @@ impl NativeContext {
             )
         }
         .map_err(vk_err("pipeline layout"))?;
-        cache.layouts.insert(key, (set, pl));
-        Ok(pl)
-    }
-
-    fn set_layout(&self, access: &[Access]) -> Result<vk::DescriptorSetLayout> {
-        let mut cache = self.cache.lock().unwrap();
-        self.layout(&mut cache, access)?;
-        Ok(cache.layouts[&format!("{access:?}")].0)
+        let l = Layout { set, pipeline: pl };
+        cache.layouts.insert(key, l);
+        Ok(l)
     }
 
     /// The kernel variant `src` compiled for this device (once; cached), and its layout.
-    fn pipeline(&self, src: &PipelineSource) -> Result<(vk::Pipeline, vk::PipelineLayout)> {
+    fn pipeline(&self, src: &PipelineSource) -> Result<(vk::Pipeline, Layout)> {
         let mut cache = self.cache.lock().unwrap();
         let layout = self.layout(&mut cache, &src.layout)?;
         if let Some(p) = cache.pipelines.get(&src.key) {
@@ -181,14 +183,7 @@ impl NativeContext {
             name: src.name.clone(),
             message: m,
         };
-        let module = naga::front::wgsl::parse_str(&src.wgsl)
-            .map_err(|e| shader_err(e.emit_to_string(&src.wgsl)))?;
-        let info = naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::all(),
-        )
-        .validate(&module)
-        .map_err(|e| shader_err(e.emit_to_string(&src.wgsl)))?;
+        let (module, info) = parse_wgsl(&src.name, &src.wgsl)?;
         let mut constants = naga::back::PipelineConstants::default();
         for (k, v) in &src.constants {
             constants.insert(k.clone(), *v);
@@ -226,7 +221,7 @@ impl NativeContext {
                 vk::PipelineCache::null(),
                 &[vk::ComputePipelineCreateInfo::default()
                     .stage(stage)
-                    .layout(layout)],
+                    .layout(layout.pipeline)],
                 None,
             )
         };
@@ -315,9 +310,9 @@ impl Drop for NativeContext {
             for p in cache.pipelines.values() {
                 self.device.destroy_pipeline(*p, None);
             }
-            for (s, l) in cache.layouts.values() {
-                self.device.destroy_pipeline_layout(*l, None);
-                self.device.destroy_descriptor_set_layout(*s, None);
+            for l in cache.layouts.values() {
+                self.device.destroy_pipeline_layout(l.pipeline, None);
+                self.device.destroy_descriptor_set_layout(l.set, None);
             }
         }
     }
@@ -352,17 +347,23 @@ impl HostBuffer {
     }
 }
 
-/// The per-tick inputs a replay takes from the host instead of wgpu's buffers.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Input {
+/// The per-tick inputs a replay takes from mapped host memory instead of wgpu's buffers: in a
+/// [`ReplaySpec`] the wgpu buffers they replace, at [`Replay::submit`] their bytes.
+pub struct TickInputs<T> {
     /// Each token's noise-level index (u32 per token).
-    Levels,
+    pub levels: T,
     /// The flow step's uniform state.
-    State,
+    pub state: T,
     /// Caller-supplied fresh noise.
-    Noise,
+    pub noise: T,
 }
 const INPUTS: usize = 3;
+
+impl<T> TickInputs<T> {
+    fn into_array(self) -> [T; INPUTS] {
+        [self.levels, self.state, self.noise]
+    }
+}
 
 /// What one replay records: per parity (the ping-pong buffer a tick starts from) and noise
 /// source, the dispatch list; the wgpu buffers that the per-tick inputs replace; the buffer the
@@ -370,7 +371,7 @@ const INPUTS: usize = 3;
 pub struct ReplaySpec<'a> {
     /// `lists[parity][caller_noise as usize]`.
     pub lists: [[Vec<&'a Dispatch>; 2]; 2],
-    pub inputs: [(&'a wgpu::Buffer, Input); INPUTS],
+    pub inputs: TickInputs<&'a wgpu::Buffer>,
     pub popped: &'a wgpu::Buffer,
     pub popped_bytes: u64,
 }
@@ -392,7 +393,6 @@ pub struct Replay {
     readback: [HostBuffer; 2],
     /// Every buffer the command buffers bind, kept alive with them.
     _bound: Vec<wgpu::Buffer>,
-    dispatches: usize,
 }
 
 // SAFETY: the raw pointers are mappings of memory this replay owns; using a replay from another
@@ -415,12 +415,12 @@ impl Replay {
             context: "native replay".into(),
             message: "the device is not on Vulkan".into(),
         })?;
-        let host = |b: &wgpu::Buffer| ctx.host_buffer(b.size());
+        let replaced = [spec.inputs.levels, spec.inputs.state, spec.inputs.noise];
         let mk_inputs = || -> Result<[HostBuffer; INPUTS]> {
             Ok([
-                host(spec.inputs[0].0)?,
-                host(spec.inputs[1].0)?,
-                host(spec.inputs[2].0)?,
+                ctx.host_buffer(replaced[0].size())?,
+                ctx.host_buffer(replaced[1].size())?,
+                ctx.host_buffer(replaced[2].size())?,
             ])
         };
         let inputs = [mk_inputs()?, mk_inputs()?];
@@ -439,7 +439,6 @@ impl Replay {
             inputs,
             readback,
             _bound: Vec::new(),
-            dispatches: spec.lists[0][0].len(),
         };
         // From here on `r`'s Drop frees whatever was created.
         for f in &mut r.fences {
@@ -485,11 +484,10 @@ impl Replay {
             )
         }
         .map_err(vk_err("descriptor pool"))?;
-        let substitutes: Vec<(vk::Buffer, usize)> = spec
-            .inputs
+        let substitutes: Vec<(vk::Buffer, usize)> = replaced
             .iter()
             .enumerate()
-            .map(|(i, (b, _))| Ok((raw_buffer(b)?, i)))
+            .map(|(i, b)| Ok((raw_buffer(b)?, i)))
             .collect::<Result<_>>()?;
         let mut sets: Vec<(
             usize,
@@ -501,12 +499,11 @@ impl Replay {
         for &(p, disp) in &uses {
             let src = &disp.pipeline.source;
             let (pipeline, layout) = ctx.pipeline(src)?;
-            let set_layout = ctx.set_layout(&src.layout)?;
             let set = unsafe {
                 d.allocate_descriptor_sets(
                     &vk::DescriptorSetAllocateInfo::default()
                         .descriptor_pool(r.desc_pool)
-                        .set_layouts(std::slice::from_ref(&set_layout)),
+                        .set_layouts(std::slice::from_ref(&layout.set)),
                 )
             }
             .map_err(vk_err("descriptor set"))?[0];
@@ -540,7 +537,7 @@ impl Replay {
                 .collect();
             unsafe { d.update_descriptor_sets(&writes, &[]) };
             r._bound.extend(disp.bindings.iter().cloned());
-            sets.push((p, disp as *const Dispatch, set, pipeline, layout));
+            sets.push((p, disp as *const Dispatch, set, pipeline, layout.pipeline));
         }
         r._bound.push(spec.popped.clone());
         let popped = raw_buffer(spec.popped)?;
@@ -615,11 +612,6 @@ impl Replay {
         Ok(r)
     }
 
-    /// Dispatches one replayed tick runs.
-    pub fn dispatches(&self) -> usize {
-        self.dispatches
-    }
-
     /// Waits for the last tick of `parity` (if any is in flight).
     pub fn wait(&mut self, parity: usize) -> Result<()> {
         if self.pending[parity] {
@@ -634,19 +626,19 @@ impl Replay {
         Ok(())
     }
 
-    /// Submits the tick of `parity`: writes its inputs (`inputs[i]` replaces the buffer named
-    /// `spec.inputs[i]`; `None` keeps the last value), then one `vkQueueSubmit`. Allocates
+    /// Submits the tick of `parity`: writes its inputs (each replaces the buffer its field names
+    /// in the spec; `None` keeps that parity's last value), then one `vkQueueSubmit`. Allocates
     /// nothing.
     pub fn submit(
         &mut self,
         gpu: &Gpu,
         parity: usize,
-        inputs: [Option<&[u8]>; INPUTS],
+        inputs: TickInputs<Option<&[u8]>>,
         caller_noise: bool,
         pop: bool,
     ) -> Result<()> {
         self.wait(parity)?;
-        for (buf, data) in self.inputs[parity].iter().zip(inputs) {
+        for (buf, data) in self.inputs[parity].iter().zip(inputs.into_array()) {
             if let Some(bytes) = data {
                 buf.write(bytes);
             }

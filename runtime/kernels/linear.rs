@@ -1,6 +1,6 @@
 //! Packed linear `y = x·Wᵀ + b` with fused epilogues (`shaders/linear.wgsl`).
 //!
-//! Two paths: `tiled` (4×4 register blocks, barrier-free; many rows) and `small_m` (≤ 8 rows, the
+//! Two paths: `tiled` (4×8 register blocks, barrier-free; many rows) and `small_m` (≤ 8 rows, the
 //! K loop split across lanes so each weight is read once). [`LinearPath::Auto`] picks by M.
 
 use super::{

@@ -85,6 +85,11 @@ pub fn preprocess(src: &str, defines: &[(&str, String)]) -> std::result::Result<
 
 /// Parses and validates WGSL with naga (all capabilities the runtime may enable).
 pub fn validate_wgsl(name: &str, src: &str) -> Result<()> {
+    parse_wgsl(name, src).map(|_| ())
+}
+
+/// [`validate_wgsl`], keeping naga's module and its analysis (what a SPIR-V writer needs).
+pub(crate) fn parse_wgsl(name: &str, src: &str) -> Result<(naga::Module, naga::valid::ModuleInfo)> {
     let module = naga::front::wgsl::parse_str(src).map_err(|e| Error::Shader {
         name: name.to_string(),
         message: e.emit_to_string(src),
@@ -93,11 +98,11 @@ pub fn validate_wgsl(name: &str, src: &str) -> Result<()> {
         naga::valid::ValidationFlags::all(),
         naga::valid::Capabilities::all(),
     );
-    v.validate(&module).map_err(|e| Error::Shader {
+    let info = v.validate(&module).map_err(|e| Error::Shader {
         name: name.to_string(),
         message: e.emit_to_string(src),
     })?;
-    Ok(())
+    Ok((module, info))
 }
 
 /// How a kernel sees one binding.
@@ -273,11 +278,10 @@ pub struct Dispatch {
     pub label: String,
     pub(crate) pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
-    /// The bound buffers in binding order (0 = `params`), for a native replay's descriptor sets.
+    /// The bound buffers in binding order (0 = the kernel's parameter block), for a native
+    /// replay's descriptor sets.
     pub(crate) bindings: Vec<wgpu::Buffer>,
     workgroups: [u32; 3],
-    /// The dispatch's own parameter block; exposed so a step plan can rewrite it between ticks.
-    pub params: Option<wgpu::Buffer>,
     /// Multiply-adds (×2 = FLOPs) and bytes moved, for benchmarks.
     pub flops: f64,
     pub bytes: f64,
@@ -352,7 +356,7 @@ pub(crate) fn build<P: bytemuck::Pod>(
     }
     let ubuf = gpu.uniform(params);
     let layout_objs = gpu.layout(layout);
-    let mut bindings = vec![ubuf.clone()];
+    let mut bindings = vec![ubuf];
     bindings.extend(binds.iter().map(|b| match b {
         Bind::Tensor(t) => wgpu::Buffer::clone(&t.buffer),
         Bind::Buffer(b) => wgpu::Buffer::clone(b),
@@ -379,7 +383,6 @@ pub(crate) fn build<P: bytemuck::Pod>(
         bind_group,
         bindings,
         workgroups,
-        params: Some(ubuf),
         flops: 0.0,
         bytes: 0.0,
     })

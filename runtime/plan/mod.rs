@@ -502,7 +502,7 @@ struct Buffers {
 
 /// Readback slots (ticks that may be in flight with a pending readback).
 pub const RING: usize = 2;
-// The native replay keys readback slots by the ping-pong parity of the action buffer.
+// Readback slots are keyed by the ping-pong parity of the action buffer.
 const _: () = assert!(
     RING == 2,
     "gpu::native::Replay assumes two slots, one per parity"
@@ -529,6 +529,20 @@ struct ExpertPass {
 }
 
 impl ExpertPass {
+    /// A wgpu command encoder holding the tick's pass (see [`ExpertPass::encode`]).
+    fn encoder(&self, gpu: &Gpu, cur: usize, caller_noise: bool) -> wgpu::CommandEncoder {
+        let mut enc = gpu
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("tick"),
+            });
+        {
+            let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+            self.encode(&mut cp, cur, caller_noise);
+        }
+        enc
+    }
+
     /// The tick's dispatch list for the buffer in x[`cur`], with caller noise or Philox.
     fn encode(&self, cp: &mut wgpu::ComputePass<'_>, cur: usize, caller_noise: bool) {
         self.first[cur].encode(cp);
@@ -557,8 +571,6 @@ pub struct GpuDecoder {
     /// The native replay failed to build once: stay on the wgpu path.
     native_off: bool,
     cur: usize,
-    /// Ticks submitted so far (picks the readback slot).
-    submitted: usize,
     /// Host time of the last tick's encoding alone, and of encoding + submit.
     pub last_encode: std::time::Duration,
     pub last_encode_submit: std::time::Duration,
@@ -634,7 +646,6 @@ impl GpuDecoder {
             native: None,
             native_off: false,
             cur: 0,
-            submitted: 0,
             last_encode: Default::default(),
             last_encode_submit: Default::default(),
             last_vision: Default::default(),
@@ -993,79 +1004,56 @@ impl GpuDecoder {
             }
         }
         let pass = self.pass.as_ref().expect("checked above");
-        // The native replay keys its inputs, readback and fence by the ping-pong parity.
-        let slot = if self.native.is_some() {
-            self.cur
-        } else {
-            self.submitted % RING
-        };
+        // Tick k starts from x[k % 2] and pops into readback slot k % 2: one parity keys the
+        // ping-pong buffer, the readback slot and (natively) the inputs and the fence.
+        let slot = self.cur;
         if pop && self.bufs.in_use[slot] {
             return Err(Error::Input(format!(
                 "more than {RING} ticks with an uncollected chunk"
             )));
         }
-        if let Some(r) = &mut self.native {
+        let submission = if let Some(r) = &mut self.native {
             state.check()?;
             let started = std::time::Instant::now();
-            r.submit(
-                gpu,
-                slot,
-                [
-                    Some(bytemuck::cast_slice(levels)),
-                    Some(bytemuck::bytes_of(state)),
-                    noise.map(bytemuck::cast_slice),
-                ],
-                noise.is_some(),
-                pop,
-            )?;
+            let inputs = crate::gpu::native::TickInputs {
+                levels: Some(bytemuck::cast_slice(levels)),
+                state: Some(bytemuck::bytes_of(state)),
+                noise: noise.map(bytemuck::cast_slice),
+            };
+            r.submit(gpu, slot, inputs, noise.is_some(), pop)?;
+            // Nothing is encoded: the tick's host cost is the input copy and the submit.
             self.last_encode = std::time::Duration::ZERO;
             self.last_encode_submit = started.elapsed();
-            self.cur = 1 - self.cur;
-            self.submitted += 1;
-            if pop {
-                self.bufs.in_use[slot] = true;
+            None
+        } else {
+            gpu.write_buffer(&self.bufs.levels.buffer, 0, bytemuck::cast_slice(levels));
+            self.bufs.state.write(gpu, state)?;
+            if let Some(n) = noise {
+                gpu.write_buffer(&self.bufs.noise.buffer, 0, bytemuck::cast_slice(n));
             }
-            return Ok(Ticket {
-                slot,
-                submission: None,
-                pops: pop,
-            });
-        }
-        gpu.write_buffer(&self.bufs.levels.buffer, 0, bytemuck::cast_slice(levels));
-        self.bufs.state.write(gpu, state)?;
-        if let Some(n) = noise {
-            gpu.write_buffer(&self.bufs.noise.buffer, 0, bytemuck::cast_slice(n));
-        }
-        let bytes = self.bufs.popped.bytes();
-        let staging = &self.bufs.staging[slot];
-        let (submission, times) = gpu.scoped("tick", || {
-            let started = std::time::Instant::now();
-            let mut enc = gpu
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("tick"),
-                });
-            {
-                let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-                pass.encode(&mut cp, self.cur, noise.is_some());
-            }
-            if pop {
-                enc.copy_buffer_to_buffer(&self.bufs.popped.buffer, 0, staging, 0, bytes);
-            }
-            let cmd = enc.finish();
-            let encoded = started.elapsed();
-            let idx = gpu.submit([cmd]);
-            (idx, (encoded, started.elapsed()))
-        })?;
-        (self.last_encode, self.last_encode_submit) = times;
+            let bytes = self.bufs.popped.bytes();
+            let staging = &self.bufs.staging[slot];
+            let (idx, times) = gpu.scoped("tick", || {
+                let started = std::time::Instant::now();
+                let mut enc = pass.encoder(gpu, self.cur, noise.is_some());
+                if pop {
+                    enc.copy_buffer_to_buffer(&self.bufs.popped.buffer, 0, staging, 0, bytes);
+                }
+                let cmd = enc.finish();
+                let encoded = started.elapsed();
+                let idx = gpu.submit([cmd]);
+                (idx, (encoded, started.elapsed()))
+            })?;
+            (self.last_encode, self.last_encode_submit) = times;
+            Some(idx)
+        };
         self.cur = 1 - self.cur;
-        self.submitted += 1;
         if pop {
             self.bufs.in_use[slot] = true;
         }
         Ok(Ticket {
             slot,
-            submission: Some(submission),
+            submission,
             pops: pop,
         })
     }
@@ -1073,7 +1061,7 @@ impl GpuDecoder {
     /// Records the current pass for native replay: per parity and noise source, the same
     /// dispatch list [`ExpertPass::encode`] encodes.
     fn record_native(&self, gpu: &Gpu) -> Result<crate::gpu::native::Replay> {
-        use crate::gpu::native::{Input, Replay, ReplaySpec};
+        use crate::gpu::native::{Replay, ReplaySpec, TickInputs};
         let pass = self.pass.as_ref().expect("a pass before the first tick");
         let list = |cur: usize, caller_noise: bool| -> Vec<&Dispatch> {
             let flows = if caller_noise {
@@ -1093,11 +1081,11 @@ impl GpuDecoder {
                     [list(0, false), list(0, true)],
                     [list(1, false), list(1, true)],
                 ],
-                inputs: [
-                    (&self.bufs.levels.buffer, Input::Levels),
-                    (&self.bufs.state.buffer, Input::State),
-                    (&self.bufs.noise.buffer, Input::Noise),
-                ],
+                inputs: TickInputs {
+                    levels: &self.bufs.levels.buffer,
+                    state: &self.bufs.state.buffer,
+                    noise: &self.bufs.noise.buffer,
+                },
                 popped: &self.bufs.popped.buffer,
                 popped_bytes: self.bufs.popped.bytes(),
             },
@@ -1185,16 +1173,7 @@ impl GpuDecoder {
         let mut best = std::time::Duration::MAX;
         for _ in 0..reps.max(1) {
             let started = std::time::Instant::now();
-            let mut enc = gpu
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some("encode probe"),
-                });
-            {
-                let mut cp = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-                pass.encode(&mut cp, self.cur, false);
-            }
-            let cmd = enc.finish();
+            let cmd = pass.encoder(gpu, self.cur, false).finish();
             best = best.min(started.elapsed());
             drop(cmd);
         }
