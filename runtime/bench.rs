@@ -289,11 +289,13 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         .measure_encode(20)?
         .map_or(f64::NAN, |d| d.as_secs_f64() * 1e6);
     let replay = s.replay().unwrap_or("cpu").to_string();
-    // The wgpu path on the same observation, for the native replay's comparison.
+    // The wgpu path on the same observation, for the native replay's comparison: the same
+    // loop (an observation, then a tick), so both decode after a prefill has run.
     let (mut wgpu_decode, mut wgpu_enc) = (Vec::new(), Vec::new());
     if replay == "vulkan-native" {
         let mut w = warm_streamer(false)?;
         for _ in 0..ticks.max(1) {
+            w.observe(&obs)?;
             let t0 = Instant::now();
             w.step()?;
             wgpu_decode.push(t0.elapsed().as_secs_f64() * 1e3);
