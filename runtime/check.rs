@@ -677,7 +677,6 @@ pub struct Roofline {
 /// Measures the pure-FMA and copy probes (best of a few runs, after a warm-up).
 pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
     let inv = 64 * 256;
-    let iters = 2048;
     let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
     let dst = gpu.zeros(&[inv * 4])?;
     let n = 16 << 20; // 64 MiB each way
@@ -693,8 +692,10 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
         Ok(t.as_secs_f64())
     };
     let mut fma_gflops = 0f64;
-    for chains in roofline::FMA_CHAINS {
-        let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters, chains)?;
+    for shape in roofline::FMA_SHAPES {
+        // About 1 GFLOP per run whatever the variant.
+        let iters = ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
+        let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)?;
         fma_gflops = fma_gflops.max(fma.flops / best(&fma)? / 1e9);
     }
     Ok(Roofline {

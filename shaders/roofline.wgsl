@@ -12,8 +12,12 @@ struct Params {
 @group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> dst: array<vec4<f32>>;
 
-// Independent vec4 FMA chains per invocation (CHAINS of them: enough to hide FMA latency, few
-// enough to stay in registers; the probe keeps the fastest), 8·CHAINS FLOPs per trip, no memory traffic.
+// Independent vec4 FMA chains per invocation (4, or 8 with CHAINS8: enough to hide FMA latency, few
+// enough to stay in registers), each stepped ${UNROLL} times per loop trip: 8·chains·UNROLL FLOPs per
+// trip, no memory traffic. The unrolled body (written out by the launcher) matters on CPU adapters:
+// lavapipe runs every loop under an execution mask and blends each loop-carried variable once per
+// trip, so one FMA per chain per trip measured a third of what the same FMAs reach unrolled
+// (24–31 vs 80–104 GFLOP/s on the CI machine). The benchmarks keep the fastest variant.
 @compute @workgroup_size(64)
 fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.x + gid.y * nwg.x * 64u;
@@ -22,21 +26,20 @@ fn fma_peak(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let c = s * 0.5;
     var a0 = b;
     var a1 = b + 1.0;
-#if CHAINS4
     var a2 = b + 2.0;
     var a3 = b + 3.0;
+#if CHAINS8
+    var a4 = b + 4.0;
+    var a5 = b + 5.0;
+    var a6 = b + 6.0;
+    var a7 = b + 7.0;
 #endif
     for (var t = 0u; t < p.iters; t++) {
-        a0 = fma(a0, b, c);
-        a1 = fma(a1, b, c);
-#if CHAINS4
-        a2 = fma(a2, b, c);
-        a3 = fma(a3, b, c);
-#endif
+${BODY}
     }
-    var r = a0 + a1;
-#if CHAINS4
-    r += a2 + a3;
+    var r = a0 + a1 + a2 + a3;
+#if CHAINS8
+    r += a4 + a5 + a6 + a7;
 #endif
     if (i < p.n) {
         dst[i] = r;

@@ -59,14 +59,18 @@ fn roofline_probes_match_their_twins() {
     let g = gpu();
     let src_vals = [0.5f32, 0.25, 0.125, 0.0625];
     let src = g.upload(&src_vals, &[4]).unwrap();
-    for chains in roofline::FMA_CHAINS {
+    let odd = roofline::FmaShape {
+        chains: 8,
+        unroll: 3,
+    };
+    for shape in roofline::FMA_SHAPES.into_iter().chain([odd]) {
         let inv = 128;
         let dst = g.zeros(&[inv * 4]).unwrap();
-        let d = roofline::fma_peak(g, &src, &dst, inv, 37, chains).unwrap();
+        let d = roofline::fma_peak(g, &src, &dst, inv, 37, shape).unwrap();
         g.run(&[&d]).unwrap();
         let got = g.read(&dst).unwrap();
-        let want = roofline::fma_peak_ref(src_vals, inv, 37, chains);
-        assert_close(&format!("fma_peak x{chains}"), &got, &want, 1e-4, 1e-4);
+        let want = roofline::fma_peak_ref(src_vals, inv, 37, shape);
+        assert_close(&format!("fma_peak {shape:?}"), &got, &want, 1e-4, 1e-4);
     }
     let data: Vec<f32> = (0..4096).map(|i| i as f32 * 0.5 - 7.0).collect();
     let a = g.upload(&data, &[4096]).unwrap();
@@ -75,7 +79,11 @@ fn roofline_probes_match_their_twins() {
     assert_eq!(g.read(&b).unwrap(), data);
     assert!(roofline::copy(g, &a, &g.zeros(&[8]).unwrap()).is_err());
     let inv = 64;
-    assert!(roofline::fma_peak(g, &src, &g.zeros(&[inv * 4]).unwrap(), inv, 1, 3).is_err());
+    let bad = roofline::FmaShape {
+        chains: 3,
+        unroll: 8,
+    };
+    assert!(roofline::fma_peak(g, &src, &g.zeros(&[inv * 4]).unwrap(), inv, 1, bad).is_err());
 }
 
 #[test]

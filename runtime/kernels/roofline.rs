@@ -17,12 +17,51 @@ struct Params {
     _b: u32,
 }
 
-fn spec(entry: &'static str, chains: u32) -> ShaderSpec<'static> {
-    let defines = if chains == 4 {
-        vec![("CHAINS4", "1".to_string())]
-    } else {
-        vec![]
-    };
+/// One variant of the FMA probe: `chains` independent vec4 chains (4 or 8), each stepped `unroll`
+/// times per loop trip.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FmaShape {
+    pub chains: u32,
+    pub unroll: u32,
+}
+
+impl FmaShape {
+    /// FLOPs one invocation does per loop trip.
+    pub fn flops_per_trip(self) -> f64 {
+        8.0 * (self.chains * self.unroll) as f64
+    }
+}
+
+/// The probe variants [`crate::check::measure_roofline`] times; it keeps the fastest.
+pub const FMA_SHAPES: [FmaShape; 2] = [
+    FmaShape {
+        chains: 4,
+        unroll: 8,
+    },
+    FmaShape {
+        chains: 8,
+        unroll: 8,
+    },
+];
+
+fn spec(entry: &'static str, fma: FmaShape) -> ShaderSpec<'static> {
+    // The loop body, written out: WGSL has no unroll hint, and a loop inside the loop would be
+    // masked and blended like the outer one (see roofline.wgsl).
+    let mut body = String::new();
+    for _ in 0..fma.unroll {
+        body += "       ";
+        for j in 0..fma.chains {
+            body += &format!(" a{j} = fma(a{j}, b, c);");
+        }
+        body += "\n";
+    }
+    let mut defines = vec![
+        ("BODY", body.trim_end().to_string()),
+        ("UNROLL", fma.unroll.to_string()),
+    ];
+    if fma.chains == 8 {
+        defines.push(("CHAINS8", "1".to_string()));
+    }
     ShaderSpec {
         family: KERNEL,
         entry,
@@ -33,21 +72,20 @@ fn spec(entry: &'static str, chains: u32) -> ShaderSpec<'static> {
 }
 
 pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![spec("fma_peak", 2), spec("fma_peak", 4), spec("copy", 0)]
+    let mut v: Vec<_> = FMA_SHAPES.iter().map(|&f| spec("fma_peak", f)).collect();
+    v.push(spec("copy", FMA_SHAPES[0]));
+    v
 }
 
-/// Chain counts the FMA probe is built with; [`crate::check::measure_roofline`] keeps the fastest.
-pub const FMA_CHAINS: [u32; 2] = [2, 4];
-
-/// `invocations` threads each running `iters` trips of `chains` independent vec4 FMAs (one of
-/// [`FMA_CHAINS`]); `src` needs ≥ 1 vec4 and `dst` one vec4 per invocation.
+/// `invocations` threads each running `iters` trips of `fma.chains` independent vec4 FMA chains,
+/// `fma.unroll` steps each; `src` needs ≥ 1 vec4 and `dst` one vec4 per invocation.
 pub fn fma_peak(
     gpu: &Gpu,
     src: &Tensor,
     dst: &Tensor,
     invocations: usize,
     iters: u32,
-    chains: u32,
+    fma: FmaShape,
 ) -> Result<Dispatch> {
     if invocations == 0 || invocations % 64 != 0 || dst.numel() < invocations * 4 || src.numel() < 4
     {
@@ -56,10 +94,13 @@ pub fn fma_peak(
             format!("fma_peak: {invocations} invocations (multiple of 64) need dst ≥ {} floats, got {:?}", invocations * 4, dst.shape),
         ));
     }
-    if !FMA_CHAINS.contains(&chains) {
+    if !matches!(fma.chains, 4 | 8) || fma.unroll == 0 || fma.unroll > 64 {
         return Err(Error::launch(
             KERNEL,
-            format!("fma_peak: {chains} chains (supported: {FMA_CHAINS:?})"),
+            format!(
+                "fma_peak: {} chains × {} steps (chains 4 or 8, 1..=64 steps)",
+                fma.chains, fma.unroll
+            ),
         ));
     }
     let p = Params {
@@ -71,14 +112,17 @@ pub fn fma_peak(
     let mut d = build(
         gpu,
         KERNEL,
-        gpu.pipeline(&spec("fma_peak", chains))?,
+        gpu.pipeline(&spec("fma_peak", fma))?,
         LAYOUT,
         &p,
         &[Bind::Tensor(src), Bind::Tensor(dst)],
         grid(KERNEL, gpu, (invocations / 64) as u64)?,
     )?;
-    d.label = format!("fma_peak[{invocations}x{iters}x{chains}]");
-    d.flops = invocations as f64 * iters as f64 * 8.0 * chains as f64;
+    d.label = format!(
+        "fma_peak[{invocations}x{iters}x{}x{}]",
+        fma.chains, fma.unroll
+    );
+    d.flops = invocations as f64 * iters as f64 * fma.flops_per_trip();
     Ok(d)
 }
 
@@ -104,7 +148,7 @@ pub fn copy(gpu: &Gpu, src: &Tensor, dst: &Tensor) -> Result<Dispatch> {
     let mut d = build(
         gpu,
         KERNEL,
-        gpu.pipeline(&spec("copy", 0))?,
+        gpu.pipeline(&spec("copy", FMA_SHAPES[0]))?,
         LAYOUT,
         &p,
         &[Bind::Tensor(src), Bind::Tensor(dst)],
@@ -116,24 +160,25 @@ pub fn copy(gpu: &Gpu, src: &Tensor, dst: &Tensor) -> Result<Dispatch> {
 }
 
 /// CPU twin of [`fma_peak`]: what invocation `i` stores, for `invocations` invocations.
-pub fn fma_peak_ref(src: [f32; 4], invocations: usize, iters: u32, chains: u32) -> Vec<f32> {
+pub fn fma_peak_ref(src: [f32; 4], invocations: usize, iters: u32, fma: FmaShape) -> Vec<f32> {
     let mut out = Vec::with_capacity(invocations * 4);
     for i in 0..invocations {
         for &s in &src {
             let b = s + i as f32 * 1e-9;
             let c = s * 0.5;
-            let mut parts = Vec::new();
-            for ch in 0..chains {
-                let mut a = b + ch as f32;
-                for _ in 0..iters {
-                    a = a.mul_add(b, c);
-                }
-                parts.push(a);
-            }
-            // Same association as the shader: (a0 + a1) [+ (a2 + a3)].
-            let mut sum = parts[0] + parts[1];
-            if chains == 4 {
-                sum += parts[2] + parts[3];
+            let parts: Vec<f32> = (0..fma.chains)
+                .map(|ch| {
+                    let mut a = b + ch as f32;
+                    for _ in 0..iters * fma.unroll {
+                        a = a.mul_add(b, c);
+                    }
+                    a
+                })
+                .collect();
+            // Same association as the shader: ((a0 + a1) + a2) + a3 [+ (((a4 + a5) + a6) + a7)].
+            let mut sum = parts[..4].iter().copied().reduce(|x, y| x + y).unwrap();
+            if fma.chains == 8 {
+                sum += parts[4..].iter().copied().reduce(|x, y| x + y).unwrap();
             }
             out.push(sum);
         }
