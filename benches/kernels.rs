@@ -7,13 +7,13 @@
 
 use criterion::{Criterion, SamplingMode, Throughput};
 use flashvla::check::{
-    attention_case, flow_case, gather_case, linear_case, measure_roofline, norm_case,
-    patch_embed_case, pixel_shuffle_case, prefix_attention_shape, rope_case,
+    attention_case, flow_case, gather_case, linear_case, linear_case_in, measure_roofline,
+    norm_case, patch_embed_case, pixel_shuffle_case, prefix_attention_shape, rope_case,
     streaming_attention_shape, time_embedding_case, Case, Roofline,
 };
 use flashvla::kernels::linear::{Epilogue, LinearPath};
 use flashvla::kernels::norm::{NormKind, WeightMode};
-use flashvla::{DType, Gpu};
+use flashvla::{DType, Gpu, WeightStorage};
 use std::cell::RefCell;
 use std::io::Write;
 use std::time::Duration;
@@ -52,6 +52,28 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
                 .expect("linear case"),
             );
         }
+    }
+    // The other weight storage at two expert shapes: on CPU adapters textures are the default and
+    // buffers what GPUs use (gpu::WeightStorage), elsewhere the reverse.
+    let other = match gpu.weight_storage {
+        WeightStorage::Texture => WeightStorage::Buffer,
+        WeightStorage::Buffer => WeightStorage::Texture,
+    };
+    for &(m, k, n) in &[(40, 720, 2048), (50, 4096, 1024)] {
+        v.push(
+            linear_case_in(
+                gpu,
+                other,
+                m,
+                n,
+                k,
+                DType::Bf16,
+                Epilogue::None,
+                LinearPath::Auto,
+                90,
+            )
+            .expect("linear case"),
+        );
     }
     // The small-M path that GPUs take for M ≤ 8 (CPU adapters run `tiled`, see linear::choose_path).
     for &m in &[1, 8] {
@@ -260,7 +282,8 @@ fn main() {
         });
     }
     // The machine is shared: probe again at the end and keep the better peaks, so no kernel's
-    // fraction is flattered by a probe that ran during a slow spell.
+    // fraction is flattered by a probe that ran during a slow spell. Both probes and kernels are
+    // medians of their samples.
     let end = measure_roofline(&gpu).expect("roofline probes");
     println!(
         "roofline at the end: FMA peak {:.1} GFLOP/s, copy {:.2} GB/s",
@@ -285,6 +308,10 @@ fn crit_filter_matches(id: &str) -> bool {
 fn report(gpu: &Gpu, roof: &Roofline, rows: &[Row]) {
     let mut out = String::new();
     out += &format!("adapter: {}\n", gpu.describe());
+    out += &format!(
+        "weights: {} (FLASHVLA_WEIGHTS=buffer|texture)\n",
+        gpu.weight_storage.name()
+    );
     out += &format!(
         "roofline probes: FMA {:.1} GFLOP/s, copy {:.2} GB/s\n\n",
         roof.fma_gflops, roof.copy_gbs

@@ -2,7 +2,7 @@
 //! check` runs them and prints a table; the benchmarks verify the same cases before timing them.
 
 use crate::error::Result;
-use crate::gpu::{DType, Gpu, Tensor};
+use crate::gpu::{DType, Gpu, Tensor, WeightStorage};
 use crate::kernels::attention::{self, AttentionShape};
 use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
 use crate::kernels::norm::{self, Modulation, ModulationCpu, Norm, NormKind, WeightMode};
@@ -68,10 +68,27 @@ fn compare_rows(
     Ok(compare(&got, want, atol, rtol))
 }
 
-/// A linear case: x [m, k], W [n (2n for GLU), k] stored as `dtype`, bias, and the epilogue.
+/// A linear case: x [m, k], W [n (2n for GLU), k] stored as `dtype` where the device keeps
+/// weights, bias, and the epilogue.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_case(
     gpu: &Gpu,
+    m: usize,
+    n: usize,
+    k: usize,
+    dtype: DType,
+    epi: Epilogue,
+    path: LinearPath,
+    seed: u64,
+) -> Result<Case> {
+    linear_case_in(gpu, gpu.weight_storage, m, n, k, dtype, epi, path, seed)
+}
+
+/// [`linear_case`] with the weights in `storage`.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_case_in(
+    gpu: &Gpu,
+    storage: WeightStorage,
     m: usize,
     n: usize,
     k: usize,
@@ -90,7 +107,7 @@ pub fn linear_case(
     let table = rng.vec(n_levels * n, 1.0);
     let levels: Vec<u32> = (0..m).map(|i| (i % n_levels) as u32).collect();
     let xt = gpu.upload(&x, &[m, k])?;
-    let wt = gpu.upload_weight(&w, &[w_rows, k], dtype)?;
+    let wt = gpu.upload_weight_as(&w, &[w_rows, k], dtype, storage)?;
     let bt = gpu.upload(&b, &[w_rows])?;
     let out = gpu.upload(&init, &[m, n])?;
     let tt = gpu.upload(&table, &[n_levels, n])?;
@@ -149,7 +166,7 @@ pub fn linear_case(
         .to_string();
     Ok(Case {
         kernel: format!("linear/{entry}/{}", epi.name()),
-        shape: format!("M={m} N={n} K={k} {}", dtype.name()),
+        shape: format!("M={m} N={n} K={k} {} {}", dtype.name(), storage.name()),
         dispatches: vec![d],
         verify: Box::new(move |gpu, ds| {
             gpu.write(&out, &init)?;
@@ -674,7 +691,8 @@ pub struct Roofline {
     pub copy_gbs: f64,
 }
 
-/// Measures the pure-FMA and copy probes (best of a few runs, after a warm-up).
+/// Measures the pure-FMA and copy probes (median of 5 runs after a warm-up; the fastest FMA
+/// variant).
 pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
     let inv = 64 * 256;
     let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
@@ -683,24 +701,24 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
     let a = gpu.zeros(&[n])?;
     let b = gpu.zeros(&[n])?;
     let cp = roofline::copy(gpu, &a, &b)?;
-    let best = |d: &Dispatch| -> Result<f64> {
+    // The median of 5 runs after a warm-up: the statistic the benchmarks report for kernels too,
+    // so a kernel's fraction of the peak compares like with like on a noisy machine.
+    let median = |d: &Dispatch| -> Result<f64> {
         gpu.time(&[d], 1)?;
-        let mut t = Duration::MAX;
-        for _ in 0..3 {
-            t = t.min(gpu.time(&[d], 1)?);
-        }
-        Ok(t.as_secs_f64())
+        let mut t: Vec<Duration> = (0..5).map(|_| gpu.time(&[d], 1)).collect::<Result<_>>()?;
+        t.sort();
+        Ok(t[2].as_secs_f64())
     };
     let mut fma_gflops = 0f64;
     for shape in roofline::FMA_SHAPES {
         // About 1 GFLOP per run whatever the variant.
         let iters = ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
         let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)?;
-        fma_gflops = fma_gflops.max(fma.flops / best(&fma)? / 1e9);
+        fma_gflops = fma_gflops.max(fma.flops / median(&fma)? / 1e9);
     }
     Ok(Roofline {
         fma_gflops,
-        copy_gbs: cp.bytes / best(&cp)? / 1e9,
+        copy_gbs: cp.bytes / median(&cp)? / 1e9,
     })
 }
 

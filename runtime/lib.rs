@@ -54,4 +54,4 @@ pub mod stream;
 pub mod util;
 
 pub use error::{Error, Result};
-pub use gpu::{DType, Gpu, GpuOptions, Tensor};
+pub use gpu::{DType, Gpu, GpuOptions, Tensor, WeightStorage};

@@ -53,7 +53,8 @@ fn time_embedding(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
 
 #if GATHER
 // Token-embedding gather: out[m, :] = table[ids[m], :] · scale. The table is stored as T_F32, T_F16
-// or T_BF16 (packed two per u32, low half = even element) with rows `stride` elements apart. An id
+// or T_BF16 (packed two per u32, low half = even element) with rows `stride` elements apart, or
+// with T_TEX in a weight texture (gpu::WeightTexture: 16-byte texels blocked by 8 rows). An id
 // past the vocabulary gives a zero row instead of an out-of-bounds read (the host validates ids).
 struct Params {
     dim: u32,
@@ -62,10 +63,16 @@ struct Params {
     total: u32, // m · dim
     scale: f32,
     accumulate: u32, // 1: out += row (image tokens into a prefix the text gather wrote)
+    row_texels: u32, // T_TEX: texels per row, and log2 of the texture's width and height
+    w_log2: u32,
+    h_log2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> ids: array<u32>;
+#if T_TEX
+@group(0) @binding(2) var table: texture_storage_2d_array<rgba32uint, read>;
+#else
 #if T_F32
 @group(0) @binding(2) var<storage, read> table: array<f32>;
 #endif
@@ -75,14 +82,40 @@ struct Params {
 #if T_BF16
 @group(0) @binding(2) var<storage, read> table: array<u32>;
 #endif
+#endif
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
+// Element e of the table (row e / stride, column e % stride).
 fn load(e: u32) -> f32 {
+#if T_TEX
+    let row = e / p.stride;
+    let col = e % p.stride;
+#if T_F32
+    let per = 4u;
+#else
+    let per = 8u;
+#endif
+    let l = ((row >> 3u) * p.row_texels + col / per) * 8u + (row & 7u);
+    let xy = vec2<u32>(l & ((1u << p.w_log2) - 1u), (l >> p.w_log2) & ((1u << p.h_log2) - 1u));
+    let texel = textureLoad(table, xy, l >> (p.w_log2 + p.h_log2));
+    let c = col % per;
+#if T_F32
+    return bitcast<f32>(texel[c]);
+#endif
+#if T_F16
+    return unpack2x16float(texel[c / 2u])[c % 2u];
+#endif
+#if T_BF16
+    let word = texel[c / 2u];
+    return bitcast<f32>(select(word & 0xffff0000u, word << 16u, c % 2u == 0u));
+#endif
+#else
 #if T_BF16
     let word = table[e / 2u];
     return bitcast<f32>(select(word & 0xffff0000u, word << 16u, e % 2u == 0u));
 #else
     return f32(table[e]);
+#endif
 #endif
 }
 

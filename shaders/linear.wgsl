@@ -1,11 +1,14 @@
 // Packed linear layer y = x·Wᵀ + b with a fused epilogue (kernel family "linear").
 //
 // x: [M, K] f32 activations. W: [rows, K] in PyTorch layout (one output feature per row), stored as
-// f32, f16 or bf16-packed-in-u32, each row zero-padded to a multiple of 4 so vec4 loads never straddle
-// rows. Packed projections (Q|K|V, gate|up) are one W, hence one dispatch. Accumulation is f32.
+// f32, f16 or bf16-packed-in-u32. In a buffer each row is zero-padded to a multiple of 8 so the two
+// vec4 loads of a K step never straddle rows; with W_TEX it is a read-only rgba32uint texture of
+// 16-byte texels blocked by 8 rows (gpu::WeightTexture), what CPU adapters load fastest. Packed
+// projections (Q|K|V, gate|up) are one W, hence one dispatch. Accumulation is f32.
 //
-// Variants (preprocessor): W_F32 / W_F16 / W_BF16, VEC4_X (K % 4 == 0: x read as vec4), EPI (epilogue).
-// Entry points: `tiled` — each invocation owns a 4×4 register block, no workgroup memory and no
+// Variants (preprocessor): W_F32 / W_F16 / W_BF16, W_TEX (texture storage), VEC4_X (K % 4 == 0:
+// x read as vec4), X8 (K % 8 == 0: no guard on the second vec4 of a K step), EPI (epilogue).
+// Entry points: `tiled` — each invocation owns a 4×8 register block, no workgroup memory and no
 // barriers (what CPU adapters like lavapipe run fastest); `small_m` — M ≤ 8 rows, 8 columns per
 // workgroup with the K loop split over 8 lanes and reduced in workgroup memory (GEMV-like, W read once).
 #if W_F16
@@ -29,6 +32,10 @@ struct Params {
     x_offset: u32,    // column of x's row where this layer's input starts (a view into a wider row)
     strips: u32,      // tiled: column strips of strip_blocks blocks
     strip_blocks: u32, // tiled: blocks per strip, a multiple of 16 or of the subgroup size
+    k8: u32,          // ceil(K / 8): K steps of `tiled`
+    w_texels: u32,    // W_TEX: texels per weight row
+    w_wlog2: u32,     // W_TEX: log2 of the texture's width and height in texels
+    w_hlog2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -37,6 +44,9 @@ struct Params {
 #else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 #endif
+#if W_TEX
+@group(0) @binding(2) var w_tex: texture_storage_2d_array<rgba32uint, read>;
+#else
 #if W_F32
 @group(0) @binding(2) var<storage, read> w: array<vec4<f32>>;
 #endif
@@ -45,6 +55,7 @@ struct Params {
 #endif
 #if W_BF16
 @group(0) @binding(2) var<storage, read> w: array<vec2<u32>>;
+#endif
 #endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> gate_table: array<f32>;
@@ -69,6 +80,61 @@ fn load_x4(row: u32, k4: u32) -> vec4<f32> {
 #endif
 }
 
+// bf16 pairs (low half = even element) → f32.
+fn bf16x4(u: vec2<u32>) -> vec4<f32> {
+    return vec4<f32>(
+        bitcast<f32>(u.x << 16u), bitcast<f32>(u.x & 0xffff0000u),
+        bitcast<f32>(u.y << 16u), bitcast<f32>(u.y & 0xffff0000u));
+}
+
+// 8 consecutive weights of one row: elements 8·k8 .. 8·k8 + 7.
+struct W8 {
+    lo: vec4<f32>,
+    hi: vec4<f32>,
+}
+
+#if W_TEX
+// Linear texel l (see gpu::WeightTexture): x = l mod W, y = (l / W) mod H, layer l / (W·H).
+fn w_texel(l: u32) -> vec4<u32> {
+    let xy = vec2<u32>(l & ((1u << p.w_wlog2) - 1u), (l >> p.w_wlog2) & ((1u << p.w_hlog2) - 1u));
+    return textureLoad(w_tex, xy, l >> (p.w_wlog2 + p.w_hlog2));
+}
+
+// A row's first linear texel; texel t of the row is 8·t further.
+fn w_base(row: u32) -> u32 {
+    return (row >> 3u) * p.w_texels * 8u + (row & 7u);
+}
+
+fn unpack8(t: vec4<u32>) -> W8 {
+#if W_F16
+    return W8(vec4<f32>(unpack2x16float(t.x), unpack2x16float(t.y)),
+              vec4<f32>(unpack2x16float(t.z), unpack2x16float(t.w)));
+#else
+    return W8(bf16x4(t.xy), bf16x4(t.zw));
+#endif
+}
+
+fn load_w8(base: u32, k8: u32) -> W8 {
+#if W_F32
+    return W8(bitcast<vec4<f32>>(w_texel(base + 16u * k8)), bitcast<vec4<f32>>(w_texel(base + 16u * k8 + 8u)));
+#else
+    return unpack8(w_texel(base + 8u * k8));
+#endif
+}
+
+fn load_w4(row: u32, k4: u32) -> vec4<f32> {
+#if W_F32
+    return bitcast<vec4<f32>>(w_texel(w_base(row) + 8u * k4));
+#else
+    let h = load_w8(w_base(row), k4 / 2u);
+    return select(h.lo, h.hi, k4 % 2u == 1u);
+#endif
+}
+#else
+fn w_base(row: u32) -> u32 {
+    return row;
+}
+
 fn load_w4(row: u32, k4: u32) -> vec4<f32> {
     let i = row * p.w_stride4 + k4;
 #if W_F32
@@ -78,12 +144,14 @@ fn load_w4(row: u32, k4: u32) -> vec4<f32> {
     return vec4<f32>(w[i]);
 #endif
 #if W_BF16
-    let u = w[i];
-    return vec4<f32>(
-        bitcast<f32>(u.x << 16u), bitcast<f32>(u.x & 0xffff0000u),
-        bitcast<f32>(u.y << 16u), bitcast<f32>(u.y & 0xffff0000u));
+    return bf16x4(w[i]);
 #endif
 }
+
+fn load_w8(row: u32, k8: u32) -> W8 {
+    return W8(load_w4(row, 2u * k8), load_w4(row, 2u * k8 + 1u));
+}
+#endif
 
 fn gelu_tanh(v: f32) -> f32 {
     let inner = clamp(0.7978845608028654 * (v + 0.044715 * v * v * v), -15.0, 15.0);
@@ -122,42 +190,71 @@ fn store(row: u32, col: u32, acc: f32, acc_up: f32) {
     }
 }
 
+// x row `row`, elements 8·k8 .. 8·k8 + 7 (zeros past K).
+fn load_x8(row: u32, k8: u32) -> array<vec4<f32>, 2> {
+    let lo = load_x4(row, 2u * k8);
+    var hi = load_x4(row, 2u * k8 + 1u);
+#if !X8
+    hi = select(vec4<f32>(0.0), hi, 2u * k8 + 1u < p.k4);
+#endif
+    return array<vec4<f32>, 2>(lo, hi);
+}
+
 #if SGX
-// Subgroup-shared x (CPU adapters with a fixed subgroup size SG ≤ 16): the 16 x values a 4-row
-// block needs per K step are the same for every lane of a subgroup (lanes share rows), so each
-// lane loads 16 / SG of them and shuffles hand them round, instead of every lane gathering all 16.
+// Subgroup-shared x (CPU adapters with a fixed subgroup size SG): the 8 vec4s of x a 4-row block
+// needs per K step (rows 0..3 × low/high half) are the same for every lane of a subgroup (lanes
+// share rows), so each lane loads 8 / SG of them and shuffles hand them round, instead of every
+// lane loading all 8. On lavapipe each per-lane buffer load is a loop over the lanes.
 const SG: u32 = ${SG}u;
-const PER: u32 = 16u / SG;
+const PER: u32 = max(8u / SG, 1u);
 
 struct SgX {
-    base: array<u32, PER>,  // vec4 index of this lane's values' rows (at k4 = 0)
-    comp: array<u32, PER>,  // component within the vec4
+    base: array<u32, PER>,  // vec4 index of this lane's loads at k8 = 0
+    half: array<u32, PER>,  // 0: elements 0..3 of the K step, 1: elements 4..7
 }
 
 fn sgx_setup(row0: u32, sid: u32) -> SgX {
     var g: SgX;
     for (var q = 0u; q < PER; q++) {
-        let c = sid + q * SG;
-        let r = min(row0 + c / 4u, p.m - 1u);
-        g.base[q] = (r * p.x_stride + p.x_offset) / 4u;
-        g.comp[q] = c % 4u;
+        // vec4 v = 2·(row in block) + half; lanes past the 8th (SG = 16) repeat a load.
+        let v = (sid + q * SG) % 8u;
+        let r = min(row0 + v / 2u, p.m - 1u);
+        g.base[q] = (r * p.x_stride + p.x_offset) / 4u + v % 2u;
+        g.half[q] = v % 2u;
     }
     return g;
 }
 
-// x rows row0..row0+3 at step k4, as the columns of a matrix.
-fn sgx_load(g: SgX, k4: u32) -> mat4x4<f32> {
-    var mine: array<f32, PER>;
+// The block's x at step k8: element 2r + h is row r's low (h = 0) or high (h = 1) vec4.
+fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
+    var mine: array<vec4<f32>, PER>;
     for (var q = 0u; q < PER; q++) {
-        mine[q] = x4[g.base[q] + k4][g.comp[q]];
+        mine[q] = x4[g.base[q] + 2u * k8];
+#if !X8
+        mine[q] = select(vec4<f32>(0.0), mine[q], 2u * k8 + g.half[q] < p.k4);
+#endif
     }
-    var out: mat4x4<f32>;
-    for (var c = 0u; c < 16u; c++) {
-        out[c / 4u][c % 4u] = subgroupShuffle(mine[c / SG], c % SG);
+    var out: array<vec4<f32>, 8>;
+    for (var v = 0u; v < 8u; v++) {
+        out[v] = subgroupShuffle(mine[v / SG], v % SG);
     }
     return out;
 }
 #endif
+
+// acc + x·[w0 w1 w2 w3] over one K step: x = (lo, hi) of one row, wj = 8 weights of column j.
+fn mac8(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: W8, w1: W8, w2: W8, w3: W8) -> vec4<f32> {
+    var a = acc;
+    a += vec4<f32>(lo.x) * vec4<f32>(w0.lo.x, w1.lo.x, w2.lo.x, w3.lo.x);
+    a += vec4<f32>(lo.y) * vec4<f32>(w0.lo.y, w1.lo.y, w2.lo.y, w3.lo.y);
+    a += vec4<f32>(lo.z) * vec4<f32>(w0.lo.z, w1.lo.z, w2.lo.z, w3.lo.z);
+    a += vec4<f32>(lo.w) * vec4<f32>(w0.lo.w, w1.lo.w, w2.lo.w, w3.lo.w);
+    a += vec4<f32>(hi.x) * vec4<f32>(w0.hi.x, w1.hi.x, w2.hi.x, w3.hi.x);
+    a += vec4<f32>(hi.y) * vec4<f32>(w0.hi.y, w1.hi.y, w2.hi.y, w3.hi.y);
+    a += vec4<f32>(hi.z) * vec4<f32>(w0.hi.z, w1.hi.z, w2.hi.z, w3.hi.z);
+    a += vec4<f32>(hi.w) * vec4<f32>(w0.hi.w, w1.hi.w, w2.hi.w, w3.hi.w);
+    return a;
+}
 
 // ---- tiled: each invocation owns 4 rows × two groups of 4 weight rows: for GLU the gate and up
 // rows of 4 output columns, otherwise 8 output columns. The work is a flat list of such blocks,
@@ -167,7 +264,8 @@ fn sgx_load(g: SgX, k4: u32) -> mat4x4<f32> {
 // 16-row workgroup tile wasted 17% of the arithmetic at M = 40 (48 rows computed) and 22% at
 // M = 50 (64 rows), the expert's token counts; here only whole 4-row blocks round up (40 → 40,
 // 50 → 52). Consecutive workgroups walk one strip's rows, so that strip's weights are read from
-// memory once and then hit cache for every row block. ----
+// memory once and then hit cache for every row block. The K loop steps 8 elements: one texel of
+// 16-bit weights per weight row. ----
 const COLS_PER_THREAD: u32 = select(8u, 4u, GLU);
 
 @compute @workgroup_size(64)
@@ -206,21 +304,21 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     let r1 = min(row0 + 1u, p.m - 1u);
     let r2 = min(row0 + 2u, p.m - 1u);
     let r3 = min(row0 + 3u, p.m - 1u);
-    let a0 = min(col0, p.n - 1u);
-    let a1 = min(col0 + 1u, p.n - 1u);
-    let a2 = min(col0 + 2u, p.n - 1u);
-    let a3 = min(col0 + 3u, p.n - 1u);
+    let a0 = w_base(min(col0, p.n - 1u));
+    let a1 = w_base(min(col0 + 1u, p.n - 1u));
+    let a2 = w_base(min(col0 + 2u, p.n - 1u));
+    let a3 = w_base(min(col0 + 3u, p.n - 1u));
     // Second weight-row group: the "up" rows (GLU) or the next 4 columns.
-    var b0 = a0 + p.up_offset;
-    var b1 = a1 + p.up_offset;
-    var b2 = a2 + p.up_offset;
-    var b3 = a3 + p.up_offset;
-    if (!GLU) {
-        b0 = min(col0 + 4u, p.n - 1u);
-        b1 = min(col0 + 5u, p.n - 1u);
-        b2 = min(col0 + 6u, p.n - 1u);
-        b3 = min(col0 + 7u, p.n - 1u);
+    var bc = vec4<u32>(col0, col0 + 1u, col0 + 2u, col0 + 3u);
+    if (GLU) {
+        bc = min(bc, vec4<u32>(p.n - 1u)) + p.up_offset;
+    } else {
+        bc = min(bc + 4u, vec4<u32>(p.n - 1u));
     }
+    let b0 = w_base(bc.x);
+    let b1 = w_base(bc.y);
+    let b2 = w_base(bc.z);
+    let b3 = w_base(bc.w);
     // aI / bI: row I against weight groups a and b.
     var acc_a0 = vec4<f32>(0.0);
     var acc_a1 = vec4<f32>(0.0);
@@ -230,35 +328,32 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     var acc_b1 = vec4<f32>(0.0);
     var acc_b2 = vec4<f32>(0.0);
     var acc_b3 = vec4<f32>(0.0);
-    for (var k4 = 0u; k4 < p.k4; k4++) {
+    for (var k8 = 0u; k8 < p.k8; k8++) {
 #if SGX
-        let xs = sgx_load(sgx, k4);
-        let x0 = xs[0];
-        let x1 = xs[1];
-        let x2 = xs[2];
-        let x3 = xs[3];
+        let xs = sgx_load(sgx, k8);
 #else
-        let x0 = load_x4(r0, k4);
-        let x1 = load_x4(r1, k4);
-        let x2 = load_x4(r2, k4);
-        let x3 = load_x4(r3, k4);
+        let x0 = load_x8(r0, k8);
+        let x1 = load_x8(r1, k8);
+        let x2 = load_x8(r2, k8);
+        let x3 = load_x8(r3, k8);
+        let xs = array<vec4<f32>, 8>(x0[0], x0[1], x1[0], x1[1], x2[0], x2[1], x3[0], x3[1]);
 #endif
-        let wa0 = load_w4(a0, k4);
-        let wa1 = load_w4(a1, k4);
-        let wa2 = load_w4(a2, k4);
-        let wa3 = load_w4(a3, k4);
-        acc_a0 += vec4<f32>(dot(x0, wa0), dot(x0, wa1), dot(x0, wa2), dot(x0, wa3));
-        acc_a1 += vec4<f32>(dot(x1, wa0), dot(x1, wa1), dot(x1, wa2), dot(x1, wa3));
-        acc_a2 += vec4<f32>(dot(x2, wa0), dot(x2, wa1), dot(x2, wa2), dot(x2, wa3));
-        acc_a3 += vec4<f32>(dot(x3, wa0), dot(x3, wa1), dot(x3, wa2), dot(x3, wa3));
-        let wb0 = load_w4(b0, k4);
-        let wb1 = load_w4(b1, k4);
-        let wb2 = load_w4(b2, k4);
-        let wb3 = load_w4(b3, k4);
-        acc_b0 += vec4<f32>(dot(x0, wb0), dot(x0, wb1), dot(x0, wb2), dot(x0, wb3));
-        acc_b1 += vec4<f32>(dot(x1, wb0), dot(x1, wb1), dot(x1, wb2), dot(x1, wb3));
-        acc_b2 += vec4<f32>(dot(x2, wb0), dot(x2, wb1), dot(x2, wb2), dot(x2, wb3));
-        acc_b3 += vec4<f32>(dot(x3, wb0), dot(x3, wb1), dot(x3, wb2), dot(x3, wb3));
+        let wa0 = load_w8(a0, k8);
+        let wa1 = load_w8(a1, k8);
+        let wa2 = load_w8(a2, k8);
+        let wa3 = load_w8(a3, k8);
+        acc_a0 = mac8(acc_a0, xs[0], xs[1], wa0, wa1, wa2, wa3);
+        acc_a1 = mac8(acc_a1, xs[2], xs[3], wa0, wa1, wa2, wa3);
+        acc_a2 = mac8(acc_a2, xs[4], xs[5], wa0, wa1, wa2, wa3);
+        acc_a3 = mac8(acc_a3, xs[6], xs[7], wa0, wa1, wa2, wa3);
+        let wb0 = load_w8(b0, k8);
+        let wb1 = load_w8(b1, k8);
+        let wb2 = load_w8(b2, k8);
+        let wb3 = load_w8(b3, k8);
+        acc_b0 = mac8(acc_b0, xs[0], xs[1], wb0, wb1, wb2, wb3);
+        acc_b1 = mac8(acc_b1, xs[2], xs[3], wb0, wb1, wb2, wb3);
+        acc_b2 = mac8(acc_b2, xs[4], xs[5], wb0, wb1, wb2, wb3);
+        acc_b3 = mac8(acc_b3, xs[6], xs[7], wb0, wb1, wb2, wb3);
     }
     store_row(row0, col0, acc_a0, acc_b0);
     store_row(row0 + 1u, col0, acc_a1, acc_b1);

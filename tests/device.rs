@@ -11,7 +11,7 @@ use flashvla::{Error, Gpu, GpuOptions};
 fn unknown_adapter_name_is_a_clear_error() {
     let e = Gpu::new(&GpuOptions {
         adapter: Some("no-such-gpu-7731".into()),
-        backend: None,
+        ..Default::default()
     })
     .err()
     .expect("must not match");
@@ -26,12 +26,53 @@ fn unknown_adapter_name_is_a_clear_error() {
 #[test]
 fn unknown_backend_is_a_clear_error() {
     let e = Gpu::new(&GpuOptions {
-        adapter: None,
         backend: Some("glide".into()),
+        ..Default::default()
     })
     .err()
     .expect("bad backend");
     assert!(e.to_string().contains("vulkan, metal, dx12, gl"), "{e}");
+}
+
+#[test]
+fn weight_storage_is_chosen_and_checked() {
+    let e = Gpu::new(&GpuOptions {
+        weights: Some("tapes".into()),
+        ..Default::default()
+    })
+    .err()
+    .expect("bad storage");
+    assert!(e.to_string().contains("FLASHVLA_WEIGHTS=tapes"), "{e}");
+    // CPU adapters keep weight matrices in textures unless told otherwise.
+    let g = gpu();
+    if g.caps.is_cpu && std::env::var("FLASHVLA_WEIGHTS").is_err() {
+        assert_eq!(g.weight_storage, flashvla::WeightStorage::Texture);
+    }
+    // A texture-backed weight is refused, by name, where a kernel reads buffers, and by read().
+    let w = g
+        .upload_weight_as(
+            &[1.0; 24],
+            &[3, 8],
+            flashvla::DType::Bf16,
+            flashvla::WeightStorage::Texture,
+        )
+        .unwrap();
+    assert!(w.texture.is_some() && w.bytes() >= 3 * 8 * 2);
+    let e = g.read(&w).unwrap_err().to_string();
+    assert!(e.contains("texture"), "{e}");
+    let dst = g.zeros(&[24]).unwrap();
+    let e = roofline::copy(g, &w, &dst)
+        .err()
+        .expect("texture as buffer")
+        .to_string();
+    assert!(
+        e.contains("roofline") && e.contains("[3, 8]") && e.contains("texture"),
+        "{e}"
+    );
+    // And the device stays usable.
+    let src = g.upload(&[2.0; 24], &[24]).unwrap();
+    g.run(&[&roofline::copy(g, &src, &dst).unwrap()]).unwrap();
+    assert_eq!(g.read(&dst).unwrap(), vec![2.0; 24]);
 }
 
 #[test]

@@ -10,7 +10,7 @@ use flashvla::kernels::embed::{
 };
 use flashvla::kernels::linear::{linear, Epilogue, Linear, LinearPath};
 use flashvla::util::{assert_close, SplitMix};
-use flashvla::DType;
+use flashvla::{DType, WeightStorage};
 
 fn gpu_time_embedding(t: &[f32], dim: usize) -> Vec<f32> {
     let g = gpu();
@@ -94,13 +94,19 @@ fn gather_accumulates_onto_existing_rows() {
 fn gather_every_dtype_and_out_of_range_ids() {
     let g = gpu();
     let mut rng = SplitMix::new(22);
+    // Rows past 8 and texture rows of texels (300 × 64 bf16 = 2400 texels): both storages' indexing.
     for (vocab, dim) in [(50, 37), (300, 64), (7, 1)] {
-        for dtype in dtypes() {
+        for (dtype, storage) in dtypes()
+            .into_iter()
+            .flat_map(|d| [(d, WeightStorage::Buffer), (d, WeightStorage::Texture)])
+        {
             let table = rng.vec(vocab * dim, 1.0);
             let mut ids: Vec<u32> = (0..29).map(|_| rng.below(vocab) as u32).collect();
             ids.extend([0, vocab as u32 - 1, vocab as u32, u32::MAX]);
             let scale = (dim as f32).sqrt();
-            let tt = g.upload_weight(&table, &[vocab, dim], dtype).unwrap();
+            let tt = g
+                .upload_weight_as(&table, &[vocab, dim], dtype, storage)
+                .unwrap();
             let it = g.upload_u32(&ids, &[ids.len()]).unwrap();
             let out = g
                 .upload(&vec![7.0; ids.len() * dim], &[ids.len(), dim])
@@ -111,7 +117,11 @@ fn gather_every_dtype_and_out_of_range_ids() {
             // Against the table the GPU holds (rounded to the storage dtype): f32 tolerance.
             let rounded: Vec<f32> = table.iter().map(|&v| dtype.round(v)).collect();
             let want = gather_ref(&ids, &rounded, dim, scale);
-            let what = format!("gather V={vocab} D={dim} {}", dtype.name());
+            let what = format!(
+                "gather V={vocab} D={dim} {} {}",
+                dtype.name(),
+                storage.name()
+            );
             assert_close(&what, &got, &want, F32_TOL, F32_TOL);
             // Ids past the vocabulary are zero rows.
             assert!(

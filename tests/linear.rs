@@ -1,12 +1,13 @@
-//! Packed linear kernel vs its CPU twin: every epilogue, every weight dtype, both paths, and shapes
-//! that are not tile multiples (M not a multiple of 16 or 4, N not a multiple of 64, K not of 4).
+//! Packed linear kernel vs its CPU twin: every epilogue, every weight dtype, both paths, both weight
+//! storages (buffer and texture), and shapes that are not tile multiples (M not a multiple of 16 or
+//! 4, N not a multiple of 64, K not of 4 or 8).
 
 mod common;
 use common::{gpu, F32_TOL, HALF_TOL};
 use flashvla::kernels::linear::{linear, linear_ref, Epilogue, Linear, LinearPath};
 use flashvla::kernels::{LevelTable, LevelTableCpu};
 use flashvla::util::{assert_close, SplitMix};
-use flashvla::DType;
+use flashvla::{DType, WeightStorage};
 
 struct Case {
     m: usize,
@@ -35,84 +36,95 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
         col_offset: c.n + 3,
     };
 
-    let xt = g.upload(&x, &[c.m, c.k]).unwrap();
-    let wt = g.upload_weight(&w, &[w_rows, c.k], c.dtype).unwrap();
-    let bt = g.upload(&b, &[w_rows]).unwrap();
-    let out = g.upload(&init, &[c.m, c.n]).unwrap();
-    let tt = g.upload(&table, &[table.len()]).unwrap();
-    let lt = g.upload_u32(&levels, &[c.m]).unwrap();
-    let gate = LevelTable {
-        table: &tt,
-        levels: &lt,
-        row_stride: gate_cpu.row_stride,
-        col_offset: gate_cpu.col_offset,
-    };
-    let d = linear(
-        g,
-        &Linear {
-            x: &xt,
-            w: &wt,
-            bias: c.bias.then_some(&bt),
-            out: &out,
-            epilogue: c.epi,
-            gate: Some(gate),
-            level_bias: None,
-            x_cols: None,
-        },
-        c.path,
-    )
-    .unwrap();
-    g.run(&[&d]).unwrap();
-    let got = g.read(&out).unwrap();
+    for storage in [WeightStorage::Buffer, WeightStorage::Texture] {
+        let xt = g.upload(&x, &[c.m, c.k]).unwrap();
+        let wt = g
+            .upload_weight_as(&w, &[w_rows, c.k], c.dtype, storage)
+            .unwrap();
+        let bt = g.upload(&b, &[w_rows]).unwrap();
+        let out = g.upload(&init, &[c.m, c.n]).unwrap();
+        let tt = g.upload(&table, &[table.len()]).unwrap();
+        let lt = g.upload_u32(&levels, &[c.m]).unwrap();
+        let gate = LevelTable {
+            table: &tt,
+            levels: &lt,
+            row_stride: gate_cpu.row_stride,
+            col_offset: gate_cpu.col_offset,
+        };
+        let d = linear(
+            g,
+            &Linear {
+                x: &xt,
+                w: &wt,
+                bias: c.bias.then_some(&bt),
+                out: &out,
+                epilogue: c.epi,
+                gate: Some(gate),
+                level_bias: None,
+                x_cols: None,
+            },
+            c.path,
+        )
+        .unwrap();
+        assert_eq!(
+            d.label.contains("texture"),
+            storage == WeightStorage::Texture,
+            "{}",
+            d.label
+        );
+        g.run(&[&d]).unwrap();
+        let got = g.read(&out).unwrap();
 
-    // Reference with the weights the GPU actually holds (rounded to the storage dtype): f32 tolerance.
-    let w_rounded: Vec<f32> = w.iter().map(|&v| c.dtype.round(v)).collect();
-    let mut want = init.clone();
-    linear_ref(
-        &x,
-        &w_rounded,
-        c.bias.then_some(&b[..]),
-        c.m,
-        c.k,
-        c.epi,
-        Some(gate_cpu),
-        None,
-        &mut want,
-    );
-    let what = format!(
-        "linear {:?} {}x{}x{} {:?} {}",
-        c.path,
-        c.m,
-        c.n,
-        c.k,
-        c.epi,
-        c.dtype.name()
-    );
-    // Accumulating K terms in f32 vs f64: scale the absolute tolerance with sqrt(K).
-    let atol = F32_TOL * (c.k as f32).sqrt().max(1.0) / 4.0;
-    assert_close(&what, &got, &want, atol.max(F32_TOL), F32_TOL);
-    if c.dtype != DType::F32 {
-        // And against the full-precision weights: the 16-bit storage tolerance.
-        let mut want32 = init.clone();
+        // Reference with the weights the GPU actually holds (rounded to the storage dtype): f32 tolerance.
+        let w_rounded: Vec<f32> = w.iter().map(|&v| c.dtype.round(v)).collect();
+        let mut want = init.clone();
         linear_ref(
             &x,
-            &w,
+            &w_rounded,
             c.bias.then_some(&b[..]),
             c.m,
             c.k,
             c.epi,
             Some(gate_cpu),
             None,
-            &mut want32,
+            &mut want,
         );
-        let scale = want32.iter().fold(0f32, |a, v| a.max(v.abs())).max(1.0);
-        assert_close(
-            &format!("{what} vs f32 weights"),
-            &got,
-            &want32,
-            HALF_TOL * scale,
-            HALF_TOL,
+        let what = format!(
+            "linear {:?} {}x{}x{} {:?} {} {}",
+            c.path,
+            c.m,
+            c.n,
+            c.k,
+            c.epi,
+            c.dtype.name(),
+            storage.name()
         );
+        // Accumulating K terms in f32 vs f64: scale the absolute tolerance with sqrt(K).
+        let atol = F32_TOL * (c.k as f32).sqrt().max(1.0) / 4.0;
+        assert_close(&what, &got, &want, atol.max(F32_TOL), F32_TOL);
+        if c.dtype != DType::F32 {
+            // And against the full-precision weights: the 16-bit storage tolerance.
+            let mut want32 = init.clone();
+            linear_ref(
+                &x,
+                &w,
+                c.bias.then_some(&b[..]),
+                c.m,
+                c.k,
+                c.epi,
+                Some(gate_cpu),
+                None,
+                &mut want32,
+            );
+            let scale = want32.iter().fold(0f32, |a, v| a.max(v.abs())).max(1.0);
+            assert_close(
+                &format!("{what} vs f32 weights"),
+                &got,
+                &want32,
+                HALF_TOL * scale,
+                HALF_TOL,
+            );
+        }
     }
 }
 

@@ -133,6 +133,10 @@ fn info() -> flashvla::Result<ExitCode> {
         c.timestamp,
         c.max_storage_binding >> 20
     );
+    println!(
+        "weight matrices in: {} (FLASHVLA_WEIGHTS=buffer|texture; textures are the default on CPU adapters)",
+        gpu.weight_storage.name()
+    );
     Ok(ExitCode::SUCCESS)
 }
 

@@ -8,7 +8,7 @@ pub mod native;
 mod tensor;
 mod timing;
 
-pub use tensor::{DType, Tensor};
+pub use tensor::{DType, Tensor, WeightStorage, WeightTexture};
 
 use crate::error::{Error, Result};
 use crate::kernels::Dispatch;
@@ -22,6 +22,9 @@ pub struct GpuOptions {
     pub adapter: Option<String>,
     /// Restrict to one backend: vulkan, metal, dx12 or gl.
     pub backend: Option<String>,
+    /// Where weight matrices go: `buffer` or `texture` (default: textures on CPU adapters, see
+    /// [`WeightStorage`]).
+    pub weights: Option<String>,
 }
 
 impl GpuOptions {
@@ -31,6 +34,9 @@ impl GpuOptions {
                 .ok()
                 .filter(|s| !s.is_empty()),
             backend: std::env::var("FLASHVLA_BACKEND")
+                .ok()
+                .filter(|s| !s.is_empty()),
+            weights: std::env::var("FLASHVLA_WEIGHTS")
                 .ok()
                 .filter(|s| !s.is_empty()),
         }
@@ -73,6 +79,8 @@ pub struct Gpu {
     queued_writes: std::sync::atomic::AtomicBool,
     /// The Vulkan device under wgpu, for the native replay (see [`native`]).
     native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
+    /// Where [`Gpu::upload_weight`] puts weight matrices.
+    pub weight_storage: WeightStorage,
 }
 
 fn parse_backend(name: &str) -> Result<wgpu::Backends> {
@@ -218,10 +226,18 @@ impl Gpu {
             std::cmp::Reverse((type_rank(i.device_type), backend_rank))
         });
         let adapter = candidates.swap_remove(0);
-        Gpu::open(adapter)
+        let weights = match &opts.weights {
+            Some(w) => Some(WeightStorage::parse(w).ok_or_else(|| {
+                Error::Device(format!(
+                    "FLASHVLA_WEIGHTS={w} is not one of buffer, texture"
+                ))
+            })?),
+            None => None,
+        };
+        Gpu::open(adapter, weights)
     }
 
-    fn open(adapter: wgpu::Adapter) -> Result<Gpu> {
+    fn open(adapter: wgpu::Adapter, weights: Option<WeightStorage>) -> Result<Gpu> {
         let info = adapter.get_info();
         let offered = adapter.features();
         let features = offered & wanted_features();
@@ -235,6 +251,7 @@ impl Gpu {
             max_compute_invocations_per_workgroup: al.max_compute_invocations_per_workgroup,
             max_compute_workgroup_size_x: al.max_compute_workgroup_size_x,
             max_compute_workgroups_per_dimension: al.max_compute_workgroups_per_dimension,
+            max_texture_array_layers: al.max_texture_array_layers,
             ..wgpu::Limits::downlevel_defaults().using_resolution(al.clone())
         };
         let limits = wgpu::Limits {
@@ -275,7 +292,16 @@ impl Gpu {
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
+        // Textures where per-lane buffer loads are slow (CPU adapters; see WeightStorage). GL's
+        // read-only storage textures are not relied on.
+        let weight_storage =
+            weights.unwrap_or(if caps.is_cpu && info.backend != wgpu::Backend::Gl {
+                WeightStorage::Texture
+            } else {
+                WeightStorage::Buffer
+            });
         Ok(Gpu {
+            weight_storage,
             adapter,
             device,
             queue,

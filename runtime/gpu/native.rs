@@ -23,7 +23,7 @@
 
 use super::Gpu;
 use crate::error::{Error, Result};
-use crate::kernels::{parse_wgsl, Access, Dispatch, PipelineSource};
+use crate::kernels::{parse_wgsl, Access, Bound, Dispatch, PipelineSource};
 use ash::vk;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -322,6 +322,7 @@ fn descriptor_type(a: Access) -> vk::DescriptorType {
     match a {
         Access::Uniform => vk::DescriptorType::UNIFORM_BUFFER,
         Access::Read | Access::ReadWrite => vk::DescriptorType::STORAGE_BUFFER,
+        Access::WeightTexture => vk::DescriptorType::STORAGE_IMAGE,
     }
 }
 
@@ -392,12 +393,22 @@ pub struct Replay {
     inputs: [[HostBuffer; INPUTS]; 2],
     readback: [HostBuffer; 2],
     /// Every buffer the command buffers bind, kept alive with them.
-    _bound: Vec<wgpu::Buffer>,
+    _bound: Vec<Bound>,
 }
 
 // SAFETY: the raw pointers are mappings of memory this replay owns; using a replay from another
 // thread is as safe as using it from this one (it is not shared: methods take `&mut self`).
 unsafe impl Send for Replay {}
+
+fn raw_view(v: &wgpu::TextureView) -> Result<vk::ImageView> {
+    // SAFETY: the handle is only recorded into descriptor sets while `v` is kept alive.
+    unsafe { v.as_hal::<wgpu::hal::api::Vulkan>() }
+        .map(|h| unsafe { h.raw_handle() })
+        .ok_or_else(|| Error::Gpu {
+            context: "native replay".into(),
+            message: "a texture view is not a Vulkan image view".into(),
+        })
+}
 
 fn raw_buffer(b: &wgpu::Buffer) -> Result<vk::Buffer> {
     // SAFETY: the handle is only recorded into command buffers while `b` is kept alive.
@@ -456,11 +467,12 @@ impl Replay {
                 }
             }
         }
-        let (mut n_uniform, mut n_storage) = (0u32, 0u32);
+        let (mut n_uniform, mut n_storage, mut n_image) = (0u32, 0u32, 0u32);
         for (_, disp) in &uses {
             for a in &disp.pipeline.source.layout {
                 match a {
                     Access::Uniform => n_uniform += 1,
+                    Access::WeightTexture => n_image += 1,
                     _ => n_storage += 1,
                 }
             }
@@ -473,6 +485,10 @@ impl Replay {
             vk::DescriptorPoolSize {
                 ty: vk::DescriptorType::STORAGE_BUFFER,
                 descriptor_count: n_storage.max(1),
+            },
+            vk::DescriptorPoolSize {
+                ty: vk::DescriptorType::STORAGE_IMAGE,
+                descriptor_count: n_image.max(1),
             },
         ];
         r.desc_pool = unsafe {
@@ -507,39 +523,54 @@ impl Replay {
                 )
             }
             .map_err(vk_err("descriptor set"))?[0];
-            let infos: Vec<vk::DescriptorBufferInfo> = disp
-                .bindings
+            // Buffer and image infos, one slot each per binding (the unused one stays default),
+            // so the writes can point into vectors that no longer grow.
+            let mut buffers = vec![vk::DescriptorBufferInfo::default(); disp.bindings.len()];
+            let mut images = vec![vk::DescriptorImageInfo::default(); disp.bindings.len()];
+            for (i, b) in disp.bindings.iter().enumerate() {
+                match b {
+                    Bound::Buffer(b) => {
+                        let raw = raw_buffer(b)?;
+                        let raw = match substitutes.iter().find(|(s, _)| *s == raw) {
+                            Some(&(_, i)) => r.inputs[p][i].buffer,
+                            None => raw,
+                        };
+                        buffers[i] = vk::DescriptorBufferInfo {
+                            buffer: raw,
+                            offset: 0,
+                            range: vk::WHOLE_SIZE,
+                        };
+                    }
+                    // wgpu left the texture in GENERAL (see Gpu::upload_weight_as).
+                    Bound::Texture(t) => {
+                        images[i] = vk::DescriptorImageInfo {
+                            sampler: vk::Sampler::null(),
+                            image_view: raw_view(&t.view)?,
+                            image_layout: vk::ImageLayout::GENERAL,
+                        }
+                    }
+                }
+            }
+            let writes: Vec<vk::WriteDescriptorSet> = src
+                .layout
                 .iter()
-                .map(|b| {
-                    let raw = raw_buffer(b)?;
-                    let raw = match substitutes.iter().find(|(s, _)| *s == raw) {
-                        Some(&(_, i)) => r.inputs[p][i].buffer,
-                        None => raw,
-                    };
-                    Ok(vk::DescriptorBufferInfo {
-                        buffer: raw,
-                        offset: 0,
-                        range: vk::WHOLE_SIZE,
-                    })
-                })
-                .collect::<Result<_>>()?;
-            let writes: Vec<vk::WriteDescriptorSet> = infos
-                .iter()
-                .zip(&src.layout)
                 .enumerate()
-                .map(|(i, (info, a))| {
-                    vk::WriteDescriptorSet::default()
+                .map(|(i, a)| {
+                    let w = vk::WriteDescriptorSet::default()
                         .dst_set(set)
                         .dst_binding(i as u32)
-                        .descriptor_type(descriptor_type(*a))
-                        .buffer_info(std::slice::from_ref(info))
+                        .descriptor_type(descriptor_type(*a));
+                    match a {
+                        Access::WeightTexture => w.image_info(std::slice::from_ref(&images[i])),
+                        _ => w.buffer_info(std::slice::from_ref(&buffers[i])),
+                    }
                 })
                 .collect();
             unsafe { d.update_descriptor_sets(&writes, &[]) };
             r._bound.extend(disp.bindings.iter().cloned());
             sets.push((p, disp as *const Dispatch, set, pipeline, layout.pipeline));
         }
-        r._bound.push(spec.popped.clone());
+        r._bound.push(Bound::Buffer(spec.popped.clone()));
         let popped = raw_buffer(spec.popped)?;
         r.cmd_pool = unsafe {
             d.create_command_pool(

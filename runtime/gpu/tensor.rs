@@ -1,4 +1,5 @@
-//! Tensors on the device: a storage buffer plus the shape and element type the launchers check.
+//! Tensors on the device: a storage buffer (or, for weight matrices on CPU adapters, a texture)
+//! plus the shape and element type the launchers check.
 
 use super::Gpu;
 use crate::error::{Error, Result};
@@ -46,11 +47,111 @@ impl DType {
 /// (`row_stride ≥ shape.last()`), which weights use so that vec4 loads never straddle rows.
 #[derive(Clone, Debug)]
 pub struct Tensor {
+    /// The storage buffer. For a texture-backed weight ([`Tensor::texture`]) a 16-byte
+    /// placeholder: kernels bind the texture, and [`crate::kernels`] refuses the placeholder.
     pub buffer: Arc<TrackedBuffer>,
     pub shape: Vec<usize>,
     pub dtype: DType,
     /// Elements between the starts of consecutive rows (of the last dimension).
     pub row_stride: usize,
+    /// Where a weight matrix lives in a texture instead of `buffer` (see [`WeightStorage`]).
+    pub texture: Option<Arc<WeightTexture>>,
+}
+
+/// Where [`Gpu::upload_weight`] puts a weight matrix.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightStorage {
+    /// A storage buffer, rows padded to 8 elements: what GPUs read fastest.
+    Buffer,
+    /// A read-only `rgba32uint` storage texture ([`WeightTexture`]): what CPU adapters read
+    /// fastest. lavapipe (Mesa 22–23) loads a storage buffer at a per-lane address in a loop
+    /// over the SIMD lanes with a bounds-check branch per lane and component, while an image load
+    /// is straight-line vector code; the tiled GEMM runs about twice as fast with its weights in a
+    /// texture (README, "Kernels").
+    Texture,
+}
+
+impl WeightStorage {
+    pub fn name(self) -> &'static str {
+        match self {
+            WeightStorage::Buffer => "buffer",
+            WeightStorage::Texture => "texture",
+        }
+    }
+    pub fn parse(s: &str) -> Option<WeightStorage> {
+        match s.to_ascii_lowercase().as_str() {
+            "buffer" => Some(WeightStorage::Buffer),
+            "texture" => Some(WeightStorage::Texture),
+            _ => None,
+        }
+    }
+}
+
+/// A weight matrix `[rows, K]` in a 2-D array texture of `rgba32uint` texels, each holding 16
+/// bytes of one row: 8 bf16/f16 values or 4 f32 values (`values_per_texel`), low half first.
+///
+/// Texels are blocked by 8 rows: texel `t` (values `t·vpt ..`) of row `r` is linear texel
+/// `((r / 8) · row_texels + t) · 8 + r % 8`, so the 8 rows one lane of the tiled GEMM owns are
+/// 128 contiguous bytes at each K step. Linear texel `l` sits at `x = l mod W`,
+/// `y = (l / W) mod H`, layer `l / (W·H)`, with `W = 2^w_log2` and `H = 2^h_log2` so kernels find
+/// it with shifts and masks (vector integer division is slow on CPU adapters).
+#[derive(Debug)]
+pub struct WeightTexture {
+    /// Kept with its view (the storage the view reads).
+    pub(crate) _texture: wgpu::Texture,
+    pub(crate) view: wgpu::TextureView,
+    pub row_texels: u32,
+    pub values_per_texel: u32,
+    pub w_log2: u32,
+    pub h_log2: u32,
+    bytes: u64,
+    stats: Arc<MemoryStats>,
+}
+
+impl WeightTexture {
+    /// The linear texel index of texel `t` of row `r` (see the type's docs).
+    pub fn texel_index(row_texels: usize, r: usize, t: usize) -> usize {
+        ((r / 8) * row_texels + t) * 8 + r % 8
+    }
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+}
+
+impl Drop for WeightTexture {
+    fn drop(&mut self) {
+        self.stats
+            .live
+            .fetch_sub(self.bytes, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+/// Texture extent for `texels` linear texels: width and height powers of two, as few wasted
+/// texels as the limits allow. Returns `(w_log2, h_log2, layers)`.
+pub(crate) fn texture_extent(
+    texels: usize,
+    max_dim: u32,
+    max_layers: u32,
+) -> Option<(u32, u32, u32)> {
+    let max_log2 = 31 - max_dim.max(1).leading_zeros();
+    // Rows of 2048 texels (32 KiB) once the matrix is that big; one short row otherwise.
+    let w_log2 = (texels.max(1).next_power_of_two().trailing_zeros())
+        .min(11)
+        .min(max_log2);
+    let rows = texels.div_ceil(1 << w_log2);
+    let mut best: Option<(usize, u32, u32)> = None;
+    for h_log2 in 0..=max_log2 {
+        let layers = rows.div_ceil(1 << h_log2);
+        if layers > max_layers as usize {
+            continue;
+        }
+        let cost = layers << h_log2;
+        // Ties go to the taller texture (fewer layers).
+        if best.is_none_or(|(c, _, _)| cost <= c) {
+            best = Some((cost, h_log2, layers as u32));
+        }
+    }
+    best.map(|(_, h, l)| (w_log2, h, l))
 }
 
 /// A storage buffer counted in its device's [`MemoryStats`] while it lives.
@@ -128,8 +229,12 @@ impl Tensor {
     pub fn cols(&self) -> usize {
         *self.shape.last().unwrap_or(&1)
     }
+    /// Bytes of device memory behind the tensor (its texture for a texture-backed weight).
     pub fn bytes(&self) -> u64 {
-        self.buffer.size()
+        match &self.texture {
+            Some(t) => t.bytes,
+            None => self.buffer.size(),
+        }
     }
     /// `[d0, d1, ...]` for error messages.
     pub fn shape_str(&self) -> String {
@@ -187,6 +292,7 @@ impl Gpu {
             shape: shape.to_vec(),
             dtype: DType::F32,
             row_stride: *shape.last().unwrap_or(&1),
+            texture: None,
         })
     }
 
@@ -197,6 +303,7 @@ impl Gpu {
             shape: shape.to_vec(),
             dtype: DType::U32,
             row_stride: *shape.last().unwrap_or(&1),
+            texture: None,
         })
     }
 
@@ -207,28 +314,42 @@ impl Gpu {
     }
 
     /// A weight matrix `[rows, cols]` (or any shape; the last dim is the row) stored as `dtype`,
-    /// with rows padded with zeros to a multiple of 4 elements so kernels can load vec4s.
+    /// where this device keeps weights ([`Gpu::weight_storage`]).
     pub fn upload_weight(&self, data: &[f32], shape: &[usize], dtype: DType) -> Result<Tensor> {
+        self.upload_weight_as(data, shape, dtype, self.weight_storage)
+    }
+
+    /// [`Gpu::upload_weight`] into the given storage. Buffer rows are zero-padded to a multiple of
+    /// 8 elements (two vec4 loads per K step never straddle rows); texture rows to whole texels.
+    pub fn upload_weight_as(
+        &self,
+        data: &[f32],
+        shape: &[usize],
+        dtype: DType,
+        storage: WeightStorage,
+    ) -> Result<Tensor> {
         check_len(data.len(), shape)?;
+        if dtype == DType::U32 {
+            return Err(Error::Input("weights cannot be u32".into()));
+        }
+        if dtype == DType::F16 && !self.caps.f16 {
+            return Err(Error::Launch {
+                kernel: "upload_weight",
+                message: format!(
+                    "f16 weights need SHADER_F16, which {} does not offer; use bf16",
+                    self.info.name
+                ),
+            });
+        }
         let cols = *shape.last().unwrap_or(&1);
         let rows = if cols == 0 { 0 } else { data.len() / cols };
-        let stride = round_up(cols.max(1), 4);
+        let stride = round_up(cols.max(1), 8);
         let mut padded = vec![0f32; rows * stride];
         for r in 0..rows {
             padded[r * stride..r * stride + cols].copy_from_slice(&data[r * cols..(r + 1) * cols]);
         }
         let bytes: Vec<u8> = match dtype {
-            DType::F32 => bytemuck::cast_slice(&padded).to_vec(),
             DType::F16 => {
-                if !self.caps.f16 {
-                    return Err(Error::Launch {
-                        kernel: "upload_weight",
-                        message: format!(
-                            "f16 weights need SHADER_F16, which {} does not offer; use bf16",
-                            self.info.name
-                        ),
-                    });
-                }
                 let h: Vec<f16> = padded.iter().map(|&x| f16::from_f32(x)).collect();
                 bytemuck::cast_slice(&h).to_vec()
             }
@@ -236,20 +357,125 @@ impl Gpu {
                 let h: Vec<bf16> = padded.iter().map(|&x| bf16::from_f32(x)).collect();
                 bytemuck::cast_slice(&h).to_vec()
             }
-            DType::U32 => {
-                return Err(Error::Input("weights cannot be u32".into()));
-            }
+            _ => bytemuck::cast_slice(&padded).to_vec(),
         };
+        if storage == WeightStorage::Buffer {
+            return Ok(Tensor {
+                buffer: self.make_buffer("weight", bytes)?,
+                shape: shape.to_vec(),
+                dtype,
+                row_stride: stride,
+                texture: None,
+            });
+        }
+        // Texture: rows of `stride` elements are whole texels (stride is a multiple of 8).
+        let vpt = 16 / dtype.size();
+        let row_texels = stride / vpt;
+        let texels = rows.div_ceil(8) * 8 * row_texels;
+        let lim = self.device.limits();
+        let (w_log2, h_log2, layers) = texture_extent(
+            texels,
+            lim.max_texture_dimension_2d,
+            lim.max_texture_array_layers,
+        )
+        .ok_or_else(|| Error::Gpu {
+            context: "allocating a weight texture".into(),
+            message: format!(
+                "a {rows}×{cols} {} matrix ({texels} texels) does not fit {} layers of {}² texels",
+                dtype.name(),
+                lim.max_texture_array_layers,
+                lim.max_texture_dimension_2d
+            ),
+        })?;
+        let (w, h) = (1usize << w_log2, 1usize << h_log2);
+        let mut tex_bytes = vec![0u8; w * h * layers as usize * 16];
+        for r in 0..rows {
+            for t in 0..row_texels {
+                let l = WeightTexture::texel_index(row_texels, r, t);
+                let src = (r * stride + t * vpt) * dtype.size();
+                tex_bytes[l * 16..l * 16 + 16].copy_from_slice(&bytes[src..src + 16]);
+            }
+        }
+        let extent = wgpu::Extent3d {
+            width: w as u32,
+            height: h as u32,
+            depth_or_array_layers: layers,
+        };
+        let texture = self.scoped("weight texture", || {
+            let texture = self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some("weight"),
+                size: extent,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba32Uint,
+                usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            });
+            self.queue.write_texture(
+                wgpu::TexelCopyTextureInfo {
+                    texture: &texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                &tex_bytes,
+                wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some((w * 16) as u32),
+                    rows_per_image: Some(h as u32),
+                },
+                extent,
+            );
+            texture
+        })?;
+        // Leave it in the layout a read-only storage binding uses (GENERAL on Vulkan), so the
+        // native replay, which binds it without wgpu's tracking, finds it there.
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        enc.transition_resources(
+            std::iter::empty(),
+            std::iter::once(wgpu::TextureTransition {
+                texture: &texture,
+                selector: None,
+                state: wgpu::TextureUses::STORAGE_READ_ONLY,
+            }),
+        );
+        self.submit([enc.finish()]);
+        let view = texture.create_view(&wgpu::TextureViewDescriptor {
+            dimension: Some(wgpu::TextureViewDimension::D2Array),
+            ..Default::default()
+        });
+        let n = tex_bytes.len() as u64;
+        self.memory.add(n);
         Ok(Tensor {
-            buffer: self.make_buffer("weight", bytes)?,
+            buffer: self.make_buffer("weight placeholder", Vec::new())?,
             shape: shape.to_vec(),
             dtype,
             row_stride: stride,
+            texture: Some(Arc::new(WeightTexture {
+                _texture: texture,
+                view,
+                row_texels: row_texels as u32,
+                values_per_texel: vpt as u32,
+                w_log2,
+                h_log2,
+                bytes: n,
+                stats: self.memory.clone(),
+            })),
         })
     }
 
     /// Copies a tensor back to the host as f32 (padding stripped). Waits for queued work.
     pub fn read(&self, t: &Tensor) -> Result<Vec<f32>> {
+        if t.texture.is_some() {
+            return Err(Error::Input(format!(
+                "read: the {} weight {} lives in a texture; read back buffers only",
+                t.dtype.name(),
+                t.shape_str()
+            )));
+        }
         let raw = self.read_bytes(&t.buffer)?;
         let (rows, cols) = (t.rows(), t.cols());
         let get = |i: usize| -> f32 {
@@ -276,7 +502,11 @@ impl Gpu {
 
     /// Overwrites an f32 tensor's contents (same length) through the queue.
     pub fn write(&self, t: &Tensor, data: &[f32]) -> Result<()> {
-        if t.dtype != DType::F32 || data.len() != t.numel() || t.row_stride != t.cols() {
+        if t.dtype != DType::F32
+            || data.len() != t.numel()
+            || t.row_stride != t.cols()
+            || t.texture.is_some()
+        {
             return Err(Error::Input(format!(
                 "write: {} values into a {} tensor of shape {}",
                 data.len(),
@@ -336,4 +566,32 @@ fn check_len(len: usize, shape: &[usize]) -> Result<()> {
         )));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn texture_extent_fits_with_little_waste() {
+        // (texels, max dim, max layers) → every extent holds the texels, in power-of-two rows.
+        for (texels, dim, layers) in [
+            (1, 16384, 256),
+            (280, 16384, 256),
+            (2432, 16384, 256),
+            (144_000, 16384, 2048),
+            (9_000_000, 8192, 256),
+            (5_000_000, 2048, 2048),
+        ] {
+            let (w, h, l) = texture_extent(texels, dim, layers).unwrap();
+            let cap = (1usize << w) * (1usize << h) * l as usize;
+            assert!(cap >= texels, "{texels}: {w} {h} {l}");
+            assert!((1u32 << w) <= dim && (1u32 << h) <= dim && l <= layers);
+            // Whole rows of width 2^w, so the waste is under one row per layer.
+            assert!(cap - texels < (l as usize) << w, "{texels}: {w} {h} {l}");
+        }
+        assert_eq!(texture_extent(280, 16384, 256).unwrap().0, 9);
+        // More texels than the limits hold.
+        assert!(texture_extent(1 << 30, 2048, 16).is_none());
+    }
 }

@@ -14,6 +14,13 @@ const LAYOUT_2IN: &[Access] = &[
     Access::Read,
     Access::ReadWrite,
 ];
+/// [`LAYOUT_2IN`] with a texture-backed table.
+const LAYOUT_2IN_TEX: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::WeightTexture,
+    Access::ReadWrite,
+];
 /// Params, one input, output (im2col, pixel shuffle).
 const LAYOUT_1IN: &[Access] = &[Access::Uniform, Access::Read, Access::ReadWrite];
 
@@ -28,6 +35,9 @@ fn spec(
     layout: &'static [Access],
 ) -> ShaderSpec<'static> {
     let mut defines = vec![(section, "1".to_string())];
+    if layout == LAYOUT_2IN_TEX {
+        defines.push(("T_TEX", "1".into()));
+    }
     match table {
         Some(DType::F16) => defines.push(("T_F16", "1".into())),
         Some(DType::Bf16) => defines.push(("T_BF16", "1".into())),
@@ -52,6 +62,7 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
     ];
     for dt in [DType::F32, DType::F16, DType::Bf16] {
         v.push(spec("gather", "GATHER", Some(dt), LAYOUT_2IN));
+        v.push(spec("gather", "GATHER", Some(dt), LAYOUT_2IN_TEX));
     }
     v
 }
@@ -212,6 +223,10 @@ struct GatherParams {
     total: u32,
     scale: f32,
     accumulate: u32,
+    row_texels: u32,
+    w_log2: u32,
+    h_log2: u32,
+    _pad: [u32; 3],
 }
 
 /// `out [M, D] = table[ids[m], :] · scale` for u32 `ids [M]` and `table [V, D]` (f32, f16 or bf16,
@@ -268,12 +283,21 @@ pub fn gather_into(
         total: (m * dim) as u32,
         scale,
         accumulate: u32::from(accumulate),
+        row_texels: table.texture.as_ref().map_or(0, |t| t.row_texels),
+        w_log2: table.texture.as_ref().map_or(0, |t| t.w_log2),
+        h_log2: table.texture.as_ref().map_or(0, |t| t.h_log2),
+        _pad: [0; 3],
+    };
+    let layout = if table.texture.is_some() {
+        LAYOUT_2IN_TEX
+    } else {
+        LAYOUT_2IN
     };
     let mut d = build(
         gpu,
         KERNEL,
-        gpu.pipeline(&spec("gather", "GATHER", Some(table.dtype), LAYOUT_2IN))?,
-        LAYOUT_2IN,
+        gpu.pipeline(&spec("gather", "GATHER", Some(table.dtype), layout))?,
+        layout,
         &params,
         &[Bind::Tensor(ids), Bind::Tensor(table), Bind::Tensor(out)],
         grid(KERNEL, gpu, (m * dim).div_ceil(64) as u64)?,

@@ -19,6 +19,16 @@ const LAYOUT: &[Access] = &[
     Access::Read,      // levels
     Access::ReadWrite, // out
 ];
+/// [`LAYOUT`] with a texture-backed `w` (see [`crate::gpu::WeightStorage`]).
+const LAYOUT_TEX: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::WeightTexture,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
 
 /// What happens to `acc = x·wᵀ + b` before it is stored in `out[m, n]`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,12 +121,25 @@ struct Params {
     x_offset: u32,
     strips: u32,
     strip_blocks: u32,
+    k8: u32,
+    w_texels: u32,
+    w_wlog2: u32,
+    w_hlog2: u32,
+}
+
+/// How x is read: `vec4` when K and the column window are multiples of 4, `x8` when K is a
+/// multiple of 8 too (the tiled K step then needs no guard).
+#[derive(Clone, Copy)]
+struct XReads {
+    vec4: bool,
+    x8: bool,
 }
 
 fn spec(
     entry: &'static str,
     wdtype: DType,
-    vec4_x: bool,
+    texture: bool,
+    x: XReads,
     epi: Epilogue,
     sgx: Option<u32>,
 ) -> ShaderSpec<'static> {
@@ -126,8 +149,14 @@ fn spec(
         _ => "W_F32",
     };
     let mut defines = vec![(wdef, "1".to_string()), ("EPI", epi.code().to_string())];
-    if vec4_x {
+    if texture {
+        defines.push(("W_TEX", "1".into()));
+    }
+    if x.vec4 {
         defines.push(("VEC4_X", "1".into()));
+    }
+    if x.x8 {
+        defines.push(("X8", "1".into()));
     }
     if let Some(sg) = sgx {
         defines.push(("SGX", "1".into()));
@@ -138,21 +167,37 @@ fn spec(
         entry,
         defines,
         constants: vec![],
-        layout: LAYOUT,
+        layout: if texture { LAYOUT_TEX } else { LAYOUT },
     }
 }
 
 /// All WGSL variants this launcher can request (for naga validation).
 pub fn variants() -> Vec<ShaderSpec<'static>> {
     let mut v = Vec::new();
+    let reads = [
+        XReads {
+            vec4: false,
+            x8: false,
+        },
+        XReads {
+            vec4: true,
+            x8: false,
+        },
+        XReads {
+            vec4: true,
+            x8: true,
+        },
+    ];
     for entry in ["tiled", "small_m"] {
         for dt in [DType::F32, DType::F16, DType::Bf16] {
-            for vec4 in [false, true] {
-                for epi in Epilogue::ALL {
-                    v.push(spec(entry, dt, vec4, epi, None));
-                    if entry == "tiled" && vec4 {
-                        for sg in SGX_SIZES {
-                            v.push(spec(entry, dt, vec4, epi, Some(sg)));
+            for texture in [false, true] {
+                for x in reads {
+                    for epi in Epilogue::ALL {
+                        v.push(spec(entry, dt, texture, x, epi, None));
+                        if entry == "tiled" && x.vec4 {
+                            for sg in SGX_SIZES {
+                                v.push(spec(entry, dt, texture, x, epi, Some(sg)));
+                            }
                         }
                     }
                 }
@@ -244,10 +289,10 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
             ),
         ));
     }
-    if !matches!(w.dtype, DType::F32 | DType::F16 | DType::Bf16) || w.row_stride % 4 != 0 {
+    if !matches!(w.dtype, DType::F32 | DType::F16 | DType::Bf16) || w.row_stride % 8 != 0 {
         return Err(Error::launch(
             KERNEL,
-            "w must be uploaded with Gpu::upload_weight (f32/f16/bf16, rows padded to 4)",
+            "w must be uploaded with Gpu::upload_weight (f32/f16/bf16, rows padded to 8)",
         ));
     }
     if w.dtype == DType::F16 && !gpu.caps.f16 {
@@ -309,11 +354,16 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         ));
     }
     let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
+    let reads = XReads {
+        vec4: vec4_x,
+        x8: vec4_x && k % 8 == 0,
+    };
     let entry = if small { "small_m" } else { "tiled" };
     let sgx = (entry == "tiled" && vec4_x)
         .then(|| sgx_size(gpu))
         .flatten();
-    let pipeline = gpu.pipeline(&spec(entry, w.dtype, vec4_x, a.epilogue, sgx))?;
+    let tex = w.texture.as_deref();
+    let pipeline = gpu.pipeline(&spec(entry, w.dtype, tex.is_some(), reads, a.epilogue, sgx))?;
     // Tiled: a flat list of 4-row × 8-column blocks (4 for GLU), 16 blocks per column strip,
     // 64 blocks per workgroup (see the shader); small-M: 8 columns per workgroup.
     let strip_blocks = strip_blocks(gpu, k, w.dtype);
@@ -341,6 +391,10 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         x_offset: x_offset as u32,
         strips: strips as u32,
         strip_blocks: strip_blocks as u32,
+        k8: k.div_ceil(8) as u32,
+        w_texels: tex.map_or(0, |t| t.row_texels),
+        w_wlog2: tex.map_or(0, |t| t.w_log2),
+        w_hlog2: tex.map_or(0, |t| t.h_log2),
     };
     let gate_binds = match &table {
         Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],
@@ -351,7 +405,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         gpu,
         KERNEL,
         pipeline,
-        LAYOUT,
+        if tex.is_some() { LAYOUT_TEX } else { LAYOUT },
         &params,
         &[
             Bind::Tensor(x),
@@ -364,11 +418,12 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         grid(KERNEL, gpu, count as u64)?,
     )?;
     d.label = format!(
-        "linear[{entry} {}x{}x{} {} {}]",
+        "linear[{entry} {}x{}x{} {}{} {}]",
         m,
         n,
         k,
         w.dtype.name(),
+        if tex.is_some() { " texture" } else { "" },
         a.epilogue.name()
     );
     d.flops = 2.0 * (m * w_rows * k) as f64;

@@ -111,6 +111,9 @@ pub enum Access {
     Uniform,
     Read,
     ReadWrite,
+    /// A texture-backed weight ([`crate::gpu::WeightTexture`]): a read-only `rgba32uint`
+    /// `texture_storage_2d_array`.
+    WeightTexture,
 }
 
 /// Everything that identifies one compiled pipeline.
@@ -156,18 +159,23 @@ impl Gpu {
                     .map(|(i, a)| wgpu::BindGroupLayoutEntry {
                         binding: i as u32,
                         visibility: wgpu::ShaderStages::COMPUTE,
-                        ty: wgpu::BindingType::Buffer {
-                            ty: match a {
-                                Access::Uniform => wgpu::BufferBindingType::Uniform,
-                                Access::Read => {
-                                    wgpu::BufferBindingType::Storage { read_only: true }
-                                }
-                                Access::ReadWrite => {
-                                    wgpu::BufferBindingType::Storage { read_only: false }
-                                }
+                        ty: match a {
+                            Access::WeightTexture => wgpu::BindingType::StorageTexture {
+                                access: wgpu::StorageTextureAccess::ReadOnly,
+                                format: wgpu::TextureFormat::Rgba32Uint,
+                                view_dimension: wgpu::TextureViewDimension::D2Array,
                             },
-                            has_dynamic_offset: false,
-                            min_binding_size: None,
+                            _ => wgpu::BindingType::Buffer {
+                                ty: match a {
+                                    Access::Uniform => wgpu::BufferBindingType::Uniform,
+                                    Access::ReadWrite => {
+                                        wgpu::BufferBindingType::Storage { read_only: false }
+                                    }
+                                    _ => wgpu::BufferBindingType::Storage { read_only: true },
+                                },
+                                has_dynamic_offset: false,
+                                min_binding_size: None,
+                            },
                         },
                         count: None,
                     })
@@ -278,9 +286,9 @@ pub struct Dispatch {
     pub label: String,
     pub(crate) pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
-    /// The bound buffers in binding order (0 = the kernel's parameter block), for a native
+    /// What is bound, in binding order (0 = the kernel's parameter block), for a native
     /// replay's descriptor sets.
-    pub(crate) bindings: Vec<wgpu::Buffer>,
+    pub(crate) bindings: Vec<Bound>,
     workgroups: [u32; 3],
     /// Multiply-adds (×2 = FLOPs) and bytes moved, for benchmarks.
     pub flops: f64,
@@ -298,9 +306,17 @@ impl Dispatch {
     }
 }
 
-/// One buffer binding of a launch, in the order of the shader's `@binding`s (0 is always the
+/// A resource a [`Dispatch`] binds (kept alive by it).
+#[derive(Clone)]
+pub(crate) enum Bound {
+    Buffer(wgpu::Buffer),
+    Texture(Arc<crate::gpu::WeightTexture>),
+}
+
+/// One binding of a launch, in the order of the shader's `@binding`s (0 is always the
 /// kernel's uniform parameter block, bound by [`build`]).
 pub(crate) enum Bind<'a> {
+    /// A tensor's buffer, or its texture where the layout says [`Access::WeightTexture`].
     Tensor(&'a Tensor),
     Buffer(&'a wgpu::Buffer),
     /// An optional input that is absent: a small dummy buffer keeps the layout fixed.
@@ -337,37 +353,61 @@ pub(crate) fn build<P: bytemuck::Pod>(
     workgroups: [u32; 3],
 ) -> Result<Dispatch> {
     debug_assert_eq!(layout.len(), binds.len() + 1);
-    for (i, b) in binds.iter().enumerate() {
-        let size = match b {
-            Bind::Tensor(t) => t.bytes(),
-            Bind::Buffer(b) => b.size(),
-            Bind::Dummy => 0,
-        };
-        if size > gpu.caps.max_storage_binding {
-            return Err(Error::launch(
-                kernel,
-                format!(
-                    "binding {} is {size} bytes, over the adapter's max storage binding of {} bytes",
-                    i + 1,
-                    gpu.caps.max_storage_binding
-                ),
-            ));
-        }
-    }
     let ubuf = gpu.uniform(params);
+    let mut bindings = vec![Bound::Buffer(ubuf)];
+    for (i, (b, a)) in binds.iter().zip(&layout[1..]).enumerate() {
+        let binding = i + 1;
+        let bound = match (b, a) {
+            (Bind::Tensor(t), Access::WeightTexture) => match &t.texture {
+                Some(tex) => Bound::Texture(tex.clone()),
+                None => {
+                    return Err(Error::launch(
+                        kernel,
+                        format!("binding {binding} wants a texture-backed weight; {} {} is a buffer", t.dtype.name(), t.shape_str()),
+                    ))
+                }
+            },
+            (Bind::Tensor(t), _) if t.texture.is_some() => {
+                return Err(Error::launch(
+                    kernel,
+                    format!(
+                        "binding {binding}: the {} weight {} lives in a texture (FLASHVLA_WEIGHTS=texture), and this kernel reads it as a buffer",
+                        t.dtype.name(),
+                        t.shape_str()
+                    ),
+                ))
+            }
+            (_, Access::WeightTexture) => {
+                return Err(Error::launch(kernel, format!("binding {binding} wants a texture-backed weight")))
+            }
+            (Bind::Tensor(t), _) => Bound::Buffer(wgpu::Buffer::clone(&t.buffer)),
+            (Bind::Buffer(b), _) => Bound::Buffer(wgpu::Buffer::clone(b)),
+            (Bind::Dummy, _) => Bound::Buffer(gpu.dummy.clone()),
+        };
+        if let Bound::Buffer(buf) = &bound {
+            if buf.size() > gpu.caps.max_storage_binding {
+                return Err(Error::launch(
+                    kernel,
+                    format!(
+                        "binding {binding} is {} bytes, over the adapter's max storage binding of {} bytes",
+                        buf.size(),
+                        gpu.caps.max_storage_binding
+                    ),
+                ));
+            }
+        }
+        bindings.push(bound);
+    }
     let layout_objs = gpu.layout(layout);
-    let mut bindings = vec![ubuf];
-    bindings.extend(binds.iter().map(|b| match b {
-        Bind::Tensor(t) => wgpu::Buffer::clone(&t.buffer),
-        Bind::Buffer(b) => wgpu::Buffer::clone(b),
-        Bind::Dummy => gpu.dummy.clone(),
-    }));
     let entries: Vec<wgpu::BindGroupEntry> = bindings
         .iter()
         .enumerate()
-        .map(|(i, buf)| wgpu::BindGroupEntry {
+        .map(|(i, b)| wgpu::BindGroupEntry {
             binding: i as u32,
-            resource: buf.as_entire_binding(),
+            resource: match b {
+                Bound::Buffer(buf) => buf.as_entire_binding(),
+                Bound::Texture(t) => wgpu::BindingResource::TextureView(&t.view),
+            },
         })
         .collect();
     let bind_group = gpu.scoped(kernel, || {
