@@ -702,16 +702,17 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
     let b = gpu.zeros(&[n])?;
     let cp = roofline::copy(gpu, &a, &b)?;
     // The median of 5 runs after a warm-up: the statistic the benchmarks report for kernels too,
-    // so a kernel's fraction of the peak compares like with like on a noisy machine.
+    // so a kernel's fraction of the peak compares like with like on a noisy machine. Four
+    // repetitions per run keep a wall-clock timer's submit overhead small.
     let median = |d: &Dispatch| -> Result<f64> {
         gpu.time(&[d], 1)?;
-        let mut t: Vec<Duration> = (0..5).map(|_| gpu.time(&[d], 1)).collect::<Result<_>>()?;
+        let mut t: Vec<Duration> = (0..5).map(|_| gpu.time(&[d], 4)).collect::<Result<_>>()?;
         t.sort();
-        Ok(t[2].as_secs_f64())
+        Ok(t[2].as_secs_f64() / 4.0)
     };
     let mut fma_gflops = 0f64;
     for shape in roofline::FMA_SHAPES {
-        // About 1 GFLOP per run whatever the variant.
+        // About 1 GFLOP per dispatch whatever the variant.
         let iters = ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
         let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)?;
         fma_gflops = fma_gflops.max(fma.flops / median(&fma)? / 1e9);

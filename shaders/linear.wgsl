@@ -7,7 +7,8 @@
 // projections (Q|K|V, gate|up) are one W, hence one dispatch. Accumulation is f32.
 //
 // Variants (preprocessor): W_F32 / W_F16 / W_BF16, W_TEX (texture storage), VEC4_X (K % 4 == 0:
-// x read as vec4), X8 (K % 8 == 0: no guard on the second vec4 of a K step), EPI (epilogue).
+// x read as vec4), X8 (whole K steps of x readable: K % 8 == 0 or X_TEX), X_TEX (x staged in a
+// texture by pack_x), EPI (epilogue); PACK_X selects the pack_x entry point alone.
 // Entry points: `tiled` — each invocation owns a 4×8 register block, no workgroup memory and no
 // barriers (what CPU adapters like lavapipe run fastest); `small_m` — M ≤ 8 rows, 8 columns per
 // workgroup with the K loop split over 8 lanes and reduced in workgroup memory (GEMV-like, W read once).
@@ -15,6 +16,54 @@
 enable f16;
 #endif
 
+#if PACK_X
+// ---- pack_x: stages x for the tiled GEMM on CPU adapters (X_TEX below): texel (c, row) of an
+// rgba32float texture holds elements 4c .. 4c + 3 of the row's K-column window, zeros past K (so
+// the GEMM's K steps need no guards). On lavapipe a per-lane buffer load is a loop over the lanes
+// while an image load is vector code, and the GEMM reads each x value once per column strip: staging
+// x once costs little next to the GEMM and made it 0–15% faster at expert shapes. ----
+struct PackParams {
+    m: u32,
+    k: u32,
+    x_stride: u32,
+    x_offset: u32,
+    texels: u32, // per row
+    total: u32,  // m · texels
+    _a: u32,
+    _b: u32,
+}
+
+@group(0) @binding(0) var<uniform> pp: PackParams;
+#if VEC4_X
+@group(0) @binding(1) var<storage, read> xs4: array<vec4<f32>>;
+#else
+@group(0) @binding(1) var<storage, read> xs: array<f32>;
+#endif
+@group(0) @binding(2) var x_out: texture_storage_2d<rgba32float, write>;
+
+@compute @workgroup_size(64)
+fn pack_x(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.x + wid.y * nwg.x) * 64u + lid;
+    if (i >= pp.total) {
+        return;
+    }
+    let row = i / pp.texels;
+    let c = i % pp.texels;
+    let base = row * pp.x_stride + pp.x_offset + 4u * c;
+#if VEC4_X
+    let v = select(vec4<f32>(0.0), xs4[base / 4u], 4u * c < pp.k);
+#else
+    var v = vec4<f32>(0.0);
+    for (var j = 0u; j < 4u; j++) {
+        if (4u * c + j < pp.k) {
+            v[j] = xs[base + j];
+        }
+    }
+#endif
+    textureStore(x_out, vec2<u32>(c, row), v);
+}
+#else
 struct Params {
     m: u32,
     n: u32,
@@ -39,10 +88,14 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+#if X_TEX
+@group(0) @binding(1) var x_tex: texture_storage_2d<rgba32float, read>;
+#else
 #if VEC4_X
 @group(0) @binding(1) var<storage, read> x4: array<vec4<f32>>;
 #else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
+#endif
 #endif
 #if W_TEX
 @group(0) @binding(2) var w_tex: texture_storage_2d_array<rgba32uint, read>;
@@ -67,6 +120,10 @@ const EPILOGUE: u32 = ${EPI}u;
 const GLU: bool = EPILOGUE == 3u || EPILOGUE == 4u;
 
 fn load_x4(row: u32, k4: u32) -> vec4<f32> {
+#if X_TEX
+    // Staged by pack_x, zero-padded to whole K steps.
+    return textureLoad(x_tex, vec2<u32>(k4, row));
+#else
 #if VEC4_X
     return x4[(row * p.x_stride + p.x_offset) / 4u + k4];
 #else
@@ -77,6 +134,7 @@ fn load_x4(row: u32, k4: u32) -> vec4<f32> {
         select(0.0, x[base + 1u], kk + 1u < p.k),
         select(0.0, x[base + 2u], kk + 2u < p.k),
         select(0.0, x[base + 3u], kk + 3u < p.k));
+#endif
 #endif
 }
 
@@ -209,7 +267,7 @@ const SG: u32 = ${SG}u;
 const PER: u32 = max(8u / SG, 1u);
 
 struct SgX {
-    base: array<u32, PER>,  // vec4 index of this lane's loads at k8 = 0
+    base: array<u32, PER>,  // vec4 index of this lane's loads at k8 = 0 (X_TEX: the row)
     half: array<u32, PER>,  // 0: elements 0..3 of the K step, 1: elements 4..7
 }
 
@@ -219,7 +277,11 @@ fn sgx_setup(row0: u32, sid: u32) -> SgX {
         // vec4 v = 2·(row in block) + half; lanes past the 8th (SG = 16) repeat a load.
         let v = (sid + q * SG) % 8u;
         let r = min(row0 + v / 2u, p.m - 1u);
+#if X_TEX
+        g.base[q] = r;
+#else
         g.base[q] = (r * p.x_stride + p.x_offset) / 4u + v % 2u;
+#endif
         g.half[q] = v % 2u;
     }
     return g;
@@ -229,7 +291,11 @@ fn sgx_setup(row0: u32, sid: u32) -> SgX {
 fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
     var mine: array<vec4<f32>, PER>;
     for (var q = 0u; q < PER; q++) {
+#if X_TEX
+        mine[q] = textureLoad(x_tex, vec2<u32>(2u * k8 + g.half[q], g.base[q]));
+#else
         mine[q] = x4[g.base[q] + 2u * k8];
+#endif
 #if !X8
         mine[q] = select(vec4<f32>(0.0), mine[q], 2u * k8 + g.half[q] < p.k4);
 #endif
@@ -241,6 +307,50 @@ fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
     return out;
 }
 #endif
+
+#if RAW16
+// 16-bit weights straight from the texture, unpacked where each is used rather than 8 rows × 8
+// weights up front (fewer live registers; about 5% faster on lavapipe).
+alias WK = vec4<u32>;
+
+fn wk_load(base: u32, k8: u32) -> WK {
+    return w_texel(base + 8u * k8);
+}
+
+// Element j (0..7, constant after inlining) of a raw texel.
+fn we(w: WK, j: u32) -> f32 {
+#if W_F16
+    return unpack2x16float(w[j / 2u])[j % 2u];
+#else
+    let u = w[j / 2u];
+    return bitcast<f32>(select(u & 0xffff0000u, u << 16u, j % 2u == 0u));
+#endif
+}
+#else
+alias WK = W8;
+
+fn wk_load(base: u32, k8: u32) -> WK {
+    return load_w8(base, k8);
+}
+
+fn we(w: WK, j: u32) -> f32 {
+    return select(w.hi[j % 4u], w.lo[j % 4u], j < 4u);
+}
+#endif
+
+// acc + x·[w0 w1 w2 w3] over one K step: x = (lo, hi) of one row, wj = 8 weights of column j.
+fn mac8k(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: WK, w1: WK, w2: WK, w3: WK) -> vec4<f32> {
+    var a = acc;
+    a += vec4<f32>(lo.x) * vec4<f32>(we(w0, 0u), we(w1, 0u), we(w2, 0u), we(w3, 0u));
+    a += vec4<f32>(lo.y) * vec4<f32>(we(w0, 1u), we(w1, 1u), we(w2, 1u), we(w3, 1u));
+    a += vec4<f32>(lo.z) * vec4<f32>(we(w0, 2u), we(w1, 2u), we(w2, 2u), we(w3, 2u));
+    a += vec4<f32>(lo.w) * vec4<f32>(we(w0, 3u), we(w1, 3u), we(w2, 3u), we(w3, 3u));
+    a += vec4<f32>(hi.x) * vec4<f32>(we(w0, 4u), we(w1, 4u), we(w2, 4u), we(w3, 4u));
+    a += vec4<f32>(hi.y) * vec4<f32>(we(w0, 5u), we(w1, 5u), we(w2, 5u), we(w3, 5u));
+    a += vec4<f32>(hi.z) * vec4<f32>(we(w0, 6u), we(w1, 6u), we(w2, 6u), we(w3, 6u));
+    a += vec4<f32>(hi.w) * vec4<f32>(we(w0, 7u), we(w1, 7u), we(w2, 7u), we(w3, 7u));
+    return a;
+}
 
 // acc + x·[w0 w1 w2 w3] over one K step: x = (lo, hi) of one row, wj = 8 weights of column j.
 fn mac8(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: W8, w1: W8, w2: W8, w3: W8) -> vec4<f32> {
@@ -338,22 +448,22 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
         let x3 = load_x8(r3, k8);
         let xs = array<vec4<f32>, 8>(x0[0], x0[1], x1[0], x1[1], x2[0], x2[1], x3[0], x3[1]);
 #endif
-        let wa0 = load_w8(a0, k8);
-        let wa1 = load_w8(a1, k8);
-        let wa2 = load_w8(a2, k8);
-        let wa3 = load_w8(a3, k8);
-        acc_a0 = mac8(acc_a0, xs[0], xs[1], wa0, wa1, wa2, wa3);
-        acc_a1 = mac8(acc_a1, xs[2], xs[3], wa0, wa1, wa2, wa3);
-        acc_a2 = mac8(acc_a2, xs[4], xs[5], wa0, wa1, wa2, wa3);
-        acc_a3 = mac8(acc_a3, xs[6], xs[7], wa0, wa1, wa2, wa3);
-        let wb0 = load_w8(b0, k8);
-        let wb1 = load_w8(b1, k8);
-        let wb2 = load_w8(b2, k8);
-        let wb3 = load_w8(b3, k8);
-        acc_b0 = mac8(acc_b0, xs[0], xs[1], wb0, wb1, wb2, wb3);
-        acc_b1 = mac8(acc_b1, xs[2], xs[3], wb0, wb1, wb2, wb3);
-        acc_b2 = mac8(acc_b2, xs[4], xs[5], wb0, wb1, wb2, wb3);
-        acc_b3 = mac8(acc_b3, xs[6], xs[7], wb0, wb1, wb2, wb3);
+        let wa0 = wk_load(a0, k8);
+        let wa1 = wk_load(a1, k8);
+        let wa2 = wk_load(a2, k8);
+        let wa3 = wk_load(a3, k8);
+        acc_a0 = mac8k(acc_a0, xs[0], xs[1], wa0, wa1, wa2, wa3);
+        acc_a1 = mac8k(acc_a1, xs[2], xs[3], wa0, wa1, wa2, wa3);
+        acc_a2 = mac8k(acc_a2, xs[4], xs[5], wa0, wa1, wa2, wa3);
+        acc_a3 = mac8k(acc_a3, xs[6], xs[7], wa0, wa1, wa2, wa3);
+        let wb0 = wk_load(b0, k8);
+        let wb1 = wk_load(b1, k8);
+        let wb2 = wk_load(b2, k8);
+        let wb3 = wk_load(b3, k8);
+        acc_b0 = mac8k(acc_b0, xs[0], xs[1], wb0, wb1, wb2, wb3);
+        acc_b1 = mac8k(acc_b1, xs[2], xs[3], wb0, wb1, wb2, wb3);
+        acc_b2 = mac8k(acc_b2, xs[4], xs[5], wb0, wb1, wb2, wb3);
+        acc_b3 = mac8k(acc_b3, xs[6], xs[7], wb0, wb1, wb2, wb3);
     }
     store_row(row0, col0, acc_a0, acc_b0);
     store_row(row0 + 1u, col0, acc_a1, acc_b1);
@@ -423,3 +533,4 @@ fn small_m(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         store(i, col, s, su);
     }
 }
+#endif

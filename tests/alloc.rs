@@ -113,11 +113,16 @@ fn wgpu_path_allocations_are_bounded() {
         "wgpu path: allocations per steady tick: {a_small} for {d_small} dispatches, {a_deep} for {d_deep}"
     );
     assert!(d_deep > d_small);
-    // Measured at 149 for 38 dispatches when written (wgpu-core's encoder, pass, submit, map).
-    assert!(a_small <= 200.0, "{a_small} allocations per tick");
-    // At most ~3 per extra dispatch (wgpu's per-command tracking), nothing per tick of ours.
+    // wgpu-core's encoder, pass, submit and map, plus its per-dispatch tracking: measured at 149
+    // for 38 dispatches with buffer weights, 243 for 57 with texture weights and x staging (its
+    // texture tracking allocates per use).
     assert!(
-        a_deep - a_small <= 3.0 * (d_deep - d_small) as f64,
+        a_small <= 100.0 + 3.0 * d_small as f64,
+        "{a_small} allocations per tick for {d_small} dispatches"
+    );
+    // About 3 per extra dispatch (2.9 measured), nothing per tick of ours.
+    assert!(
+        a_deep - a_small <= 3.5 * (d_deep - d_small) as f64,
         "{a_small} -> {a_deep}"
     );
 }

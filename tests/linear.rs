@@ -220,6 +220,64 @@ fn long_k_takes_narrow_strips() {
 }
 
 #[test]
+fn rows_past_the_staging_texture_read_x_from_the_buffer() {
+    // The tiled GEMM with texture weights stages x in a texture of M rows (pack_x); more rows
+    // than a texture holds fall back to reading x from its buffer. Narrow K and N keep it small.
+    let g = gpu();
+    let m = g.device.limits().max_texture_dimension_2d as usize + 3;
+    let (n, k) = (9, 12);
+    let mut rng = SplitMix::new(8);
+    let x = rng.vec(m * k, 1.0);
+    let w = rng.vec(n * k, 0.5);
+    let xt = g.upload(&x, &[m, k]).unwrap();
+    let wt = g
+        .upload_weight_as(&w, &[n, k], DType::Bf16, WeightStorage::Texture)
+        .unwrap();
+    let out = g.zeros(&[m, n]).unwrap();
+    let d = linear(
+        g,
+        &Linear {
+            x: &xt,
+            w: &wt,
+            bias: None,
+            out: &out,
+            epilogue: Epilogue::None,
+            gate: None,
+            level_bias: None,
+            x_cols: None,
+        },
+        LinearPath::Tiled,
+    )
+    .unwrap();
+    assert!(
+        d.label.contains("texture") && !d.label.contains("x-staged"),
+        "{}",
+        d.label
+    );
+    g.run(&[&d]).unwrap();
+    let w_rounded: Vec<f32> = w.iter().map(|&v| DType::Bf16.round(v)).collect();
+    let mut want = vec![0.0; m * n];
+    linear_ref(
+        &x,
+        &w_rounded,
+        None,
+        m,
+        k,
+        Epilogue::None,
+        None,
+        None,
+        &mut want,
+    );
+    assert_close(
+        "unstaged texture GEMM",
+        &g.read(&out).unwrap(),
+        &want,
+        F32_TOL,
+        F32_TOL,
+    );
+}
+
+#[test]
 fn expert_sized_projection() {
     // SmolVLA expert QKV (720 → 15·64 + 2·5·64 = 1600) at a streaming tick's 40 tokens.
     let mut rng = SplitMix::new(3);

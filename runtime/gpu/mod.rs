@@ -81,6 +81,9 @@ pub struct Gpu {
     native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
     /// Where [`Gpu::upload_weight`] puts weight matrices.
     pub weight_storage: WeightStorage,
+    /// Staging textures for activations, by (width, height) in texels (see
+    /// [`Gpu::activation_texture`]).
+    act_textures: Mutex<HashMap<(u32, u32), wgpu::TextureView>>,
 }
 
 fn parse_backend(name: &str) -> Result<wgpu::Backends> {
@@ -301,6 +304,7 @@ impl Gpu {
                 WeightStorage::Buffer
             });
         Ok(Gpu {
+            act_textures: Mutex::default(),
             weight_storage,
             adapter,
             device,
@@ -315,6 +319,59 @@ impl Gpu {
             queued_writes: Default::default(),
             native: Default::default(),
         })
+    }
+
+    /// A `rgba32float` texture of at least `width × height` texels (height rounded up to a power
+    /// of two), shared by every dispatch that stages an activation of that size: staging and use
+    /// are back to back in one queue, so sharing is safe and keeps the memory bounded. `None`
+    /// where it would pass the adapter's texture limits.
+    pub(crate) fn activation_texture(
+        &self,
+        width: u32,
+        height: u32,
+    ) -> Result<Option<wgpu::TextureView>> {
+        let max = self.device.limits().max_texture_dimension_2d;
+        let height = height.max(1).next_power_of_two();
+        if width == 0 || width > max || height > max {
+            return Ok(None);
+        }
+        let mut cache = self.act_textures.lock().unwrap();
+        if let Some(v) = cache.get(&(width, height)) {
+            return Ok(Some(v.clone()));
+        }
+        let texture = self.scoped("activation texture", || {
+            self.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some("activation staging"),
+                size: wgpu::Extent3d {
+                    width,
+                    height,
+                    depth_or_array_layers: 1,
+                },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba32Float,
+                usage: wgpu::TextureUsages::STORAGE_BINDING,
+                view_formats: &[],
+            })
+        })?;
+        // GENERAL on Vulkan, where the native replay expects it.
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        enc.transition_resources(
+            std::iter::empty(),
+            std::iter::once(wgpu::TextureTransition {
+                texture: &texture,
+                selector: None,
+                state: wgpu::TextureUses::STORAGE_WRITE_ONLY,
+            }),
+        );
+        self.submit([enc.finish()]);
+        self.memory.add(width as u64 * height as u64 * 16);
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        cache.insert((width, height), view.clone());
+        Ok(Some(view))
     }
 
     /// One line naming the adapter, for logs and bench headers.

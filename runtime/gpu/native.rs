@@ -322,7 +322,9 @@ fn descriptor_type(a: Access) -> vk::DescriptorType {
     match a {
         Access::Uniform => vk::DescriptorType::UNIFORM_BUFFER,
         Access::Read | Access::ReadWrite => vk::DescriptorType::STORAGE_BUFFER,
-        Access::WeightTexture => vk::DescriptorType::STORAGE_IMAGE,
+        Access::WeightTexture | Access::ActivationTextureRead | Access::ActivationTextureWrite => {
+            vk::DescriptorType::STORAGE_IMAGE
+        }
     }
 }
 
@@ -460,7 +462,7 @@ impl Replay {
         let mut uses: Vec<(usize, &Dispatch)> = Vec::new();
         for (p, by_noise) in spec.lists.iter().enumerate() {
             for list in by_noise {
-                for &disp in list {
+                for disp in list.iter().flat_map(|d| d.steps()) {
                     if !uses.iter().any(|&(q, e)| q == p && std::ptr::eq(e, disp)) {
                         uses.push((p, disp));
                     }
@@ -472,7 +474,9 @@ impl Replay {
             for a in &disp.pipeline.source.layout {
                 match a {
                     Access::Uniform => n_uniform += 1,
-                    Access::WeightTexture => n_image += 1,
+                    Access::WeightTexture
+                    | Access::ActivationTextureRead
+                    | Access::ActivationTextureWrite => n_image += 1,
                     _ => n_storage += 1,
                 }
             }
@@ -541,11 +545,12 @@ impl Replay {
                             range: vk::WHOLE_SIZE,
                         };
                     }
-                    // wgpu left the texture in GENERAL (see Gpu::upload_weight_as).
-                    Bound::Texture(t) => {
+                    // wgpu left the texture in GENERAL (see Gpu::upload_weight_as and
+                    // Gpu::activation_texture).
+                    Bound::Texture(v) => {
                         images[i] = vk::DescriptorImageInfo {
                             sampler: vk::Sampler::null(),
-                            image_view: raw_view(&t.view)?,
+                            image_view: raw_view(v)?,
                             image_layout: vk::ImageLayout::GENERAL,
                         }
                     }
@@ -561,7 +566,11 @@ impl Replay {
                         .dst_binding(i as u32)
                         .descriptor_type(descriptor_type(*a));
                     match a {
-                        Access::WeightTexture => w.image_info(std::slice::from_ref(&images[i])),
+                        Access::WeightTexture
+                        | Access::ActivationTextureRead
+                        | Access::ActivationTextureWrite => {
+                            w.image_info(std::slice::from_ref(&images[i]))
+                        }
                         _ => w.buffer_info(std::slice::from_ref(&buffers[i])),
                     }
                 })
@@ -602,7 +611,7 @@ impl Replay {
                         let compute = vk::PipelineStageFlags::COMPUTE_SHADER;
                         // Everything submitted before (wgpu's prefill, uploads) lands first.
                         barrier(d, cmd, all, all);
-                        for &disp in list {
+                        for disp in list.iter().flat_map(|d| d.steps()) {
                             let &(_, _, set, pipeline, layout) = sets
                                 .iter()
                                 .find(|s| s.0 == p && std::ptr::eq(s.1, disp))

@@ -139,19 +139,26 @@ pub(crate) fn texture_extent(
         .min(11)
         .min(max_log2);
     let rows = texels.div_ceil(1 << w_log2);
-    let mut best: Option<(usize, u32, u32)> = None;
-    for h_log2 in 0..=max_log2 {
+    // The fewest layers that waste at most an eighth of the rows (lavapipe's image loads ran up
+    // to ~10% faster from one tall layer than from many one-row layers); failing that, the least
+    // waste the layer limit allows.
+    let fit = |h_log2: u32| {
         let layers = rows.div_ceil(1 << h_log2);
-        if layers > max_layers as usize {
+        (layers <= max_layers as usize).then_some((layers, (layers << h_log2) - rows))
+    };
+    let mut least: Option<(usize, u32, usize)> = None;
+    for h_log2 in (0..=max_log2).rev() {
+        let Some((layers, waste)) = fit(h_log2) else {
             continue;
+        };
+        if waste * 8 <= rows {
+            return Some((w_log2, h_log2, layers as u32));
         }
-        let cost = layers << h_log2;
-        // Ties go to the taller texture (fewer layers).
-        if best.is_none_or(|(c, _, _)| cost <= c) {
-            best = Some((cost, h_log2, layers as u32));
+        if least.is_none_or(|(w, _, _)| waste < w) {
+            least = Some((waste, h_log2, layers));
         }
     }
-    best.map(|(_, h, l)| (w_log2, h, l))
+    least.map(|(_, h, l)| (w_log2, h, l as u32))
 }
 
 /// A storage buffer counted in its device's [`MemoryStats`] while it lives.
@@ -203,7 +210,7 @@ impl MemoryStats {
         self.peak
             .store(self.live(), std::sync::atomic::Ordering::Relaxed);
     }
-    fn add(&self, bytes: u64) {
+    pub(crate) fn add(&self, bytes: u64) {
         use std::sync::atomic::Ordering::Relaxed;
         let now = self.live.fetch_add(bytes, Relaxed) + bytes;
         self.peak.fetch_max(now, Relaxed);
@@ -587,10 +594,15 @@ mod tests {
             let cap = (1usize << w) * (1usize << h) * l as usize;
             assert!(cap >= texels, "{texels}: {w} {h} {l}");
             assert!((1u32 << w) <= dim && (1u32 << h) <= dim && l <= layers);
-            // Whole rows of width 2^w, so the waste is under one row per layer.
-            assert!(cap - texels < (l as usize) << w, "{texels}: {w} {h} {l}");
+            // At most an eighth of the rows wasted (plus the last row's tail).
+            assert!(
+                cap - texels <= texels / 8 + (1 << w),
+                "{texels}: {w} {h} {l}"
+            );
         }
-        assert_eq!(texture_extent(280, 16384, 256).unwrap().0, 9);
+        assert_eq!(texture_extent(280, 16384, 256).unwrap(), (9, 0, 1));
+        // 90 rows of 2048: three layers of 32 rows (6.7% spare), not 90 one-row layers.
+        assert_eq!(texture_extent(90 << 11, 16384, 256).unwrap(), (11, 5, 3));
         // More texels than the limits hold.
         assert!(texture_extent(1 << 30, 2048, 16).is_none());
     }

@@ -1,5 +1,9 @@
-//! Kernel timing: GPU timestamps around one compute pass when the adapter has `TIMESTAMP_QUERY`,
-//! wall clock around submit-and-wait otherwise.
+//! Kernel timing: GPU timestamps around one compute pass when the adapter has `TIMESTAMP_QUERY`
+//! and is a GPU, wall clock around submit-and-wait otherwise.
+//!
+//! CPU adapters get the wall clock even when they offer timestamps: lavapipe's are host time
+//! anyway, and on Mesa 22.3 they stop tracking compute once a pass has written a storage image
+//! (linear's `pack_x`): every later pass read ~10 µs however long it ran.
 
 use super::Gpu;
 use crate::error::{Error, Result};
@@ -10,7 +14,7 @@ impl Gpu {
     /// Time for `reps` back-to-back repetitions of `dispatches`, all in one compute pass and one
     /// submit (so per-submit overhead is amortised; with timestamps it is excluded entirely).
     pub fn time(&self, dispatches: &[&Dispatch], reps: u64) -> Result<Duration> {
-        if self.caps.timestamp {
+        if self.caps.timestamp && !self.caps.is_cpu {
             self.time_with_timestamps(dispatches, reps)
         } else {
             let t = Instant::now();

@@ -19,6 +19,22 @@ const LAYOUT: &[Access] = &[
     Access::Read,      // levels
     Access::ReadWrite, // out
 ];
+/// [`LAYOUT_TEX`] with x staged in a texture by `pack_x`.
+const LAYOUT_TEX_X: &[Access] = &[
+    Access::Uniform,
+    Access::ActivationTextureRead,
+    Access::WeightTexture,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
+/// `pack_x`: params, x, the staging texture.
+const LAYOUT_PACK: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::ActivationTextureWrite,
+];
 /// [`LAYOUT`] with a texture-backed `w` (see [`crate::gpu::WeightStorage`]).
 const LAYOUT_TEX: &[Access] = &[
     Access::Uniform,
@@ -127,12 +143,41 @@ struct Params {
     w_hlog2: u32,
 }
 
-/// How x is read: `vec4` when K and the column window are multiples of 4, `x8` when K is a
-/// multiple of 8 too (the tiled K step then needs no guard).
+/// How x is read: `vec4` when K and the column window are multiples of 4, `x8` when whole K
+/// steps of 8 are readable without a guard (K a multiple of 8, or `tex`), `tex` when `pack_x`
+/// staged it in a texture (tiled GEMM with texture weights: see linear.wgsl's pack_x).
 #[derive(Clone, Copy)]
 struct XReads {
     vec4: bool,
     x8: bool,
+    tex: bool,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PackParams {
+    m: u32,
+    k: u32,
+    x_stride: u32,
+    x_offset: u32,
+    texels: u32,
+    total: u32,
+    _a: u32,
+    _b: u32,
+}
+
+fn pack_spec(vec4_x: bool) -> ShaderSpec<'static> {
+    let mut defines = vec![("PACK_X", "1".to_string())];
+    if vec4_x {
+        defines.push(("VEC4_X", "1".into()));
+    }
+    ShaderSpec {
+        family: KERNEL,
+        entry: "pack_x",
+        defines,
+        constants: vec![],
+        layout: LAYOUT_PACK,
+    }
 }
 
 fn spec(
@@ -151,12 +196,18 @@ fn spec(
     let mut defines = vec![(wdef, "1".to_string()), ("EPI", epi.code().to_string())];
     if texture {
         defines.push(("W_TEX", "1".into()));
+        if wdtype != DType::F32 {
+            defines.push(("RAW16", "1".into()));
+        }
     }
     if x.vec4 {
         defines.push(("VEC4_X", "1".into()));
     }
     if x.x8 {
         defines.push(("X8", "1".into()));
+    }
+    if x.tex {
+        defines.push(("X_TEX", "1".into()));
     }
     if let Some(sg) = sgx {
         defines.push(("SGX", "1".into()));
@@ -167,7 +218,11 @@ fn spec(
         entry,
         defines,
         constants: vec![],
-        layout: if texture { LAYOUT_TEX } else { LAYOUT },
+        layout: match (texture, x.tex) {
+            (true, true) => LAYOUT_TEX_X,
+            (true, false) => LAYOUT_TEX,
+            _ => LAYOUT,
+        },
     }
 }
 
@@ -178,16 +233,34 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
         XReads {
             vec4: false,
             x8: false,
+            tex: false,
         },
         XReads {
             vec4: true,
             x8: false,
+            tex: false,
         },
         XReads {
             vec4: true,
             x8: true,
+            tex: false,
         },
     ];
+    let staged = XReads {
+        vec4: true,
+        x8: true,
+        tex: true,
+    };
+    for dt in [DType::F32, DType::F16, DType::Bf16] {
+        for epi in Epilogue::ALL {
+            v.push(spec("tiled", dt, true, staged, epi, None));
+            for sg in SGX_SIZES {
+                v.push(spec("tiled", dt, true, staged, epi, Some(sg)));
+            }
+        }
+    }
+    v.push(pack_spec(false));
+    v.push(pack_spec(true));
     for entry in ["tiled", "small_m"] {
         for dt in [DType::F32, DType::F16, DType::Bf16] {
             for texture in [false, true] {
@@ -235,6 +308,12 @@ fn sgx_size(gpu: &Gpu) -> Option<u32> {
         && c.subgroup_min_size == c.subgroup_max_size
         && SGX_SIZES.contains(&c.subgroup_min_size))
     .then_some(c.subgroup_min_size)
+}
+
+/// Whether the tiled GEMM with texture weights stages x in a texture (`pack_x`) first.
+/// `FLASHVLA_LINEAR_XSTAGE=0` turns it off (for A/B timing).
+fn x_staging_on() -> bool {
+    std::env::var("FLASHVLA_LINEAR_XSTAGE").map_or(true, |v| v != "0")
 }
 
 /// The most rows the small-M path takes.
@@ -354,15 +433,23 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         ));
     }
     let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
+    let entry = if small { "small_m" } else { "tiled" };
+    let tex = w.texture.as_deref();
+    // With texture weights the tiled GEMM reads x from a texture too, staged by `pack_x`.
+    let staging = match (tex, small) {
+        (Some(_), false) if x_staging_on() => {
+            gpu.activation_texture(2 * k.div_ceil(8) as u32, m as u32)?
+        }
+        _ => None,
+    };
     let reads = XReads {
         vec4: vec4_x,
-        x8: vec4_x && k % 8 == 0,
+        x8: staging.is_some() || (vec4_x && k % 8 == 0),
+        tex: staging.is_some(),
     };
-    let entry = if small { "small_m" } else { "tiled" };
-    let sgx = (entry == "tiled" && vec4_x)
+    let sgx = (entry == "tiled" && (vec4_x || reads.tex))
         .then(|| sgx_size(gpu))
         .flatten();
-    let tex = w.texture.as_deref();
     let pipeline = gpu.pipeline(&spec(entry, w.dtype, tex.is_some(), reads, a.epilogue, sgx))?;
     // Tiled: a flat list of 4-row × 8-column blocks (4 for GLU), 16 blocks per column strip,
     // 64 blocks per workgroup (see the shader); small-M: 8 columns per workgroup.
@@ -401,14 +488,49 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         None => [Bind::Dummy, Bind::Dummy],
     };
     let [gt, gl] = gate_binds;
+    let pre = match &staging {
+        Some(view) => {
+            let texels = 2 * k.div_ceil(8);
+            let pp = PackParams {
+                m: m as u32,
+                k: k as u32,
+                x_stride: x_stride as u32,
+                x_offset: x_offset as u32,
+                texels: texels as u32,
+                total: (m * texels) as u32,
+                _a: 0,
+                _b: 0,
+            };
+            let mut pd = build(
+                gpu,
+                KERNEL,
+                gpu.pipeline(&pack_spec(vec4_x))?,
+                LAYOUT_PACK,
+                &pp,
+                &[Bind::Tensor(x), Bind::View(view)],
+                grid(KERNEL, gpu, (m * texels).div_ceil(64) as u64)?,
+            )?;
+            pd.label = format!("linear[pack_x {m}x{k}]");
+            pd.bytes = (2 * m * k * 4) as f64;
+            Some(Box::new(pd))
+        }
+        None => None,
+    };
     let mut d = build(
         gpu,
         KERNEL,
         pipeline,
-        if tex.is_some() { LAYOUT_TEX } else { LAYOUT },
+        match (tex.is_some(), &staging) {
+            (true, Some(_)) => LAYOUT_TEX_X,
+            (true, None) => LAYOUT_TEX,
+            _ => LAYOUT,
+        },
         &params,
         &[
-            Bind::Tensor(x),
+            match &staging {
+                Some(view) => Bind::View(view),
+                None => Bind::Tensor(x),
+            },
             Bind::Tensor(w),
             a.bias.map(Bind::Tensor).unwrap_or(Bind::Dummy),
             gt,
@@ -417,13 +539,18 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         ],
         grid(KERNEL, gpu, count as u64)?,
     )?;
+    d.pre = pre;
     d.label = format!(
         "linear[{entry} {}x{}x{} {}{} {}]",
         m,
         n,
         k,
         w.dtype.name(),
-        if tex.is_some() { " texture" } else { "" },
+        match (tex.is_some(), d.pre.is_some()) {
+            (true, true) => " texture x-staged",
+            (true, false) => " texture",
+            _ => "",
+        },
         a.epilogue.name()
     );
     d.flops = 2.0 * (m * w_rows * k) as f64;

@@ -114,6 +114,10 @@ pub enum Access {
     /// A texture-backed weight ([`crate::gpu::WeightTexture`]): a read-only `rgba32uint`
     /// `texture_storage_2d_array`.
     WeightTexture,
+    /// An activation staged in a texture ([`Gpu::activation_texture`]): `rgba32float`
+    /// `texture_storage_2d`, read-only or write-only.
+    ActivationTextureRead,
+    ActivationTextureWrite,
 }
 
 /// Everything that identifies one compiled pipeline.
@@ -165,6 +169,17 @@ impl Gpu {
                                 format: wgpu::TextureFormat::Rgba32Uint,
                                 view_dimension: wgpu::TextureViewDimension::D2Array,
                             },
+                            Access::ActivationTextureRead | Access::ActivationTextureWrite => {
+                                wgpu::BindingType::StorageTexture {
+                                    access: if *a == Access::ActivationTextureRead {
+                                        wgpu::StorageTextureAccess::ReadOnly
+                                    } else {
+                                        wgpu::StorageTextureAccess::WriteOnly
+                                    },
+                                    format: wgpu::TextureFormat::Rgba32Float,
+                                    view_dimension: wgpu::TextureViewDimension::D2,
+                                }
+                            }
                             _ => wgpu::BindingType::Buffer {
                                 ty: match a {
                                     Access::Uniform => wgpu::BufferBindingType::Uniform,
@@ -284,6 +299,9 @@ pub(crate) struct PipelineSource {
 /// The buffers it binds stay alive as long as it does.
 pub struct Dispatch {
     pub label: String,
+    /// A dispatch that must run right before this one (e.g. the tiled GEMM's staging of x into
+    /// a texture on CPU adapters); part of this dispatch wherever it is encoded or replayed.
+    pub(crate) pre: Option<Box<Dispatch>>,
     pub(crate) pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
     /// What is bound, in binding order (0 = the kernel's parameter block), for a native
@@ -297,6 +315,9 @@ pub struct Dispatch {
 
 impl Dispatch {
     pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
+        if let Some(pre) = &self.pre {
+            pre.encode(pass);
+        }
         pass.set_pipeline(&self.pipeline.wgpu);
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
@@ -304,13 +325,23 @@ impl Dispatch {
     pub fn workgroups(&self) -> [u32; 3] {
         self.workgroups
     }
+    /// The GPU dispatches this encodes, in order: [`Dispatch::pre`] (if any), then this one.
+    /// Each yielded dispatch's own `pre` is to be ignored.
+    pub(crate) fn steps(&self) -> impl Iterator<Item = &Dispatch> {
+        self.pre.as_deref().into_iter().chain(std::iter::once(self))
+    }
+    /// How many GPU dispatches this encodes.
+    pub fn count(&self) -> usize {
+        1 + usize::from(self.pre.is_some())
+    }
 }
 
 /// A resource a [`Dispatch`] binds (kept alive by it).
 #[derive(Clone)]
 pub(crate) enum Bound {
     Buffer(wgpu::Buffer),
-    Texture(Arc<crate::gpu::WeightTexture>),
+    /// A storage texture's view (it keeps its texture alive).
+    Texture(wgpu::TextureView),
 }
 
 /// One binding of a launch, in the order of the shader's `@binding`s (0 is always the
@@ -321,6 +352,8 @@ pub(crate) enum Bind<'a> {
     Buffer(&'a wgpu::Buffer),
     /// An optional input that is absent: a small dummy buffer keeps the layout fixed.
     Dummy,
+    /// An activation texture ([`Access::ActivationTextureRead`] / `Write`).
+    View(&'a wgpu::TextureView),
 }
 
 /// Splits a 1-D workgroup count into an (x, y) grid within the per-dimension limit. Shaders
@@ -358,8 +391,14 @@ pub(crate) fn build<P: bytemuck::Pod>(
     for (i, (b, a)) in binds.iter().zip(&layout[1..]).enumerate() {
         let binding = i + 1;
         let bound = match (b, a) {
+            (Bind::View(v), Access::ActivationTextureRead | Access::ActivationTextureWrite) => {
+                Bound::Texture(wgpu::TextureView::clone(v))
+            }
+            (Bind::View(_), _) | (_, Access::ActivationTextureRead | Access::ActivationTextureWrite) => {
+                return Err(Error::launch(kernel, format!("binding {binding}: texture and buffer bindings mismatch")))
+            }
             (Bind::Tensor(t), Access::WeightTexture) => match &t.texture {
-                Some(tex) => Bound::Texture(tex.clone()),
+                Some(tex) => Bound::Texture(tex.view.clone()),
                 None => {
                     return Err(Error::launch(
                         kernel,
@@ -406,7 +445,7 @@ pub(crate) fn build<P: bytemuck::Pod>(
             binding: i as u32,
             resource: match b {
                 Bound::Buffer(buf) => buf.as_entire_binding(),
-                Bound::Texture(t) => wgpu::BindingResource::TextureView(&t.view),
+                Bound::Texture(v) => wgpu::BindingResource::TextureView(v),
             },
         })
         .collect();
@@ -419,6 +458,7 @@ pub(crate) fn build<P: bytemuck::Pod>(
     })?;
     Ok(Dispatch {
         label: kernel.to_string(),
+        pre: None,
         pipeline,
         bind_group,
         bindings,

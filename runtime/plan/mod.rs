@@ -955,9 +955,11 @@ impl GpuDecoder {
         gpu.read(&self.bufs.x[self.cur])
     }
 
-    /// Number of dispatches one tick encodes.
+    /// Number of dispatches one tick encodes (a linear's `pack_x` counts as one).
     pub fn dispatches_per_tick(&self) -> usize {
-        self.pass.as_ref().map_or(0, |p| p.middle.len() + 2)
+        self.pass.as_ref().map_or(0, |p| {
+            p.middle.iter().map(Dispatch::count).sum::<usize>() + 2
+        })
     }
 
     /// One tick, synchronously: [`GpuDecoder::submit`] then [`GpuDecoder::collect`].

@@ -163,7 +163,7 @@ impl VisionEncoder {
     }
 
     pub fn dispatches(&self) -> usize {
-        self.dispatches.len()
+        self.dispatches.iter().map(Dispatch::count).sum()
     }
 
     /// Runs the tower on one model-ready image, then `after` (e.g. the prefix's image gather)
