@@ -310,7 +310,7 @@ fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
 
 #if RAW16
 // 16-bit weights straight from the texture, unpacked where each is used rather than 8 rows × 8
-// weights up front (fewer live registers; about 5% faster on lavapipe).
+// weights up front (fewer live registers; a few percent faster on lavapipe).
 alias WK = vec4<u32>;
 
 fn wk_load(base: u32, k8: u32) -> WK {
@@ -339,7 +339,7 @@ fn we(w: WK, j: u32) -> f32 {
 #endif
 
 // acc + x·[w0 w1 w2 w3] over one K step: x = (lo, hi) of one row, wj = 8 weights of column j.
-fn mac8k(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: WK, w1: WK, w2: WK, w3: WK) -> vec4<f32> {
+fn mac8(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: WK, w1: WK, w2: WK, w3: WK) -> vec4<f32> {
     var a = acc;
     a += vec4<f32>(lo.x) * vec4<f32>(we(w0, 0u), we(w1, 0u), we(w2, 0u), we(w3, 0u));
     a += vec4<f32>(lo.y) * vec4<f32>(we(w0, 1u), we(w1, 1u), we(w2, 1u), we(w3, 1u));
@@ -352,19 +352,6 @@ fn mac8k(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: WK, w1: WK, w2: WK, w
     return a;
 }
 
-// acc + x·[w0 w1 w2 w3] over one K step: x = (lo, hi) of one row, wj = 8 weights of column j.
-fn mac8(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: W8, w1: W8, w2: W8, w3: W8) -> vec4<f32> {
-    var a = acc;
-    a += vec4<f32>(lo.x) * vec4<f32>(w0.lo.x, w1.lo.x, w2.lo.x, w3.lo.x);
-    a += vec4<f32>(lo.y) * vec4<f32>(w0.lo.y, w1.lo.y, w2.lo.y, w3.lo.y);
-    a += vec4<f32>(lo.z) * vec4<f32>(w0.lo.z, w1.lo.z, w2.lo.z, w3.lo.z);
-    a += vec4<f32>(lo.w) * vec4<f32>(w0.lo.w, w1.lo.w, w2.lo.w, w3.lo.w);
-    a += vec4<f32>(hi.x) * vec4<f32>(w0.hi.x, w1.hi.x, w2.hi.x, w3.hi.x);
-    a += vec4<f32>(hi.y) * vec4<f32>(w0.hi.y, w1.hi.y, w2.hi.y, w3.hi.y);
-    a += vec4<f32>(hi.z) * vec4<f32>(w0.hi.z, w1.hi.z, w2.hi.z, w3.hi.z);
-    a += vec4<f32>(hi.w) * vec4<f32>(w0.hi.w, w1.hi.w, w2.hi.w, w3.hi.w);
-    return a;
-}
 
 // ---- tiled: each invocation owns 4 rows × two groups of 4 weight rows: for GLU the gate and up
 // rows of 4 output columns, otherwise 8 output columns. The work is a flat list of such blocks,
@@ -452,18 +439,18 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
         let wa1 = wk_load(a1, k8);
         let wa2 = wk_load(a2, k8);
         let wa3 = wk_load(a3, k8);
-        acc_a0 = mac8k(acc_a0, xs[0], xs[1], wa0, wa1, wa2, wa3);
-        acc_a1 = mac8k(acc_a1, xs[2], xs[3], wa0, wa1, wa2, wa3);
-        acc_a2 = mac8k(acc_a2, xs[4], xs[5], wa0, wa1, wa2, wa3);
-        acc_a3 = mac8k(acc_a3, xs[6], xs[7], wa0, wa1, wa2, wa3);
+        acc_a0 = mac8(acc_a0, xs[0], xs[1], wa0, wa1, wa2, wa3);
+        acc_a1 = mac8(acc_a1, xs[2], xs[3], wa0, wa1, wa2, wa3);
+        acc_a2 = mac8(acc_a2, xs[4], xs[5], wa0, wa1, wa2, wa3);
+        acc_a3 = mac8(acc_a3, xs[6], xs[7], wa0, wa1, wa2, wa3);
         let wb0 = wk_load(b0, k8);
         let wb1 = wk_load(b1, k8);
         let wb2 = wk_load(b2, k8);
         let wb3 = wk_load(b3, k8);
-        acc_b0 = mac8k(acc_b0, xs[0], xs[1], wb0, wb1, wb2, wb3);
-        acc_b1 = mac8k(acc_b1, xs[2], xs[3], wb0, wb1, wb2, wb3);
-        acc_b2 = mac8k(acc_b2, xs[4], xs[5], wb0, wb1, wb2, wb3);
-        acc_b3 = mac8k(acc_b3, xs[6], xs[7], wb0, wb1, wb2, wb3);
+        acc_b0 = mac8(acc_b0, xs[0], xs[1], wb0, wb1, wb2, wb3);
+        acc_b1 = mac8(acc_b1, xs[2], xs[3], wb0, wb1, wb2, wb3);
+        acc_b2 = mac8(acc_b2, xs[4], xs[5], wb0, wb1, wb2, wb3);
+        acc_b3 = mac8(acc_b3, xs[6], xs[7], wb0, wb1, wb2, wb3);
     }
     store_row(row0, col0, acc_a0, acc_b0);
     store_row(row0 + 1u, col0, acc_a1, acc_b1);

@@ -355,23 +355,28 @@ impl Gpu {
                 view_formats: &[],
             })
         })?;
-        // GENERAL on Vulkan, where the native replay expects it.
+        self.settle_storage_texture(&texture, wgpu::TextureUses::STORAGE_WRITE_ONLY);
+        self.memory.add(width as u64 * height as u64 * 16);
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        cache.insert((width, height), view.clone());
+        Ok(Some(view))
+    }
+
+    /// Moves a new storage texture into the state kernels use it in (GENERAL on Vulkan), so the
+    /// native replay, which binds it outside wgpu's tracking, finds it there.
+    pub(crate) fn settle_storage_texture(&self, texture: &wgpu::Texture, state: wgpu::TextureUses) {
         let mut enc = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.transition_resources(
             std::iter::empty(),
             std::iter::once(wgpu::TextureTransition {
-                texture: &texture,
+                texture,
                 selector: None,
-                state: wgpu::TextureUses::STORAGE_WRITE_ONLY,
+                state,
             }),
         );
         self.submit([enc.finish()]);
-        self.memory.add(width as u64 * height as u64 * 16);
-        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
-        cache.insert((width, height), view.clone());
-        Ok(Some(view))
     }
 
     /// One line naming the adapter, for logs and bench headers.

@@ -436,20 +436,7 @@ impl Gpu {
             );
             texture
         })?;
-        // Leave it in the layout a read-only storage binding uses (GENERAL on Vulkan), so the
-        // native replay, which binds it without wgpu's tracking, finds it there.
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-        enc.transition_resources(
-            std::iter::empty(),
-            std::iter::once(wgpu::TextureTransition {
-                texture: &texture,
-                selector: None,
-                state: wgpu::TextureUses::STORAGE_READ_ONLY,
-            }),
-        );
-        self.submit([enc.finish()]);
+        self.settle_storage_texture(&texture, wgpu::TextureUses::STORAGE_READ_ONLY);
         let view = texture.create_view(&wgpu::TextureViewDescriptor {
             dimension: Some(wgpu::TextureViewDimension::D2Array),
             ..Default::default()
