@@ -2,6 +2,9 @@
 //!
 //! Two paths: `tiled` (4×8 register blocks, barrier-free; many rows) and `small_m` (≤ 8 rows, the
 //! K loop split across lanes so each weight is read once). [`LinearPath::Auto`] picks by M.
+//! W comes from a buffer or, on CPU adapters, a weight texture ([`crate::gpu::WeightStorage`]);
+//! with a texture the tiled path first stages x in a texture too (`pack_x`, run as the
+//! dispatch's `pre` step).
 
 use super::{
     build, expect_f32, grid, Access, Bind, Dispatch, LevelTable, LevelTableCpu, ShaderSpec,
@@ -442,8 +445,9 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         }
         _ => None,
     };
+    // Staged x reads the same whatever K is (the texture is zero-padded to whole K steps).
     let reads = XReads {
-        vec4: vec4_x,
+        vec4: vec4_x || staging.is_some(),
         x8: staging.is_some() || (vec4_x && k % 8 == 0),
         tex: staging.is_some(),
     };
