@@ -7,7 +7,7 @@ use common::{gpu, F32_TOL, HALF_TOL};
 use flashvla::kernels::linear::{linear, linear_ref, Epilogue, Linear, LinearPath};
 use flashvla::kernels::{LevelTable, LevelTableCpu};
 use flashvla::util::{assert_close, SplitMix};
-use flashvla::{DType, WeightStorage};
+use flashvla::{DType, Tensor, WeightStorage};
 
 struct Case {
     m: usize,
@@ -128,6 +128,20 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
     }
 }
 
+/// A launch with no bias, gate, level bias or column window.
+fn plain<'a>(x: &'a Tensor, w: &'a Tensor, out: &'a Tensor, epilogue: Epilogue) -> Linear<'a> {
+    Linear {
+        x,
+        w,
+        bias: None,
+        out,
+        epilogue,
+        gate: None,
+        level_bias: None,
+        x_cols: None,
+    }
+}
+
 fn dtypes() -> Vec<DType> {
     let mut v = vec![DType::F32, DType::Bf16];
     if gpu().caps.f16 {
@@ -234,21 +248,7 @@ fn rows_past_the_staging_texture_read_x_from_the_buffer() {
         .upload_weight_as(&w, &[n, k], DType::Bf16, WeightStorage::Texture)
         .unwrap();
     let out = g.zeros(&[m, n]).unwrap();
-    let d = linear(
-        g,
-        &Linear {
-            x: &xt,
-            w: &wt,
-            bias: None,
-            out: &out,
-            epilogue: Epilogue::None,
-            gate: None,
-            level_bias: None,
-            x_cols: None,
-        },
-        LinearPath::Tiled,
-    )
-    .unwrap();
+    let d = linear(g, &plain(&xt, &wt, &out, Epilogue::None), LinearPath::Tiled).unwrap();
     assert!(
         d.label.contains("texture") && !d.label.contains("x-staged"),
         "{}",
@@ -315,22 +315,9 @@ fn bad_launches_are_errors_naming_the_kernel() {
         .upload_weight(&vec![0.0; 6 * 9], &[6, 9], DType::F32)
         .unwrap();
     let out = g.zeros(&[4, 6]).unwrap();
-    let e = linear(
-        g,
-        &Linear {
-            x: &x,
-            w: &w,
-            bias: None,
-            out: &out,
-            epilogue: Epilogue::None,
-            gate: None,
-            level_bias: None,
-            x_cols: None,
-        },
-        LinearPath::Auto,
-    )
-    .err()
-    .expect("K mismatch must fail");
+    let e = linear(g, &plain(&x, &w, &out, Epilogue::None), LinearPath::Auto)
+        .err()
+        .expect("K mismatch must fail");
     let msg = e.to_string();
     assert!(
         msg.contains("linear") && msg.contains("[6, 9]") && msg.contains("[4, 8]"),
@@ -343,16 +330,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
     let wrong_out = g.zeros(&[4, 5]).unwrap();
     let e = linear(
         g,
-        &Linear {
-            x: &x,
-            w: &w,
-            bias: None,
-            out: &wrong_out,
-            epilogue: Epilogue::None,
-            gate: None,
-            level_bias: None,
-            x_cols: None,
-        },
+        &plain(&x, &w, &wrong_out, Epilogue::None),
         LinearPath::Auto,
     )
     .err()
@@ -361,16 +339,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
     assert!(e.contains("out") && e.contains("[4, 5]"), "{e}");
     let e = linear(
         g,
-        &Linear {
-            x: &x,
-            w: &w,
-            bias: None,
-            out: &out,
-            epilogue: Epilogue::GatedResidual,
-            gate: None,
-            level_bias: None,
-            x_cols: None,
-        },
+        &plain(&x, &w, &out, Epilogue::GatedResidual),
         LinearPath::Auto,
     )
     .err()
@@ -381,16 +350,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
     let out9 = g.zeros(&[9, 6]).unwrap();
     let e = linear(
         g,
-        &Linear {
-            x: &big,
-            w: &w,
-            bias: None,
-            out: &out9,
-            epilogue: Epilogue::None,
-            gate: None,
-            level_bias: None,
-            x_cols: None,
-        },
+        &plain(&big, &w, &out9, Epilogue::None),
         LinearPath::SmallM,
     )
     .err()
@@ -398,21 +358,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
     .to_string();
     assert!(e.contains("small-M"), "{e}");
     // The runtime stays usable after errors.
-    let ok = linear(
-        g,
-        &Linear {
-            x: &x,
-            w: &w,
-            bias: None,
-            out: &out,
-            epilogue: Epilogue::None,
-            gate: None,
-            level_bias: None,
-            x_cols: None,
-        },
-        LinearPath::Auto,
-    )
-    .unwrap();
+    let ok = linear(g, &plain(&x, &w, &out, Epilogue::None), LinearPath::Auto).unwrap();
     g.run(&[&ok]).unwrap();
 }
 

@@ -88,7 +88,7 @@ impl WeightStorage {
 }
 
 /// A weight matrix `[rows, K]` in a 2-D array texture of `rgba32uint` texels, each holding 16
-/// bytes of one row: 8 bf16/f16 values or 4 f32 values (`values_per_texel`), low half first.
+/// bytes of one row: 8 bf16/f16 values or 4 f32 values, low half first.
 ///
 /// Texels are blocked by 8 rows: texel `t` (values `t·vpt ..`) of row `r` is linear texel
 /// `((r / 8) · row_texels + t) · 8 + r % 8`, so the 8 rows one lane of the tiled GEMM owns are
@@ -101,7 +101,6 @@ pub struct WeightTexture {
     pub(crate) _texture: wgpu::Texture,
     pub(crate) view: wgpu::TextureView,
     pub row_texels: u32,
-    pub values_per_texel: u32,
     pub w_log2: u32,
     pub h_log2: u32,
     bytes: u64,
@@ -115,6 +114,10 @@ impl WeightTexture {
     }
     pub fn bytes(&self) -> u64 {
         self.bytes
+    }
+    /// What a kernel needs to find texels: `(row_texels, w_log2, h_log2)`, zeros for a buffer.
+    pub(crate) fn addressing(t: Option<&WeightTexture>) -> [u32; 3] {
+        t.map_or([0; 3], |t| [t.row_texels, t.w_log2, t.h_log2])
     }
 }
 
@@ -452,7 +455,6 @@ impl Gpu {
                 _texture: texture,
                 view,
                 row_texels: row_texels as u32,
-                values_per_texel: vpt as u32,
                 w_log2,
                 h_log2,
                 bytes: n,

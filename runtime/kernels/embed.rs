@@ -4,7 +4,7 @@
 
 use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Gpu, Tensor};
+use crate::gpu::{DType, Gpu, Tensor, WeightTexture};
 
 const KERNEL: &str = "embed";
 /// Params, two inputs, output (time embedding, gather).
@@ -276,6 +276,7 @@ pub fn gather_into(
     expect_f32(KERNEL, "gather out", out, &[m, dim])?;
     check_u32("gather table", vocab * table.row_stride)?;
     check_u32("gather out", m * dim)?;
+    let [row_texels, w_log2, h_log2] = WeightTexture::addressing(table.texture.as_deref());
     let params = GatherParams {
         dim: dim as u32,
         vocab: vocab as u32,
@@ -283,9 +284,9 @@ pub fn gather_into(
         total: (m * dim) as u32,
         scale,
         accumulate: u32::from(accumulate),
-        row_texels: table.texture.as_ref().map_or(0, |t| t.row_texels),
-        w_log2: table.texture.as_ref().map_or(0, |t| t.w_log2),
-        h_log2: table.texture.as_ref().map_or(0, |t| t.h_log2),
+        row_texels,
+        w_log2,
+        h_log2,
         _pad: [0; 3],
     };
     let layout = if table.texture.is_some() {

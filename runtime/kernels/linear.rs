@@ -10,7 +10,7 @@ use super::{
     build, expect_f32, grid, Access, Bind, Dispatch, LevelTable, LevelTableCpu, ShaderSpec,
 };
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Gpu, Tensor};
+use crate::gpu::{DType, Gpu, Tensor, WeightTexture};
 
 const KERNEL: &str = "linear";
 const LAYOUT: &[Access] = &[
@@ -438,10 +438,12 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
     let entry = if small { "small_m" } else { "tiled" };
     let tex = w.texture.as_deref();
-    // With texture weights the tiled GEMM reads x from a texture too, staged by `pack_x`.
+    // With texture weights the tiled GEMM reads x from a texture too, staged by `pack_x`: a row
+    // of vec4 texels per x row, zero-padded to whole K steps of 8.
+    let staged_texels = 2 * k.div_ceil(8);
     let staging = match (tex, small) {
         (Some(_), false) if x_staging_on() => {
-            gpu.activation_texture(2 * k.div_ceil(8) as u32, m as u32)?
+            gpu.activation_texture(staged_texels as u32, m as u32)?
         }
         _ => None,
     };
@@ -465,6 +467,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     } else {
         (strips * row_blocks * strip_blocks).div_ceil(64)
     };
+    let [w_texels, w_wlog2, w_hlog2] = WeightTexture::addressing(tex);
     let params = Params {
         m: m as u32,
         n: n as u32,
@@ -483,9 +486,9 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         strips: strips as u32,
         strip_blocks: strip_blocks as u32,
         k8: k.div_ceil(8) as u32,
-        w_texels: tex.map_or(0, |t| t.row_texels),
-        w_wlog2: tex.map_or(0, |t| t.w_log2),
-        w_hlog2: tex.map_or(0, |t| t.h_log2),
+        w_texels,
+        w_wlog2,
+        w_hlog2,
     };
     let gate_binds = match &table {
         Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],
@@ -494,7 +497,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let [gt, gl] = gate_binds;
     let pre = match &staging {
         Some(view) => {
-            let texels = 2 * k.div_ceil(8);
+            let texels = staged_texels;
             let pp = PackParams {
                 m: m as u32,
                 k: k as u32,
