@@ -63,9 +63,9 @@ struct Params {
     total: u32, // m · dim
     scale: f32,
     accumulate: u32, // 1: out += row (image tokens into a prefix the text gather wrote)
-    row_texels: u32, // T_TEX: texels per row, and log2 of the texture's width and height
-    w_log2: u32,
-    h_log2: u32,
+    h_log2: u32, // T_TEX: log2 of the texture lines per layer (31: one layer)
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -95,9 +95,9 @@ fn load(e: u32) -> f32 {
 #else
     let per = 8u;
 #endif
-    let l = ((row >> 3u) * p.row_texels + col / per) * 8u + (row & 7u);
-    let xy = vec2<u32>(l & ((1u << p.w_log2) - 1u), (l >> p.w_log2) & ((1u << p.h_log2) - 1u));
-    let texel = textureLoad(table, xy, l >> (p.w_log2 + p.h_log2));
+    let line = row >> 3u;
+    let xy = vec2<u32>(8u * (col / per) + (row & 7u), line & ((1u << p.h_log2) - 1u));
+    let texel = textureLoad(table, xy, line >> p.h_log2);
     let c = col % per;
 #if T_F32
     return bitcast<f32>(texel[c]);

@@ -9,8 +9,9 @@
 // Variants (preprocessor): W_F32 / W_F16 / W_BF16, W_TEX (texture storage), VEC4_X (K % 4 == 0:
 // x read as vec4), X8 (whole K steps of x readable: K % 8 == 0 or X_TEX), X_TEX (x staged in a
 // texture by pack_x), EPI (epilogue); PACK_X selects the pack_x entry point alone.
-// Entry points: `tiled` — each invocation owns a 4×8 register block, no workgroup memory and no
-// barriers (what CPU adapters like lavapipe run fastest); `small_m` — M ≤ 8 rows, 8 columns per
+// Entry points: `tiled` — each invocation owns a ROWS×8 block (ROWS 4 on GPUs, 4–10 on CPU
+// adapters; the launcher writes the per-row code out, linear::Tiling::text), no workgroup
+// memory and no barriers (what CPU adapters like lavapipe run fastest); `small_m` — M ≤ 8 rows, 8 columns per
 // workgroup with the K loop split over 8 lanes and reduced in workgroup memory (GEMV-like, W read once).
 #if W_F16
 enable f16;
@@ -76,15 +77,15 @@ struct Params {
     gate_stride: u32, // level table (gate or per-token bias): row stride, column offset, levels
     gate_offset: u32,
     n_levels: u32,
-    row_blocks: u32,  // tiled: ceil(M / 4), the 4-row blocks of one column strip
+    row_blocks: u32,  // tiled: ceil(M / ROWS), the row blocks of one column strip
     level_bias: u32,  // 1: add the level-table row to acc before the epilogue (per-token bias)
     x_offset: u32,    // column of x's row where this layer's input starts (a view into a wider row)
     strips: u32,      // tiled: column strips of strip_blocks blocks
     strip_blocks: u32, // tiled: blocks per strip, a multiple of 16 or of the subgroup size
     k8: u32,          // ceil(K / 8): K steps of `tiled`
-    w_texels: u32,    // W_TEX: texels per weight row
-    w_wlog2: u32,     // W_TEX: log2 of the texture's width and height in texels
-    w_hlog2: u32,
+    w_hlog2: u32,     // W_TEX: log2 of the texture lines per layer (31: one layer)
+    w_rows: u32,      // rows of W (2N for GLU)
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -152,15 +153,17 @@ struct W8 {
 }
 
 #if W_TEX
-// Linear texel l (see gpu::WeightTexture): x = l mod W, y = (l / W) mod H, layer l / (W·H).
-fn w_texel(l: u32) -> vec4<u32> {
-    let xy = vec2<u32>(l & ((1u << p.w_wlog2) - 1u), (l >> p.w_wlog2) & ((1u << p.w_hlog2) - 1u));
-    return textureLoad(w_tex, xy, l >> (p.w_wlog2 + p.w_hlog2));
+// Where weight row `row` lives (see gpu::WeightTexture): its texel t is at x = base.x + 8·t on
+// line base.y of layer base.z. Found once per row, so the K loops only step x.
+alias WBase = vec3<u32>;
+
+fn w_base(row: u32) -> WBase {
+    let line = row >> 3u;
+    return vec3<u32>(row & 7u, line & ((1u << p.w_hlog2) - 1u), line >> p.w_hlog2);
 }
 
-// A row's first linear texel; texel t of the row is 8·t further.
-fn w_base(row: u32) -> u32 {
-    return (row >> 3u) * p.w_texels * 8u + (row & 7u);
+fn w_texel(base: WBase, t: u32) -> vec4<u32> {
+    return textureLoad(w_tex, vec2<u32>(base.x + 8u * t, base.y), base.z);
 }
 
 fn unpack8(t: vec4<u32>) -> W8 {
@@ -172,24 +175,26 @@ fn unpack8(t: vec4<u32>) -> W8 {
 #endif
 }
 
-fn load_w8(base: u32, k8: u32) -> W8 {
+fn load_w8(base: WBase, k8: u32) -> W8 {
 #if W_F32
-    return W8(bitcast<vec4<f32>>(w_texel(base + 16u * k8)), bitcast<vec4<f32>>(w_texel(base + 16u * k8 + 8u)));
+    return W8(bitcast<vec4<f32>>(w_texel(base, 2u * k8)), bitcast<vec4<f32>>(w_texel(base, 2u * k8 + 1u)));
 #else
-    return unpack8(w_texel(base + 8u * k8));
+    return unpack8(w_texel(base, k8));
 #endif
 }
 
 fn load_w4(row: u32, k4: u32) -> vec4<f32> {
 #if W_F32
-    return bitcast<vec4<f32>>(w_texel(w_base(row) + 8u * k4));
+    return bitcast<vec4<f32>>(w_texel(w_base(row), k4));
 #else
     let h = load_w8(w_base(row), k4 / 2u);
     return select(h.lo, h.hi, k4 % 2u == 1u);
 #endif
 }
 #else
-fn w_base(row: u32) -> u32 {
+alias WBase = u32;
+
+fn w_base(row: u32) -> WBase {
     return row;
 }
 
@@ -258,13 +263,19 @@ fn load_x8(row: u32, k8: u32) -> array<vec4<f32>, 2> {
     return array<vec4<f32>, 2>(lo, hi);
 }
 
+// Rows per invocation of `tiled` (chosen by the launcher) and the vec4s of x they take per K step.
+const ROWS: u32 = ${ROWS}u;
+const XV: u32 = 2u * ROWS;
+// GLU: the up half starts on a multiple of 4 rows (N % 4 == 0), so its groups share a line.
+const UP_ALIGNED: bool = ${UP_ALIGNED};
+
 #if SGX
-// Subgroup-shared x (CPU adapters with a fixed subgroup size SG): the 8 vec4s of x a 4-row block
-// needs per K step (rows 0..3 × low/high half) are the same for every lane of a subgroup (lanes
-// share rows), so each lane loads 8 / SG of them and shuffles hand them round, instead of every
-// lane loading all 8. On lavapipe each per-lane buffer load is a loop over the lanes.
+// Subgroup-shared x (CPU adapters with a fixed subgroup size SG): the 2·ROWS vec4s of x a block
+// needs per K step (each row's low and high half) are the same for every lane of a subgroup
+// (lanes share rows), so each lane loads ceil(2·ROWS / SG) of them and shuffles hand them round,
+// instead of every lane loading all of them: on lavapipe every per-lane load is a gather.
 const SG: u32 = ${SG}u;
-const PER: u32 = max(8u / SG, 1u);
+const PER: u32 = (XV + SG - 1u) / SG;
 
 struct SgX {
     base: array<u32, PER>,  // vec4 index of this lane's loads at k8 = 0 (X_TEX: the row)
@@ -274,8 +285,8 @@ struct SgX {
 fn sgx_setup(row0: u32, sid: u32) -> SgX {
     var g: SgX;
     for (var q = 0u; q < PER; q++) {
-        // vec4 v = 2·(row in block) + half; lanes past the 8th (SG = 16) repeat a load.
-        let v = (sid + q * SG) % 8u;
+        // vec4 v = 2·(row in block) + half; lanes past the last vec4 repeat a load.
+        let v = (sid + q * SG) % XV;
         let r = min(row0 + v / 2u, p.m - 1u);
 #if X_TEX
         g.base[q] = r;
@@ -288,7 +299,7 @@ fn sgx_setup(row0: u32, sid: u32) -> SgX {
 }
 
 // The block's x at step k8: element 2r + h is row r's low (h = 0) or high (h = 1) vec4.
-fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
+fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, XV> {
     var mine: array<vec4<f32>, PER>;
     for (var q = 0u; q < PER; q++) {
 #if X_TEX
@@ -300,8 +311,8 @@ fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
         mine[q] = select(vec4<f32>(0.0), mine[q], 2u * k8 + g.half[q] < p.k4);
 #endif
     }
-    var out: array<vec4<f32>, 8>;
-    for (var v = 0u; v < 8u; v++) {
+    var out: array<vec4<f32>, XV>;
+    for (var v = 0u; v < XV; v++) {
         out[v] = subgroupShuffle(mine[v / SG], v % SG);
     }
     return out;
@@ -313,8 +324,8 @@ fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, 8> {
 // weights up front (fewer live registers; a few percent faster on lavapipe).
 alias WK = vec4<u32>;
 
-fn wk_load(base: u32, k8: u32) -> WK {
-    return w_texel(base + 8u * k8);
+fn wk_load(base: WBase, k8: u32) -> WK {
+    return w_texel(base, k8);
 }
 
 // Element j (0..7, constant after inlining) of a raw texel.
@@ -329,7 +340,7 @@ fn we(w: WK, j: u32) -> f32 {
 #else
 alias WK = W8;
 
-fn wk_load(base: u32, k8: u32) -> WK {
+fn wk_load(base: WBase, k8: u32) -> WK {
     return load_w8(base, k8);
 }
 
@@ -353,16 +364,80 @@ fn mac8(acc: vec4<f32>, lo: vec4<f32>, hi: vec4<f32>, w0: WK, w1: WK, w2: WK, w3
 }
 
 
-// ---- tiled: each invocation owns 4 rows × two groups of 4 weight rows: for GLU the gate and up
-// rows of 4 output columns, otherwise 8 output columns. The work is a flat list of such blocks,
-// ordered column strip (`strip_blocks` blocks wide: 16, i.e. 128 columns or 64 for GLU; 8 for long K
-// on CPU adapters, see linear::strip_blocks) → 4-row block → block in strip,
-// cut into workgroups of 64 regardless of where strips and row blocks end. Why flat: a fixed
-// 16-row workgroup tile wasted 17% of the arithmetic at M = 40 (48 rows computed) and 22% at
-// M = 50 (64 rows), the expert's token counts; here only whole 4-row blocks round up (40 → 40,
-// 50 → 52). Consecutive workgroups walk one strip's rows, so that strip's weights are read from
-// memory once and then hit cache for every row block. The K loop steps 8 elements: one texel of
-// 16-bit weights per weight row. ----
+// What one invocation of `tiled` reads: its x rows (clamped; SGX: its share of the subgroup's x)
+// and its two groups of 4 weight rows.
+struct Tile {
+${TILE_ROWS}
+    a0: WBase,
+    a1: WBase,
+    a2: WBase,
+    a3: WBase,
+    b0: WBase,
+    b1: WBase,
+    b2: WBase,
+    b3: WBase,
+#if SGX
+    sgx: SgX,
+#endif
+}
+
+// Row I against weight groups a and b (aI, bI). Fields, not arrays: CPU adapters turn
+// dynamically indexed private arrays into memory.
+struct Acc {
+${ACC_FIELDS}
+}
+
+// One K step of 8 elements.
+fn k_step(acc: Acc, t: Tile, k8: u32) -> Acc {
+#if SGX
+    let xs = sgx_load(t.sgx, k8);
+#else
+${X_LOADS}
+#endif
+    var o: Acc;
+    let wa0 = wk_load(t.a0, k8);
+    let wa1 = wk_load(t.a1, k8);
+    let wa2 = wk_load(t.a2, k8);
+    let wa3 = wk_load(t.a3, k8);
+${MACS_A}
+    let wb0 = wk_load(t.b0, k8);
+    let wb1 = wk_load(t.b1, k8);
+    let wb2 = wk_load(t.b2, k8);
+    let wb3 = wk_load(t.b3, k8);
+${MACS_B}
+    return o;
+}
+
+// Weight row `first + j` of a group of 4 consecutive rows. In a texture (rows blocked by 8 per
+// line, gpu::WeightTexture) the group's rows share a line when `first` is a multiple of 4: then
+// every load of the group uses one line and layer value, which lavapipe's compiler shares
+// between the loads instead of repeating the address arithmetic and bounds checks per load.
+// Rows past the matrix read zeros there (padding or out of bounds), so nothing is clamped. A
+// buffer clamps them to the last row.
+fn w_group(first: u32, aligned: bool) -> array<WBase, 4> {
+#if W_TEX
+    if (aligned) {
+        let g = w_base(first);
+        return array<WBase, 4>(g, g + vec3<u32>(1u, 0u, 0u), g + vec3<u32>(2u, 0u, 0u), g + vec3<u32>(3u, 0u, 0u));
+    }
+    return array<WBase, 4>(w_base(first), w_base(first + 1u), w_base(first + 2u), w_base(first + 3u));
+#else
+    let last = p.w_rows - 1u;
+    return array<WBase, 4>(min(first, last), min(first + 1u, last), min(first + 2u, last), min(first + 3u, last));
+#endif
+}
+
+// ---- tiled: each invocation owns ROWS rows × two groups of 4 weight rows: for GLU the gate and
+// up rows of 4 output columns, otherwise 8 output columns. ROWS is up to 10 on CPU adapters (each
+// weight texel a lane gathers then serves 10 rows, which beats keeping the accumulators in
+// registers) and 4 elsewhere (see linear::tile_rows). The work
+// is a flat list of such blocks, ordered column strip (`strip_blocks` blocks wide) → row block →
+// block in strip, cut into workgroups of 64 regardless of where strips and row blocks end. Why
+// flat: a fixed 16-row workgroup tile wasted 17% of the arithmetic at M = 40 (48 rows computed)
+// and 22% at M = 50 (64 rows), the expert's token counts; here only whole row blocks round up.
+// Consecutive workgroups walk one strip's rows, so that strip's weights are read from memory
+// once and then hit cache for every row block. The K loop steps 8 elements: one texel of 16-bit
+// weights per weight row. ----
 const COLS_PER_THREAD: u32 = select(8u, 4u, GLU);
 
 @compute @workgroup_size(64)
@@ -380,82 +455,53 @@ fn tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     // Adjacent invocations take adjacent column groups of the same rows (measured faster on
     // lavapipe than spreading adjacent invocations over rows). A run of `strip_blocks` shares
     // its rows, and the launcher keeps that a multiple of the subgroup size, so a subgroup does.
-    let row0 = (in_strip / p.strip_blocks) * 4u;
+    let row0 = (in_strip / p.strip_blocks) * ROWS;
     let col0 = (strip * p.strip_blocks + in_strip % p.strip_blocks) * COLS_PER_THREAD;
 #if SGX
     // Past the last strip whole runs exit together; columns past the edge stay in
-    // (clamped, not stored) because the x shuffles need every lane of the subgroup.
+    // (not stored) because the x shuffles need every lane of the subgroup.
     if (strip >= p.strips) {
         return;
     }
-    let sgx = sgx_setup(row0, sid);
 #else
     if (strip >= p.strips || col0 >= p.n) {
         return;
     }
 #endif
-    // Rows/columns past the edge are clamped to valid ones: computed, then not stored.
-    // Written out by hand (no private arrays): CPU adapters turn dynamically indexed private
-    // arrays into memory, which costs more than the arithmetic.
-    let r0 = row0;
-    let r1 = min(row0 + 1u, p.m - 1u);
-    let r2 = min(row0 + 2u, p.m - 1u);
-    let r3 = min(row0 + 3u, p.m - 1u);
-    let a0 = w_base(min(col0, p.n - 1u));
-    let a1 = w_base(min(col0 + 1u, p.n - 1u));
-    let a2 = w_base(min(col0 + 2u, p.n - 1u));
-    let a3 = w_base(min(col0 + 3u, p.n - 1u));
-    // Second weight-row group: the "up" rows (GLU) or the next 4 columns.
-    var bc = vec4<u32>(col0, col0 + 1u, col0 + 2u, col0 + 3u);
-    if (GLU) {
-        bc = min(bc, vec4<u32>(p.n - 1u)) + p.up_offset;
-    } else {
-        bc = min(bc + 4u, vec4<u32>(p.n - 1u));
-    }
-    let b0 = w_base(bc.x);
-    let b1 = w_base(bc.y);
-    let b2 = w_base(bc.z);
-    let b3 = w_base(bc.w);
-    // aI / bI: row I against weight groups a and b.
-    var acc_a0 = vec4<f32>(0.0);
-    var acc_a1 = vec4<f32>(0.0);
-    var acc_a2 = vec4<f32>(0.0);
-    var acc_a3 = vec4<f32>(0.0);
-    var acc_b0 = vec4<f32>(0.0);
-    var acc_b1 = vec4<f32>(0.0);
-    var acc_b2 = vec4<f32>(0.0);
-    var acc_b3 = vec4<f32>(0.0);
-    for (var k8 = 0u; k8 < p.k8; k8++) {
+    // Rows past the edge are clamped to valid ones: computed, then not stored.
+    var t: Tile;
 #if SGX
-        let xs = sgx_load(sgx, k8);
+    t.sgx = sgx_setup(row0, sid);
 #else
-        let x0 = load_x8(r0, k8);
-        let x1 = load_x8(r1, k8);
-        let x2 = load_x8(r2, k8);
-        let x3 = load_x8(r3, k8);
-        let xs = array<vec4<f32>, 8>(x0[0], x0[1], x1[0], x1[1], x2[0], x2[1], x3[0], x3[1]);
+${ROW_SETUP}
 #endif
-        let wa0 = wk_load(a0, k8);
-        let wa1 = wk_load(a1, k8);
-        let wa2 = wk_load(a2, k8);
-        let wa3 = wk_load(a3, k8);
-        acc_a0 = mac8(acc_a0, xs[0], xs[1], wa0, wa1, wa2, wa3);
-        acc_a1 = mac8(acc_a1, xs[2], xs[3], wa0, wa1, wa2, wa3);
-        acc_a2 = mac8(acc_a2, xs[4], xs[5], wa0, wa1, wa2, wa3);
-        acc_a3 = mac8(acc_a3, xs[6], xs[7], wa0, wa1, wa2, wa3);
-        let wb0 = wk_load(b0, k8);
-        let wb1 = wk_load(b1, k8);
-        let wb2 = wk_load(b2, k8);
-        let wb3 = wk_load(b3, k8);
-        acc_b0 = mac8(acc_b0, xs[0], xs[1], wb0, wb1, wb2, wb3);
-        acc_b1 = mac8(acc_b1, xs[2], xs[3], wb0, wb1, wb2, wb3);
-        acc_b2 = mac8(acc_b2, xs[4], xs[5], wb0, wb1, wb2, wb3);
-        acc_b3 = mac8(acc_b3, xs[6], xs[7], wb0, wb1, wb2, wb3);
+    // Second weight-row group: the "up" rows of the same columns (GLU) or the next 4 columns.
+    // col0 is a multiple of 4, so group a shares a texture line, and so does group b unless
+    // a GLU's up half starts mid-block.
+    let ga = w_group(col0, true);
+    var gb: array<WBase, 4>;
+    if (GLU) {
+        gb = w_group(col0 + p.up_offset, UP_ALIGNED);
+    } else {
+        gb = w_group(col0 + 4u, true);
     }
-    store_row(row0, col0, acc_a0, acc_b0);
-    store_row(row0 + 1u, col0, acc_a1, acc_b1);
-    store_row(row0 + 2u, col0, acc_a2, acc_b2);
-    store_row(row0 + 3u, col0, acc_a3, acc_b3);
+    t.a0 = ga[0];
+    t.a1 = ga[1];
+    t.a2 = ga[2];
+    t.a3 = ga[3];
+    t.b0 = gb[0];
+    t.b1 = gb[1];
+    t.b2 = gb[2];
+    t.b3 = gb[3];
+    // The trip count read once: lavapipe cannot tell that a uniform-buffer value is the same
+    // for every lane, so inside the loop it would gather it lane by lane on every trip. (Two K
+    // steps per trip ran no faster.)
+    let k8_end = p.k8;
+    var acc: Acc;
+    for (var k8 = 0u; k8 < k8_end; k8++) {
+        acc = k_step(acc, t, k8);
+    }
+${STORES}
 }
 
 // Stores one row's results from a tile: columns col0..col0+3 (GLU: gate a, up b) or

@@ -208,6 +208,90 @@ fn random_awkward_shapes() {
 }
 
 #[test]
+fn every_block_height_and_glu_alignment() {
+    // The tiled path's block height follows M (linear::tile_rows: on CPU adapters 4, 8, 9 or 10
+    // rows; 4 on GPUs); GLU weights whose up half starts mid-row-block (N % 4 != 0) take per-row
+    // texture lines. Each M here picks another height on CPU adapters, M = 50 leaves no spare row
+    // and 61 leaves four; the label says which height ran.
+    let g = gpu();
+    let mut rng = SplitMix::new(9);
+    let mut heights = std::collections::BTreeSet::new();
+    for (m, n) in [(3, 22), (8, 21), (44, 36), (50, 19), (61, 40)] {
+        for epi in [Epilogue::SwiGlu, Epilogue::Residual] {
+            run_case(
+                &Case {
+                    m,
+                    n,
+                    k: 72,
+                    epi,
+                    dtype: DType::Bf16,
+                    path: LinearPath::Tiled,
+                    bias: true,
+                },
+                &mut rng,
+            );
+        }
+        let x = g.upload(&vec![0.5; m * 72], &[m, 72]).unwrap();
+        let w = g
+            .upload_weight(&vec![0.25; n * 72], &[n, 72], DType::Bf16)
+            .unwrap();
+        let out = g.zeros(&[m, n]).unwrap();
+        let d = linear(&g, &plain(&x, &w, &out, Epilogue::None), LinearPath::Tiled).unwrap();
+        let rows = d
+            .label
+            .split("-row")
+            .next()
+            .and_then(|s| s.rsplit(' ').next());
+        heights.insert(rows.unwrap_or("?").to_string());
+    }
+    let c = &g.caps;
+    let want: &[&str] = if c.is_cpu && c.subgroup && c.subgroup_min_size == c.subgroup_max_size {
+        &["10", "4", "8", "9"]
+    } else {
+        &["4"]
+    };
+    assert_eq!(heights.iter().map(String::as_str).collect::<Vec<_>>(), want);
+}
+
+#[test]
+fn rows_too_long_for_a_texture_line_go_to_a_buffer() {
+    // A texture line holds 8 rows of one weight-row block; a row longer than the device's line
+    // limit cannot, so upload_weight keeps that matrix in a buffer (upload_weight_as(Texture)
+    // refuses it) and the GEMM reads it from there.
+    let g = gpu();
+    let max = g.device.limits().max_texture_dimension_2d as usize;
+    // f32: 4 values per texel and 8 rows per line, so K = max / 2 + 8 needs max + 16 texels.
+    let k = max / 2 + 8;
+    let (m, n) = (3, 5);
+    let mut rng = SplitMix::new(11);
+    let x = rng.vec(m * k, 1.0);
+    let w = rng.vec(n * k, 0.05);
+    let xt = g.upload(&x, &[m, k]).unwrap();
+    let wt = g.upload_weight(&w, &[n, k], DType::F32).unwrap();
+    assert!(wt.texture.is_none());
+    let e = g
+        .upload_weight_as(&w, &[n, k], DType::F32, WeightStorage::Texture)
+        .expect_err("a row longer than a texture line")
+        .to_string();
+    assert!(e.contains("FLASHVLA_WEIGHTS=buffer"), "{e}");
+    let out = g.zeros(&[m, n]).unwrap();
+    let d = linear(
+        &g,
+        &plain(&xt, &wt, &out, Epilogue::None),
+        LinearPath::Tiled,
+    )
+    .unwrap();
+    g.run(&[&d]).unwrap();
+    let mut want = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            want[i * n + j] = (0..k).map(|t| x[i * k + t] * w[j * k + t]).sum();
+        }
+    }
+    assert_close("long rows", &g.read(&out).unwrap(), &want, F32_TOL, F32_TOL);
+}
+
+#[test]
 fn long_k_takes_narrow_strips() {
     // K long enough that a 128-column strip of weights passes 512 KiB: CPU adapters cut the
     // strips to 64 columns (linear::strip_blocks). Awkward M and N, GLU and not, both 16-bit and

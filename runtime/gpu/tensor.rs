@@ -90,18 +90,21 @@ impl WeightStorage {
 /// A weight matrix `[rows, K]` in a 2-D array texture of `rgba32uint` texels, each holding 16
 /// bytes of one row: 8 bf16/f16 values or 4 f32 values, low half first.
 ///
-/// Texels are blocked by 8 rows: texel `t` (values `t·vpt ..`) of row `r` is linear texel
-/// `((r / 8) · row_texels + t) · 8 + r % 8`, so the 8 rows one lane of the tiled GEMM owns are
-/// 128 contiguous bytes at each K step. Linear texel `l` sits at `x = l mod W`,
-/// `y = (l / W) mod H`, layer `l / (W·H)`, with `W = 2^w_log2` and `H = 2^h_log2` so kernels find
-/// it with shifts and masks (vector integer division is slow on CPU adapters).
+/// Rows are blocked by 8: texel `t` of row `r` sits at `x = 8·t + r % 8` on texture line
+/// `r / 8`, so the 8 rows one lane of the tiled GEMM owns are 128 contiguous bytes at each K step,
+/// and a row's texture line and layer do not change along K: a kernel finds them once per row and
+/// steps `x` by 8. (lavapipe turns every image load into vector address arithmetic and bounds
+/// checks; loads that share a line and layer value share that part of the work.)
+/// Lines go into one layer when they fit the height limit, else into layers of `2^h_log2` lines
+/// (shifts and masks: vector integer division is slow on CPU adapters); `h_log2` is 31 for one
+/// layer, so `line >> h_log2` is 0 there. The linear texel order,
+/// [`WeightTexture::texel_index`], is the order of the texture's bytes.
 #[derive(Debug)]
 pub struct WeightTexture {
     /// Kept with its view (the storage the view reads).
     pub(crate) _texture: wgpu::Texture,
     pub(crate) view: wgpu::TextureView,
     pub row_texels: u32,
-    pub w_log2: u32,
     pub h_log2: u32,
     bytes: u64,
     stats: Arc<MemoryStats>,
@@ -115,9 +118,9 @@ impl WeightTexture {
     pub fn bytes(&self) -> u64 {
         self.bytes
     }
-    /// What a kernel needs to find texels: `(row_texels, w_log2, h_log2)`, zeros for a buffer.
-    pub(crate) fn addressing(t: Option<&WeightTexture>) -> [u32; 3] {
-        t.map_or([0; 3], |t| [t.row_texels, t.w_log2, t.h_log2])
+    /// What a kernel needs to find texels besides the row: `h_log2` (0 for a buffer).
+    pub(crate) fn h_log2_of(t: Option<&WeightTexture>) -> u32 {
+        t.map_or(0, |t| t.h_log2)
     }
 }
 
@@ -129,39 +132,26 @@ impl Drop for WeightTexture {
     }
 }
 
-/// Texture extent for `texels` linear texels: width and height powers of two, as few wasted
-/// texels as the limits allow. Returns `(w_log2, h_log2, layers)`.
+/// The extent of a [`WeightTexture`] for `row_blocks` blocks of 8 rows, `row_texels` texels per
+/// row: `(width, height, layers, h_log2)`. `None` when a line (`8 · row_texels` texels) is wider
+/// than the limit or the layers run out.
 pub(crate) fn texture_extent(
-    texels: usize,
+    row_blocks: usize,
+    row_texels: usize,
     max_dim: u32,
     max_layers: u32,
-) -> Option<(u32, u32, u32)> {
-    let max_log2 = 31 - max_dim.max(1).leading_zeros();
-    // Rows of 2048 texels (32 KiB) once the matrix is that big; one short row otherwise.
-    let w_log2 = (texels.max(1).next_power_of_two().trailing_zeros())
-        .min(11)
-        .min(max_log2);
-    let rows = texels.div_ceil(1 << w_log2);
-    // The fewest layers that waste at most an eighth of the rows (lavapipe's image loads ran up
-    // to ~10% faster from one tall layer than from many one-row layers); failing that, the least
-    // waste the layer limit allows.
-    let fit = |h_log2: u32| {
-        let layers = rows.div_ceil(1 << h_log2);
-        (layers <= max_layers as usize).then_some((layers, (layers << h_log2) - rows))
-    };
-    let mut least: Option<(usize, u32, usize)> = None;
-    for h_log2 in (0..=max_log2).rev() {
-        let Some((layers, waste)) = fit(h_log2) else {
-            continue;
-        };
-        if waste * 8 <= rows {
-            return Some((w_log2, h_log2, layers as u32));
-        }
-        if least.is_none_or(|(w, _, _)| waste < w) {
-            least = Some((waste, h_log2, layers));
-        }
+) -> Option<(u32, u32, u32, u32)> {
+    let width = 8 * row_texels.max(1);
+    let lines = row_blocks.max(1);
+    if width > max_dim as usize {
+        return None;
     }
-    least.map(|(_, h, l)| (w_log2, h, l as u32))
+    if lines <= max_dim as usize {
+        return Some((width as u32, lines as u32, 1, 31));
+    }
+    let h_log2 = 31 - max_dim.leading_zeros();
+    let layers = lines.div_ceil(1 << h_log2);
+    (layers <= max_layers as usize).then_some((width as u32, 1 << h_log2, layers as u32, h_log2))
 }
 
 /// A storage buffer counted in its device's [`MemoryStats`] while it lives.
@@ -324,9 +314,36 @@ impl Gpu {
     }
 
     /// A weight matrix `[rows, cols]` (or any shape; the last dim is the row) stored as `dtype`,
-    /// where this device keeps weights ([`Gpu::weight_storage`]).
+    /// where this device keeps weights ([`Gpu::weight_storage`]), or in a buffer when its rows
+    /// are too long for a texture line here (16384 texels on lavapipe: K > 16384 for 16-bit
+    /// weights, K > 8192 for f32). Every reader of weights takes either.
     pub fn upload_weight(&self, data: &[f32], shape: &[usize], dtype: DType) -> Result<Tensor> {
-        self.upload_weight_as(data, shape, dtype, self.weight_storage)
+        let storage = match self.weight_storage {
+            WeightStorage::Texture if !self.weight_texture_fits(shape, dtype) => {
+                WeightStorage::Buffer
+            }
+            s => s,
+        };
+        self.upload_weight_as(data, shape, dtype, storage)
+    }
+
+    /// Whether a weight of this shape and dtype fits a [`WeightTexture`] on this device.
+    fn weight_texture_fits(&self, shape: &[usize], dtype: DType) -> bool {
+        let cols = *shape.last().unwrap_or(&1);
+        let rows = if cols == 0 {
+            0
+        } else {
+            shape.iter().product::<usize>() / cols
+        };
+        let row_texels = round_up(cols.max(1), 8) * dtype.size() / 16;
+        let lim = self.device.limits();
+        texture_extent(
+            rows.div_ceil(8),
+            row_texels,
+            lim.max_texture_dimension_2d,
+            lim.max_texture_array_layers,
+        )
+        .is_some()
     }
 
     /// [`Gpu::upload_weight`] into the given storage. Buffer rows are zero-padded to a multiple of
@@ -381,23 +398,27 @@ impl Gpu {
         // Texture: rows of `stride` elements are whole texels (stride is a multiple of 8).
         let vpt = 16 / dtype.size();
         let row_texels = stride / vpt;
-        let texels = rows.div_ceil(8) * 8 * row_texels;
         let lim = self.device.limits();
-        let (w_log2, h_log2, layers) = texture_extent(
-            texels,
+        let (w, h, layers, h_log2) = texture_extent(
+            rows.div_ceil(8),
+            row_texels,
             lim.max_texture_dimension_2d,
             lim.max_texture_array_layers,
         )
         .ok_or_else(|| Error::Gpu {
             context: "allocating a weight texture".into(),
             message: format!(
-                "a {rows}×{cols} {} matrix ({texels} texels) does not fit {} layers of {}² texels",
+                "a {rows}×{cols} {} matrix needs lines of {} texels in {} lines; this device \
+                 allows {} texels per line and {} layers of that many lines (use \
+                 FLASHVLA_WEIGHTS=buffer)",
                 dtype.name(),
-                lim.max_texture_array_layers,
-                lim.max_texture_dimension_2d
+                8 * row_texels,
+                rows.div_ceil(8),
+                lim.max_texture_dimension_2d,
+                lim.max_texture_array_layers
             ),
         })?;
-        let (w, h) = (1usize << w_log2, 1usize << h_log2);
+        let (w, h) = (w as usize, h as usize);
         let mut tex_bytes = vec![0u8; w * h * layers as usize * 16];
         for r in 0..rows {
             for t in 0..row_texels {
@@ -455,7 +476,6 @@ impl Gpu {
                 _texture: texture,
                 view,
                 row_texels: row_texels as u32,
-                w_log2,
                 h_log2,
                 bytes: n,
                 stats: self.memory.clone(),
@@ -569,30 +589,29 @@ mod tests {
     use super::*;
 
     #[test]
-    fn texture_extent_fits_with_little_waste() {
-        // (texels, max dim, max layers) → every extent holds the texels, in power-of-two rows.
-        for (texels, dim, layers) in [
-            (1, 16384, 256),
-            (280, 16384, 256),
-            (2432, 16384, 256),
-            (144_000, 16384, 2048),
-            (9_000_000, 8192, 256),
-            (5_000_000, 2048, 2048),
-        ] {
-            let (w, h, l) = texture_extent(texels, dim, layers).unwrap();
-            let cap = (1usize << w) * (1usize << h) * l as usize;
-            assert!(cap >= texels, "{texels}: {w} {h} {l}");
-            assert!((1u32 << w) <= dim && (1u32 << h) <= dim && l <= layers);
-            // At most an eighth of the rows wasted (plus the last row's tail).
-            assert!(
-                cap - texels <= texels / 8 + (1 << w),
-                "{texels}: {w} {h} {l}"
-            );
-        }
-        assert_eq!(texture_extent(280, 16384, 256).unwrap(), (9, 0, 1));
-        // 90 rows of 2048: three layers of 32 rows (6.7% spare), not 90 one-row layers.
-        assert_eq!(texture_extent(90 << 11, 16384, 256).unwrap(), (11, 5, 3));
-        // More texels than the limits hold.
-        assert!(texture_extent(1 << 30, 2048, 16).is_none());
+    fn texture_extent_puts_a_row_block_on_each_line() {
+        // (row blocks, row texels, max dim, max layers) → (width, height, layers, h_log2).
+        // One layer whenever the lines fit: exactly as many lines as row blocks.
+        assert_eq!(texture_extent(256, 90, 16384, 256), Some((720, 256, 1, 31)));
+        assert_eq!(texture_extent(1, 1, 16384, 256), Some((8, 1, 1, 31)));
+        assert_eq!(texture_extent(0, 0, 16384, 256), Some((8, 1, 1, 31)));
+        // K = 16384 bf16: a line of 16384 texels, the widest lavapipe allows.
+        assert_eq!(
+            texture_extent(256, 2048, 16384, 256),
+            Some((16384, 256, 1, 31))
+        );
+        assert_eq!(texture_extent(256, 2049, 16384, 256), None);
+        // More lines than the height limit: layers of 2^h_log2 lines, the last one partly used.
+        assert_eq!(
+            texture_extent(20_000, 4, 8192, 256),
+            Some((32, 8192, 3, 13))
+        );
+        // A height limit that is not a power of two: layers of the power of two below it.
+        assert_eq!(
+            texture_extent(20_000, 4, 10_000, 256),
+            Some((32, 8192, 3, 13))
+        );
+        // Out of layers.
+        assert_eq!(texture_extent(20_000, 4, 8192, 2), None);
     }
 }

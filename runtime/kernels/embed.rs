@@ -223,10 +223,8 @@ struct GatherParams {
     total: u32,
     scale: f32,
     accumulate: u32,
-    row_texels: u32,
-    w_log2: u32,
     h_log2: u32,
-    _pad: [u32; 3],
+    _pad: [u32; 5],
 }
 
 /// `out [M, D] = table[ids[m], :] · scale` for u32 `ids [M]` and `table [V, D]` (f32, f16 or bf16,
@@ -276,7 +274,7 @@ pub fn gather_into(
     expect_f32(KERNEL, "gather out", out, &[m, dim])?;
     check_u32("gather table", vocab * table.row_stride)?;
     check_u32("gather out", m * dim)?;
-    let [row_texels, w_log2, h_log2] = WeightTexture::addressing(table.texture.as_deref());
+    let h_log2 = WeightTexture::h_log2_of(table.texture.as_deref());
     let params = GatherParams {
         dim: dim as u32,
         vocab: vocab as u32,
@@ -284,10 +282,8 @@ pub fn gather_into(
         total: (m * dim) as u32,
         scale,
         accumulate: u32::from(accumulate),
-        row_texels,
-        w_log2,
         h_log2,
-        _pad: [0; 3],
+        _pad: [0; 5],
     };
     let layout = if table.texture.is_some() {
         LAYOUT_2IN_TEX

@@ -1,6 +1,6 @@
 //! Packed linear `y = x·Wᵀ + b` with fused epilogues (`shaders/linear.wgsl`).
 //!
-//! Two paths: `tiled` (4×8 register blocks, barrier-free; many rows) and `small_m` (≤ 8 rows, the
+//! Two paths: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; many rows) and `small_m` (≤ 8 rows, the
 //! K loop split across lanes so each weight is read once). [`LinearPath::Auto`] picks by M.
 //! W comes from a buffer or, on CPU adapters, a weight texture ([`crate::gpu::WeightStorage`]);
 //! with a texture the tiled path first stages x in a texture too (`pack_x`, run as the
@@ -141,9 +141,9 @@ struct Params {
     strips: u32,
     strip_blocks: u32,
     k8: u32,
-    w_texels: u32,
-    w_wlog2: u32,
     w_hlog2: u32,
+    w_rows: u32,
+    _pad: u32,
 }
 
 /// How x is read: `vec4` when K and the column window are multiples of 4, `x8` when whole K
@@ -183,6 +183,79 @@ fn pack_spec(vec4_x: bool) -> ShaderSpec<'static> {
     }
 }
 
+/// The shape of `tiled`'s per-invocation block: `rows` x rows against two groups of 4 weight
+/// rows; `up_aligned` when a GLU's up half starts on a multiple of 4 rows, so each group's rows
+/// share a texture line (see linear.wgsl's `w_group`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Tiling {
+    rows: usize,
+    up_aligned: bool,
+}
+
+impl Tiling {
+    /// The row-count-dependent text of `tiled` (fields, loads, multiply-adds and stores written
+    /// out per row, like the FMA probe's loop body): hand-written code, not private arrays,
+    /// because CPU adapters turn dynamically indexed private arrays into memory.
+    fn text(self) -> Vec<(&'static str, String)> {
+        let rows = 0..self.rows;
+        let lines =
+            |f: &dyn Fn(usize) -> String| rows.clone().map(f).collect::<Vec<_>>().join("\n");
+        let xs = rows
+            .clone()
+            .map(|i| format!("x{i}[0], x{i}[1]"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        vec![
+            ("ROWS", self.rows.to_string()),
+            ("UP_ALIGNED", self.up_aligned.to_string()),
+            ("TILE_ROWS", lines(&|i| format!("    r{i}: u32,"))),
+            (
+                "ACC_FIELDS",
+                lines(&|i| format!("    a{i}: vec4<f32>,\n    b{i}: vec4<f32>,")),
+            ),
+            (
+                "X_LOADS",
+                lines(&|i| format!("    let x{i} = load_x8(t.r{i}, k8);"))
+                    + &format!("\n    let xs = array<vec4<f32>, XV>({xs});"),
+            ),
+            (
+                "MACS_A",
+                lines(&|i| {
+                    format!(
+                        "    o.a{i} = mac8(acc.a{i}, xs[{}], xs[{}], wa0, wa1, wa2, wa3);",
+                        2 * i,
+                        2 * i + 1
+                    )
+                }),
+            ),
+            (
+                "MACS_B",
+                lines(&|i| {
+                    format!(
+                        "    o.b{i} = mac8(acc.b{i}, xs[{}], xs[{}], wb0, wb1, wb2, wb3);",
+                        2 * i,
+                        2 * i + 1
+                    )
+                }),
+            ),
+            (
+                "ROW_SETUP",
+                lines(&|i| format!("    t.r{i} = min(row0 + {i}u, p.m - 1u);")),
+            ),
+            (
+                "STORES",
+                lines(&|i| format!("    store_row(row0 + {i}u, col0, acc.a{i}, acc.b{i});")),
+            ),
+        ]
+    }
+}
+
+/// The `Tiling` small_m's specs carry: it shares the source file, not the block.
+const SMALL_M_TILING: Tiling = Tiling {
+    rows: 4,
+    up_aligned: true,
+};
+
 fn spec(
     entry: &'static str,
     wdtype: DType,
@@ -190,6 +263,7 @@ fn spec(
     x: XReads,
     epi: Epilogue,
     sgx: Option<u32>,
+    tiling: Tiling,
 ) -> ShaderSpec<'static> {
     let wdef = match wdtype {
         DType::F16 => "W_F16",
@@ -212,6 +286,7 @@ fn spec(
     if x.tex {
         defines.push(("X_TEX", "1".into()));
     }
+    defines.extend(tiling.text());
     if let Some(sg) = sgx {
         defines.push(("SGX", "1".into()));
         defines.push(("SG", sg.to_string()));
@@ -254,32 +329,51 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
         x8: true,
         tex: true,
     };
-    for dt in [DType::F32, DType::F16, DType::Bf16] {
-        for epi in Epilogue::ALL {
-            v.push(spec("tiled", dt, true, staged, epi, None));
-            for sg in SGX_SIZES {
-                v.push(spec("tiled", dt, true, staged, epi, Some(sg)));
-            }
-        }
-    }
-    v.push(pack_spec(false));
-    v.push(pack_spec(true));
-    for entry in ["tiled", "small_m"] {
+    // Tiled: every block height tile_rows picks (4 everywhere, 8–10 with subgroup-shared x on
+    // CPU adapters); for GLU both alignments of the up half.
+    for rows in [4, 8, 9, 10] {
         for dt in [DType::F32, DType::F16, DType::Bf16] {
-            for texture in [false, true] {
-                for x in reads {
-                    for epi in Epilogue::ALL {
-                        v.push(spec(entry, dt, texture, x, epi, None));
-                        if entry == "tiled" && x.vec4 {
-                            for sg in SGX_SIZES {
-                                v.push(spec(entry, dt, texture, x, epi, Some(sg)));
+            for epi in Epilogue::ALL {
+                let alignments: &[bool] = if epi.is_glu() {
+                    &[true, false]
+                } else {
+                    &[true]
+                };
+                for &up_aligned in alignments {
+                    let tiling = Tiling { rows, up_aligned };
+                    for sg in SGX_SIZES {
+                        v.push(spec("tiled", dt, true, staged, epi, Some(sg), tiling));
+                    }
+                    for texture in [false, true] {
+                        for x in reads {
+                            if x.vec4 {
+                                for sg in SGX_SIZES {
+                                    v.push(spec("tiled", dt, texture, x, epi, Some(sg), tiling));
+                                }
+                            }
+                            if rows == 4 {
+                                v.push(spec("tiled", dt, texture, x, epi, None, tiling));
                             }
                         }
+                    }
+                    if rows == 4 {
+                        v.push(spec("tiled", dt, true, staged, epi, None, tiling));
                     }
                 }
             }
         }
     }
+    for dt in [DType::F32, DType::F16, DType::Bf16] {
+        for texture in [false, true] {
+            for x in reads {
+                for epi in Epilogue::ALL {
+                    v.push(spec("small_m", dt, texture, x, epi, None, SMALL_M_TILING));
+                }
+            }
+        }
+    }
+    v.push(pack_spec(false));
+    v.push(pack_spec(true));
     v
 }
 
@@ -294,6 +388,43 @@ fn strip_blocks(gpu: &Gpu, k: usize, dtype: DType) -> usize {
     } else {
         16
     }
+}
+
+/// Rows per block of `tiled` for `m` rows: 4 on GPUs; on CPU adapters with subgroup-shared x,
+/// one of 4, 8, 9, 10 by [`cpu_tile_rows`] (10 at M = 40 and 50, the expert's token counts).
+///
+/// Why many rows on lavapipe: every weight texel a lane loads is a gather over the 8 lanes that
+/// costs about as much as the 16 multiply-adds it feeds at 4 rows; at 10 rows it feeds 40. The
+/// accumulators (2 per row, vec4) no longer fit the 32 vector registers, and that costs less.
+/// Measured back to back (bf16, M = 40 and 50, 2048×720, 4096×1024, 1024×4096): 8 rows 1.03–1.12×
+/// faster than 4, 10 rows a further 0.99–1.12×, 12 rows slower again. GPUs keep 4: registers
+/// per thread bound their occupancy. `FLASHVLA_LINEAR_ROWS=n` (1–16) overrides it, for A/B
+/// timing.
+fn tile_rows(m: usize, sgx: Option<u32>) -> Result<usize> {
+    if let Ok(v) = std::env::var("FLASHVLA_LINEAR_ROWS") {
+        return match v.parse::<usize>() {
+            Ok(r @ 1..=16) => Ok(r),
+            _ => Err(Error::launch(
+                KERNEL,
+                format!("FLASHVLA_LINEAR_ROWS={v:?}: expected a row count from 1 to 16"),
+            )),
+        };
+    }
+    Ok(match sgx {
+        None => 4,
+        Some(_) => cpu_tile_rows(m),
+    })
+}
+
+/// [`tile_rows`] on CPU adapters (kept free of GPU types so it unit-tests): the block height
+/// with the least modelled time, `blocks · (rows + 1)` (a block's K loop costs about one row's
+/// multiply-adds in gathers on top of its rows: the 4-to-8-row measurement above), ties to the
+/// taller block. Few heights keep the pipeline count down; 9 and 10 fit M = 18, 27, 40, 45, 50.
+pub fn cpu_tile_rows(m: usize) -> usize {
+    [10, 9, 8, 4]
+        .into_iter()
+        .min_by_key(|&r| m.max(1).div_ceil(r) * (r + 1))
+        .unwrap_or(4)
 }
 
 /// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
@@ -456,18 +587,34 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let sgx = (entry == "tiled" && (vec4_x || reads.tex))
         .then(|| sgx_size(gpu))
         .flatten();
-    let pipeline = gpu.pipeline(&spec(entry, w.dtype, tex.is_some(), reads, a.epilogue, sgx))?;
-    // Tiled: a flat list of 4-row × 8-column blocks (4 for GLU), 16 blocks per column strip,
+    let tiling = if small {
+        SMALL_M_TILING
+    } else {
+        Tiling {
+            rows: tile_rows(m, sgx)?,
+            up_aligned: n % 4 == 0,
+        }
+    };
+    let pipeline = gpu.pipeline(&spec(
+        entry,
+        w.dtype,
+        tex.is_some(),
+        reads,
+        a.epilogue,
+        sgx,
+        tiling,
+    ))?;
+    // Tiled: a flat list of `rows` × 8-column blocks (4 for GLU), 16 blocks per column strip,
     // 64 blocks per workgroup (see the shader); small-M: 8 columns per workgroup.
     let strip_blocks = strip_blocks(gpu, k, w.dtype);
     let strips = n.div_ceil(strip_blocks * if glu { 4 } else { 8 });
-    let row_blocks = m.div_ceil(4);
+    let row_blocks = m.div_ceil(tiling.rows);
     let count = if small {
         n.div_ceil(8)
     } else {
         (strips * row_blocks * strip_blocks).div_ceil(64)
     };
-    let [w_texels, w_wlog2, w_hlog2] = WeightTexture::addressing(tex);
+    let w_hlog2 = WeightTexture::h_log2_of(tex);
     let params = Params {
         m: m as u32,
         n: n as u32,
@@ -486,9 +633,9 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         strips: strips as u32,
         strip_blocks: strip_blocks as u32,
         k8: k.div_ceil(8) as u32,
-        w_texels,
-        w_wlog2,
         w_hlog2,
+        w_rows: w_rows as u32,
+        _pad: 0,
     };
     let gate_binds = match &table {
         Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],
@@ -548,7 +695,12 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     )?;
     d.pre = pre;
     d.label = format!(
-        "linear[{entry} {}x{}x{} {}{} {}]",
+        "linear[{entry}{} {}x{}x{} {}{} {}]",
+        if small {
+            String::new()
+        } else {
+            format!(" {}-row", tiling.rows)
+        },
         m,
         n,
         k,
@@ -634,5 +786,27 @@ mod tests {
         assert_eq!(choose_path(9, false), LinearPath::Tiled);
         assert_eq!(choose_path(1, true), LinearPath::Tiled);
         assert_eq!(choose_path(50, true), LinearPath::Tiled);
+    }
+
+    #[test]
+    fn cpu_tile_rows_follows_the_cost_model() {
+        // Few rows: one block of 4 (the least time for M ≤ 4, and 12 = 3·4 beats 2·8).
+        assert_eq!(cpu_tile_rows(0), 4);
+        assert_eq!(cpu_tile_rows(1), 4);
+        assert_eq!(cpu_tile_rows(4), 4);
+        assert_eq!(cpu_tile_rows(12), 4);
+        assert_eq!(cpu_tile_rows(8), 8);
+        // The expert's token counts: blocks of 10, no spare rows.
+        assert_eq!(cpu_tile_rows(40), 10);
+        assert_eq!(cpu_tile_rows(50), 10);
+        // 44: five blocks of 9 (one spare row) beat eleven of 4.
+        assert_eq!(cpu_tile_rows(44), 9);
+        for m in 1..600 {
+            let r = cpu_tile_rows(m);
+            let cost = |r: usize| m.div_ceil(r) * (r + 1);
+            for other in [4, 8, 9, 10] {
+                assert!(cost(r) <= cost(other), "m={m}: {r} vs {other}");
+            }
+        }
     }
 }
