@@ -9,7 +9,7 @@ use criterion::{Criterion, SamplingMode, Throughput};
 use flashvla::check::{
     attention_case, flow_case, gather_case, linear_case, linear_case_in, measure_roofline,
     norm_case, patch_embed_case, pixel_shuffle_case, prefix_attention_shape, rope_case,
-    streaming_attention_shape, time_embedding_case, Case, Roofline,
+    streaming_attention_shape, time_embedding_case, Case, FmaProbe, Roofline,
 };
 use flashvla::kernels::linear::{Epilogue, LinearPath};
 use flashvla::kernels::norm::{NormKind, WeightMode};
@@ -230,6 +230,9 @@ struct Row {
     seconds: f64,
     flops: f64,
     bytes: f64,
+    /// Compute-bound kernels (the GEMMs): the median fraction of the FMA peak over probe/kernel
+    /// pairs timed back to back.
+    paired: Option<f64>,
 }
 
 fn main() {
@@ -247,6 +250,7 @@ fn main() {
         .sample_size(10)
         .warm_up_time(Duration::from_millis(300))
         .measurement_time(Duration::from_secs(2));
+    let probe = FmaProbe::new(&gpu).expect("FMA probe");
     let mut rows = Vec::new();
     for case in cases(&gpu, full) {
         let id = format!("{} {}", case.kernel, case.shape);
@@ -273,12 +277,18 @@ fn main() {
         let mut s = samples.into_inner();
         s.sort_by(|a, b| a.partial_cmp(b).unwrap());
         let median = s[s.len() / 2];
+        let paired = case.kernel.starts_with("linear") || case.kernel.starts_with("embed/patch");
         rows.push(Row {
             kernel: case.kernel.clone(),
             shape: case.shape.clone(),
             seconds: median,
             flops: case.flops(),
             bytes: case.bytes(),
+            paired: paired.then(|| {
+                probe
+                    .paired_fraction(&gpu, &refs, case.flops(), 9)
+                    .expect("paired timing")
+            }),
         });
     }
     // The machine is shared: probe again at the end and keep the better peaks, so no kernel's
@@ -316,20 +326,21 @@ fn report(gpu: &Gpu, roof: &Roofline, rows: &[Row]) {
         "roofline probes: FMA {:.1} GFLOP/s, copy {:.2} GB/s\n\n",
         roof.fma_gflops, roof.copy_gbs
     );
-    out += "| kernel | shape | time | GFLOP/s | GB/s | % FMA peak | % roofline |\n|---|---|---:|---:|---:|---:|---:|\n";
+    out += "| kernel | shape | time | GFLOP/s | GB/s | % FMA peak | % FMA peak, paired | % roofline |\n|---|---|---:|---:|---:|---:|---:|---:|\n";
     for r in rows {
         let gflops = r.flops / r.seconds / 1e9;
         let gbs = r.bytes / r.seconds / 1e9;
         // Roofline time: the slower of doing the FLOPs at peak and moving the bytes at peak.
         let t_roof = (r.flops / (roof.fma_gflops * 1e9)).max(r.bytes / (roof.copy_gbs * 1e9));
         out += &format!(
-            "| {} | {} | {:.3} ms | {:.2} | {:.2} | {:.0}% | {:.0}% |\n",
+            "| {} | {} | {:.3} ms | {:.2} | {:.2} | {:.0}% | {} | {:.0}% |\n",
             r.kernel,
             r.shape,
             r.seconds * 1e3,
             gflops,
             gbs,
             100.0 * gflops / roof.fma_gflops,
+            r.paired.map_or("".into(), |f| format!("{:.0}%", 100.0 * f)),
             100.0 * t_roof / r.seconds
         );
     }

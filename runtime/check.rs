@@ -1,7 +1,7 @@
 //! Kernel cases at realistic shapes, each able to verify itself against its CPU twin. `flashvla
 //! check` runs them and prints a table; the benchmarks verify the same cases before timing them.
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::gpu::{DType, Gpu, Tensor, WeightStorage};
 use crate::kernels::attention::{self, AttentionShape};
 use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
@@ -721,6 +721,66 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
         fma_gflops,
         copy_gbs: cp.bytes / median(&cp)? / 1e9,
     })
+}
+
+/// The FMA probe as a ready dispatch, for measuring a kernel's fraction of the peak in pairs:
+/// probe, kernel, probe, kernel... each ratio from two timings a few milliseconds apart, so a
+/// shared machine's slow spells fall on both sides of it (see the kernel benchmark).
+pub struct FmaProbe {
+    dispatch: Dispatch,
+    // The probe's buffers, alive while the dispatch is.
+    _bufs: [Tensor; 2],
+}
+
+impl FmaProbe {
+    /// About 1 GFLOP per run, in the variant that ran fastest here.
+    pub fn new(gpu: &Gpu) -> Result<FmaProbe> {
+        let inv = 64 * 256;
+        let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
+        let dst = gpu.zeros(&[inv * 4])?;
+        let mut best: Option<(f64, Dispatch)> = None;
+        for shape in roofline::FMA_SHAPES {
+            let iters =
+                ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
+            let d = roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)?;
+            gpu.time(&[&d], 1)?;
+            let t = (0..3)
+                .map(|_| gpu.time(&[&d], 1))
+                .collect::<Result<Vec<_>>>()?
+                .into_iter()
+                .min()
+                .unwrap_or_default();
+            let rate = d.flops / t.as_secs_f64().max(1e-9);
+            if best.as_ref().is_none_or(|(r, _)| rate > *r) {
+                best = Some((rate, d));
+            }
+        }
+        let (_, dispatch) = best.ok_or_else(|| Error::Input("no FMA probe shape".into()))?;
+        Ok(FmaProbe {
+            dispatch,
+            _bufs: [src, dst],
+        })
+    }
+
+    /// The median over `pairs` of (kernel GFLOP/s ÷ probe GFLOP/s), each pair one probe run and
+    /// the best of two runs of `kernel` (its warm-up included, like every other timing here).
+    pub fn paired_fraction(
+        &self,
+        gpu: &Gpu,
+        kernel: &[&Dispatch],
+        flops: f64,
+        pairs: usize,
+    ) -> Result<f64> {
+        gpu.time(kernel, 1)?;
+        let mut r = Vec::with_capacity(pairs);
+        for _ in 0..pairs.max(1) {
+            let tp = gpu.time(&[&self.dispatch], 1)?.as_secs_f64();
+            let tk = gpu.time(kernel, 1)?.min(gpu.time(kernel, 1)?).as_secs_f64();
+            r.push((flops / tk.max(1e-12)) / (self.dispatch.flops / tp.max(1e-12)));
+        }
+        r.sort_by(|a, b| a.total_cmp(b));
+        Ok(r[r.len() / 2])
+    }
 }
 
 /// The shapes `flashvla check` runs: the real models' shapes, trimmed to what a software adapter
