@@ -111,10 +111,21 @@ struct Params {
 @group(0) @binding(2) var<storage, read> w: array<vec2<u32>>;
 #endif
 #endif
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read> gate_table: array<f32>;
+// OUT4 (tiled, N and the level table's stride and offset multiples of 4): bias, level table and
+// output are read and written 4 columns at a time. On lavapipe every per-lane buffer access is a
+// loop over the lanes, and the K = 720 GEMMs spent about a fifth of their time in the epilogue's
+// scalar ones.
+#if OUT4
+alias V = vec4<f32>;
+const VW: u32 = 4u;
+#else
+alias V = f32;
+const VW: u32 = 1u;
+#endif
+@group(0) @binding(3) var<storage, read> bias: array<V>;
+@group(0) @binding(4) var<storage, read> gate_table: array<V>;
 @group(0) @binding(5) var<storage, read> levels: array<u32>;
-@group(0) @binding(6) var<storage, read_write> out: array<f32>;
+@group(0) @binding(6) var<storage, read_write> out: array<V>;
 
 // 0 none, 1 GELU-tanh, 2 SiLU, 3 GeGLU, 4 SwiGLU, 5 residual add, 6 gated residual.
 const EPILOGUE: u32 = ${EPI}u;
@@ -216,29 +227,30 @@ fn load_w8(row: u32, k8: u32) -> W8 {
 }
 #endif
 
-fn gelu_tanh(v: f32) -> f32 {
-    let inner = clamp(0.7978845608028654 * (v + 0.044715 * v * v * v), -15.0, 15.0);
+fn gelu_tanh(v: V) -> V {
+    let inner = clamp(0.7978845608028654 * (v + 0.044715 * v * v * v), V(-15.0), V(15.0));
     return 0.5 * v * (1.0 + tanh(inner));
 }
 
-fn silu(v: f32) -> f32 {
+fn silu(v: V) -> V {
     return v / (1.0 + exp(-v));
 }
 
-fn store(row: u32, col: u32, acc: f32, acc_up: f32) {
+// Output column `col` of `row` (OUT4: columns col .. col + 3, col a multiple of 4).
+fn store(row: u32, col: u32, acc: V, acc_up: V) {
     var y = acc;
     var up = acc_up;
     if (p.has_bias != 0u) {
-        y += bias[col];
+        y += bias[col / VW];
         if (GLU) {
-            up += bias[col + p.up_offset];
+            up += bias[(col + p.up_offset) / VW];
         }
     }
     if (p.level_bias != 0u) {
         let lvl = min(levels[row], p.n_levels - 1u);
-        y += gate_table[lvl * p.gate_stride + p.gate_offset + col];
+        y += gate_table[(lvl * p.gate_stride + p.gate_offset + col) / VW];
     }
-    let o = row * p.n + col;
+    let o = (row * p.n + col) / VW;
     switch EPILOGUE {
         case 1u: { out[o] = gelu_tanh(y); }
         case 2u: { out[o] = silu(y); }
@@ -247,7 +259,7 @@ fn store(row: u32, col: u32, acc: f32, acc_up: f32) {
         case 5u: { out[o] = out[o] + y; }
         case 6u: {
             let lvl = min(levels[row], p.n_levels - 1u);
-            out[o] = out[o] + gate_table[lvl * p.gate_stride + p.gate_offset + col] * y;
+            out[o] = out[o] + gate_table[(lvl * p.gate_stride + p.gate_offset + col) / VW] * y;
         }
         default: { out[o] = y; }
     }
@@ -311,6 +323,9 @@ fn sgx_load(g: SgX, k8: u32) -> array<vec4<f32>, XV> {
         mine[q] = select(vec4<f32>(0.0), mine[q], 2u * k8 + g.half[q] < p.k4);
 #endif
     }
+    // Constant trip counts: lavapipe's NIR unrolls these loops, so every index and shuffle lane is a
+    // constant. At 20 rows (40 vec4s) it no longer did, and the shuffles became a loop over the
+    // lanes, 4–6× slower: one reason tile_rows stops at 10.
     var out: array<vec4<f32>, XV>;
     for (var v = 0u; v < XV; v++) {
         out[v] = subgroupShuffle(mine[v / SG], v % SG);
@@ -430,9 +445,9 @@ fn w_group(first: u32, aligned: bool) -> array<WBase, 4> {
 // ---- tiled: each invocation owns ROWS rows × two groups of 4 weight rows: for GLU the gate and
 // up rows of 4 output columns, otherwise 8 output columns. ROWS is up to 10 on CPU adapters (each
 // weight texel a lane gathers then serves 10 rows, which beats keeping the accumulators in
-// registers) and 4 elsewhere (see linear::tile_rows). The work
-// is a flat list of such blocks, ordered column strip (`strip_blocks` blocks wide) → row block →
-// block in strip, cut into workgroups of 64 regardless of where strips and row blocks end. Why
+// registers) and 4 elsewhere (see linear::tile_rows). The work is a flat list of such blocks,
+// ordered column strip (`strip_blocks` blocks wide) → row block → block in strip, cut into
+// workgroups of 64 regardless of where strips and row blocks end. Why
 // flat: a fixed 16-row workgroup tile wasted 17% of the arithmetic at M = 40 (48 rows computed)
 // and 22% at M = 50 (64 rows), the expert's token counts; here only whole row blocks round up.
 // Consecutive workgroups walk one strip's rows, so that strip's weights are read from memory
@@ -510,6 +525,15 @@ fn store_row(row: u32, col0: u32, a: vec4<f32>, b: vec4<f32>) {
     if (row >= p.m) {
         return;
     }
+#if OUT4
+    // N is a multiple of 4 and so is col0: each group of 4 columns is all in or all out.
+    if (col0 < p.n) {
+        store(row, col0, a, select(vec4<f32>(0.0), b, GLU));
+    }
+    if (!GLU && col0 + 4u < p.n) {
+        store(row, col0 + 4u, b, vec4<f32>(0.0));
+    }
+#else
     for (var j = 0u; j < 4u; j++) {
         if (col0 + j < p.n) {
             store(row, col0 + j, a[j], b[j]);
@@ -518,8 +542,10 @@ fn store_row(row: u32, col0: u32, a: vec4<f32>, b: vec4<f32>) {
             store(row, col0 + 4u + j, b[j], 0.0);
         }
     }
+#endif
 }
 
+#if !OUT4
 // ---- small_m: M ≤ 8; 64 invocations = 8 columns × 8 K-lanes ----
 const SMALL_M_MAX: u32 = 8u;
 var<workgroup> partial: array<f32, 1024>; // [column 8][lane 8][row 8][gate, up]
@@ -566,4 +592,5 @@ fn small_m(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         store(i, col, s, su);
     }
 }
+#endif
 #endif

@@ -1,7 +1,8 @@
 //! Packed linear `y = x·Wᵀ + b` with fused epilogues (`shaders/linear.wgsl`).
 //!
-//! Two paths: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; many rows) and `small_m` (≤ 8 rows, the
-//! K loop split across lanes so each weight is read once). [`LinearPath::Auto`] picks by M.
+//! Two paths: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; many rows) and `small_m`
+//! (≤ 8 rows, the K loop split across lanes so each weight is read once). [`LinearPath::Auto`]
+//! picks by M.
 //! W comes from a buffer or, on CPU adapters, a weight texture ([`crate::gpu::WeightStorage`]);
 //! with a texture the tiled path first stages x in a texture too (`pack_x`, run as the
 //! dispatch's `pre` step).
@@ -190,6 +191,9 @@ fn pack_spec(vec4_x: bool) -> ShaderSpec<'static> {
 struct Tiling {
     rows: usize,
     up_aligned: bool,
+    /// The epilogue reads and writes 4 columns at a time (N, and the level table's stride and
+    /// column offset, multiples of 4).
+    out4: bool,
 }
 
 impl Tiling {
@@ -208,6 +212,7 @@ impl Tiling {
         vec![
             ("ROWS", self.rows.to_string()),
             ("UP_ALIGNED", self.up_aligned.to_string()),
+            ("OUT4", u8::from(self.out4).to_string()),
             ("TILE_ROWS", lines(&|i| format!("    r{i}: u32,"))),
             (
                 "ACC_FIELDS",
@@ -254,6 +259,7 @@ impl Tiling {
 const SMALL_M_TILING: Tiling = Tiling {
     rows: 4,
     up_aligned: true,
+    out4: false,
 };
 
 fn spec(
@@ -339,8 +345,12 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
                 } else {
                     &[true]
                 };
-                for &up_aligned in alignments {
-                    let tiling = Tiling { rows, up_aligned };
+                for (&up_aligned, out4) in alignments.iter().flat_map(|a| [(a, true), (a, false)]) {
+                    let tiling = Tiling {
+                        rows,
+                        up_aligned,
+                        out4,
+                    };
                     for sg in SGX_SIZES {
                         v.push(spec("tiled", dt, true, staged, epi, Some(sg), tiling));
                     }
@@ -425,6 +435,12 @@ pub fn cpu_tile_rows(m: usize) -> usize {
         .into_iter()
         .min_by_key(|&r| m.max(1).div_ceil(r) * (r + 1))
         .unwrap_or(4)
+}
+
+/// Whether `tiled`'s epilogue may work 4 columns at a time (see OUT4 in linear.wgsl).
+/// `FLASHVLA_LINEAR_OUT4=0` turns it off (for A/B timing).
+fn out4_on() -> bool {
+    std::env::var("FLASHVLA_LINEAR_OUT4").map_or(true, |v| v != "0")
 }
 
 /// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
@@ -592,7 +608,13 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     } else {
         Tiling {
             rows: tile_rows(m, sgx)?,
-            up_aligned: n % 4 == 0,
+            // Only a GLU has an up half; one pipeline for the others whatever N.
+            up_aligned: !glu || n % 4 == 0,
+            out4: out4_on()
+                && n % 4 == 0
+                && table
+                    .as_ref()
+                    .is_none_or(|t| t.row_stride % 4 == 0 && t.col_offset % 4 == 0),
         }
     };
     let pipeline = gpu.pipeline(&spec(
