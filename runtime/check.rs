@@ -694,9 +694,7 @@ pub struct Roofline {
 /// Measures the pure-FMA and copy probes (median of 5 runs after a warm-up; the fastest FMA
 /// variant).
 pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
-    let inv = 64 * 256;
-    let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
-    let dst = gpu.zeros(&[inv * 4])?;
+    let fma = FmaDispatches::new(gpu)?;
     let n = 16 << 20; // 64 MiB each way
     let a = gpu.zeros(&[n])?;
     let b = gpu.zeros(&[n])?;
@@ -711,11 +709,8 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
         Ok(t[2].as_secs_f64() / 4.0)
     };
     let mut fma_gflops = 0f64;
-    for shape in roofline::FMA_SHAPES {
-        // About 1 GFLOP per dispatch whatever the variant.
-        let iters = ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
-        let fma = roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)?;
-        fma_gflops = fma_gflops.max(fma.flops / median(&fma)? / 1e9);
+    for d in &fma.all {
+        fma_gflops = fma_gflops.max(d.flops / median(d)? / 1e9);
     }
     Ok(Roofline {
         fma_gflops,
@@ -727,39 +722,57 @@ pub fn measure_roofline(gpu: &Gpu) -> Result<Roofline> {
 /// probe, kernel, probe, kernel... each ratio from two timings a few milliseconds apart, so a
 /// shared machine's slow spells fall on both sides of it (see the kernel benchmark).
 pub struct FmaProbe {
-    dispatch: Dispatch,
-    // The probe's buffers, alive while the dispatch is.
+    probes: FmaDispatches,
+    best: usize,
+}
+
+/// The FMA probe in each of its loop shapes (`roofline::FMA_SHAPES`), about 1 GFLOP per run
+/// whatever the shape, and the buffers they use.
+struct FmaDispatches {
+    all: Vec<Dispatch>,
     _bufs: [Tensor; 2],
 }
 
-impl FmaProbe {
-    /// About 1 GFLOP per run, in the variant that ran fastest here.
-    pub fn new(gpu: &Gpu) -> Result<FmaProbe> {
+impl FmaDispatches {
+    fn new(gpu: &Gpu) -> Result<FmaDispatches> {
         let inv = 64 * 256;
         let src = gpu.upload(&[0.5, 0.25, 0.125, 0.0625], &[4])?;
         let dst = gpu.zeros(&[inv * 4])?;
-        let mut best: Option<(f64, Dispatch)> = None;
-        for shape in roofline::FMA_SHAPES {
-            let iters =
-                ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
-            let d = roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)?;
-            gpu.time(&[&d], 1)?;
+        let all = roofline::FMA_SHAPES
+            .into_iter()
+            .map(|shape| {
+                let iters =
+                    ((1u64 << 30) as f64 / (inv as f64 * shape.flops_per_trip())).max(1.0) as u32;
+                roofline::fma_peak(gpu, &src, &dst, inv, iters, shape)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(FmaDispatches {
+            all,
+            _bufs: [src, dst],
+        })
+    }
+}
+
+impl FmaProbe {
+    /// The probe shape that ran fastest here (best of 3 after a warm-up).
+    pub fn new(gpu: &Gpu) -> Result<FmaProbe> {
+        let probes = FmaDispatches::new(gpu)?;
+        let mut best: Option<(f64, usize)> = None;
+        for (i, d) in probes.all.iter().enumerate() {
+            gpu.time(&[d], 1)?;
             let t = (0..3)
-                .map(|_| gpu.time(&[&d], 1))
+                .map(|_| gpu.time(&[d], 1))
                 .collect::<Result<Vec<_>>>()?
                 .into_iter()
                 .min()
                 .unwrap_or_default();
             let rate = d.flops / t.as_secs_f64().max(1e-9);
-            if best.as_ref().is_none_or(|(r, _)| rate > *r) {
-                best = Some((rate, d));
+            if best.is_none_or(|(r, _)| rate > r) {
+                best = Some((rate, i));
             }
         }
-        let (_, dispatch) = best.ok_or_else(|| Error::Input("no FMA probe shape".into()))?;
-        Ok(FmaProbe {
-            dispatch,
-            _bufs: [src, dst],
-        })
+        let (_, best) = best.ok_or_else(|| Error::Input("no FMA probe shape".into()))?;
+        Ok(FmaProbe { probes, best })
     }
 
     /// The median over `pairs` of (kernel GFLOP/s ÷ probe GFLOP/s), each pair one probe run and
@@ -774,9 +787,10 @@ impl FmaProbe {
         gpu.time(kernel, 1)?;
         let mut r = Vec::with_capacity(pairs);
         for _ in 0..pairs.max(1) {
-            let tp = gpu.time(&[&self.dispatch], 1)?.as_secs_f64();
+            let probe = &self.probes.all[self.best];
+            let tp = gpu.time(&[probe], 1)?.as_secs_f64();
             let tk = gpu.time(kernel, 1)?.min(gpu.time(kernel, 1)?).as_secs_f64();
-            r.push((flops / tk.max(1e-12)) / (self.dispatch.flops / tp.max(1e-12)));
+            r.push((flops / tk.max(1e-12)) / (probe.flops / tp.max(1e-12)));
         }
         r.sort_by(|a, b| a.total_cmp(b));
         Ok(r[r.len() / 2])

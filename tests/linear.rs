@@ -77,18 +77,22 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
 
         // Reference with the weights the GPU actually holds (rounded to the storage dtype): f32 tolerance.
         let w_rounded: Vec<f32> = w.iter().map(|&v| c.dtype.round(v)).collect();
-        let mut want = init.clone();
-        linear_ref(
-            &x,
-            &w_rounded,
-            c.bias.then_some(&b[..]),
-            c.m,
-            c.k,
-            c.epi,
-            Some(gate_cpu),
-            None,
-            &mut want,
-        );
+        let reference = |w: &[f32]| {
+            let mut want = init.clone();
+            linear_ref(
+                &x,
+                w,
+                c.bias.then_some(&b[..]),
+                c.m,
+                c.k,
+                c.epi,
+                Some(gate_cpu),
+                None,
+                &mut want,
+            );
+            want
+        };
+        let want = reference(&w_rounded);
         let what = format!(
             "linear {:?} {}x{}x{} {:?} {} {}",
             c.path,
@@ -104,18 +108,7 @@ fn run_case(c: &Case, rng: &mut SplitMix) {
         assert_close(&what, &got, &want, atol.max(F32_TOL), F32_TOL);
         if c.dtype != DType::F32 {
             // And against the full-precision weights: the 16-bit storage tolerance.
-            let mut want32 = init.clone();
-            linear_ref(
-                &x,
-                &w,
-                c.bias.then_some(&b[..]),
-                c.m,
-                c.k,
-                c.epi,
-                Some(gate_cpu),
-                None,
-                &mut want32,
-            );
+            let want32 = reference(&w);
             let scale = want32.iter().fold(0f32, |a, v| a.max(v.abs())).max(1.0);
             assert_close(
                 &format!("{what} vs f32 weights"),

@@ -319,7 +319,7 @@ impl Gpu {
     /// weights, K > 8192 for f32). Every reader of weights takes either.
     pub fn upload_weight(&self, data: &[f32], shape: &[usize], dtype: DType) -> Result<Tensor> {
         let storage = match self.weight_storage {
-            WeightStorage::Texture if !self.weight_texture_fits(shape, dtype) => {
+            WeightStorage::Texture if self.weight_texture_extent(shape, dtype).is_err() => {
                 WeightStorage::Buffer
             }
             s => s,
@@ -327,14 +327,16 @@ impl Gpu {
         self.upload_weight_as(data, shape, dtype, storage)
     }
 
-    /// Whether a weight of this shape and dtype fits a [`WeightTexture`] on this device.
-    fn weight_texture_fits(&self, shape: &[usize], dtype: DType) -> bool {
+    /// The [`WeightTexture`] extent (see [`texture_extent`]) of a weight of this shape and
+    /// dtype on this device, or why it does not fit.
+    fn weight_texture_extent(&self, shape: &[usize], dtype: DType) -> Result<(u32, u32, u32, u32)> {
         let cols = *shape.last().unwrap_or(&1);
         let rows = if cols == 0 {
             0
         } else {
             shape.iter().product::<usize>() / cols
         };
+        // Rows padded to 8 elements (as upload_weight_as pads them), 16 bytes per texel.
         let row_texels = round_up(cols.max(1), 8) * dtype.size() / 16;
         let lim = self.device.limits();
         texture_extent(
@@ -343,7 +345,19 @@ impl Gpu {
             lim.max_texture_dimension_2d,
             lim.max_texture_array_layers,
         )
-        .is_some()
+        .ok_or_else(|| Error::Gpu {
+            context: "allocating a weight texture".into(),
+            message: format!(
+                "a {rows}×{cols} {} matrix needs lines of {} texels in {} lines; this device \
+                 allows {} texels per line and {} layers of that many lines (use \
+                 FLASHVLA_WEIGHTS=buffer)",
+                dtype.name(),
+                8 * row_texels,
+                rows.div_ceil(8),
+                lim.max_texture_dimension_2d,
+                lim.max_texture_array_layers
+            ),
+        })
     }
 
     /// [`Gpu::upload_weight`] into the given storage. Buffer rows are zero-padded to a multiple of
@@ -398,26 +412,7 @@ impl Gpu {
         // Texture: rows of `stride` elements are whole texels (stride is a multiple of 8).
         let vpt = 16 / dtype.size();
         let row_texels = stride / vpt;
-        let lim = self.device.limits();
-        let (w, h, layers, h_log2) = texture_extent(
-            rows.div_ceil(8),
-            row_texels,
-            lim.max_texture_dimension_2d,
-            lim.max_texture_array_layers,
-        )
-        .ok_or_else(|| Error::Gpu {
-            context: "allocating a weight texture".into(),
-            message: format!(
-                "a {rows}×{cols} {} matrix needs lines of {} texels in {} lines; this device \
-                 allows {} texels per line and {} layers of that many lines (use \
-                 FLASHVLA_WEIGHTS=buffer)",
-                dtype.name(),
-                8 * row_texels,
-                rows.div_ceil(8),
-                lim.max_texture_dimension_2d,
-                lim.max_texture_array_layers
-            ),
-        })?;
+        let (w, h, layers, h_log2) = self.weight_texture_extent(shape, dtype)?;
         let (w, h) = (w as usize, h as usize);
         let mut tex_bytes = vec![0u8; w * h * layers as usize * 16];
         for r in 0..rows {
