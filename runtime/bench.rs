@@ -148,6 +148,7 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         stream: StreamConfig {
             chunk_size: 10,
             num_slots: 4,
+            chunk_causal: true,
         },
         isolated: IsolatedConfig {
             chunk_size: 50,

@@ -3,7 +3,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{DType, Gpu, Tensor, WeightStorage};
-use crate::kernels::attention::{self, AttentionShape};
+use crate::kernels::attention::{self, AttentionShape, SuffixKeys};
 use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
 use crate::kernels::norm::{self, Modulation, ModulationCpu, Norm, NormKind, WeightMode};
 use crate::kernels::{embed, flow, roofline, rope, Dispatch, LevelTable, LevelTableCpu};
@@ -554,7 +554,7 @@ pub fn attention_case(gpu: &Gpu, name: &str, shape: AttentionShape, seed: u64) -
     } else {
         (None, None)
     };
-    let suffix = shape.suffix_len > 0 && !shape.drop_suffix_keys;
+    let suffix = shape.suffix_len > 0 && shape.suffix_keys != SuffixKeys::None;
     let (skv, svv) = if suffix {
         (
             Some(view(&qkv_t, hq * d, stride)),
@@ -654,7 +654,11 @@ pub fn streaming_attention_shape(
         block_len: c,
         suffix_block_base: if state_token { 2 } else { 1 },
         prefix_tail_block1: state_token,
-        drop_suffix_keys: cross,
+        suffix_keys: if cross {
+            SuffixKeys::None
+        } else {
+            SuffixKeys::UpToOwnBlock
+        },
         queries_are_prefix: false,
         scale: 1.0 / (d as f32).sqrt(),
     }
@@ -678,7 +682,7 @@ pub fn prefix_attention_shape(
         block_len: 1,
         suffix_block_base: 1,
         prefix_tail_block1: false,
-        drop_suffix_keys: false,
+        suffix_keys: SuffixKeys::UpToOwnBlock,
         queries_are_prefix: true,
         scale: 1.0 / (d as f32).sqrt(),
     }

@@ -8,7 +8,8 @@
 // suffix_block_base + i / block_len, and a key is visible iff block(key) <= block(query). Because
 // every prefix key but the tail is block 0 and suffix blocks never decrease, the visible keys of a
 // query are two index ranges computed up front: no per-key mask test, and the suffix loop stops at
-// the first later block.
+// the first later block. Under OWN_BLOCK a suffix query sees only the suffix keys of its own block
+// (block-diagonal between chunks: FlashVLA's causal-mask ablation), a range too.
 //
 // One invocation per (query, head); a workgroup is 64 consecutive queries of one head, so all lanes
 // read the same K/V rows (what CPU adapters like lavapipe run best: no workgroup memory, no
@@ -26,7 +27,7 @@ struct Params {
     suffix_valid: u32,
     block_len: u32,         // ≥ 1, clamped by the launcher so block arithmetic cannot overflow
     suffix_block_base: u32,
-    flags: u32,             // TAIL_BLOCK1 | DROP_SUFFIX_KEYS | QUERIES_ARE_PREFIX
+    flags: u32,             // TAIL_BLOCK1 | DROP_SUFFIX_KEYS | QUERIES_ARE_PREFIX | OWN_BLOCK
     scale: f32,
     out_stride4: u32,       // vec4s per output row (Hq · HEAD_DIM / 4)
     // Per operand: vec4 offset of head 0 within a row, vec4s between rows.
@@ -57,6 +58,7 @@ const D4: u32 = HEAD_DIM / 4u;
 const TAIL_BLOCK1: u32 = 1u;
 const DROP_SUFFIX_KEYS: u32 = 2u;
 const QUERIES_ARE_PREFIX: u32 = 4u;
+const OWN_BLOCK: u32 = 8u;
 // Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
 const LOWEST: f32 = -3.4028234663852886e38;
 
@@ -104,9 +106,10 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         qb = p.suffix_block_base + r / p.block_len;
     }
 
-    // Visible keys: prefix 0..n_prefix, suffix 0..n_suffix.
+    // Visible keys: prefix 0..n_prefix, suffix s_start..n_suffix.
     var n_prefix = 0u;
     var n_suffix = 0u;
+    var s_start = 0u;
     if (valid) {
         n_prefix = p.prefix_valid;
         if (tail && qb == 0u) {
@@ -116,6 +119,9 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
             let seen = qb - p.suffix_block_base + 1u;                      // suffix blocks visible
             let blocks = (p.suffix_valid + p.block_len - 1u) / p.block_len; // blocks with valid tokens
             n_suffix = select(seen * p.block_len, p.suffix_valid, seen >= blocks);
+            if ((p.flags & OWN_BLOCK) != 0u) {
+                s_start = min((seen - 1u) * p.block_len, n_suffix);
+            }
         }
     }
 
@@ -142,7 +148,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     }
     let skb = p.sk_off4 + kvh * D4;
     let svb = p.sv_off4 + kvh * D4;
-    for (var i = 0u; i < n_suffix; i++) {
+    for (var i = s_start; i < n_suffix; i++) {
         let kb = skb + i * p.sk_stride4;
         var s = 0.0;
         for (var c = 0u; c < D4; c++) {

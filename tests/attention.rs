@@ -6,7 +6,7 @@
 mod common;
 use common::{gpu, F32_TOL};
 use flashvla::kernels::attention::{
-    attention, attention_ref, Attention, AttentionCpu, AttentionShape, View, ViewCpu,
+    attention, attention_ref, Attention, AttentionCpu, AttentionShape, SuffixKeys, View, ViewCpu,
 };
 use flashvla::util::{assert_close, SplitMix};
 use flashvla::Tensor;
@@ -28,7 +28,7 @@ fn shape(
         block_len,
         suffix_block_base,
         prefix_tail_block1: false,
-        drop_suffix_keys: false,
+        suffix_keys: SuffixKeys::UpToOwnBlock,
         queries_are_prefix: false,
         scale: 1.0 / (head_dim as f32).sqrt(),
     }
@@ -72,7 +72,7 @@ impl Inputs {
         [(PAD, w), (k, w), (k + kv, w), (0, kv)]
     }
     fn suffix_keys(&self) -> bool {
-        self.s.suffix_len > 0 && !self.s.drop_suffix_keys
+        self.s.suffix_len > 0 && self.s.suffix_keys != SuffixKeys::None
     }
 
     fn gpu(&self) -> Vec<f32> {
@@ -215,7 +215,13 @@ fn head_dims_gqa_and_mask_modes_match_the_twin() {
     cases.push((s, false));
     // Cross-attention layer: suffix keys dropped, head_dim 72, suffix padding.
     let mut s = shape((4, 2, 72), (13, 11), (6, 4), (2, 1));
-    s.drop_suffix_keys = true;
+    s.suffix_keys = SuffixKeys::None;
+    cases.push((s, false));
+    // FlashVLA's causal-mask ablation: block-diagonal chunks (own block only), with the state
+    // token, suffix padding, and a ragged last block.
+    let mut s = shape((4, 2, 32), (9, 9), (14, 11), (4, 2));
+    s.prefix_tail_block1 = true;
+    s.suffix_keys = SuffixKeys::OwnBlock;
     cases.push((s, false));
     // π0.5 head_dim 256, chunk-causal, suffix block 0 shares the prefix's block.
     cases.push((shape((2, 1, 256), (6, 6), (5, 5), (5, 0)), true));
@@ -267,7 +273,12 @@ fn random_shapes_match_the_twin() {
             (1 + rng.below(s_len.max(1)), rng.below(3)),
         );
         s.prefix_tail_block1 = rng.below(2) == 0;
-        s.drop_suffix_keys = rng.below(4) == 0;
+        s.suffix_keys = [
+            SuffixKeys::UpToOwnBlock,
+            SuffixKeys::UpToOwnBlock,
+            SuffixKeys::OwnBlock,
+            SuffixKeys::None,
+        ][rng.below(4)];
         s.queries_are_prefix = p > 0 && (s_len == 0 || rng.below(4) == 0);
         Inputs::new(s, s.queries_are_prefix || rng.below(2) == 0, &mut rng).check();
     }
@@ -297,6 +308,28 @@ fn later_blocks_change_nothing_in_earlier_ones() {
     }
 }
 
+/// Block-diagonal (the ablation): rewriting one chunk changes that chunk's outputs only; its
+/// neighbours on both sides keep bit-identical rows.
+#[test]
+fn own_block_chunks_do_not_see_each_other() {
+    let mut rng = SplitMix::new(16);
+    let l = 3;
+    let mut s = shape((4, 2, 8), (5, 5), (12, 12), (l, 1));
+    s.suffix_keys = SuffixKeys::OwnBlock;
+    let mut inp = Inputs::new(s, false, &mut rng);
+    let before = inp.check();
+    for i in l..2 * l {
+        inp.perturb(s.prefix_len + i, || rng.uniform(-3.0, 3.0));
+    }
+    let after = inp.check();
+    let block1 = |r: usize| r / l == 1;
+    assert_eq!(
+        rows(&s, &before, |r| !block1(r)),
+        rows(&s, &after, |r| !block1(r))
+    );
+    assert_ne!(rows(&s, &before, block1), rows(&s, &after, block1));
+}
+
 #[test]
 fn masked_tokens_change_nothing() {
     let mut rng = SplitMix::new(14);
@@ -323,14 +356,14 @@ fn rows_without_visible_keys_are_exactly_zero() {
     let mut rng = SplitMix::new(15);
     // No valid prefix key and suffix keys dropped: every row is masked.
     let mut s = shape((4, 2, 16), (5, 0), (7, 7), (7, 1));
-    s.drop_suffix_keys = true;
+    s.suffix_keys = SuffixKeys::None;
     let out = Inputs::new(s, false, &mut rng).check();
     assert!(out.iter().all(|&x| x == 0.0 && x.is_sign_positive()));
     // Only the state token (block 1) as prefix, suffix keys dropped, suffix blocks 0 and 1:
     // block-0 queries see nothing, block-1 queries see the state token.
     let mut s = shape((2, 1, 8), (1, 1), (6, 6), (3, 0));
     s.prefix_tail_block1 = true;
-    s.drop_suffix_keys = true;
+    s.suffix_keys = SuffixKeys::None;
     let out = Inputs::new(s, false, &mut rng).check();
     assert!(rows(&s, &out, |r| r < 3).iter().all(|&x| x == 0.0));
     assert!(rows(&s, &out, |r| r >= 3).iter().all(|&x| x != 0.0));

@@ -136,6 +136,7 @@ fn check_intermediates_and_actions(dir: &Path) {
     let spec = SuffixSpec {
         levels: vec![0; h],
         block_len: if cfg.family == Family::Pi05 { h } else { 1 },
+        suffix_keys: flashvla::kernels::attention::SuffixKeys::UpToOwnBlock,
     };
     let v0 = reference::expert(&cfg, &w, &tables, &prefix, &noise, &spec);
     let e = max_err(&v0, &out.get("v0").1);

@@ -52,6 +52,7 @@ fn padded_slots_never_matter() {
             let spec = SuffixSpec {
                 levels: levels.clone(),
                 block_len: c,
+                suffix_keys: cfg.stream.suffix_keys(),
             };
             let v0 = reference::expert(&cfg, &host, &tables, &prefix, &clean, &spec);
             let v1 = reference::expert(&cfg, &host, &tables, &prefix, &dirty, &spec);

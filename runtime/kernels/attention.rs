@@ -5,7 +5,9 @@
 //! suffix tokens' own K/V. Queries are the suffix tokens (action expert) or the prefix tokens
 //! (VLM and vision towers). Every token has a block id and a token may see a key iff both are valid
 //! and `block(key) <= block(query)`, which covers bidirectional, token-causal and FlashVLA's
-//! chunk-wise causal attention with one parameter, [`AttentionShape::block_len`].
+//! chunk-wise causal attention with one parameter, [`AttentionShape::block_len`]. [`SuffixKeys`]
+//! narrows what a query sees of the suffix: its own block only (the no-causal ablation of FlashVLA,
+//! whose chunks do not see each other) or nothing (SmolVLA's cross-attention layers).
 //!
 //! Operands are [`View`]s (tensor, offset of head 0 within a row, row stride), so Q, K and V are
 //! read straight out of a packed QKV projection without a split.
@@ -31,6 +33,19 @@ pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 16
 /// Queries per workgroup (the shader's `@workgroup_size`).
 const QUERIES_PER_WORKGROUP: usize = 64;
 
+/// Which suffix keys a query may see, on top of the block rule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SuffixKeys {
+    /// Every valid suffix key whose block is at most the query's: bidirectional, token-causal or
+    /// chunk-wise causal, by [`AttentionShape::block_len`].
+    UpToOwnBlock,
+    /// Only the suffix keys of the query's own block: block-diagonal attention, FlashVLA's
+    /// causal-mask ablation (each chunk sees the prefix and itself).
+    OwnBlock,
+    /// No suffix key: SmolVLA's cross-attention layers; suffix K/V are not read.
+    None,
+}
+
 /// Shape and mask of one attention launch, shared by the launcher and the CPU twin.
 ///
 /// Prefix token `j` is valid iff `j < prefix_valid` and has block 0, except the last one
@@ -51,8 +66,8 @@ pub struct AttentionShape {
     pub block_len: usize,
     pub suffix_block_base: usize,
     pub prefix_tail_block1: bool,
-    /// Queries see prefix keys only (SmolVLA's cross-attention layers); suffix K/V are not read.
-    pub drop_suffix_keys: bool,
+    /// Which suffix keys a query sees ([`SuffixKeys`]).
+    pub suffix_keys: SuffixKeys,
     /// Query row `r` is prefix token `r` (`prefix_len` queries); otherwise suffix token `r`
     /// (`suffix_len` queries).
     pub queries_are_prefix: bool,
@@ -92,31 +107,38 @@ impl AttentionShape {
     }
     /// Whether query row `r` may attend global key `k`: the whole mask, by definition.
     pub fn allowed(&self, r: usize, k: usize) -> bool {
-        if self.drop_suffix_keys && k >= self.prefix_len {
-            return false;
-        }
-        match (self.block(self.query_token(r)), self.block(k)) {
-            (Some(bq), Some(bk)) => bk <= bq,
+        let suffix_key = k >= self.prefix_len;
+        match (
+            self.block(self.query_token(r)),
+            self.block(k),
+            self.suffix_keys,
+        ) {
+            (_, _, SuffixKeys::None) if suffix_key => false,
+            (Some(bq), Some(bk), SuffixKeys::OwnBlock) if suffix_key => bk == bq,
+            (Some(bq), Some(bk), _) => bk <= bq,
             _ => false,
         }
     }
-    /// The keys query row `r` sees as two ranges, prefix `0..a` and suffix `0..b`: the closed form
-    /// the shader uses instead of testing [`allowed`](Self::allowed) per key.
-    fn visible(&self, r: usize) -> (usize, usize) {
+    /// The keys query row `r` sees as two ranges, prefix `0..a` and suffix `b.start..b.end`: the
+    /// closed form the shader uses instead of testing [`allowed`](Self::allowed) per key.
+    fn visible(&self, r: usize) -> (usize, std::ops::Range<usize>) {
         let Some(bq) = self.block(self.query_token(r)) else {
-            return (0, 0);
+            return (0, 0..0);
         };
         let mut n_prefix = self.prefix_valid;
         if self.prefix_tail_block1 && bq == 0 {
             n_prefix = n_prefix.min(self.prefix_len.saturating_sub(1));
         }
-        let n_suffix = if self.drop_suffix_keys || bq < self.suffix_block_base {
-            0
-        } else {
-            ((bq - self.suffix_block_base + 1).saturating_mul(self.block_len))
-                .min(self.suffix_valid)
+        if self.suffix_keys == SuffixKeys::None || bq < self.suffix_block_base {
+            return (n_prefix, 0..0);
+        }
+        let seen = bq - self.suffix_block_base + 1; // suffix blocks up to the query's own
+        let end = seen.saturating_mul(self.block_len).min(self.suffix_valid);
+        let start = match self.suffix_keys {
+            SuffixKeys::OwnBlock => ((seen - 1) * self.block_len).min(end),
+            _ => 0,
         };
-        (n_prefix, n_suffix)
+        (n_prefix, start..end)
     }
 }
 
@@ -132,7 +154,7 @@ pub struct View<'a> {
 /// Arguments of one attention launch. `q` has `shape.n_queries()` rows of `n_heads` heads, the
 /// prefix K/V `prefix_len` rows and the suffix K/V `suffix_len` rows of `n_kv_heads` heads. Prefix
 /// K/V are required when `prefix_len > 0`, suffix K/V when `suffix_len > 0` and not
-/// `drop_suffix_keys`; otherwise they are ignored. `out` is `[n_queries, n_heads · head_dim]` and
+/// `suffix_keys` is [`SuffixKeys::None`]; otherwise they are ignored. `out` is `[n_queries, n_heads · head_dim]` and
 /// must not share a buffer with an input.
 pub struct Attention<'a> {
     pub q: View<'a>,
@@ -200,6 +222,7 @@ struct Params {
 const TAIL_BLOCK1: u32 = 1;
 const DROP_SUFFIX_KEYS: u32 = 2;
 const QUERIES_ARE_PREFIX: u32 = 4;
+const OWN_BLOCK: u32 = 8;
 
 fn spec(head_dim: usize) -> ShaderSpec<'static> {
     ShaderSpec {
@@ -327,7 +350,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     let kv_width = hkv * d;
     let prefix_k = operand("prefix_k", a.prefix_k, s.prefix_len > 0)?;
     let prefix_v = operand("prefix_v", a.prefix_v, s.prefix_len > 0)?;
-    let suffix_keys = s.suffix_len > 0 && !s.drop_suffix_keys;
+    let suffix_keys = s.suffix_len > 0 && s.suffix_keys != SuffixKeys::None;
     let suffix_k = operand("suffix_k", a.suffix_k, suffix_keys)?;
     let suffix_v = operand("suffix_v", a.suffix_v, suffix_keys)?;
     let view = |what: &str, v: &Option<View>, rows: usize| match v {
@@ -353,7 +376,11 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
 
     let q_tiles = nq.div_ceil(QUERIES_PER_WORKGROUP);
     let flags = (s.prefix_tail_block1 as u32 * TAIL_BLOCK1)
-        | (s.drop_suffix_keys as u32 * DROP_SUFFIX_KEYS)
+        | match s.suffix_keys {
+            SuffixKeys::UpToOwnBlock => 0,
+            SuffixKeys::OwnBlock => OWN_BLOCK,
+            SuffixKeys::None => DROP_SUFFIX_KEYS,
+        }
         | (s.queries_are_prefix as u32 * QUERIES_ARE_PREFIX);
     let params = Params {
         n_heads: hq as u32,
@@ -418,7 +445,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     let pairs: usize = (0..nq)
         .map(|r| {
             let (a, b) = s.visible(r);
-            a + b
+            a + b.len()
         })
         .sum();
     let kv_rows = s.prefix_valid + if suffix_keys { s.suffix_valid } else { 0 };
@@ -486,13 +513,19 @@ mod tests {
     /// The shader's closed-form key ranges agree with the mask definition on every flag mix.
     #[test]
     fn visible_ranges_match_the_mask() {
-        for bits in 0..8u32 {
+        let keys = [
+            SuffixKeys::UpToOwnBlock,
+            SuffixKeys::OwnBlock,
+            SuffixKeys::None,
+        ];
+        for (bits, suffix_keys) in (0..4u32).flat_map(|b| keys.map(|k| (b, k))) {
             for (p, pv, sl, sv, l, base) in [
                 (5, 5, 7, 7, 3, 1),
                 (5, 3, 7, 4, 1, 0),
                 (1, 1, 6, 6, 6, 2),
                 (0, 0, 9, 8, 4, 1),
                 (4, 0, 0, 0, 1, 1),
+                (3, 3, 12, 10, 4, 2),
             ] {
                 let s = AttentionShape {
                     n_heads: 1,
@@ -505,14 +538,14 @@ mod tests {
                     block_len: l,
                     suffix_block_base: base,
                     prefix_tail_block1: bits & 1 != 0,
-                    drop_suffix_keys: bits & 2 != 0,
-                    queries_are_prefix: bits & 4 != 0,
+                    suffix_keys,
+                    queries_are_prefix: bits & 2 != 0,
                     scale: 1.0,
                 };
                 for r in 0..s.n_queries() {
                     let (a, b) = s.visible(r);
                     let want: Vec<usize> = (0..s.n_keys()).filter(|&k| s.allowed(r, k)).collect();
-                    let got: Vec<usize> = (0..a).chain(p..p + b).collect();
+                    let got: Vec<usize> = (0..a).chain(b.start + p..b.end + p).collect();
                     assert_eq!(got, want, "{s:?} query {r}");
                 }
             }

@@ -173,6 +173,27 @@ impl NormStats {
 pub struct StreamConfig {
     pub chunk_size: usize,
     pub num_slots: usize,
+    /// The buffer's mask between chunks: chunk-wise causal (FlashVLA: a noisier chunk sees the
+    /// cleaner ones), or, when false, block-diagonal (the paper's causal-mask ablation: every
+    /// chunk sees the prefix and itself only). A checkpoint says which it was trained with.
+    #[serde(default = "chunk_causal_default")]
+    pub chunk_causal: bool,
+}
+
+fn chunk_causal_default() -> bool {
+    true
+}
+
+impl StreamConfig {
+    /// What a streaming pass's suffix queries see of the buffer.
+    pub fn suffix_keys(&self) -> crate::kernels::attention::SuffixKeys {
+        use crate::kernels::attention::SuffixKeys;
+        if self.chunk_causal {
+            SuffixKeys::UpToOwnBlock
+        } else {
+            SuffixKeys::OwnBlock
+        }
+    }
 }
 
 /// The isolated (baseline) decoder: one `chunk_size` chunk, `num_steps` Euler steps.

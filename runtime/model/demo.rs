@@ -108,6 +108,7 @@ pub fn smolvla_flashvla_tiny() -> PolicyConfig {
         stream: StreamConfig {
             chunk_size: 10,
             num_slots: 4,
+            chunk_causal: true,
         },
         isolated: IsolatedConfig {
             chunk_size: 50,
@@ -164,6 +165,7 @@ pub fn pi05_flashvla_tiny() -> PolicyConfig {
         stream: StreamConfig {
             chunk_size: 5,
             num_slots: 4,
+            chunk_causal: true,
         },
         isolated: IsolatedConfig {
             chunk_size: 20,

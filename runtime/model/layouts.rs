@@ -425,6 +425,7 @@ fn assemble(v: &Value, cfg_path: &Path, robot: RobotSide, f: FamilyParts) -> Res
             .unwrap_or(StreamConfig {
                 chunk_size: chunk,
                 num_slots: 2,
+                chunk_causal: true,
             }),
         isolated: IsolatedConfig {
             chunk_size: chunk,
@@ -475,7 +476,9 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
 }
 
 /// FlashVLA's streaming settings from a `*-flashvla` config: `num_buffer_slots` N (chunk size C
-/// is `chunk_size`) and `cold_start_mode`. `None` for stock checkpoints.
+/// is `chunk_size`), `cold_start_mode`, and `chunk_causal` (flashvla's own field: false for a
+/// checkpoint fine-tuned with block-diagonal attention between chunks, the causal-mask ablation;
+/// absent means chunk-wise causal, as FlashVLA trains). `None` for stock checkpoints.
 fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdStartHold)>> {
     let kind = v["type"].as_str().unwrap_or("");
     if !kind.ends_with("-flashvla") {
@@ -492,9 +495,20 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
             ))
         }
     };
+    let chunk_causal = match &v["chunk_causal"] {
+        Value::Null => true,
+        Value::Bool(b) => *b,
+        other => {
+            return Err(bad(
+                path,
+                format!("chunk_causal must be true or false, not {other}"),
+            ))
+        }
+    };
     let stream = StreamConfig {
         chunk_size: get_usize(v, "chunk_size", path)?,
         num_slots: slots,
+        chunk_causal,
     };
     Ok(Some((stream, cold)))
 }

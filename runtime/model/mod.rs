@@ -14,7 +14,7 @@ pub mod weights;
 
 use crate::error::{Error, Result};
 use crate::gpu::DType;
-use crate::kernels::attention::AttentionShape;
+use crate::kernels::attention::{AttentionShape, SuffixKeys};
 use crate::kernels::{embed, linear};
 use config::{Family, PolicyConfig, TimeConditioning};
 use std::collections::HashMap;
@@ -420,12 +420,14 @@ impl TimeTables {
 }
 
 /// What one expert pass is asked to do, beyond the weights: which noise level each suffix token is
-/// at, and the block length of the suffix mask. Every suffix token is attended as valid: padded
-/// (cold-start) slots come after the real ones, so chunk-wise causality already hides them.
+/// at, and the suffix mask (its block length and which suffix keys a query sees). Every suffix
+/// token is attended as valid: padded (cold-start) slots come after the real ones, so chunk-wise
+/// causality (or the ablation's block-diagonal mask) already hides them.
 #[derive(Clone, Debug)]
 pub struct SuffixSpec {
     pub levels: Vec<u32>,
     pub block_len: usize,
+    pub suffix_keys: SuffixKeys,
 }
 
 /// A tokenised observation for the prefix: prompt token ids and the raw state.
@@ -585,19 +587,21 @@ pub fn prefill_attention(cfg: &PolicyConfig, p: usize) -> AttentionShape {
         block_len: 1,
         suffix_block_base: 1,
         prefix_tail_block1: cfg.state_token,
-        drop_suffix_keys: false,
+        suffix_keys: SuffixKeys::UpToOwnBlock,
         queries_are_prefix: true,
         scale: 1.0 / (s.head_dim as f32).sqrt(),
     }
 }
 
 /// An expert self/joint layer's attention: `t` suffix tokens in blocks of `block_len` after a
-/// `p`-token prefix. Cross layers use the same shape with `drop_suffix_keys`.
+/// `p`-token prefix, seeing `suffix_keys` of the suffix. Cross layers use the same shape with
+/// [`SuffixKeys::None`].
 pub fn expert_attention(
     cfg: &PolicyConfig,
     p: usize,
     t: usize,
     block_len: usize,
+    suffix_keys: SuffixKeys,
 ) -> AttentionShape {
     let s = &cfg.expert;
     AttentionShape {
@@ -611,7 +615,7 @@ pub fn expert_attention(
         block_len,
         suffix_block_base: if cfg.state_token { 2 } else { 1 },
         prefix_tail_block1: cfg.state_token,
-        drop_suffix_keys: false,
+        suffix_keys,
         queries_are_prefix: false,
         scale: 1.0 / (s.head_dim as f32).sqrt(),
     }

@@ -2,7 +2,7 @@
 
 use super::config::{PolicyConfig, TimeConditioning};
 use super::{weights::is_cross_layer, HostWeights, SuffixSpec, TimeTables};
-use crate::kernels::attention::{attention_ref, AttentionCpu, AttentionShape, ViewCpu};
+use crate::kernels::attention::{attention_ref, AttentionCpu, AttentionShape, SuffixKeys, ViewCpu};
 use crate::kernels::linear::{linear_ref, Epilogue};
 use crate::kernels::norm::{norm_ref, ModulationCpu, NormKind, WeightMode};
 use crate::kernels::rope::rope_ref;
@@ -316,7 +316,7 @@ pub fn expert(
     };
     let positions: Vec<u32> = (0..t as u32).map(|i| prefix.len as u32 + i).collect();
     let cross_positions: Vec<u32> = (0..t as u32).collect();
-    let base = crate::model::expert_attention(cfg, prefix.len, t, spec.block_len);
+    let base = crate::model::expert_attention(cfg, prefix.len, t, spec.block_len, spec.suffix_keys);
     for i in 0..s.depth {
         let pre = format!("expert.layers.{i}");
         let x = norm(&h, 2 * i, &format!("{pre}.input_layernorm"));
@@ -341,7 +341,7 @@ pub fn expert(
             );
             rope_ref(&mut q, hq * d, &cross_positions, s.rope_theta, d, hq, 0, 0);
             let shape = AttentionShape {
-                drop_suffix_keys: true,
+                suffix_keys: SuffixKeys::None,
                 ..base
             };
             attention_ref(

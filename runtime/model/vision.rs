@@ -14,7 +14,9 @@
 
 use super::HostWeights;
 use crate::error::{Error, Result};
-use crate::kernels::attention::{attention_ref, AttentionCpu, AttentionShape, ViewCpu, HEAD_DIMS};
+use crate::kernels::attention::{
+    attention_ref, AttentionCpu, AttentionShape, SuffixKeys, ViewCpu, HEAD_DIMS,
+};
 use crate::kernels::embed::{im2col_ref, pixel_shuffle_ref};
 use crate::kernels::linear::{linear_ref, Epilogue};
 use crate::kernels::norm::{norm_ref, NormKind, WeightMode};
@@ -227,7 +229,7 @@ impl VisionConfig {
             block_len: 1,
             suffix_block_base: 1,
             prefix_tail_block1: false,
-            drop_suffix_keys: false,
+            suffix_keys: SuffixKeys::UpToOwnBlock,
             queries_are_prefix: true,
             scale: 1.0 / (self.head_dim() as f32).sqrt(),
         }

@@ -13,7 +13,7 @@ pub mod vision;
 
 use crate::error::{Error, Result};
 use crate::gpu::{DType, Gpu, Tensor};
-use crate::kernels::attention::{self, AttentionShape, View};
+use crate::kernels::attention::{self, AttentionShape, SuffixKeys, View};
 use crate::kernels::flow::{self, FlowMode, FlowState, FlowStateBuffer, FlowStep, Noise};
 use crate::kernels::linear::{self, Epilogue, Linear, LinearPath};
 use crate::kernels::norm::{self, Modulation, Norm, NormKind, WeightMode};
@@ -494,6 +494,7 @@ struct Buffers {
     action_time_bias: Option<Tensor>,
     site_stride: usize,
     block_len: usize,
+    suffix_keys: SuffixKeys,
     /// Readback ring: tick k copies its popped chunk into slot k % RING, so the host can read
     /// tick k while tick k + 1 runs.
     staging: Vec<wgpu::Buffer>,
@@ -587,11 +588,12 @@ impl GpuDecoder {
         kind: DecodeKind,
     ) -> Result<GpuDecoder> {
         let a = cfg.max_action_dim;
-        let (tokens, n_slots, t_levels, block_len, delta) = match kind {
+        let (tokens, n_slots, t_levels, block_len, suffix_keys, delta) = match kind {
             DecodeKind::Streaming => {
                 let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
                 let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
-                (n * c, n, t, c, vec![1.0 / n as f32; n])
+                let keys = cfg.stream.suffix_keys();
+                (n * c, n, t, c, keys, vec![1.0 / n as f32; n])
             }
             DecodeKind::Isolated => {
                 let (h, s) = (cfg.isolated.chunk_size, cfg.isolated.num_steps);
@@ -600,7 +602,14 @@ impl GpuDecoder {
                     crate::model::config::Family::Pi05 => h,
                     crate::model::config::Family::Smolvla => 1,
                 };
-                (h, 1, t, block_len, vec![1.0 / s as f32])
+                (
+                    h,
+                    1,
+                    t,
+                    block_len,
+                    SuffixKeys::UpToOwnBlock,
+                    vec![1.0 / s as f32],
+                )
             }
         };
         let tables = TimeTables::new(cfg, host, &t_levels);
@@ -634,6 +643,7 @@ impl GpuDecoder {
                 .transpose()?,
             site_stride: tables.site_stride,
             block_len,
+            suffix_keys,
             staging,
             in_use: vec![false; RING],
         };
@@ -819,7 +829,8 @@ impl GpuDecoder {
         )?;
         let cross_positions = gpu.upload_u32(&(0..t as u32).collect::<Vec<_>>(), &[t])?;
         let table = RopeTable::new(gpu, s.rope_theta, d, pf.layout.len + t)?;
-        let base = crate::model::expert_attention(cfg, pf.layout.len, t, bufs.block_len);
+        let base =
+            crate::model::expert_attention(cfg, pf.layout.len, t, bufs.block_len, bufs.suffix_keys);
         let attn = gpu.zeros(&[t, hq * d])?;
         for i in 0..s.depth {
             let pre = format!("expert.layers.{i}");
@@ -846,7 +857,7 @@ impl GpuDecoder {
                 )?;
                 b.rope(&q, &cross_positions, &table, hq)?;
                 let shape = AttentionShape {
-                    drop_suffix_keys: true,
+                    suffix_keys: SuffixKeys::None,
                     ..base
                 };
                 b.attention(attention::Attention {

@@ -12,6 +12,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
+use crate::kernels::attention::SuffixKeys;
 use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
 use crate::model::config::{ColdStartHold, Family, PolicyConfig};
 use crate::model::reference::{self, PrefixCache};
@@ -308,6 +309,7 @@ impl IsolatedDecoder<'_, '_> {
                     let spec = SuffixSpec {
                         levels: vec![s as u32; h],
                         block_len,
+                        suffix_keys: SuffixKeys::UpToOwnBlock,
                     };
                     let v = reference::expert(cfg, &p.weights, &tables, &prefix, &x, &spec);
                     let dt = 1.0 / steps as f32;
@@ -512,6 +514,7 @@ impl Streamer<'_, '_> {
                 let spec = SuffixSpec {
                     levels: levels.clone(),
                     block_len: c,
+                    suffix_keys: cfg.stream.suffix_keys(),
                 };
                 let v = reference::expert(cfg, &p.weights, tables, prefix, buffer, &spec);
                 let delta = vec![1.0 / n as f32; n];
