@@ -4,13 +4,11 @@
 //! checked too, so a mismatch points at its layer.
 
 mod common;
-use flashvla::model::config::{Family, PolicyConfig};
-use flashvla::model::image::{prepare, Frame, Padding};
+use common::parity::{check_gpu_actions, check_streaming, load, max_err, observation};
+use flashvla::model::config::Family;
 use flashvla::model::reference;
 use flashvla::model::weights::Checkpoint;
-use flashvla::model::{
-    prepare_state, select_cameras, HostWeights, Observation, SuffixSpec, TimeTables,
-};
+use flashvla::model::{prepare_state, HostWeights, SuffixSpec, TimeTables};
 use flashvla::stream::Policy;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -23,75 +21,6 @@ fn fixture(name: &str) -> PathBuf {
 
 fn dir() -> PathBuf {
     fixture("smolvla_tiny")
-}
-
-struct Tensors(HashMap<String, (Vec<usize>, Vec<f32>)>);
-
-fn load(path: PathBuf) -> Tensors {
-    let bytes = std::fs::read(path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut m = HashMap::new();
-    for (name, t) in st.tensors() {
-        let d = t.data();
-        let v: Vec<f32> = match t.dtype() {
-            safetensors::Dtype::I64 => d
-                .chunks_exact(8)
-                .map(|b| i64::from_le_bytes(b.try_into().unwrap()) as f32)
-                .collect(),
-            _ => d
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-        };
-        m.insert(name, (t.shape().to_vec(), v));
-    }
-    Tensors(m)
-}
-
-impl Tensors {
-    fn get(&self, n: &str) -> &(Vec<usize>, Vec<f32>) {
-        self.0.get(n).unwrap_or_else(|| panic!("fixture lacks {n}"))
-    }
-}
-
-fn max_err(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
-}
-
-/// The fixture's inputs as flashvla's model-ready observation (images prepared as the family
-/// does it, the preprocessor's padding dropped from the prompt) and the noise.
-fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>) {
-    let size = cfg.vision.as_ref().unwrap().image_size;
-    let padding = match cfg.family {
-        Family::Smolvla => Padding::LeftTop,
-        Family::Pi05 => Padding::Centered,
-    };
-    let images = select_cameras(&cfg.cameras, cfg.empty_cameras, |cam| {
-        Ok(inp.0.get(cam).map(|(shape, img)| {
-            let frame = Frame::F32Chw {
-                height: shape[1],
-                width: shape[2],
-                data: img,
-            };
-            prepare(&frame, size, padding).unwrap()
-        }))
-    })
-    .unwrap();
-    let (_, ids) = inp.get("observation.language.tokens");
-    let (_, mask) = inp.get("observation.language.attention_mask");
-    let tokens = ids
-        .iter()
-        .zip(mask)
-        .filter(|(_, &m)| m != 0.0)
-        .map(|(&t, _)| t as u32)
-        .collect();
-    let obs = Observation {
-        images,
-        tokens,
-        state: inp.get("observation.state").1.clone(),
-    };
-    (obs, inp.get("noise").1.clone())
 }
 
 /// Prefix K/V of every layer, the first velocity and the actions on the CPU twins, against
@@ -143,16 +72,6 @@ fn check_intermediates_and_actions(dir: &Path) {
     assert!(e <= 1e-4, "first velocity: max abs err {e}");
 
     let policy = Policy::load(dir).unwrap();
-    let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
-    let e = max_err(&chunk.concat(), &out.get("action").1);
-    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
-}
-
-fn check_gpu_actions(d: &Path) {
-    let inp = load(d.join("inputs.safetensors"));
-    let out = load(d.join("outputs.safetensors"));
-    let policy = Policy::load_on(common::gpu(), d).unwrap();
-    let (obs, noise) = observation(&policy.config, &inp);
     let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
     let e = max_err(&chunk.concat(), &out.get("action").1);
     assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
@@ -498,62 +417,6 @@ fn flashvla_json_architecture_completes_a_checkpoint() {
     .unwrap();
     let e = Checkpoint::open(&tmp).err().unwrap().to_string();
     assert!(e.contains("unknown key \"widht\""), "{e}");
-}
-
-/// FlashVLA's streaming fine-tunes against the PyTorch reference tick built from LeRobot's
-/// modules (`tools/make_lerobot_fixtures.py pi05_flashvla smolvla_flashvla`): from a reset with
-/// the fixture's slot-0 noise and its fresh noise each tick, every tick's velocity over the real
-/// slots (recovered from the buffer before and after the Euler step) and every popped chunk match
-/// to `tol`.
-fn check_streaming(policy: &Policy, d: &Path, tol: f32) {
-    let inp = load(d.join("inputs.safetensors"));
-    let out = load(d.join("outputs.safetensors"));
-    let cfg = policy.config.clone();
-    assert!(cfg.streaming);
-    let (n, c, a) = (
-        cfg.stream.num_slots,
-        cfg.stream.chunk_size,
-        cfg.max_action_dim,
-    );
-    let (obs, noise0) = observation(&cfg, &inp);
-    let (fshape, fresh) = out.get("noise.fresh");
-    let ticks = fshape[0];
-    let sl = c * a;
-    let mut s = policy
-        .streamer(flashvla::stream::StreamOptions { seed: 0 })
-        .unwrap();
-    s.reset_with_noise(Some(&noise0)).unwrap();
-    s.observe(&obs).unwrap();
-    for k in 0..ticks {
-        s.set_next_noise(&fresh[k * sl..(k + 1) * sl]).unwrap();
-        let before = s.buffer().unwrap();
-        let step = s.step().unwrap();
-        let after = s.buffer().unwrap();
-        let (_, v) = out.get(&format!("tick.{k}.v"));
-        let real = (k + 1).min(n);
-        // v = (x − x′)·N, where x′ is the same slot after the step (cold) or one slot to the left
-        // (steady, after the shift). The popped slot 0 is checked through the chunk below.
-        let first = if real < n { 0 } else { 1 };
-        for slot in first..real {
-            let to = if real < n { slot } else { slot - 1 };
-            let ours: Vec<f32> = (0..sl)
-                .map(|j| (before[slot * sl + j] - after[to * sl + j]) * n as f32)
-                .collect();
-            let e = max_err(&ours, &v[slot * sl..(slot + 1) * sl]);
-            assert!(e <= tol, "tick {k} slot {slot}: velocity max abs err {e}");
-        }
-        match out.0.get(&format!("tick.{k}.action")) {
-            Some((_, want)) => {
-                assert!(!step.is_hold(), "tick {k}: expected a chunk");
-                let e = max_err(&step.actions().concat(), want);
-                assert!(
-                    e <= tol,
-                    "tick {k}: actions max abs err {e} against the reference"
-                );
-            }
-            None => assert!(step.is_hold(), "tick {k}: expected the cold-start hold"),
-        }
-    }
 }
 
 #[test]

@@ -3,6 +3,8 @@
 
 #![allow(dead_code)]
 
+pub mod parity;
+
 use flashvla::Gpu;
 use std::sync::OnceLock;
 

@@ -1,0 +1,100 @@
+"""Meta-World v3 for flashvla's demonstrations and closed-loop evaluation (no torch here).
+
+One `Task` per Meta-World environment: the goal-observable variant (the 39-number state includes the
+goal, which a 64-pixel camera barely shows), seeded resets that really are seeded, and a fast
+offscreen camera. Measured pitfalls this wrapper exists for (`shared/reference/simulation.md`):
+- `reset(seed=...)` is ignored: the env is seeded with `env.seed(s)` before `reset()`;
+- with the frozen random vector every reset gives the same layout, so it is unfrozen and seeded;
+- gymnasium's renderer costs 120-160 ms a frame; a `mujoco.Renderer` sized to the image with
+  anti-aliasing, shadows and reflections off costs a few ms;
+- Meta-World's corner cameras render upside down, so frames are flipped to the upright view;
+- EGL complains at exit unless renderers are closed, hence `close()`.
+
+Both the recorder (`record_demos.py`) and the evaluation (`eval/closed_loop.py`) use this module,
+so a policy is evaluated on exactly the observations it was trained on.
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+# A plain-language instruction per task: the prompt the policy is trained and evaluated with.
+TASK_PROMPTS = {
+    "reach-v3": "reach the goal",
+    "push-v3": "push the puck to the goal",
+    "button-press-topdown-v3": "press the button down",
+    "drawer-open-v3": "open the drawer",
+    "drawer-close-v3": "close the drawer",
+    "window-open-v3": "slide the window open",
+    "door-open-v3": "open the door",
+    "pick-place-v3": "pick up the puck and place it at the goal",
+}
+
+STATE_DIM = 39
+ACTION_DIM = 4
+FPS = 80  # Meta-World's control rate (frame_skip 5 at 2.5 ms)
+MAX_STEPS = 500  # Meta-World's own episode limit
+CAMERA = "corner"
+IMAGE_KEY = "observation.images.corner"
+
+
+def _expert_class(task):
+    import metaworld.policies as policies
+
+    name = "Sawyer" + "".join(p.capitalize() for p in task.removesuffix("-v3").split("-")) + "V3Policy"
+    return getattr(policies, name)
+
+
+class Task:
+    """One Meta-World task with a camera of `image_size` pixels (0 for none)."""
+
+    def __init__(self, name, image_size=64):
+        import mujoco
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
+
+        key = f"{name}-goal-observable"
+        if key not in envs:
+            raise ValueError(f"unknown Meta-World v3 task {name!r}; known: {sorted(k.removesuffix('-goal-observable') for k in envs)}")
+        if name not in TASK_PROMPTS:
+            raise ValueError(f"task {name!r} has no prompt in mw.TASK_PROMPTS; add one")
+        self.name = name
+        self.prompt = TASK_PROMPTS[name]
+        self.env = envs[key]()
+        self.env.model.vis.quality.offsamples = 0
+        self.image_size = image_size
+        self.renderer = None
+        if image_size:
+            self.renderer = mujoco.Renderer(self.env.model, image_size, image_size)
+            self.renderer._scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            self.renderer._scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self.expert = _expert_class(name)()
+
+    def reset(self, seed):
+        """Starts the episode of `seed` (the same seed gives the same layout); returns the state."""
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        self.env.seed(int(seed))
+        obs, _ = self.env.reset()
+        return obs.astype(np.float32)
+
+    def step(self, action):
+        """One control period; returns (state, success, truncated)."""
+        a = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        obs, _, _, truncated, info = self.env.step(a)
+        return obs.astype(np.float32), bool(info["success"]), bool(truncated)
+
+    def image(self):
+        """The camera frame, [H, W, 3] uint8, upright."""
+        self.renderer.update_scene(self.env.data, camera=CAMERA)
+        return np.ascontiguousarray(self.renderer.render()[::-1])
+
+    def expert_action(self, state):
+        return np.asarray(self.expert.get_action(state), dtype=np.float32)
+
+    def close(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        self.env.close()
