@@ -55,7 +55,7 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
     }
     // The other weight storage at two expert shapes: on CPU adapters textures are the default and
     // buffers what GPUs use (gpu::WeightStorage), elsewhere the reverse.
-    let other = match gpu.weight_storage {
+    let other = match gpu.weight_storage() {
         WeightStorage::Texture => WeightStorage::Buffer,
         WeightStorage::Buffer => WeightStorage::Texture,
     };
@@ -106,7 +106,7 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
     }
     // Storage dtypes and fused epilogues at one expert shape.
     for dt in [DType::F32, DType::F16] {
-        if dt == DType::F16 && !gpu.caps.f16 {
+        if dt == DType::F16 && !gpu.caps().f16 {
             continue;
         }
         v.push(linear_case(gpu, 40, 2048, 720, dt, Epilogue::None, LinearPath::Auto, 1).unwrap());
@@ -320,7 +320,7 @@ fn report(gpu: &Gpu, roof: &Roofline, rows: &[Row]) {
     out += &format!("adapter: {}\n", gpu.describe());
     out += &format!(
         "weights: {} (FLASHVLA_WEIGHTS=buffer|texture)\n",
-        gpu.weight_storage.name()
+        gpu.weight_storage().name()
     );
     out += &format!(
         "roofline probes: FMA {:.1} GFLOP/s, copy {:.2} GB/s\n\n",

@@ -7,8 +7,8 @@ use crate::error::Result;
 use crate::model::config::*;
 use crate::model::demo::{stack, RandomWeights};
 use crate::model::Observation;
-use crate::stream::{Policy, StreamOptions};
 use crate::DType;
+use crate::{Policy, StreamOptions};
 use std::time::{Duration, Instant};
 
 fn identity_stats() -> NormStats {
@@ -174,7 +174,10 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
 
 /// A preset policy with bf16 random weights, generated one tensor at a time (π0.5 at full size
 /// is 3.4 B parameters).
-pub fn preset_policy<'g>(gpu: Option<&'g crate::Gpu>, name: &str) -> Result<Option<Policy<'g>>> {
+pub fn preset_policy(
+    gpu: Option<std::sync::Arc<crate::Gpu>>,
+    name: &str,
+) -> Result<Option<Policy>> {
     let Some(cfg) = preset(name) else {
         return Ok(None);
     };
@@ -233,7 +236,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs `ticks` steady streaming ticks and `reps` isolated decodes on `policy`.
 pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<BenchReport> {
-    let cfg = &policy.config;
+    let cfg = policy.config();
     let images = match &cfg.vision {
         Some(v) => cfg
             .cameras
@@ -328,7 +331,7 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         (median(wgpu_decode), per_dispatch(median(wgpu_enc)))
     };
     Ok(BenchReport {
-        backend: policy.backend().into(),
+        backend: policy.backend().name().into(),
         adapter: adapter.into(),
         prefix_tokens: crate::model::PrefixLayout::new(cfg, obs.images.len(), obs.tokens.len()).len,
         stream_tokens: cfg.stream.num_slots * cfg.stream.chunk_size,
@@ -355,7 +358,7 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
         gpu_weight_mb: policy.gpu_weight_bytes() as f64 / (1 << 20) as f64,
         peak_gpu_mb: policy
             .gpu()
-            .map_or(0.0, |g| g.memory.peak() as f64 / (1 << 20) as f64),
+            .map_or(0.0, |g| g.memory().peak() as f64 / (1 << 20) as f64),
     })
 }
 
@@ -364,6 +367,7 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
 /// prompt). Everything else — msgpack both ways, websocket framing, the hop to the worker thread
 /// and back — is what the server adds.
 #[derive(Clone, Debug, serde::Serialize)]
+#[cfg(feature = "serve")]
 pub struct ServeOverheadReport {
     pub requests: usize,
     pub frame_bytes: usize,
@@ -372,6 +376,7 @@ pub struct ServeOverheadReport {
     pub overhead_ms: crate::control::Percentiles,
 }
 
+#[cfg(feature = "serve")]
 pub fn serve_overhead(
     worker: std::sync::Arc<crate::control::worker::PolicyWorker>,
     requests: usize,

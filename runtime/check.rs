@@ -81,7 +81,7 @@ pub fn linear_case(
     path: LinearPath,
     seed: u64,
 ) -> Result<Case> {
-    linear_case_in(gpu, gpu.weight_storage, m, n, k, dtype, epi, path, seed)
+    linear_case_in(gpu, gpu.weight_storage(), m, n, k, dtype, epi, path, seed)
 }
 
 /// [`linear_case`] with the weights in `storage`.
@@ -892,7 +892,7 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
             11,
         ),
     ];
-    if gpu.caps.f16 {
+    if gpu.caps().f16 {
         v.push(linear_case(
             gpu,
             40,
@@ -977,11 +977,10 @@ pub struct CheckRow {
     pub error: Option<String>,
 }
 
-/// Runs every check case and returns the table rows.
-pub fn run_checks(gpu: &Gpu) -> Vec<CheckRow> {
-    check_cases(gpu)
-        .into_iter()
-        .map(|c| match c.and_then(|c| c.verify(gpu).map(|r| (c, r))) {
+impl CheckRow {
+    /// Verifies one case (or reports why it could not be built).
+    pub fn of(gpu: &Gpu, case: Result<Case>) -> CheckRow {
+        match case.and_then(|c| c.verify(gpu).map(|r| (c, r))) {
             Ok((c, r)) => CheckRow {
                 kernel: c.kernel,
                 shape: c.shape,
@@ -998,6 +997,14 @@ pub fn run_checks(gpu: &Gpu) -> Vec<CheckRow> {
                 pass: false,
                 error: Some(e.to_string()),
             },
-        })
+        }
+    }
+}
+
+/// Runs every check case and returns the table rows.
+pub fn run_checks(gpu: &Gpu) -> Vec<CheckRow> {
+    check_cases(gpu)
+        .into_iter()
+        .map(|c| CheckRow::of(gpu, c))
         .collect()
 }

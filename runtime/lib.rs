@@ -1,57 +1,75 @@
-//! flashvla — flow-matching Vision-Language-Action policies on any GPU wgpu reaches.
+//! flashvla — flow-matching Vision-Language-Action policies (SmolVLA, π0.5 and their FlashVLA
+//! streaming fine-tunes) on any GPU wgpu reaches, with hand-written WGSL kernels.
 //!
-//! The crate is layered bottom-up:
-//! - [`gpu`]: adapter choice, granted features and limits, tensors on the device, one-pass submission.
-//! - [`kernels`]: one module per WGSL kernel family. Each module owns a launcher (validates shapes,
-//!   builds a [`kernels::Dispatch`]) and a CPU twin in plain f32 that the tests, `flashvla check` and
-//!   the benchmarks compare against.
-//! - [`model`]: typed policy config, canonical checkpoints, precomputed time conditioning, and the
-//!   whole policy on the CPU twins (the oracle).
-//! - [`plan`]: the GPU step plan — prefill, expert pass and flow step as prebuilt dispatch lists.
-//! - [`stream`]: the public API — [`stream::Policy`], [`stream::Streamer`] (FlashVLA streaming:
-//!   cold start, steady ticks), the isolated baseline decoder.
-//! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
-//! - [`serve`]: the openpi-protocol websocket policy server and a Rust client for it.
-//! - [`check`] and [`bench`]: the kernel self-test a user runs on a new GPU, and `flashvla bench`.
+//! Load a LeRobot checkpoint, feed a camera frame and a task, pop a chunk:
 //!
 //! ```
+//! use flashvla::prelude::*;
 //! # fn main() -> flashvla::Result<()> {
-//! use flashvla::model::Observation;
-//! use flashvla::stream::{Policy, Step, StreamOptions};
-//!
-//! let gpu = flashvla::Gpu::from_env()?;
-//! let policy = Policy::load_on(&gpu, concat!(env!("CARGO_MANIFEST_DIR"), "/weights/demo"))?;
-//! let mut stream = policy.streamer(StreamOptions { seed: 0 })?;
-//! let n = policy.config.stream.num_slots;
-//! for tick in 0..n + 2 {
-//!     let obs = Observation { images: Vec::new(), tokens: vec![5, 17, 42], state: vec![0.1 * tick as f32; 8] };
-//!     stream.observe(&obs)?;
-//!     match stream.step()? {
-//!         // N − 1 cold ticks return the hold action, then every tick returns a chunk.
-//!         Step::Hold(chunk) => assert!(tick < n - 1 && chunk.len() == 10),
-//!         Step::Chunk(chunk) => assert!(tick >= n - 1 && chunk[0].len() == 7),
-//!     }
-//! }
+//! # let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/lerobot/smolvla_flashvla_tiny");
+//! let policy = Policy::builder(dir).device(Device::CpuTwins).load()?;
+//! let pre = policy.preprocessor(None)?;
+//! let mut stream = policy.streamer(StreamOptions::default())?;
+//! let frame = vec![128u8; 48 * 64 * 3];
+//! let camera = Frame::U8Hwc { height: 48, width: 64, data: &frame };
+//! let state = vec![0.0; policy.config().state_dim];
+//! let obs = pre.observation([("top", camera)], "pick up the cube", &state)?;
+//! stream.observe(&obs)?;
+//! let step = stream.step()?; // the cold start holds N − 1 ticks, then a chunk every tick
+//! # let _ = step;
 //! # Ok(())
 //! # }
 //! ```
 //!
-//! A [`kernels::Dispatch`] is a fully resolved unit of GPU work (pipeline, bind group, grid) that can
-//! be encoded any number of times. That is what makes a replayed per-tick step plan possible: wgpu
-//! has no reusable command buffers, so the plan keeps its dispatches and re-encodes them each tick.
+//! The crate is layered bottom-up, without cycles:
+//! - [`gpu`]: adapter choice and typed options, tensors on the device, the pipeline cache keyed
+//!   by shader family, dispatches, one-pass submission, the native Vulkan replay.
+//! - `kernels`: one module per WGSL kernel family, each a launcher and its CPU twin.
+//! - [`weights`]: checkpoints in every supported layout, the schema, typed per-layer weights.
+//! - [`model`]: the config, and the forward pass written once against an ops interface, run
+//!   eagerly on the CPU twins or recorded into the GPU step plan (`plan`).
+//! - [`preprocess`]: camera frames, a task string and a raw state → an [`Observation`].
+//! - [`Policy`], [`Streamer`], [`IsolatedDecoder`]: the owned public API.
+//! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
+//! - `serve` (feature `serve`): the openpi-protocol websocket policy server and a client.
+//! - [`check`] and [`bench`]: the kernel self-test a user runs on a new GPU, and `flashvla bench`.
+
+#![warn(missing_docs)]
 
 pub mod bench;
 pub mod check;
 pub mod control;
 pub mod error;
 pub mod gpu;
+#[doc(hidden)]
 pub mod kernels;
 pub mod model;
+#[doc(hidden)]
 pub mod plan;
 pub mod predict;
+pub mod preprocess;
+#[cfg(feature = "serve")]
 pub mod serve;
-pub mod stream;
+mod stream;
+#[doc(hidden)]
 pub mod util;
+pub mod weights;
 
 pub use error::{Error, Result};
 pub use gpu::{DType, Gpu, GpuOptions, Tensor, WeightStorage};
+pub use model::{DecodeMode, Observation};
+pub use preprocess::{Frame, Preprocessor};
+pub use stream::{
+    Backend, Chunk, Device, IsolatedDecoder, LoadProgress, PendingStep, Policy, PolicyBuilder,
+    Step, StreamOptions, Streamer,
+};
+
+/// What an application needs to run a policy.
+pub mod prelude {
+    pub use crate::control::worker::{PolicyWorker, WorkerOptions};
+    pub use crate::control::{ControlOptions, Controller};
+    pub use crate::{
+        Backend, DecodeMode, Device, Error, Frame, Gpu, GpuOptions, Observation, Policy,
+        Preprocessor, Result, Step, StreamOptions, Streamer,
+    };
+}

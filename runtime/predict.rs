@@ -9,40 +9,45 @@
 //! OUT: `action` (f32 `[chunk, action_dim]`, un-normalised) and `action.normalized`.
 
 use crate::error::{Error, Result};
-use crate::model::config::Family;
-use crate::model::image::{prepare, Frame, Padding};
-use crate::model::prompt::{find_tokenizer, PromptFormat, PromptTokenizer};
+use crate::gpu::Gpu;
 use crate::model::Observation;
-use crate::stream::{Policy, StreamOptions};
+use crate::preprocess::Frame;
+use crate::{DecodeMode, Device, Policy, StreamOptions};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PredictMode {
-    Isolated,
-    Streaming,
-}
-
+/// What `flashvla predict` reads and writes.
 pub struct PredictArgs {
+    /// The checkpoint directory.
     pub checkpoint: PathBuf,
+    /// The observation safetensors.
     pub inputs: PathBuf,
+    /// Where the chunk goes.
     pub out: PathBuf,
     /// `None`: streaming for FlashVLA checkpoints, isolated otherwise.
-    pub mode: Option<PredictMode>,
+    pub mode: Option<DecodeMode>,
     /// Streaming: ticks to run on the observation (the last one's chunk is written); at least
     /// the cold start plus one.
     pub ticks: Option<usize>,
+    /// A tokenizer.json (or its directory) where the checkpoint has none.
     pub tokenizer: Option<PathBuf>,
+    /// The noise seed.
     pub seed: u64,
 }
 
 /// What `predict` produced.
 pub struct Prediction {
+    /// Rows of the chunk.
     pub rows: usize,
+    /// Action dims.
     pub action_dim: usize,
+    /// `[rows, action_dim]`, un-normalised.
     pub action: Vec<f32>,
+    /// The same, normalised (as the model emits it).
     pub action_normalized: Vec<f32>,
-    pub mode: PredictMode,
+    /// How it was decoded.
+    pub mode: DecodeMode,
 }
 
 fn bad_input(path: &Path, msg: impl std::fmt::Display) -> Error {
@@ -57,7 +62,7 @@ struct InputTensor {
 
 impl InputTensor {
     fn f32s(&self, name: &str, path: &Path) -> Result<Vec<f32>> {
-        crate::model::weights::decode_floats(self.dtype, &self.data).ok_or_else(|| {
+        crate::weights::decode::decode_floats(self.dtype, &self.data).ok_or_else(|| {
             bad_input(
                 path,
                 format!("`{name}` is {:?}; expected floats", self.dtype),
@@ -109,66 +114,59 @@ fn read_inputs(path: &Path) -> Result<(HashMap<String, InputTensor>, HashMap<Str
 }
 
 /// Loads the checkpoint (on `gpu`, or the CPU twins), decodes IN, writes OUT.
-pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> {
+pub fn predict(gpu: Option<&Arc<Gpu>>, a: &PredictArgs) -> Result<Prediction> {
     // One load: the policy carries its config and (LeRobot layouts) its prompt settings.
-    let policy = match gpu {
-        Some(g) => Policy::load_on(g, &a.checkpoint)?,
-        None => Policy::load(&a.checkpoint)?,
-    };
-    let cfg = policy.config.clone();
+    let device = gpu.map_or(Device::CpuTwins, |g| Device::Gpu(Arc::clone(g)));
+    let policy = Policy::builder(&a.checkpoint).device(device).load()?;
+    let cfg = policy.config().clone();
     let (inputs, meta) = read_inputs(&a.inputs)?;
     let p = &a.inputs;
-    // Images, in the policy's camera order; unknown cameras are an error.
-    let mut images = Vec::new();
-    if let Some(v) = &cfg.vision {
-        let padding = match cfg.family {
-            Family::Smolvla => Padding::LeftTop,
-            Family::Pi05 => Padding::Centered,
-        };
-        images = crate::model::select_cameras(&cfg.cameras, cfg.empty_cameras, |cam| {
-            let Some(t) = inputs.get(cam) else {
-                return Ok(None);
-            };
-            let frame_data;
-            let frame = match (t.dtype, &t.shape[..]) {
-                (safetensors::Dtype::U8, &[h, w, 3]) => Frame::U8Hwc {
+    // Cameras as frames, by name; the preprocessor prepares them in the policy's camera order.
+    let mut frames: Vec<(&str, Frame)> = Vec::new();
+    let mut floats: Vec<(&str, Vec<f32>)> = Vec::new();
+    for (name, t) in &inputs {
+        if !name.starts_with("observation.images.") {
+            continue;
+        }
+        match (t.dtype, &t.shape[..]) {
+            (safetensors::Dtype::U8, &[_, _, 3]) => {}
+            (safetensors::Dtype::F32, &[3, _, _]) => floats.push((name, t.f32s(name, p)?)),
+            (d, s) => {
+                return Err(bad_input(
+                    p,
+                    format!(
+                        "camera `{name}` is {d:?} {s:?}; expected f32 [3, H, W] or u8 [H, W, 3]"
+                    ),
+                ))
+            }
+        }
+    }
+    for (name, t) in &inputs {
+        if let (safetensors::Dtype::U8, &[h, w, 3]) = (t.dtype, &t.shape[..]) {
+            frames.push((
+                name,
+                Frame::U8Hwc {
                     height: h,
                     width: w,
                     data: &t.data,
                 },
-                (safetensors::Dtype::F32, &[3, h, w]) => {
-                    frame_data = t.f32s(cam, p)?;
-                    Frame::F32Chw {
-                        height: h,
-                        width: w,
-                        data: &frame_data,
-                    }
-                }
-                (d, s) => {
-                    return Err(bad_input(
-                        p,
-                        format!(
-                            "camera `{cam}` is {d:?} {s:?}; expected f32 [3, H, W] or u8 [H, W, 3]"
-                        ),
-                    ))
-                }
-            };
-            prepare(&frame, v.image_size, padding)
-                .map(Some)
-                .map_err(|e| bad_input(p, format!("camera `{cam}`: {e}")))
-        })?;
-    }
-    for name in inputs.keys() {
-        if name.starts_with("observation.images.") && !cfg.cameras.contains(name) {
-            return Err(bad_input(
-                p,
-                format!(
-                    "camera `{name}` is not one this policy knows ({})",
-                    cfg.cameras.join(", ")
-                ),
             ));
         }
     }
+    for (name, data) in &floats {
+        let t = &inputs[*name];
+        frames.push((
+            name,
+            Frame::F32Chw {
+                height: t.shape[1],
+                width: t.shape[2],
+                data,
+            },
+        ));
+    }
+    let images = crate::preprocess::Preprocessor::new(&cfg, None)
+        .images(frames)
+        .map_err(|e| bad_input(p, e))?;
     let state = inputs
         .get("observation.state")
         .ok_or_else(|| bad_input(p, "missing `observation.state`"))?
@@ -199,19 +197,10 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                     "neither `observation.language.tokens` nor a `task` metadata entry",
                 )
             })?;
-            let prompt = policy
-                .source
-                .as_ref()
-                .and_then(|(_, p)| p.clone())
-                .unwrap_or_default();
-            let path = find_tokenizer(
-                &a.checkpoint,
-                prompt.vlm_dir.as_deref().and_then(|d| d.to_str()),
-                a.tokenizer.as_deref(),
-            )?;
-            let tok = PromptTokenizer::load(&path, prompt.tokenizer_max_length.max(1))?;
-            let text = PromptFormat::of(&cfg).text(task, &state)?;
-            tok.encode(&text)?
+            // The tokenizer is looked for only when the prompt is to be built here.
+            policy
+                .preprocessor(a.tokenizer.as_deref())?
+                .tokens(task, &state)?
         }
     };
     let noise = inputs
@@ -223,14 +212,10 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
         tokens,
         state,
     };
-    let mode = a.mode.unwrap_or(if cfg.streaming {
-        PredictMode::Streaming
-    } else {
-        PredictMode::Isolated
-    });
+    let mode = a.mode.unwrap_or(DecodeMode::of(&cfg));
     let (dim, amax) = (cfg.action_dim, cfg.max_action_dim);
     let (rows, action, normalized) = match mode {
-        PredictMode::Isolated => {
+        DecodeMode::Isolated => {
             let x = policy
                 .isolated_decoder()?
                 .decode_normalized(&obs, noise.as_deref(), a.seed)?;
@@ -241,7 +226,7 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
             let raw = per_feature(&norm, dim, |i, z| cfg.action_norm.unnormalize(i, z));
             (rows, raw, norm)
         }
-        PredictMode::Streaming => {
+        DecodeMode::Streaming => {
             if !cfg.streaming {
                 return Err(Error::Input(
                     "this is a stock checkpoint: it decodes isolated (--mode isolated)".into(),

@@ -55,10 +55,8 @@ struct Params {
 
 const HEAD_DIM: u32 = ${HEAD_DIM}u;
 const D4: u32 = HEAD_DIM / 4u;
-const TAIL_BLOCK1: u32 = 1u;
-const DROP_SUFFIX_KEYS: u32 = 2u;
-const QUERIES_ARE_PREFIX: u32 = 4u;
-const OWN_BLOCK: u32 = 8u;
+// TAIL_BLOCK1, DROP_SUFFIX_KEYS, QUERIES_ARE_PREFIX and OWN_BLOCK (the `flags` bits) are emitted
+// ahead of this source from the Rust launcher's flag enum.
 // Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
 const LOWEST: f32 = -3.4028234663852886e38;
 

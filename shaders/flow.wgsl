@@ -9,8 +9,8 @@
 //   COLD:  x_out[i] = y_i for i < n_valid, x_out[n_valid] = fresh noise (if n_valid < N), 0 after.
 //   (any other value runs as EULER; the host refuses to write such a state.)
 //   st.pop != 0 and POP (a popped tensor is bound): popped = y_0. Otherwise popped is not written.
-// Fresh noise is Philox4x32-10 + Box–Muller (NOISE = 1), copied from `noise` [C, A] (NOISE = 2),
-// or 0 (NOISE = 0, a dispatch built without a noise source).
+// Fresh noise is Philox4x32-10 + Box–Muller (NOISE_PHILOX), copied from `noise` [C, A]
+// (NOISE_BUFFER), or 0 (NOISE_NONE, a dispatch built without a noise source).
 //
 // RNG layout: element e of a noise run uses Philox counter (e / 4, tick, 0, 0) under key
 // (seed_lo, seed_hi); the 4 output words map to elements 4b..4b+3, words (0, 1) and (2, 3) each
@@ -38,9 +38,7 @@ struct State {
     _pad1: u32,
 }
 
-const MODE_EULER: u32 = 0u;
-const MODE_SHIFT: u32 = 1u;
-const MODE_COLD: u32 = 2u;
+// MODE_* (the Rust `StepMode`) and NOISE_* (the noise source) are emitted ahead of this source.
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<uniform> st: State;
@@ -56,7 +54,7 @@ const MODE_COLD: u32 = 2u;
 
 // Build-time: the fresh-noise source (0 none, 1 Philox, 2 `noise` buffer) and whether a popped
 // tensor is bound (otherwise binding 3 aliases x_out and must never be written).
-override NOISE: u32 = 1u;
+override NOISE: u32 = NOISE_PHILOX;
 override POP: bool = false;
 #endif
 
@@ -153,13 +151,13 @@ fn update(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let base = slot * p.slot_len;
     if (slot == fresh_slot()) {
         var z = vec4<f32>(0.0);
-        if (NOISE == 1u) {
+        if (NOISE == NOISE_PHILOX) {
             z = gaussian4(b);
         }
         for (var j = 0u; j < 4u; j++) {
             let e = e0 + j;
             if (e < p.slot_len) {
-                if (NOISE == 2u) {
+                if (NOISE == NOISE_BUFFER) {
                     x_out[base + e] = noise[e];
                 } else {
                     x_out[base + e] = z[j];

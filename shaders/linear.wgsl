@@ -127,9 +127,9 @@ const VW: u32 = 1u;
 @group(0) @binding(5) var<storage, read> levels: array<u32>;
 @group(0) @binding(6) var<storage, read_write> out: array<V>;
 
-// 0 none, 1 GELU-tanh, 2 SiLU, 3 GeGLU, 4 SwiGLU, 5 residual add, 6 gated residual.
+// The EPI_* codes are emitted ahead of this source from the Rust `Epilogue` enum.
 const EPILOGUE: u32 = ${EPI}u;
-const GLU: bool = EPILOGUE == 3u || EPILOGUE == 4u;
+const GLU: bool = EPILOGUE == EPI_GEGLU || EPILOGUE == EPI_SWIGLU;
 
 fn load_x4(row: u32, k4: u32) -> vec4<f32> {
 #if X_TEX
@@ -252,12 +252,12 @@ fn store(row: u32, col: u32, acc: V, acc_up: V) {
     }
     let o = (row * p.n + col) / VW;
     switch EPILOGUE {
-        case 1u: { out[o] = gelu_tanh(y); }
-        case 2u: { out[o] = silu(y); }
-        case 3u: { out[o] = gelu_tanh(y) * up; }
-        case 4u: { out[o] = silu(y) * up; }
-        case 5u: { out[o] = out[o] + y; }
-        case 6u: {
+        case EPI_GELU_TANH: { out[o] = gelu_tanh(y); }
+        case EPI_SILU: { out[o] = silu(y); }
+        case EPI_GEGLU: { out[o] = gelu_tanh(y) * up; }
+        case EPI_SWIGLU: { out[o] = silu(y) * up; }
+        case EPI_RESIDUAL: { out[o] = out[o] + y; }
+        case EPI_GATED_RESIDUAL: {
             let lvl = min(levels[row], p.n_levels - 1u);
             out[o] = out[o] + gate_table[(lvl * p.gate_stride + p.gate_offset + col) / VW] * y;
         }

@@ -6,7 +6,7 @@
 //   modulated: y ← y · (1 + scale[level(m)]) + shift[level(m)]
 //
 // One workgroup per row; the row is read twice (statistics, then output) and the statistics are
-// reduced in workgroup memory. Variants: LAYER (LayerNorm), WEIGHT (0 none, 1 plain, 2 one-plus),
+// reduced in workgroup memory. Variants: LAYER (LayerNorm), WEIGHT (a WEIGHT_* mode, emitted from Rust),
 // BIAS, MODULATE.
 
 struct Params {
@@ -82,9 +82,9 @@ fn norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 #endif
     for (var c = lid; c < p.d; c += WG) {
         var y = (x[base + c] - mean) * inv;
-        if (WEIGHT == 1u) {
+        if (WEIGHT == WEIGHT_PLAIN) {
             y *= weight[c];
-        } else if (WEIGHT == 2u) {
+        } else if (WEIGHT == WEIGHT_ONE_PLUS) {
             y *= 1.0 + weight[c];
         }
 #if BIAS

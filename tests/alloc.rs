@@ -11,8 +11,8 @@
 mod common;
 use flashvla::model::demo::{smolvla_flashvla_tiny, write_random};
 use flashvla::model::Observation;
-use flashvla::stream::{Policy, StreamOptions};
 use flashvla::DType;
+use flashvla::{Policy, StreamOptions};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -92,7 +92,7 @@ fn configs() -> [flashvla::model::config::PolicyConfig; 2] {
 fn a_replayed_steady_tick_allocates_nothing() {
     // CI runs on lavapipe, a Vulkan device: the native replay must be what runs there.
     assert_eq!(
-        common::gpu().info.backend,
+        common::gpu().info().backend,
         wgpu::Backend::Vulkan,
         "this test needs a Vulkan adapter (set FLASHVLA_BACKEND=vulkan)"
     );

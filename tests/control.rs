@@ -8,8 +8,8 @@ use flashvla::control::worker::{
 };
 use flashvla::control::{ActionSource, ControlOptions, Controller, HoldAction};
 use flashvla::model::Observation;
-use flashvla::stream::{Policy, StreamOptions};
 use flashvla::{Error, Result};
+use flashvla::{Policy, StreamOptions};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -390,7 +390,7 @@ fn demo_policy_through_the_controller_matches_a_direct_streamer() {
     }
     assert_eq!(c.metrics().deadline_misses, 0);
 
-    let gpu = flashvla::Gpu::from_env().unwrap();
+    let gpu = std::sync::Arc::new(flashvla::Gpu::from_env().unwrap());
     let policy = Policy::load_on(&gpu, dir).unwrap();
     let mut st = policy.streamer(StreamOptions { seed: 11 }).unwrap();
     for (k, chunk_start) in (0..steps).step_by(e).enumerate() {
@@ -422,7 +422,7 @@ fn isolated_sessions_and_the_session_limit() {
     o.max_sessions = 1;
     let worker = PolicyWorker::spawn(o).unwrap();
     assert_eq!(worker.info().cold_inferences, 0);
-    let policy = Policy::load(dir).unwrap();
+    let policy = Policy::load_cpu(dir).unwrap();
     let s = worker.session(5);
     let ob = Observation {
         images: Vec::new(),
@@ -438,7 +438,7 @@ fn isolated_sessions_and_the_session_limit() {
             .wait()
             .unwrap();
         assert!(!r.hold);
-        assert_eq!(r.rows, policy.config.isolated.chunk_size);
+        assert_eq!(r.rows, policy.config().isolated.chunk_size);
         let want = policy.decode_isolated(&ob, None, 5 + k).unwrap().concat();
         assert_eq!(r.actions, want, "inference {k}");
     }

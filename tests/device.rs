@@ -25,28 +25,24 @@ fn unknown_adapter_name_is_a_clear_error() {
 
 #[test]
 fn unknown_backend_is_a_clear_error() {
-    let e = Gpu::new(&GpuOptions {
-        backend: Some("glide".into()),
-        ..Default::default()
-    })
-    .err()
-    .expect("bad backend");
+    let e = GpuOptions::from_vars(|k| (k == "FLASHVLA_BACKEND").then(|| "glide".into()))
+        .and_then(|o| Gpu::new(&o))
+        .err()
+        .expect("bad backend");
     assert!(e.to_string().contains("vulkan, metal, dx12, gl"), "{e}");
 }
 
 #[test]
 fn weight_storage_is_chosen_and_checked() {
-    let e = Gpu::new(&GpuOptions {
-        weights: Some("tapes".into()),
-        ..Default::default()
-    })
-    .err()
-    .expect("bad storage");
+    let e = GpuOptions::from_vars(|k| (k == "FLASHVLA_WEIGHTS").then(|| "tapes".into()))
+        .and_then(|o| Gpu::new(&o))
+        .err()
+        .expect("bad storage");
     assert!(e.to_string().contains("FLASHVLA_WEIGHTS=tapes"), "{e}");
     // CPU adapters keep weight matrices in textures unless told otherwise.
     let g = gpu();
-    if g.caps.is_cpu && std::env::var("FLASHVLA_WEIGHTS").is_err() {
-        assert_eq!(g.weight_storage, flashvla::WeightStorage::Texture);
+    if g.caps().is_cpu && std::env::var("FLASHVLA_WEIGHTS").is_err() {
+        assert_eq!(g.weight_storage(), flashvla::WeightStorage::Texture);
     }
     // A texture-backed weight is refused, by name, where a kernel reads buffers, and by read().
     let w = g
@@ -78,19 +74,20 @@ fn weight_storage_is_chosen_and_checked() {
 #[test]
 fn caps_reflect_the_adapter() {
     let g = gpu();
-    assert!(g.caps.max_storage_binding >= 128 << 20, "{:?}", g.caps);
-    assert!(g.caps.max_workgroups_per_dim >= 65535);
-    if g.caps.subgroup {
+    assert!(g.caps().max_storage_binding >= 128 << 20, "{:?}", g.caps());
+    assert!(g.caps().max_workgroups_per_dim >= 65535);
+    if g.caps().subgroup {
         assert!(
-            g.caps.subgroup_min_size >= 1 && g.caps.subgroup_min_size <= g.caps.subgroup_max_size
+            g.caps().subgroup_min_size >= 1
+                && g.caps().subgroup_min_size <= g.caps().subgroup_max_size
         );
     }
     // lavapipe in CI: a CPU device with every optional feature flashvla uses.
-    if g.info.name.contains("llvmpipe") {
+    if g.info().name.contains("llvmpipe") {
         assert!(
-            g.caps.is_cpu && g.caps.f16 && g.caps.subgroup && g.caps.timestamp,
+            g.caps().is_cpu && g.caps().f16 && g.caps().subgroup && g.caps().timestamp,
             "{:?}",
-            g.caps
+            g.caps()
         );
     }
 }

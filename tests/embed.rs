@@ -64,7 +64,7 @@ fn time_embedding_reference_has_the_known_values() {
 
 fn dtypes() -> Vec<DType> {
     let mut v = vec![DType::F32, DType::Bf16];
-    if gpu().caps.f16 {
+    if gpu().caps().f16 {
         v.push(DType::F16);
     }
     v

@@ -1,7 +1,7 @@
 //! Image preparation against LeRobot's own functions (SmolVLA's `resize_with_pad`, π0.5's
 //! `resize_with_pad_torch`): fixtures from `tools/make_vision_fixtures.py preprocessing`.
 
-use flashvla::model::image::{empty, prepare, Frame, Padding};
+use flashvla::preprocess::image::{empty, prepare, Frame, Padding};
 use flashvla::Error;
 
 fn fixture() -> Vec<u8> {

@@ -6,10 +6,11 @@
 mod common;
 use common::parity::{check_gpu_actions, check_streaming, load, max_err, observation};
 use flashvla::model::config::Family;
-use flashvla::model::reference;
-use flashvla::model::weights::Checkpoint;
-use flashvla::model::{prepare_state, HostWeights, SuffixSpec, TimeTables};
-use flashvla::stream::Policy;
+use flashvla::model::prepare_state;
+use flashvla::model::reference::{Oracle, SuffixSpec};
+use flashvla::weights::Checkpoint;
+use flashvla::weights::HostWeights;
+use flashvla::Policy;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -32,9 +33,9 @@ fn check_intermediates_and_actions(dir: &Path) {
     let ck = Checkpoint::open(dir).unwrap();
     let cfg = ck.config.clone();
     let (obs, noise) = observation(&cfg, &inp);
-    let w = HostWeights::load(&ck).unwrap();
+    let oracle = Oracle::new(&cfg, &ck).unwrap();
     let state = prepare_state(&cfg, &obs).unwrap();
-    let prefix = reference::prefill(&cfg, &w, &obs.images, &obs.tokens, &state);
+    let prefix = oracle.prefill(&obs.images, &obs.tokens, &state).unwrap();
     let (kv, d) = (cfg.vlm.num_kv_heads, cfg.vlm.head_dim);
     let valid: Vec<usize> = (out.get("prefix.valid").1.iter().enumerate())
         .filter(|(_, &m)| m != 0.0)
@@ -42,7 +43,7 @@ fn check_intermediates_and_actions(dir: &Path) {
         .collect();
     assert_eq!(valid.len(), prefix.len, "valid prefix tokens");
     for i in 0..cfg.vlm.depth {
-        for (what, ours) in [("k", &prefix.vlm_k[i]), ("v", &prefix.vlm_v[i])] {
+        for (what, ours) in [("k", prefix.vlm_k(i)), ("v", prefix.vlm_v(i))] {
             let (shape, theirs) = out.get(&format!("prefix.{i}.{what}"));
             let p_theirs = shape[1];
             assert_eq!((shape[0], shape[2]), (kv, d), "layer {i} {what}");
@@ -60,18 +61,18 @@ fn check_intermediates_and_actions(dir: &Path) {
     let t: Vec<f32> = (0..steps)
         .map(|s| (steps - s) as f32 / steps as f32)
         .collect();
-    let tables = TimeTables::new(&cfg, &w, &t);
+    let tables = oracle.time_tables(&t);
     // The family's own isolated mask: SmolVLA token-causal, π0.5 bidirectional.
     let spec = SuffixSpec {
         levels: vec![0; h],
         block_len: if cfg.family == Family::Pi05 { h } else { 1 },
         suffix_keys: flashvla::kernels::attention::SuffixKeys::UpToOwnBlock,
     };
-    let v0 = reference::expert(&cfg, &w, &tables, &prefix, &noise, &spec);
+    let v0 = oracle.expert(&tables, &prefix, &noise, &spec).unwrap();
     let e = max_err(&v0, &out.get("v0").1);
     assert!(e <= 1e-4, "first velocity: max abs err {e}");
 
-    let policy = Policy::load(dir).unwrap();
+    let policy = Policy::load_cpu(dir).unwrap();
     let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
     let e = max_err(&chunk.concat(), &out.get("action").1);
     assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
@@ -422,7 +423,7 @@ fn flashvla_json_architecture_completes_a_checkpoint() {
 #[test]
 fn pi05_flashvla_streams_as_the_reference_tick_on_the_cpu_twins() {
     let d = fixture("pi05_flashvla_tiny");
-    check_streaming(&Policy::load(&d).unwrap(), &d, 1e-4);
+    check_streaming(&Policy::load_cpu(&d).unwrap(), &d, 1e-4);
 }
 
 #[test]
@@ -434,7 +435,7 @@ fn pi05_flashvla_streams_as_the_reference_tick_on_the_gpu() {
 #[test]
 fn smolvla_flashvla_streams_as_the_reference_tick_on_the_cpu_twins() {
     let d = fixture("smolvla_flashvla_tiny");
-    check_streaming(&Policy::load(&d).unwrap(), &d, 1e-4);
+    check_streaming(&Policy::load_cpu(&d).unwrap(), &d, 1e-4);
 }
 
 #[test]
@@ -619,7 +620,11 @@ fn pi05_flashvla_key_generations_load_as_one_policy() {
             assert_eq!(got.get(&name), want.get(&name), "{what}: {name} {shape:?}");
         }
     }
-    check_streaming(&Policy::load(&layouts[0].1).unwrap(), &layouts[0].1, 1e-4);
+    check_streaming(
+        &Policy::load_cpu(&layouts[0].1).unwrap(),
+        &layouts[0].1,
+        1e-4,
+    );
     // Two copies of one tensor that differ.
     let lang = "model.prefix_embedder.lang_embedder.weight";
     let bad = relayout(
@@ -771,7 +776,7 @@ fn predict_streams_the_reference_with_its_noise() {
     a.checkpoint = d.clone();
     a.ticks = Some(ticks);
     let r = flashvla::predict::predict(Some(common::gpu()), &a).unwrap();
-    assert_eq!(r.mode, flashvla::predict::PredictMode::Streaming);
+    assert_eq!(r.mode, flashvla::DecodeMode::Streaming);
     let e = max_err(&r.action, &out.get(&format!("tick.{}.action", ticks - 1)).1);
     assert!(
         e <= 1e-4,

@@ -137,7 +137,7 @@ fn plain<'a>(x: &'a Tensor, w: &'a Tensor, out: &'a Tensor, epilogue: Epilogue) 
 
 fn dtypes() -> Vec<DType> {
     let mut v = vec![DType::F32, DType::Bf16];
-    if gpu().caps.f16 {
+    if gpu().caps().f16 {
         v.push(DType::F16);
     }
     v
@@ -237,7 +237,7 @@ fn every_block_height_and_glu_alignment() {
             .and_then(|s| s.rsplit(' ').next());
         heights.insert(rows.unwrap_or("?").to_string());
     }
-    let c = &g.caps;
+    let c = g.caps();
     let want: &[&str] = if c.is_cpu && c.subgroup && c.subgroup_min_size == c.subgroup_max_size {
         &["10", "4", "8", "9"]
     } else {
@@ -252,7 +252,7 @@ fn rows_too_long_for_a_texture_line_go_to_a_buffer() {
     // limit cannot, so upload_weight keeps that matrix in a buffer (upload_weight_as(Texture)
     // refuses it) and the GEMM reads it from there.
     let g = gpu();
-    let max = g.device.limits().max_texture_dimension_2d as usize;
+    let max = g.device().limits().max_texture_dimension_2d as usize;
     // f32: 4 values per texel and 8 rows per line, so K = max / 2 + 8 needs max + 16 texels.
     let k = max / 2 + 8;
     let (m, n) = (3, 5);
@@ -315,7 +315,7 @@ fn rows_past_the_staging_texture_read_x_from_the_buffer() {
     // The tiled GEMM with texture weights stages x in a texture of M rows (pack_x); more rows
     // than a texture holds fall back to reading x from its buffer. Narrow K and N keep it small.
     let g = gpu();
-    let m = g.device.limits().max_texture_dimension_2d as usize + 3;
+    let m = g.device().limits().max_texture_dimension_2d as usize + 3;
     let (n, k) = (9, 12);
     let mut rng = SplitMix::new(8);
     let x = rng.vec(m * k, 1.0);

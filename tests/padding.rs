@@ -4,18 +4,21 @@
 mod common;
 use flashvla::kernels::flow::FlowState;
 use flashvla::model::demo::{pi05_flashvla_tiny, random_tensors, smolvla_flashvla_tiny};
-use flashvla::model::reference;
-use flashvla::model::{prepare_state, HostWeights, Observation, SuffixSpec, TimeTables};
-use flashvla::plan::{DecodeKind, GpuDecoder, GpuWeights};
+use flashvla::model::reference::{Oracle, SuffixSpec};
+use flashvla::model::{prepare_state, DecodeMode, Observation};
+use flashvla::plan::{GpuDecoder, GpuModel};
 use flashvla::util::SplitMix;
+use flashvla::weights::HostWeights;
 use flashvla::DType;
+use std::sync::Arc;
 
 #[test]
 fn padded_slots_never_matter() {
     let g = common::gpu();
     for cfg in [smolvla_flashvla_tiny(), pi05_flashvla_tiny()] {
         let host = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
-        let gw = GpuWeights::upload(g, &cfg, &host).unwrap();
+        let model = Arc::new(GpuModel::upload(g, &cfg, &host).unwrap());
+        let oracle = Oracle::new(&cfg, &host).unwrap();
         let (n, c, a) = (
             cfg.stream.num_slots,
             cfg.stream.chunk_size,
@@ -29,8 +32,8 @@ fn padded_slots_never_matter() {
         };
         let state = prepare_state(&cfg, &obs).unwrap();
         let t: Vec<f32> = (0..n).map(|l| (l + 1) as f32 / n as f32).collect();
-        let tables = TimeTables::new(&cfg, &host, &t);
-        let prefix = reference::prefill(&cfg, &host, &obs.images, &obs.tokens, &state);
+        let tables = oracle.time_tables(&t);
+        let prefix = oracle.prefill(&obs.images, &obs.tokens, &state).unwrap();
         let mut rng = SplitMix::new(8);
         for real in 1..n {
             let levels: Vec<u32> = (0..n * c)
@@ -54,8 +57,8 @@ fn padded_slots_never_matter() {
                 block_len: c,
                 suffix_keys: cfg.stream.suffix_keys(),
             };
-            let v0 = reference::expert(&cfg, &host, &tables, &prefix, &clean, &spec);
-            let v1 = reference::expert(&cfg, &host, &tables, &prefix, &dirty, &spec);
+            let v0 = oracle.expert(&tables, &prefix, &clean, &spec).unwrap();
+            let v1 = oracle.expert(&tables, &prefix, &dirty, &spec).unwrap();
             assert_eq!(
                 v0[..real * sl],
                 v1[..real * sl],
@@ -64,13 +67,12 @@ fn padded_slots_never_matter() {
             );
             // GPU plan: a cold tick leaves the same real slots (and zeroes the padding either way).
             let run = |buf: &[f32]| {
-                let mut dec = GpuDecoder::new(g, &cfg, &host, DecodeKind::Streaming).unwrap();
-                dec.observe(g, &cfg, &gw, &host, &obs.images, &obs.tokens, &state)
+                let mut dec = GpuDecoder::new(g, &model, DecodeMode::Streaming).unwrap();
+                dec.observe(&obs.images, &obs.tokens, &state).unwrap();
+                dec.set_buffer(buf).unwrap();
+                dec.tick(&levels, &FlowState::cold(1, 5, real as u32), None, None)
                     .unwrap();
-                dec.set_buffer(g, buf).unwrap();
-                dec.tick(g, &levels, &FlowState::cold(1, 5, real as u32), None, None)
-                    .unwrap();
-                dec.read_buffer(g).unwrap()
+                dec.read_buffer().unwrap()
             };
             let (b0, b1) = (run(&clean), run(&dirty));
             assert_eq!(b0, b1, "{:?} gpu, {real} real slots", cfg.family);

@@ -3,7 +3,7 @@
 //! openpi's `norm_stats.json`.
 
 use flashvla::model::config::{NormMode, NormStats};
-use flashvla::model::processor::{load_lerobot, load_openpi};
+use flashvla::weights::processor::{load_lerobot, load_openpi};
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {

@@ -3,7 +3,7 @@
 //! `tools/make_lerobot_fixtures.py prompts` with a tiny local tokenizer.json.
 
 use flashvla::model::config::{NormMode, NormStats};
-use flashvla::model::prompt::{
+use flashvla::preprocess::prompt::{
     find_tokenizer, pi05_prompt, smolvla_prompt, state_bin, PromptTokenizer,
 };
 use std::path::PathBuf;

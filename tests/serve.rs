@@ -12,8 +12,8 @@ use flashvla::serve::client::{example_observation, PolicyClient};
 use flashvla::serve::keys::{encode_prompt, KeyChoice, KeyMap};
 use flashvla::serve::msgpack::{self, get, NdArray};
 use flashvla::serve::{ServeOptions, Server, ServerStats};
-use flashvla::stream::{Policy, StreamOptions};
 use flashvla::Result;
+use flashvla::{Policy, StreamOptions};
 use futures_util::{SinkExt, StreamExt};
 use rmpv::Value;
 use std::sync::{Arc, Mutex};
@@ -115,7 +115,7 @@ async fn results_match_a_direct_streamer_and_carry_openpi_fields() {
     c.close().await;
 
     // The same observations through the library directly, same seed (0, the server default).
-    let gpu = flashvla::Gpu::from_env().unwrap();
+    let gpu = std::sync::Arc::new(flashvla::Gpu::from_env().unwrap());
     let policy = Policy::load_on(&gpu, DEMO).unwrap();
     let mut s = policy.streamer(StreamOptions { seed: 0 }).unwrap();
     for (k, r) in results.iter().enumerate() {
@@ -565,7 +565,7 @@ async fn serves_a_lerobot_fixture(name: &str, cameras: &[&str]) {
         Backend::Gpu,
     ))
     .unwrap();
-    assert!(worker.info().tokenizer.is_some());
+    assert!(worker.info().preprocessor.has_tokenizer());
     let keys = KeyMap {
         name: "tiny".into(),
         state: vec!["state".into()],

@@ -5,12 +5,12 @@ mod common;
 use flashvla::model::config::PolicyConfig;
 use flashvla::model::demo::{pi05_flashvla_tiny, smolvla_flashvla_tiny, write_random};
 use flashvla::model::Observation;
-use flashvla::stream::{Policy, Step, StreamOptions};
 use flashvla::DType;
+use flashvla::{Policy, Step, StreamOptions};
 use std::path::PathBuf;
 
 /// Every test runs on both backends: the CPU twins and the GPU step plan (lavapipe in CI).
-fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType, on_gpu: bool) -> Policy<'static> {
+fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType, on_gpu: bool) -> Policy {
     // A directory per call: tests run in parallel, and rewriting a file another test has mapped
     // would pull the pages from under it.
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
@@ -20,11 +20,11 @@ fn tiny(name: &str, cfg: &PolicyConfig, dtype: DType, on_gpu: bool) -> Policy<'s
     if on_gpu {
         Policy::load_on(common::gpu(), &dir).unwrap()
     } else {
-        Policy::load(&dir).unwrap()
+        Policy::load_cpu(&dir).unwrap()
     }
 }
 
-fn families() -> Vec<(String, Policy<'static>)> {
+fn families() -> Vec<(String, Policy)> {
     let mut v = Vec::new();
     for on_gpu in [false, true] {
         let b = if on_gpu { "gpu" } else { "cpu" };
@@ -41,7 +41,7 @@ fn families() -> Vec<(String, Policy<'static>)> {
 }
 
 fn obs(p: &Policy, k: usize) -> Observation {
-    let c = &p.config;
+    let c = &p.config();
     Observation {
         images: Vec::new(),
         tokens: (0..9u32)
@@ -56,7 +56,7 @@ fn obs(p: &Policy, k: usize) -> Observation {
 #[test]
 fn cold_start_is_exactly_n_minus_1_holds_then_a_chunk_every_tick() {
     for (name, p) in families() {
-        let n = p.config.stream.num_slots;
+        let n = p.config().stream.num_slots;
         let mut s = p.streamer(StreamOptions { seed: 1 }).unwrap();
         for episode in 0..2 {
             for k in 0..3 * n {
@@ -67,11 +67,11 @@ fn cold_start_is_exactly_n_minus_1_holds_then_a_chunk_every_tick() {
                     k < n - 1,
                     "{name} episode {episode} tick {k}"
                 );
-                assert_eq!(step.actions().len(), p.config.stream.chunk_size);
+                assert_eq!(step.actions().len(), p.config().stream.chunk_size);
                 assert!(step
                     .actions()
                     .iter()
-                    .all(|a| a.len() == p.config.action_dim && a.iter().all(|v| v.is_finite())));
+                    .all(|a| a.len() == p.config().action_dim && a.iter().all(|v| v.is_finite())));
             }
             s.reset().unwrap();
         }
@@ -87,10 +87,10 @@ fn hold_action_follows_the_cold_start_mode() {
         let Step::Hold(h) = s.step().unwrap() else {
             panic!("{name}: first tick must hold")
         };
-        let want: Vec<f32> = match p.config.cold_start {
-            flashvla::model::config::ColdStartHold::ZeroDelta => vec![0.0; p.config.action_dim],
+        let want: Vec<f32> = match p.config().cold_start {
+            flashvla::model::config::ColdStartHold::ZeroDelta => vec![0.0; p.config().action_dim],
             flashvla::model::config::ColdStartHold::CurrentState => {
-                o.state[..p.config.action_dim].to_vec()
+                o.state[..p.config().action_dim].to_vec()
             }
         };
         assert!(h.iter().all(|a| *a == want), "{name}: {h:?}");
@@ -101,9 +101,9 @@ fn hold_action_follows_the_cold_start_mode() {
 fn the_shift_moves_slot_i_plus_1_to_slot_i() {
     for (name, p) in families() {
         let (n, c, a) = (
-            p.config.stream.num_slots,
-            p.config.stream.chunk_size,
-            p.config.max_action_dim,
+            p.config().stream.num_slots,
+            p.config().stream.chunk_size,
+            p.config().max_action_dim,
         );
         let sl = c * a;
         let mut s = p.streamer(StreamOptions { seed: 3 }).unwrap();
@@ -140,9 +140,9 @@ fn the_shift_moves_slot_i_plus_1_to_slot_i() {
 fn noise_of_a_later_slot_never_changes_an_earlier_popped_chunk() {
     for (name, p) in families() {
         let (n, c, a) = (
-            p.config.stream.num_slots,
-            p.config.stream.chunk_size,
-            p.config.max_action_dim,
+            p.config().stream.num_slots,
+            p.config().stream.chunk_size,
+            p.config().max_action_dim,
         );
         let run = |perturb: bool| -> Vec<Step> {
             let mut s = p.streamer(StreamOptions { seed: 5 }).unwrap();
@@ -196,10 +196,10 @@ fn isolated_decoder_is_deterministic_and_depends_on_the_noise() {
     for (name, p) in families() {
         let o = obs(&p, 1);
         let a = p.decode_isolated(&o, None, 11).unwrap();
-        assert_eq!(a.len(), p.config.isolated.chunk_size);
+        assert_eq!(a.len(), p.config().isolated.chunk_size);
         assert_eq!(a, p.decode_isolated(&o, None, 11).unwrap(), "{name}");
         assert_ne!(a, p.decode_isolated(&o, None, 12).unwrap(), "{name}");
-        let noise = vec![0.5; p.config.isolated.chunk_size * p.config.max_action_dim];
+        let noise = vec![0.5; p.config().isolated.chunk_size * p.config().max_action_dim];
         let b = p.decode_isolated(&o, Some(&noise), 0).unwrap();
         assert!(b.iter().flatten().all(|v| v.is_finite()));
         assert!(
@@ -235,7 +235,7 @@ fn bad_input_is_an_error_and_the_streamer_keeps_working() {
         inf.state[0] = f32::INFINITY;
         assert!(s.observe(&inf).is_err(), "{name}");
         let mut ids = good.clone();
-        ids.tokens[2] = p.config.vocab_size as u32;
+        ids.tokens[2] = p.config().vocab_size as u32;
         assert!(
             s.observe(&ids)
                 .unwrap_err()
@@ -265,10 +265,10 @@ fn checkpoint_errors_name_the_key() {
         let dir = base.join(name);
         let mut t = flashvla::model::demo::random_tensors(&cfg, 1);
         edit(&mut t);
-        flashvla::model::weights::write_checkpoint(&dir, &cfg, &t, DType::F32).unwrap();
+        flashvla::weights::write_checkpoint(&dir, &cfg, &t, DType::F32).unwrap();
         dir
     };
-    let err = |dir: &PathBuf| Policy::load(dir).err().expect("must fail").to_string();
+    let err = |dir: &PathBuf| Policy::load_cpu(dir).err().expect("must fail").to_string();
     let d = write("missing", &|t| {
         t.remove("expert.layers.1.self_attn.k_proj.weight");
     });
@@ -305,7 +305,7 @@ fn checkpoint_errors_name_the_key() {
     let d = write("lm_head", &|t| {
         t.insert("vlm.lm_head.weight".into(), (vec![2, 2], vec![0.0; 4]));
     });
-    Policy::load(&d).unwrap();
+    Policy::load_cpu(&d).unwrap();
     // a truncated file
     let d = write("truncated", &|_| {});
     let st = d.join("model.safetensors");
@@ -327,9 +327,9 @@ fn checkpoint_errors_name_the_key() {
 
 #[test]
 fn shipped_demo_policy_loads_and_streams() {
-    let p = Policy::load(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/demo")).unwrap();
+    let p = Policy::load_cpu(concat!(env!("CARGO_MANIFEST_DIR"), "/weights/demo")).unwrap();
     assert_eq!(
-        p.config,
+        *p.config(),
         smolvla_flashvla_tiny(),
         "weights/demo was generated from another config: rerun `flashvla make-demo`"
     );
@@ -348,7 +348,7 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
         let dir =
             std::env::temp_dir().join(format!("flashvla-parity-{name}-{}", std::process::id()));
         write_random(&dir, &cfg, 9, dtype).unwrap();
-        let cpu = Policy::load(&dir).unwrap();
+        let cpu = Policy::load_cpu(&dir).unwrap();
         let gpu = Policy::load_on(g, &dir).unwrap();
         let n = cfg.stream.num_slots;
         let mut sc = cpu.streamer(StreamOptions { seed: 21 }).unwrap();
@@ -403,7 +403,7 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
 /// replay wherever the device is on Vulkan (lavapipe in CI), unless turned off.
 fn expected_replay() -> &'static str {
     let off = std::env::var("FLASHVLA_REPLAY").is_ok_and(|v| v == "wgpu");
-    if common::gpu().info.backend == wgpu::Backend::Vulkan && !off {
+    if common::gpu().info().backend == wgpu::Backend::Vulkan && !off {
         "vulkan-native"
     } else {
         "wgpu"
@@ -468,8 +468,8 @@ fn native_replay_equals_the_wgpu_path_and_is_used() {
 #[test]
 fn pipelined_ticks_equal_synchronous_ticks() {
     for (name, p) in families() {
-        let (c, dim) = (p.config.stream.chunk_size, p.config.action_dim);
-        let n = p.config.stream.num_slots;
+        let (c, dim) = (p.config().stream.chunk_size, p.config().action_dim);
+        let n = p.config().stream.num_slots;
         let mut sync = p.streamer(StreamOptions { seed: 4 }).unwrap();
         let mut piped = p.streamer(StreamOptions { seed: 4 }).unwrap();
         let o = obs(&p, 2);
@@ -497,9 +497,9 @@ fn caller_noise_at_reset_and_per_tick_reproduces_the_philox_stream() {
     // Feeding the Philox values themselves as caller noise must give the very same stream.
     for (name, p) in families() {
         let (n, c, a) = (
-            p.config.stream.num_slots,
-            p.config.stream.chunk_size,
-            p.config.max_action_dim,
+            p.config().stream.num_slots,
+            p.config().stream.chunk_size,
+            p.config().max_action_dim,
         );
         let seed = 6;
         let mut philox = p.streamer(StreamOptions { seed }).unwrap();

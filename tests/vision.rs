@@ -4,10 +4,11 @@
 mod common;
 use flashvla::model::config::PolicyConfig;
 use flashvla::model::demo::{random_tensors, smolvla_flashvla_tiny};
-use flashvla::model::vision::{encode_ref, Connector, VisionConfig};
-use flashvla::model::HostWeights;
+use flashvla::model::reference::Oracle;
+use flashvla::model::vision::{Connector, VisionConfig};
 use flashvla::plan::vision::VisionEncoder;
-use flashvla::plan::GpuWeights;
+use flashvla::plan::GpuModel;
+use flashvla::weights::HostWeights;
 use flashvla::{DType, Error};
 
 fn with_vision(v: VisionConfig) -> PolicyConfig {
@@ -61,11 +62,12 @@ fn gpu_tower_matches_its_cpu_twin() {
         for dtype in [DType::F32, DType::Bf16] {
             let cfg = with_vision(v.clone());
             let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), dtype).unwrap();
-            let gw = GpuWeights::upload(gpu, &cfg, &hw).unwrap();
-            let enc = VisionEncoder::new(gpu, &v, &gw).unwrap();
+            let gw = GpuModel::upload(gpu, &cfg, &hw).unwrap();
+            let enc = VisionEncoder::new(gpu, &v, gw.weights.vision.as_ref().unwrap()).unwrap();
+            let oracle = Oracle::new(&cfg, &hw).unwrap();
             for seed in [1, 2] {
                 let img = image(&v, seed);
-                let want = encode_ref(&v, &hw, &img).unwrap();
+                let want = oracle.encode_image(&img).unwrap();
                 let got = enc.encode(gpu, &img).unwrap();
                 assert_eq!(got.len(), v.tokens() * 64, "{name}");
                 assert_eq!(want.len(), got.len());
@@ -116,13 +118,14 @@ fn bad_configs_and_images_are_errors() {
     let v = smol_tiny();
     let cfg = with_vision(v.clone());
     let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
-    let gw = GpuWeights::upload(gpu, &cfg, &hw).unwrap();
-    let enc = VisionEncoder::new(gpu, &v, &gw).unwrap();
+    let gw = GpuModel::upload(gpu, &cfg, &hw).unwrap();
+    let enc = VisionEncoder::new(gpu, &v, gw.weights.vision.as_ref().unwrap()).unwrap();
+    let oracle = Oracle::new(&cfg, &hw).unwrap();
     let short = vec![0.0; 10];
     assert!(matches!(enc.encode(gpu, &short), Err(Error::Input(_))));
     let mut nan = image(&v, 1);
     nan[7] = f32::NAN;
-    assert!(matches!(encode_ref(&v, &hw, &nan), Err(Error::Input(_))));
+    assert!(matches!(oracle.encode_image(&nan), Err(Error::Input(_))));
     assert!(matches!(enc.encode(gpu, &nan), Err(Error::Input(_))));
     // Still usable afterwards.
     assert!(enc.encode(gpu, &image(&v, 1)).is_ok());
@@ -160,12 +163,12 @@ fn tower_matches_hugging_face_transformers() {
             tensors.insert(name, (shape, data));
         }
         let hw = HostWeights::from_tensors(&cfg, tensors, DType::F32).unwrap();
-        let gw = GpuWeights::upload(gpu, &cfg, &hw).unwrap();
+        let gw = GpuModel::upload(gpu, &cfg, &hw).unwrap();
         let (_, img) = f32s("input.image");
         let (shape, want) = f32s("expected.tokens");
         assert_eq!(shape, vec![v.tokens(), 64]);
-        let cpu = encode_ref(&v, &hw, &img).unwrap();
-        let got = VisionEncoder::new(gpu, &v, &gw)
+        let cpu = Oracle::new(&cfg, &hw).unwrap().encode_image(&img).unwrap();
+        let got = VisionEncoder::new(gpu, &v, gw.weights.vision.as_ref().unwrap())
             .unwrap()
             .encode(gpu, &img)
             .unwrap();

@@ -2,9 +2,8 @@
 //! session's decoder state, fed through a job queue.
 //!
 //! Why a dedicated thread rather than tokio tasks: GPU work here is blocking (submit, then map the
-//! readback), and a [`Streamer`] borrows its [`Policy`], which borrows its [`Gpu`]; keeping all three
-//! on one thread's stack gives the borrow checker a simple story and keeps the control loop and the
-//! sockets free of GPU stalls. Replies travel on tokio oneshot channels, so a synchronous robot loop
+//! readback); one thread that owns the policy and every session's [`Streamer`] keeps the control
+//! loop and the sockets free of GPU stalls, and serialises the sessions' use of the device. Replies travel on tokio oneshot channels, so a synchronous robot loop
 //! can poll them (`try_take`) and the async server can `.await` them.
 //!
 //! Sessions are created lazily by their first inference: a control loop or a server connection
@@ -12,10 +11,11 @@
 //! first request. Jobs run in arrival order, so sessions share the GPU fairly.
 
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
 use crate::model::config::PolicyConfig;
-use crate::model::{HostWeights, Observation};
-use crate::stream::{IsolatedDecoder, Policy, StreamOptions, Streamer};
+use crate::model::Observation;
+use crate::preprocess::Preprocessor;
+use crate::weights::HostWeights;
+use crate::{Device, IsolatedDecoder, Policy, StreamOptions, Streamer};
 use std::collections::HashMap;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
@@ -36,27 +36,14 @@ pub enum PolicySource {
     Weights(Box<(PolicyConfig, HostWeights)>),
 }
 
-/// Which kernels run the policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Backend {
-    /// The replayed GPU step plan on the adapter `Gpu::from_env` picks.
-    Gpu,
-    /// The kernels' CPU twins: exact and slow.
-    Cpu,
-}
+pub use crate::{Backend, DecodeMode};
 
-/// How each inference decodes its chunk.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum DecodeMode {
-    /// FlashVLA streaming: one expert pass per inference, N − 1 cold (hold) inferences after reset.
-    Streaming,
-    /// The stock decoder: a whole chunk from pure noise in S steps, every inference.
-    Isolated,
-}
-
+/// How to start a worker.
 pub struct WorkerOptions {
+    /// The policy.
     pub source: PolicySource,
-    pub backend: Backend,
+    /// Where it runs.
+    pub device: Device,
     /// `None`: streaming for FlashVLA checkpoints, isolated for stock ones.
     pub mode: Option<DecodeMode>,
     /// Sessions allowed at once (each holds a decoder's buffers on the GPU).
@@ -66,10 +53,11 @@ pub struct WorkerOptions {
 }
 
 impl WorkerOptions {
-    pub fn new(source: PolicySource, backend: Backend) -> WorkerOptions {
+    /// `source` on `device` (a [`Backend`] or a [`Device`]), the checkpoint's own decode mode.
+    pub fn new(source: PolicySource, device: impl Into<Device>) -> WorkerOptions {
         WorkerOptions {
             source,
-            backend,
+            device: device.into(),
             mode: None,
             max_sessions: 64,
             extra_latency: Duration::ZERO,
@@ -91,20 +79,16 @@ pub struct PolicyInfo {
     pub vocab_size: usize,
     /// Inferences after a reset that return the hold chunk (N − 1 streaming, 0 isolated).
     pub cold_inferences: usize,
-    /// `gpu` or `cpu`.
-    pub backend: String,
+    /// Which kernels run it.
+    pub backend: Backend,
     /// The adapter's description, or `cpu twins`.
     pub adapter: String,
     /// The image inputs in prefix order (empty: no vision tower).
     pub cameras: Vec<String>,
     /// How many of them a request may leave out.
     pub empty_cameras: usize,
-    /// Side of the square image the vision tower takes, and how the family pads to it.
-    pub image: Option<(usize, crate::model::image::Padding)>,
-    /// How a task becomes prompt text (π0.5 bins the normalised state into it).
-    pub prompt: crate::model::prompt::PromptFormat,
-    /// The checkpoint's tokenizer (None: byte-level prompts, for the demo-sized policies).
-    pub tokenizer: Option<std::sync::Arc<crate::model::prompt::PromptTokenizer>>,
+    /// Camera frames, a task and a state → an [`Observation`], as the policy wants them.
+    pub preprocessor: Arc<Preprocessor>,
 }
 
 impl PolicyInfo {
@@ -126,13 +110,11 @@ impl PolicyInfo {
             max_action_dim: action_dim,
             vocab_size: 256,
             cold_inferences: 0,
-            backend: "none".into(),
+            backend: Backend::Cpu,
             adapter: "none".into(),
             cameras: vec![],
             empty_cameras: 0,
-            image: None,
-            prompt: crate::model::prompt::PromptFormat::Smolvla,
-            tokenizer: None,
+            preprocessor: Arc::new(Preprocessor::bytes_only(256)),
         }
     }
 }
@@ -242,49 +224,28 @@ impl PolicyWorker {
         let thread = std::thread::Builder::new()
             .name("flashvla-infer".into())
             .spawn(move || {
-                let gpu = match opts.backend {
-                    Backend::Gpu => match Gpu::from_env() {
-                        Ok(g) => Some(g),
-                        Err(e) => {
-                            let _ = ready_tx.send(Err(e));
-                            return;
-                        }
-                    },
-                    Backend::Cpu => None,
-                };
-                let policy = match load_policy(gpu.as_ref(), opts.source) {
-                    Ok(p) => p,
+                let started = (|| {
+                    let policy = load_policy(&opts.device, opts.source)?;
+                    let pre = policy.preprocessor(None)?;
+                    let sessions = PolicySessions::new(
+                        policy,
+                        opts.mode,
+                        opts.max_sessions,
+                        opts.extra_latency,
+                    )?;
+                    let info = sessions.info(pre);
+                    Ok((sessions, info))
+                })();
+                let mut sessions = match started {
+                    Ok((s, info)) => {
+                        let _ = ready_tx.send(Ok(info));
+                        s
+                    }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
                         return;
                     }
                 };
-                let adapter = gpu
-                    .as_ref()
-                    .map(Gpu::describe)
-                    .unwrap_or_else(|| "cpu twins".into());
-                let tokenizer = match tokenizer_for(&policy) {
-                    Ok(t) => t,
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e));
-                        return;
-                    }
-                };
-                let mut sessions = match PolicySessions::new(
-                    &policy,
-                    opts.mode,
-                    opts.max_sessions,
-                    opts.extra_latency,
-                ) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e));
-                        return;
-                    }
-                };
-                let mut info = sessions.info(adapter);
-                info.tokenizer = tokenizer;
-                let _ = ready_tx.send(Ok(info));
                 serve_jobs(&rx, &mut sessions);
             })?;
         match ready_rx.recv() {
@@ -404,29 +365,12 @@ impl Drop for Session {
     }
 }
 
-/// A LeRobot checkpoint's tokenizer (it must be found); none for flashvla's canonical ones,
-/// whose prompts are byte-tokenised.
-fn tokenizer_for(policy: &Policy) -> Result<Option<Arc<crate::model::prompt::PromptTokenizer>>> {
-    use crate::model::prompt::{find_tokenizer, PromptTokenizer};
-    match &policy.source {
-        Some((dir, Some(p))) => {
-            let path = find_tokenizer(dir, p.vlm_dir.as_deref().and_then(|d| d.to_str()), None)?;
-            Ok(Some(Arc::new(PromptTokenizer::load(
-                &path,
-                p.tokenizer_max_length.max(1),
-            )?)))
-        }
-        _ => Ok(None),
-    }
-}
-
-fn load_policy(gpu: Option<&Gpu>, source: PolicySource) -> Result<Policy<'_>> {
-    match (source, gpu) {
-        (PolicySource::Dir(d), Some(g)) => Policy::load_on(g, d),
-        (PolicySource::Dir(d), None) => Policy::load(d),
-        (PolicySource::Weights(w), g) => {
+fn load_policy(device: &Device, source: PolicySource) -> Result<Policy> {
+    match source {
+        PolicySource::Dir(d) => Policy::builder(d).device(device.clone()).load(),
+        PolicySource::Weights(w) => {
             let (config, weights) = *w;
-            Policy::from_weights(g, config, weights)
+            Policy::from_source(device.open()?, config, &weights)
         }
     }
 }
@@ -478,41 +422,38 @@ fn guarded<T>(
     }
 }
 
-enum Decoder<'p, 'g> {
-    Streaming(Streamer<'p, 'g>),
+enum Decoder {
+    Streaming(Box<Streamer>),
     Isolated {
-        decoder: IsolatedDecoder<'p, 'g>,
+        decoder: Box<IsolatedDecoder>,
         seed: u64,
     },
 }
 
-struct SessionState<'p, 'g> {
-    decoder: Decoder<'p, 'g>,
+struct SessionState {
+    decoder: Decoder,
     inferences: u64,
 }
 
 /// The real [`Sessions`]: one streamer (or isolated decoder) per session over one policy.
-pub struct PolicySessions<'p, 'g> {
-    policy: &'p Policy<'g>,
+pub struct PolicySessions {
+    policy: Policy,
     mode: DecodeMode,
     max_sessions: usize,
     extra_latency: Duration,
-    sessions: HashMap<SessionId, SessionState<'p, 'g>>,
+    sessions: HashMap<SessionId, SessionState>,
 }
 
-impl<'p, 'g> PolicySessions<'p, 'g> {
+impl PolicySessions {
+    /// Sessions over `policy` in `mode` (`None`: the checkpoint's own).
     pub fn new(
-        policy: &'p Policy<'g>,
+        policy: Policy,
         mode: Option<DecodeMode>,
         max_sessions: usize,
         extra_latency: Duration,
     ) -> Result<Self> {
-        let streaming = policy.config.streaming;
-        let mode = mode.unwrap_or(if streaming {
-            DecodeMode::Streaming
-        } else {
-            DecodeMode::Isolated
-        });
+        let streaming = policy.config().streaming;
+        let mode = mode.unwrap_or(DecodeMode::of(policy.config()));
         if mode == DecodeMode::Streaming && !streaming {
             return Err(Error::Config(
                 "streaming needs a FlashVLA checkpoint (`streaming: true`); this stock policy decodes isolated".into(),
@@ -530,8 +471,9 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
         })
     }
 
-    pub fn info(&self, adapter: String) -> PolicyInfo {
-        let c = &self.policy.config;
+    /// What clients see of the policy, preprocessing with `pre`.
+    pub fn info(&self, pre: Preprocessor) -> PolicyInfo {
+        let c = self.policy.config();
         let streaming = self.mode == DecodeMode::Streaming;
         PolicyInfo {
             family: format!("{:?}", c.family).to_lowercase(),
@@ -546,23 +488,19 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
             max_action_dim: c.max_action_dim,
             vocab_size: c.vocab_size,
             cold_inferences: if streaming { c.stream.num_slots - 1 } else { 0 },
-            backend: self.policy.backend().into(),
-            adapter,
+            backend: self.policy.backend(),
+            adapter: self
+                .policy
+                .gpu()
+                .map(|g| g.describe())
+                .unwrap_or_else(|| "cpu twins".into()),
             cameras: c.cameras.clone(),
             empty_cameras: c.empty_cameras,
-            image: c.vision.as_ref().map(|v| {
-                let pad = match c.family {
-                    crate::model::config::Family::Smolvla => crate::model::image::Padding::LeftTop,
-                    crate::model::config::Family::Pi05 => crate::model::image::Padding::Centered,
-                };
-                (v.image_size, pad)
-            }),
-            prompt: crate::model::prompt::PromptFormat::of(c),
-            tokenizer: None,
+            preprocessor: Arc::new(pre),
         }
     }
 
-    fn state(&mut self, id: SessionId, seed: u64) -> Result<&mut SessionState<'p, 'g>> {
+    fn state(&mut self, id: SessionId, seed: u64) -> Result<&mut SessionState> {
         if !self.sessions.contains_key(&id) {
             if self.sessions.len() >= self.max_sessions {
                 return Err(Error::Worker(format!(
@@ -572,10 +510,10 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
             }
             let decoder = match self.mode {
                 DecodeMode::Streaming => {
-                    Decoder::Streaming(self.policy.streamer(StreamOptions { seed })?)
+                    Decoder::Streaming(Box::new(self.policy.streamer(StreamOptions { seed })?))
                 }
                 DecodeMode::Isolated => Decoder::Isolated {
-                    decoder: self.policy.isolated_decoder()?,
+                    decoder: Box::new(self.policy.isolated_decoder()?),
                     seed,
                 },
             };
@@ -591,9 +529,10 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
     }
 }
 
-impl Sessions for PolicySessions<'_, '_> {
+impl Sessions for PolicySessions {
     fn infer(&mut self, id: SessionId, seed: u64, req: &InferRequest) -> Result<InferReply> {
-        let cfg = &self.policy.config;
+        let policy = self.policy.clone();
+        let cfg = policy.config();
         let t0 = Instant::now();
         let extra = self.extra_latency;
         let st = self.state(id, seed)?;

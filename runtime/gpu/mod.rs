@@ -4,75 +4,72 @@
 //! offers them; every kernel has a path that works without them, and [`Caps`] tells launchers which
 //! path they may take.
 
+mod dispatch;
 pub mod native;
+mod options;
+mod pipeline;
 mod tensor;
 mod timing;
 
-pub use tensor::{DType, Tensor, WeightStorage, WeightTexture};
+pub use dispatch::Dispatch;
+pub(crate) use dispatch::{build, grid, Bind, Bound};
+pub use options::{Api, GpuOptions, KernelKnobs, ReplayPath};
+#[cfg(test)]
+pub(crate) use pipeline::wgsl_struct_layout;
+pub(crate) use pipeline::{parse_wgsl, PipelineKey};
+pub use pipeline::{
+    preprocess, validate_wgsl, Access, Pipeline, ShaderFamily, ShaderParams, ShaderSpec,
+};
+pub use tensor::{DType, MemoryStats, Tensor, TrackedBuffer, WeightStorage, WeightTexture};
 
 use crate::error::{Error, Result};
-use crate::kernels::Dispatch;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
-
-/// How to pick an adapter. [`GpuOptions::from_env`] reads `FLASHVLA_ADAPTER` and `FLASHVLA_BACKEND`.
-#[derive(Clone, Debug, Default)]
-pub struct GpuOptions {
-    /// Case-insensitive substring of the adapter name that must match.
-    pub adapter: Option<String>,
-    /// Restrict to one backend: vulkan, metal, dx12 or gl.
-    pub backend: Option<String>,
-    /// Where weight matrices go: `buffer` or `texture` (default: textures on CPU adapters, see
-    /// [`WeightStorage`]).
-    pub weights: Option<String>,
-}
-
-impl GpuOptions {
-    pub fn from_env() -> Self {
-        GpuOptions {
-            adapter: std::env::var("FLASHVLA_ADAPTER")
-                .ok()
-                .filter(|s| !s.is_empty()),
-            backend: std::env::var("FLASHVLA_BACKEND")
-                .ok()
-                .filter(|s| !s.is_empty()),
-            weights: std::env::var("FLASHVLA_WEIGHTS")
-                .ok()
-                .filter(|s| !s.is_empty()),
-        }
-    }
-}
 
 /// What the device was granted, in the form launchers need.
 #[derive(Clone, Debug)]
 pub struct Caps {
+    /// `SHADER_F16`: f16 weights are read natively.
     pub f16: bool,
+    /// `SUBGROUP` operations.
     pub subgroup: bool,
+    /// `TIMESTAMP_QUERY` (kernel timing).
     pub timestamp: bool,
+    /// The adapter's subgroup size range.
     pub subgroup_min_size: u32,
+    /// See `subgroup_min_size`.
     pub subgroup_max_size: u32,
+    /// Largest storage binding, bytes.
     pub max_storage_binding: u64,
+    /// Workgroup memory, bytes.
     pub max_workgroup_storage: u32,
+    /// Invocations per workgroup.
     pub max_invocations: u32,
+    /// Workgroups per grid dimension.
     pub max_workgroups_per_dim: u32,
+    /// Alignment of storage-buffer binding offsets.
     pub min_storage_offset_alignment: u32,
     /// A CPU rasteriser (lavapipe, WARP, SwiftShader): prefer barrier-free kernels.
     pub is_cpu: bool,
 }
 
 /// An open device and everything the kernels share: queue, pipeline cache, dummy buffers.
+///
+/// Shared as `Arc<Gpu>`: policies, streamers and the worker hold it; every method takes `&self`.
 pub struct Gpu {
-    pub adapter: wgpu::Adapter,
-    pub device: wgpu::Device,
-    pub queue: wgpu::Queue,
-    pub info: wgpu::AdapterInfo,
-    pub caps: Caps,
-    pub(crate) pipelines: Mutex<HashMap<String, Arc<crate::kernels::Pipeline>>>,
-    pub(crate) layouts: Mutex<HashMap<String, Arc<(wgpu::BindGroupLayout, wgpu::PipelineLayout)>>>,
+    adapter: Option<wgpu::Adapter>,
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    caps: Caps,
+    knobs: KernelKnobs,
+    replay: ReplayPath,
+    pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
+    layouts: Mutex<HashMap<Vec<Access>, pipeline::Layouts>>,
     /// A small zeroed storage buffer bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
     /// Storage-tensor bytes held now and at most (see `Gpu::memory`).
-    pub memory: Arc<tensor::MemoryStats>,
+    memory: Arc<tensor::MemoryStats>,
     /// Held around every queue submission (wgpu's and the native replay's share one queue).
     pub(crate) submit_lock: Mutex<()>,
     /// Set when wgpu may hold uploads not yet submitted (created or written buffers).
@@ -80,22 +77,10 @@ pub struct Gpu {
     /// The Vulkan device under wgpu, for the native replay (see [`native`]).
     native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
     /// Where [`Gpu::upload_weight`] puts weight matrices.
-    pub weight_storage: WeightStorage,
+    weight_storage: WeightStorage,
     /// Staging textures for activations, by (width, height) in texels (see
     /// [`Gpu::activation_texture`]).
     act_textures: Mutex<HashMap<(u32, u32), wgpu::TextureView>>,
-}
-
-fn parse_backend(name: &str) -> Result<wgpu::Backends> {
-    match name.to_ascii_lowercase().as_str() {
-        "vulkan" | "vk" => Ok(wgpu::Backends::VULKAN),
-        "metal" => Ok(wgpu::Backends::METAL),
-        "dx12" | "d3d12" => Ok(wgpu::Backends::DX12),
-        "gl" | "gles" | "opengl" => Ok(wgpu::Backends::GL),
-        other => Err(Error::NoAdapter(format!(
-            "FLASHVLA_BACKEND={other} is not one of vulkan, metal, dx12, gl"
-        ))),
-    }
 }
 
 fn instance(backends: wgpu::Backends) -> wgpu::Instance {
@@ -127,16 +112,19 @@ pub fn wanted_features() -> wgpu::Features {
 
 /// One line of `flashvla info`.
 pub struct AdapterReport {
+    /// Name, backend, type, driver.
     pub info: wgpu::AdapterInfo,
+    /// Everything the adapter offers.
     pub features: wgpu::Features,
+    /// The adapter's limits.
     pub limits: wgpu::Limits,
 }
 
 impl Gpu {
     /// Every adapter wgpu can see, for `flashvla info`.
     pub fn list_adapters(opts: &GpuOptions) -> Result<Vec<AdapterReport>> {
-        let backends = match &opts.backend {
-            Some(b) => parse_backend(b)?,
+        let backends = match opts.api {
+            Some(a) => a.backends(),
             None => wgpu::Backends::all(),
         };
         let adapters = pollster::block_on(instance(backends).enumerate_adapters(backends));
@@ -150,18 +138,19 @@ impl Gpu {
             .collect())
     }
 
-    /// Opens the adapter chosen by `FLASHVLA_ADAPTER` / `FLASHVLA_BACKEND` (default: the highest
-    /// performance adapter).
+    /// Opens the adapter [`GpuOptions::from_env`] describes (default: the highest performance
+    /// adapter).
     pub fn from_env() -> Result<Gpu> {
-        Gpu::new(&GpuOptions::from_env())
+        Gpu::new(&GpuOptions::from_env()?)
     }
 
+    /// Opens the adapter `opts` describes.
     pub fn new(opts: &GpuOptions) -> Result<Gpu> {
         // Without a named backend, look at the primary APIs first and fall back to GL only when
         // they offer nothing (probing GL/EGL is slow and noisy on headless machines).
-        let (backends, adapters) = match &opts.backend {
-            Some(b) => {
-                let b = parse_backend(b)?;
+        let (backends, adapters) = match opts.api {
+            Some(a) => {
+                let b = a.backends();
                 (b, pollster::block_on(instance(b).enumerate_adapters(b)))
             }
             None => {
@@ -229,18 +218,10 @@ impl Gpu {
             std::cmp::Reverse((type_rank(i.device_type), backend_rank))
         });
         let adapter = candidates.swap_remove(0);
-        let weights = match &opts.weights {
-            Some(w) => Some(WeightStorage::parse(w).ok_or_else(|| {
-                Error::Device(format!(
-                    "FLASHVLA_WEIGHTS={w} is not one of buffer, texture"
-                ))
-            })?),
-            None => None,
-        };
-        Gpu::open(adapter, weights)
+        Gpu::open(adapter, opts)
     }
 
-    fn open(adapter: wgpu::Adapter, weights: Option<WeightStorage>) -> Result<Gpu> {
+    fn open(adapter: wgpu::Adapter, opts: &GpuOptions) -> Result<Gpu> {
         let info = adapter.get_info();
         let offered = adapter.features();
         let features = offered & wanted_features();
@@ -273,8 +254,54 @@ impl Gpu {
         // Errors are caught with error scopes where they can happen; anything that escapes is
         // logged instead of aborting the process (wgpu's default handler panics).
         device.on_uncaptured_error(Arc::new(|e: wgpu::Error| {
-            eprintln!("flashvla: uncaptured GPU error: {e}");
+            tracing::error!("uncaptured GPU error: {e}");
         }));
+        Gpu::adopt(Some(adapter), info, device, queue, opts)
+    }
+
+    /// Adopts a device and queue an application already opened (a renderer's, a simulator's),
+    /// so flashvla shares its GPU instead of opening a second device. Kernels use the features
+    /// and limits the device was created with: without `SHADER_F16` f16 weights load as f32,
+    /// without `SUBGROUP` the subgroup variants are not used. The application's
+    /// uncaptured-error handler is left alone (flashvla catches its own errors with error
+    /// scopes). Refused when the device cannot run the kernels (no compute, or too few storage
+    /// buffers per stage).
+    pub fn from_wgpu(
+        adapter: &wgpu::Adapter,
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        opts: &GpuOptions,
+    ) -> Result<Gpu> {
+        let info = adapter.get_info();
+        if !adapter
+            .get_downlevel_capabilities()
+            .flags
+            .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+        {
+            return Err(Error::Device(format!(
+                "{} ({:?}) does not support compute shaders",
+                info.name, info.backend
+            )));
+        }
+        let need = 7;
+        let have = device.limits().max_storage_buffers_per_shader_stage;
+        if have < need {
+            return Err(Error::Device(format!(
+                "the device allows {have} storage buffers per shader stage; flashvla's kernels \
+                 bind up to {need} (request max_storage_buffers_per_shader_stage >= {need})"
+            )));
+        }
+        Gpu::adopt(Some(adapter.clone()), info, device, queue, opts)
+    }
+
+    fn adopt(
+        adapter: Option<wgpu::Adapter>,
+        info: wgpu::AdapterInfo,
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        opts: &GpuOptions,
+    ) -> Result<Gpu> {
+        let features = device.features() & wanted_features();
         let granted = device.limits();
         let caps = Caps {
             f16: features.contains(wgpu::Features::SHADER_F16),
@@ -298,11 +325,12 @@ impl Gpu {
         // Textures where per-lane buffer loads are slow (CPU adapters; see WeightStorage). GL's
         // read-only storage textures are not relied on.
         let weight_storage =
-            weights.unwrap_or(if caps.is_cpu && info.backend != wgpu::Backend::Gl {
-                WeightStorage::Texture
-            } else {
-                WeightStorage::Buffer
-            });
+            opts.weights
+                .unwrap_or(if caps.is_cpu && info.backend != wgpu::Backend::Gl {
+                    WeightStorage::Texture
+                } else {
+                    WeightStorage::Buffer
+                });
         Ok(Gpu {
             act_textures: Mutex::default(),
             weight_storage,
@@ -311,6 +339,8 @@ impl Gpu {
             queue,
             info,
             caps,
+            knobs: opts.kernels,
+            replay: opts.replay,
             pipelines: Mutex::new(HashMap::new()),
             memory: Arc::default(),
             layouts: Mutex::new(HashMap::new()),
@@ -319,6 +349,52 @@ impl Gpu {
             queued_writes: Default::default(),
             native: Default::default(),
         })
+    }
+
+    /// The wgpu device (for applications that share it).
+    pub fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+
+    /// The wgpu queue. Submit through [`Gpu::submit`] when flashvla's native replay may run on
+    /// the same queue (Vulkan wants queue submissions externally synchronised).
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.queue
+    }
+
+    /// The adapter, when flashvla opened the device itself or was handed it.
+    pub fn adapter(&self) -> Option<&wgpu::Adapter> {
+        self.adapter.as_ref()
+    }
+
+    /// Name, backend, type and driver of the adapter.
+    pub fn info(&self) -> &wgpu::AdapterInfo {
+        &self.info
+    }
+
+    /// What the device was granted.
+    pub fn caps(&self) -> &Caps {
+        &self.caps
+    }
+
+    /// Kernel variant overrides in force.
+    pub fn knobs(&self) -> &KernelKnobs {
+        &self.knobs
+    }
+
+    /// How streaming ticks are submitted on this device (see [`ReplayPath`]).
+    pub fn replay_path(&self) -> ReplayPath {
+        self.replay
+    }
+
+    /// Where [`Gpu::upload_weight`] puts weight matrices.
+    pub fn weight_storage(&self) -> WeightStorage {
+        self.weight_storage
+    }
+
+    /// Storage-tensor bytes held now and at most.
+    pub fn memory(&self) -> &MemoryStats {
+        &self.memory
     }
 
     /// A `rgba32float` texture of at least `width × height` texels (height rounded up to a power
@@ -439,12 +515,12 @@ impl Gpu {
         }
     }
 
-    /// The native Vulkan replay context, when the device is on Vulkan and
-    /// `FLASHVLA_REPLAY` is not `wgpu`.
+    /// The native Vulkan replay context, when the device is on Vulkan and the options allow
+    /// native replay ([`ReplayPath::Native`]).
     pub fn native(&self) -> Option<Arc<native::NativeContext>> {
         self.native
             .get_or_init(|| {
-                let off = std::env::var("FLASHVLA_REPLAY").is_ok_and(|v| v == "wgpu");
+                let off = self.replay == ReplayPath::Wgpu;
                 if off || self.info.backend != wgpu::Backend::Vulkan {
                     return None;
                 }

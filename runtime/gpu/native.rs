@@ -21,9 +21,10 @@
 //! wants queue submissions externally synchronised; and the uploads wgpu still holds in its
 //! pending-write queue are flushed before a replayed tick (see `Gpu::flush_queued_writes`).
 
+use super::pipeline::PipelineSource;
 use super::Gpu;
+use super::{parse_wgsl, Access, Bound, Dispatch, PipelineKey};
 use crate::error::{Error, Result};
-use crate::kernels::{parse_wgsl, Access, Bound, Dispatch, PipelineSource};
 use ash::vk;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -50,8 +51,8 @@ pub struct NativeContext {
 
 #[derive(Default)]
 struct Cache {
-    layouts: HashMap<String, Layout>,
-    pipelines: HashMap<String, vk::Pipeline>,
+    layouts: HashMap<Vec<Access>, Layout>,
+    pipelines: HashMap<PipelineKey, vk::Pipeline>,
 }
 
 /// A binding layout: its descriptor set layout and the pipeline layout of that one set.
@@ -137,8 +138,7 @@ impl NativeContext {
     }
 
     fn layout(&self, cache: &mut Cache, access: &[Access]) -> Result<Layout> {
-        let key = format!("{access:?}");
-        if let Some(l) = cache.layouts.get(&key) {
+        if let Some(l) = cache.layouts.get(access) {
             return Ok(*l);
         }
         let bindings: Vec<vk::DescriptorSetLayoutBinding> = access
@@ -168,7 +168,7 @@ impl NativeContext {
         }
         .map_err(vk_err("pipeline layout"))?;
         let l = Layout { set, pipeline: pl };
-        cache.layouts.insert(key, l);
+        cache.layouts.insert(access.to_vec(), l);
         Ok(l)
     }
 

@@ -5,9 +5,9 @@
 //! anyway, and on Mesa 22.3 they stop tracking compute once a pass has written a storage image
 //! (linear's `pack_x`): every later pass read ~10 µs however long it ran.
 
+use super::Dispatch;
 use super::Gpu;
 use crate::error::{Error, Result};
-use crate::kernels::Dispatch;
 use std::time::{Duration, Instant};
 
 impl Gpu {

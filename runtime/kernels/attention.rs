@@ -12,9 +12,11 @@
 //! Operands are [`View`]s (tensor, offset of head 0 within a row, row stride), so Q, K and V are
 //! read straight out of a packed QKV projection without a split.
 
-use super::{build, expect_f32, grid, Access, Bind, Dispatch, ShaderSpec};
+use super::expect_f32;
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Gpu, Tensor};
+use crate::gpu::{
+    build, grid, Access, Bind, DType, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor,
+};
 
 const KERNEL: &str = "attention";
 const LAYOUT: &[Access] = &[
@@ -191,8 +193,7 @@ pub struct AttentionCpu<'a> {
     pub shape: AttentionShape,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Params {
     n_heads: u32,
     group: u32,
@@ -216,26 +217,53 @@ struct Params {
     sk_stride4: u32,
     sv_off4: u32,
     sv_stride4: u32,
-    _pad: [u32; 2],
+    _pad0: u32,
+    _pad1: u32,
+}
 }
 
-const TAIL_BLOCK1: u32 = 1;
-const DROP_SUFFIX_KEYS: u32 = 2;
-const QUERIES_ARE_PREFIX: u32 = 4;
-const OWN_BLOCK: u32 = 8;
+/// The bits of the shader's `flags` parameter (emitted into the WGSL as consts of these names).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+enum Flag {
+    TailBlock1 = 1,
+    DropSuffixKeys = 2,
+    QueriesArePrefix = 4,
+    OwnBlock = 8,
+}
 
-fn spec(head_dim: usize) -> ShaderSpec<'static> {
-    ShaderSpec {
-        family: KERNEL,
-        entry: "attention",
-        defines: vec![("HEAD_DIM", head_dim.to_string())],
-        constants: vec![],
-        layout: LAYOUT,
+impl Flag {
+    const ALL: [(Flag, &'static str); 4] = [
+        (Flag::TailBlock1, "TAIL_BLOCK1"),
+        (Flag::DropSuffixKeys, "DROP_SUFFIX_KEYS"),
+        (Flag::QueriesArePrefix, "QUERIES_ARE_PREFIX"),
+        (Flag::OwnBlock, "OWN_BLOCK"),
+    ];
+    /// This flag's bit when `on`.
+    fn bit(self, on: bool) -> u32 {
+        if on {
+            self as u32
+        } else {
+            0
+        }
     }
 }
 
+fn spec(head_dim: usize) -> ShaderSpec {
+    ShaderSpec {
+        defines: vec![("HEAD_DIM", head_dim.to_string())],
+        consts: Flag::ALL.iter().map(|&(f, n)| (n, f as u32)).collect(),
+        ..ShaderSpec::new(ShaderFamily::Attention, "attention", LAYOUT)
+    }
+}
+
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    vec![super::ParamCheck::of::<Params>(spec(64), 0)]
+}
+
 /// All WGSL variants this launcher can request (for naga validation).
-pub fn variants() -> Vec<ShaderSpec<'static>> {
+pub fn variants() -> Vec<ShaderSpec> {
     HEAD_DIMS.iter().map(|&d| spec(d)).collect()
 }
 
@@ -375,13 +403,10 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     }
 
     let q_tiles = nq.div_ceil(QUERIES_PER_WORKGROUP);
-    let flags = (s.prefix_tail_block1 as u32 * TAIL_BLOCK1)
-        | match s.suffix_keys {
-            SuffixKeys::UpToOwnBlock => 0,
-            SuffixKeys::OwnBlock => OWN_BLOCK,
-            SuffixKeys::None => DROP_SUFFIX_KEYS,
-        }
-        | (s.queries_are_prefix as u32 * QUERIES_ARE_PREFIX);
+    let flags = Flag::TailBlock1.bit(s.prefix_tail_block1)
+        | Flag::OwnBlock.bit(s.suffix_keys == SuffixKeys::OwnBlock)
+        | Flag::DropSuffixKeys.bit(s.suffix_keys == SuffixKeys::None)
+        | Flag::QueriesArePrefix.bit(s.queries_are_prefix);
     let params = Params {
         n_heads: hq as u32,
         group: (hq / hkv) as u32,
@@ -407,7 +432,8 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         sk_stride4,
         sv_off4,
         sv_stride4,
-        _pad: [0; 2],
+        _pad0: 0,
+        _pad1: 0,
     };
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))

@@ -2,9 +2,12 @@
 //! token-embedding gather, im2col for the ViT patch embedding (run through
 //! [`linear`](super::linear::linear) it is the stride-p convolution) and Idefics3's pixel shuffle.
 
-use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
+use super::{expect_f32, expect_u32};
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Gpu, Tensor, WeightTexture};
+use crate::gpu::{
+    build, grid, Access, Bind, DType, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor,
+    WeightTexture,
+};
 
 const KERNEL: &str = "embed";
 /// Params, two inputs, output (time embedding, gather).
@@ -33,7 +36,7 @@ fn spec(
     section: &'static str,
     table: Option<DType>,
     layout: &'static [Access],
-) -> ShaderSpec<'static> {
+) -> ShaderSpec {
     let mut defines = vec![(section, "1".to_string())];
     if layout == LAYOUT_2IN_TEX {
         defines.push(("T_TEX", "1".into()));
@@ -45,16 +48,24 @@ fn spec(
         None => {}
     }
     ShaderSpec {
-        family: KERNEL,
-        entry,
         defines,
-        constants: vec![],
-        layout,
+        ..ShaderSpec::new(ShaderFamily::Embed, entry, layout)
     }
 }
 
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    use super::ParamCheck;
+    vec![
+        ParamCheck::of::<TimeParams>(spec("time_embedding", "TIME", None, LAYOUT_2IN), 0),
+        ParamCheck::of::<GatherParams>(spec("gather", "GATHER", Some(DType::F32), LAYOUT_2IN), 0),
+        ParamCheck::of::<Im2ColParams>(spec("im2col", "IM2COL", None, LAYOUT_1IN), 0),
+        ParamCheck::of::<ShuffleParams>(spec("pixel_shuffle", "SHUFFLE", None, LAYOUT_1IN), 0),
+    ]
+}
+
 /// All WGSL variants these launchers can request (for naga validation).
-pub fn variants() -> Vec<ShaderSpec<'static>> {
+pub fn variants() -> Vec<ShaderSpec> {
     let mut v = vec![
         spec("time_embedding", "TIME", None, LAYOUT_2IN),
         spec("im2col", "IM2COL", None, LAYOUT_1IN),
@@ -134,13 +145,13 @@ impl TimeFreqTable {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct TimeParams {
     m: u32,
     dim: u32,
     half: u32,
     total: u32,
+}
 }
 
 /// `out [M, D] = [sin(2π t/period_j)]_j ‖ [cos(2π t/period_j)]_j` for `t` f32 `[M]`.
@@ -214,8 +225,7 @@ pub fn check_ids(ids: &[u32], vocab: usize) -> Result<()> {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct GatherParams {
     dim: u32,
     vocab: u32,
@@ -224,7 +234,11 @@ struct GatherParams {
     scale: f32,
     accumulate: u32,
     h_log2: u32,
-    _pad: [u32; 5],
+    _pad0: u32,
+    _pad1: u32,
+    /// Rounds the uniform block up to 48 bytes (past the WGSL struct's 36).
+    _tail: [u32; 3],
+}
 }
 
 /// `out [M, D] = table[ids[m], :] · scale` for u32 `ids [M]` and `table [V, D]` (f32, f16 or bf16,
@@ -259,7 +273,7 @@ pub fn gather_into(
             ),
         ));
     }
-    if table.dtype == DType::F16 && !gpu.caps.f16 {
+    if table.dtype == DType::F16 && !gpu.caps().f16 {
         return Err(Error::launch(KERNEL, "f16 gather tables need SHADER_F16"));
     }
     let (vocab, dim) = (table.shape[0], table.shape[1]);
@@ -283,7 +297,9 @@ pub fn gather_into(
         scale,
         accumulate: u32::from(accumulate),
         h_log2,
-        _pad: [0; 5],
+        _pad0: 0,
+        _pad1: 0,
+        _tail: [0; 3],
     };
     let layout = if table.texture.is_some() {
         LAYOUT_2IN_TEX
@@ -325,10 +341,33 @@ pub fn gather_ref(ids: &[u32], table: &[f32], dim: usize, scale: f32) -> Vec<f32
     out
 }
 
+/// CPU twin of [`gather_into`]: `out[m, :] = table[ids[m], :] · scale`, or with `accumulate`
+/// `+=` (ids ≥ V add nothing, or write zeros without `accumulate`), on `[M, dim]` `out`.
+pub fn gather_into_ref(
+    ids: &[u32],
+    table: &[f32],
+    dim: usize,
+    scale: f32,
+    accumulate: bool,
+    out: &mut [f32],
+) {
+    let vocab = table.len() / dim;
+    for (&id, o) in ids.iter().zip(out.chunks_mut(dim)) {
+        let id = id as usize;
+        if id < vocab {
+            for (o, v) in o.iter_mut().zip(&table[id * dim..(id + 1) * dim]) {
+                let y = v * scale;
+                *o = if accumulate { *o + y } else { y };
+            }
+        } else if !accumulate {
+            o.fill(0.0);
+        }
+    }
+}
+
 // ---- im2col (patch embedding) ----
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Im2ColParams {
     height: u32,
     width: u32,
@@ -336,6 +375,7 @@ struct Im2ColParams {
     patches_x: u32,
     k: u32,
     total: u32,
+}
 }
 
 /// `image` f32 `[C, H, W]` → `out [(H/p)·(W/p), C·p·p]`: patch rows in row-major (py, px) order,
@@ -403,14 +443,14 @@ pub fn im2col_ref(image: &[f32], c: usize, h: usize, w: usize, patch: usize) -> 
 
 // ---- pixel shuffle ----
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct ShuffleParams {
     dim: u32,
     scale: u32,
     side: u32,
     out_cols: u32,
     total: u32,
+}
 }
 
 /// Idefics3's `pixel_shuffle` (SmolVLA's connector): `x [seq, D]` on a √seq × √seq grid →

@@ -32,9 +32,9 @@
 //! `gaussian(seed, t)`: fill an initial buffer with a tick that no step uses (e.g. steps count from
 //! 1 and the fill uses tick 0), or the two repeat.
 
-use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
+use super::{expect_f32, expect_u32};
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, Tensor};
+use crate::gpu::{build, grid, Access, Bind, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor};
 use std::sync::Arc;
 
 const KERNEL: &str = "flow";
@@ -105,9 +105,9 @@ impl StepMode {
     }
 }
 
+crate::shader_params! {
 /// The per-tick values, laid out as the shader's `State` uniform (32 bytes).
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(Eq)]
 pub struct FlowState {
     /// The Philox key: the seed's low and high words.
     pub key: [u32; 2],
@@ -120,7 +120,9 @@ pub struct FlowState {
     pub mode: u32,
     /// 1: write `popped = y_0` (when the dispatch has a `popped` tensor); 0: leave it untouched.
     pub pop: u32,
-    _pad: [u32; 2],
+    _pad0: u32,
+    _pad1: u32,
+}
 }
 
 impl FlowState {
@@ -136,7 +138,8 @@ impl FlowState {
             n_valid,
             mode: mode as u32,
             pop: pop as u32,
-            _pad: [0; 2],
+            _pad0: 0,
+            _pad1: 0,
         }
     }
     /// Steady tick: SHIFT with pop. `n_valid` is normally N (the buffer is full).
@@ -232,13 +235,13 @@ pub struct FlowStep<'a> {
     pub state: &'a FlowStateBuffer,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Params {
     n_slots: u32,
     slot_len: u32,
     blocks: u32,
     _pad: u32,
+}
 }
 
 impl Params {
@@ -256,34 +259,66 @@ impl Params {
 }
 
 /// `noise`: 0 none, 1 Philox, 2 buffer (the shader's `NOISE`); `pop`: a popped tensor is bound.
-fn step_spec(noise: u32, pop: bool) -> ShaderSpec<'static> {
+fn step_spec(noise: NoiseCode, pop: bool) -> ShaderSpec {
     ShaderSpec {
-        family: KERNEL,
-        entry: "update",
-        defines: vec![],
-        constants: vec![("NOISE", noise as f64), ("POP", pop as u32 as f64)],
-        layout: LAYOUT,
+        consts: shader_consts(),
+        constants: vec![("NOISE", noise as u32 as f64), ("POP", pop as u32 as f64)],
+        ..ShaderSpec::new(ShaderFamily::Flow, "update", LAYOUT)
     }
 }
 
-fn rng_spec(bits: bool) -> ShaderSpec<'static> {
+/// A step dispatch's fresh-noise source, as the shader's `NOISE` override.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+enum NoiseCode {
+    None = 0,
+    Philox = 1,
+    Buffer = 2,
+}
+
+/// The step modes and noise codes, as the WGSL consts the shader compares against.
+fn shader_consts() -> Vec<(&'static str, u32)> {
+    vec![
+        ("MODE_EULER", StepMode::Euler as u32),
+        ("MODE_SHIFT", StepMode::Shift as u32),
+        ("MODE_COLD", StepMode::Cold as u32),
+        ("NOISE_NONE", NoiseCode::None as u32),
+        ("NOISE_PHILOX", NoiseCode::Philox as u32),
+        ("NOISE_BUFFER", NoiseCode::Buffer as u32),
+    ]
+}
+
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    use super::ParamCheck;
+    let step = step_spec(NoiseCode::Philox, true);
+    vec![
+        ParamCheck::of::<Params>(step.clone(), 0),
+        ParamCheck::of::<FlowState>(step, 1),
+    ]
+}
+
+fn rng_spec(bits: bool) -> ShaderSpec {
+    let entry = if bits { "bits" } else { "gaussian" };
     ShaderSpec {
-        family: KERNEL,
-        entry: if bits { "bits" } else { "gaussian" },
         defines: if bits {
             vec![("BITS", "1".into())]
         } else {
             vec![]
         },
-        constants: vec![],
-        layout: RNG_LAYOUT,
+        consts: shader_consts(),
+        ..ShaderSpec::new(ShaderFamily::Flow, entry, RNG_LAYOUT)
     }
 }
 
 /// All WGSL variants this family can request (for naga validation). The step's build choices are
 /// `override` constants and its mode is runtime state, so one source covers all of them.
-pub fn variants() -> Vec<ShaderSpec<'static>> {
-    vec![step_spec(1, false), rng_spec(false), rng_spec(true)]
+pub fn variants() -> Vec<ShaderSpec> {
+    vec![
+        step_spec(NoiseCode::Philox, false),
+        rng_spec(false),
+        rng_spec(true),
+    ]
 }
 
 fn same(a: &Tensor, b: &Tensor) -> bool {
@@ -343,9 +378,9 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
         }
     }
     let (noise_id, noise_name) = match source {
-        None => (0, "no noise"),
-        Some(Noise::Philox) => (1, "philox"),
-        Some(Noise::Buffer(_)) => (2, "noise buffer"),
+        None => (NoiseCode::None, "no noise"),
+        Some(Noise::Philox) => (NoiseCode::Philox, "philox"),
+        Some(Noise::Buffer(_)) => (NoiseCode::Buffer, "noise buffer"),
     };
     let pop = a.popped.is_some();
     let pipeline = gpu.pipeline(&step_spec(noise_id, pop))?;

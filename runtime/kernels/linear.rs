@@ -7,11 +7,12 @@
 //! with a texture the tiled path first stages x in a texture too (`pack_x`, run as the
 //! dispatch's `pre` step).
 
-use super::{
-    build, expect_f32, grid, Access, Bind, Dispatch, LevelTable, LevelTableCpu, ShaderSpec,
-};
+use super::{expect_f32, LevelTable, LevelTableCpu};
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Gpu, Tensor, WeightTexture};
+use crate::gpu::{
+    build, grid, Access, Bind, DType, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor,
+    WeightTexture,
+};
 
 const KERNEL: &str = "linear";
 const LAYOUT: &[Access] = &[
@@ -82,6 +83,25 @@ impl Epilogue {
     fn code(self) -> u32 {
         self as u32
     }
+    /// The WGSL const naming this epilogue's code (`EPI_*`).
+    fn const_name(self) -> &'static str {
+        match self {
+            Epilogue::None => "EPI_NONE",
+            Epilogue::GeluTanh => "EPI_GELU_TANH",
+            Epilogue::Silu => "EPI_SILU",
+            Epilogue::GeGlu => "EPI_GEGLU",
+            Epilogue::SwiGlu => "EPI_SWIGLU",
+            Epilogue::Residual => "EPI_RESIDUAL",
+            Epilogue::GatedResidual => "EPI_GATED_RESIDUAL",
+        }
+    }
+    /// Every epilogue's code as a WGSL const, for the shader's `switch`.
+    fn consts() -> Vec<(&'static str, u32)> {
+        Epilogue::ALL
+            .iter()
+            .map(|e| (e.const_name(), e.code()))
+            .collect()
+    }
     pub fn is_glu(self) -> bool {
         matches!(self, Epilogue::GeGlu | Epilogue::SwiGlu)
     }
@@ -122,8 +142,7 @@ pub struct Linear<'a> {
     pub level_bias: Option<LevelTable<'a>>,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Params {
     m: u32,
     n: u32,
@@ -146,6 +165,7 @@ struct Params {
     w_rows: u32,
     _pad: u32,
 }
+}
 
 /// How x is read: `vec4` when K and the column window are multiples of 4, `x8` when whole K
 /// steps of 8 are readable without a guard (K a multiple of 8, or `tex`), `tex` when `pack_x`
@@ -157,8 +177,7 @@ struct XReads {
     tex: bool,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct PackParams {
     m: u32,
     k: u32,
@@ -169,18 +188,17 @@ struct PackParams {
     _a: u32,
     _b: u32,
 }
+}
 
-fn pack_spec(vec4_x: bool) -> ShaderSpec<'static> {
+fn pack_spec(vec4_x: bool) -> ShaderSpec {
     let mut defines = vec![("PACK_X", "1".to_string())];
     if vec4_x {
         defines.push(("VEC4_X", "1".into()));
     }
     ShaderSpec {
-        family: KERNEL,
-        entry: "pack_x",
         defines,
-        constants: vec![],
-        layout: LAYOUT_PACK,
+        consts: Epilogue::consts(),
+        ..ShaderSpec::new(ShaderFamily::Linear, "pack_x", LAYOUT_PACK)
     }
 }
 
@@ -270,7 +288,7 @@ fn spec(
     epi: Epilogue,
     sgx: Option<u32>,
     tiling: Tiling,
-) -> ShaderSpec<'static> {
+) -> ShaderSpec {
     let wdef = match wdtype {
         DType::F16 => "W_F16",
         DType::Bf16 => "W_BF16",
@@ -297,21 +315,43 @@ fn spec(
         defines.push(("SGX", "1".into()));
         defines.push(("SG", sg.to_string()));
     }
+    let layout = match (texture, x.tex) {
+        (true, true) => LAYOUT_TEX_X,
+        (true, false) => LAYOUT_TEX,
+        _ => LAYOUT,
+    };
     ShaderSpec {
-        family: KERNEL,
-        entry,
         defines,
-        constants: vec![],
-        layout: match (texture, x.tex) {
-            (true, true) => LAYOUT_TEX_X,
-            (true, false) => LAYOUT_TEX,
-            _ => LAYOUT,
-        },
+        consts: Epilogue::consts(),
+        ..ShaderSpec::new(ShaderFamily::Linear, entry, layout)
     }
 }
 
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    use super::ParamCheck;
+    let x = XReads {
+        vec4: true,
+        x8: true,
+        tex: false,
+    };
+    let tiled = spec(
+        "tiled",
+        DType::Bf16,
+        false,
+        x,
+        Epilogue::None,
+        None,
+        SMALL_M_TILING,
+    );
+    vec![
+        ParamCheck::of::<Params>(tiled, 0),
+        ParamCheck::of::<PackParams>(pack_spec(true), 0),
+    ]
+}
+
 /// All WGSL variants this launcher can request (for naga validation).
-pub fn variants() -> Vec<ShaderSpec<'static>> {
+pub fn variants() -> Vec<ShaderSpec> {
     let mut v = Vec::new();
     let reads = [
         XReads {
@@ -393,37 +433,26 @@ pub fn variants() -> Vec<ShaderSpec<'static>> {
 /// must share their rows, so 8 only where subgroups are at most 8 wide.
 fn strip_blocks(gpu: &Gpu, k: usize, dtype: DType) -> usize {
     let strip_bytes = 128 * k * dtype.size();
-    if gpu.caps.is_cpu && gpu.caps.subgroup_max_size <= 8 && strip_bytes > 512 << 10 {
+    if gpu.caps().is_cpu && gpu.caps().subgroup_max_size <= 8 && strip_bytes > 512 << 10 {
         8
     } else {
         16
     }
 }
 
-/// Rows per block of `tiled` for `m` rows: 4 on GPUs; on CPU adapters with subgroup-shared x,
-/// one of 4, 8, 9, 10 by [`cpu_tile_rows`] (10 at M = 40 and 50, the expert's token counts).
-///
-/// Why many rows on lavapipe: every weight texel a lane loads is a gather over the 8 lanes that
-/// costs about as much as the 16 multiply-adds it feeds at 4 rows; at 10 rows it feeds 40. The
-/// accumulators (2 per row, vec4) no longer fit the 32 vector registers, and that costs less.
-/// Measured back to back (bf16, M = 40 and 50, 2048×720, 4096×1024, 1024×4096): 8 rows 1.03–1.12×
-/// faster than 4, 10 rows a further 0.99–1.12×, 12 rows slower again. GPUs keep 4: registers
-/// per thread bound their occupancy. `FLASHVLA_LINEAR_ROWS=n` (1–16) overrides it, for A/B
-/// timing.
-fn tile_rows(m: usize, sgx: Option<u32>) -> Result<usize> {
-    if let Ok(v) = std::env::var("FLASHVLA_LINEAR_ROWS") {
-        return match v.parse::<usize>() {
-            Ok(r @ 1..=16) => Ok(r),
-            _ => Err(Error::launch(
-                KERNEL,
-                format!("FLASHVLA_LINEAR_ROWS={v:?}: expected a row count from 1 to 16"),
-            )),
-        };
+/// Rows per block of `tiled` for `m` rows: 4 on GPUs, where registers per thread bound
+/// occupancy; on CPU adapters with subgroup-shared x, one of 4, 8, 9, 10 by [`cpu_tile_rows`]
+/// (10 at M = 40 and 50, the expert's token counts): there every weight texel a lane loads is a
+/// gather costing about as much as the multiply-adds it feeds, so taller blocks amortise it
+/// (docs/kernels.md has the measurements). [`crate::gpu::KernelKnobs::linear_rows`] overrides it.
+fn tile_rows(gpu: &Gpu, m: usize, sgx: Option<u32>) -> usize {
+    if let Some(r) = gpu.knobs().linear_rows {
+        return r;
     }
-    Ok(match sgx {
+    match sgx {
         None => 4,
         Some(_) => cpu_tile_rows(m),
-    })
+    }
 }
 
 /// [`tile_rows`] on CPU adapters (kept free of GPU types so it unit-tests): the block height
@@ -437,33 +466,20 @@ pub fn cpu_tile_rows(m: usize) -> usize {
         .unwrap_or(4)
 }
 
-/// Whether `tiled`'s epilogue may work 4 columns at a time (see OUT4 in linear.wgsl).
-/// `FLASHVLA_LINEAR_OUT4=0` turns it off (for A/B timing).
-fn out4_on() -> bool {
-    std::env::var("FLASHVLA_LINEAR_OUT4").map_or(true, |v| v != "0")
-}
-
 /// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
 const SGX_SIZES: [u32; 3] = [4, 8, 16];
 
 /// The subgroup size for `tiled`'s shared-x variant, when it applies: a CPU adapter (where every
 /// per-lane load is a gather) with subgroups of one fixed size that divides 16.
-/// `FLASHVLA_LINEAR_SGX=0` turns it off (for A/B timing).
+/// [`crate::gpu::KernelKnobs::linear_sgx`] can turn it off.
 fn sgx_size(gpu: &Gpu) -> Option<u32> {
-    let c = &gpu.caps;
-    let off = std::env::var("FLASHVLA_LINEAR_SGX").is_ok_and(|v| v == "0");
-    (!off
+    let c = gpu.caps();
+    (gpu.knobs().linear_sgx
         && c.is_cpu
         && c.subgroup
         && c.subgroup_min_size == c.subgroup_max_size
         && SGX_SIZES.contains(&c.subgroup_min_size))
     .then_some(c.subgroup_min_size)
-}
-
-/// Whether the tiled GEMM with texture weights stages x in a texture (`pack_x`) first.
-/// `FLASHVLA_LINEAR_XSTAGE=0` turns it off (for A/B timing).
-fn x_staging_on() -> bool {
-    std::env::var("FLASHVLA_LINEAR_XSTAGE").map_or(true, |v| v != "0")
 }
 
 /// The most rows the small-M path takes.
@@ -524,7 +540,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
             "w must be uploaded with Gpu::upload_weight (f32/f16/bf16, rows padded to 8)",
         ));
     }
-    if w.dtype == DType::F16 && !gpu.caps.f16 {
+    if w.dtype == DType::F16 && !gpu.caps().f16 {
         return Err(Error::launch(KERNEL, "f16 weights need SHADER_F16"));
     }
     let glu = a.epilogue.is_glu();
@@ -572,7 +588,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         None => (0, 0, 1),
     };
     let small = match path {
-        LinearPath::Auto => choose_path(m, gpu.caps.is_cpu) == LinearPath::SmallM,
+        LinearPath::Auto => choose_path(m, gpu.caps().is_cpu) == LinearPath::SmallM,
         LinearPath::SmallM => true,
         LinearPath::Tiled => false,
     };
@@ -589,7 +605,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     // of vec4 texels per x row, zero-padded to whole K steps of 8.
     let staged_texels = 2 * k.div_ceil(8);
     let staging = match (tex, small) {
-        (Some(_), false) if x_staging_on() => {
+        (Some(_), false) if gpu.knobs().linear_x_staging => {
             gpu.activation_texture(staged_texels as u32, m as u32)?
         }
         _ => None,
@@ -607,10 +623,10 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         SMALL_M_TILING
     } else {
         Tiling {
-            rows: tile_rows(m, sgx)?,
+            rows: tile_rows(gpu, m, sgx),
             // Only a GLU has an up half; one pipeline for the others whatever N.
             up_aligned: !glu || n % 4 == 0,
-            out4: out4_on()
+            out4: gpu.knobs().linear_out4
                 && n % 4 == 0
                 && table
                     .as_ref()

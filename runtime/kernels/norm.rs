@@ -1,9 +1,9 @@
 //! RMSNorm (Llama `w·x̂` and Gemma `(1+w)·x̂`), LayerNorm with bias, and FiLM/adaRMS modulation
 //! `x̂·(1+scale)+shift` with scale/shift looked up per token by noise level (`shaders/norm.wgsl`).
 
-use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
+use super::{expect_f32, expect_u32};
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, Tensor};
+use crate::gpu::{build, grid, Access, Bind, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor};
 
 const KERNEL: &str = "norm";
 const LAYOUT: &[Access] = &[
@@ -23,15 +23,27 @@ pub enum NormKind {
     Layer,
 }
 
-/// How the learned weight multiplies the normalised row.
+/// How the learned weight multiplies the normalised row (the shader's `WEIGHT_*` codes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
 pub enum WeightMode {
     /// No gain (π0.5's adaRMS expert norms).
-    None,
+    None = 0,
     /// `w · x̂` (Llama / SmolVLM, SigLIP LayerNorm).
-    Plain,
+    Plain = 1,
     /// `(1 + w) · x̂` (Gemma).
-    OnePlus,
+    OnePlus = 2,
+}
+
+impl WeightMode {
+    /// The WGSL consts naming each mode.
+    fn consts() -> Vec<(&'static str, u32)> {
+        vec![
+            ("WEIGHT_NONE", WeightMode::None as u32),
+            ("WEIGHT_PLAIN", WeightMode::Plain as u32),
+            ("WEIGHT_ONE_PLUS", WeightMode::OnePlus as u32),
+        ]
+    }
 }
 
 /// Per-token modulation `y·(1+scale)+shift`: token `m` reads row `levels[m]` of `table`
@@ -61,8 +73,7 @@ pub const LLAMA_EPS: f32 = 1e-5;
 /// Gemma RMSNorm epsilon.
 pub const GEMMA_EPS: f32 = 1e-6;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Params {
     rows: u32,
     d: u32,
@@ -73,17 +84,10 @@ struct Params {
     shift_offset: u32,
     _pad: u32,
 }
+}
 
-fn spec(kind: NormKind, wm: WeightMode, bias: bool, modulate: bool) -> ShaderSpec<'static> {
-    let mut defines = vec![(
-        "WEIGHT",
-        match wm {
-            WeightMode::None => "0",
-            WeightMode::Plain => "1",
-            WeightMode::OnePlus => "2",
-        }
-        .to_string(),
-    )];
+fn spec(kind: NormKind, wm: WeightMode, bias: bool, modulate: bool) -> ShaderSpec {
+    let mut defines = vec![("WEIGHT", (wm as u32).to_string())];
     if kind == NormKind::Layer {
         defines.push(("LAYER", "1".into()));
     }
@@ -94,15 +98,19 @@ fn spec(kind: NormKind, wm: WeightMode, bias: bool, modulate: bool) -> ShaderSpe
         defines.push(("MODULATE", "1".into()));
     }
     ShaderSpec {
-        family: KERNEL,
-        entry: "norm",
         defines,
-        constants: vec![],
-        layout: LAYOUT,
+        consts: WeightMode::consts(),
+        ..ShaderSpec::new(ShaderFamily::Norm, "norm", LAYOUT)
     }
 }
 
-pub fn variants() -> Vec<ShaderSpec<'static>> {
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    let spec = spec(NormKind::Rms, WeightMode::Plain, false, false);
+    vec![super::ParamCheck::of::<Params>(spec, 0)]
+}
+
+pub fn variants() -> Vec<ShaderSpec> {
     let mut v = Vec::new();
     for kind in [NormKind::Rms, NormKind::Layer] {
         for wm in [WeightMode::None, WeightMode::Plain, WeightMode::OnePlus] {

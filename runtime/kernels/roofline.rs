@@ -1,20 +1,19 @@
 //! Roofline probes: a pure-FMA kernel and a copy kernel (`shaders/roofline.wgsl`). Their measured
 //! rates are the adapter's practical peaks, against which the benchmarks express every kernel.
 
-use super::{build, grid, Access, Bind, Dispatch, ShaderSpec};
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, Tensor};
+use crate::gpu::{build, grid, Access, Bind, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor};
 
 const KERNEL: &str = "roofline";
 const LAYOUT: &[Access] = &[Access::Uniform, Access::Read, Access::ReadWrite];
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Params {
     n: u32,
     iters: u32,
     _a: u32,
     _b: u32,
+}
 }
 
 /// One variant of the FMA probe: `chains` independent vec4 chains (4 or 8), each stepped `unroll`
@@ -44,7 +43,7 @@ pub const FMA_SHAPES: [FmaShape; 2] = [
     },
 ];
 
-fn spec(entry: &'static str, fma: FmaShape) -> ShaderSpec<'static> {
+fn spec(entry: &'static str, fma: FmaShape) -> ShaderSpec {
     // The loop body, written out: WGSL has no unroll hint, and a loop inside the loop would be
     // masked and blended like the outer one (see roofline.wgsl).
     let mut body = String::new();
@@ -63,15 +62,20 @@ fn spec(entry: &'static str, fma: FmaShape) -> ShaderSpec<'static> {
         defines.push(("CHAINS8", "1".to_string()));
     }
     ShaderSpec {
-        family: KERNEL,
-        entry,
         defines,
-        constants: vec![],
-        layout: LAYOUT,
+        ..ShaderSpec::new(ShaderFamily::Roofline, entry, LAYOUT)
     }
 }
 
-pub fn variants() -> Vec<ShaderSpec<'static>> {
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    vec![super::ParamCheck::of::<Params>(
+        spec("fma_peak", FMA_SHAPES[0]),
+        0,
+    )]
+}
+
+pub fn variants() -> Vec<ShaderSpec> {
     let mut v: Vec<_> = FMA_SHAPES.iter().map(|&f| spec("fma_peak", f)).collect();
     v.push(spec("copy", FMA_SHAPES[0]));
     v

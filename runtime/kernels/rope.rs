@@ -6,9 +6,11 @@
 //! [`RopeTable`]: the kernel only looks them up, because GPU sin/cos are only specified to about
 //! 2^-11 even inside [−π, π] and positions reach the thousands of radians.
 
-use super::{build, expect_f32, expect_u32, grid, Access, Bind, Dispatch, ShaderSpec};
+use super::{expect_f32, expect_u32};
 use crate::error::{Error, Result};
-use crate::gpu::{DType, Gpu, Tensor};
+use crate::gpu::{
+    build, grid, Access, Bind, DType, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor,
+};
 
 const KERNEL: &str = "rope";
 const LAYOUT: &[Access] = &[
@@ -18,18 +20,17 @@ const LAYOUT: &[Access] = &[
     Access::ReadWrite, // x
 ];
 
-fn spec() -> ShaderSpec<'static> {
-    ShaderSpec {
-        family: KERNEL,
-        entry: "rope",
-        defines: vec![],
-        constants: vec![],
-        layout: LAYOUT,
-    }
+fn spec() -> ShaderSpec {
+    ShaderSpec::new(ShaderFamily::Rope, "rope", LAYOUT)
+}
+
+#[cfg(test)]
+pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
+    vec![super::ParamCheck::of::<Params>(spec(), 0)]
 }
 
 /// All WGSL variants this launcher can request (for naga validation).
-pub fn variants() -> Vec<ShaderSpec<'static>> {
+pub fn variants() -> Vec<ShaderSpec> {
     vec![spec()]
 }
 
@@ -118,8 +119,7 @@ pub struct Rope<'a> {
     pub col_offset: usize,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+crate::shader_params! {
 struct Params {
     n_rows: u32,
     half: u32,
@@ -129,6 +129,7 @@ struct Params {
     head_dim: u32,
     n_positions: u32,
     total: u32,
+}
 }
 
 /// Validates `a` and builds the dispatch.

@@ -12,14 +12,8 @@
 //! The config uses HF `SiglipVisionConfig` names, so a `flashvla.json` `"vision"` object or an HF
 //! `config.json` maps onto it field for field.
 
-use super::HostWeights;
 use crate::error::{Error, Result};
-use crate::kernels::attention::{
-    attention_ref, AttentionCpu, AttentionShape, SuffixKeys, ViewCpu, HEAD_DIMS,
-};
-use crate::kernels::embed::{im2col_ref, pixel_shuffle_ref};
-use crate::kernels::linear::{linear_ref, Epilogue};
-use crate::kernels::norm::{norm_ref, NormKind, WeightMode};
+use crate::kernels::attention::{AttentionShape, SuffixKeys, HEAD_DIMS};
 use serde::{Deserialize, Serialize};
 
 fn default_ln_eps() -> f32 {
@@ -250,122 +244,4 @@ pub fn check_image(cfg: &VisionConfig, image: &[f32]) -> Result<()> {
         return Err(Error::Input("image contains NaN or Inf".into()));
     }
     Ok(())
-}
-
-/// The tower + connector on the kernels' CPU twins: `[3, S, S]` → `[tokens, out_dim]`, unscaled.
-pub fn encode_ref(cfg: &VisionConfig, w: &HostWeights, image: &[f32]) -> Result<Vec<f32>> {
-    check_image(cfg, image)?;
-    let (d, inter, n) = (cfg.hidden_size, cfg.intermediate_size, cfg.patches());
-    let s = cfg.image_size;
-    let lin = |x: &[f32], name: &str, rows: usize, bias: bool, epi: Epilogue, out: &mut [f32]| {
-        let wt = w.get(&format!("{name}.weight"));
-        let k = wt.len() / rows;
-        let b = bias.then(|| w.get(&format!("{name}.bias")));
-        linear_ref(x, wt, b, x.len() / k, k, epi, None, None, out);
-    };
-    let ln = |x: &[f32], name: &str| {
-        norm_ref(
-            x,
-            d,
-            NormKind::Layer,
-            WeightMode::Plain,
-            Some(w.get(&format!("{name}.weight"))),
-            Some(w.get(&format!("{name}.bias"))),
-            None,
-            cfg.layer_norm_eps,
-        )
-    };
-    let cols = im2col_ref(image, 3, s, s, cfg.patch_size);
-    // h = position embedding + (patches · Wᵀ + b), in the order the GPU plan adds them.
-    let mut h = w.get("vision.position_embedding.weight").to_vec();
-    lin(
-        &cols,
-        "vision.patch_matrix",
-        d,
-        true,
-        Epilogue::Residual,
-        &mut h,
-    );
-    let shape = cfg.attention_shape();
-    for l in 0..cfg.num_hidden_layers {
-        let pre = format!("vision.layers.{l}");
-        let x = ln(&h, &format!("{pre}.layer_norm1"));
-        let mut qkv = vec![0.0; n * 3 * d];
-        lin(
-            &x,
-            &format!("{pre}.self_attn.qkv"),
-            3 * d,
-            true,
-            Epilogue::None,
-            &mut qkv,
-        );
-        let view = |off| ViewCpu {
-            data: &qkv[..],
-            offset: off,
-            stride: 3 * d,
-        };
-        let mut attn = vec![0.0; n * d];
-        attention_ref(
-            &AttentionCpu {
-                q: view(0),
-                prefix_k: Some(view(d)),
-                prefix_v: Some(view(2 * d)),
-                suffix_k: None,
-                suffix_v: None,
-                shape,
-            },
-            &mut attn,
-        );
-        lin(
-            &attn,
-            &format!("{pre}.self_attn.out_proj"),
-            d,
-            true,
-            Epilogue::Residual,
-            &mut h,
-        );
-        let x = ln(&h, &format!("{pre}.layer_norm2"));
-        let mut m = vec![0.0; n * inter];
-        lin(
-            &x,
-            &format!("{pre}.mlp.fc1"),
-            inter,
-            true,
-            Epilogue::GeluTanh,
-            &mut m,
-        );
-        lin(
-            &m,
-            &format!("{pre}.mlp.fc2"),
-            d,
-            true,
-            Epilogue::Residual,
-            &mut h,
-        );
-    }
-    let y = ln(&h, "vision.post_layernorm");
-    let out_dim = cfg.connector.out_dim();
-    let mut out = vec![0.0; cfg.tokens() * out_dim];
-    match cfg.connector {
-        Connector::PixelShuffle { scale, .. } => {
-            let shuffled = pixel_shuffle_ref(&y, n, d, scale);
-            lin(
-                &shuffled,
-                "vision.connector",
-                out_dim,
-                false,
-                Epilogue::None,
-                &mut out,
-            );
-        }
-        Connector::Linear { .. } => lin(
-            &y,
-            "vision.connector",
-            out_dim,
-            true,
-            Epilogue::None,
-            &mut out,
-        ),
-    }
-    Ok(out)
 }

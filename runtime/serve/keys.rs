@@ -208,28 +208,14 @@ pub struct WireRequest {
     pub images: Vec<ImageSeen>,
 }
 
-/// Longest prompt (in tokens) the byte-level prompt encoding keeps.
-pub const MAX_PROMPT_TOKENS: usize = 48;
+pub use crate::preprocess::MAX_PROMPT_TOKENS;
 
-/// Prompt → token ids for policies that ship no tokenizer (the demo and test policies, whose
-/// vocabulary is the 256 byte values): the UTF-8 bytes of `prompt + "\n"` (SmolVLA's task
-/// format), cut to [`MAX_PROMPT_TOKENS`].
+/// Prompt → token ids with the policy's preprocessor: the checkpoint's tokenizer and prompt
+/// format, or (policies that ship no tokenizer, like the demo, whose vocabulary is the 256 byte
+/// values) the UTF-8 bytes of `prompt + "\n"` (SmolVLA's task format), cut to
+/// [`MAX_PROMPT_TOKENS`].
 pub fn encode_prompt(info: &PolicyInfo, prompt: &str, raw_state: &[f32]) -> Result<Vec<u32>> {
-    if let Some(tok) = &info.tokenizer {
-        // The checkpoint's own tokenizer, with the family's prompt format.
-        let text = info.prompt.text(prompt, raw_state)?;
-        return tok.encode(&text);
-    }
-    if info.vocab_size < 256 {
-        return Err(Error::Config(format!(
-            "this policy has no tokenizer and a {}-token vocabulary, too small for byte-level prompts",
-            info.vocab_size
-        )));
-    }
-    let mut t: Vec<u32> = prompt.bytes().map(u32::from).collect();
-    t.push(u32::from(b'\n'));
-    t.truncate(MAX_PROMPT_TOKENS);
-    Ok(t)
+    info.preprocessor.tokens(prompt, raw_state)
 }
 
 fn numbers(v: &Value, key: &str) -> Result<Vec<f32>> {
@@ -300,8 +286,8 @@ fn wire_image<'a>(v: &'a Value, key: &'a str) -> Result<WireImage<'a>> {
 
 impl WireImage<'_> {
     /// The model-ready `[3, S, S]` input (floats are taken as [0, 1]).
-    fn prepare(&self, size: usize, pad: crate::model::image::Padding) -> Result<Vec<f32>> {
-        use crate::model::image::{prepare, Frame};
+    fn prepare(&self, pre: &crate::preprocess::Preprocessor) -> Result<Vec<f32>> {
+        use crate::preprocess::Frame;
         let (a, h, w) = (&self.array, self.height, self.width);
         let err = |e: Error| Error::Request(format!("image `{}`: {e}", self.key));
         if a.dtype == msgpack::NpDtype::U8 {
@@ -318,7 +304,7 @@ impl WireImage<'_> {
                 width: w,
                 data: &hwc,
             };
-            return prepare(&f, size, pad).map_err(err);
+            return pre.image_input(&f).map_err(err);
         }
         let x = a.to_f32();
         let data: Vec<f32> = if self.chw {
@@ -334,7 +320,7 @@ impl WireImage<'_> {
             width: w,
             data: &data,
         };
-        prepare(&f, size, pad).map_err(err)
+        pre.image_input(&f).map_err(err)
     }
 }
 
@@ -400,7 +386,7 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
     // `observation.images.`); when no image names a policy camera, the present images in
     // key-map order. Up to `empty_cameras` may be absent (model::select_cameras).
     let mut model_images = Vec::new();
-    if let Some((size, pad)) = info.image {
+    if info.preprocessor.image().is_some() {
         let short = |cam: &str| {
             cam.strip_prefix("observation.images.")
                 .unwrap_or(cam)
@@ -421,7 +407,9 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
                 order += 1;
                 present.get(order - 1)
             };
-            found.map(|(_, img)| img.prepare(size, pad)).transpose()
+            found
+                .map(|(_, img)| img.prepare(&info.preprocessor))
+                .transpose()
         })
         .map_err(|e| {
             Error::Request(format!(

@@ -15,7 +15,7 @@ pub mod client;
 pub mod keys;
 pub mod msgpack;
 
-use crate::control::worker::{DecodeMode, InferReply, PolicyWorker, Session};
+use crate::control::worker::{InferReply, PolicyWorker, Session};
 use crate::error::{Error, Result};
 use futures_util::{SinkExt, StreamExt};
 use keys::{parse_request, KeyChoice};
@@ -39,7 +39,7 @@ pub struct ServeOptions {
     pub max_message_bytes: usize,
     /// Noise seed of every connection's stream (the same inputs give the same actions).
     pub seed: u64,
-    /// Print one line per connection and per failed request on stderr.
+    /// Log one line per connection and per failed request (`tracing`, target `flashvla::serve`).
     pub log: bool,
 }
 
@@ -83,13 +83,7 @@ pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
         ("server", Value::from("flashvla")),
         ("version", Value::from(env!("CARGO_PKG_VERSION"))),
         ("family", Value::from(i.family.as_str())),
-        (
-            "mode",
-            Value::from(match i.mode {
-                DecodeMode::Streaming => "streaming",
-                DecodeMode::Isolated => "isolated",
-            }),
-        ),
+        ("mode", Value::from(i.mode.name())),
         ("action_horizon", Value::from(i.chunk_rows as u64)),
         ("action_dim", Value::from(i.action_dim as u64)),
         ("state_dim", Value::from(i.state_dim as u64)),
@@ -101,7 +95,7 @@ pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
             "cameras",
             Value::Array(i.cameras.iter().map(|c| Value::from(c.as_str())).collect()),
         ),
-        ("backend", Value::from(i.backend.as_str())),
+        ("backend", Value::from(i.backend.name())),
         ("adapter", Value::from(i.adapter.as_str())),
     ])
 }
@@ -146,7 +140,7 @@ impl Server {
                 Err(e) => {
                     // Out of file descriptors and the like: back off, keep serving the rest.
                     if self.shared.opts.log {
-                        eprintln!("flashvla serve: accept failed: {e}");
+                        tracing::warn!("accept failed: {e}");
                     }
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
@@ -207,19 +201,19 @@ async fn connection(mut stream: TcpStream, peer: SocketAddr, shared: Arc<Shared>
         Ok(ws) => ws,
         Err(e) => {
             if shared.opts.log {
-                eprintln!("flashvla serve: {peer}: websocket handshake failed: {e}");
+                tracing::warn!("{peer}: websocket handshake failed: {e}");
             }
             return;
         }
     };
     shared.stats.connections.fetch_add(1, Ordering::Relaxed);
     if shared.opts.log {
-        eprintln!("flashvla serve: {peer} connected");
+        tracing::info!("{peer} connected");
     }
     let session = shared.worker.session(shared.opts.seed);
     let served = episode(ws, &session, &shared).await;
     if shared.opts.log {
-        eprintln!("flashvla serve: {peer} closed after {served} requests");
+        tracing::info!("{peer} closed after {served} requests");
     }
 }
 
@@ -307,7 +301,7 @@ async fn episode(mut ws: WebSocketStream<TcpStream>, session: &Session, shared: 
     if let End::Failed(msg) = end {
         shared.stats.failed_requests.fetch_add(1, Ordering::Relaxed);
         if shared.opts.log {
-            eprintln!("flashvla serve: request failed: {msg}");
+            tracing::warn!("request failed: {msg}");
         }
         let _ = ws.send(Message::Text(msg.into())).await;
         let _ = ws

@@ -6,15 +6,15 @@
 pub mod parity;
 
 use flashvla::Gpu;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 /// The adapter under test, opened once per test binary. Panics (fails the test) when none exists.
-pub fn gpu() -> &'static Gpu {
-    static GPU: OnceLock<Gpu> = OnceLock::new();
+pub fn gpu() -> &'static Arc<Gpu> {
+    static GPU: OnceLock<Arc<Gpu>> = OnceLock::new();
     GPU.get_or_init(|| match Gpu::from_env() {
         Ok(g) => {
             eprintln!("adapter: {}", g.describe());
-            g
+            Arc::new(g)
         }
         Err(e) => panic!("GPU tests need an adapter and never pass by skipping: {e}"),
     })

@@ -4,9 +4,9 @@
 //! streaming-tick comparisons.
 
 use flashvla::model::config::{Family, PolicyConfig};
-use flashvla::model::image::{prepare, Frame, Padding};
 use flashvla::model::{select_cameras, Observation};
-use flashvla::stream::Policy;
+use flashvla::preprocess::image::{prepare, Frame, Padding};
+use flashvla::Policy;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -89,7 +89,7 @@ pub fn check_gpu_actions(d: &Path) {
 pub fn check_isolated(policy: &Policy, fixtures: &Path, tol: f32) {
     let inp = load(fixtures.join("inputs.safetensors"));
     let out = load(fixtures.join("outputs.safetensors"));
-    let (obs, noise) = observation(&policy.config, &inp);
+    let (obs, noise) = observation(&policy.config(), &inp);
     let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
     let e = max_err(&chunk.concat(), &out.get("action").1);
     assert!(e <= tol, "actions: max abs err {e} against LeRobot");
@@ -103,7 +103,7 @@ pub fn check_isolated(policy: &Policy, fixtures: &Path, tol: f32) {
 pub fn check_streaming(policy: &Policy, d: &Path, tol: f32) {
     let inp = load(d.join("inputs.safetensors"));
     let out = load(d.join("outputs.safetensors"));
-    let cfg = policy.config.clone();
+    let cfg = policy.config().clone();
     assert!(cfg.streaming);
     let (n, c, a) = (
         cfg.stream.num_slots,
@@ -115,7 +115,7 @@ pub fn check_streaming(policy: &Policy, d: &Path, tol: f32) {
     let ticks = fshape[0];
     let sl = c * a;
     let mut s = policy
-        .streamer(flashvla::stream::StreamOptions { seed: 0 })
+        .streamer(flashvla::StreamOptions { seed: 0 })
         .unwrap();
     s.reset_with_noise(Some(&noise0)).unwrap();
     s.observe(&obs).unwrap();

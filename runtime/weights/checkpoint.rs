@@ -1,117 +1,16 @@
-//! Canonical checkpoints: a directory with `config.json` and `model.safetensors` (memory-mapped;
-//! f32, bf16 or f16 tensors). The tensor names below are the one schema every layout maps onto
-//! (LeRobot's names without their module prefixes). Loading is strict: a tensor the model needs
-//! that is missing, a tensor nobody uses, or a wrong shape is an error that names every key.
+//! Checkpoints: a directory with `config.json` and `model.safetensors` (memory-mapped; f32, bf16
+//! or f16 tensors), in flashvla's canonical names or a LeRobot / openpi layout mapped onto them
+//! ([`super::layouts`]). Opening is strict: a tensor the schema ([`super::schema`]) needs that is
+//! missing, a tensor nobody uses, or a wrong shape is an error that names every key.
 
-use super::config::{Coupling, Family, PolicyConfig, TimeConditioning};
+use super::decode::decode_floats;
+use super::schema::schema;
 use crate::error::{Error, Result};
 use crate::gpu::DType;
+use crate::model::config::PolicyConfig;
 use half::{bf16, f16};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-
-/// Name and shape of every tensor a policy with this config reads, in a stable order.
-pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
-    let mut v: Vec<(String, Vec<usize>)> = Vec::new();
-    let mut add = |name: String, shape: &[usize]| v.push((name, shape.to_vec()));
-    let (vl, ex) = (&cfg.vlm, &cfg.expert);
-    let kv = vl.num_kv_heads * vl.head_dim;
-    add(
-        "vlm.embed_tokens.weight".into(),
-        &[cfg.vocab_size, vl.width],
-    );
-    // Every VLM layer is required (checkpoints carry them all), though only the first
-    // `expert.depth` layers' K/V are computed: nothing else of the VLM reaches the actions.
-    for i in 0..vl.depth {
-        let p = format!("vlm.layers.{i}");
-        add(format!("{p}.input_layernorm.weight"), &[vl.width]);
-        add(
-            format!("{p}.self_attn.q_proj.weight"),
-            &[vl.num_heads * vl.head_dim, vl.width],
-        );
-        add(format!("{p}.self_attn.k_proj.weight"), &[kv, vl.width]);
-        add(format!("{p}.self_attn.v_proj.weight"), &[kv, vl.width]);
-        add(
-            format!("{p}.self_attn.o_proj.weight"),
-            &[vl.width, vl.num_heads * vl.head_dim],
-        );
-        add(format!("{p}.post_attention_layernorm.weight"), &[vl.width]);
-        add(format!("{p}.mlp.gate_proj.weight"), &[vl.mlp_dim, vl.width]);
-        add(format!("{p}.mlp.up_proj.weight"), &[vl.mlp_dim, vl.width]);
-        add(format!("{p}.mlp.down_proj.weight"), &[vl.width, vl.mlp_dim]);
-    }
-    if cfg.state_token {
-        add("state_proj.weight".into(), &[vl.width, cfg.max_state_dim]);
-        add("state_proj.bias".into(), &[vl.width]);
-    }
-    let w = ex.width;
-    let norm_dense = match cfg.time_conditioning {
-        TimeConditioning::AdaRms => Some(3 * w),
-        TimeConditioning::ConcatFilm => Some(2 * w),
-        TimeConditioning::Concat => None,
-    };
-    let norm_weight = cfg.family == Family::Smolvla;
-    let norm = |name: String, v: &mut Vec<(String, Vec<usize>)>| {
-        if norm_weight {
-            v.push((format!("{name}.weight"), vec![w]));
-        }
-        if let Some(d) = norm_dense {
-            v.push((format!("{name}.dense.weight"), vec![d, w]));
-            v.push((format!("{name}.dense.bias"), vec![d]));
-        }
-    };
-    for i in 0..ex.depth {
-        let p = format!("expert.layers.{i}");
-        norm(format!("{p}.input_layernorm"), &mut v);
-        let cross = is_cross_layer(cfg, i);
-        let kin = if cross { kv } else { w };
-        v.push((
-            format!("{p}.self_attn.q_proj.weight"),
-            vec![ex.num_heads * ex.head_dim, w],
-        ));
-        v.push((format!("{p}.self_attn.k_proj.weight"), vec![kv, kin]));
-        v.push((format!("{p}.self_attn.v_proj.weight"), vec![kv, kin]));
-        v.push((
-            format!("{p}.self_attn.o_proj.weight"),
-            vec![w, ex.num_heads * ex.head_dim],
-        ));
-        norm(format!("{p}.post_attention_layernorm"), &mut v);
-        v.push((format!("{p}.mlp.gate_proj.weight"), vec![ex.mlp_dim, w]));
-        v.push((format!("{p}.mlp.up_proj.weight"), vec![ex.mlp_dim, w]));
-        v.push((format!("{p}.mlp.down_proj.weight"), vec![w, ex.mlp_dim]));
-    }
-    norm("expert.norm".into(), &mut v);
-    let a = cfg.max_action_dim;
-    v.push(("action_in_proj.weight".into(), vec![w, a]));
-    v.push(("action_in_proj.bias".into(), vec![w]));
-    v.push(("action_out_proj.weight".into(), vec![a, w]));
-    v.push(("action_out_proj.bias".into(), vec![a]));
-    if cfg.family == Family::Smolvla {
-        v.push(("action_time_mlp_in.weight".into(), vec![w, 2 * w]));
-        v.push(("action_time_mlp_in.bias".into(), vec![w]));
-        v.push(("action_time_mlp_out.weight".into(), vec![w, w]));
-        v.push(("action_time_mlp_out.bias".into(), vec![w]));
-    }
-    if norm_dense.is_some() {
-        for n in ["time_mlp_in", "time_mlp_out"] {
-            v.push((format!("{n}.weight"), vec![w, w]));
-            v.push((format!("{n}.bias"), vec![w]));
-        }
-    }
-    if let Some(vision) = &cfg.vision {
-        v.extend(vision.schema());
-    }
-    v
-}
-
-/// Whether expert layer `i` is a SmolVLA cross-attention layer (prefix keys only, through the
-/// expert's k/v projections of the VLM's cached K/V).
-pub fn is_cross_layer(cfg: &PolicyConfig, i: usize) -> bool {
-    match cfg.coupling {
-        Coupling::Joint => false,
-        Coupling::Cross { self_attn_every_n } => i % self_attn_every_n != 0,
-    }
-}
 
 /// Tensors a checkpoint may carry that flashvla knowingly ignores.
 fn known_unused(name: &str) -> bool {
@@ -346,30 +245,6 @@ impl Checkpoint {
         }
         Ok(v)
     }
-}
-
-/// Little-endian safetensors bytes of a float dtype as f32 (exact for f16/bf16/f32; f64 rounds);
-/// `None` for non-float dtypes. The one decoder checkpoints, stats files and `predict` inputs share.
-pub fn decode_floats(dtype: safetensors::Dtype, b: &[u8]) -> Option<Vec<f32>> {
-    Some(match dtype {
-        safetensors::Dtype::F32 => b
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-        safetensors::Dtype::F64 => b
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
-            .collect(),
-        safetensors::Dtype::BF16 => b
-            .chunks_exact(2)
-            .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        safetensors::Dtype::F16 => b
-            .chunks_exact(2)
-            .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        _ => return None,
-    })
 }
 
 /// Writes a canonical checkpoint: `config.json` and `model.safetensors` with every tensor stored

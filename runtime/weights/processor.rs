@@ -8,8 +8,8 @@
 //! - openpi: `assets/<robot>/norm_stats.json`, `{"norm_stats": {"state": {...}, "actions":
 //!   {...}}}`; the mode is the model's (π0.5 quantiles, π0 mean/std), so the caller passes it.
 
-use super::config::{NormMode, NormStats};
 use crate::error::{Error, Result};
+use crate::model::config::{NormMode, NormStats};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -82,7 +82,7 @@ fn read_stats(path: &Path) -> Result<std::collections::HashMap<String, Vec<f32>>
     let mut out = std::collections::HashMap::new();
     for (name, t) in st.tensors() {
         // Counts and the like (integer dtypes) are not statistics.
-        let Some(v) = super::weights::decode_floats(t.dtype(), t.data()) else {
+        let Some(v) = super::decode::decode_floats(t.dtype(), t.data()) else {
             continue;
         };
         out.insert(name, v);

@@ -11,10 +11,10 @@
 //! both (`smolvla-flashvla`, `pi05-flashvla`): the same layouts, plus the buffer settings and
 //! SmolVLA-FlashVLA's time MLP and FiLM layers.
 
-use super::config::*;
 use super::processor;
-use super::vision::{Connector, VisionConfig};
 use crate::error::{Error, Result};
+use crate::model::config::*;
+use crate::model::vision::{Connector, VisionConfig};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 

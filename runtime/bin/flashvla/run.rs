@@ -1,0 +1,332 @@
+//! `flashvla run`: the demo (or any) policy over a synthetic observation stream, directly or
+//! under the async controller.
+
+use crate::ui::{self, demo_dir};
+use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
+use flashvla::control::{ActionSource, ControlOptions, Controller};
+use flashvla::{Backend, DecodeMode, Observation};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// Checkpoint directory (config.json + model.safetensors); default: the shipped demo policy.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Ticks to run (streaming) or chunks to decode (isolated).
+    #[arg(long, default_value_t = 12)]
+    ticks: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// gpu: the replayed step plan on the chosen adapter; cpu: the kernels' CPU twins (exact, slow).
+    #[arg(long, value_enum, default_value_t = Backend::Gpu)]
+    backend: Backend,
+    /// Default: streaming for FlashVLA checkpoints, isolated for stock ones.
+    #[arg(long, value_enum)]
+    mode: Option<DecodeMode>,
+    /// One JSON object per tick, then a summary object.
+    #[arg(long)]
+    json: bool,
+    /// Drive the policy like a robot: an async controller on a simulated robot clock (`--ticks`
+    /// control steps at `--hz`), inference on its own thread; prints the controller's metrics.
+    #[arg(long = "async")]
+    run_async: bool,
+    /// Control rate of the simulated robot (with --async).
+    #[arg(long, default_value_t = 30.0)]
+    hz: f64,
+    /// E: actions executed per chunk (with --async; default: the policy's chunk).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// d: actions executed from the current chunk while the next is inferred (with --async).
+    #[arg(long, default_value_t = 1)]
+    delay: usize,
+    /// Consume each new chunk from row d (FlashVLA's skip_stale_actions, with --async).
+    #[arg(long)]
+    skip_stale: bool,
+    /// Extra latency added to every inference, to see deadline handling (with --async).
+    #[arg(long, default_value_t = 0.0)]
+    extra_latency_ms: f64,
+}
+
+#[derive(Clone, Copy)]
+pub struct ObsShape {
+    vocab_size: usize,
+    state_dim: usize,
+    /// Cameras and the side of their model-ready images (0 cameras: no vision tower).
+    cameras: usize,
+    image_size: usize,
+}
+
+impl ObsShape {
+    pub fn of_config(c: &flashvla::model::config::PolicyConfig) -> ObsShape {
+        ObsShape {
+            vocab_size: c.vocab_size,
+            state_dim: c.state_dim,
+            cameras: c.cameras.len(),
+            image_size: c.vision.as_ref().map_or(0, |v| v.image_size),
+        }
+    }
+
+    pub fn of_info(i: &flashvla::control::worker::PolicyInfo) -> ObsShape {
+        ObsShape {
+            vocab_size: i.vocab_size,
+            state_dim: i.state_dim,
+            cameras: if i.preprocessor.image().is_some() {
+                i.cameras.len()
+            } else {
+                0
+            },
+            image_size: i.preprocessor.image().map_or(0, |(s, _)| s),
+        }
+    }
+}
+
+/// The synthetic observation stream: a fixed prompt, a slowly moving state and, for policies
+/// with cameras, slowly drifting model-ready images.
+pub fn synthetic_observation(shape: ObsShape, tick: usize) -> Observation {
+    let tokens = (0..12u32)
+        .map(|i| (7 * i + 3) % shape.vocab_size as u32)
+        .collect();
+    let state = (0..shape.state_dim)
+        .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
+        .collect();
+    let n = 3 * shape.image_size * shape.image_size;
+    let images = (0..shape.cameras)
+        .map(|c| {
+            (0..n)
+                .map(|i| ((i as f32 * 0.013) + c as f32 + 0.05 * tick as f32).sin() * 0.8)
+                .collect()
+        })
+        .collect();
+    Observation {
+        images,
+        tokens,
+        state,
+    }
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+pub fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
+    if a.run_async {
+        return run_async(a);
+    }
+    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let t0 = Instant::now();
+    let policy = ui::load_policy(&dir, a.backend)?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let cfg = policy.config().clone();
+    let mode = a.mode.unwrap_or(DecodeMode::of(&cfg));
+    if !a.json {
+        println!(
+            "policy {} ({:?}, {}), loaded in {load_ms:.1} ms",
+            dir.display(),
+            cfg.family,
+            if cfg.streaming {
+                "FlashVLA streaming"
+            } else {
+                "stock"
+            }
+        );
+        println!(
+            "mode {:?}, backend {}, {} ticks, seed {}",
+            mode.name(),
+            policy.backend().name(),
+            a.ticks,
+            a.seed
+        );
+    }
+    let mut latencies = Vec::with_capacity(a.ticks);
+    let (mut observe_ms, mut step_ms) = (0.0, 0.0);
+    let mut streamer = match mode {
+        DecodeMode::Streaming => Some(policy.streamer(flashvla::StreamOptions { seed: a.seed })?),
+        DecodeMode::Isolated => None,
+    };
+    let mut isolated = match mode {
+        DecodeMode::Isolated => Some(policy.isolated_decoder()?),
+        DecodeMode::Streaming => None,
+    };
+    let started = Instant::now();
+    for tick in 0..a.ticks {
+        let obs = synthetic_observation(ObsShape::of_config(&cfg), tick);
+        let t = Instant::now();
+        let (phase, actions) = if let Some(streamer) = &mut streamer {
+            streamer.observe(&obs)?;
+            let o = t.elapsed().as_secs_f64() * 1e3;
+            observe_ms += o;
+            let s = streamer.step()?;
+            step_ms += t.elapsed().as_secs_f64() * 1e3 - o;
+            (
+                if s.is_hold() { "cold" } else { "steady" },
+                s.actions().clone(),
+            )
+        } else {
+            let iso = isolated.as_mut().expect("isolated mode");
+            ("isolated", iso.decode(&obs, None, a.seed + tick as u64)?)
+        };
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        latencies.push(ms);
+        if a.json {
+            println!(
+                "{}",
+                serde_json::json!({"tick": tick, "phase": phase, "actions": actions, "latency_ms": ms})
+            );
+        } else {
+            let first = actions
+                .first()
+                .map(|r| format!("{:.3?}", &r[..r.len().min(4)]))
+                .unwrap_or_default();
+            println!("tick {tick:>4} {phase:<8} {ms:>9.2} ms  first action {first}");
+        }
+    }
+    let wall = started.elapsed().as_secs_f64();
+    let mut sorted = latencies.clone();
+    sorted.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    let summary = serde_json::json!({
+        "ticks": a.ticks,
+        "hz": a.ticks as f64 / wall,
+        "latency_ms": {"p50": percentile(&sorted, 0.5), "p90": percentile(&sorted, 0.9), "p99": percentile(&sorted, 0.99)},
+        "phases_ms": {"load": load_ms, "observe_total": observe_ms, "step_total": step_ms},
+        "backend": policy.backend().name(),
+        "dispatches_per_tick": streamer.as_ref().map_or(0, |s| s.dispatches_per_tick()),
+        "mode": mode.name(),
+    });
+    if a.json {
+        println!("{}", serde_json::json!({ "summary": summary }));
+    } else {
+        println!(
+            "{} ticks in {:.2} s ({:.1} Hz); latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms; prefill {:.1} ms, expert+flow {:.1} ms in total",
+            a.ticks, wall, a.ticks as f64 / wall, percentile(&sorted, 0.5), percentile(&sorted, 0.9), percentile(&sorted, 0.99), observe_ms, step_ms
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn fmt_pct(p: &Option<flashvla::control::Percentiles>) -> String {
+    match p {
+        Some(p) => format!(
+            "p50 {:.2}  p90 {:.2}  p99 {:.2}  max {:.2} ms",
+            p.p50, p.p90, p.p99, p.max
+        ),
+        None => "-".into(),
+    }
+}
+
+/// `run --async`: the demo (or `--model`) policy driven by the async controller at `--hz`, with a
+/// sleep-to-deadline loop standing in for the robot.
+fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
+    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let mut opts = WorkerOptions::new(PolicySource::Dir(dir.clone()), a.backend);
+    opts.mode = a.mode;
+    opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms.max(0.0) / 1e3);
+    if !(a.hz > 0.0 && a.hz.is_finite()) {
+        return Err(flashvla::Error::Input(format!(
+            "--hz {} must be positive",
+            a.hz
+        )));
+    }
+    let worker = PolicyWorker::spawn(opts)?;
+    let info = worker.info().clone();
+    let horizon = a.horizon.unwrap_or(info.chunk_rows);
+    let period = Duration::from_secs_f64(1.0 / a.hz);
+    let mut copts = ControlOptions::new(horizon, a.delay);
+    copts.skip_stale = a.skip_stale;
+    copts.period = Some(period);
+    copts.seed = a.seed;
+    let mut ctl = Controller::new(&worker, copts)?;
+    if !a.json {
+        println!(
+            "policy {} ({}, {:?}) on {}; async control at {} Hz, E = {horizon}, d = {}{}, {} steps",
+            dir.display(),
+            info.family,
+            info.mode,
+            info.adapter,
+            a.hz,
+            a.delay,
+            if a.skip_stale { ", skip stale" } else { "" },
+            a.ticks
+        );
+    }
+    // Warm the pipelines outside the timed episode (first dispatches compile shaders), then reset.
+    let shape = ObsShape::of_info(&info);
+    let obs_at = |step| synthetic_observation(shape, step);
+    ctl.act(&obs_at(0))?;
+    ctl.reset()?;
+    let copts = ctl.options().clone();
+    drop(ctl);
+    let mut ctl = Controller::new(&worker, copts)?;
+    let mut sources = std::collections::BTreeMap::<&str, u64>::new();
+    let start = Instant::now();
+    // Sleep to the next tick; a late tick moves the schedule instead of being caught up with
+    // back-to-back steps (what LeRobot's and openpi's loops do: a robot cannot replay lost time).
+    let mut next_tick = start;
+    for step in 0..a.ticks {
+        let now = Instant::now();
+        match next_tick.checked_duration_since(now) {
+            Some(wait) => std::thread::sleep(wait),
+            None => next_tick = now,
+        }
+        next_tick += period;
+        let obs = obs_at(step);
+        let act = ctl.act(&obs)?;
+        let name = match act.source {
+            ActionSource::Policy => "policy",
+            ActionSource::ColdHold => "cold_hold",
+            ActionSource::DeadlineMiss => "deadline_miss",
+        };
+        *sources.entry(name).or_default() += 1;
+        if a.json {
+            println!(
+                "{}",
+                serde_json::json!({"step": step, "source": act.source, "action": act.values})
+            );
+        }
+    }
+    let wall = start.elapsed().as_secs_f64();
+    let r = ctl.metrics().report();
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({"summary": {
+                "steps": a.ticks, "hz_target": a.hz, "hz": a.ticks as f64 / wall,
+                "horizon": horizon, "delay": a.delay, "skip_stale": a.skip_stale,
+                "backend": info.backend.name(), "mode": info.mode.name(),
+                "actions": sources, "control": r,
+            }})
+        );
+    } else {
+        println!(
+            "{} steps in {:.2} s ({:.1} Hz); actions: {:?}",
+            a.ticks,
+            wall,
+            a.ticks as f64 / wall,
+            sources
+        );
+        println!(
+            "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {}",
+            r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors
+        );
+        if a.delay > 0 {
+            println!(
+                "  inferences over their budget of d periods ({:.1} ms): {}",
+                a.delay as f64 * 1e3 / a.hz,
+                r.over_budget
+            );
+        }
+        println!("  inference latency     {}", fmt_pct(&r.inference_ms));
+        println!("  worker time           {}", fmt_pct(&r.worker_ms));
+        println!("  control step (act)    {}", fmt_pct(&r.act_ms));
+        println!("  tick jitter           {}", fmt_pct(&r.jitter_ms));
+        println!(
+            "  time to first action  {}",
+            fmt_pct(&r.time_to_first_action_ms)
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,181 @@
+//! Dispatches: a pipeline, its bind group and its grid, fully resolved, encodable any number of
+//! times. A replayed step plan is a list of these (wgpu has no reusable command buffers, so the
+//! wgpu path re-encodes the list every tick; `gpu::native` records it once).
+
+use super::pipeline::{Access, Pipeline};
+use super::{Gpu, Tensor};
+use crate::error::{Error, Result};
+use std::sync::Arc;
+
+/// A resolved unit of GPU work: pipeline, bind group and grid, encodable any number of times.
+/// The buffers it binds stay alive as long as it does.
+pub struct Dispatch {
+    pub label: String,
+    /// A dispatch that must run right before this one (e.g. the tiled GEMM's staging of x into
+    /// a texture on CPU adapters); part of this dispatch wherever it is encoded or replayed.
+    pub(crate) pre: Option<Box<Dispatch>>,
+    pub(crate) pipeline: Arc<Pipeline>,
+    bind_group: wgpu::BindGroup,
+    /// What is bound, in binding order (0 = the kernel's parameter block), for a native
+    /// replay's descriptor sets.
+    pub(crate) bindings: Vec<Bound>,
+    workgroups: [u32; 3],
+    /// Multiply-adds (×2 = FLOPs) and bytes moved, for benchmarks.
+    pub flops: f64,
+    pub bytes: f64,
+}
+
+impl Dispatch {
+    pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
+        if let Some(pre) = &self.pre {
+            pre.encode(pass);
+        }
+        pass.set_pipeline(&self.pipeline.wgpu);
+        pass.set_bind_group(0, &self.bind_group, &[]);
+        pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
+    }
+    pub fn workgroups(&self) -> [u32; 3] {
+        self.workgroups
+    }
+    /// The GPU dispatches this encodes, in order: [`Dispatch::pre`] (if any), then this one.
+    /// Each yielded dispatch's own `pre` is to be ignored.
+    pub(crate) fn steps(&self) -> impl Iterator<Item = &Dispatch> {
+        self.pre.as_deref().into_iter().chain(std::iter::once(self))
+    }
+    /// How many GPU dispatches this encodes.
+    pub fn count(&self) -> usize {
+        1 + usize::from(self.pre.is_some())
+    }
+}
+
+/// A resource a [`Dispatch`] binds (kept alive by it).
+#[derive(Clone)]
+pub(crate) enum Bound {
+    Buffer(wgpu::Buffer),
+    /// A storage texture's view (it keeps its texture alive).
+    Texture(wgpu::TextureView),
+}
+
+/// One binding of a launch, in the order of the shader's `@binding`s (0 is always the
+/// kernel's uniform parameter block, bound by [`build`]).
+pub(crate) enum Bind<'a> {
+    /// A tensor's buffer, or its texture where the layout says [`Access::WeightTexture`].
+    Tensor(&'a Tensor),
+    Buffer(&'a wgpu::Buffer),
+    /// An optional input that is absent: a small dummy buffer keeps the layout fixed.
+    Dummy,
+    /// An activation texture ([`Access::ActivationTextureRead`] / `Write`).
+    View(&'a wgpu::TextureView),
+}
+
+/// Splits a 1-D workgroup count into an (x, y) grid within the per-dimension limit. Shaders
+/// recover the linear index as `wid.x + wid.y * nwg.x`.
+pub(crate) fn grid(kernel: &'static str, gpu: &Gpu, count: u64) -> Result<[u32; 3]> {
+    let lim = gpu.caps.max_workgroups_per_dim.max(1) as u64;
+    if count == 0 {
+        return Err(Error::launch(kernel, "nothing to do (a dimension is zero)"));
+    }
+    let x = count.min(lim);
+    let y = count.div_ceil(x);
+    if y > lim {
+        return Err(Error::launch(
+            kernel,
+            format!("{count} workgroups exceed the adapter's grid limit {lim}×{lim}"),
+        ));
+    }
+    Ok([x as u32, y as u32, 1])
+}
+
+/// Builds the bind group (binding 0 = `params`, then `binds`) and the dispatch, checking every
+/// storage binding against the adapter's binding-size limit first.
+pub(crate) fn build<P: bytemuck::Pod>(
+    gpu: &Gpu,
+    kernel: &'static str,
+    pipeline: Arc<Pipeline>,
+    layout: &[Access],
+    params: &P,
+    binds: &[Bind],
+    workgroups: [u32; 3],
+) -> Result<Dispatch> {
+    debug_assert_eq!(layout.len(), binds.len() + 1);
+    let ubuf = gpu.uniform(params);
+    let mut bindings = vec![Bound::Buffer(ubuf)];
+    for (i, (b, a)) in binds.iter().zip(&layout[1..]).enumerate() {
+        let binding = i + 1;
+        let bound = match (b, a) {
+            (Bind::View(v), Access::ActivationTextureRead | Access::ActivationTextureWrite) => {
+                Bound::Texture(wgpu::TextureView::clone(v))
+            }
+            (Bind::View(_), _) | (_, Access::ActivationTextureRead | Access::ActivationTextureWrite) => {
+                return Err(Error::launch(kernel, format!("binding {binding}: texture and buffer bindings mismatch")))
+            }
+            (Bind::Tensor(t), Access::WeightTexture) => match &t.texture {
+                Some(tex) => Bound::Texture(tex.view.clone()),
+                None => {
+                    return Err(Error::launch(
+                        kernel,
+                        format!("binding {binding} wants a texture-backed weight; {} {} is a buffer", t.dtype.name(), t.shape_str()),
+                    ))
+                }
+            },
+            (Bind::Tensor(t), _) if t.texture.is_some() => {
+                return Err(Error::launch(
+                    kernel,
+                    format!(
+                        "binding {binding}: the {} weight {} lives in a texture (FLASHVLA_WEIGHTS=texture), and this kernel reads it as a buffer",
+                        t.dtype.name(),
+                        t.shape_str()
+                    ),
+                ))
+            }
+            (_, Access::WeightTexture) => {
+                return Err(Error::launch(kernel, format!("binding {binding} wants a texture-backed weight")))
+            }
+            (Bind::Tensor(t), _) => Bound::Buffer(wgpu::Buffer::clone(&t.buffer)),
+            (Bind::Buffer(b), _) => Bound::Buffer(wgpu::Buffer::clone(b)),
+            (Bind::Dummy, _) => Bound::Buffer(gpu.dummy.clone()),
+        };
+        if let Bound::Buffer(buf) = &bound {
+            if buf.size() > gpu.caps.max_storage_binding {
+                return Err(Error::launch(
+                    kernel,
+                    format!(
+                        "binding {binding} is {} bytes, over the adapter's max storage binding of {} bytes",
+                        buf.size(),
+                        gpu.caps.max_storage_binding
+                    ),
+                ));
+            }
+        }
+        bindings.push(bound);
+    }
+    let layout_objs = gpu.layout(layout);
+    let entries: Vec<wgpu::BindGroupEntry> = bindings
+        .iter()
+        .enumerate()
+        .map(|(i, b)| wgpu::BindGroupEntry {
+            binding: i as u32,
+            resource: match b {
+                Bound::Buffer(buf) => buf.as_entire_binding(),
+                Bound::Texture(v) => wgpu::BindingResource::TextureView(v),
+            },
+        })
+        .collect();
+    let bind_group = gpu.scoped(kernel, || {
+        gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(kernel),
+            layout: &layout_objs.0,
+            entries: &entries,
+        })
+    })?;
+    Ok(Dispatch {
+        label: kernel.to_string(),
+        pre: None,
+        pipeline,
+        bind_group,
+        bindings,
+        workgroups,
+        flops: 0.0,
+        bytes: 0.0,
+    })
+}

@@ -1,0 +1,325 @@
+//! One episode's FlashVLA stream: the cold start, then a chunk every tick.
+
+use super::{check_noise, Engine, Policy, Step, StreamOptions};
+use crate::error::{Error, Result};
+use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
+use crate::model::config::ColdStartHold;
+use crate::model::reference::{PrefixCache, SuffixSpec};
+use crate::model::schedule::{level_pattern, DecodeMode, Schedule};
+use crate::model::time::TimeTables;
+use crate::model::{prepare_state, Observation};
+use crate::plan::{GpuDecoder, Ticket};
+use std::time::Duration;
+
+/// A submitted, not yet collected tick.
+#[must_use = "collect the tick to get its chunk"]
+pub struct PendingStep {
+    ticket: Option<Ticket>,
+    /// CPU backend: the popped chunk, computed at submit.
+    popped: Option<Vec<f32>>,
+    chunk: bool,
+}
+
+enum StreamEngine {
+    Cpu {
+        tables: TimeTables,
+        buffer: Vec<f32>,
+        prefix: Option<PrefixCache>,
+    },
+    Gpu(GpuDecoder),
+}
+
+/// One episode's streaming state. Owns what it needs (its policy's shared weights, its device
+/// buffers): store it in a node, move it to a thread.
+pub struct Streamer {
+    policy: Policy,
+    engine: StreamEngine,
+    seed: u64,
+    /// Ticks since `reset()`.
+    ticks: u32,
+    observed: bool,
+    raw_state: Vec<f32>,
+    next_noise: Option<Vec<f32>>,
+    /// Readback target for the popped chunk (reused every tick).
+    popped: Vec<f32>,
+    /// Token → noise-level index with `r` real slots, at index r − 1 ([`level_pattern`]).
+    level_patterns: Vec<Vec<u32>>,
+}
+
+impl Streamer {
+    pub(crate) fn new(policy: Policy, opts: StreamOptions) -> Result<Streamer> {
+        let cfg = policy.config();
+        let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
+        let engine = match &policy.inner.engine {
+            Engine::Gpu { gpu, model } => {
+                StreamEngine::Gpu(GpuDecoder::new(gpu, model, DecodeMode::Streaming)?)
+            }
+            Engine::Cpu(oracle) => StreamEngine::Cpu {
+                tables: oracle.time_tables(&Schedule::new(cfg, DecodeMode::Streaming).t),
+                buffer: Vec::new(),
+                prefix: None,
+            },
+        };
+        let popped = vec![0.0; c * cfg.max_action_dim];
+        let level_patterns = (1..=n).map(|real| level_pattern(n, c, real)).collect();
+        let mut s = Streamer {
+            policy,
+            engine,
+            seed: opts.seed,
+            ticks: 0,
+            observed: false,
+            raw_state: Vec::new(),
+            next_noise: None,
+            popped,
+            level_patterns,
+        };
+        s.reset()?;
+        Ok(s)
+    }
+
+    /// The policy this stream runs.
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+}
+
+impl Streamer {
+    fn slot_len(&self) -> usize {
+        let cfg = self.policy.config();
+        cfg.stream.chunk_size * cfg.max_action_dim
+    }
+
+    /// Starts a new episode: the buffer is zero but for slot 0, which holds fresh noise.
+    pub fn reset(&mut self) -> Result<()> {
+        self.reset_with_noise(None)
+    }
+
+    /// [`Streamer::reset`] with slot 0's noise (`[C, max_action_dim]`) supplied by the caller, for
+    /// parity checks against other implementations; `None` draws it from Philox at tick 0.
+    pub fn reset_with_noise(&mut self, noise: Option<&[f32]>) -> Result<()> {
+        let n = self.policy.config().stream.num_slots;
+        let sl = self.slot_len();
+        let mut init = vec![0.0; n * sl];
+        match noise {
+            Some(z) => init[..sl].copy_from_slice(check_noise(z, sl)?),
+            None => init[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl)),
+        }
+        match &mut self.engine {
+            StreamEngine::Gpu(dec) => dec.set_buffer(&init)?,
+            StreamEngine::Cpu { buffer, .. } => *buffer = init,
+        }
+        self.ticks = 0;
+        Ok(())
+    }
+
+    /// Feeds the latest observation: runs the VLM prefill once; every tick until the next
+    /// observation reuses its K/V.
+    pub fn observe(&mut self, obs: &Observation) -> Result<()> {
+        let state = prepare_state(self.policy.config(), obs)?;
+        match (&mut self.engine, &self.policy.inner.engine) {
+            (StreamEngine::Gpu(dec), _) => dec.observe(&obs.images, &obs.tokens, &state)?,
+            (StreamEngine::Cpu { prefix, .. }, Engine::Cpu(oracle)) => {
+                *prefix = Some(oracle.prefill(&obs.images, &obs.tokens, &state)?)
+            }
+            (StreamEngine::Cpu { .. }, Engine::Gpu { .. }) => {
+                unreachable!("the engine follows the policy's backend")
+            }
+        }
+        self.observed = true;
+        self.raw_state = obs.state.clone();
+        Ok(())
+    }
+
+    /// Supplies the fresh noise (`[C, max_action_dim]`) the next tick puts into the buffer, instead
+    /// of drawing it from Philox (for parity checks against other implementations).
+    pub fn set_next_noise(&mut self, noise: &[f32]) -> Result<()> {
+        self.next_noise = Some(check_noise(noise, self.slot_len())?.to_vec());
+        Ok(())
+    }
+
+    /// Whether the next tick is still part of the cold start.
+    pub fn is_cold(&self) -> bool {
+        (self.ticks as usize) < self.policy.config().stream.num_slots - 1
+    }
+
+    /// One tick: an expert pass over the whole buffer and a flow step.
+    pub fn step(&mut self) -> Result<Step> {
+        let dim = self.policy.config().action_dim;
+        let mut out = vec![0.0; self.policy.config().stream.chunk_size * dim];
+        let chunk = self.step_into(&mut out)?;
+        let rows = out.chunks(dim).map(<[f32]>::to_vec).collect();
+        Ok(if chunk {
+            Step::Chunk(rows)
+        } else {
+            Step::Hold(rows)
+        })
+    }
+
+    /// [`Streamer::step`] into a caller's `[C · action_dim]` buffer (un-normalised actions):
+    /// returns `true` for an executable chunk, `false` for the cold-start hold. On the GPU backend
+    /// this is the allocation-light path a control loop calls every tick.
+    pub fn step_into(&mut self, out: &mut [f32]) -> Result<bool> {
+        let pending = self.submit()?;
+        self.collect(pending, out)
+    }
+
+    /// Starts the next tick without waiting for it: on the GPU the pass is submitted and its
+    /// chunk will land in a readback slot, so the caller can collect tick k while tick k + 1
+    /// runs (submit k+1 before collecting k). At most [`crate::plan::RING`] ticks may be pending.
+    pub fn submit(&mut self) -> Result<PendingStep> {
+        if !self.observed {
+            return Err(Error::Input("step() before the first observe()".into()));
+        }
+        let p = self.policy.clone();
+        let cfg = p.config();
+        let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
+        let cold = self.is_cold();
+        let real = if cold { self.ticks as usize + 1 } else { n };
+        let tick = self.ticks + 1;
+        let state = if cold {
+            FlowState::cold(self.seed, tick, real as u32)
+        } else {
+            FlowState::steady(self.seed, tick, n as u32)
+        };
+        let noise = self.next_noise.take();
+        let levels = &self.level_patterns[real - 1];
+        let ticket = match (&mut self.engine, &p.inner.engine) {
+            (StreamEngine::Gpu(dec), _) => (
+                Some(dec.submit(levels, &state, noise.as_deref(), !cold)?),
+                None,
+            ),
+            (
+                StreamEngine::Cpu {
+                    tables,
+                    buffer,
+                    prefix,
+                },
+                Engine::Cpu(oracle),
+            ) => {
+                let prefix = prefix.as_ref().expect("observed");
+                let spec = SuffixSpec {
+                    levels: levels.clone(),
+                    block_len: c,
+                    suffix_keys: cfg.stream.suffix_keys(),
+                };
+                let v = oracle.expert(tables, prefix, buffer, &spec)?;
+                let delta = vec![1.0 / n as f32; n];
+                let mode = match &noise {
+                    Some(b) => FlowMode::Shift(Noise::Buffer(&b[..])),
+                    None => FlowMode::Shift(Noise::Philox),
+                };
+                let (next, popped) = flow_step_ref(buffer, &v, &delta, n, mode, &state);
+                *buffer = next;
+                (None, (!cold).then_some(popped))
+            }
+            (StreamEngine::Cpu { .. }, Engine::Gpu { .. }) => {
+                unreachable!("the engine follows the policy's backend")
+            }
+        };
+        self.ticks += 1;
+        Ok(PendingStep {
+            ticket: ticket.0,
+            popped: ticket.1,
+            chunk: !cold,
+        })
+    }
+
+    /// Finishes a [`Streamer::submit`]ted tick into `out` (`[C · action_dim]`, un-normalised):
+    /// `true` for an executable chunk, `false` for the cold-start hold.
+    pub fn collect(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
+        let p = self.policy.clone();
+        let cfg = p.config();
+        let (c, a, dim) = (cfg.stream.chunk_size, cfg.max_action_dim, cfg.action_dim);
+        if out.len() != c * dim {
+            return Err(Error::Input(format!(
+                "step output holds {} values, expected {}",
+                out.len(),
+                c * dim
+            )));
+        }
+        if let (Some(t), StreamEngine::Gpu(dec)) = (pending.ticket, &mut self.engine) {
+            dec.collect(t, pending.chunk.then_some(&mut self.popped[..]))?;
+        }
+        if let Some(p) = pending.popped {
+            self.popped = p;
+        }
+        for (row, o) in out.chunks_mut(dim).enumerate() {
+            for (i, v) in o.iter_mut().enumerate() {
+                *v = if pending.chunk {
+                    cfg.action_norm.unnormalize(i, self.popped[row * a + i])
+                } else {
+                    self.hold_value(i)
+                };
+            }
+        }
+        Ok(pending.chunk)
+    }
+
+    /// Dim `i` of the hold action (un-normalised).
+    fn hold_value(&self, i: usize) -> f32 {
+        match self.policy.config().cold_start {
+            // The normalised action that un-normalises to zero is, un-normalised, zero.
+            ColdStartHold::ZeroDelta => 0.0,
+            // The state mapped into action space (its first action_dim dims, in raw units).
+            ColdStartHold::CurrentState => self.raw_state.get(i).copied().unwrap_or(0.0),
+        }
+    }
+
+    /// The raw buffer (normalised actions, `[N·C, max_action_dim]`), for tests and inspection.
+    pub fn buffer(&self) -> Result<Vec<f32>> {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => dec.read_buffer(),
+            StreamEngine::Cpu { buffer, .. } => Ok(buffer.clone()),
+        }
+    }
+
+    /// Host time the last tick spent encoding its pass, and encoding + submitting it (GPU backend).
+    pub fn last_encode_submit(&self) -> Option<(Duration, Duration)> {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => Some((dec.last_host.encode, dec.last_host.encode_submit)),
+            StreamEngine::Cpu { .. } => None,
+        }
+    }
+
+    /// Wall time of the last observation's vision towers and of its VLM prefill (GPU backend).
+    pub fn last_observe_phases(&self) -> Option<(Duration, Duration)> {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => Some((dec.last_vision, dec.last_prefill)),
+            StreamEngine::Cpu { .. } => None,
+        }
+    }
+
+    /// Best-of-`reps` host time to encode one tick's pass without submitting it (GPU backend).
+    pub fn measure_encode(&self, reps: usize) -> Result<Option<Duration>> {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => dec.measure_encode(reps).map(Some),
+            StreamEngine::Cpu { .. } => Ok(None),
+        }
+    }
+
+    /// How ticks reach the GPU (GPU backend): `"vulkan-native"` — recorded once into Vulkan
+    /// command buffers and replayed, zero host allocations — or `"wgpu"`, re-encoded per tick.
+    /// Before the first tick a Vulkan streamer still reports `"wgpu"`.
+    pub fn replay(&self) -> Option<&'static str> {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => Some(dec.replay()),
+            StreamEngine::Cpu { .. } => None,
+        }
+    }
+
+    /// Allows (default) or forbids native Vulkan replay for this streamer; call between ticks.
+    /// [`crate::gpu::ReplayPath::Wgpu`] forbids it for the whole device.
+    pub fn set_native_replay(&mut self, on: bool) {
+        if let StreamEngine::Gpu(dec) = &mut self.engine {
+            dec.allow_native(on);
+        }
+    }
+
+    /// Dispatches one tick encodes (GPU backend; 0 on the CPU backend).
+    pub fn dispatches_per_tick(&self) -> usize {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => dec.dispatches_per_tick(),
+            StreamEngine::Cpu { .. } => 0,
+        }
+    }
+}
