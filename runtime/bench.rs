@@ -3,8 +3,8 @@
 //! Presets are random-weight policies at the real action experts' dimensions (the VLM in front of
 //! them is shrunk: only its per-layer K/V width must match, and prefill is not action decoding).
 
+use crate::config::*;
 use crate::error::Result;
-use crate::model::config::*;
 use crate::model::demo::{stack, RandomWeights};
 use crate::model::Observation;
 use crate::DType;
@@ -160,8 +160,8 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         min_period: 4e-3,
         max_period: 4.0,
         vision: full.then(|| match family {
-            Family::Smolvla => crate::model::vision::VisionConfig::smolvla(),
-            Family::Pi05 => crate::model::vision::VisionConfig::pi05(),
+            Family::Smolvla => crate::config::vision::VisionConfig::smolvla(),
+            Family::Pi05 => crate::config::vision::VisionConfig::pi05(),
         }),
         cameras: if full {
             vec!["observation.images.top".into()]

@@ -14,22 +14,39 @@ pub enum Error {
     /// A kernel launch was refused before reaching the GPU: shapes, dtypes, sizes or limits.
     #[error("kernel `{kernel}`: {message}")]
     Launch {
+        /// The kernel family.
         kernel: &'static str,
+        /// What was wrong.
         message: String,
     },
     /// wgpu reported a validation or out-of-memory error for an operation.
     #[error("GPU error during {context}: {message}")]
-    Gpu { context: String, message: String },
+    Gpu {
+        /// What was being done.
+        context: String,
+        /// wgpu's message.
+        message: String,
+    },
     /// A shader failed to parse or validate (a bug in flashvla, reported rather than panicking).
     #[error("shader `{name}` is invalid: {message}")]
-    Shader { name: String, message: String },
+    Shader {
+        /// The shader variant.
+        name: String,
+        /// naga's report.
+        message: String,
+    },
     /// A policy config that is missing a field or holds an impossible value (names the field).
     #[error("bad policy config: {0}")]
     Config(String),
     /// A checkpoint whose tensors do not match the config: missing, unexpected or mis-shaped
     /// tensors (named), a truncated or unreadable file.
     #[error("bad checkpoint {path}: {message}")]
-    Checkpoint { path: String, message: String },
+    Checkpoint {
+        /// The checkpoint (or file) path.
+        path: String,
+        /// What is wrong, naming the tensors or fields.
+        message: String,
+    },
     /// Invalid input data (NaN/Inf, out-of-range ids, wrong lengths...).
     #[error("invalid input: {0}")]
     Input(String),
@@ -40,9 +57,11 @@ pub enum Error {
     #[error("bad request: {0}")]
     Request(String),
     #[error("I/O error: {0}")]
+    /// An I/O error (a file, a socket).
     Io(#[from] std::io::Error),
 }
 
+/// The crate's result type.
 pub type Result<T> = std::result::Result<T, Error>;
 
 impl Error {

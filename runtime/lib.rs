@@ -36,8 +36,11 @@
 
 #![warn(missing_docs)]
 
+#[doc(hidden)]
 pub mod bench;
+#[doc(hidden)]
 pub mod check;
+pub mod config;
 pub mod control;
 pub mod error;
 pub mod gpu;

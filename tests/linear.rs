@@ -229,7 +229,7 @@ fn every_block_height_and_glu_alignment() {
             .upload_weight(&vec![0.25; n * 72], &[n, 72], DType::Bf16)
             .unwrap();
         let out = g.zeros(&[m, n]).unwrap();
-        let d = linear(&g, &plain(&x, &w, &out, Epilogue::None), LinearPath::Tiled).unwrap();
+        let d = linear(g, &plain(&x, &w, &out, Epilogue::None), LinearPath::Tiled).unwrap();
         let rows = d
             .label
             .split("-row")
@@ -268,12 +268,7 @@ fn rows_too_long_for_a_texture_line_go_to_a_buffer() {
         .to_string();
     assert!(e.contains("FLASHVLA_WEIGHTS=buffer"), "{e}");
     let out = g.zeros(&[m, n]).unwrap();
-    let d = linear(
-        &g,
-        &plain(&xt, &wt, &out, Epilogue::None),
-        LinearPath::Tiled,
-    )
-    .unwrap();
+    let d = linear(g, &plain(&xt, &wt, &out, Epilogue::None), LinearPath::Tiled).unwrap();
     g.run(&[&d]).unwrap();
     let mut want = vec![0.0; m * n];
     for i in 0..m {
@@ -401,9 +396,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
         "{msg}"
     );
 
-    let w = g
-        .upload_weight(&vec![0.0; 6 * 8], &[6, 8], DType::F32)
-        .unwrap();
+    let w = g.upload_weight(&[0.0; 6 * 8], &[6, 8], DType::F32).unwrap();
     let wrong_out = g.zeros(&[4, 5]).unwrap();
     let e = linear(
         g,

@@ -10,7 +10,7 @@ fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/lerobot/{name}"))
 }
 
-fn read(dir: &PathBuf, name: &str) -> Vec<f32> {
+fn read(dir: &std::path::Path, name: &str) -> Vec<f32> {
     let bytes = std::fs::read(dir.join("expected.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     st.tensor(name)

@@ -259,9 +259,8 @@ fn bad_input_is_an_error_and_the_streamer_keeps_working() {
 fn checkpoint_errors_name_the_key() {
     let cfg = smolvla_flashvla_tiny();
     let base = std::env::temp_dir().join(format!("flashvla-ckpt-{}", std::process::id()));
-    let write = |name: &str,
-                 edit: &dyn Fn(&mut std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>)|
-     -> PathBuf {
+    type Tensors = std::collections::BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+    let write = |name: &str, edit: &dyn Fn(&mut Tensors)| -> PathBuf {
         let dir = base.join(name);
         let mut t = flashvla::model::demo::random_tensors(&cfg, 1);
         edit(&mut t);

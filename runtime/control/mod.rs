@@ -35,12 +35,15 @@ pub enum HoldAction {
 }
 
 #[derive(Clone, Debug)]
+/// How the controller runs a policy.
 pub struct ControlOptions {
     /// E: actions executed from each chunk.
     pub horizon: usize,
     /// d: actions still executed from the current chunk while the next one is inferred (0 ≤ d ≤ E).
     pub delay: usize,
+    /// Consume a promoted chunk from row d (FlashVLA's `skip_stale_actions`).
     pub skip_stale: bool,
+    /// What a deadline miss executes.
     pub on_miss: HoldAction,
     /// The loop's nominal period, for jitter (deviation of step intervals from it).
     pub period: Option<Duration>,
@@ -49,6 +52,7 @@ pub struct ControlOptions {
 }
 
 impl ControlOptions {
+    /// Horizon `horizon` (E) and delay `delay` (d), no skipping, hold the last action on a miss.
     pub fn new(horizon: usize, delay: usize) -> ControlOptions {
         ControlOptions {
             horizon,
@@ -76,7 +80,9 @@ pub enum ActionSource {
 /// One step's action.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Action {
+    /// Un-normalised, `[action_dim]`.
     pub values: Vec<f32>,
+    /// Where it came from.
     pub source: ActionSource,
 }
 
@@ -105,14 +111,20 @@ pub struct ControlMetrics {
     pub jitter_us: Histogram<u64>,
     /// First `act` of an episode to its first policy (non-hold) action.
     pub first_action_us: Histogram<u64>,
+    /// Control steps taken.
     pub steps: u64,
+    /// Inferences launched.
     pub inferences: u64,
+    /// Executable chunks promoted.
     pub chunks: u64,
+    /// Cold-start hold chunks promoted.
     pub hold_chunks: u64,
+    /// Steps that found no chunk ready and held.
     pub deadline_misses: u64,
     /// Inferences slower than their budget, d control periods (needs `period`; d ≥ 1). Deadline
     /// misses come only from these.
     pub over_budget: u64,
+    /// Inferences that failed.
     pub errors: u64,
 }
 
@@ -143,6 +155,7 @@ impl ControlMetrics {
         }
     }
 
+    /// The counters and percentiles as plain numbers.
     pub fn report(&self) -> ControlReport {
         ControlReport {
             steps: self.steps,
@@ -165,17 +178,24 @@ impl ControlMetrics {
 /// p50/p90/p99/max/mean of a microsecond histogram, in milliseconds (`None` when empty).
 #[derive(Clone, Copy, Debug, Serialize, PartialEq)]
 pub struct Percentiles {
+    /// Samples.
     pub count: u64,
+    /// Median.
     pub p50: f64,
+    /// 90th percentile.
     pub p90: f64,
+    /// 99th percentile.
     pub p99: f64,
+    /// Largest.
     pub max: f64,
+    /// Mean.
     pub mean: f64,
 }
 
 impl Percentiles {
+    /// The percentiles of `h`, or `None` when it is empty.
     pub fn of(h: &Histogram<u64>) -> Option<Percentiles> {
-        (h.len() > 0).then(|| Percentiles {
+        (!h.is_empty()).then(|| Percentiles {
             count: h.len(),
             p50: h.value_at_quantile(0.5) as f64 / 1e3,
             p90: h.value_at_quantile(0.9) as f64 / 1e3,
@@ -189,18 +209,31 @@ impl Percentiles {
 /// [`ControlMetrics`] as plain numbers (what `--json` prints).
 #[derive(Clone, Debug, Serialize)]
 pub struct ControlReport {
+    /// See [`ControlMetrics::steps`].
     pub steps: u64,
+    /// See [`ControlMetrics::inferences`].
     pub inferences: u64,
+    /// See [`ControlMetrics::chunks`].
     pub chunks: u64,
+    /// See [`ControlMetrics::hold_chunks`].
     pub hold_chunks: u64,
+    /// See [`ControlMetrics::deadline_misses`].
     pub deadline_misses: u64,
+    /// See [`ControlMetrics::over_budget`].
     pub over_budget: u64,
+    /// See [`ControlMetrics::errors`].
     pub errors: u64,
+    /// Launch to reply ready.
     pub inference_ms: Option<Percentiles>,
+    /// The worker's own time per inference.
     pub worker_ms: Option<Percentiles>,
+    /// Time inside `act`.
     pub act_ms: Option<Percentiles>,
+    /// Between consecutive `act` calls.
     pub interval_ms: Option<Percentiles>,
+    /// |interval − period|.
     pub jitter_ms: Option<Percentiles>,
+    /// First `act` of an episode to its first policy action.
     pub time_to_first_action_ms: Option<Percentiles>,
 }
 
@@ -223,6 +256,7 @@ pub struct Controller {
 }
 
 impl Controller {
+    /// A controller for one episode at a time on a new session of `worker`; refuses options the policy's chunk cannot serve.
     pub fn new(worker: &Arc<PolicyWorker>, opts: ControlOptions) -> Result<Controller> {
         let info = worker.info().clone();
         let (e, d, rows) = (opts.horizon, opts.delay, info.chunk_rows);
@@ -270,14 +304,17 @@ impl Controller {
         })
     }
 
+    /// What the worker says about its policy.
     pub fn info(&self) -> &PolicyInfo {
         &self.info
     }
 
+    /// The options in force.
     pub fn options(&self) -> &ControlOptions {
         &self.opts
     }
 
+    /// Counters and latency histograms so far.
     pub fn metrics(&self) -> &ControlMetrics {
         &self.metrics
     }
@@ -300,7 +337,7 @@ impl Controller {
         let (e, d) = (self.opts.horizon, self.opts.delay);
         let boundary = self.current.is_none() || self.executed >= e;
         let idle = self.in_flight.is_none() && self.ready.is_none();
-        (boundary && idle) || (boundary && d == e) || (d > 0 && self.executed == e - d && idle)
+        (boundary && (idle || d == e)) || (d > 0 && self.executed == e - d && idle)
     }
 
     /// One control step: the action to execute now.
@@ -325,7 +362,7 @@ impl Controller {
             let dt = now - prev;
             self.metrics.interval_us.saturating_record(micros(dt));
             if let Some(p) = self.opts.period {
-                let dev = if dt > p { dt - p } else { p - dt };
+                let dev = dt.abs_diff(p);
                 self.metrics.jitter_us.saturating_record(micros(dev));
             }
         }

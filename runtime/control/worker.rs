@@ -10,8 +10,8 @@
 //! gets a [`Session`] handle at once, and a policy that fails to build a decoder reports it on that
 //! first request. Jobs run in arrival order, so sessions share the GPU fairly.
 
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
-use crate::model::config::PolicyConfig;
 use crate::model::Observation;
 use crate::preprocess::Preprocessor;
 use crate::weights::HostWeights;
@@ -70,12 +70,17 @@ impl WorkerOptions {
 pub struct PolicyInfo {
     /// `smolvla` or `pi05` (or a test backend's name).
     pub family: String,
+    /// Streaming or isolated.
     pub mode: DecodeMode,
     /// Rows of every reply's chunk (C streaming, H isolated).
     pub chunk_rows: usize,
+    /// Real action dims.
     pub action_dim: usize,
+    /// Real state dims.
     pub state_dim: usize,
+    /// Padded action dims (caller noise is `[rows, max_action_dim]`).
     pub max_action_dim: usize,
+    /// Prompt token ids must be below this.
     pub vocab_size: usize,
     /// Inferences after a reset that return the hold chunk (N − 1 streaming, 0 isolated).
     pub cold_inferences: usize,
@@ -122,6 +127,7 @@ impl PolicyInfo {
 /// One inference's input.
 #[derive(Clone, Debug)]
 pub struct InferRequest {
+    /// The observation.
     pub obs: Observation,
     /// Caller noise, `[rows, max_action_dim]`: the fresh slot's noise when streaming, the whole
     /// chunk's when isolated. `None` draws it from the session's Philox stream.
@@ -133,7 +139,9 @@ pub struct InferRequest {
 pub struct InferReply {
     /// Un-normalised actions, `[rows][action_dim]` row-major.
     pub actions: Vec<f32>,
+    /// Rows of the chunk.
     pub rows: usize,
+    /// Values per row.
     pub action_dim: usize,
     /// A cold-start inference: `actions` repeats the policy's hold action.
     pub hold: bool,
@@ -146,6 +154,7 @@ pub struct InferReply {
 }
 
 impl InferReply {
+    /// Row `r` of the chunk.
     pub fn row(&self, r: usize) -> &[f32] {
         &self.actions[r * self.action_dim..(r + 1) * self.action_dim]
     }
@@ -158,6 +167,7 @@ pub trait Sessions {
     fn infer(&mut self, id: SessionId, seed: u64, req: &InferRequest) -> Result<InferReply>;
     /// Starts a new episode for `id` (no-op for a session not created yet).
     fn reset(&mut self, id: SessionId) -> Result<()>;
+    /// Drops the session's state.
     fn close(&mut self, id: SessionId);
 }
 
@@ -199,6 +209,7 @@ impl<T> Pending<T> {
             .unwrap_or_else(|_| Err(worker_gone()))
     }
 
+    /// Waits for the reply inside an async task.
     pub async fn recv(self) -> Result<T> {
         self.rx.await.unwrap_or_else(|_| Err(worker_gone()))
     }
@@ -289,6 +300,7 @@ impl PolicyWorker {
         }))
     }
 
+    /// What the worker says about its policy.
     pub fn info(&self) -> &PolicyInfo {
         &self.info
     }
@@ -329,10 +341,12 @@ pub struct Session {
 }
 
 impl Session {
+    /// The session's id inside the worker.
     pub fn id(&self) -> SessionId {
         self.id
     }
 
+    /// The worker it runs on.
     pub fn worker(&self) -> &Arc<PolicyWorker> {
         &self.worker
     }

@@ -10,6 +10,7 @@ use std::sync::Arc;
 /// A resolved unit of GPU work: pipeline, bind group and grid, encodable any number of times.
 /// The buffers it binds stay alive as long as it does.
 pub struct Dispatch {
+    /// What it computes, for logs and benchmark tables.
     pub label: String,
     /// A dispatch that must run right before this one (e.g. the tiled GEMM's staging of x into
     /// a texture on CPU adapters); part of this dispatch wherever it is encoded or replayed.
@@ -22,10 +23,12 @@ pub struct Dispatch {
     workgroups: [u32; 3],
     /// Multiply-adds (×2 = FLOPs) and bytes moved, for benchmarks.
     pub flops: f64,
+    /// See `flops`.
     pub bytes: f64,
 }
 
 impl Dispatch {
+    /// Encodes the dispatch (and its `pre` step) into `pass`.
     pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
         if let Some(pre) = &self.pre {
             pre.encode(pass);
@@ -34,6 +37,7 @@ impl Dispatch {
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
     }
+    /// The grid.
     pub fn workgroups(&self) -> [u32; 3] {
         self.workgroups
     }

@@ -5,6 +5,7 @@
 //! path they may take.
 
 mod dispatch;
+#[doc(hidden)]
 pub mod native;
 mod options;
 mod pipeline;
@@ -309,7 +310,7 @@ impl Gpu {
             timestamp: features.contains(wgpu::Features::TIMESTAMP_QUERY),
             subgroup_min_size: info.subgroup_min_size,
             subgroup_max_size: info.subgroup_max_size,
-            max_storage_binding: granted.max_storage_buffer_binding_size as u64,
+            max_storage_binding: granted.max_storage_buffer_binding_size,
             max_workgroup_storage: granted.max_compute_workgroup_storage_size,
             max_invocations: granted.max_compute_invocations_per_workgroup,
             max_workgroups_per_dim: granted.max_compute_workgroups_per_dimension,

@@ -392,7 +392,7 @@ fn binding_type(a: Access) -> wgpu::BindingType {
 }
 
 /// A `#[repr(C)]` parameter block a kernel reads as a WGSL struct, with its field offsets so a
-/// test can hold it to naga's layout of the shader's struct (see [`shader_params!`]).
+/// test can hold it to naga's layout of the shader's struct (see `shader_params!`).
 pub trait ShaderParams: bytemuck::Pod {
     /// `(field name, byte offset)`, in declaration order.
     const FIELDS: &'static [(&'static str, usize)];

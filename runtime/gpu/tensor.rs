@@ -10,21 +10,25 @@ use wgpu::util::DeviceExt;
 /// Element type of a tensor's storage. Activations are always `F32`; weights may be 16-bit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum DType {
+    /// 32-bit float.
     F32,
     /// IEEE half, read natively by kernels on adapters with `SHADER_F16`.
     F16,
     /// bfloat16 packed two per u32 (low half = even element): readable on every adapter.
     Bf16,
+    /// 32-bit unsigned integer (ids, positions, levels).
     U32,
 }
 
 impl DType {
+    /// Bytes per element.
     pub fn size(self) -> usize {
         match self {
             DType::F32 | DType::U32 => 4,
             DType::F16 | DType::Bf16 => 2,
         }
     }
+    /// `f32`, `f16`, `bf16` or `u32`.
     pub fn name(self) -> &'static str {
         match self {
             DType::F32 => "f32",
@@ -50,7 +54,9 @@ pub struct Tensor {
     /// The storage buffer. For a texture-backed weight ([`Tensor::texture`]) a 16-byte
     /// placeholder: kernels bind the texture, and [`crate::kernels`] refuses the placeholder.
     pub buffer: Arc<TrackedBuffer>,
+    /// The dims, outermost first.
     pub shape: Vec<usize>,
+    /// The element type in storage.
     pub dtype: DType,
     /// Elements between the starts of consecutive rows (of the last dimension).
     pub row_stride: usize,
@@ -72,12 +78,14 @@ pub enum WeightStorage {
 }
 
 impl WeightStorage {
+    /// `buffer` or `texture`.
     pub fn name(self) -> &'static str {
         match self {
             WeightStorage::Buffer => "buffer",
             WeightStorage::Texture => "texture",
         }
     }
+    /// `buffer` or `texture`, any case.
     pub fn parse(s: &str) -> Option<WeightStorage> {
         match s.to_ascii_lowercase().as_str() {
             "buffer" => Some(WeightStorage::Buffer),
@@ -104,7 +112,9 @@ pub struct WeightTexture {
     /// Kept with its view (the storage the view reads).
     pub(crate) _texture: wgpu::Texture,
     pub(crate) view: wgpu::TextureView,
+    /// 16-byte texels per row.
     pub row_texels: u32,
+    /// Log2 of the lines per layer (31: one layer).
     pub h_log2: u32,
     bytes: u64,
     stats: Arc<MemoryStats>,
@@ -115,6 +125,7 @@ impl WeightTexture {
     pub fn texel_index(row_texels: usize, r: usize, t: usize) -> usize {
         ((r / 8) * row_texels + t) * 8 + r % 8
     }
+    /// Bytes of device memory it holds.
     pub fn bytes(&self) -> u64 {
         self.bytes
     }
@@ -192,9 +203,11 @@ pub struct MemoryStats {
 }
 
 impl MemoryStats {
+    /// Bytes held now.
     pub fn live(&self) -> u64 {
         self.live.load(std::sync::atomic::Ordering::Relaxed)
     }
+    /// The most held at once since the last reset.
     pub fn peak(&self) -> u64 {
         self.peak.load(std::sync::atomic::Ordering::Relaxed)
     }
@@ -215,17 +228,16 @@ fn round_up(x: usize, m: usize) -> usize {
 }
 
 impl Tensor {
+    /// Elements.
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }
+    /// Rows of the last dimension.
     pub fn rows(&self) -> usize {
         let last = *self.shape.last().unwrap_or(&1);
-        if last == 0 {
-            0
-        } else {
-            self.numel() / last
-        }
+        self.numel().checked_div(last).unwrap_or(0)
     }
+    /// Elements per row (the last dimension).
     pub fn cols(&self) -> usize {
         *self.shape.last().unwrap_or(&1)
     }
@@ -296,6 +308,7 @@ impl Gpu {
         })
     }
 
+    /// A u32 tensor holding `data` (ids, positions, levels).
     pub fn upload_u32(&self, data: &[u32], shape: &[usize]) -> Result<Tensor> {
         check_len(data.len(), shape)?;
         Ok(Tensor {
@@ -331,11 +344,11 @@ impl Gpu {
     /// dtype on this device, or why it does not fit.
     fn weight_texture_extent(&self, shape: &[usize], dtype: DType) -> Result<(u32, u32, u32, u32)> {
         let cols = *shape.last().unwrap_or(&1);
-        let rows = if cols == 0 {
-            0
-        } else {
-            shape.iter().product::<usize>() / cols
-        };
+        let rows = shape
+            .iter()
+            .product::<usize>()
+            .checked_div(cols)
+            .unwrap_or(0);
         // Rows padded to 8 elements (as upload_weight_as pads them), 16 bytes per texel.
         let row_texels = round_up(cols.max(1), 8) * dtype.size() / 16;
         let lim = self.device.limits();
@@ -383,7 +396,7 @@ impl Gpu {
             });
         }
         let cols = *shape.last().unwrap_or(&1);
-        let rows = if cols == 0 { 0 } else { data.len() / cols };
+        let rows = data.len().checked_div(cols).unwrap_or(0);
         let stride = round_up(cols.max(1), 8);
         let mut padded = vec![0f32; rows * stride];
         for r in 0..rows {
@@ -506,6 +519,7 @@ impl Gpu {
         Ok(out)
     }
 
+    /// Copies a u32 tensor back to the host. Waits for queued work.
     pub fn read_u32(&self, t: &Tensor) -> Result<Vec<u32>> {
         let raw = self.read_bytes(&t.buffer)?;
         Ok(bytemuck::cast_slice::<u8, u32>(&raw[..t.numel() * 4]).to_vec())

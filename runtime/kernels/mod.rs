@@ -72,7 +72,9 @@ impl LevelTable<'_> {
             return Err(Error::launch(kernel, "level table must be f32"));
         }
         expect_u32(kernel, "levels", self.levels, rows)?;
-        if self.col_offset + width > self.row_stride || self.table.numel() % self.row_stride != 0 {
+        if self.col_offset + width > self.row_stride
+            || !self.table.numel().is_multiple_of(self.row_stride)
+        {
             return Err(Error::launch(
                 kernel,
                 format!(

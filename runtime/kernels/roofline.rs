@@ -91,7 +91,10 @@ pub fn fma_peak(
     iters: u32,
     fma: FmaShape,
 ) -> Result<Dispatch> {
-    if invocations == 0 || invocations % 64 != 0 || dst.numel() < invocations * 4 || src.numel() < 4
+    if invocations == 0
+        || !invocations.is_multiple_of(64)
+        || dst.numel() < invocations * 4
+        || src.numel() < 4
     {
         return Err(Error::launch(
             KERNEL,
@@ -133,7 +136,7 @@ pub fn fma_peak(
 /// Copies `src` into `dst` (same length, a multiple of 4 floats).
 pub fn copy(gpu: &Gpu, src: &Tensor, dst: &Tensor) -> Result<Dispatch> {
     let n = src.numel();
-    if n == 0 || n % 4 != 0 || dst.numel() != n {
+    if n == 0 || !n.is_multiple_of(4) || dst.numel() != n {
         return Err(Error::launch(
             KERNEL,
             format!(

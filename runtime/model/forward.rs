@@ -6,10 +6,10 @@
 //! embedding and each camera's tower once per observation, the VLM layers after them, the expert
 //! every tick (its input projection recorded once per ping-pong buffer).
 
-use super::config::{PolicyConfig, StackConfig, TimeConditioning};
 use super::ops::{linear_new, Attention, Levels, Linear, Modulation, Norm, Ops, Shaped, View};
-use super::vision::{Connector, VisionConfig};
 use super::PrefixLayout;
+use crate::config::vision::{Connector, VisionConfig};
+use crate::config::{PolicyConfig, StackConfig, TimeConditioning};
 use crate::error::Result;
 use crate::kernels::attention::{AttentionShape, SuffixKeys};
 use crate::kernels::linear::Epilogue;
@@ -327,14 +327,16 @@ pub fn add_image_tokens<O: Ops>(
     o.gather(&ids, tokens, cfg.connector.output_scale(), true, h)
 }
 
-/// The VLM layers over the prefix `h`: each expert layer's prefix K/V, and each VLM layer's
-/// packed post-RoPE Q|K|V.
+/// Each expert layer's prefix K/V, and each VLM layer's packed post-RoPE Q|K|V.
+pub type PrefillOutput<T> = (Vec<PrefixKv<T>>, Vec<T>);
+
+/// The VLM layers over the prefix `h`.
 pub fn vlm_layers<O: Ops>(
     o: &mut O,
     cfg: &PolicyConfig,
     w: &PolicyWeights<O::T>,
     mut h: O::T,
-) -> Result<(Vec<PrefixKv<O::T>>, Vec<O::T>)>
+) -> Result<PrefillOutput<O::T>>
 where
     O::T: Clone,
 {

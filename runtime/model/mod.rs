@@ -1,8 +1,8 @@
 //! Policies: the typed config, the forward pass written once against a small ops interface
-//! ([`ops`], [`forward`]), its CPU-twin implementation ([`eager`], the oracle in [`reference`]),
+//! ([`ops`], [`forward`]), its CPU-twin implementation ([`eager`], the oracle in [`mod@reference`]),
 //! the decode schedules and the precomputed time conditioning.
 
-pub mod config;
+#[doc(hidden)]
 pub mod demo;
 pub mod eager;
 pub mod forward;
@@ -10,13 +10,16 @@ pub mod ops;
 pub mod reference;
 pub mod schedule;
 pub mod time;
-pub mod vision;
 
+/// The typed config (also [`crate::config`], where it lives: the weights read it too).
+pub use crate::config;
+/// The vision tower's config.
+pub use crate::config::vision;
 pub use schedule::{DecodeMode, Schedule};
 
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::kernels::{embed, linear};
-use config::PolicyConfig;
 
 /// A model-ready observation: prepared camera images, prompt token ids and the raw state (see
 /// [`crate::preprocess::Preprocessor`] for the step from camera frames and a task string).
@@ -26,7 +29,9 @@ pub struct Observation {
     /// cameras present, in the policy's camera order; empty for policies without a vision tower.
     /// Up to `empty_cameras` cameras may be absent ([`select_cameras`]).
     pub images: Vec<Vec<f32>>,
+    /// Prompt token ids (see [`crate::Preprocessor::tokens`]).
     pub tokens: Vec<u32>,
+    /// The raw (un-normalised) robot state, `[state_dim]`.
     pub state: Vec<f32>,
 }
 
@@ -35,13 +40,18 @@ pub struct Observation {
 /// the observation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct PrefixLayout {
+    /// Cameras present.
     pub cameras: usize,
+    /// Image tokens, all cameras.
     pub image_rows: usize,
+    /// Prompt tokens.
     pub text_rows: usize,
+    /// Prefix tokens in all.
     pub len: usize,
 }
 
 impl PrefixLayout {
+    /// The layout of an observation with `cameras` images and `text_tokens` prompt tokens.
     pub fn new(cfg: &PolicyConfig, cameras: usize, text_tokens: usize) -> PrefixLayout {
         let image_rows = cfg.vision.as_ref().map_or(0, |v| v.tokens() * cameras);
         PrefixLayout {

@@ -34,25 +34,7 @@ impl Shaped for crate::gpu::Tensor {
     }
 }
 
-/// An f32 tensor on the host: the CPU twins' operand.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct HostTensor {
-    /// The dims, outermost first.
-    pub shape: Vec<usize>,
-    /// Row-major values.
-    pub data: Vec<f32>,
-}
-
-impl HostTensor {
-    /// `data` under `shape` (lengths are the caller's to match).
-    pub fn new(shape: &[usize], data: Vec<f32>) -> HostTensor {
-        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        HostTensor {
-            shape: shape.to_vec(),
-            data,
-        }
-    }
-}
+pub use crate::weights::HostTensor;
 
 impl Shaped for HostTensor {
     fn shape(&self) -> &[usize] {

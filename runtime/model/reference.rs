@@ -1,13 +1,13 @@
 //! The whole policy on the kernels' CPU twins: [`super::forward`] run by [`Eager`]. Slow, exact,
 //! and the oracle the GPU plan is tested against.
 
-use super::config::PolicyConfig;
 use super::eager::Eager;
 use super::forward::{self, Conditioning, PrefixInputs, PrefixKv};
 use super::ops::{HostTensor, Ops};
 use super::time::TimeTables;
-use super::vision::{check_image, VisionConfig};
 use super::PrefixLayout;
+use crate::config::vision::{check_image, VisionConfig};
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::kernels::attention::SuffixKeys;
 use crate::weights::schema::{resolve, HostSide, HostStore, PolicyWeights, VisionWeights};

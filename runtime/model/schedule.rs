@@ -1,7 +1,7 @@
 //! What a decoder runs, by [`DecodeMode`]: the noise levels of its expert passes, the buffer's
 //! shape and the suffix mask. Written once here for the CPU twins and the GPU plan alike.
 
-use super::config::{Family, PolicyConfig};
+use crate::config::{Family, PolicyConfig};
 use crate::kernels::attention::SuffixKeys;
 
 /// How a chunk is decoded.

@@ -1,8 +1,8 @@
 //! The time conditioning, folded into per-noise-level tables at load: FlashVLA runs a fixed grid
 //! of levels, so the time MLP and every norm's dense layer leave the hot path.
 
-use super::config::{PolicyConfig, TimeConditioning};
 use super::ops::HostTensor;
+use crate::config::{PolicyConfig, TimeConditioning};
 use crate::kernels::embed;
 use crate::kernels::linear::{linear_ref, Epilogue};
 use crate::weights::schema::{Affine, HostSide};

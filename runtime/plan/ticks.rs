@@ -1,6 +1,6 @@
-//! Tick runners: how a recorded [`ExpertPass`] reaches the GPU every tick. One interface, two
-//! implementations: [`WgpuTicks`] re-encodes the pass through wgpu every tick (every backend);
-//! [`NativeTicks`] records it once into Vulkan command buffers and replays them
+//! Tick runners: how a recorded `ExpertPass` reaches the GPU every tick. One interface, two
+//! implementations: `WgpuTicks` re-encodes the pass through wgpu every tick (every backend);
+//! `NativeTicks` records it once into Vulkan command buffers and replays them
 //! (`gpu::native`: no host allocation, no per-dispatch host work).
 
 use super::expert::ExpertPass;

@@ -1,9 +1,9 @@
 //! Weight upload: the typed weights resolved straight onto the device, one tensor at a time,
 //! matrices in their stored precision (bf16 stays bf16), vectors in f32.
 
+use crate::config::PolicyConfig;
 use crate::error::Result;
 use crate::gpu::{DType, Gpu, Tensor};
-use crate::model::config::PolicyConfig;
 use crate::weights::schema::{resolve, HostSide, PolicyWeights, Store};
 use crate::weights::WeightSource;
 

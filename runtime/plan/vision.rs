@@ -2,10 +2,10 @@
 //! per image.
 
 use super::recorder::Recorder;
+use crate::config::vision::{check_image, VisionConfig};
 use crate::error::Result;
 use crate::gpu::{Dispatch, Gpu, Tensor};
 use crate::model::forward;
-use crate::model::vision::{check_image, VisionConfig};
 use crate::weights::schema::VisionWeights;
 
 /// A recorded vision tower: write an image, replay, read (or hand `output` to the prefill).

@@ -26,14 +26,20 @@ pub enum Padding {
 pub enum Frame<'a> {
     /// `[H, W, 3]` bytes.
     U8Hwc {
+        /// Rows.
         height: usize,
+        /// Columns.
         width: usize,
+        /// `height · width · 3` bytes.
         data: &'a [u8],
     },
     /// `[3, H, W]` floats in [0, 1].
     F32Chw {
+        /// Rows.
         height: usize,
+        /// Columns.
         width: usize,
+        /// `3 · height · width` floats.
         data: &'a [f32],
     },
 }

@@ -9,8 +9,8 @@ pub mod prompt;
 pub use image::{Frame, Padding};
 pub use prompt::{PromptFormat, PromptTokenizer};
 
+use crate::config::{Family, PolicyConfig};
 use crate::error::{Error, Result};
-use crate::model::config::{Family, PolicyConfig};
 use crate::model::{select_cameras, Observation};
 use crate::weights::layouts::PromptInfo;
 use std::path::Path;

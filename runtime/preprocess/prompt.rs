@@ -32,7 +32,7 @@ pub fn state_bin(x: f32) -> i32 {
 
 /// π0.5's prompt text for a task and a normalised state.
 pub fn pi05_prompt(task: &str, normalized_state: &[f32]) -> String {
-    let cleaned = task.trim().replace('_', " ").replace('\n', " ");
+    let cleaned = task.trim().replace(['_', '\n'], " ");
     let bins: Vec<String> = normalized_state
         .iter()
         .map(|&x| state_bin(x).to_string())
@@ -47,18 +47,21 @@ pub enum PromptFormat {
     Smolvla,
     /// `Task: …, State: <bins>;\nAction: `, from the raw state normalised with these statistics.
     Pi05 {
+        /// The raw state's length.
         state_dim: usize,
-        state_norm: crate::model::config::NormStats,
+        /// The state normalisation the bins are computed after.
+        state_norm: Box<crate::config::NormStats>,
     },
 }
 
 impl PromptFormat {
-    pub fn of(cfg: &crate::model::config::PolicyConfig) -> PromptFormat {
+    /// The format of `cfg`'s family.
+    pub fn of(cfg: &crate::config::PolicyConfig) -> PromptFormat {
         match cfg.family {
-            crate::model::config::Family::Smolvla => PromptFormat::Smolvla,
-            crate::model::config::Family::Pi05 => PromptFormat::Pi05 {
+            crate::config::Family::Smolvla => PromptFormat::Smolvla,
+            crate::config::Family::Pi05 => PromptFormat::Pi05 {
                 state_dim: cfg.state_dim,
-                state_norm: cfg.state_norm.clone(),
+                state_norm: Box::new(cfg.state_norm.clone()),
             },
         }
     }
@@ -87,7 +90,9 @@ impl PromptFormat {
 #[derive(Clone)]
 pub struct PromptTokenizer {
     tokenizer: tokenizers::Tokenizer,
+    /// Where it was read from.
     pub path: PathBuf,
+    /// Longest prompt in tokens (LeRobot's `tokenizer_max_length`).
     pub max_length: usize,
 }
 
@@ -103,6 +108,7 @@ impl std::fmt::Debug for PromptTokenizer {
 }
 
 impl PromptTokenizer {
+    /// Loads `tokenizer.json` at `path`, truncating prompts to `max_length` tokens.
     pub fn load(path: &Path, max_length: usize) -> Result<PromptTokenizer> {
         let bad = |e: &dyn std::fmt::Display| Error::Checkpoint {
             path: path.display().to_string(),
@@ -144,6 +150,7 @@ impl PromptTokenizer {
         Ok(ids)
     }
 
+    /// Vocabulary size, special tokens included.
     pub fn vocab_size(&self) -> usize {
         self.tokenizer.get_vocab_size(true)
     }

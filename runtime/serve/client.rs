@@ -10,6 +10,7 @@ use tokio_tungstenite::tungstenite::protocol::WebSocketConfig;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 
+/// A connection to an openpi-protocol policy server.
 pub struct PolicyClient {
     ws: WebSocketStream<MaybeTlsStream<TcpStream>>,
     /// The server's metadata frame.
@@ -76,6 +77,7 @@ impl PolicyClient {
         &mut self.ws
     }
 
+    /// Closes the connection.
     pub async fn close(mut self) {
         let _ = self.ws.close(None).await;
     }

@@ -20,19 +20,24 @@ use serde::{Deserialize, Serialize};
 /// One image key and the camera it feeds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ImageKey {
+    /// The request key (a `/` path reaches into nested maps).
     pub key: String,
+    /// The camera it feeds.
     pub camera: String,
 }
 
 /// A key set. Loadable from JSON (`flashvla serve --keys FILE.json`) with these field names.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct KeyMap {
+    /// The key set's name (`libero`, `aloha`, `droid`, or a file's).
     pub name: String,
     /// Keys whose values are concatenated, in this order, into the state vector.
     pub state: Vec<String>,
     #[serde(default)]
+    /// Image keys and the cameras they feed.
     pub images: Vec<ImageKey>,
     #[serde(default = "default_prompt_key")]
+    /// The task prompt's key.
     pub prompt: String,
     /// Used when a request has no prompt; without one a missing prompt is an error.
     #[serde(default)]
@@ -105,6 +110,7 @@ impl KeyMap {
         }
     }
 
+    /// LIBERO, ALOHA and DROID.
     pub fn presets() -> Vec<KeyMap> {
         vec![KeyMap::libero(), KeyMap::aloha(), KeyMap::droid()]
     }
@@ -115,6 +121,7 @@ impl KeyMap {
 pub enum KeyChoice {
     /// Per request, the first preset (LIBERO, ALOHA, DROID) whose state keys are all present.
     Auto,
+    /// One key map for every request.
     Fixed(KeyMap),
 }
 
@@ -137,6 +144,7 @@ impl KeyChoice {
         Ok(KeyChoice::Fixed(k))
     }
 
+    /// `auto` or the key map's name.
     pub fn name(&self) -> &str {
         match self {
             KeyChoice::Auto => "auto",
@@ -195,16 +203,22 @@ pub fn lookup<'a>(root: &'a [(Value, Value)], key: &str) -> Option<&'a Value> {
 /// An image the request carried (checked, then passed over by policies without cameras).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ImageSeen {
+    /// The camera it was mapped to.
     pub camera: String,
+    /// Rows.
     pub height: usize,
+    /// Columns.
     pub width: usize,
 }
 
 /// A request decoded against a key map.
 #[derive(Clone, Debug)]
 pub struct WireRequest {
+    /// The key set used.
     pub keys: String,
+    /// The inference request.
     pub request: InferRequest,
+    /// The images it carried.
     pub images: Vec<ImageSeen>,
 }
 

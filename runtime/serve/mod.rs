@@ -34,6 +34,7 @@ use tokio_tungstenite::WebSocketStream;
 /// Server settings.
 #[derive(Clone, Debug)]
 pub struct ServeOptions {
+    /// Which observation keys feed which input.
     pub keys: KeyChoice,
     /// Largest observation frame accepted; a larger one fails its request.
     pub max_message_bytes: usize,
@@ -57,9 +58,13 @@ impl Default for ServeOptions {
 /// What the server has done since it started (for tests and logs).
 #[derive(Default, Debug)]
 pub struct ServerStats {
+    /// Websocket connections accepted.
     pub connections: AtomicU64,
+    /// Observation frames received.
     pub requests: AtomicU64,
+    /// Requests answered with an error.
     pub failed_requests: AtomicU64,
+    /// `GET /healthz` answered.
     pub health_checks: AtomicU64,
 }
 
@@ -121,10 +126,12 @@ impl Server {
         })
     }
 
+    /// The bound address.
     pub fn local_addr(&self) -> Result<SocketAddr> {
         Ok(self.listener.local_addr()?)
     }
 
+    /// The server's counters.
     pub fn stats(&self) -> Arc<ServerStats> {
         Arc::clone(&self.shared.stats)
     }

@@ -12,6 +12,7 @@ use rmpv::Value;
 /// Nesting beyond this is refused while decoding (a hostile frame cannot blow the stack).
 pub const MAX_DEPTH: usize = 32;
 
+/// Decodes one msgpack value (nesting bounded by [`MAX_DEPTH`]); trailing bytes are an error.
 pub fn decode(bytes: &[u8]) -> Result<Value> {
     let mut rd = bytes;
     let v = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
@@ -25,6 +26,7 @@ pub fn decode(bytes: &[u8]) -> Result<Value> {
     Ok(v)
 }
 
+/// Encodes one msgpack value.
 pub fn encode(v: &Value) -> Vec<u8> {
     let mut out = Vec::new();
     rmpv::encode::write_value(&mut out, v).expect("writing to a Vec cannot fail");
@@ -35,21 +37,34 @@ pub fn encode(v: &Value) -> Vec<u8> {
 /// prefix; big-endian data is refused rather than silently misread.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NpDtype {
+    /// `<f2`.
     F16,
+    /// `<f4`.
     F32,
+    /// `<f8`.
     F64,
+    /// `|u1`.
     U8,
+    /// `|i1`.
     I8,
+    /// `<u2`.
     U16,
+    /// `<i2`.
     I16,
+    /// `<u4`.
     U32,
+    /// `<i4`.
     I32,
+    /// `<u8`.
     U64,
+    /// `<i8`.
     I64,
+    /// `|b1`.
     Bool,
 }
 
 impl NpDtype {
+    /// A numpy descriptor (`<f4`, `|u1`…); big-endian is refused.
     pub fn parse(descr: &str) -> Result<NpDtype> {
         let (order, body) = match descr.chars().next() {
             Some(c @ ('<' | '>' | '|' | '=')) => (c, &descr[1..]),
@@ -82,6 +97,7 @@ impl NpDtype {
         Ok(t)
     }
 
+    /// Bytes per element.
     pub fn size(self) -> usize {
         match self {
             NpDtype::U8 | NpDtype::I8 | NpDtype::Bool => 1,
@@ -91,10 +107,12 @@ impl NpDtype {
         }
     }
 
+    /// Whether it is a float type.
     pub fn is_float(self) -> bool {
         matches!(self, NpDtype::F16 | NpDtype::F32 | NpDtype::F64)
     }
 
+    /// The little-endian numpy descriptor.
     pub fn descr(self) -> &'static str {
         match self {
             NpDtype::F16 => "<f2",
@@ -116,8 +134,11 @@ impl NpDtype {
 /// A decoded array, borrowing the frame's bytes.
 #[derive(Clone, Debug)]
 pub struct NdArray<'a> {
+    /// Element type.
     pub dtype: NpDtype,
+    /// Dims.
     pub shape: Vec<usize>,
+    /// Raw C-order bytes.
     pub data: &'a [u8],
 }
 
@@ -189,10 +210,12 @@ impl<'a> NdArray<'a> {
         Ok(NdArray { dtype, shape, data })
     }
 
+    /// Elements.
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
 
+    /// Whether it has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }

@@ -17,9 +17,9 @@ mod streamer;
 pub use isolated::IsolatedDecoder;
 pub use streamer::{PendingStep, Streamer};
 
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GpuOptions};
-use crate::model::config::PolicyConfig;
 use crate::model::reference::Oracle;
 use crate::plan::GpuModel;
 use crate::preprocess::Preprocessor;
@@ -124,11 +124,14 @@ pub struct LoadProgress<'a> {
     pub tensor: &'a str,
 }
 
+/// A load-progress callback.
+type ProgressFn = Box<dyn FnMut(LoadProgress) + Send>;
+
 /// Chooses the device and loads a policy; see [`Policy::builder`].
 pub struct PolicyBuilder {
     dir: PathBuf,
     device: Device,
-    progress: Option<Box<dyn FnMut(LoadProgress) + Send>>,
+    progress: Option<ProgressFn>,
 }
 
 impl PolicyBuilder {
@@ -170,7 +173,7 @@ impl PolicyBuilder {
 
 /// How a policy computes.
 pub(crate) enum Engine {
-    Cpu(Oracle),
+    Cpu(Box<Oracle>),
     Gpu { gpu: Arc<Gpu>, model: Arc<GpuModel> },
 }
 
@@ -249,7 +252,7 @@ impl Policy {
                     model: Arc::new(model),
                 }
             }
-            None => Engine::Cpu(Oracle::with_progress(&config, src, progress)?),
+            None => Engine::Cpu(Box::new(Oracle::with_progress(&config, src, progress)?)),
         };
         Ok(Policy {
             inner: Arc::new(Inner {

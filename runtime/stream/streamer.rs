@@ -1,9 +1,9 @@
 //! One episode's FlashVLA stream: the cold start, then a chunk every tick.
 
 use super::{check_noise, Engine, Policy, Step, StreamOptions};
+use crate::config::ColdStartHold;
 use crate::error::{Error, Result};
 use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
-use crate::model::config::ColdStartHold;
 use crate::model::reference::{PrefixCache, SuffixSpec};
 use crate::model::schedule::{level_pattern, DecodeMode, Schedule};
 use crate::model::time::TimeTables;
@@ -26,7 +26,7 @@ enum StreamEngine {
         buffer: Vec<f32>,
         prefix: Option<PrefixCache>,
     },
-    Gpu(GpuDecoder),
+    Gpu(Box<GpuDecoder>),
 }
 
 /// One episode's streaming state. Owns what it needs (its policy's shared weights, its device
@@ -51,9 +51,11 @@ impl Streamer {
         let cfg = policy.config();
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
         let engine = match &policy.inner.engine {
-            Engine::Gpu { gpu, model } => {
-                StreamEngine::Gpu(GpuDecoder::new(gpu, model, DecodeMode::Streaming)?)
-            }
+            Engine::Gpu { gpu, model } => StreamEngine::Gpu(Box::new(GpuDecoder::new(
+                gpu,
+                model,
+                DecodeMode::Streaming,
+            )?)),
             Engine::Cpu(oracle) => StreamEngine::Cpu {
                 tables: oracle.time_tables(&Schedule::new(cfg, DecodeMode::Streaming).t),
                 buffer: Vec::new(),

@@ -1,13 +1,13 @@
 //! Checkpoints: a directory with `config.json` and `model.safetensors` (memory-mapped; f32, bf16
 //! or f16 tensors), in flashvla's canonical names or a LeRobot / openpi layout mapped onto them
-//! ([`super::layouts`]). Opening is strict: a tensor the schema ([`super::schema`]) needs that is
+//! ([`super::layouts`]). Opening is strict: a tensor the schema ([`mod@super::schema`]) needs that is
 //! missing, a tensor nobody uses, or a wrong shape is an error that names every key.
 
 use super::decode::decode_floats;
 use super::schema::schema;
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::gpu::DType;
-use crate::model::config::PolicyConfig;
 use half::{bf16, f16};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -26,7 +26,9 @@ struct Entry {
 
 /// An opened checkpoint: its config and its memory-mapped tensors, validated against the schema.
 pub struct Checkpoint {
+    /// The directory.
     pub dir: PathBuf,
+    /// The config (translated for LeRobot / openpi layouts).
     pub config: PolicyConfig,
     /// For layouts translated from LeRobot: how its prompts are built.
     pub prompt: Option<super::layouts::PromptInfo>,
@@ -42,6 +44,7 @@ fn ckpt_err(path: &Path, message: impl std::fmt::Display) -> Error {
 }
 
 impl Checkpoint {
+    /// Opens and validates the checkpoint in `dir`.
     pub fn open(dir: impl AsRef<Path>) -> Result<Checkpoint> {
         let dir = dir.as_ref().to_path_buf();
         let cfg_path = dir.join("config.json");

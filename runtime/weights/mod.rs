@@ -10,10 +10,30 @@ pub mod schema;
 pub use checkpoint::{write_checkpoint, Checkpoint};
 pub use schema::{is_cross_layer, norm_sites, schema, HostSide, PolicyWeights};
 
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::gpu::DType;
-use crate::model::config::PolicyConfig;
 use std::collections::{BTreeMap, HashMap};
+
+/// An f32 tensor on the host: the CPU twins' operand.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct HostTensor {
+    /// The dims, outermost first.
+    pub shape: Vec<usize>,
+    /// Row-major values.
+    pub data: Vec<f32>,
+}
+
+impl HostTensor {
+    /// `data` under `shape` (lengths are the caller's to match).
+    pub fn new(shape: &[usize], data: Vec<f32>) -> HostTensor {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        HostTensor {
+            shape: shape.to_vec(),
+            data,
+        }
+    }
+}
 
 /// Where weights come from, one tensor at a time: a checkpoint (memory-mapped), in-memory
 /// tensors, or a deterministic random generator (benchmarks). Loading goes through it tensor by

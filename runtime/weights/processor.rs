@@ -8,15 +8,17 @@
 //! - openpi: `assets/<robot>/norm_stats.json`, `{"norm_stats": {"state": {...}, "actions":
 //!   {...}}}`; the mode is the model's (π0.5 quantiles, π0 mean/std), so the caller passes it.
 
+use crate::config::{NormMode, NormStats};
 use crate::error::{Error, Result};
-use crate::model::config::{NormMode, NormStats};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
 /// State and action statistics.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Normalization {
+    /// State statistics.
     pub state: NormStats,
+    /// Action statistics.
     pub action: NormStats,
 }
 

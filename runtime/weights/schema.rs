@@ -8,12 +8,12 @@
 //! conditioning, folded into per-level tables at load, and the token table, whose prompt rows
 //! each observation gathers).
 
+use super::HostTensor;
 use super::WeightSource;
+use crate::config::vision::{Connector, VisionConfig};
+use crate::config::{Coupling, Family, PolicyConfig, TimeConditioning};
 use crate::error::Result;
 use crate::gpu::DType;
-use crate::model::config::{Coupling, Family, PolicyConfig, TimeConditioning};
-use crate::model::ops::HostTensor;
-use crate::model::vision::{Connector, VisionConfig};
 
 /// Name and shape of every tensor a policy with this config reads, in a stable order.
 pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
@@ -114,7 +114,7 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
 pub fn is_cross_layer(cfg: &PolicyConfig, i: usize) -> bool {
     match cfg.coupling {
         Coupling::Joint => false,
-        Coupling::Cross { self_attn_every_n } => i % self_attn_every_n != 0,
+        Coupling::Cross { self_attn_every_n } => !i.is_multiple_of(self_attn_every_n),
     }
 }
 

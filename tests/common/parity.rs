@@ -89,7 +89,7 @@ pub fn check_gpu_actions(d: &Path) {
 pub fn check_isolated(policy: &Policy, fixtures: &Path, tol: f32) {
     let inp = load(fixtures.join("inputs.safetensors"));
     let out = load(fixtures.join("outputs.safetensors"));
-    let (obs, noise) = observation(&policy.config(), &inp);
+    let (obs, noise) = observation(policy.config(), &inp);
     let chunk = policy.decode_isolated(&obs, Some(&noise), 0).unwrap();
     let e = max_err(&chunk.concat(), &out.get("action").1);
     assert!(e <= tol, "actions: max abs err {e} against LeRobot");

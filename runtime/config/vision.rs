@@ -25,12 +25,21 @@ fn default_ln_eps() -> f32 {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Connector {
     /// SmolVLA: pixel shuffle ×`scale`, then `vision.connector.weight` `[out_dim, D·scale²]`.
-    PixelShuffle { scale: usize, out_dim: usize },
+    PixelShuffle {
+        /// Neighbourhood side of the shuffle.
+        scale: usize,
+        /// Output width (the VLM width).
+        out_dim: usize,
+    },
     /// π0.5: `vision.connector.{weight,bias}` `[out_dim, D]`.
-    Linear { out_dim: usize },
+    Linear {
+        /// Output width (the VLM width).
+        out_dim: usize,
+    },
 }
 
 impl Connector {
+    /// The connector's output width.
     pub fn out_dim(&self) -> usize {
         match *self {
             Connector::PixelShuffle { out_dim, .. } | Connector::Linear { out_dim } => out_dim,
@@ -49,14 +58,22 @@ impl Connector {
 /// A SigLIP tower plus its connector.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct VisionConfig {
+    /// Patch feature width D.
     pub hidden_size: usize,
+    /// MLP hidden width.
     pub intermediate_size: usize,
+    /// Blocks.
     pub num_hidden_layers: usize,
+    /// Heads.
     pub num_attention_heads: usize,
+    /// Patch side in pixels.
     pub patch_size: usize,
+    /// Image side in pixels (square).
     pub image_size: usize,
     #[serde(default = "default_ln_eps")]
+    /// LayerNorm epsilon.
     pub layer_norm_eps: f32,
+    /// How patch features become prefix tokens.
     pub connector: Connector,
 }
 
@@ -92,14 +109,17 @@ impl VisionConfig {
         }
     }
 
+    /// Patches per image side.
     pub fn grid(&self) -> usize {
         self.image_size / self.patch_size
     }
 
+    /// Patches per image.
     pub fn patches(&self) -> usize {
         self.grid() * self.grid()
     }
 
+    /// Elements per head.
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads
     }
@@ -112,6 +132,7 @@ impl VisionConfig {
         }
     }
 
+    /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<()> {
         let bad = |f: &str, m: String| Err(Error::Config(format!("vision.{f}: {m}")));
         for (f, v) in [
@@ -127,7 +148,7 @@ impl VisionConfig {
                 return bad(f, "must be positive".into());
             }
         }
-        if self.hidden_size % self.num_attention_heads != 0 {
+        if !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             return bad(
                 "num_attention_heads",
                 format!(
@@ -145,7 +166,7 @@ impl VisionConfig {
                 ),
             );
         }
-        if self.image_size % self.patch_size != 0 {
+        if !self.image_size.is_multiple_of(self.patch_size) {
             return bad(
                 "patch_size",
                 format!(
@@ -155,7 +176,7 @@ impl VisionConfig {
             );
         }
         if let Connector::PixelShuffle { scale, .. } = self.connector {
-            if scale == 0 || self.grid() % scale != 0 {
+            if scale == 0 || !self.grid().is_multiple_of(scale) {
                 return bad(
                     "connector.scale",
                     format!("{scale} must divide the patch grid side {}", self.grid()),

@@ -9,10 +9,11 @@
 
 use super::{expect_f32, LevelTable, LevelTableCpu};
 use crate::error::{Error, Result};
-use crate::gpu::{
-    build, grid, Access, Bind, DType, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor,
-    WeightTexture,
-};
+use variants::{pack_spec, spec, Tiling, SMALL_M_TILING};
+
+mod variants;
+use crate::gpu::{build, grid, Access, Bind, DType, Dispatch, Gpu, Tensor, WeightTexture};
+pub use variants::variants;
 
 const KERNEL: &str = "linear";
 const LAYOUT: &[Access] = &[
@@ -190,146 +191,9 @@ struct PackParams {
 }
 }
 
-fn pack_spec(vec4_x: bool) -> ShaderSpec {
-    let mut defines = vec![("PACK_X", "1".to_string())];
-    if vec4_x {
-        defines.push(("VEC4_X", "1".into()));
-    }
-    ShaderSpec {
-        defines,
-        consts: Epilogue::consts(),
-        ..ShaderSpec::new(ShaderFamily::Linear, "pack_x", LAYOUT_PACK)
-    }
-}
-
-/// The shape of `tiled`'s per-invocation block: `rows` x rows against two groups of 4 weight
-/// rows; `up_aligned` when a GLU's up half starts on a multiple of 4 rows, so each group's rows
-/// share a texture line (see linear.wgsl's `w_group`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-struct Tiling {
-    rows: usize,
-    up_aligned: bool,
-    /// The epilogue reads and writes 4 columns at a time (N, and the level table's stride and
-    /// column offset, multiples of 4).
-    out4: bool,
-}
-
-impl Tiling {
-    /// The row-count-dependent text of `tiled` (fields, loads, multiply-adds and stores written
-    /// out per row, like the FMA probe's loop body): hand-written code, not private arrays,
-    /// because CPU adapters turn dynamically indexed private arrays into memory.
-    fn text(self) -> Vec<(&'static str, String)> {
-        let rows = 0..self.rows;
-        let lines =
-            |f: &dyn Fn(usize) -> String| rows.clone().map(f).collect::<Vec<_>>().join("\n");
-        let xs = rows
-            .clone()
-            .map(|i| format!("x{i}[0], x{i}[1]"))
-            .collect::<Vec<_>>()
-            .join(", ");
-        vec![
-            ("ROWS", self.rows.to_string()),
-            ("UP_ALIGNED", self.up_aligned.to_string()),
-            ("OUT4", u8::from(self.out4).to_string()),
-            ("TILE_ROWS", lines(&|i| format!("    r{i}: u32,"))),
-            (
-                "ACC_FIELDS",
-                lines(&|i| format!("    a{i}: vec4<f32>,\n    b{i}: vec4<f32>,")),
-            ),
-            (
-                "X_LOADS",
-                lines(&|i| format!("    let x{i} = load_x8(t.r{i}, k8);"))
-                    + &format!("\n    let xs = array<vec4<f32>, XV>({xs});"),
-            ),
-            (
-                "MACS_A",
-                lines(&|i| {
-                    format!(
-                        "    o.a{i} = mac8(acc.a{i}, xs[{}], xs[{}], wa0, wa1, wa2, wa3);",
-                        2 * i,
-                        2 * i + 1
-                    )
-                }),
-            ),
-            (
-                "MACS_B",
-                lines(&|i| {
-                    format!(
-                        "    o.b{i} = mac8(acc.b{i}, xs[{}], xs[{}], wb0, wb1, wb2, wb3);",
-                        2 * i,
-                        2 * i + 1
-                    )
-                }),
-            ),
-            (
-                "ROW_SETUP",
-                lines(&|i| format!("    t.r{i} = min(row0 + {i}u, p.m - 1u);")),
-            ),
-            (
-                "STORES",
-                lines(&|i| format!("    store_row(row0 + {i}u, col0, acc.a{i}, acc.b{i});")),
-            ),
-        ]
-    }
-}
-
-/// The `Tiling` small_m's specs carry: it shares the source file, not the block.
-const SMALL_M_TILING: Tiling = Tiling {
-    rows: 4,
-    up_aligned: true,
-    out4: false,
-};
-
-fn spec(
-    entry: &'static str,
-    wdtype: DType,
-    texture: bool,
-    x: XReads,
-    epi: Epilogue,
-    sgx: Option<u32>,
-    tiling: Tiling,
-) -> ShaderSpec {
-    let wdef = match wdtype {
-        DType::F16 => "W_F16",
-        DType::Bf16 => "W_BF16",
-        _ => "W_F32",
-    };
-    let mut defines = vec![(wdef, "1".to_string()), ("EPI", epi.code().to_string())];
-    if texture {
-        defines.push(("W_TEX", "1".into()));
-        if wdtype != DType::F32 {
-            defines.push(("RAW16", "1".into()));
-        }
-    }
-    if x.vec4 {
-        defines.push(("VEC4_X", "1".into()));
-    }
-    if x.x8 {
-        defines.push(("X8", "1".into()));
-    }
-    if x.tex {
-        defines.push(("X_TEX", "1".into()));
-    }
-    defines.extend(tiling.text());
-    if let Some(sg) = sgx {
-        defines.push(("SGX", "1".into()));
-        defines.push(("SG", sg.to_string()));
-    }
-    let layout = match (texture, x.tex) {
-        (true, true) => LAYOUT_TEX_X,
-        (true, false) => LAYOUT_TEX,
-        _ => LAYOUT,
-    };
-    ShaderSpec {
-        defines,
-        consts: Epilogue::consts(),
-        ..ShaderSpec::new(ShaderFamily::Linear, entry, layout)
-    }
-}
-
 #[cfg(test)]
-pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
-    use super::ParamCheck;
+pub(crate) fn param_checks() -> Vec<crate::kernels::ParamCheck> {
+    use crate::kernels::ParamCheck;
     let x = XReads {
         vec4: true,
         x8: true,
@@ -348,83 +212,6 @@ pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
         ParamCheck::of::<Params>(tiled, 0),
         ParamCheck::of::<PackParams>(pack_spec(true), 0),
     ]
-}
-
-/// All WGSL variants this launcher can request (for naga validation).
-pub fn variants() -> Vec<ShaderSpec> {
-    let mut v = Vec::new();
-    let reads = [
-        XReads {
-            vec4: false,
-            x8: false,
-            tex: false,
-        },
-        XReads {
-            vec4: true,
-            x8: false,
-            tex: false,
-        },
-        XReads {
-            vec4: true,
-            x8: true,
-            tex: false,
-        },
-    ];
-    let staged = XReads {
-        vec4: true,
-        x8: true,
-        tex: true,
-    };
-    // Tiled: every block height tile_rows picks (4 everywhere, 8–10 with subgroup-shared x on
-    // CPU adapters); for GLU both alignments of the up half.
-    for rows in [4, 8, 9, 10] {
-        for dt in [DType::F32, DType::F16, DType::Bf16] {
-            for epi in Epilogue::ALL {
-                let alignments: &[bool] = if epi.is_glu() {
-                    &[true, false]
-                } else {
-                    &[true]
-                };
-                for (&up_aligned, out4) in alignments.iter().flat_map(|a| [(a, true), (a, false)]) {
-                    let tiling = Tiling {
-                        rows,
-                        up_aligned,
-                        out4,
-                    };
-                    for sg in SGX_SIZES {
-                        v.push(spec("tiled", dt, true, staged, epi, Some(sg), tiling));
-                    }
-                    for texture in [false, true] {
-                        for x in reads {
-                            if x.vec4 {
-                                for sg in SGX_SIZES {
-                                    v.push(spec("tiled", dt, texture, x, epi, Some(sg), tiling));
-                                }
-                            }
-                            if rows == 4 {
-                                v.push(spec("tiled", dt, texture, x, epi, None, tiling));
-                            }
-                        }
-                    }
-                    if rows == 4 {
-                        v.push(spec("tiled", dt, true, staged, epi, None, tiling));
-                    }
-                }
-            }
-        }
-    }
-    for dt in [DType::F32, DType::F16, DType::Bf16] {
-        for texture in [false, true] {
-            for x in reads {
-                for epi in Epilogue::ALL {
-                    v.push(spec("small_m", dt, texture, x, epi, None, SMALL_M_TILING));
-                }
-            }
-        }
-    }
-    v.push(pack_spec(false));
-    v.push(pack_spec(true));
-    v
 }
 
 /// Blocks per column strip of `tiled`: 16 (128 columns), or 8 when a strip's weights would not
@@ -455,7 +242,7 @@ fn tile_rows(gpu: &Gpu, m: usize, sgx: Option<u32>) -> usize {
     }
 }
 
-/// [`tile_rows`] on CPU adapters (kept free of GPU types so it unit-tests): the block height
+/// `tile_rows` on CPU adapters (kept free of GPU types so it unit-tests): the block height
 /// with the least modelled time, `blocks · (rows + 1)` (a block's K loop costs about one row's
 /// multiply-adds in gathers on top of its rows: the 4-to-8-row measurement above), ties to the
 /// taller block. Few heights keep the pipeline count down; 9 and 10 fit M = 18, 27, 40, 45, 50.
@@ -534,7 +321,8 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
             ),
         ));
     }
-    if !matches!(w.dtype, DType::F32 | DType::F16 | DType::Bf16) || w.row_stride % 8 != 0 {
+    if !matches!(w.dtype, DType::F32 | DType::F16 | DType::Bf16) || !w.row_stride.is_multiple_of(8)
+    {
         return Err(Error::launch(
             KERNEL,
             "w must be uploaded with Gpu::upload_weight (f32/f16/bf16, rows padded to 8)",
@@ -545,7 +333,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     }
     let glu = a.epilogue.is_glu();
     let w_rows = w.shape[0];
-    if glu && w_rows % 2 != 0 {
+    if glu && !w_rows.is_multiple_of(2) {
         return Err(Error::launch(
             KERNEL,
             format!(

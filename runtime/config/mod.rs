@@ -5,6 +5,8 @@
 //! settings and the normalisation statistics. Every field is checked by [`PolicyConfig::validate`]
 //! so a bad config fails at load with the field's name.
 
+pub mod vision;
+
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 
@@ -20,6 +22,7 @@ pub enum Family {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+/// The gated MLP's activation.
 pub enum Activation {
     /// GeGLU with tanh-approximated GELU (Gemma).
     GeluTanh,
@@ -29,6 +32,7 @@ pub enum Activation {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+/// How an RMSNorm applies its gain.
 pub enum NormStyle {
     /// `(1 + w) · x̂` (Gemma).
     Gemma,
@@ -39,15 +43,25 @@ pub enum NormStyle {
 /// A decoder-only transformer stack (the VLM text model or the action expert).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StackConfig {
+    /// Hidden width.
     pub width: usize,
+    /// Layers.
     pub depth: usize,
+    /// Query heads.
     pub num_heads: usize,
+    /// Key/value heads.
     pub num_kv_heads: usize,
+    /// Elements per head.
     pub head_dim: usize,
+    /// MLP hidden width.
     pub mlp_dim: usize,
+    /// The gated MLP's activation.
     pub activation: Activation,
+    /// The norms' weight convention.
     pub norm: NormStyle,
+    /// RMSNorm epsilon.
     pub rms_norm_eps: f32,
+    /// RoPE base.
     pub rope_theta: f32,
 }
 
@@ -60,7 +74,10 @@ pub enum Coupling {
     /// SmolVLA: layers with `index % self_attn_every_n == 0` attend to [prefix K/V ; suffix K/V];
     /// the others attend to the prefix only, through the expert's own k/v projections of the VLM's
     /// cached K/V.
-    Cross { self_attn_every_n: usize },
+    Cross {
+        /// Every `self_attn_every_n`-th layer (from 0) is a self/joint layer.
+        self_attn_every_n: usize,
+    },
 }
 
 /// How the noise level reaches the expert.
@@ -89,6 +106,7 @@ pub enum ColdStartHold {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+/// Which normalisation a feature uses (LeRobot's `NormalizationMode`).
 pub enum NormMode {
     /// z = (x − mean) / (std + eps); x = z · std + mean
     MeanStd,
@@ -110,28 +128,39 @@ fn default_norm_eps() -> f32 {
 /// `NormalizerProcessorStep` arithmetic exactly.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NormStats {
+    /// The normalisation.
     pub mode: NormMode,
     #[serde(default)]
+    /// Per-feature mean (`MeanStd`).
     pub mean: Vec<f32>,
     #[serde(default)]
+    /// Per-feature standard deviation (`MeanStd`).
     pub std: Vec<f32>,
     #[serde(default)]
+    /// 1st percentile (`Quantiles`).
     pub q01: Vec<f32>,
     #[serde(default)]
+    /// 99th percentile (`Quantiles`).
     pub q99: Vec<f32>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    /// 10th percentile (`Quantile10`).
     pub q10: Vec<f32>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    /// 90th percentile (`Quantile10`).
     pub q90: Vec<f32>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    /// Minimum (`MinMax`).
     pub min: Vec<f32>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    /// Maximum (`MinMax`).
     pub max: Vec<f32>,
     #[serde(default = "default_norm_eps")]
+    /// Added to `std` / used for a zero range.
     pub eps: f32,
 }
 
 impl NormStats {
+    /// Statistics that leave values unchanged.
     pub fn identity() -> NormStats {
         NormStats {
             mode: NormMode::Identity,
@@ -171,7 +200,9 @@ impl NormStats {
 /// The streaming buffer: `num_slots` chunks of `chunk_size` actions.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StreamConfig {
+    /// Actions per chunk (C).
     pub chunk_size: usize,
+    /// Chunks in the buffer (N).
     pub num_slots: usize,
     /// The buffer's mask between chunks: chunk-wise causal (FlashVLA: a noisier chunk sees the
     /// cleaner ones), or, when false, block-diagonal (the paper's causal-mask ablation: every
@@ -199,41 +230,59 @@ impl StreamConfig {
 /// The isolated (baseline) decoder: one `chunk_size` chunk, `num_steps` Euler steps.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IsolatedConfig {
+    /// Actions per chunk (H).
     pub chunk_size: usize,
+    /// Euler steps (S).
     pub num_steps: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// The typed description of a policy, read from a checkpoint's `config.json` (or translated from a LeRobot / openpi one).
 pub struct PolicyConfig {
+    /// Which published family it follows.
     pub family: Family,
+    /// The VLM's text model.
     pub vlm: StackConfig,
+    /// Prompt vocabulary.
     pub vocab_size: usize,
+    /// The action expert.
     pub expert: StackConfig,
+    /// How the expert reads the VLM.
     pub coupling: Coupling,
+    /// How the noise level reaches the expert.
     pub time_conditioning: TimeConditioning,
     /// Real dims of the robot's action and state.
     pub action_dim: usize,
+    /// See `action_dim`.
     pub state_dim: usize,
     /// Padded dims the model computes in (32 in released checkpoints; never assumed).
     pub max_action_dim: usize,
+    /// See `max_action_dim`.
     pub max_state_dim: usize,
     /// SmolVLA: the state is a prefix token (`state_proj`) in its own block after the prompt.
     pub state_token: bool,
     /// A FlashVLA fine-tune (streams); stock checkpoints run the isolated decoder.
     pub streaming: bool,
+    /// The streaming buffer.
     pub stream: StreamConfig,
+    /// The isolated (stock) decoder.
     pub isolated: IsolatedConfig,
+    /// What cold-start ticks return.
     pub cold_start: ColdStartHold,
+    /// Action (un)normalisation.
     pub action_norm: NormStats,
+    /// State normalisation.
     pub state_norm: NormStats,
     #[serde(default = "default_min_period")]
+    /// Shortest period of the time embedding.
     pub min_period: f64,
     #[serde(default = "default_max_period")]
+    /// Longest period of the time embedding.
     pub max_period: f64,
     /// The SigLIP tower and connector that turn camera images into prefix tokens (none: a
     /// policy without cameras, like the demo).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub vision: Option<super::vision::VisionConfig>,
+    pub vision: Option<vision::VisionConfig>,
     /// The image inputs, in prefix order (LeRobot's `observation.images.*` feature names).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub cameras: Vec<String>,
@@ -272,7 +321,7 @@ impl StackConfig {
                 return Err(field(&format!("{name}.{f}"), "must be positive"));
             }
         }
-        if self.num_heads % self.num_kv_heads != 0 {
+        if !self.num_heads.is_multiple_of(self.num_kv_heads) {
             return Err(field(
                 &format!("{name}.num_kv_heads"),
                 format!(
@@ -281,13 +330,15 @@ impl StackConfig {
                 ),
             ));
         }
-        if self.head_dim % 4 != 0 {
+        if !self.head_dim.is_multiple_of(4) {
             return Err(field(
                 &format!("{name}.head_dim"),
                 "must be a multiple of 4",
             ));
         }
-        if !(self.rms_norm_eps > 0.0) || !(self.rope_theta > 0.0) {
+        // Written so that NaN fails too.
+        let positive = |x: f32| x.partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater);
+        if !positive(self.rms_norm_eps) || !positive(self.rope_theta) {
             return Err(field(
                 &format!("{name}.rms_norm_eps/rope_theta"),
                 "must be positive",
@@ -349,6 +400,7 @@ impl NormStats {
 }
 
 impl PolicyConfig {
+    /// Parses and validates a canonical `config.json`.
     pub fn from_json(text: &str) -> Result<Self> {
         let cfg: PolicyConfig =
             serde_json::from_str(text).map_err(|e| Error::Config(format!("config.json: {e}")))?;
@@ -356,10 +408,12 @@ impl PolicyConfig {
         Ok(cfg)
     }
 
+    /// The canonical `config.json` text.
     pub fn to_json(&self) -> String {
         serde_json::to_string_pretty(self).expect("config serialises")
     }
 
+    /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<()> {
         self.vlm.validate("vlm")?;
         if self.vision.is_some() && self.cameras.is_empty() {

@@ -1,0 +1,402 @@
+//! LeRobot π0.5, openpi's PyTorch conversions and FlashVLA's π0.5 key generations: the config
+//! translation and the tensor names.
+
+use super::{
+    architecture, assemble, bad, get_usize, merge_into, robot_side, FamilyParts, PromptInfo,
+};
+use super::{processor, rename, tokenizer_name, RobotSide, GEMMA_TO_HF, SIGLIP};
+use crate::config::vision::{Connector, VisionConfig};
+use crate::config::*;
+use crate::error::Result;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// openpi's Gemma variants (`gemma.py: get_config`), in HF text-config names.
+fn gemma_variant(name: &str, path: &Path) -> Result<Value> {
+    let (w, depth, mlp) = match name {
+        "gemma_2b" => (2048, 18, 16384),
+        "gemma_300m" => (1024, 18, 4096),
+        other => {
+            return Err(bad(
+                path,
+                format!("unknown Gemma variant {other:?} (gemma_2b, gemma_300m)"),
+            ))
+        }
+    };
+    Ok(serde_json::json!({
+        "hidden_size": w, "num_hidden_layers": depth, "intermediate_size": mlp,
+        "num_attention_heads": 8, "num_key_value_heads": 1, "head_dim": 256,
+        "vocab_size": 257152, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
+    }))
+}
+
+fn gemma_stack(hf: &Value, path: &Path) -> Result<StackConfig> {
+    Ok(StackConfig {
+        width: get_usize(hf, "hidden_size", path)?,
+        depth: get_usize(hf, "num_hidden_layers", path)?,
+        num_heads: get_usize(hf, "num_attention_heads", path)?,
+        num_kv_heads: get_usize(hf, "num_key_value_heads", path)?,
+        head_dim: get_usize(hf, "head_dim", path)?,
+        mlp_dim: get_usize(hf, "intermediate_size", path)?,
+        activation: Activation::GeluTanh,
+        norm: NormStyle::Gemma,
+        rms_norm_eps: hf["rms_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        rope_theta: hf["rope_theta"].as_f64().unwrap_or(10000.0) as f32,
+    })
+}
+
+/// A LeRobot `pi05` config.json → the canonical config. The VLM and expert dims come from the
+/// named Gemma variants (`paligemma_variant`, `action_expert_variant`), the vision tower is
+/// PaliGemma's SigLIP So400m/14 at `image_resolution`; `flashvla.json` `"architecture"`
+/// overrides any of them (`vlm`/`expert` in openpi's gemma names, `vision` in SiglipVisionConfig
+/// names). π0.5 has no state token: the state reaches the model through the prompt.
+pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    pi05_config(dir, v, robot_side(dir, v)?)
+}
+
+/// The π0.5 translation shared by LeRobot configs and openpi conversions: `v` in LeRobot's
+/// names, the robot side already read.
+fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig, PromptInfo)> {
+    let cfg_path = dir.join("config.json");
+    let arch_path = dir.join("flashvla.json");
+    let arch = architecture(dir)?;
+    let variant =
+        |key: &str, default: &str| gemma_variant(v[key].as_str().unwrap_or(default), &cfg_path);
+    let mut vlm = variant("paligemma_variant", "gemma_2b")?;
+    let mut ex = variant("action_expert_variant", "gemma_300m")?;
+    let resolution = v["image_resolution"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect::<Vec<_>>())
+        .unwrap_or_else(|| vec![224, 224]);
+    if resolution.len() != 2 || resolution[0] != resolution[1] {
+        return Err(bad(
+            &cfg_path,
+            format!("image_resolution {resolution:?} must be square"),
+        ));
+    }
+    let so400m = VisionConfig::pi05();
+    let mut vc = serde_json::json!({
+        "hidden_size": so400m.hidden_size, "intermediate_size": so400m.intermediate_size,
+        "num_hidden_layers": so400m.num_hidden_layers,
+        "num_attention_heads": so400m.num_attention_heads, "patch_size": so400m.patch_size,
+        "image_size": resolution[0], "layer_norm_eps": so400m.layer_norm_eps,
+    });
+    if let Some(a) = &arch {
+        if let Some(o) = a.get("vlm") {
+            merge_into(&mut vlm, o, &GEMMA_TO_HF, &arch_path, "vlm")?;
+        }
+        if let Some(o) = a.get("expert") {
+            merge_into(&mut ex, o, &GEMMA_TO_HF, &arch_path, "expert")?;
+        }
+        if let Some(o) = a.get("vision") {
+            merge_into(&mut vc, o, &SIGLIP, &arch_path, "vision")?;
+        }
+    }
+    let vlm_stack = gemma_stack(&vlm, &arch_path)?;
+    let mut ex_stack = gemma_stack(&ex, &arch_path)?;
+    // One RoPE table serves the joint attention: the VLM's.
+    ex_stack.rope_theta = vlm_stack.rope_theta;
+    let vision = VisionConfig {
+        hidden_size: get_usize(&vc, "hidden_size", &arch_path)?,
+        intermediate_size: get_usize(&vc, "intermediate_size", &arch_path)?,
+        num_hidden_layers: get_usize(&vc, "num_hidden_layers", &arch_path)?,
+        num_attention_heads: get_usize(&vc, "num_attention_heads", &arch_path)?,
+        patch_size: get_usize(&vc, "patch_size", &arch_path)?,
+        image_size: get_usize(&vc, "image_size", &arch_path)?,
+        layer_norm_eps: vc["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        connector: Connector::Linear {
+            out_dim: vlm_stack.width,
+        },
+    };
+    if vision.image_size as u64 != resolution[0] {
+        return Err(bad(
+            &cfg_path,
+            format!(
+                "image_resolution {} differs from the vision tower's image_size {}",
+                resolution[0], vision.image_size
+            ),
+        ));
+    }
+    if ex_stack.depth != vlm_stack.depth {
+        return Err(bad(
+            &cfg_path,
+            format!(
+                "the expert has {} layers and the VLM {}: π0.5 pairs them one to one",
+                ex_stack.depth, vlm_stack.depth
+            ),
+        ));
+    }
+    if v["use_relative_actions"].as_bool() == Some(true) {
+        return Err(bad(
+            &cfg_path,
+            "use_relative_actions is not supported (actions relative to the state)",
+        ));
+    }
+    if v["state_cond"].as_bool() == Some(true) {
+        return Err(bad(
+            &cfg_path,
+            "state_cond = true (the state added to the time condition) is not supported",
+        ));
+    }
+    let config = assemble(
+        v,
+        &cfg_path,
+        robot,
+        FamilyParts {
+            family: Family::Pi05,
+            vocab_size: get_usize(&vlm, "vocab_size", &arch_path)?,
+            vlm: vlm_stack,
+            expert: ex_stack,
+            coupling: Coupling::Joint,
+            time_conditioning: TimeConditioning::AdaRms,
+            state_token: false,
+            vision,
+            steps_key: "num_inference_steps",
+        },
+    )?;
+    config.validate()?;
+    let prompt = PromptInfo {
+        tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(200) as usize,
+        vlm_dir: tokenizer_name(dir).map(PathBuf::from),
+    };
+    Ok((config, prompt))
+}
+
+/// openpi's PyTorch conversion (`examples/convert_jax_model_to_pytorch.py`): a small
+/// `config.json` (`action_dim` — the padded model dim —, `action_horizon`, `paligemma_variant`,
+/// `action_expert_variant`, `precision`), `model.safetensors` in LeRobot's names without the
+/// `model.` prefix, and `assets/<robot>/norm_stats.json`. openpi's conventions fill the rest:
+/// quantile normalisation, the real dims from the statistics, the state binned into the prompt
+/// (`discrete_state_input`), 10 steps, prompts up to 200 tokens, cameras `base_0_rgb`,
+/// `left_wrist_0_rgb`, `right_wrist_0_rgb` of which any two may be absent. `flashvla.json` may
+/// set `"openpi": {"norm_stats", "cameras", "empty_cameras", "num_steps"}` (and
+/// `"architecture"`, as for every layout).
+pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    let cfg_path = dir.join("config.json");
+    let fj = dir.join("flashvla.json");
+    let over: Value = if fj.is_file() {
+        let v: Value = serde_json::from_str(&std::fs::read_to_string(&fj)?)
+            .map_err(|e| bad(&fj, format!("not JSON: {e}")))?;
+        v.get("openpi").cloned().unwrap_or(Value::Null)
+    } else {
+        Value::Null
+    };
+    if let Some(o) = over.as_object() {
+        for k in o.keys() {
+            if !["norm_stats", "cameras", "empty_cameras", "num_steps"].contains(&k.as_str()) {
+                return Err(bad(&fj, format!("flashvla.json openpi: unknown key {k:?}")));
+            }
+        }
+    }
+    if v["pi05"].as_bool() == Some(false) {
+        return Err(bad(
+            &cfg_path,
+            "this is an openpi π0 checkpoint; only π0.5 is supported",
+        ));
+    }
+    if v["discrete_state_input"].as_bool() == Some(false) {
+        return Err(bad(
+            &cfg_path,
+            "discrete_state_input = false (a prompt without the state) is not supported",
+        ));
+    }
+    // The statistics: the one assets/*/norm_stats.json, or the one flashvla.json names.
+    let stats = match over["norm_stats"].as_str() {
+        Some(p) => dir.join(p),
+        None => {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(dir.join("assets"))
+                .map(|rd| {
+                    rd.flatten()
+                        .map(|e| e.path().join("norm_stats.json"))
+                        .filter(|p| p.is_file())
+                        .collect()
+                })
+                .unwrap_or_default();
+            if dir.join("norm_stats.json").is_file() {
+                found.push(dir.join("norm_stats.json"));
+            }
+            match found.len() {
+                1 => found.pop().expect("one"),
+                0 => {
+                    return Err(bad(
+                        dir,
+                        "no assets/<robot>/norm_stats.json: openpi checkpoints carry their statistics there",
+                    ))
+                }
+                _ => {
+                    return Err(bad(
+                        dir,
+                        format!(
+                            "several statistics files ({}); name one in flashvla.json: {{\"openpi\": {{\"norm_stats\": \"assets/<robot>/norm_stats.json\"}}}}",
+                            found
+                                .iter()
+                                .map(|p| p.display().to_string())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ),
+                    ))
+                }
+            }
+        }
+    };
+    let norm = processor::load_openpi(&stats, NormMode::Quantiles)?;
+    let cameras: Vec<String> = match over["cameras"].as_array() {
+        Some(a) => a
+            .iter()
+            .map(|c| c.as_str().map(str::to_string))
+            .collect::<Option<_>>()
+            .ok_or_else(|| bad(&fj, "openpi.cameras must be a list of names"))?,
+        None => ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"]
+            .iter()
+            .map(|c| format!("observation.images.{c}"))
+            .collect(),
+    };
+    let empty = over["empty_cameras"]
+        .as_u64()
+        .map_or(cameras.len().saturating_sub(1), |n| n as usize);
+    let robot = RobotSide {
+        action_dim: norm.action.q01.len(),
+        state_dim: norm.state.q01.len(),
+        cameras,
+        empty_cameras: empty,
+        state_norm: norm.state,
+        action_norm: norm.action,
+    };
+    let pad = get_usize(v, "action_dim", &cfg_path)?;
+    // openpi's images are 224²; a shrunken tower in flashvla.json sets its own size.
+    let side = architecture(dir)?
+        .and_then(|a| a["vision"]["image_size"].as_u64())
+        .unwrap_or(224);
+    let lerobot_like = serde_json::json!({
+        "type": "pi05",
+        "paligemma_variant": v["paligemma_variant"].as_str().unwrap_or("gemma_2b"),
+        "action_expert_variant": v["action_expert_variant"].as_str().unwrap_or("gemma_300m"),
+        "chunk_size": get_usize(v, "action_horizon", &cfg_path)?,
+        "max_action_dim": pad,
+        "max_state_dim": pad,
+        "num_inference_steps": over["num_steps"].as_u64().unwrap_or(10),
+        "tokenizer_max_length": v["max_token_len"].as_u64().unwrap_or(200),
+        "image_resolution": [side, side],
+    });
+    let (config, prompt) = pi05_config(dir, &lerobot_like, robot)?;
+    Ok((config, prompt))
+}
+
+/// π0.5 names, in every generation a checkpoint may use:
+/// - LeRobot's tree (`[model.]paligemma_with_expert.…`; openpi conversions lack `model.`), which
+///   is also FlashVLA's newest layout. `state_proj` (π0's state token) is dropped as LeRobot
+///   drops it.
+/// - FlashVLA's alias era: `model.vlm.…`, `model.action_expert.…`, `model.suffix_embedder.…`,
+///   with the VLM embedding possibly as `model.prefix_embedder.lang_embedder` and the decoder
+///   layers possibly (also) under the joint layers below.
+/// - FlashVLA's single-owner era: joint layers `model.layers.N.self_attn.{vlm,action_expert}_
+///   attention.…`, `model.layers.N.mlp.{vlm,action_expert}_mlp.…`, norms `….0.` (VLM) and
+///   `….1.` (expert); the rest as in the alias era.
+///
+/// Several stored names may land on one canonical name (aliases of one tensor); the loader
+/// requires them to hold the same values.
+pub(super) fn pi05_name(stored: &str) -> Option<String> {
+    let n = stored.strip_prefix("model.").unwrap_or(stored);
+    if n.starts_with("state_proj.") {
+        return Some(format!("unused.{n}"));
+    }
+    if let Some(inner) = n.strip_prefix("paligemma_with_expert.") {
+        return rename(
+            inner,
+            &[("paligemma.", "@vlm."), ("gemma_expert.", "@expert.")],
+            &[],
+        )
+        .and_then(|x| pi05_backbone(&x));
+    }
+    if let Some(rest) = n.strip_prefix("layers.") {
+        return joint_layer(rest);
+    }
+    if let Some(rest) = n.strip_prefix("suffix_embedder.") {
+        let top = ["action_in_proj.", "time_mlp_in.", "time_mlp_out."];
+        return rename(rest, &[], &top);
+    }
+    if n.starts_with("action_expert.model.embed_tokens.") {
+        // The alias era's dead expert embedding (the expert reads no tokens).
+        return Some(format!("unused.{n}"));
+    }
+    let native = rename(
+        n,
+        &[
+            ("vlm.", "@vlm."),
+            ("action_expert.", "@expert."),
+            ("prefix_embedder.lang_embedder.", "vlm.embed_tokens."),
+        ],
+        &[],
+    );
+    if let Some(x) = native {
+        return if x.starts_with('@') {
+            pi05_backbone(&x)
+        } else {
+            Some(x)
+        };
+    }
+    let top = [
+        "action_in_proj.",
+        "action_out_proj.",
+        "time_mlp_in.",
+        "time_mlp_out.",
+    ];
+    rename(n, &[], &top)
+}
+
+/// `@vlm.` / `@expert.` + a PaliGemma / Gemma module path → canonical.
+fn pi05_backbone(x: &str) -> Option<String> {
+    rename(
+        x,
+        &[
+            (
+                "@vlm.model.vision_tower.vision_model.embeddings.",
+                "vision.",
+            ),
+            (
+                "@vlm.model.vision_tower.vision_model.encoder.layers.",
+                "vision.layers.",
+            ),
+            (
+                "@vlm.model.vision_tower.vision_model.post_layernorm.",
+                "vision.post_layernorm.",
+            ),
+            (
+                "@vlm.model.multi_modal_projector.linear.",
+                "vision.connector.",
+            ),
+            ("@vlm.model.language_model.", "vlm."),
+            ("@vlm.lm_head.", "vlm.lm_head."),
+            ("@expert.model.layers.", "expert.layers."),
+            ("@expert.model.norm.", "expert.norm."),
+            ("@expert.lm_head.", "expert.lm_head."),
+        ],
+        &[],
+    )
+}
+
+/// A FlashVLA joint layer `N.<rest>` → the VLM's or the expert's layer N.
+fn joint_layer(rest: &str) -> Option<String> {
+    let (layer, rest) = rest.split_once('.')?;
+    layer.parse::<usize>().ok()?;
+    let (stack, tail) = if let Some(t) = rest.strip_prefix("self_attn.vlm_attention.") {
+        ("vlm", format!("self_attn.{t}"))
+    } else if let Some(t) = rest.strip_prefix("self_attn.action_expert_attention.") {
+        ("expert", format!("self_attn.{t}"))
+    } else if let Some(t) = rest.strip_prefix("mlp.vlm_mlp.") {
+        ("vlm", format!("mlp.{t}"))
+    } else if let Some(t) = rest.strip_prefix("mlp.action_expert_mlp.") {
+        ("expert", format!("mlp.{t}"))
+    } else {
+        let (norm, t) = rest.split_once('.')?;
+        if norm != "input_layernorm" && norm != "post_attention_layernorm" {
+            return None;
+        }
+        match t.split_once('.')? {
+            ("0", t) => ("vlm", format!("{norm}.{t}")),
+            ("1", t) => ("expert", format!("{norm}.{t}")),
+            _ => return None,
+        }
+    };
+    Some(format!("{stack}.layers.{layer}.{tail}"))
+}

@@ -1,0 +1,262 @@
+//! LeRobot SmolVLA (and SmolVLA-FlashVLA): the config translation and the tensor names.
+
+use super::{
+    architecture, assemble, bad, get_usize, merge_into, robot_side, FamilyParts, PromptInfo,
+};
+use super::{rename, GEMMA_TO_HF, SIGLIP};
+use crate::config::vision::{Connector, VisionConfig};
+use crate::config::*;
+use crate::error::Result;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+
+/// `int(2·w/3)·4` rounded up to a multiple of 256: LeRobot's expert MLP size.
+fn smolvla_expert_mlp(width: usize) -> usize {
+    let h = 4 * (2 * width / 3);
+    h.div_ceil(256) * 256
+}
+
+/// The SmolVLM2 text and vision dims: from `<dir>/config.json` (HF SmolVLM/Idefics3), or the
+/// built-in table for the public model.
+fn smolvlm_config(ckpt: &Path, name: &str) -> Result<(Value, Option<PathBuf>)> {
+    let candidates = [ckpt.join(name), PathBuf::from(name)];
+    for d in &candidates {
+        let f = d.join("config.json");
+        if f.is_file() {
+            let text = std::fs::read_to_string(&f)?;
+            let v: Value =
+                serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
+            return Ok((v, Some(d.clone())));
+        }
+    }
+    if name == "HuggingFaceTB/SmolVLM2-500M-Video-Instruct" {
+        let v = serde_json::json!({
+            "scale_factor": 4,
+            "text_config": {"hidden_size": 960, "intermediate_size": 2560, "num_hidden_layers": 32,
+                "num_attention_heads": 15, "num_key_value_heads": 5, "head_dim": 64,
+                "vocab_size": 49280, "rms_norm_eps": 1e-5},
+            "vision_config": {"hidden_size": 768, "intermediate_size": 3072, "num_hidden_layers": 12,
+                "num_attention_heads": 12, "patch_size": 16, "image_size": 512},
+        });
+        return Ok((v, None));
+    }
+    Err(bad(
+        ckpt,
+        format!(
+            "vlm_model_name {name:?} is neither a built-in variant nor a local directory with an HF \
+             config.json (looked in {} and {}); put the VLM's config.json there",
+            candidates[0].display(),
+            candidates[1].display()
+        ),
+    ))
+}
+
+/// A LeRobot `smolvla` config.json → the canonical config. Dims come from the VLM's HF config
+/// (`vlm_model_name`: a local directory, or the built-in SmolVLM2 table), completed or
+/// overridden by the checkpoint's `flashvla.json` `"architecture"` (`vlm` and `expert` in
+/// openpi's gemma names, `vision` in HF SiglipVisionConfig names).
+pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+    let cfg_path = dir.join("config.json");
+    let arch_path = dir.join("flashvla.json");
+    let name = v["vlm_model_name"]
+        .as_str()
+        .unwrap_or("HuggingFaceTB/SmolVLM2-500M-Video-Instruct");
+    let arch = architecture(dir)?;
+    let (mut vlm, vlm_dir) = match (smolvlm_config(dir, name), &arch) {
+        (Ok(x), _) => x,
+        (Err(_), Some(_)) => (serde_json::json!({}), None),
+        (Err(e), None) => return Err(e),
+    };
+    if let Some(a) = &arch {
+        if let Some(o) = a.get("vlm") {
+            merge_into(&mut vlm["text_config"], o, &GEMMA_TO_HF, &arch_path, "vlm")?;
+        }
+        if let Some(o) = a.get("vision") {
+            // SmolVLM keeps its pixel-shuffle factor beside the vision config.
+            let mut o = o.clone();
+            if let Some(sf) = o.as_object_mut().and_then(|m| m.remove("scale_factor")) {
+                vlm["scale_factor"] = sf;
+            }
+            merge_into(&mut vlm["vision_config"], &o, &SIGLIP, &arch_path, "vision")?;
+        }
+    }
+    let tc = &vlm["text_config"];
+    let vc = &vlm["vision_config"];
+    let width = get_usize(tc, "hidden_size", &cfg_path)?;
+    let heads = get_usize(tc, "num_attention_heads", &cfg_path)?;
+    let head_dim = tc["head_dim"]
+        .as_u64()
+        .map(|x| x as usize)
+        .unwrap_or(width / heads);
+    let kv = tc["num_key_value_heads"]
+        .as_u64()
+        .map(|x| x as usize)
+        .unwrap_or(heads);
+    let total_layers = get_usize(tc, "num_hidden_layers", &cfg_path)?;
+    let vlm_layers = match v["num_vlm_layers"].as_i64() {
+        Some(n) if n > 0 => n as usize,
+        _ => total_layers,
+    };
+    if let Some(n) = v["num_expert_layers"].as_i64() {
+        if n > 0 && n as usize != vlm_layers {
+            return Err(bad(
+                &cfg_path,
+                format!("num_expert_layers = {n} differs from num_vlm_layers = {vlm_layers}; only one expert layer per VLM layer is supported"),
+            ));
+        }
+    }
+    let mode = v["attention_mode"].as_str().unwrap_or("cross_attn");
+    if mode != "cross_attn" {
+        return Err(bad(
+            &cfg_path,
+            format!("attention_mode {mode:?} is not supported (cross_attn only)"),
+        ));
+    }
+    let every = v["self_attn_every_n_layers"].as_i64().unwrap_or(2).max(1) as usize;
+    let mult = v["expert_width_multiplier"].as_f64().unwrap_or(0.75);
+    let ex_width = (width as f64 * mult) as usize;
+    // LeRobot applies its own RoPE with base 10 000 to both stacks, whatever the VLM config says.
+    let stack = |w: usize, mlp: usize| StackConfig {
+        width: w,
+        depth: vlm_layers,
+        num_heads: heads,
+        num_kv_heads: kv,
+        head_dim,
+        mlp_dim: mlp,
+        activation: Activation::Silu,
+        norm: NormStyle::Llama,
+        rms_norm_eps: tc["rms_norm_eps"].as_f64().unwrap_or(1e-5) as f32,
+        rope_theta: 10000.0,
+    };
+    let image = v["resize_imgs_with_padding"]
+        .as_array()
+        .and_then(|a| a.first())
+        .and_then(|x| x.as_u64())
+        .map(|x| x as usize);
+    let vision = VisionConfig {
+        hidden_size: get_usize(vc, "hidden_size", &cfg_path)?,
+        intermediate_size: get_usize(vc, "intermediate_size", &cfg_path)?,
+        num_hidden_layers: get_usize(vc, "num_hidden_layers", &cfg_path)?,
+        num_attention_heads: get_usize(vc, "num_attention_heads", &cfg_path)?,
+        patch_size: get_usize(vc, "patch_size", &cfg_path)?,
+        image_size: get_usize(vc, "image_size", &cfg_path)?,
+        layer_norm_eps: vc["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        connector: Connector::PixelShuffle {
+            scale: vlm["scale_factor"].as_u64().unwrap_or(4) as usize,
+            out_dim: width,
+        },
+    };
+    if let Some(s) = image {
+        if s != vision.image_size {
+            return Err(bad(
+                &cfg_path,
+                format!(
+                    "resize_imgs_with_padding {s} differs from the vision tower's image_size {}",
+                    vision.image_size
+                ),
+            ));
+        }
+    }
+    let robot = robot_side(dir, v)?;
+    // FlashVLA's SmolVLA adds a time MLP and FiLM in every expert norm.
+    let time_conditioning = if v["use_adarms_time_cond"].as_bool() == Some(true) {
+        TimeConditioning::ConcatFilm
+    } else {
+        TimeConditioning::Concat
+    };
+    let mut config = assemble(
+        v,
+        &cfg_path,
+        robot,
+        FamilyParts {
+            family: Family::Smolvla,
+            vlm: stack(width, get_usize(tc, "intermediate_size", &cfg_path)?),
+            vocab_size: get_usize(tc, "vocab_size", &cfg_path)?,
+            expert: stack(ex_width, smolvla_expert_mlp(ex_width)),
+            coupling: Coupling::Cross {
+                self_attn_every_n: every,
+            },
+            time_conditioning,
+            state_token: true,
+            vision,
+            steps_key: "num_steps",
+        },
+    )?;
+    if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
+        let mut e = serde_json::json!({});
+        merge_into(&mut e, o, &GEMMA_TO_HF, &arch_path, "expert")?;
+        let x = &mut config.expert;
+        let set = |f: &mut usize, k: &str| {
+            if let Some(n) = e[k].as_u64() {
+                *f = n as usize;
+            }
+        };
+        set(&mut x.width, "hidden_size");
+        set(&mut x.depth, "num_hidden_layers");
+        set(&mut x.mlp_dim, "intermediate_size");
+        set(&mut x.num_heads, "num_attention_heads");
+        set(&mut x.num_kv_heads, "num_key_value_heads");
+        set(&mut x.head_dim, "head_dim");
+        if let Some(f) = e["rms_norm_eps"].as_f64() {
+            x.rms_norm_eps = f as f32;
+        }
+    }
+    if let Some(t) = arch
+        .as_ref()
+        .and_then(|a| a.get("vlm"))
+        .and_then(|o| o.get("rope_theta"))
+        .and_then(|t| t.as_f64())
+    {
+        config.vlm.rope_theta = t as f32;
+        config.expert.rope_theta = t as f32;
+    }
+    config.validate()?;
+    let prompt = PromptInfo {
+        tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(48) as usize,
+        vlm_dir,
+    };
+    Ok((config, prompt))
+}
+
+/// LeRobot SmolVLA names.
+pub(super) fn smolvla_name(stored: &str) -> Option<String> {
+    let n = stored.strip_prefix("model.").unwrap_or(stored);
+    let rules: [(&str, &str); 9] = [
+        (
+            "vlm_with_expert.vlm.model.vision_model.embeddings.",
+            "vision.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.vision_model.encoder.layers.",
+            "vision.layers.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.vision_model.post_layernorm.",
+            "vision.post_layernorm.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.connector.modality_projection.proj.",
+            "vision.connector.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.text_model.embed_tokens.",
+            "vlm.embed_tokens.",
+        ),
+        (
+            "vlm_with_expert.vlm.model.text_model.layers.",
+            "vlm.layers.",
+        ),
+        ("vlm_with_expert.vlm.model.text_model.norm.", "vlm.norm."),
+        ("vlm_with_expert.vlm.lm_head.", "vlm.lm_head."),
+        ("vlm_with_expert.lm_expert.", "expert."),
+    ];
+    const TOP: [&str; 6] = [
+        "state_proj.",
+        "action_in_proj.",
+        "action_out_proj.",
+        "action_time_mlp_in.",
+        "action_time_mlp_out.",
+        "time_mlp_",
+    ];
+    rename(n, &rules, &TOP)
+}
