@@ -39,6 +39,10 @@ pub enum Error {
     /// A policy-server request that does not follow the openpi protocol or the key map.
     #[error("bad request: {0}")]
     Request(String),
+    /// A chunk the policy produced that must not reach a robot: NaN or infinite values, or values
+    /// outside the action bounds ([`crate::guard`]). No actions were handed out.
+    #[error("unsafe actions withheld: {0}")]
+    UnsafeAction(String),
     #[error("I/O error: {0}")]
     Io(#[from] std::io::Error),
 }

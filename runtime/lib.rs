@@ -12,6 +12,7 @@
 //!   cold start, steady ticks), the isolated baseline decoder.
 //! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
 //! - [`serve`]: the openpi-protocol websocket policy server and a Rust client for it.
+//! - [`guard`]: the finiteness and action-bounds check every chunk passes before it leaves.
 //! - [`check`] and [`bench`]: the kernel self-test a user runs on a new GPU, and `flashvla bench`.
 //!
 //! ```
@@ -45,6 +46,7 @@ pub mod check;
 pub mod control;
 pub mod error;
 pub mod gpu;
+pub mod guard;
 pub mod kernels;
 pub mod model;
 pub mod plan;

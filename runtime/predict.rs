@@ -9,6 +9,7 @@
 //! OUT: `action` (f32 `[chunk, action_dim]`, un-normalised) and `action.normalized`.
 
 use crate::error::{Error, Result};
+use crate::guard::{check_chunk, BoundsChoice};
 use crate::model::config::Family;
 use crate::model::image::{prepare, Frame, Padding};
 use crate::model::prompt::{find_tokenizer, PromptFormat, PromptTokenizer};
@@ -34,6 +35,33 @@ pub struct PredictArgs {
     pub ticks: Option<usize>,
     pub tokenizer: Option<PathBuf>,
     pub seed: u64,
+    /// Largest `inputs` file read ([`DEFAULT_MAX_INPUTS_BYTES`]); it is read whole.
+    pub max_inputs_bytes: u64,
+    /// The bounds the chunk is checked against ([`crate::guard`]).
+    pub action_bounds: BoundsChoice,
+}
+
+/// Default cap on the `inputs` file: ample for three 512² f32 cameras and a long `noise.fresh`.
+pub const DEFAULT_MAX_INPUTS_BYTES: u64 = 256 << 20;
+
+/// Most streaming ticks one prediction runs.
+pub const MAX_TICKS: usize = 100_000;
+
+impl PredictArgs {
+    /// The arguments with the defaults for everything but the three paths.
+    pub fn new(checkpoint: PathBuf, inputs: PathBuf, out: PathBuf) -> PredictArgs {
+        PredictArgs {
+            checkpoint,
+            inputs,
+            out,
+            mode: None,
+            ticks: None,
+            tokenizer: None,
+            seed: 0,
+            max_inputs_bytes: DEFAULT_MAX_INPUTS_BYTES,
+            action_bounds: BoundsChoice::default(),
+        }
+    }
 }
 
 /// What `predict` produced.
@@ -88,11 +116,36 @@ impl InputTensor {
     }
 }
 
-fn read_inputs(path: &Path) -> Result<(HashMap<String, InputTensor>, HashMap<String, String>)> {
-    let bytes = std::fs::read(path).map_err(|e| bad_input(path, e))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
+/// Reads `path` whole, refusing more than `cap` bytes (`/dev/zero` must not eat the memory; its
+/// metadata says 0 bytes, so the read itself is bounded too).
+pub fn read_capped(path: &Path, cap: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let f = std::fs::File::open(path).map_err(|e| bad_input(path, e))?;
+    let too_big = || {
+        bad_input(
+            path,
+            format!("is larger than the {cap}-byte limit on inputs (--max-inputs-mb)"),
+        )
+    };
+    if f.metadata().map(|m| m.len() > cap).unwrap_or(false) {
+        return Err(too_big());
+    }
+    let mut bytes = Vec::new();
+    f.take(cap.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(|e| bad_input(path, e))?;
+    if bytes.len() as u64 > cap {
+        return Err(too_big());
+    }
+    Ok(bytes)
+}
+
+type Inputs = (HashMap<String, InputTensor>, HashMap<String, String>);
+
+fn read_inputs(bytes: &[u8], path: &Path) -> Result<Inputs> {
+    let st = safetensors::SafeTensors::deserialize(bytes)
         .map_err(|e| bad_input(path, format!("not a safetensors file: {e}")))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| bad_input(path, format!("not a safetensors file: {e}")))?;
     let mut m = HashMap::new();
     for (name, t) in st.tensors() {
@@ -108,16 +161,28 @@ fn read_inputs(path: &Path) -> Result<(HashMap<String, InputTensor>, HashMap<Str
     Ok((m, meta.metadata().clone().unwrap_or_default()))
 }
 
-/// Loads the checkpoint (on `gpu`, or the CPU twins), decodes IN, writes OUT.
-pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> {
-    // One load: the policy carries its config and (LeRobot layouts) its prompt settings.
-    let policy = match gpu {
-        Some(g) => Policy::load_on(g, &a.checkpoint)?,
-        None => Policy::load(&a.checkpoint)?,
-    };
-    let cfg = policy.config.clone();
-    let (inputs, meta) = read_inputs(&a.inputs)?;
-    let p = &a.inputs;
+/// What an inputs file holds, checked against the policy.
+pub struct PredictInputs {
+    pub obs: Observation,
+    /// `noise`: the chunk's (isolated) or slot 0's at the reset (streaming).
+    pub noise: Option<Vec<f32>>,
+    /// `noise.fresh`: each streaming tick's fresh slot, `[ticks, C, max_action_dim]` flat.
+    pub fresh: Option<Vec<f32>>,
+}
+
+/// Decodes an inputs file's bytes against `policy` (`label` names it in errors; `checkpoint`
+/// and `tokenizer` are where a `task` prompt's tokenizer is looked for). The predict-input
+/// reader on its own, so it can be tested on hostile bytes.
+pub fn read_observation(
+    bytes: &[u8],
+    label: &Path,
+    policy: &Policy,
+    checkpoint: &Path,
+    tokenizer: Option<&Path>,
+) -> Result<PredictInputs> {
+    let cfg = &policy.config;
+    let (inputs, meta) = read_inputs(bytes, label)?;
+    let p = label;
     // Images, in the policy's camera order; unknown cameras are an error.
     let mut images = Vec::new();
     if let Some(v) = &cfg.vision {
@@ -188,7 +253,14 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                 .zip(&mask)
                 .filter(|(_, &m)| m != 0)
                 .map(|(&t, _)| {
-                    u32::try_from(t).map_err(|_| bad_input(p, format!("token id {t} is negative")))
+                    u32::try_from(t).map_err(|_| {
+                        let why = if t < 0 {
+                            "is negative"
+                        } else {
+                            "does not fit in 32 bits"
+                        };
+                        bad_input(p, format!("token id {t} {why}"))
+                    })
                 })
                 .collect::<Result<_>>()?
         }
@@ -205,12 +277,12 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                 .and_then(|(_, p)| p.clone())
                 .unwrap_or_default();
             let path = find_tokenizer(
-                &a.checkpoint,
+                checkpoint,
                 prompt.vlm_dir.as_deref().and_then(|d| d.to_str()),
-                a.tokenizer.as_deref(),
+                tokenizer,
             )?;
             let tok = PromptTokenizer::load(&path, prompt.tokenizer_max_length.max(1))?;
-            let text = PromptFormat::of(&cfg).text(task, &state)?;
+            let text = PromptFormat::of(cfg).text(task, &state)?;
             tok.encode(&text)?
         }
     };
@@ -218,11 +290,48 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
         .get("noise")
         .map(|t| t.f32s("noise", p))
         .transpose()?;
-    let obs = Observation {
-        images,
-        tokens,
-        state,
+    let fresh = inputs
+        .get("noise.fresh")
+        .map(|t| t.f32s("noise.fresh", p))
+        .transpose()?;
+    Ok(PredictInputs {
+        obs: Observation {
+            images,
+            tokens,
+            state,
+        },
+        noise,
+        fresh,
+    })
+}
+
+/// Loads the checkpoint (on `gpu`, or the CPU twins), decodes IN, writes OUT.
+pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> {
+    refuse_overwriting_inputs(a)?;
+    if let Some(t) = a.ticks {
+        if t > MAX_TICKS {
+            return Err(Error::Input(format!(
+                "--ticks {t} exceeds the limit of {MAX_TICKS}"
+            )));
+        }
+    }
+    // One load: the policy carries its config and (LeRobot layouts) its prompt settings.
+    let mut policy = match gpu {
+        Some(g) => Policy::load_on(g, &a.checkpoint)?,
+        None => Policy::load(&a.checkpoint)?,
     };
+    policy.set_action_bounds(&a.action_bounds)?;
+    let cfg = policy.config.clone();
+    let bytes = read_capped(&a.inputs, a.max_inputs_bytes)?;
+    let PredictInputs { obs, noise, fresh } = read_observation(
+        &bytes,
+        &a.inputs,
+        &policy,
+        &a.checkpoint,
+        a.tokenizer.as_deref(),
+    )?;
+    drop(bytes);
+    let p = &a.inputs;
     let mode = a.mode.unwrap_or(if cfg.streaming {
         PredictMode::Streaming
     } else {
@@ -239,6 +348,7 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
                 .flat_map(|r| x[r * amax..r * amax + dim].to_vec())
                 .collect();
             let raw = per_feature(&norm, dim, |i, z| cfg.action_norm.unnormalize(i, z));
+            check_chunk(&raw, dim, policy.action_bounds())?;
             (rows, raw, norm)
         }
         PredictMode::Streaming => {
@@ -253,20 +363,18 @@ pub fn predict(gpu: Option<&crate::Gpu>, a: &PredictArgs) -> Result<Prediction> 
             if let Some(z) = &noise {
                 s.reset_with_noise(Some(z))?;
             }
-            let fresh = inputs
-                .get("noise.fresh")
-                .map(|t| t.f32s("noise.fresh", p))
-                .transpose()?;
             let slot = cfg.stream.chunk_size * amax;
             if let Some(f) = &fresh {
-                if f.len() < ticks * slot {
+                // Checked: a huge --ticks must not wrap this bound into a small one.
+                let need = ticks.checked_mul(slot).unwrap_or(usize::MAX);
+                if f.len() < need {
                     return Err(bad_input(
                         p,
                         format!(
                             "`noise.fresh` holds {} values; {ticks} ticks of [{}, {amax}] need {}",
                             f.len(),
                             cfg.stream.chunk_size,
-                            ticks * slot
+                            need
                         ),
                     ));
                 }
@@ -299,6 +407,49 @@ fn per_feature(v: &[f32], dim: usize, f: impl Fn(usize, f32) -> f32) -> Vec<f32>
     v.iter().enumerate().map(|(j, &x)| f(j % dim, x)).collect()
 }
 
+/// `--out` must not be `--inputs` (nor the checkpoint's own files): writing would destroy them.
+fn refuse_overwriting_inputs(a: &PredictArgs) -> Result<()> {
+    let protected = [
+        ("--inputs", a.inputs.clone()),
+        (
+            "the checkpoint's model.safetensors",
+            a.checkpoint.join("model.safetensors"),
+        ),
+        (
+            "the checkpoint's config.json",
+            a.checkpoint.join("config.json"),
+        ),
+    ];
+    for (what, path) in protected {
+        if same_file(&a.out, &path) {
+            return Err(Error::Input(format!(
+                "--out {} is {what}; refusing to overwrite it",
+                a.out.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Whether two paths name one existing file (through links and `..`, by device and inode).
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        #[cfg(unix)]
+        (Ok(x), Ok(y)) => {
+            use std::os::unix::fs::MetadataExt;
+            x.dev() == y.dev() && x.ino() == y.ino()
+        }
+        #[cfg(not(unix))]
+        (Ok(_), Ok(_)) => match (a.canonicalize(), b.canonicalize()) {
+            (Ok(x), Ok(y)) => x == y,
+            _ => false,
+        },
+        _ => false,
+    }
+}
+
+/// Writes OUT through a temporary file in the same directory and a rename, so a failed write
+/// never leaves a half-written file under the requested name.
 fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f32]) -> Result<()> {
     let a: Vec<u8> = action.iter().flat_map(|x| x.to_le_bytes()).collect();
     let n: Vec<u8> = norm.iter().flat_map(|x| x.to_le_bytes()).collect();
@@ -310,6 +461,14 @@ fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f
         ("action".to_string(), view(&a, rows, dim)?),
         ("action.normalized".to_string(), view(&n, rows, dim)?),
     ];
-    safetensors::serialize_to_file(views, None, path)
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(".{}.tmp", std::process::id()));
+    let tmp = PathBuf::from(tmp);
+    let written = safetensors::serialize_to_file(views, None, &tmp)
         .map_err(|e| Error::Input(format!("cannot write {}: {e:?}", path.display())))
+        .and_then(|()| Ok(std::fs::rename(&tmp, path)?));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }

@@ -312,18 +312,14 @@ fn edited_inputs_of(
 }
 
 fn predict_args(inputs: PathBuf, tag: &str) -> flashvla::predict::PredictArgs {
-    flashvla::predict::PredictArgs {
-        checkpoint: dir(),
+    flashvla::predict::PredictArgs::new(
+        dir(),
         inputs,
-        out: std::env::temp_dir().join(format!(
+        std::env::temp_dir().join(format!(
             "flashvla-out-{tag}-{}.safetensors",
             std::process::id()
         )),
-        mode: None,
-        ticks: None,
-        tokenizer: None,
-        seed: 0,
-    }
+    )
 }
 
 #[test]

@@ -676,3 +676,707 @@ async fn serves_a_lerobot_smolvla_checkpoint_with_images_and_its_tokenizer() {
 async fn serves_a_lerobot_pi05_checkpoint_with_two_cameras_and_the_state_in_the_prompt() {
     serves_a_lerobot_fixture("pi05_tiny", &["top", "side"]).await;
 }
+
+// ---- Hardening (issue 14) and episodes inside one connection (issue 13, item 5) ----
+
+/// One connection, three episodes: the first streams from its cold start; `reset: true` on an
+/// observation starts the second before that observation is used; the control frame
+/// `{"__ctrl__": "episode_start"}` (acknowledged with a map) starts the third. Same inputs, same
+/// actions, bit for bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn episodes_inside_one_connection_reproduce_bit_for_bit() {
+    let worker = demo_worker();
+    let cold = worker.info().cold_inferences;
+    let (url, stats) = start(worker, quiet(KeyChoice::Fixed(KeyMap::libero()))).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let advertised = field(&c.metadata, "episode_reset")
+        .as_array()
+        .unwrap()
+        .clone();
+    assert_eq!(
+        advertised,
+        vec![Value::from("reset"), Value::from("__ctrl__:episode_start")]
+    );
+    let obs = |k: usize, reset: Option<bool>| {
+        let Value::Map(mut m) = example_observation(&KeyMap::libero(), &state8(k), "stack") else {
+            unreachable!()
+        };
+        if let Some(r) = reset {
+            m.push((Value::from("reset"), Value::from(r)));
+        }
+        Value::Map(m)
+    };
+    let steps = cold + 3;
+    async fn episode(
+        c: &mut PolicyClient,
+        obs: &dyn Fn(usize, Option<bool>) -> Value,
+        steps: usize,
+        cold: usize,
+        first_reset: bool,
+    ) -> Vec<Vec<f32>> {
+        let mut out = Vec::new();
+        for k in 0..steps {
+            let reset = (k == 0 && first_reset).then_some(true).or(Some(false));
+            let r = c.infer(&obs(k, reset)).await.unwrap();
+            assert_eq!(field(&r, "hold").as_bool(), Some(k < cold), "request {k}");
+            assert_eq!(field(&r, "inference_index").as_u64(), Some(k as u64 + 1));
+            out.push(actions(&r).1);
+        }
+        out
+    }
+    let first = episode(&mut c, &obs, steps, cold, false).await;
+    let second = episode(&mut c, &obs, steps, cold, true).await;
+    assert_eq!(first, second, "reset: true");
+    let ack = c
+        .infer(&msgpack::map(vec![(
+            "__ctrl__",
+            Value::from("episode_start"),
+        )]))
+        .await
+        .unwrap();
+    assert_eq!(field(&ack, "__ctrl__").as_str(), Some("ack"));
+    assert_eq!(field(&ack, "episode_start").as_bool(), Some(true));
+    let third = episode(&mut c, &obs, steps, cold, false).await;
+    assert_eq!(first, third, "__ctrl__: episode_start");
+    // Without a reset the stream goes on: the next request is not a cold one.
+    let r = c.infer(&obs(0, None)).await.unwrap();
+    assert_eq!(field(&r, "hold").as_bool(), Some(false));
+    assert_eq!(stats.episode_resets.load(Relaxed), 2);
+    // Malformed control frames and reset values are refused by name.
+    for (frame, needle) in [
+        (
+            msgpack::map(vec![("__ctrl__", Value::from("reboot\nnow"))]),
+            "unknown control frame \"reboot\\\\nnow\"",
+        ),
+        (
+            msgpack::map(vec![
+                ("__ctrl__", Value::from("episode_start")),
+                ("x", Value::from(1)),
+            ]),
+            "holds only `__ctrl__`",
+        ),
+        (
+            obs_with_reset_value(Value::from(1)),
+            "`reset` must be a bool",
+        ),
+    ] {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        let e = c.infer(&frame).await.unwrap_err().to_string();
+        assert!(e.contains(needle), "{e}");
+    }
+}
+
+fn obs_with_reset_value(v: Value) -> Value {
+    let Value::Map(mut m) = example_observation(&KeyMap::libero(), &state8(0), "x") else {
+        unreachable!()
+    };
+    m.push((Value::from("reset"), v));
+    Value::Map(m)
+}
+
+use std::sync::atomic::Ordering::Relaxed;
+
+/// A backend whose every third chunk is NaN: the reply is an error frame, never numbers.
+struct NanEvery3(u64);
+impl Sessions for NanEvery3 {
+    fn infer(&mut self, _: SessionId, _: u64, _: &InferRequest) -> Result<InferReply> {
+        self.0 += 1;
+        let v = if self.0 % 3 == 0 { f32::NAN } else { 0.5 };
+        Ok(InferReply {
+            actions: vec![v; 16],
+            rows: 8,
+            action_dim: 2,
+            hold: false,
+            index: self.0,
+            infer: Duration::from_micros(5),
+            finished: Instant::now(),
+        })
+    }
+    fn reset(&mut self, _: SessionId) -> Result<()> {
+        Ok(())
+    }
+    fn close(&mut self, _: SessionId) {}
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unsafe_chunk_is_served_as_an_error_frame_not_numbers() {
+    let info = PolicyInfo::custom("nan", 8, 2, 8);
+    let worker = PolicyWorker::spawn_custom(info, || NanEvery3(0)).unwrap();
+    let (url, stats) = start(worker, quiet(KeyChoice::Auto)).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let o = example_observation(&KeyMap::libero(), &[0.1; 8], "x");
+    c.infer(&o).await.unwrap();
+    c.infer(&o).await.unwrap();
+    let frame = msgpack::encode(&o);
+    c.socket()
+        .send(Message::Binary(frame.into()))
+        .await
+        .unwrap();
+    expect_error_frame(
+        &mut c,
+        "unsafe actions withheld: action row 0, dim 0 is NaN",
+    )
+    .await;
+    assert_eq!(stats.failed_requests.load(Relaxed), 1);
+    // The server carries on.
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    assert_eq!(actions(&c.infer(&o).await.unwrap()).1, vec![0.5; 16]);
+}
+
+fn hardened(keys: KeyChoice) -> ServeOptions {
+    ServeOptions {
+        handshake_timeout: Duration::from_millis(400),
+        read_timeout: Duration::from_millis(400),
+        idle_timeout: Duration::from_secs(2),
+        write_timeout: Duration::from_secs(2),
+        ..quiet(keys)
+    }
+}
+
+async fn healthz(addr: &str) -> String {
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    tcp.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let mut body = String::new();
+    tcp.read_to_string(&mut body).await.unwrap();
+    body
+}
+
+/// 150 sockets that never speak, and 50 that stop halfway through their upgrade request, used
+/// to starve `accept` and healthz. Now the pending sockets are capped (the oldest pushed out for
+/// each newcomer) and time out: healthz and a real client get through at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_and_half_upgraded_sockets_cannot_starve_accept_or_healthz() {
+    let (worker, _) = scripted(None);
+    let opts = ServeOptions {
+        max_pending: 16,
+        ..hardened(KeyChoice::Auto)
+    };
+    let (url, stats) = start(worker, opts).await;
+    let addr = url.trim_start_matches("ws://").to_string();
+    let mut hostile = Vec::new();
+    for i in 0..200 {
+        let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+        if i >= 150 {
+            s.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnec")
+                .await
+                .unwrap();
+        }
+        hostile.push(s);
+    }
+    let t = Instant::now();
+    let body = healthz(&addr).await;
+    assert!(body.starts_with("HTTP/1.1 200 OK"), "{body}");
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    c.infer(&example_observation(&KeyMap::libero(), &[0.1; 8], "x"))
+        .await
+        .unwrap();
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+    assert!(stats.pushed_out.load(Relaxed) >= 150);
+    // The server holds at most its pending cap, not 200 sockets; after the handshake timeout
+    // every hostile socket has been closed by the server.
+    assert!(stats.open_sockets.load(Relaxed) <= 16 + 2);
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    for mut s in hostile {
+        let mut b = [0u8; 64];
+        let n = tokio::time::timeout(Duration::from_secs(1), s.read(&mut b)).await;
+        assert!(
+            matches!(n, Ok(Ok(0)) | Ok(Err(_))),
+            "a hostile socket is still open: {n:?}"
+        );
+    }
+    assert_eq!(
+        stats.open_sockets.load(Relaxed),
+        1,
+        "only the good client is left"
+    );
+}
+
+/// The raw socket under a client, to send frames byte by byte.
+fn raw(c: &mut PolicyClient) -> &mut tokio::net::TcpStream {
+    match c.socket().get_mut() {
+        tokio_tungstenite::MaybeTlsStream::Plain(s) => s,
+        _ => unreachable!("plain ws:// in tests"),
+    }
+}
+
+/// The header of a masked binary frame of `len` bytes (clients must mask).
+fn frame_header(len: u64) -> Vec<u8> {
+    let mut h = vec![0x82, 0x80 | 127];
+    h.extend(len.to_be_bytes());
+    h.extend([1, 2, 3, 4]);
+    h
+}
+
+async fn expect_close(c: &mut PolicyClient, code: CloseCode, within: Duration) -> String {
+    let t = Instant::now();
+    loop {
+        match tokio::time::timeout(within, c.socket().next()).await {
+            Ok(Some(Ok(Message::Close(Some(f))))) => {
+                assert_eq!(f.code, code, "{f:?}");
+                assert!(t.elapsed() <= within);
+                return f.reason.to_string();
+            }
+            Ok(Some(Ok(Message::Text(t)))) => panic!("unexpected error frame {t}"),
+            Ok(Some(Ok(_))) => continue,
+            other => panic!("expected close {code:?}, got {other:?}"),
+        }
+    }
+}
+
+/// A frame that starts and then stalls used to be held forever; now it has the read timeout
+/// to arrive (pings around it do not reset that clock), and partly received bytes over all
+/// connections have a budget.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_frame_is_cut_by_the_read_timeout_and_partial_frames_have_a_budget() {
+    let (worker, _) = scripted(None);
+    let opts = ServeOptions {
+        max_message_bytes: 512 << 10,
+        max_buffered_bytes: 600 << 10,
+        ..hardened(KeyChoice::Auto)
+    };
+    let (url, _) = start(worker, opts).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let mut bytes = frame_header(100 << 10);
+    bytes.extend([0u8; 10]);
+    raw(&mut c).write_all(&bytes).await.unwrap();
+    let reason = expect_close(&mut c, CloseCode::Policy, Duration::from_secs(2)).await;
+    assert!(reason.contains("longer than 400ms"), "{reason}");
+
+    // A client that pings (as openpi-client does every 20 s) while idle is not cut by it.
+    let mut idle = PolicyClient::connect(&url).await.unwrap();
+    for _ in 0..6 {
+        idle.socket()
+            .send(Message::Ping(b"hi".to_vec().into()))
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(150)).await;
+    }
+    idle.infer(&example_observation(&KeyMap::libero(), &[0.1; 8], "x"))
+        .await
+        .unwrap();
+
+    // Two clients each holding 400 KiB of an unfinished 500 KiB frame: the second passes the
+    // 600 KiB budget and is refused with an error frame.
+    let mut a = PolicyClient::connect(&url).await.unwrap();
+    let mut b = PolicyClient::connect(&url).await.unwrap();
+    let mut part = frame_header(500 << 10);
+    part.extend(vec![0u8; 400 << 10]);
+    raw(&mut a).write_all(&part).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    raw(&mut b).write_all(&part).await.unwrap();
+    expect_error_frame(&mut b, "budget").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_connection_is_closed_after_the_idle_timeout() {
+    let (worker, _) = scripted(None);
+    let opts = ServeOptions {
+        idle_timeout: Duration::from_millis(300),
+        ..hardened(KeyChoice::Auto)
+    };
+    let (url, stats) = start(worker, opts).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let reason = expect_close(&mut c, CloseCode::Away, Duration::from_secs(2)).await;
+    assert!(reason.contains("idle"), "{reason}");
+    assert!(stats.timeouts.load(Relaxed) >= 1);
+}
+
+/// 16 idle sessions that made one request each used to lock every other client out ("too many
+/// open sessions"). When every session is taken, a newcomer now evicts the one idle longest
+/// (once it has been idle `evict_idle_after`); before that it is refused with 503.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_sessions_are_evicted_for_newcomers_when_every_session_is_taken() {
+    let (worker, _) = scripted(None);
+    let opts = ServeOptions {
+        max_connections: 16,
+        evict_idle_after: Duration::from_millis(300),
+        ..hardened(KeyChoice::Auto)
+    };
+    let (url, stats) = start(worker, opts).await;
+    let o = example_observation(&KeyMap::libero(), &[0.1; 8], "x");
+    let mut squatters = Vec::new();
+    for _ in 0..16 {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        c.infer(&o).await.unwrap();
+        squatters.push(c);
+    }
+    // Full, nobody idle long enough: refused at the upgrade.
+    let e = PolicyClient::connect(&url).await.err().unwrap().to_string();
+    assert!(e.contains("503"), "{e}");
+    assert_eq!(stats.refused.load(Relaxed), 1);
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    let mut newcomer = PolicyClient::connect(&url).await.unwrap();
+    newcomer.infer(&o).await.unwrap();
+    assert_eq!(stats.evicted.load(Relaxed), 1);
+    // The oldest squatter was told why.
+    let reason = expect_close(&mut squatters[0], CloseCode::Again, Duration::from_secs(2)).await;
+    assert!(reason.contains("evicted"), "{reason}");
+}
+
+/// A msgpack bomb (16 Mi nils in a 16 MiB frame would take ~600 MB as values) is refused by the
+/// element budget before anything is built.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_msgpack_bomb_is_refused_by_the_element_budget() {
+    let (worker, _) = scripted(None);
+    let (url, _) = start(worker, quiet(KeyChoice::Auto)).await;
+    let n = 16usize << 20;
+    let mut bomb = vec![0xdd];
+    bomb.extend((n as u32).to_be_bytes());
+    bomb.extend(std::iter::repeat_n(0xc0u8, n));
+    let hwm0 = vm_hwm_kib();
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let t = Instant::now();
+    c.socket().send(Message::Binary(bomb.into())).await.unwrap();
+    expect_error_frame(&mut c, "more than 262144 msgpack values").await;
+    assert!(t.elapsed() < Duration::from_secs(5));
+    // Peak memory: the frame itself (and the client's copy), not values built from it.
+    let grown = vm_hwm_kib().saturating_sub(hwm0);
+    assert!(grown < 200 * 1024, "peak RSS grew by {grown} KiB");
+    // A frame claiming more values than it has bytes fails at once.
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    c.socket()
+        .send(Message::Binary(
+            vec![0xdd, 0xff, 0xff, 0xff, 0xff, 0xc0].into(),
+        ))
+        .await
+        .unwrap();
+    expect_error_frame(&mut c, "claims 4294967295 values").await;
+}
+
+fn vm_hwm_kib() -> u64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmHWM in /proc/self/status")
+}
+
+/// Error frames and log lines echo client key names: 100,000 keys gave a multi-megabyte line
+/// and `\n` in a key forged log lines. Now they are escaped, cut and counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn error_frames_escape_and_cut_client_controlled_key_names() {
+    let (worker, _) = scripted(None);
+    let (url, _) = start(worker, quiet(KeyChoice::Auto)).await;
+    let mut m: Vec<(Value, Value)> = vec![(
+        Value::from("evil\nflashvla serve: forged line"),
+        Value::from(1),
+    )];
+    for i in 0..100_000 {
+        m.push((Value::from(format!("k{i}")), Value::Nil));
+    }
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    c.socket()
+        .send(Message::Binary(msgpack::encode(&Value::Map(m)).into()))
+        .await
+        .unwrap();
+    let text = match c.socket().next().await {
+        Some(Ok(Message::Text(t))) => t.to_string(),
+        other => panic!("{other:?}"),
+    };
+    assert!(text.contains("no known key set"), "{text}");
+    assert!(
+        text.contains("evil\\nflashvla serve: forged line"),
+        "{text}"
+    );
+    assert!(text.contains("and 99985 more"), "{text}");
+    assert!(!text.contains('\n'));
+    assert!(text.len() < 2048, "{} bytes", text.len());
+}
+
+fn request_with(url: &str, headers: &[(&str, &str)]) -> tungstenite::handshake::client::Request {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut r = url.into_client_request().unwrap();
+    for (k, v) in headers {
+        let name = tungstenite::http::HeaderName::from_bytes(k.as_bytes()).unwrap();
+        r.headers_mut().insert(name, v.parse().unwrap());
+    }
+    r
+}
+
+async fn connect_status(url: &str, headers: &[(&str, &str)]) -> std::result::Result<(), String> {
+    match tokio_tungstenite::connect_async(request_with(url, headers)).await {
+        Ok(_) => Ok(()),
+        Err(tungstenite::Error::Http(r)) => Err(r.status().as_u16().to_string()),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+use tokio_tungstenite::tungstenite;
+
+/// Any web page in a browser on the robot's computer could open ws://127.0.0.1:8000: browsers
+/// always send Origin, so a request carrying one is refused unless that origin is allowed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_origins_are_refused_unless_allowed() {
+    let (worker, _) = scripted(None);
+    let (url, stats) = start(Arc::clone(&worker), quiet(KeyChoice::Auto)).await;
+    let evil = [("Origin", "https://evil.example")];
+    assert_eq!(connect_status(&url, &evil).await, Err("403".into()));
+    assert_eq!(connect_status(&url, &[]).await, Ok(()));
+    assert_eq!(stats.refused.load(Relaxed), 1);
+    let opts = ServeOptions {
+        allowed_origins: vec!["http://localhost:3000".into()],
+        ..quiet(KeyChoice::Auto)
+    };
+    let (url, _) = start(worker, opts).await;
+    assert_eq!(
+        connect_status(&url, &[("Origin", "http://localhost:3000")]).await,
+        Ok(())
+    );
+    assert_eq!(connect_status(&url, &evil).await, Err("403".into()));
+}
+
+/// The optional shared secret: openpi-client's `api_key` header, or a bearer token.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_optional_token_is_required_when_set() {
+    let (worker, _) = scripted(None);
+    let opts = ServeOptions {
+        token: Some("s3cret".into()),
+        ..quiet(KeyChoice::Auto)
+    };
+    let (url, _) = start(worker, opts).await;
+    assert_eq!(connect_status(&url, &[]).await, Err("401".into()));
+    let wrong = [("Authorization", "Api-Key s3cre")];
+    assert_eq!(connect_status(&url, &wrong).await, Err("401".into()));
+    for ok in ["Api-Key s3cret", "Bearer s3cret"] {
+        assert_eq!(connect_status(&url, &[("Authorization", ok)]).await, Ok(()));
+    }
+    // Health checks stay open (they reveal nothing).
+    assert!(healthz(url.trim_start_matches("ws://"))
+        .await
+        .starts_with("HTTP/1.1 200"));
+}
+
+/// Decoding runs on blocking threads: while one connection's huge frame is decoded, a ping on
+/// another connection is answered at once, even with a single reactor thread.
+#[tokio::test(flavor = "current_thread")]
+async fn decoding_runs_off_the_reactor_thread() {
+    let (worker, _) = scripted(None);
+    let (url, _) = start(worker, quiet(KeyChoice::Auto)).await;
+    // A float image the decoder converts and checks element by element (16 Mi values).
+    let side = 2300;
+    let img = vec![0.5f32; side * side * 3];
+    let Value::Map(mut m) = example_observation(&KeyMap::libero(), &[0.1; 8], "x") else {
+        unreachable!()
+    };
+    m.retain(|(k, _)| k.as_str() != Some("observation/image"));
+    m.push((
+        Value::from("observation/image"),
+        msgpack::ndarray_f32(&[side, side, 3], &img),
+    ));
+    let frame = msgpack::encode(&Value::Map(m));
+    drop(img);
+    let mut big = PolicyClient::connect(&url).await.unwrap();
+    let mut pinger = PolicyClient::connect(&url).await.unwrap();
+    let r = big.infer_bytes(frame.clone()).await.unwrap();
+    let decode_ms = msgpack::as_number(field(field(&r, "server_timing"), "infer_ms")).unwrap();
+    // Again, with pings meanwhile; the worst pong must beat the decode by far.
+    big.socket()
+        .send(Message::Binary(frame.into()))
+        .await
+        .unwrap();
+    let mut worst = Duration::ZERO;
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() * 1e3 < decode_ms {
+        let t = Instant::now();
+        pinger
+            .socket()
+            .send(Message::Ping(b"p".to_vec().into()))
+            .await
+            .unwrap();
+        match pinger.socket().next().await {
+            Some(Ok(Message::Pong(_))) => {}
+            other => panic!("{other:?}"),
+        }
+        worst = worst.max(t.elapsed());
+    }
+    big.socket().next().await.unwrap().unwrap();
+    assert!(
+        decode_ms > 20.0,
+        "the frame decoded in {decode_ms} ms: too fast to tell"
+    );
+    assert!(
+        worst.as_secs_f64() * 1e3 < decode_ms / 2.0,
+        "a pong took {worst:?} while a {decode_ms} ms decode ran"
+    );
+}
+
+/// The soak with a fault schedule: good clients stream whole episodes (some several in one
+/// connection, with `reset: true`) while hostile ones connect and stall, stop halfway through
+/// the upgrade, send garbage, text, partial frames, disconnect mid-inference and reconnect.
+/// Every good reply must equal, bit for bit, the same episode served alone beforehand.
+/// `FLASHVLA_SOAK_SCALE=N` multiplies the load (the README's reliability numbers use 10).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_reference() {
+    use flashvla::util::SplitMix;
+    let scale: usize = std::env::var("FLASHVLA_SOAK_SCALE")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    // Room for every good client and every hostile one at once: the soak checks that faults
+    // harm nobody else, not the caps (those have their own tests above).
+    let max_connections = 32 * scale + 16;
+    let mut wopts = WorkerOptions::new(PolicySource::Dir(DEMO.into()), Backend::Cpu);
+    wopts.max_sessions = max_connections;
+    let worker = PolicyWorker::spawn(wopts).unwrap();
+    let cold = worker.info().cold_inferences;
+    let steps = cold + 5;
+    let opts = ServeOptions {
+        max_connections,
+        max_pending: 32 * scale + 32,
+        handshake_timeout: Duration::from_millis(300),
+        read_timeout: Duration::from_millis(300),
+        idle_timeout: Duration::from_secs(5),
+        ..quiet(KeyChoice::Fixed(KeyMap::libero()))
+    };
+    let (url, stats) = start(worker, opts).await;
+    let addr = url.trim_start_matches("ws://").to_string();
+    let episode_obs = |e: usize, k: usize| {
+        let state: Vec<f32> = (0..8)
+            .map(|i| ((e * 7 + k) as f32 * 0.13 + i as f32).sin())
+            .collect();
+        example_observation(&KeyMap::libero(), &state, &format!("task {}", e % 5))
+    };
+    let with_reset = |v: Value| {
+        let Value::Map(mut m) = v else { unreachable!() };
+        m.push((Value::from("reset"), Value::from(true)));
+        Value::Map(m)
+    };
+    // Good work: clients × episodes each; odd clients run their episodes in one connection.
+    let clients = 4 * scale;
+    let per_client = 4;
+    let episodes = clients * per_client;
+    // The sequential reference: each episode alone on a fresh connection.
+    let mut reference = Vec::new();
+    for e in 0..episodes {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        let mut ep = Vec::new();
+        for k in 0..steps {
+            ep.push(actions(&c.infer(&episode_obs(e, k)).await.unwrap()).1);
+        }
+        reference.push(ep);
+        c.close().await;
+    }
+    let reference = Arc::new(reference);
+    let mut tasks = tokio::task::JoinSet::new();
+    for client in 0..clients {
+        let (url, reference) = (url.clone(), Arc::clone(&reference));
+        tasks.spawn(async move {
+            let mut served = 0usize;
+            let mut c = PolicyClient::connect(&url).await.unwrap();
+            for j in 0..per_client {
+                let e = client * per_client + j;
+                let one_connection = client % 2 == 1;
+                if !one_connection && j > 0 {
+                    c = PolicyClient::connect(&url).await.unwrap();
+                }
+                for k in 0..steps {
+                    let mut o = episode_obs(e, k);
+                    if one_connection && j > 0 && k == 0 {
+                        o = with_reset(o);
+                    }
+                    let got = actions(&c.infer(&o).await.unwrap()).1;
+                    assert_eq!(got, reference[e][k], "episode {e} request {k}");
+                    served += 1;
+                }
+            }
+            ("good requests", served)
+        });
+    }
+    let good_frame = msgpack::encode(&episode_obs(0, 0));
+    let mut rng = SplitMix::new(14);
+    let kinds = [
+        "stall before the upgrade",
+        "stop halfway through the upgrade",
+        "garbage frame",
+        "text frame",
+        "partial frame, then stall",
+        "disconnect mid-inference",
+        "reconnect and request, five times",
+        "truncated observation",
+    ];
+    for f in 0..24 * scale {
+        let kind = rng.below(kinds.len());
+        let delay = Duration::from_millis(rng.below(400) as u64);
+        let garbage: Vec<u8> = (0..1 + rng.below(4096))
+            .map(|_| rng.next_u64() as u8)
+            .collect();
+        let (url, addr, good) = (url.clone(), addr.clone(), good_frame.clone());
+        tasks.spawn(async move {
+            tokio::time::sleep(delay).await;
+            match kind {
+                0 | 1 => {
+                    let mut s = tokio::net::TcpStream::connect(&addr).await.unwrap();
+                    if kind == 1 {
+                        s.write_all(b"GET / HTTP/1.1\r\nUpgrade: websocket\r\nSec-Web")
+                            .await
+                            .unwrap();
+                    }
+                    // The server must close it (handshake timeout or pushed out).
+                    let mut b = [0u8; 16];
+                    let r = tokio::time::timeout(Duration::from_secs(5), s.read(&mut b)).await;
+                    assert!(matches!(r, Ok(Ok(0)) | Ok(Err(_))), "fault {f}: {r:?}");
+                }
+                2 | 3 | 7 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    let msg = match kind {
+                        2 => Message::Binary([vec![0xc1], garbage].concat().into()),
+                        3 => Message::Text("hello".into()),
+                        _ => Message::Binary(good[..good.len() / 3].to_vec().into()),
+                    };
+                    c.socket().send(msg).await.unwrap();
+                    match c.socket().next().await {
+                        Some(Ok(Message::Text(_))) => {}
+                        other => panic!("fault {f}: expected an error frame, got {other:?}"),
+                    }
+                }
+                4 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    let mut b = frame_header(good.len() as u64);
+                    b.extend(&good[..good.len() / 2]);
+                    raw(&mut c).write_all(&b).await.unwrap();
+                    expect_close(&mut c, CloseCode::Policy, Duration::from_secs(3)).await;
+                }
+                5 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    c.socket().send(Message::Binary(good.into())).await.unwrap();
+                    drop(c);
+                }
+                _ => {
+                    for _ in 0..5 {
+                        let mut c = PolicyClient::connect(&url).await.unwrap();
+                        c.infer_bytes(good.clone()).await.unwrap();
+                        drop(c);
+                    }
+                }
+            }
+            (kinds[kind], 1)
+        });
+    }
+    let mut tally = std::collections::BTreeMap::<&str, usize>::new();
+    let t = Instant::now();
+    while let Some(r) = tasks.join_next().await {
+        let (what, n) = r.expect("a soak task failed");
+        *tally.entry(what).or_default() += n;
+    }
+    assert_eq!(tally["good requests"], episodes * steps);
+    let s = |a: &std::sync::atomic::AtomicU64| a.load(Relaxed);
+    eprintln!(
+        "soak: {} good requests in {episodes} episodes ({clients} clients at once) checked bit-exact against the sequential reference, in {:.1} s; faults injected: {:?}; server: {} requests, {} failed, {} timeouts, {} pushed out, {} episode resets",
+        episodes * steps,
+        t.elapsed().as_secs_f64(),
+        tally.iter().filter(|(k, _)| **k != "good requests").collect::<Vec<_>>(),
+        s(&stats.requests),
+        s(&stats.failed_requests),
+        s(&stats.timeouts),
+        s(&stats.pushed_out),
+        s(&stats.episode_resets),
+    );
+    // Nothing left behind: every socket the soak opened has been closed.
+    let t = Instant::now();
+    while s(&stats.open_sockets) > 0 && t.elapsed() < Duration::from_secs(5) {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(s(&stats.open_sockets), 0);
+}

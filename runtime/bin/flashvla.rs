@@ -46,6 +46,68 @@ enum Command {
     Predict(PredictCliArgs),
 }
 
+/// `--flag N` as a count in `LO..=HI`: every numeric flag has a range, so none can ask for an
+/// allocation or a duration the process cannot make.
+fn count<const LO: usize, const HI: usize>(s: &str) -> Result<usize, String> {
+    let n: usize = s
+        .trim()
+        .parse()
+        .map_err(|e| format!("{s:?} is not a whole number: {e}"))?;
+    if !(LO..=HI).contains(&n) {
+        return Err(format!("{n} is outside {LO}..={HI}"));
+    }
+    Ok(n)
+}
+
+/// A finite number in `[lo, hi]`.
+fn number(s: &str, lo: f64, hi: f64) -> Result<f64, String> {
+    let x: f64 = s
+        .trim()
+        .parse()
+        .map_err(|e| format!("{s:?} is not a number: {e}"))?;
+    if !(x.is_finite() && (lo..=hi).contains(&x)) {
+        return Err(format!("{x} is outside [{lo}, {hi}]"));
+    }
+    Ok(x)
+}
+
+fn hz(s: &str) -> Result<f64, String> {
+    number(s, 0.01, 10_000.0)
+}
+fn latency_ms(s: &str) -> Result<f64, String> {
+    number(s, 0.0, 60_000.0)
+}
+fn margin(s: &str) -> Result<f64, String> {
+    number(s, 0.0, 100.0)
+}
+/// A timeout in seconds, at most a day.
+fn seconds(s: &str) -> Result<Duration, String> {
+    number(s, 0.001, 86_400.0).map(Duration::from_secs_f64)
+}
+/// An eviction age in seconds (0: any idle session may be evicted when full).
+fn age(s: &str) -> Result<Duration, String> {
+    number(s, 0.0, 86_400.0).map(Duration::from_secs_f64)
+}
+
+/// `--action-bounds` and `--action-margin`, shared by run, serve and predict.
+#[derive(clap::Args, Clone)]
+struct BoundsArgs {
+    /// What every action chunk is checked against before it leaves: `stats` (the checkpoint's
+    /// min/max widened by --action-margin, else ±20 σ of its normalisation), `none` (finiteness
+    /// only), or a JSON file {"low": [...], "high": [...]}.
+    #[arg(long, default_value = "stats")]
+    action_bounds: String,
+    /// With `--action-bounds stats`: allowed overshoot beyond min/max, as a fraction of max − min.
+    #[arg(long, default_value_t = flashvla::guard::DEFAULT_MARGIN as f64, value_parser = margin)]
+    action_margin: f64,
+}
+
+impl BoundsArgs {
+    fn choice(&self) -> flashvla::Result<flashvla::guard::BoundsChoice> {
+        flashvla::guard::BoundsChoice::parse(&self.action_bounds, self.action_margin as f32)
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // No subcommand: the main job, streaming the shipped demo policy.
@@ -177,7 +239,7 @@ struct RunArgs {
     #[arg(long)]
     model: Option<PathBuf>,
     /// Ticks to run (streaming) or chunks to decode (isolated).
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 12, value_parser = count::<1, 10_000_000>)]
     ticks: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -193,21 +255,24 @@ struct RunArgs {
     /// control steps at `--hz`), inference on its own thread; prints the controller's metrics.
     #[arg(long = "async")]
     run_async: bool,
-    /// Control rate of the simulated robot (with --async).
-    #[arg(long, default_value_t = 30.0)]
+    /// Control rate of the simulated robot (with --async), 0.01 to 10,000 Hz.
+    #[arg(long, default_value_t = 30.0, value_parser = hz)]
     hz: f64,
     /// E: actions executed per chunk (with --async; default: the policy's chunk).
-    #[arg(long)]
+    #[arg(long, value_parser = count::<1, 1024>)]
     horizon: Option<usize>,
     /// d: actions executed from the current chunk while the next is inferred (with --async).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count::<0, 1024>)]
     delay: usize,
     /// Consume each new chunk from row d (FlashVLA's skip_stale_actions, with --async).
     #[arg(long)]
     skip_stale: bool,
-    /// Extra latency added to every inference, to see deadline handling (with --async).
-    #[arg(long, default_value_t = 0.0)]
+    /// Extra latency added to every inference, to see deadline handling (with --async), 0 to
+    /// 60,000 ms.
+    #[arg(long, default_value_t = 0.0, value_parser = latency_ms)]
     extra_latency_ms: f64,
+    #[command(flatten)]
+    bounds: BoundsArgs,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -222,12 +287,75 @@ enum ModeArg {
     Isolated,
 }
 
-fn demo_dir() -> PathBuf {
-    let local = PathBuf::from("weights/demo");
-    if local.join("config.json").exists() {
-        local
-    } else {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo")
+/// The shipped demo checkpoint, found at run time: under the crate root `cargo run` names
+/// (`CARGO_MANIFEST_DIR`), else beside or above the executable (`target/<profile>/flashvla`
+/// sits two levels below the crate root). Never a path baked in at build time, which on another
+/// machine may point anywhere, and never one with a world-writable directory on the way (a
+/// temporary directory anyone could have planted a "demo" in).
+fn demo_dir() -> flashvla::Result<PathBuf> {
+    let mut candidates = Vec::new();
+    if let Some(root) = std::env::var_os("CARGO_MANIFEST_DIR") {
+        candidates.push(PathBuf::from(root).join("weights/demo"));
+    }
+    if let Ok(exe) = std::env::current_exe().and_then(|e| e.canonicalize()) {
+        for dir in exe.ancestors().skip(1).take(4) {
+            candidates.push(dir.join("weights/demo"));
+        }
+    }
+    let mut refused = Vec::new();
+    for c in &candidates {
+        if !c.join("config.json").is_file() {
+            continue;
+        }
+        match world_writable_ancestor(c) {
+            None => return Ok(c.clone()),
+            Some(w) => refused.push(format!(
+                "{} (under world-writable {})",
+                c.display(),
+                w.display()
+            )),
+        }
+    }
+    Err(flashvla::Error::Input(format!(
+        "no demo checkpoint found: looked in {}{}; pass --model/--checkpoint DIR",
+        candidates
+            .iter()
+            .map(|c| c.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        if refused.is_empty() {
+            String::new()
+        } else {
+            format!("; refused {}", refused.join(", "))
+        }
+    )))
+}
+
+/// The first directory at or above `p` that anyone may write to.
+fn world_writable_ancestor(p: &std::path::Path) -> Option<PathBuf> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let p = p.canonicalize().ok()?;
+        p.ancestors()
+            .find(|a| {
+                std::fs::metadata(a)
+                    .map(|m| m.permissions().mode() & 0o002 != 0)
+                    .unwrap_or(false)
+            })
+            .map(PathBuf::from)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = p;
+        None
+    }
+}
+
+fn model_or_demo(dir: &Option<PathBuf>) -> flashvla::Result<PathBuf> {
+    match dir {
+        Some(d) => Ok(d.clone()),
+        None => demo_dir(),
     }
 }
 
@@ -300,16 +428,21 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
     if a.run_async {
         return run_async(a);
     }
-    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.model)?;
     let gpu_holder;
     let t0 = Instant::now();
-    let policy = match a.backend {
+    let mut policy = match a.backend {
         BackendArg::Cpu => Policy::load(&dir)?,
         BackendArg::Gpu => {
             gpu_holder = Gpu::from_env()?;
             Policy::load_on(&gpu_holder, &dir)?
         }
     };
+    policy.set_action_bounds(&a.bounds.choice()?)?;
+    let adapter = policy
+        .gpu()
+        .map(Gpu::describe)
+        .unwrap_or_else(|| "cpu twins".into());
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let cfg = policy.config.clone();
     if !a.json {
@@ -324,12 +457,13 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
             }
         );
         println!(
-            "mode {:?}, backend cpu, {} ticks, seed {}",
+            "mode {:?}, backend {} ({adapter}), {} ticks, seed {}",
             if a.mode == ModeArg::Streaming {
                 "streaming"
             } else {
                 "isolated"
             },
+            policy.backend(),
             a.ticks,
             a.seed
         );
@@ -424,10 +558,10 @@ struct BenchArgs {
     #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
     backend: BackendArg,
     /// Steady streaming ticks to time.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = count::<1, 1_000_000>)]
     ticks: usize,
     /// Isolated decodes to time.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = count::<1, 10_000>)]
     reps: usize,
     #[arg(long)]
     json: bool,
@@ -447,7 +581,7 @@ fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             }
         },
         None => {
-            let dir = a.model.clone().unwrap_or_else(demo_dir);
+            let dir = model_or_demo(&a.model)?;
             let pol = match gpu {
                 Some(g) => Policy::load_on(g, &dir)?,
                 None => Policy::load(&dir)?,
@@ -540,19 +674,15 @@ fn fmt_pct(p: &Option<flashvla::control::Percentiles>) -> String {
 /// `run --async`: the demo (or `--model`) policy driven by the async controller at `--hz`, with a
 /// sleep-to-deadline loop standing in for the robot.
 fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
-    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.model)?;
     let mut opts = WorkerOptions::new(PolicySource::Dir(dir.clone()), worker_backend(a.backend));
     opts.mode = Some(match a.mode {
         ModeArg::Streaming => DecodeMode::Streaming,
         ModeArg::Isolated => DecodeMode::Isolated,
     });
-    opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms.max(0.0) / 1e3);
-    if !(a.hz > 0.0 && a.hz.is_finite()) {
-        return Err(flashvla::Error::Input(format!(
-            "--hz {} must be positive",
-            a.hz
-        )));
-    }
+    // Both ranges are checked by clap, so these durations cannot overflow.
+    opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms / 1e3);
+    opts.action_bounds = a.bounds.choice()?;
     let worker = PolicyWorker::spawn(opts)?;
     let info = worker.info().clone();
     let horizon = a.horizon.unwrap_or(info.chunk_rows);
@@ -601,7 +731,13 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             ActionSource::Policy => "policy",
             ActionSource::ColdHold => "cold_hold",
             ActionSource::DeadlineMiss => "deadline_miss",
+            ActionSource::Fault => "fault",
         };
+        if act.source == ActionSource::Fault {
+            if let Some(e) = ctl.take_error() {
+                eprintln!("step {step}: inference failed, holding: {e}");
+            }
+        }
         *sources.entry(name).or_default() += 1;
         if a.json {
             println!(
@@ -631,8 +767,8 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             sources
         );
         println!(
-            "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {}",
-            r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors
+            "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {} (hold steps for them: {})",
+            r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors, r.faults
         );
         if a.delay > 0 {
             println!(
@@ -672,17 +808,65 @@ struct ServeArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Largest observation frame accepted, MiB.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = count::<1, 4096>)]
     max_message_mb: usize,
-    /// Connections served at once (each holds its own decoder state).
-    #[arg(long, default_value_t = 16)]
+    /// Most msgpack values in one frame (ndarrays count one each).
+    #[arg(long, default_value_t = 1 << 18, value_parser = count::<1, { 1 << 26 }>)]
+    max_elements: usize,
+    /// Partly received frames held over all connections at once, MiB.
+    #[arg(long, default_value_t = 256, value_parser = count::<1, 65536>)]
+    max_buffered_mb: usize,
+    /// Websocket sessions at once (each holds its own decoder state).
+    #[arg(long, default_value_t = 16, value_parser = count::<1, 4096>)]
     max_connections: usize,
+    /// Sockets still in their handshake at once; at the cap the oldest is closed.
+    #[arg(long, default_value_t = 64, value_parser = count::<1, 65536>)]
+    max_pending: usize,
+    /// Seconds from accept to a finished upgrade.
+    #[arg(long, default_value = "10", value_parser = seconds)]
+    handshake_timeout_s: Duration,
+    /// Seconds without a byte from the client (pings count) before it is disconnected.
+    #[arg(long, default_value = "300", value_parser = seconds)]
+    idle_timeout_s: Duration,
+    /// Seconds a started frame has to arrive in full.
+    #[arg(long, default_value = "30", value_parser = seconds)]
+    read_timeout_s: Duration,
+    /// Seconds a reply has to be taken by the client.
+    #[arg(long, default_value = "30", value_parser = seconds)]
+    write_timeout_s: Duration,
+    /// When every session is taken, a newcomer evicts one idle (no request) for this long.
+    #[arg(long, default_value = "30", value_parser = age)]
+    evict_idle_s: Duration,
+    /// A browser Origin allowed to connect (repeatable; `*` allows any). Without one, every
+    /// request carrying an Origin header (every web page) is refused.
+    #[arg(long = "allow-origin")]
+    allow_origins: Vec<String>,
+    /// Require a shared-secret token, read from this file (or FLASHVLA_SERVE_TOKEN): clients
+    /// send `Authorization: Api-Key <token>` (openpi-client's api_key) or `Bearer <token>`.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+    #[command(flatten)]
+    bounds: BoundsArgs,
+}
+
+/// The serve token: `--token-file`, else FLASHVLA_SERVE_TOKEN, else none.
+fn serve_token(file: &Option<PathBuf>) -> flashvla::Result<Option<String>> {
+    let t =
+        match file {
+            Some(f) => Some(std::fs::read_to_string(f).map_err(|e| {
+                flashvla::Error::Config(format!("--token-file {}: {e}", f.display()))
+            })?),
+            None => std::env::var("FLASHVLA_SERVE_TOKEN").ok(),
+        };
+    Ok(t.map(|t| t.trim().to_string()))
 }
 
 fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
-    let dir = a.checkpoint.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.checkpoint)?;
     let mut wopts = WorkerOptions::new(PolicySource::Dir(dir.clone()), worker_backend(a.backend));
-    wopts.max_sessions = a.max_connections.max(1);
+    // One more than the connections: the warm-up session below, closed before serving.
+    wopts.max_sessions = a.max_connections + 1;
+    wopts.action_bounds = a.bounds.choice()?;
     let worker = PolicyWorker::spawn(wopts)?;
     // Compile every pipeline before the first client arrives (the first inference is otherwise
     // hundreds of milliseconds slower): one inference on a throwaway session.
@@ -696,19 +880,44 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     }
     let opts = ServeOptions {
         keys: KeyChoice::parse(&a.keys)?,
-        max_message_bytes: a.max_message_mb.max(1) << 20,
+        // In range by clap: 4096 MiB at most, so this cannot wrap.
+        max_message_bytes: a.max_message_mb << 20,
+        max_elements: a.max_elements,
+        max_buffered_bytes: a.max_buffered_mb << 20,
+        max_connections: a.max_connections,
+        max_pending: a.max_pending,
+        handshake_timeout: a.handshake_timeout_s,
+        idle_timeout: a.idle_timeout_s,
+        read_timeout: a.read_timeout_s,
+        write_timeout: a.write_timeout_s,
+        evict_idle_after: a.evict_idle_s,
+        allowed_origins: a.allow_origins.clone(),
+        token: serve_token(&a.token_file)?,
         seed: a.seed,
         log: true,
     };
+    opts.validate()?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
+    let opts_token_set = opts.token.is_some();
     rt.block_on(async move {
         let info = worker.info().clone();
         let server = Server::bind(&format!("{}:{}", a.host, a.port), worker, opts).await?;
         let addr = server.local_addr()?;
-        println!("listening on ws://{addr}");
-        println!(
+        // A server outlives whoever reads its stdout: a closed pipe must not end it (println!
+        // would panic on EPIPE), so these writes ignore errors.
+        use std::io::Write;
+        let mut out = std::io::stdout();
+        let _ = writeln!(out, "listening on ws://{addr}");
+        if opts_token_set {
+            let _ = writeln!(
+                out,
+                "clients must send the token (Authorization: Api-Key <token>)"
+            );
+        }
+        let _ = writeln!(
+            out,
             "policy {} ({}, {:?}, {} x {} actions per request) on {}",
             dir.display(),
             info.family,
@@ -717,12 +926,11 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
             info.action_dim,
             info.adapter
         );
-        use std::io::Write;
-        let _ = std::io::stdout().flush();
+        let _ = out.flush();
         tokio::select! {
             r = server.run() => r,
             _ = tokio::signal::ctrl_c() => {
-                println!("interrupted, shutting down");
+                let _ = writeln!(std::io::stdout(), "interrupted, shutting down");
                 Ok(())
             }
         }
@@ -736,14 +944,14 @@ struct BenchServeArgs {
     checkpoint: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = BackendArg::Gpu)]
     backend: BackendArg,
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 500, value_parser = count::<1, 10_000_000>)]
     requests: usize,
     #[arg(long)]
     json: bool,
 }
 
 fn bench_serve(a: BenchServeArgs) -> flashvla::Result<ExitCode> {
-    let dir = a.checkpoint.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.checkpoint)?;
     let worker = PolicyWorker::spawn(WorkerOptions::new(
         PolicySource::Dir(dir.clone()),
         worker_backend(a.backend),
@@ -792,7 +1000,7 @@ struct PredictCliArgs {
     #[arg(long, value_enum)]
     mode: Option<ModeArg>,
     /// Streaming: ticks to run on the observation (at least the cold start + 1).
-    #[arg(long)]
+    #[arg(long, value_parser = count::<1, { flashvla::predict::MAX_TICKS }>)]
     ticks: Option<usize>,
     /// A tokenizer.json (or a directory holding one), when neither the checkpoint nor
     /// vlm_model_name's directory has it.
@@ -802,6 +1010,11 @@ struct PredictCliArgs {
     backend: BackendArg,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Largest --inputs file read, MiB.
+    #[arg(long, default_value_t = 256, value_parser = count::<1, 16384>)]
+    max_inputs_mb: usize,
+    #[command(flatten)]
+    bounds: BoundsArgs,
 }
 
 fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
@@ -819,6 +1032,8 @@ fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
         ticks: a.ticks,
         tokenizer: a.tokenizer,
         seed: a.seed,
+        max_inputs_bytes: (a.max_inputs_mb as u64) << 20,
+        action_bounds: a.bounds.choice()?,
     };
     let t = Instant::now();
     let r = flashvla::predict::predict(gpu, &args)?;

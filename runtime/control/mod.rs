@@ -14,10 +14,17 @@
 //!   (the last executed action, or a fixed safe action) and the controller tries again next step.
 //! - A cold-start inference (the streaming policy's first N − 1 after reset) yields a chunk of the
 //!   policy's hold action, executed like any chunk: (N − 1)·E hold steps per episode.
+//! - A failed inference (an unsafe chunk — NaN, Inf, out of bounds — or any worker error) never
+//!   reaches the robot: the error is counted and kept ([`Controller::take_error`]), the next
+//!   boundary launches again (without blocking at d ≥ 1), and every step until a chunk arrives
+//!   executes the hold action, tagged [`ActionSource::Fault`]. The hold action is known finite:
+//!   the last executed action (itself checked), a validated fixed one, or before any action the
+//!   policy's cold-start hold for this observation.
 
 pub mod worker;
 
 use crate::error::{Error, Result};
+use crate::model::config::ColdStartHold;
 use crate::model::Observation;
 use hdrhistogram::Histogram;
 use serde::Serialize;
@@ -71,6 +78,8 @@ pub enum ActionSource {
     ColdHold,
     /// No chunk was ready at the boundary: the hold action.
     DeadlineMiss,
+    /// The inference for this step failed (an unsafe chunk, a worker error): the hold action.
+    Fault,
 }
 
 /// One step's action.
@@ -113,7 +122,10 @@ pub struct ControlMetrics {
     /// Inferences slower than their budget, d control periods (needs `period`; d ≥ 1). Deadline
     /// misses come only from these.
     pub over_budget: u64,
+    /// Failed inferences (unsafe chunks withheld, worker errors).
     pub errors: u64,
+    /// Steps that executed the hold action because their inference failed.
+    pub faults: u64,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -140,6 +152,7 @@ impl ControlMetrics {
             deadline_misses: 0,
             over_budget: 0,
             errors: 0,
+            faults: 0,
         }
     }
 
@@ -152,6 +165,7 @@ impl ControlMetrics {
             deadline_misses: self.deadline_misses,
             over_budget: self.over_budget,
             errors: self.errors,
+            faults: self.faults,
             inference_ms: Percentiles::of(&self.inference_us),
             worker_ms: Percentiles::of(&self.worker_us),
             act_ms: Percentiles::of(&self.act_us),
@@ -196,6 +210,7 @@ pub struct ControlReport {
     pub deadline_misses: u64,
     pub over_budget: u64,
     pub errors: u64,
+    pub faults: u64,
     pub inference_ms: Option<Percentiles>,
     pub worker_ms: Option<Percentiles>,
     pub act_ms: Option<Percentiles>,
@@ -219,6 +234,11 @@ pub struct Controller {
     episode_start: Option<Instant>,
     first_action_seen: bool,
     last_act: Option<Instant>,
+    /// The latest failed inference, until taken.
+    last_error: Option<Error>,
+    /// An inference failed and no chunk has arrived since: hold steps are faults, and the
+    /// relaunch does not block the loop (unless d = 0).
+    fault_pending: bool,
     metrics: ControlMetrics,
 }
 
@@ -266,6 +286,8 @@ impl Controller {
             episode_start: None,
             first_action_seen: false,
             last_act: None,
+            last_error: None,
+            fault_pending: false,
             metrics: ControlMetrics::new(),
         })
     }
@@ -282,13 +304,20 @@ impl Controller {
         &self.metrics
     }
 
+    /// The latest failed inference's error (an unsafe chunk, a worker error), if not yet taken.
+    /// `act` never returns these: it executes the hold action instead ([`ActionSource::Fault`]).
+    pub fn take_error(&mut self) -> Option<Error> {
+        self.last_error.take()
+    }
+
     /// Whether an inference is running (launched, its reply not yet taken).
     pub fn in_flight(&self) -> bool {
         self.in_flight.is_some()
     }
 
     /// Takes a finished inference's reply if there is one (never blocks); returns whether a chunk
-    /// now waits for the next boundary. An inference that failed reports its error here.
+    /// now waits for the next boundary. An inference that failed reports its error here (and is
+    /// not kept for [`Controller::take_error`]).
     pub fn poll_ready(&mut self) -> Result<bool> {
         self.poll()?;
         Ok(self.ready.is_some())
@@ -303,7 +332,9 @@ impl Controller {
         (boundary && idle) || (boundary && d == e) || (d > 0 && self.executed == e - d && idle)
     }
 
-    /// One control step: the action to execute now.
+    /// One control step: the action to execute now. Errors are the caller's (a bad observation
+    /// or buffer; the schedule is untouched); a failed inference is not an error here but a
+    /// finite hold action tagged [`ActionSource::Fault`].
     pub fn act(&mut self, obs: &Observation) -> Result<Action> {
         let mut values = vec![0.0; self.info.action_dim];
         let source = self.act_into(obs, &mut values)?;
@@ -355,6 +386,8 @@ impl Controller {
         self.episode_start = None;
         self.first_action_seen = false;
         self.last_act = None;
+        self.last_error = None;
+        self.fault_pending = false;
         self.session.reset().wait()
     }
 
@@ -398,6 +431,18 @@ impl Controller {
         }
     }
 
+    /// [`Controller::poll`] for `act`: a failure is kept, not returned.
+    fn poll_or_fault(&mut self) {
+        if let Err(e) = self.poll() {
+            self.fault(e);
+        }
+    }
+
+    fn fault(&mut self, e: Error) {
+        self.fault_pending = true;
+        self.last_error = Some(e);
+    }
+
     /// Moves a finished in-flight inference to `ready` (errors surface here, once).
     fn poll(&mut self) -> Result<()> {
         if let Some(f) = &mut self.in_flight {
@@ -420,21 +465,29 @@ impl Controller {
 
     fn step(&mut self, obs: &Observation, out: &mut [f32]) -> Result<ActionSource> {
         let (e, d) = (self.opts.horizon, self.opts.delay);
-        self.poll()?;
+        self.poll_or_fault();
         if self.current.is_none() || self.executed >= e {
             let idle = self.in_flight.is_none() && self.ready.is_none();
             if idle {
-                // Nothing running: launch now and wait (episode start, d = 0, after an error).
+                // Nothing running: launch now (episode start, d = 0, after a failure) and wait,
+                // unless a failure is being recovered from at d ≥ 1: then the loop holds
+                // instead of blocking, and the new chunk is taken at a later step.
                 self.launch(obs);
             }
-            if idle || d == 0 {
-                self.wait_in_flight()?;
+            if (idle && !self.fault_pending) || d == 0 {
+                if let Err(err) = self.wait_in_flight() {
+                    self.fault(err);
+                }
             }
             match self.ready.take() {
                 Some(reply) => self.promote(reply),
                 None => {
+                    self.hold_into(obs, out);
+                    if self.fault_pending {
+                        self.metrics.faults += 1;
+                        return Ok(ActionSource::Fault);
+                    }
                     self.metrics.deadline_misses += 1;
-                    self.hold_into(out);
                     return Ok(ActionSource::DeadlineMiss);
                 }
             }
@@ -453,6 +506,7 @@ impl Controller {
     }
 
     fn promote(&mut self, reply: InferReply) {
+        self.fault_pending = false;
         if reply.hold {
             self.metrics.hold_chunks += 1;
         } else {
@@ -467,12 +521,25 @@ impl Controller {
         self.executed = 0;
     }
 
-    fn hold_into(&self, out: &mut [f32]) {
+    /// The hold action, known finite: a validated fixed action, the last executed one (from a
+    /// checked chunk), or before any action the policy's own cold-start hold for `obs`.
+    fn hold_into(&self, obs: &Observation, out: &mut [f32]) {
         match (&self.opts.on_miss, &self.last_action) {
             (HoldAction::Fixed(a), _) => out.copy_from_slice(a),
             (HoldAction::Last, Some(a)) => out.copy_from_slice(a),
-            // Unreachable in practice: a miss needs a chunk already executed.
-            (HoldAction::Last, None) => out.fill(0.0),
+            (HoldAction::Last, None) => match self.info.cold_start {
+                ColdStartHold::ZeroDelta => out.fill(0.0),
+                // The (validated, finite) state in action space, as the cold start holds it.
+                ColdStartHold::CurrentState => {
+                    for (i, o) in out.iter_mut().enumerate() {
+                        *o = obs.state.get(i).copied().unwrap_or(0.0);
+                    }
+                }
+            },
+        }
+        // Belt and braces: nothing above can be non-finite, and nothing non-finite leaves here.
+        if out.iter().any(|v| !v.is_finite()) {
+            out.fill(0.0);
         }
     }
 }

@@ -13,7 +13,8 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::model::config::PolicyConfig;
+use crate::guard::{check_chunk, ActionBounds, BoundsChoice};
+use crate::model::config::{ColdStartHold, PolicyConfig};
 use crate::model::{HostWeights, Observation};
 use crate::stream::{IsolatedDecoder, Policy, StreamOptions, Streamer};
 use std::collections::HashMap;
@@ -63,6 +64,8 @@ pub struct WorkerOptions {
     pub max_sessions: usize,
     /// Added to every inference (simulates a slower policy, to exercise deadline handling).
     pub extra_latency: Duration,
+    /// The bounds every chunk is checked against ([`crate::guard`]).
+    pub action_bounds: BoundsChoice,
 }
 
 impl WorkerOptions {
@@ -73,6 +76,7 @@ impl WorkerOptions {
             mode: None,
             max_sessions: 64,
             extra_latency: Duration::ZERO,
+            action_bounds: BoundsChoice::default(),
         }
     }
 }
@@ -105,6 +109,11 @@ pub struct PolicyInfo {
     pub prompt: crate::model::prompt::PromptFormat,
     /// The checkpoint's tokenizer (None: byte-level prompts, for the demo-sized policies).
     pub tokenizer: Option<std::sync::Arc<crate::model::prompt::PromptTokenizer>>,
+    /// What the policy holds during its cold start (and what a controller falls back to before
+    /// any action was executed).
+    pub cold_start: ColdStartHold,
+    /// The bounds every reply's actions were checked against (`None`: finiteness only).
+    pub action_bounds: Option<ActionBounds>,
 }
 
 impl PolicyInfo {
@@ -133,6 +142,8 @@ impl PolicyInfo {
             image: None,
             prompt: crate::model::prompt::PromptFormat::Smolvla,
             tokenizer: None,
+            cold_start: ColdStartHold::ZeroDelta,
+            action_bounds: None,
         }
     }
 }
@@ -252,7 +263,10 @@ impl PolicyWorker {
                     },
                     Backend::Cpu => None,
                 };
-                let policy = match load_policy(gpu.as_ref(), opts.source) {
+                let policy = match load_policy(gpu.as_ref(), opts.source).and_then(|mut p| {
+                    p.set_action_bounds(&opts.action_bounds)?;
+                    Ok(p)
+                }) {
                     Ok(p) => p,
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -284,8 +298,9 @@ impl PolicyWorker {
                 };
                 let mut info = sessions.info(adapter);
                 info.tokenizer = tokenizer;
+                let shape = (info.chunk_rows, info.action_dim);
                 let _ = ready_tx.send(Ok(info));
-                serve_jobs(&rx, &mut sessions);
+                serve_jobs(&rx, &mut sessions, shape);
             })?;
         match ready_rx.recv() {
             Ok(Ok(info)) => Ok(Arc::new(PolicyWorker {
@@ -314,11 +329,12 @@ impl PolicyWorker {
         F: FnOnce() -> S + Send + 'static,
     {
         let (tx, rx) = mpsc::channel::<Job>();
+        let shape = (info.chunk_rows, info.action_dim);
         let thread = std::thread::Builder::new()
             .name("flashvla-infer".into())
             .spawn(move || {
                 let mut s = make();
-                serve_jobs(&rx, &mut s);
+                serve_jobs(&rx, &mut s, shape);
             })?;
         Ok(Arc::new(PolicyWorker {
             tx: Some(tx),
@@ -431,7 +447,23 @@ fn load_policy(gpu: Option<&Gpu>, source: PolicySource) -> Result<Policy<'_>> {
     }
 }
 
-fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions) {
+/// A reply that may leave the worker: the advertised shape, every value finite. The real
+/// sessions check bounds as well (in the streamer); this catches any [`Sessions`] backend.
+fn check_reply(r: Result<InferReply>, (rows, dim): (usize, usize)) -> Result<InferReply> {
+    let r = r?;
+    if r.rows != rows || r.action_dim != dim || r.actions.len() != rows * dim {
+        return Err(Error::UnsafeAction(format!(
+            "the reply is {} × {} with {} values; the policy advertises {rows} × {dim}",
+            r.rows,
+            r.action_dim,
+            r.actions.len()
+        )));
+    }
+    check_chunk(&r.actions, dim, None)?;
+    Ok(r)
+}
+
+fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions, shape: (usize, usize)) {
     while let Ok(job) = rx.recv() {
         match job {
             Job::Infer {
@@ -445,7 +477,7 @@ fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions) {
                     continue;
                 }
                 let r = guarded(sessions, id, |s| s.infer(id, seed, &req));
-                let _ = reply.send(r);
+                let _ = reply.send(check_reply(r, shape));
             }
             Job::Reset { id, reply } => {
                 let r = guarded(sessions, id, |s| s.reset(id));
@@ -559,6 +591,8 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
             }),
             prompt: crate::model::prompt::PromptFormat::of(c),
             tokenizer: None,
+            cold_start: c.cold_start,
+            action_bounds: self.policy.action_bounds().cloned(),
         }
     }
 
@@ -605,7 +639,17 @@ impl Sessions for PolicySessions<'_, '_> {
                 }
                 let rows = cfg.stream.chunk_size;
                 let mut out = vec![0.0; rows * cfg.action_dim];
-                let chunk = s.step_into(&mut out)?;
+                let chunk = match s.step_into(&mut out) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        // An unsafe chunk restarts the stream's cold start (Streamer::collect);
+                        // the session's count follows it.
+                        if matches!(e, Error::UnsafeAction(_)) {
+                            st.inferences = 0;
+                        }
+                        return Err(e);
+                    }
+                };
                 (out, rows, !chunk)
             }
             Decoder::Isolated { decoder, seed } => {

@@ -38,6 +38,7 @@ pub enum NormStyle {
 
 /// A decoder-only transformer stack (the VLM text model or the action expert).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StackConfig {
     pub width: usize,
     pub depth: usize,
@@ -53,7 +54,7 @@ pub struct StackConfig {
 
 /// How the expert reads the VLM.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Coupling {
     /// π0.5: every expert layer attends to [VLM layer prefix K/V ; suffix K/V].
     Joint,
@@ -109,6 +110,7 @@ fn default_norm_eps() -> f32 {
 /// Per-feature normalisation statistics (length = the feature's real dim), with LeRobot's
 /// `NormalizerProcessorStep` arithmetic exactly.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct NormStats {
     pub mode: NormMode,
     #[serde(default)]
@@ -170,6 +172,7 @@ impl NormStats {
 
 /// The streaming buffer: `num_slots` chunks of `chunk_size` actions.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StreamConfig {
     pub chunk_size: usize,
     pub num_slots: usize,
@@ -177,12 +180,14 @@ pub struct StreamConfig {
 
 /// The isolated (baseline) decoder: one `chunk_size` chunk, `num_steps` Euler steps.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct IsolatedConfig {
     pub chunk_size: usize,
     pub num_steps: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     pub family: Family,
     pub vlm: StackConfig,
@@ -237,19 +242,67 @@ fn field(name: &str, msg: impl std::fmt::Display) -> Error {
     Error::Config(format!("{name}: {msg}"))
 }
 
+/// Upper bounds on config fields. Far above every published model (π0.5: width 2048, 18 layers,
+/// a 257,152-token vocabulary; SigLIP So400m: 1152 wide, 27 layers, 256 patches), and low enough
+/// that every size derived from them is computed without overflow and no field can make the
+/// runtime allocate without bound: a config past one fails at load, naming the field.
+pub mod limits {
+    pub const WIDTH: usize = 1 << 15;
+    pub const DEPTH: usize = 512;
+    pub const HEADS: usize = 1024;
+    pub const HEAD_DIM: usize = 1024;
+    pub const MLP: usize = 1 << 17;
+    pub const VOCAB: usize = 1 << 22;
+    /// `max_action_dim`, `max_state_dim`.
+    pub const PADDED_DIM: usize = 1024;
+    /// `stream.chunk_size`, `isolated.chunk_size`.
+    pub const CHUNK: usize = 1024;
+    pub const SLOTS: usize = 64;
+    /// Tokens of one expert pass: `num_slots · chunk_size` streaming, `chunk_size` isolated.
+    pub const SUFFIX_TOKENS: usize = 4096;
+    pub const STEPS: usize = 1000;
+    /// Elements of any one weight tensor (kernels index with 32-bit integers).
+    pub const TENSOR_ELEMENTS: usize = 1 << 31;
+    /// Prompt tokens of one observation.
+    pub const PROMPT_TOKENS: usize = 2048;
+    pub const CAMERAS: usize = 16;
+    pub const IMAGE_SIZE: usize = 4096;
+    /// Patches of one camera image (attention over them is quadratic).
+    pub const PATCHES: usize = 4096;
+}
+
+/// `value` ≤ `max`, else an error naming `name`.
+pub(crate) fn at_most(name: &str, value: usize, max: usize) -> Result<()> {
+    if value > max {
+        return Err(field(
+            name,
+            format!("{value} exceeds flashvla's limit of {max}"),
+        ));
+    }
+    Ok(())
+}
+
+/// `a · b`, or an error naming `name` when it overflows.
+pub(crate) fn product(name: &str, dims: &[usize]) -> Result<usize> {
+    dims.iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| field(name, format!("{dims:?} overflows")))
+}
+
 impl StackConfig {
     fn validate(&self, name: &str) -> Result<()> {
-        for (f, v) in [
-            ("width", self.width),
-            ("depth", self.depth),
-            ("num_heads", self.num_heads),
-            ("num_kv_heads", self.num_kv_heads),
-            ("head_dim", self.head_dim),
-            ("mlp_dim", self.mlp_dim),
+        for (f, v, max) in [
+            ("width", self.width, limits::WIDTH),
+            ("depth", self.depth, limits::DEPTH),
+            ("num_heads", self.num_heads, limits::HEADS),
+            ("num_kv_heads", self.num_kv_heads, limits::HEADS),
+            ("head_dim", self.head_dim, limits::HEAD_DIM),
+            ("mlp_dim", self.mlp_dim, limits::MLP),
         ] {
             if v == 0 {
                 return Err(field(&format!("{name}.{f}"), "must be positive"));
             }
+            at_most(&format!("{name}.{f}"), v, max)?;
         }
         if self.num_heads % self.num_kv_heads != 0 {
             return Err(field(
@@ -266,11 +319,16 @@ impl StackConfig {
                 "must be a multiple of 4",
             ));
         }
-        if !(self.rms_norm_eps > 0.0) || !(self.rope_theta > 0.0) {
-            return Err(field(
-                &format!("{name}.rms_norm_eps/rope_theta"),
-                "must be positive",
-            ));
+        for (f, v) in [
+            ("rms_norm_eps", self.rms_norm_eps),
+            ("rope_theta", self.rope_theta),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(field(
+                    &format!("{name}.{f}"),
+                    format!("{v} must be positive and finite"),
+                ));
+            }
         }
         Ok(())
     }
@@ -285,7 +343,15 @@ impl NormStats {
             NormMode::MinMax => &[("min", &self.min), ("max", &self.max)],
             NormMode::Identity => &[],
         };
-        for (f, v) in need {
+        // min/max may ride along in any mode (LeRobot's stats carry them): then they are the
+        // default action bounds, and must be as sound as the stats in use.
+        let optional: &[(&str, &Vec<f32>)] =
+            if self.mode != NormMode::MinMax && !(self.min.is_empty() && self.max.is_empty()) {
+                &[("min", &self.min), ("max", &self.max)]
+            } else {
+                &[]
+            };
+        for (f, v) in need.iter().chain(optional) {
             if v.len() != dim {
                 return Err(field(
                     &format!("{name}.{f}"),
@@ -298,6 +364,69 @@ impl NormStats {
         }
         if !(self.eps >= 0.0 && self.eps.is_finite()) {
             return Err(field(&format!("{name}.eps"), "must be finite and ≥ 0"));
+        }
+        // Each divisor must be positive and its reciprocal finite, or normalising makes Inf/NaN
+        // out of finite inputs (std 0 with eps 0 did, and the actions came back NaN).
+        let divisor_ok = |d: f32| d > 0.0 && (1.0 / d).is_finite();
+        match self.mode {
+            NormMode::MeanStd => {
+                for i in 0..dim {
+                    let s = self.std[i];
+                    if s < 0.0 {
+                        return Err(field(
+                            &format!("{name}.std"),
+                            format!("std[{i}] = {s} is negative"),
+                        ));
+                    }
+                    if !divisor_ok(s + self.eps) {
+                        return Err(field(
+                            &format!("{name}.std"),
+                            format!(
+                                "std[{i}] + eps = {s} + {} is too small to divide by",
+                                self.eps
+                            ),
+                        ));
+                    }
+                }
+            }
+            NormMode::Identity => {}
+            _ => {
+                let (lo_name, hi_name) = match self.mode {
+                    NormMode::Quantiles => ("q01", "q99"),
+                    NormMode::Quantile10 => ("q10", "q90"),
+                    _ => ("min", "max"),
+                };
+                for i in 0..dim {
+                    let (lo, hi) = self.range(i);
+                    if hi < lo {
+                        return Err(field(
+                            &format!("{name}.{hi_name}"),
+                            format!("{hi_name}[{i}] = {hi} is below {lo_name}[{i}] = {lo}"),
+                        ));
+                    }
+                    if !divisor_ok(self.denom(lo, hi)) {
+                        return Err(field(
+                            &format!("{name}.{hi_name}"),
+                            format!(
+                                "{hi_name}[{i}] − {lo_name}[{i}] = {} (eps {}) is too small to divide by",
+                                hi - lo,
+                                self.eps
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
+        if !optional.is_empty() {
+            if let Some(i) = (0..dim).find(|&i| self.max[i] < self.min[i]) {
+                return Err(field(
+                    &format!("{name}.max"),
+                    format!(
+                        "max[{i}] = {} is below min[{i}] = {}",
+                        self.max[i], self.min[i]
+                    ),
+                ));
+            }
         }
         Ok(())
     }
@@ -328,9 +457,19 @@ impl NormStats {
 }
 
 impl PolicyConfig {
+    /// Parses a canonical `config.json`. Unknown fields are errors that name the field with its
+    /// path (`vlm.widht`), as `flashvla.json` does: a typo must not silently mean "default".
     pub fn from_json(text: &str) -> Result<Self> {
-        let cfg: PolicyConfig =
-            serde_json::from_str(text).map_err(|e| Error::Config(format!("config.json: {e}")))?;
+        let de = &mut serde_json::Deserializer::from_str(text);
+        let cfg: PolicyConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            if path == "." {
+                Error::Config(format!("config.json: {inner}"))
+            } else {
+                Error::Config(format!("config.json: {path}: {inner}"))
+            }
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -391,6 +530,48 @@ impl PolicyConfig {
         if self.vocab_size == 0 {
             return Err(field("vocab_size", "must be positive"));
         }
+        at_most("vocab_size", self.vocab_size, limits::VOCAB)?;
+        at_most("max_action_dim", self.max_action_dim, limits::PADDED_DIM)?;
+        at_most("max_state_dim", self.max_state_dim, limits::PADDED_DIM)?;
+        at_most("stream.chunk_size", self.stream.chunk_size, limits::CHUNK)?;
+        at_most("stream.num_slots", self.stream.num_slots, limits::SLOTS)?;
+        at_most(
+            "stream.num_slots × stream.chunk_size",
+            product("stream", &[self.stream.num_slots, self.stream.chunk_size])?,
+            limits::SUFFIX_TOKENS,
+        )?;
+        at_most(
+            "isolated.chunk_size",
+            self.isolated.chunk_size,
+            limits::CHUNK,
+        )?;
+        at_most("isolated.num_steps", self.isolated.num_steps, limits::STEPS)?;
+        at_most("cameras", self.cameras.len(), limits::CAMERAS)?;
+        if self.empty_cameras > self.cameras.len() {
+            return Err(field(
+                "empty_cameras",
+                format!(
+                    "{} exceeds the {} cameras",
+                    self.empty_cameras,
+                    self.cameras.len()
+                ),
+            ));
+        }
+        // Sinusoidal time embedding: period = min·(max/min)^f; a zero, negative or infinite
+        // period turns every time embedding into NaN.
+        let (lo, hi) = (self.min_period, self.max_period);
+        if !(lo > 0.0 && lo.is_finite()) {
+            return Err(field(
+                "min_period",
+                format!("{lo} must be positive and finite"),
+            ));
+        }
+        if !(hi >= lo && hi.is_finite() && (hi / lo).is_finite()) {
+            return Err(field(
+                "max_period",
+                format!("{hi} must be finite and ≥ min_period {lo}"),
+            ));
+        }
         if self.action_dim == 0 || self.action_dim > self.max_action_dim {
             return Err(field(
                 "action_dim",
@@ -429,6 +610,20 @@ impl PolicyConfig {
         }
         self.action_norm.validate("action_norm", self.action_dim)?;
         self.state_norm.validate("state_norm", self.state_dim)?;
+        // Every weight tensor, with checked arithmetic: the field caps above keep each product
+        // in range; this names the tensor when their combination is still too large.
+        for (name, shape) in super::weights::schema(self) {
+            let n = product(&name, &shape)?;
+            if n > limits::TENSOR_ELEMENTS {
+                return Err(field(
+                    &name,
+                    format!(
+                        "shape {shape:?} has {n} elements, beyond flashvla's limit of {} per tensor",
+                        limits::TENSOR_ELEMENTS
+                    ),
+                ));
+            }
+        }
         Ok(())
     }
 }

@@ -40,10 +40,11 @@ fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
         .ok_or_else(|| bad(path, format!("`{key}` is missing or not a count")))
 }
 
-/// `int(2·w/3)·4` rounded up to a multiple of 256: LeRobot's expert MLP size.
+/// `int(2·w/3)·4` rounded up to a multiple of 256: LeRobot's expert MLP size. Saturating: the
+/// width is not validated yet, and a huge one must fail validation, not overflow here.
 fn smolvla_expert_mlp(width: usize) -> usize {
-    let h = 4 * (2 * width / 3);
-    h.div_ceil(256) * 256
+    let h = 4usize.saturating_mul(width.saturating_mul(2) / 3);
+    h.div_ceil(256).saturating_mul(256)
 }
 
 /// The SmolVLM2 text and vision dims: from `<dir>/config.json` (HF SmolVLM/Idefics3), or the
@@ -208,6 +209,9 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     let vc = &vlm["vision_config"];
     let width = get_usize(tc, "hidden_size", &cfg_path)?;
     let heads = get_usize(tc, "num_attention_heads", &cfg_path)?;
+    if heads == 0 {
+        return Err(bad(&cfg_path, "`num_attention_heads` must be positive"));
+    }
     let head_dim = tc["head_dim"]
         .as_u64()
         .map(|x| x as usize)

@@ -523,8 +523,18 @@ pub fn check_state_and_tokens(
     if obs.tokens.is_empty() {
         return Err(Error::Input("the prompt has no tokens".into()));
     }
+    if obs.tokens.len() > config::limits::PROMPT_TOKENS {
+        return Err(Error::Input(format!(
+            "the prompt has {} tokens; flashvla takes at most {}",
+            obs.tokens.len(),
+            config::limits::PROMPT_TOKENS
+        )));
+    }
     embed::check_ids(&obs.tokens, vocab_size)
 }
+
+/// Largest |normalised state| accepted (see [`prepare_state`]).
+pub const MAX_NORMALIZED_STATE: f32 = 1e6;
 
 /// Checks an observation against the config; returns the normalised, zero-padded state.
 pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> {
@@ -565,6 +575,14 @@ pub fn prepare_state(cfg: &PolicyConfig, obs: &Observation) -> Result<Vec<f32>> 
         .enumerate()
         .map(|(i, &x)| cfg.state_norm.normalize(i, x))
         .collect();
+    // A finite state far outside the statistics (3e38 once turned every action into NaN):
+    // refused here, by index. No trained policy has seen a state millions of σ (or ranges) away.
+    if let Some(i) = s.iter().position(|z| !(z.abs() <= MAX_NORMALIZED_STATE)) {
+        return Err(Error::Input(format!(
+            "state[{i}] = {} is {} once normalised with the policy's statistics (at most ±{MAX_NORMALIZED_STATE:e})",
+            obs.state[i], s[i]
+        )));
+    }
     s.resize(cfg.max_state_dim, 0.0);
     Ok(s)
 }

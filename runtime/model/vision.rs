@@ -26,7 +26,7 @@ fn default_ln_eps() -> f32 {
 
 /// How the tower's patch features become prefix tokens.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Connector {
     /// SmolVLA: pixel shuffle ×`scale`, then `vision.connector.weight` `[out_dim, D·scale²]`.
     PixelShuffle { scale: usize, out_dim: usize },
@@ -52,6 +52,7 @@ impl Connector {
 
 /// A SigLIP tower plus its connector.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct VisionConfig {
     pub hidden_size: usize,
     pub intermediate_size: usize,
@@ -118,17 +119,25 @@ impl VisionConfig {
 
     pub fn validate(&self) -> Result<()> {
         let bad = |f: &str, m: String| Err(Error::Config(format!("vision.{f}: {m}")));
-        for (f, v) in [
-            ("hidden_size", self.hidden_size),
-            ("intermediate_size", self.intermediate_size),
-            ("num_hidden_layers", self.num_hidden_layers),
-            ("num_attention_heads", self.num_attention_heads),
-            ("patch_size", self.patch_size),
-            ("image_size", self.image_size),
-            ("connector.out_dim", self.connector.out_dim()),
+        use super::config::limits;
+        for (f, v, max) in [
+            ("hidden_size", self.hidden_size, limits::WIDTH),
+            ("intermediate_size", self.intermediate_size, limits::MLP),
+            ("num_hidden_layers", self.num_hidden_layers, limits::DEPTH),
+            (
+                "num_attention_heads",
+                self.num_attention_heads,
+                limits::HEADS,
+            ),
+            ("patch_size", self.patch_size, limits::IMAGE_SIZE),
+            ("image_size", self.image_size, limits::IMAGE_SIZE),
+            ("connector.out_dim", self.connector.out_dim(), limits::WIDTH),
         ] {
             if v == 0 {
                 return bad(f, "must be positive".into());
+            }
+            if v > max {
+                return bad(f, format!("{v} exceeds flashvla's limit of {max}"));
             }
         }
         if self.hidden_size % self.num_attention_heads != 0 {
@@ -158,8 +167,18 @@ impl VisionConfig {
                 ),
             );
         }
+        if self.patches() > limits::PATCHES {
+            return bad(
+                "image_size",
+                format!(
+                    "{} patches per image exceed flashvla's limit of {}",
+                    self.patches(),
+                    limits::PATCHES
+                ),
+            );
+        }
         if let Connector::PixelShuffle { scale, .. } = self.connector {
-            if scale == 0 || self.grid() % scale != 0 {
+            if scale == 0 || scale > self.grid() || self.grid() % scale != 0 {
                 return bad(
                     "connector.scale",
                     format!("{scale} must divide the patch grid side {}", self.grid()),

@@ -19,13 +19,16 @@ use serde::{Deserialize, Serialize};
 
 /// One image key and the camera it feeds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ImageKey {
     pub key: String,
     pub camera: String,
 }
 
-/// A key set. Loadable from JSON (`flashvla serve --keys FILE.json`) with these field names.
+/// A key set. Loadable from JSON (`flashvla serve --keys FILE.json`) with these field names;
+/// an unknown field is an error (a misspelt `default_prompt` must not silently mean none).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct KeyMap {
     pub name: String,
     /// Keys whose values are concatenated, in this order, into the state vector.
@@ -160,19 +163,33 @@ impl KeyChoice {
     }
 }
 
+/// Most request keys an error message lists, and the longest shown in full.
+const LISTED_KEYS: usize = 16;
+const KEY_CHARS: usize = 48;
+
+/// The request's key names for an error message: client-controlled, so escaped (a `\n` in a key
+/// must not forge a log line), each cut to [`KEY_CHARS`], at most [`LISTED_KEYS`] of them.
 fn key_names(root: &[(Value, Value)]) -> String {
     let names: Vec<String> = root
         .iter()
-        .map(|(k, _)| match k {
-            Value::String(s) => s.as_str().unwrap_or("?").to_string(),
-            other => other.to_string(),
+        .take(LISTED_KEYS)
+        .map(|(k, _)| {
+            let raw = match k {
+                Value::String(s) => s.as_str().unwrap_or("?").to_string(),
+                Value::Binary(b) => String::from_utf8_lossy(b).into_owned(),
+                other => other.to_string(),
+            };
+            super::guard::sanitize(&raw, KEY_CHARS)
         })
         .collect();
     if names.is_empty() {
-        "none".into()
-    } else {
-        names.join(", ")
+        return "none".into();
     }
+    let mut out = names.join(", ");
+    if root.len() > LISTED_KEYS {
+        out.push_str(&format!(" … and {} more", root.len() - LISTED_KEYS));
+    }
+    out
 }
 
 /// `key` as written, else as a `/`-separated path through nested maps.
@@ -207,6 +224,9 @@ pub struct WireRequest {
     pub request: InferRequest,
     pub images: Vec<ImageSeen>,
 }
+
+/// Longest prompt text accepted, in bytes (a tokenizer must not be handed megabytes).
+pub const MAX_PROMPT_BYTES: usize = 16 << 10;
 
 /// Longest prompt (in tokens) the byte-level prompt encoding keeps.
 pub const MAX_PROMPT_TOKENS: usize = 48;
@@ -364,6 +384,20 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
         )));
     }
     let prompt = match lookup(root, &keys.prompt) {
+        Some(Value::String(s)) if s.as_bytes().len() > MAX_PROMPT_BYTES => {
+            return Err(Error::Request(format!(
+                "`{}` is {} bytes; at most {MAX_PROMPT_BYTES}",
+                keys.prompt,
+                s.as_bytes().len()
+            )))
+        }
+        Some(Value::Binary(b)) if b.len() > MAX_PROMPT_BYTES => {
+            return Err(Error::Request(format!(
+                "`{}` is {} bytes; at most {MAX_PROMPT_BYTES}",
+                keys.prompt,
+                b.len()
+            )))
+        }
         Some(Value::String(s)) => s
             .as_str()
             .ok_or_else(|| Error::Request(format!("`{}` is not valid UTF-8", keys.prompt)))?

@@ -7,36 +7,79 @@
 //! request gets a text frame with the error and a close with code 1011. Arrays follow openpi's
 //! msgpack-numpy convention ([`msgpack`]).
 //!
-//! Every connection is an episode with its own streaming state (a worker [`Session`]); the GPU is
+//! Every connection is a session with its own streaming state (a worker [`Session`]); the GPU is
 //! shared through the one [`PolicyWorker`]. A connection's task waits for its inference while still
 //! reading the socket, so pings are answered and a client that leaves mid-request is noticed.
+//! Episodes inside one connection: an observation with `reset: true` starts a new episode before
+//! it is used, and the control frame `{"__ctrl__": "episode_start"}` does so on its own (answered
+//! with `{"__ctrl__": "ack", "episode_start": true}`).
+//!
+//! Hostile clients ([`guard`]): handshake, idle, read and write timeouts; caps on pending sockets
+//! (the oldest is pushed out) and on sessions (an idle one is evicted when full); a budget on
+//! partly received bytes over all connections; a msgpack element budget checked before any value
+//! is built; decoding on blocking threads, not the reactor's; browser `Origin`s refused unless
+//! allowed; an optional shared-secret token; client-controlled text escaped and cut in errors and
+//! logs. Every limit is a field of [`ServeOptions`] and a `flashvla serve` flag.
 
 pub mod client;
+pub mod guard;
 pub mod keys;
 pub mod msgpack;
 
-use crate::control::worker::{DecodeMode, InferReply, PolicyWorker, Session};
+use crate::control::worker::{DecodeMode, InferReply, Pending, PolicyWorker, Session};
 use crate::error::{Error, Result};
 use futures_util::{SinkExt, StreamExt};
-use keys::{parse_request, KeyChoice};
+use guard::{sanitize, Meter, Metered};
+use keys::{parse_request, KeyChoice, WireRequest};
 use rmpv::Value;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
+use tokio_tungstenite::tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
-use tokio_tungstenite::tungstenite::{self, Message};
+use tokio_tungstenite::tungstenite::{self, http, Message};
 use tokio_tungstenite::WebSocketStream;
 
-/// Server settings.
+/// Longest error text sent in a frame or written to the log, in characters.
+pub const MAX_ERROR_CHARS: usize = 1024;
+
+/// Server settings. The defaults are `flashvla serve`'s (README, "Server limits").
 #[derive(Clone, Debug)]
 pub struct ServeOptions {
     pub keys: KeyChoice,
     /// Largest observation frame accepted; a larger one fails its request.
     pub max_message_bytes: usize,
+    /// Most msgpack values (every map key, value, array item) one frame may hold. Counted before
+    /// anything is built: decoding costs about 40 bytes a value on top of the frame.
+    pub max_elements: usize,
+    /// Partly received frame bytes held over all connections at once.
+    pub max_buffered_bytes: usize,
+    /// Websocket sessions at once (each holds decoder state on the worker).
+    pub max_connections: usize,
+    /// Sockets not yet upgraded at once; at the cap the oldest is closed for a new one.
+    pub max_pending: usize,
+    /// From accept to a finished websocket upgrade (or health check).
+    pub handshake_timeout: Duration,
+    /// No byte from the client (pings included) for this long closes the connection.
+    pub idle_timeout: Duration,
+    /// A data frame whose first byte has arrived must be complete within this.
+    pub read_timeout: Duration,
+    /// A reply (or error, or close) must be written within this.
+    pub write_timeout: Duration,
+    /// When every session is taken, a newcomer evicts the session idle longest if it has made
+    /// no request for this long.
+    pub evict_idle_after: Duration,
+    /// `Origin` values accepted on the upgrade (`*`: any). Browsers always send one and other
+    /// clients do not, so the default (none) refuses every web page.
+    pub allowed_origins: Vec<String>,
+    /// A shared secret every upgrade must carry as `Authorization: Api-Key <token>` (what
+    /// openpi-client's `api_key` sends) or `Bearer <token>`. `None`: no check (openpi's default).
+    pub token: Option<String>,
     /// Noise seed of every connection's stream (the same inputs give the same actions).
     pub seed: u64,
     /// Print one line per connection and per failed request on stderr.
@@ -48,9 +91,57 @@ impl Default for ServeOptions {
         ServeOptions {
             keys: KeyChoice::Auto,
             max_message_bytes: 64 << 20,
+            max_elements: 1 << 18,
+            max_buffered_bytes: 256 << 20,
+            max_connections: 16,
+            max_pending: 64,
+            handshake_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(300),
+            read_timeout: Duration::from_secs(30),
+            write_timeout: Duration::from_secs(30),
+            evict_idle_after: Duration::from_secs(30),
+            allowed_origins: Vec::new(),
+            token: None,
             seed: 0,
             log: true,
         }
+    }
+}
+
+impl ServeOptions {
+    /// Rejects settings the server cannot run with.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.max_message_bytes == 0 || self.max_elements == 0 || self.max_buffered_bytes == 0 {
+            return bad(
+                "max_message_bytes, max_elements and max_buffered_bytes must be positive".into(),
+            );
+        }
+        if self.max_buffered_bytes < self.max_message_bytes {
+            return bad(format!(
+                "max_buffered_bytes ({}) must hold at least one whole frame of max_message_bytes ({})",
+                self.max_buffered_bytes, self.max_message_bytes
+            ));
+        }
+        if self.max_connections == 0 || self.max_pending == 0 {
+            return bad("max_connections and max_pending must be at least 1".into());
+        }
+        for (name, d) in [
+            ("handshake_timeout", self.handshake_timeout),
+            ("idle_timeout", self.idle_timeout),
+            ("read_timeout", self.read_timeout),
+            ("write_timeout", self.write_timeout),
+        ] {
+            if d.is_zero() {
+                return bad(format!("{name} must be positive"));
+            }
+        }
+        if let Some(t) = &self.token {
+            if t.trim().is_empty() || t.trim() != t {
+                return bad("the token must be non-empty, without surrounding spaces".into());
+            }
+        }
+        Ok(())
     }
 }
 
@@ -61,6 +152,18 @@ pub struct ServerStats {
     pub requests: AtomicU64,
     pub failed_requests: AtomicU64,
     pub health_checks: AtomicU64,
+    /// Upgrades refused: Origin, token, or no session free.
+    pub refused: AtomicU64,
+    /// Pending sockets closed to make room for newer ones.
+    pub pushed_out: AtomicU64,
+    /// Sessions evicted for a newcomer.
+    pub evicted: AtomicU64,
+    /// Connections closed by a handshake, idle, read or write timeout.
+    pub timeouts: AtomicU64,
+    /// Episode starts inside a connection (`reset: true`, `__ctrl__: episode_start`).
+    pub episode_resets: AtomicU64,
+    /// Sockets open now (pending + upgraded).
+    pub open_sockets: AtomicU64,
 }
 
 struct Shared {
@@ -68,6 +171,10 @@ struct Shared {
     opts: ServeOptions,
     metadata: Vec<u8>,
     stats: Arc<ServerStats>,
+    pending: guard::PendingSockets,
+    sessions: guard::Sessions,
+    session_slots: Arc<Semaphore>,
+    buffered: Arc<AtomicUsize>,
 }
 
 /// A bound, not yet running server.
@@ -79,7 +186,7 @@ pub struct Server {
 /// The metadata frame sent on connect: what the policy is and how to talk to it.
 pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
     let i = worker.info();
-    msgpack::map(vec![
+    let mut m = vec![
         ("server", Value::from("flashvla")),
         ("version", Value::from(env!("CARGO_PKG_VERSION"))),
         ("family", Value::from(i.family.as_str())),
@@ -103,12 +210,36 @@ pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
         ),
         ("backend", Value::from(i.backend.as_str())),
         ("adapter", Value::from(i.adapter.as_str())),
-    ])
+        // How a client starts a new episode without reconnecting.
+        (
+            "episode_reset",
+            Value::Array(vec![
+                Value::from(RESET_KEY),
+                Value::from(format!("{CTRL_KEY}:{EPISODE_START}")),
+            ]),
+        ),
+    ];
+    if let Some(b) = &i.action_bounds {
+        let list = |v: &[f32]| Value::Array(v.iter().map(|&x| Value::from(x as f64)).collect());
+        m.push((
+            "action_bounds",
+            msgpack::map(vec![("low", list(&b.low)), ("high", list(&b.high))]),
+        ));
+    }
+    msgpack::map(m)
 }
+
+/// The observation key that starts a new episode before the observation is used.
+pub const RESET_KEY: &str = "reset";
+/// The key of a control frame (a map holding only it).
+pub const CTRL_KEY: &str = "__ctrl__";
+pub const EPISODE_START: &str = "episode_start";
+pub const EPISODE_END: &str = "episode_end";
 
 impl Server {
     /// Binds `addr` (`host:port`; port 0 picks a free one).
     pub async fn bind(addr: &str, worker: Arc<PolicyWorker>, opts: ServeOptions) -> Result<Server> {
+        opts.validate()?;
         let listener = TcpListener::bind(addr).await.map_err(|e| {
             Error::Io(std::io::Error::new(
                 e.kind(),
@@ -120,9 +251,13 @@ impl Server {
             listener,
             shared: Arc::new(Shared {
                 worker,
+                session_slots: Arc::new(Semaphore::new(opts.max_connections)),
                 opts,
                 metadata,
                 stats: Arc::default(),
+                pending: Default::default(),
+                sessions: Default::default(),
+                buffered: Arc::default(),
             }),
         })
     }
@@ -141,10 +276,29 @@ impl Server {
             match self.listener.accept().await {
                 Ok((stream, peer)) => {
                     let shared = Arc::clone(&self.shared);
-                    tokio::spawn(async move { connection(stream, peer, shared).await });
+                    // Admitted at once, pushing out the oldest pending socket at the cap: the
+                    // accept loop itself never waits on a slot.
+                    let (id, cancel, pushed_out) = shared.pending.admit(shared.opts.max_pending);
+                    if pushed_out {
+                        shared.stats.pushed_out.fetch_add(1, Ordering::Relaxed);
+                    }
+                    tokio::spawn(async move {
+                        shared.stats.open_sockets.fetch_add(1, Ordering::Relaxed);
+                        connection(stream, peer, id, cancel, &shared).await;
+                        shared.pending.leave(id);
+                        shared.stats.open_sockets.fetch_sub(1, Ordering::Relaxed);
+                    });
                 }
                 Err(e) => {
-                    // Out of file descriptors and the like: back off, keep serving the rest.
+                    // Out of file descriptors: close the oldest socket still in its handshake,
+                    // so sockets that never finish one cannot starve `accept` (and healthz)
+                    // under a low fd limit; retry soon. Other errors: back off.
+                    let out_of_fds = matches!(e.raw_os_error(), Some(23 | 24)); // ENFILE, EMFILE
+                    if out_of_fds && self.shared.pending.push_out_oldest() {
+                        self.shared.stats.pushed_out.fetch_add(1, Ordering::Relaxed);
+                        tokio::time::sleep(Duration::from_millis(2)).await;
+                        continue;
+                    }
                     if self.shared.opts.log {
                         eprintln!("flashvla serve: accept failed: {e}");
                     }
@@ -158,69 +312,240 @@ impl Server {
 const HEALTH_RESPONSE: &[u8] =
     b"HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 3\r\nConnection: close\r\n\r\nOK\n";
 
-/// Whether the connection opens with a plain `GET /healthz` (no websocket upgrade); reads only
-/// with `peek`, so a websocket handshake is left in the socket for tungstenite.
-async fn is_health_check(stream: &TcpStream) -> bool {
-    let mut buf = [0u8; 4096];
-    let deadline = Instant::now() + Duration::from_secs(5);
+/// What the request head says, read with `peek` (a websocket handshake stays in the socket for
+/// tungstenite).
+#[derive(Default)]
+struct Head {
+    health: bool,
+    origin: Option<String>,
+    authorization: Option<String>,
+}
+
+/// Peeks at the request head until it is complete (the caller bounds the wait).
+async fn peek_head(stream: &TcpStream) -> Option<Head> {
+    let mut buf = vec![0u8; 8192];
     loop {
-        let n = match tokio::time::timeout_at(deadline.into(), stream.peek(&mut buf)).await {
-            Ok(Ok(n)) if n > 0 => n,
-            _ => return false,
+        let n = match stream.peek(&mut buf).await {
+            Ok(n) if n > 0 => n,
+            _ => return None,
         };
         let mut headers = [httparse::EMPTY_HEADER; 64];
         let mut req = httparse::Request::new(&mut headers);
         match req.parse(&buf[..n]) {
             Ok(httparse::Status::Complete(_)) => {
                 let path = req.path.unwrap_or("").split('?').next().unwrap_or("");
-                let upgrade = req
-                    .headers
-                    .iter()
-                    .any(|h| h.name.eq_ignore_ascii_case("upgrade"));
-                return req.method == Some("GET") && path == "/healthz" && !upgrade;
+                let header = |name: &str| {
+                    req.headers
+                        .iter()
+                        .find(|h| h.name.eq_ignore_ascii_case(name))
+                        .map(|h| String::from_utf8_lossy(h.value).into_owned())
+                };
+                let upgrade = header("upgrade").is_some();
+                return Some(Head {
+                    health: req.method == Some("GET") && path == "/healthz" && !upgrade,
+                    origin: header("origin"),
+                    authorization: header("authorization"),
+                });
             }
             // Not all of the head has arrived yet: peek again shortly.
-            Ok(httparse::Status::Partial) if n < buf.len() && Instant::now() < deadline => {
+            Ok(httparse::Status::Partial) if n < buf.len() => {
                 tokio::time::sleep(Duration::from_millis(2)).await
             }
-            _ => return false,
+            // Garbage or an oversized head: let tungstenite refuse it.
+            _ => return Some(Head::default()),
         }
     }
 }
 
-async fn connection(mut stream: TcpStream, peer: SocketAddr, shared: Arc<Shared>) {
+/// Why an upgrade is refused, as the HTTP status and body sent instead.
+fn refusal(head: &Head, opts: &ServeOptions) -> Option<(http::StatusCode, String)> {
+    if let Some(origin) = &head.origin {
+        let allowed = opts
+            .allowed_origins
+            .iter()
+            .any(|a| a == "*" || a.eq_ignore_ascii_case(origin.trim()));
+        if !allowed {
+            return Some((
+                http::StatusCode::FORBIDDEN,
+                format!(
+                    "origin {} is not allowed: web pages may not drive this policy (flashvla serve --allow-origin ORIGIN)",
+                    sanitize(origin, 200)
+                ),
+            ));
+        }
+    }
+    if let Some(token) = &opts.token {
+        let ok = head
+            .authorization
+            .as_deref()
+            .and_then(guard::bearer)
+            .is_some_and(|t| guard::constant_time_eq(t.as_bytes(), token.as_bytes()));
+        if !ok {
+            return Some((
+                http::StatusCode::UNAUTHORIZED,
+                "this server needs a token: send `Authorization: Api-Key <token>` (openpi-client: api_key=...)".into(),
+            ));
+        }
+    }
+    None
+}
+
+fn error_response(status: http::StatusCode, body: String) -> ErrorResponse {
+    let mut r = ErrorResponse::new(Some(body));
+    *r.status_mut() = status;
+    r
+}
+
+/// One accepted socket: health check or upgrade (bounded by the handshake timeout and by newer
+/// sockets pushing it out), then the session.
+async fn connection(
+    stream: TcpStream,
+    peer: SocketAddr,
+    pending_id: u64,
+    cancel: Arc<Notify>,
+    shared: &Arc<Shared>,
+) {
     let _ = stream.set_nodelay(true);
-    if is_health_check(&stream).await {
+    let opts = &shared.opts;
+    let upgraded = tokio::select! {
+        r = tokio::time::timeout(opts.handshake_timeout, handshake(stream, peer, shared)) => match r {
+            Ok(r) => r,
+            Err(_) => {
+                shared.stats.timeouts.fetch_add(1, Ordering::Relaxed);
+                if opts.log {
+                    eprintln!("flashvla serve: {peer}: no handshake within {:?}; closed", opts.handshake_timeout);
+                }
+                None
+            }
+        },
+        _ = cancel.notified() => None,
+    };
+    shared.pending.leave(pending_id);
+    let Some((ws, meter, permit)) = upgraded else {
+        return;
+    };
+    shared.stats.connections.fetch_add(1, Ordering::Relaxed);
+    if opts.log {
+        eprintln!("flashvla serve: {peer} connected");
+    }
+    let (sid, evict) = shared.sessions.join();
+    let session = shared.worker.session(opts.seed);
+    let (served, ws, end) = serve_session(ws, &meter, &session, shared, sid, &evict).await;
+    shared.sessions.leave(sid);
+    // The worker closes the session (a queued job) before the slot is offered to anyone else,
+    // and both happen before the lingering close below, so a newcomer waiting on an evicted
+    // session's slot gets it at once.
+    drop(session);
+    drop(permit);
+    finish(ws, end, shared).await;
+    if opts.log {
+        eprintln!("flashvla serve: {peer} closed after {served} requests");
+    }
+}
+
+type Ws = WebSocketStream<Metered<TcpStream>>;
+
+async fn handshake(
+    mut stream: TcpStream,
+    peer: SocketAddr,
+    shared: &Arc<Shared>,
+) -> Option<(Ws, Arc<Meter>, Option<OwnedSemaphorePermit>)> {
+    let opts = &shared.opts;
+    let head = peek_head(&stream).await?;
+    if head.health {
         shared.stats.health_checks.fetch_add(1, Ordering::Relaxed);
         // Consume the request head so closing does not reset the connection under the reply.
-        let mut sink = [0u8; 4096];
+        let mut sink = [0u8; 8192];
         let _ = stream.try_read(&mut sink);
         let _ = stream.write_all(HEALTH_RESPONSE).await;
         let _ = stream.shutdown().await;
-        return;
+        return None;
     }
-    let limit = shared.opts.max_message_bytes;
+    // Refusals are decided before a session slot is sought, so an unauthorised client can
+    // never evict anyone.
+    let mut refuse = refusal(&head, opts);
+    let mut permit = None;
+    if refuse.is_none() {
+        permit = session_slot(shared).await;
+        if permit.is_none() {
+            refuse = Some((
+                http::StatusCode::SERVICE_UNAVAILABLE,
+                format!(
+                    "all {} sessions are busy (none idle for {:?}); try again later",
+                    opts.max_connections, opts.evict_idle_after
+                ),
+            ));
+        }
+    }
+    let limit = opts.max_message_bytes;
     let mut config = WebSocketConfig::default();
     config.max_message_size = Some(limit);
     config.max_frame_size = Some(limit);
-    let ws = match tokio_tungstenite::accept_async_with_config(stream, Some(config)).await {
-        Ok(ws) => ws,
+    // Replies are small; a client that stops reading must not grow the write buffer forever.
+    config.max_write_buffer_size = 16 << 20;
+    let meter = Meter::new(Arc::clone(&shared.buffered), opts.max_buffered_bytes);
+    let metered = Metered::new(stream, Arc::clone(&meter));
+    let refused = refuse.clone();
+    let recheck = opts.clone();
+    let callback =
+        move |req: &Request, resp: Response| -> std::result::Result<Response, ErrorResponse> {
+            if let Some((status, body)) = refused {
+                return Err(error_response(status, body));
+            }
+            // The peeked head decided; the parsed request must agree (one head, read twice).
+            let header = |n: &str| {
+                req.headers()
+                    .get(n)
+                    .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
+            };
+            let again = Head {
+                health: false,
+                origin: header("origin"),
+                authorization: header("authorization"),
+            };
+            match refusal(&again, &recheck) {
+                Some((status, body)) => Err(error_response(status, body)),
+                None => Ok(resp),
+            }
+        };
+    match tokio_tungstenite::accept_hdr_async_with_config(metered, callback, Some(config)).await {
+        Ok(ws) if refuse.is_none() => {
+            meter.settle();
+            Some((ws, meter, permit))
+        }
+        Ok(_) => None,
         Err(e) => {
-            if shared.opts.log {
+            if let Some((status, _)) = &refuse {
+                shared.stats.refused.fetch_add(1, Ordering::Relaxed);
+                if opts.log {
+                    eprintln!("flashvla serve: {peer}: upgrade refused ({status})");
+                }
+            } else if opts.log {
+                let e = sanitize(&e.to_string(), 200);
                 eprintln!("flashvla serve: {peer}: websocket handshake failed: {e}");
             }
-            return;
+            None
         }
-    };
-    shared.stats.connections.fetch_add(1, Ordering::Relaxed);
-    if shared.opts.log {
-        eprintln!("flashvla serve: {peer} connected");
     }
-    let session = shared.worker.session(shared.opts.seed);
-    let served = episode(ws, &session, &shared).await;
-    if shared.opts.log {
-        eprintln!("flashvla serve: {peer} closed after {served} requests");
+}
+
+/// A session slot: a free one, else one freed by evicting the session idle longest (if it has
+/// been idle at least `evict_idle_after`), else none.
+async fn session_slot(shared: &Arc<Shared>) -> Option<OwnedSemaphorePermit> {
+    let slots = Arc::clone(&shared.session_slots);
+    if let Ok(p) = Arc::clone(&slots).try_acquire_owned() {
+        return Some(p);
     }
+    let idle = shared.sessions.evict_one(shared.opts.evict_idle_after)?;
+    shared.stats.evicted.fetch_add(1, Ordering::Relaxed);
+    if shared.opts.log {
+        eprintln!("flashvla serve: all sessions taken: evicting one idle for {idle:.1?}");
+    }
+    // The evicted connection closes and releases its slot within its write timeout.
+    tokio::time::timeout(shared.opts.write_timeout, slots.acquire_owned())
+        .await
+        .ok()?
+        .ok()
 }
 
 /// Why a connection's loop ended.
@@ -229,110 +554,306 @@ enum End {
     Gone,
     /// A request failed: tell the client, then close with 1011.
     Failed(String),
+    /// A timeout or eviction: close with this code and reason, no error frame.
+    Closed(CloseCode, String),
 }
 
-/// One connection's lock-step request loop; returns the requests served.
-async fn episode(mut ws: WebSocketStream<TcpStream>, session: &Session, shared: &Shared) -> u64 {
+/// What one frame asks for.
+enum Ask {
+    Infer { wire: WireRequest, reset: bool },
+    EpisodeStart,
+    EpisodeEnd,
+}
+
+/// Decodes one frame (on a blocking thread: msgpack decoding and image checks are CPU work).
+fn decode_frame(frame: &[u8], shared: &Shared) -> Result<Ask> {
+    let v = msgpack::decode_with_budget(frame, shared.opts.max_elements)?;
+    if let Some(root) = v.as_map() {
+        if let Some(ctrl) = msgpack::get(root, CTRL_KEY) {
+            if root.len() != 1 {
+                return Err(Error::Request(format!(
+                    "a control frame holds only `{CTRL_KEY}`; this one has {} keys",
+                    root.len()
+                )));
+            }
+            return match msgpack::as_str(ctrl) {
+                Some(EPISODE_START) | Some("reset") => Ok(Ask::EpisodeStart),
+                Some(EPISODE_END) => Ok(Ask::EpisodeEnd),
+                other => Err(Error::Request(format!(
+                    "unknown control frame {}; this server knows `{EPISODE_START}` and `{EPISODE_END}`",
+                    match other {
+                        Some(s) => format!("{:?}", sanitize(s, 64)),
+                        None => "(not a string)".into(),
+                    }
+                ))),
+            };
+        }
+    }
+    let reset = match v.as_map().and_then(|m| msgpack::get(m, RESET_KEY)) {
+        None | Some(Value::Nil) => false,
+        Some(Value::Boolean(b)) => *b,
+        Some(_) => {
+            return Err(Error::Request(format!(
+                "`{RESET_KEY}` must be a bool (true starts a new episode with this observation)"
+            )))
+        }
+    };
+    let wire = parse_request(&v, &shared.opts.keys, shared.worker.info())?;
+    Ok(Ask::Infer { wire, reset })
+}
+
+/// Waits for the next data frame, under the idle and read timeouts and eviction.
+async fn next_frame(
+    ws: &mut Ws,
+    meter: &Meter,
+    opts: &ServeOptions,
+    evict: &Notify,
+) -> std::result::Result<tungstenite::Bytes, End> {
+    // Deadlines move while a frame trickles in, so they are checked on a short tick.
+    let tick = (opts.read_timeout.min(opts.idle_timeout) / 4)
+        .clamp(Duration::from_millis(5), Duration::from_millis(500));
+    loop {
+        tokio::select! {
+            m = ws.next() => match m {
+                None | Some(Ok(Message::Close(_))) => return Err(End::Gone),
+                Some(Ok(Message::Binary(b))) => {
+                    meter.settle();
+                    return Ok(b);
+                }
+                Some(Ok(Message::Ping(p) | Message::Pong(p))) => meter.control(p.len()),
+                Some(Ok(Message::Frame(_))) => {}
+                Some(Ok(Message::Text(_))) => {
+                    meter.settle();
+                    return Err(End::Failed(
+                        "text frames are not part of the protocol: send the observation as a binary msgpack frame".into(),
+                    ));
+                }
+                Some(Err(tungstenite::Error::Capacity(e))) => {
+                    return Err(End::Failed(format!(
+                        "the observation frame is too large ({e}); this server accepts up to {} bytes (--max-message-mb)",
+                        opts.max_message_bytes
+                    )))
+                }
+                Some(Err(tungstenite::Error::Io(e))) if e.kind() == std::io::ErrorKind::Other => {
+                    // The buffered-bytes budget (guard::Meter) refused this read.
+                    return Err(End::Failed(sanitize(&e.to_string(), MAX_ERROR_CHARS)));
+                }
+                Some(Err(_)) => return Err(End::Gone),
+            },
+            _ = evict.notified() => {
+                return Err(End::Closed(
+                    CloseCode::Again,
+                    "evicted: idle while every session was taken; reconnect to continue".into(),
+                ))
+            }
+            _ = tokio::time::sleep(tick) => {
+                if let Some(t) = meter.started() {
+                    if t.elapsed() > opts.read_timeout {
+                        return Err(End::Closed(
+                            CloseCode::Policy,
+                            format!("a frame took longer than {:?} to arrive", opts.read_timeout),
+                        ));
+                    }
+                }
+                if meter.last_byte().elapsed() > opts.idle_timeout {
+                    return Err(End::Closed(
+                        CloseCode::Away,
+                        format!("idle for {:?}", opts.idle_timeout),
+                    ));
+                }
+            }
+        }
+    }
+}
+
+/// Waits for a worker reply while still reading the socket: pings get their pongs (tungstenite
+/// queues them and writes them on the next read), and a vanished client ends the wait.
+async fn wait_reading<T>(
+    ws: &mut Ws,
+    meter: &Meter,
+    pending: Pending<T>,
+) -> std::result::Result<T, End> {
+    let recv = pending.recv();
+    tokio::pin!(recv);
+    loop {
+        tokio::select! {
+            r = &mut recv => return r.map_err(|e| End::Failed(e.to_string())),
+            m = ws.next() => match m {
+                Some(Ok(Message::Ping(p) | Message::Pong(p))) => meter.control(p.len()),
+                Some(Ok(Message::Frame(_))) => {}
+                Some(Ok(Message::Binary(_) | Message::Text(_))) => return Err(End::Failed(
+                    "a second frame arrived before the reply: the protocol is lock-step, one request at a time".into(),
+                )),
+                // Gone mid-request: the session (and its queued work) goes with the connection.
+                None | Some(Ok(Message::Close(_))) | Some(Err(_)) => return Err(End::Gone),
+            },
+        }
+    }
+}
+
+async fn send(ws: &mut Ws, msg: Message, opts: &ServeOptions) -> std::result::Result<(), End> {
+    match tokio::time::timeout(opts.write_timeout, ws.send(msg)).await {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(_)) => Err(End::Gone),
+        Err(_) => Err(End::Closed(
+            CloseCode::Policy,
+            format!(
+                "the client did not read a reply within {:?}",
+                opts.write_timeout
+            ),
+        )),
+    }
+}
+
+/// One connection's lock-step request loop; returns the requests served, and how it ended.
+async fn serve_session(
+    mut ws: Ws,
+    meter: &Meter,
+    session: &Session,
+    shared: &Arc<Shared>,
+    sid: u64,
+    evict: &Notify,
+) -> (u64, Ws, End) {
+    let opts = &shared.opts;
     let mut served = 0;
-    if ws
-        .send(Message::Binary(shared.metadata.clone().into()))
-        .await
-        .is_err()
+    if let Err(end) = send(
+        &mut ws,
+        Message::Binary(shared.metadata.clone().into()),
+        opts,
+    )
+    .await
     {
-        return 0;
+        return (0, ws, end);
     }
     let mut prev_total: Option<Duration> = None;
     let end = loop {
-        let frame = match ws.next().await {
-            None | Some(Ok(Message::Close(_))) => break End::Gone,
-            Some(Ok(Message::Binary(b))) => b,
-            Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_))) => continue,
-            Some(Ok(Message::Text(_))) => {
-                break End::Failed(
-                    "text frames are not part of the protocol: send the observation as a binary msgpack frame".into(),
-                )
-            }
-            Some(Err(tungstenite::Error::Capacity(e))) => {
-                break End::Failed(format!(
-                    "the observation frame is too large ({e}); this server accepts up to {} bytes (--max-message-mb)",
-                    shared.opts.max_message_bytes
-                ))
-            }
-            Some(Err(_)) => break End::Gone,
-        };
-        let started = Instant::now();
-        shared.stats.requests.fetch_add(1, Ordering::Relaxed);
-        let info = shared.worker.info();
-        let wire = match msgpack::decode(&frame)
-            .and_then(|v| parse_request(&v, &shared.opts.keys, info))
-        {
-            Ok(w) => w,
-            Err(e) => break End::Failed(e.to_string()),
-        };
-        drop(frame);
-        let pending = session.infer(wire.request);
-        // Wait for the worker while still reading: pings get their pongs (tungstenite queues them
-        // and writes them on the next read), and a vanished client ends the wait.
-        let recv = pending.recv();
-        tokio::pin!(recv);
-        let reply = loop {
-            tokio::select! {
-                r = &mut recv => break r.map_err(|e| End::Failed(e.to_string())),
-                m = ws.next() => match m {
-                    Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_))) => continue,
-                    Some(Ok(Message::Binary(_) | Message::Text(_))) => break Err(End::Failed(
-                        "a second frame arrived before the reply: the protocol is lock-step, one request at a time".into(),
-                    )),
-                    // Gone mid-request: the session (and its queued work) goes with the connection.
-                    None | Some(Ok(Message::Close(_))) | Some(Err(_)) => break Err(End::Gone),
-                },
-            }
-        };
-        let reply = match reply {
-            Ok(r) => r,
+        let frame = match next_frame(&mut ws, meter, opts, evict).await {
+            Ok(f) => f,
             Err(end) => break end,
         };
-        let server_ms = started.elapsed().as_secs_f64() * 1e3;
-        let result = result_map(&reply, server_ms, prev_total, &wire.keys);
-        if ws
-            .send(Message::Binary(msgpack::encode(&result).into()))
-            .await
-            .is_err()
-        {
-            break End::Gone;
-        }
-        served += 1;
-        prev_total = Some(started.elapsed());
-    };
-    if let End::Failed(msg) = end {
-        shared.stats.failed_requests.fetch_add(1, Ordering::Relaxed);
-        if shared.opts.log {
-            eprintln!("flashvla serve: request failed: {msg}");
-        }
-        let _ = ws.send(Message::Text(msg.into())).await;
-        let _ = ws
-            .send(Message::Close(Some(CloseFrame {
-                code: CloseCode::Error,
-                reason: "Internal server error. The error is in the previous frame.".into(),
-            })))
-            .await;
-        // Lingering close: stop writing, then read and discard what the client still sends (the
-        // rest of an oversized frame, its close reply) until it hangs up or 2 s pass. Dropping a
-        // socket with unread input would reset the connection under the client's feet, and the
-        // client might never see the error frame.
-        let tcp = ws.get_mut();
-        let _ = tcp.shutdown().await;
-        let mut sink = vec![0u8; 64 << 10];
-        let _ = tokio::time::timeout(Duration::from_secs(2), async {
-            while let Ok(n) = tcp.read(&mut sink).await {
-                if n == 0 {
-                    break;
+        let started = Instant::now();
+        shared.sessions.busy(sid, true);
+        shared.stats.requests.fetch_add(1, Ordering::Relaxed);
+        let decoded = {
+            let shared = Arc::clone(shared);
+            tokio::task::spawn_blocking(move || decode_frame(&frame, &shared)).await
+        };
+        let ask = match decoded {
+            Ok(Ok(a)) => a,
+            Ok(Err(e)) => break End::Failed(e.to_string()),
+            Err(e) => break End::Failed(format!("decoding the request failed: {e}")),
+        };
+        let episode_start = matches!(ask, Ask::EpisodeStart);
+        let result = match ask {
+            Ask::EpisodeStart | Ask::EpisodeEnd => {
+                let start = matches!(ask, Ask::EpisodeStart);
+                if start {
+                    shared.stats.episode_resets.fetch_add(1, Ordering::Relaxed);
+                    if let Err(end) = wait_reading(&mut ws, meter, session.reset()).await {
+                        break end;
+                    }
                 }
+                let what = if start { EPISODE_START } else { EPISODE_END };
+                msgpack::map(vec![
+                    (CTRL_KEY, Value::from("ack")),
+                    (what, Value::from(true)),
+                ])
             }
-        })
-        .await;
+            Ask::Infer { wire, reset } => {
+                // Queued before the inference, so it runs first (the worker's queue is FIFO).
+                let reset = reset.then(|| {
+                    shared.stats.episode_resets.fetch_add(1, Ordering::Relaxed);
+                    session.reset()
+                });
+                let reply = match wait_reading(&mut ws, meter, session.infer(wire.request)).await {
+                    Ok(r) => r,
+                    Err(end) => break end,
+                };
+                if let Some(mut r) = reset {
+                    if let Some(Err(e)) = r.try_take() {
+                        break End::Failed(e.to_string());
+                    }
+                    prev_total = None;
+                }
+                let server_ms = started.elapsed().as_secs_f64() * 1e3;
+                result_map(&reply, server_ms, prev_total, &wire.keys)
+            }
+        };
+        if let Err(end) = send(
+            &mut ws,
+            Message::Binary(msgpack::encode(&result).into()),
+            opts,
+        )
+        .await
+        {
+            break end;
+        }
+        shared.sessions.busy(sid, false);
+        served += 1;
+        // A new episode's first request has no previous one to report.
+        prev_total = (!episode_start).then(|| started.elapsed());
+    };
+    (served, ws, end)
+}
+
+/// Tells the client how its connection ended: an error frame and close 1011 for a failed
+/// request, a close with code and reason for a timeout or eviction.
+async fn finish(ws: Ws, end: End, shared: &Shared) {
+    let opts = &shared.opts;
+    match end {
+        End::Gone => {}
+        End::Failed(msg) => {
+            shared.stats.failed_requests.fetch_add(1, Ordering::Relaxed);
+            // Client-controlled text (key names, dtype strings) may be in the message: escaped
+            // and cut, so no frame or log line grows without bound or forges a new line.
+            let msg = sanitize(&msg, MAX_ERROR_CHARS);
+            if opts.log {
+                eprintln!("flashvla serve: request failed: {msg}");
+            }
+            let mut ws = ws;
+            let _ = send(&mut ws, Message::Text(msg.into()), opts).await;
+            close(
+                ws,
+                CloseCode::Error,
+                "Internal server error. The error is in the previous frame.",
+                opts,
+            )
+            .await;
+        }
+        End::Closed(code, reason) => {
+            shared
+                .stats
+                .timeouts
+                .fetch_add(u64::from(code != CloseCode::Again), Ordering::Relaxed);
+            if opts.log {
+                eprintln!("flashvla serve: closing a connection: {reason}");
+            }
+            close(ws, code, &reason, opts).await;
+        }
     }
-    served
+}
+
+/// Sends a close frame, then lingers: stop writing, read and discard what the client still
+/// sends (the rest of an oversized frame, its close reply) until it hangs up or 2 s pass.
+/// Dropping a socket with unread input would reset the connection under the client's feet, and
+/// the client might never see the error frame.
+async fn close(mut ws: Ws, code: CloseCode, reason: &str, opts: &ServeOptions) {
+    let frame = CloseFrame {
+        code,
+        reason: sanitize(reason, 120).into(),
+    };
+    let _ = send(&mut ws, Message::Close(Some(frame)), opts).await;
+    let tcp = ws.get_mut().get_mut();
+    let _ = tcp.shutdown().await;
+    let mut sink = vec![0u8; 64 << 10];
+    let _ = tokio::time::timeout(Duration::from_secs(2), async {
+        while let Ok(n) = tcp.read(&mut sink).await {
+            if n == 0 {
+                break;
+            }
+        }
+    })
+    .await;
 }
 
 /// The result frame: `actions` (rows, action_dim) f32, openpi's timing maps, and flashvla's

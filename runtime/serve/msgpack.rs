@@ -12,6 +12,113 @@ use rmpv::Value;
 /// Nesting beyond this is refused while decoding (a hostile frame cannot blow the stack).
 pub const MAX_DEPTH: usize = 32;
 
+/// Most dims an ndarray may have (numpy's own limit is 64).
+pub const MAX_NDIM: usize = 32;
+
+/// [`decode`], after checking that the frame holds at most `max_elements` values (every map
+/// key and value, array item and scalar counts one). The count walks the bytes without building
+/// anything, so a frame of 60 MiB of nils costs nothing but the walk, where building it would
+/// take 2.7 GB.
+pub fn decode_with_budget(bytes: &[u8], max_elements: usize) -> Result<Value> {
+    count_elements(bytes, max_elements)?;
+    decode(bytes)
+}
+
+/// The number of msgpack values in `bytes` (one top-level value), refusing more than
+/// `max_elements`, nesting deeper than [`MAX_DEPTH`], and lengths that run past the end.
+pub fn count_elements(bytes: &[u8], max_elements: usize) -> Result<usize> {
+    use rmp::Marker;
+    let bad = |m: String| Error::Request(format!("the frame is not valid msgpack: {m}"));
+    let mut pos = 0usize;
+    let mut count = 0usize;
+    // Values still to read at each open container level; the frame is one value.
+    let mut stack: Vec<usize> = vec![1];
+    let take = |pos: &mut usize, n: usize| -> Result<usize> {
+        let start = *pos;
+        let end = start
+            .checked_add(n)
+            .filter(|&e| e <= bytes.len())
+            .ok_or_else(|| {
+                bad(format!(
+                    "a value at byte {start} runs past the end of the frame"
+                ))
+            })?;
+        *pos = end;
+        Ok(start)
+    };
+    let be = |b: &[u8]| b.iter().fold(0usize, |acc, &x| (acc << 8) | x as usize);
+    while let Some(top) = stack.last_mut() {
+        if *top == 0 {
+            stack.pop();
+            continue;
+        }
+        *top -= 1;
+        count += 1;
+        if count > max_elements {
+            return Err(Error::Request(format!(
+                "the frame holds more than {max_elements} msgpack values (send arrays as msgpack-numpy ndarrays; --max-elements)"
+            )));
+        }
+        let at = take(&mut pos, 1)?;
+        let marker = Marker::from_u8(bytes[at]);
+        let len_of = |pos: &mut usize, n: usize| -> Result<usize> {
+            let s = take(pos, n)?;
+            Ok(be(&bytes[s..s + n]))
+        };
+        // (bytes to skip, values inside)
+        let (skip, inner) = match marker {
+            Marker::FixPos(_) | Marker::FixNeg(_) | Marker::Null | Marker::True | Marker::False => {
+                (0, 0)
+            }
+            Marker::U8 | Marker::I8 => (1, 0),
+            Marker::U16 | Marker::I16 => (2, 0),
+            Marker::U32 | Marker::I32 | Marker::F32 => (4, 0),
+            Marker::U64 | Marker::I64 | Marker::F64 => (8, 0),
+            Marker::FixStr(n) => (n as usize, 0),
+            Marker::Str8 | Marker::Bin8 => (len_of(&mut pos, 1)?, 0),
+            Marker::Str16 | Marker::Bin16 => (len_of(&mut pos, 2)?, 0),
+            Marker::Str32 | Marker::Bin32 => (len_of(&mut pos, 4)?, 0),
+            Marker::FixArray(n) => (0, n as usize),
+            Marker::Array16 => (0, len_of(&mut pos, 2)?),
+            Marker::Array32 => (0, len_of(&mut pos, 4)?),
+            Marker::FixMap(n) => (0, 2 * n as usize),
+            Marker::Map16 => (0, 2 * len_of(&mut pos, 2)?),
+            Marker::Map32 => (0, 2 * len_of(&mut pos, 4)?),
+            Marker::FixExt1 => (2, 0),
+            Marker::FixExt2 => (3, 0),
+            Marker::FixExt4 => (5, 0),
+            Marker::FixExt8 => (9, 0),
+            Marker::FixExt16 => (17, 0),
+            Marker::Ext8 => (len_of(&mut pos, 1)? + 1, 0),
+            Marker::Ext16 => (len_of(&mut pos, 2)? + 1, 0),
+            Marker::Ext32 => (len_of(&mut pos, 4)? + 1, 0),
+            Marker::Reserved => return Err(bad(format!("byte {at} is the reserved marker 0xc1"))),
+        };
+        take(&mut pos, skip)?;
+        if inner > 0 {
+            // Every value takes at least one byte: a container claiming more than the frame
+            // has left is refused before it is walked.
+            if inner > bytes.len() - pos {
+                return Err(bad(format!(
+                    "a container at byte {at} claims {inner} values, more than the {} bytes left",
+                    bytes.len() - pos
+                )));
+            }
+            if stack.len() > MAX_DEPTH {
+                return Err(bad(format!("nesting deeper than {MAX_DEPTH}")));
+            }
+            stack.push(inner);
+        }
+    }
+    if pos != bytes.len() {
+        return Err(Error::Request(format!(
+            "the frame holds {} bytes after its msgpack value",
+            bytes.len() - pos
+        )));
+    }
+    Ok(count)
+}
+
 pub fn decode(bytes: &[u8]) -> Result<Value> {
     let mut rd = bytes;
     let v = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
@@ -51,6 +158,8 @@ pub enum NpDtype {
 
 impl NpDtype {
     pub fn parse(descr: &str) -> Result<NpDtype> {
+        // Client text in the errors below: escaped and cut.
+        let shown = super::guard::sanitize(descr, 16);
         let (order, body) = match descr.chars().next() {
             Some(c @ ('<' | '>' | '|' | '=')) => (c, &descr[1..]),
             _ => ('=', descr),
@@ -70,13 +179,13 @@ impl NpDtype {
             "b1" => NpDtype::Bool,
             _ => {
                 return Err(Error::Request(format!(
-                    "unsupported array dtype {descr:?} (numbers and bools only)"
+                    "unsupported array dtype {shown:?} (numbers and bools only)"
                 )))
             }
         };
         if order == '>' && t.size() > 1 {
             return Err(Error::Request(format!(
-                "big-endian arrays ({descr:?}) are not supported; send little-endian"
+                "big-endian arrays ({shown:?}) are not supported; send little-endian"
             )));
         }
         Ok(t)
@@ -134,6 +243,15 @@ pub fn get<'a>(map: &'a [(Value, Value)], name: &str) -> Option<&'a Value> {
     map.iter().find(|(k, _)| key_is(k, name)).map(|(_, v)| v)
 }
 
+/// A str (or UTF-8 bin) value.
+pub fn as_str(v: &Value) -> Option<&str> {
+    match v {
+        Value::String(s) => s.as_str(),
+        Value::Binary(b) => std::str::from_utf8(b).ok(),
+        _ => None,
+    }
+}
+
 /// A numeric value (or `__npgeneric__` scalar) as f64.
 pub fn as_number(v: &Value) -> Option<f64> {
     match v {
@@ -169,6 +287,12 @@ impl<'a> NdArray<'a> {
         };
         let dtype = NpDtype::parse(descr).map_err(|e| bad(e.to_string()))?;
         let shape: Vec<usize> = match get(m, "shape") {
+            Some(Value::Array(a)) if a.len() > MAX_NDIM => {
+                return Err(bad(format!(
+                    "ndarray has {} dims; at most {MAX_NDIM}",
+                    a.len()
+                )))
+            }
             Some(Value::Array(a)) => a
                 .iter()
                 .map(|d| d.as_u64().map(|x| x as usize))

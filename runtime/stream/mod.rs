@@ -12,6 +12,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
+use crate::guard::{check_chunk, ActionBounds, BoundsChoice};
 use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
 use crate::model::config::{ColdStartHold, Family, PolicyConfig};
 use crate::model::reference::{self, PrefixCache};
@@ -57,6 +58,8 @@ pub struct Policy<'g> {
     )>,
     weights: HostWeights,
     gpu: Option<(&'g Gpu, GpuWeights)>,
+    /// What every chunk must stay inside ([`crate::guard`]); `None`: finiteness only.
+    bounds: Option<ActionBounds>,
 }
 
 /// Stream settings chosen by the caller.
@@ -72,6 +75,7 @@ impl Policy<'static> {
         let weights = HostWeights::load(&ck)?;
         Ok(Policy {
             source: Some((ck.dir.clone(), ck.prompt.clone())),
+            bounds: default_bounds(&ck.config)?,
             config: ck.config,
             weights,
             gpu: None,
@@ -92,6 +96,7 @@ impl<'g> Policy<'g> {
             None => None,
         };
         Ok(Policy {
+            bounds: default_bounds(&config)?,
             config,
             source: None,
             weights,
@@ -128,11 +133,24 @@ impl<'g> Policy<'g> {
             ),
         };
         Ok(Policy {
+            bounds: default_bounds(&config)?,
             config,
             source: None,
             weights,
             gpu,
         })
+    }
+
+    /// The action bounds every chunk is checked against (`None`: finiteness only). By default
+    /// they come from the checkpoint's statistics ([`BoundsChoice::default`]).
+    pub fn action_bounds(&self) -> Option<&ActionBounds> {
+        self.bounds.as_ref()
+    }
+
+    /// Chooses the action bounds (before making streamers or decoders: they read them).
+    pub fn set_action_bounds(&mut self, choice: &BoundsChoice) -> Result<()> {
+        self.bounds = choice.resolve(&self.config.action_norm, self.config.action_dim)?;
+        Ok(())
     }
 
     /// The device the policy runs on (None: the CPU twins).
@@ -182,6 +200,7 @@ impl<'g> Policy<'g> {
             raw_state: Vec::new(),
             next_noise: None,
             popped,
+            poisoned: false,
             level_patterns: (1..=n)
                 .map(|real| level_pattern(n, self.config.stream.chunk_size, real))
                 .collect(),
@@ -231,6 +250,10 @@ impl<'g> Policy<'g> {
     }
 }
 
+fn default_bounds(cfg: &PolicyConfig) -> Result<Option<ActionBounds>> {
+    BoundsChoice::default().resolve(&cfg.action_norm, cfg.action_dim)
+}
+
 /// The stock decoder, reusable across observations.
 pub struct IsolatedDecoder<'p, 'g> {
     policy: &'p Policy<'g>,
@@ -243,14 +266,22 @@ pub struct IsolatedDecoder<'p, 'g> {
 impl IsolatedDecoder<'_, '_> {
     /// One chunk from pure noise (`noise` `[H, max_action_dim]`, or Philox at `seed`), S Euler
     /// steps t = 1, 1 − 1/S, …, 1/S, with the family's own suffix mask (π0.5 bidirectional,
-    /// SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`.
+    /// SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`, checked: a
+    /// non-finite or out-of-bounds chunk is [`Error::UnsafeAction`].
     pub fn decode(&mut self, obs: &Observation, noise: Option<&[f32]>, seed: u64) -> Result<Chunk> {
         let x = self.decode_normalized(obs, noise, seed)?;
-        Ok(self.policy.un_normalize(&x))
+        let chunk = self.policy.un_normalize(&x);
+        check_chunk(
+            &chunk.concat(),
+            self.policy.config.action_dim,
+            self.policy.bounds.as_ref(),
+        )?;
+        Ok(chunk)
     }
 
     /// [`IsolatedDecoder::decode`] before un-normalisation: `[H, max_action_dim]` as the model
-    /// emits it (LeRobot's `action` before its postprocessor).
+    /// emits it (LeRobot's `action` before its postprocessor). Checked finite; the caller
+    /// un-normalising it checks the bounds ([`crate::guard::check_chunk`]).
     pub fn decode_normalized(
         &mut self,
         obs: &Observation,
@@ -319,6 +350,7 @@ impl IsolatedDecoder<'_, '_> {
                 x
             }
         };
+        check_chunk(&x, cfg.max_action_dim, None)?;
         Ok(x)
     }
 }
@@ -333,6 +365,10 @@ fn level_pattern(n: usize, c: usize, real: usize) -> Vec<u32> {
         .collect()
 }
 
+/// Largest |value| accepted in caller noise: it is standard normal, which never comes near 100 σ
+/// (noise of 1e30 gave actions of 1e30).
+pub const MAX_NOISE: f32 = 100.0;
+
 fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     if n.len() != len {
         return Err(Error::Input(format!(
@@ -342,6 +378,12 @@ fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     }
     if n.iter().any(|v| !v.is_finite()) {
         return Err(Error::Input("noise contains NaN or Inf".into()));
+    }
+    if let Some(i) = n.iter().position(|v| v.abs() > MAX_NOISE) {
+        return Err(Error::Input(format!(
+            "noise[{i}] = {} is not standard normal noise (|noise| ≤ {MAX_NOISE})",
+            n[i]
+        )));
     }
     Ok(n)
 }
@@ -376,6 +418,9 @@ pub struct Streamer<'p, 'g> {
     next_noise: Option<Vec<f32>>,
     /// Readback target for the popped chunk (reused every tick).
     popped: Vec<f32>,
+    /// A chunk failed the action check: its buffer is not to be trusted, and the next tick
+    /// starts the episode over (cold start).
+    poisoned: bool,
     /// Token → noise-level index with `r` real slots, at index r − 1: slot i of r sits at
     /// t = (n − r + 1 + i)/n, i.e. level n − r + i; padding slots take the last level (chunk-wise
     /// causal attention keeps them from every real token, and the flow step zeroes them).
@@ -408,6 +453,7 @@ impl Streamer<'_, '_> {
             _ => unreachable!("the engine follows the policy's backend"),
         }
         self.ticks = 0;
+        self.poisoned = false;
         Ok(())
     }
 
@@ -482,6 +528,9 @@ impl Streamer<'_, '_> {
         if !self.observed {
             return Err(Error::Input("step() before the first observe()".into()));
         }
+        if self.poisoned {
+            self.reset()?;
+        }
         let p = self.policy;
         let cfg = &p.config;
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
@@ -535,6 +584,10 @@ impl Streamer<'_, '_> {
 
     /// Finishes a [`Streamer::submit`]ted tick into `out` (`[C · action_dim]`, un-normalised):
     /// `true` for an executable chunk, `false` for the cold-start hold.
+    ///
+    /// Every chunk is checked ([`crate::guard`]): a NaN, an Inf or a value outside the action
+    /// bounds is [`Error::UnsafeAction`], `out` then holds the (finite) hold action instead, and
+    /// the next tick restarts the episode's cold start, since the buffer produced it.
     pub fn collect(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
         let cfg = &self.policy.config;
         let (c, a, dim) = (cfg.stream.chunk_size, cfg.max_action_dim, cfg.action_dim);
@@ -560,6 +613,17 @@ impl Streamer<'_, '_> {
                 } else {
                     self.hold_value(i)
                 };
+            }
+        }
+        if pending.chunk {
+            if let Err(e) = check_chunk(out, dim, self.policy.bounds.as_ref()) {
+                self.poisoned = true;
+                for o in out.chunks_mut(dim) {
+                    for (i, v) in o.iter_mut().enumerate() {
+                        *v = self.hold_value(i);
+                    }
+                }
+                return Err(e);
             }
         }
         Ok(pending.chunk)
