@@ -1,7 +1,10 @@
 #!/usr/bin/env python3
 """Drives `flashvla serve` with openpi's own client (`openpi-client` from PyPI), a client nobody
 here wrote: metadata, LIBERO and DROID observations, the cold-start flag, timing fields, an error
-frame for a bad request, then a bounded soak that checks every response and the server's memory.
+frame for a bad request, episodes inside one connection (`reset: true` and the
+`{"__ctrl__": "episode_start"}` control frame reproduce an episode bit for bit), a browser Origin
+refused, the optional token through openpi-client's own `api_key`, then a bounded soak that checks
+every response and the server's memory.
 
 Usage: tools/openpi_client_check.py PATH/TO/flashvla [--soak N]
 Run by .ci/run inside a virtualenv with `openpi-client==0.1.2 typing_extensions` installed.
@@ -16,6 +19,8 @@ import time
 import urllib.request
 
 import numpy as np
+import websockets.exceptions
+import websockets.sync.client
 from openpi_client import websocket_client_policy
 
 checks = 0
@@ -45,23 +50,73 @@ def libero_obs(rng, k):
     }
 
 
+def start_server(flashvla, env=None):
+    server = subprocess.Popen(
+        [flashvla, "serve", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=env,
+    )
+    line = server.stdout.readline()
+    m = re.search(r"ws://([\d.]+):(\d+)", line)
+    check(m is not None, f"server did not print its address: {line!r}")
+    return server, m.group(1), int(m.group(2))
+
+
+def refused_with(status, uri, **kwargs):
+    """Whether connecting is refused at the upgrade with this HTTP status."""
+    try:
+        websockets.sync.client.connect(uri, **kwargs).close()
+    except websockets.exceptions.InvalidStatus as e:
+        return e.response.status_code == status
+    return False
+
+
+def episodes_in_one_connection(host, port, rows, dim, cold):
+    """One connection, three episodes of the same observations: the second starts with the
+    control frame, the third with `reset: true` on its first observation. Same actions, bit for
+    bit, and the same cold start."""
+    client = websocket_client_policy.WebsocketClientPolicy(host=host, port=port)
+    check(
+        client.get_server_metadata().get("episode_reset") == ["reset", "__ctrl__:episode_start"],
+        "metadata advertises episode_reset",
+    )
+    rng = np.random.default_rng(7)
+    observations = [libero_obs(rng, k) for k in range(cold + 4)]
+
+    def episode(first_reset=False):
+        out = []
+        for k, obs in enumerate(observations):
+            obs = dict(obs, reset=True) if (k == 0 and first_reset) else obs
+            r = client.infer(obs)
+            check(r["hold"] == (k < cold), f"episode hold flag on request {k}")
+            check(r["inference_index"] == k + 1, f"inference_index restarts ({r['inference_index']})")
+            out.append(r["actions"])
+        return out
+
+    first = episode()
+    ack = client.infer({"__ctrl__": "episode_start"})
+    check(ack == {"__ctrl__": "ack", "episode_start": True}, f"control frame ack: {ack}")
+    second = episode()
+    third = episode(first_reset=True)
+    for name, ep in (("episode_start", second), ("reset: true", third)):
+        check(
+            all(a.shape == (rows, dim) and np.array_equal(a, b) for a, b in zip(first, ep)),
+            f"{name}: the episode reproduces the first bit for bit",
+        )
+    # Without a boundary the stream goes on (no second cold start).
+    check(not client.infer(observations[0])["hold"], "no reset, no cold start")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("flashvla")
     ap.add_argument("--soak", type=int, default=5000)
     args = ap.parse_args()
 
-    server = subprocess.Popen(
-        [args.flashvla, "serve", "--port", "0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
+    server, host, port = start_server(args.flashvla)
     try:
-        line = server.stdout.readline()
-        m = re.search(r"ws://([\d.]+):(\d+)", line)
-        check(m is not None, f"server did not print its address: {line!r}")
-        host, port = m.group(1), int(m.group(2))
 
         with urllib.request.urlopen(f"http://{host}:{port}/healthz", timeout=10) as r:
             check(r.status == 200 and r.read() == b"OK\n", "healthz")
@@ -103,6 +158,14 @@ def main():
         except Exception as e:  # the client raises RuntimeError with the server's message
             check("missing key `prompt`" in str(e), f"error message: {e}")
 
+        episodes_in_one_connection(host, port, rows, dim, cold)
+
+        # A web page's websocket (browsers always send Origin) is refused at the upgrade.
+        check(
+            refused_with(403, f"ws://{host}:{port}", origin="http://evil.example"),
+            "a browser Origin is refused with 403",
+        )
+
         # The soak, on a new episode: every response well formed, memory flat, overhead measured.
         soak = websocket_client_policy.WebsocketClientPolicy(host=host, port=port)
         obs = libero_obs(rng, 0)
@@ -130,6 +193,22 @@ def main():
             f"p99 {np.percentile(ov, 99):.3f} ms"
         )
         check(server.poll() is None, "server still running")
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+    # The optional shared secret, sent by openpi-client's own `api_key` argument.
+    env = dict(os.environ, FLASHVLA_SERVE_TOKEN="s3cret-token")
+    server, host, port = start_server(args.flashvla, env)
+    try:
+        check(refused_with(401, f"ws://{host}:{port}"), "no token: refused with 401")
+        check(
+            refused_with(401, f"ws://{host}:{port}", additional_headers={"Authorization": "Api-Key wrong"}),
+            "a wrong token: refused with 401",
+        )
+        keyed = websocket_client_policy.WebsocketClientPolicy(host=host, port=port, api_key="s3cret-token")
+        out = keyed.infer(libero_obs(np.random.default_rng(1), 0))
+        check(out["actions"].shape == (rows, dim), "with api_key: served")
     finally:
         server.terminate()
         server.wait(timeout=10)
