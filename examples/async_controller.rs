@@ -21,7 +21,7 @@ fn main() -> Result<()> {
     let mut opts = ControlOptions::new(5, 1);
     opts.period = Some(Duration::from_millis(33));
     let mut ctl = Controller::new(&worker, opts)?;
-    let mut counts = [0usize; 3];
+    let mut counts = [0usize; 4];
     for step in 0..40 {
         let obs = Observation {
             images: Vec::new(),
@@ -37,13 +37,14 @@ fn main() -> Result<()> {
             ActionSource::Policy => 0,
             ActionSource::ColdHold => 1,
             ActionSource::DeadlineMiss => 2,
+            ActionSource::Fault => 3,
         }] += 1;
         std::thread::sleep(Duration::from_millis(33));
     }
     let r = ctl.metrics().report();
     println!(
-        "{} steps: {} policy actions, {} cold-start holds, {} deadline misses; {} inferences",
-        r.steps, counts[0], counts[1], counts[2], r.inferences
+        "{} steps: {} policy actions, {} cold-start holds, {} deadline misses, {} faults; {} inferences",
+        r.steps, counts[0], counts[1], counts[2], counts[3], r.inferences
     );
     Ok(())
 }

@@ -30,6 +30,7 @@
 //!   eagerly on the CPU twins or recorded into the GPU step plan (`plan`).
 //! - [`preprocess`]: camera frames, a task string and a raw state → an [`Observation`].
 //! - [`Policy`], [`Streamer`], [`IsolatedDecoder`]: the owned public API.
+//! - [`guard`]: the finiteness and action-bounds check every chunk passes before it leaves.
 //! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
 //! - `serve` (feature `serve`): the openpi-protocol websocket policy server and a client.
 //! - [`check`] and [`bench`]: the kernel self-test a user runs on a new GPU, and `flashvla bench`.
@@ -44,6 +45,7 @@ pub mod config;
 pub mod control;
 pub mod error;
 pub mod gpu;
+pub mod guard;
 #[doc(hidden)]
 pub mod kernels;
 pub mod model;

@@ -10,8 +10,10 @@
 //! gets a [`Session`] handle at once, and a policy that fails to build a decoder reports it on that
 //! first request. Jobs run in arrival order, so sessions share the GPU fairly.
 
+use crate::config::ColdStartHold;
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
+use crate::guard::{check_chunk, ActionBounds, BoundsChoice};
 use crate::model::Observation;
 use crate::preprocess::Preprocessor;
 use crate::weights::HostWeights;
@@ -50,6 +52,8 @@ pub struct WorkerOptions {
     pub max_sessions: usize,
     /// Added to every inference (simulates a slower policy, to exercise deadline handling).
     pub extra_latency: Duration,
+    /// The bounds every chunk is checked against ([`crate::guard`]).
+    pub action_bounds: BoundsChoice,
 }
 
 impl WorkerOptions {
@@ -61,6 +65,7 @@ impl WorkerOptions {
             mode: None,
             max_sessions: 64,
             extra_latency: Duration::ZERO,
+            action_bounds: BoundsChoice::default(),
         }
     }
 }
@@ -94,6 +99,11 @@ pub struct PolicyInfo {
     pub empty_cameras: usize,
     /// Camera frames, a task and a state → an [`Observation`], as the policy wants them.
     pub preprocessor: Arc<Preprocessor>,
+    /// What the policy holds during its cold start (and what a controller falls back to before
+    /// any action was executed).
+    pub cold_start: ColdStartHold,
+    /// The bounds every reply's actions were checked against (`None`: finiteness only).
+    pub action_bounds: Option<ActionBounds>,
 }
 
 impl PolicyInfo {
@@ -120,6 +130,8 @@ impl PolicyInfo {
             cameras: vec![],
             empty_cameras: 0,
             preprocessor: Arc::new(Preprocessor::bytes_only(256)),
+            cold_start: ColdStartHold::ZeroDelta,
+            action_bounds: None,
         }
     }
 }
@@ -236,7 +248,8 @@ impl PolicyWorker {
             .name("flashvla-infer".into())
             .spawn(move || {
                 let started = (|| {
-                    let policy = load_policy(&opts.device, opts.source)?;
+                    let mut policy = load_policy(&opts.device, opts.source)?;
+                    policy.set_action_bounds(&opts.action_bounds)?;
                     let pre = policy.preprocessor(None)?;
                     let sessions = PolicySessions::new(
                         policy,
@@ -247,17 +260,18 @@ impl PolicyWorker {
                     let info = sessions.info(pre);
                     Ok((sessions, info))
                 })();
-                let mut sessions = match started {
+                let (mut sessions, shape) = match started {
                     Ok((s, info)) => {
+                        let shape = (info.chunk_rows, info.action_dim);
                         let _ = ready_tx.send(Ok(info));
-                        s
+                        (s, shape)
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
                         return;
                     }
                 };
-                serve_jobs(&rx, &mut sessions);
+                serve_jobs(&rx, &mut sessions, shape);
             })?;
         match ready_rx.recv() {
             Ok(Ok(info)) => Ok(Arc::new(PolicyWorker {
@@ -286,11 +300,12 @@ impl PolicyWorker {
         F: FnOnce() -> S + Send + 'static,
     {
         let (tx, rx) = mpsc::channel::<Job>();
+        let shape = (info.chunk_rows, info.action_dim);
         let thread = std::thread::Builder::new()
             .name("flashvla-infer".into())
             .spawn(move || {
                 let mut s = make();
-                serve_jobs(&rx, &mut s);
+                serve_jobs(&rx, &mut s, shape);
             })?;
         Ok(Arc::new(PolicyWorker {
             tx: Some(tx),
@@ -389,7 +404,23 @@ fn load_policy(device: &Device, source: PolicySource) -> Result<Policy> {
     }
 }
 
-fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions) {
+/// A reply that may leave the worker: the advertised shape, every value finite. The real
+/// sessions check bounds as well (in the streamer); this catches any [`Sessions`] backend.
+fn check_reply(r: Result<InferReply>, (rows, dim): (usize, usize)) -> Result<InferReply> {
+    let r = r?;
+    if r.rows != rows || r.action_dim != dim || r.actions.len() != rows * dim {
+        return Err(Error::UnsafeAction(format!(
+            "the reply is {} × {} with {} values; the policy advertises {rows} × {dim}",
+            r.rows,
+            r.action_dim,
+            r.actions.len()
+        )));
+    }
+    check_chunk(&r.actions, dim, None)?;
+    Ok(r)
+}
+
+fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions, shape: (usize, usize)) {
     while let Ok(job) = rx.recv() {
         match job {
             Job::Infer {
@@ -403,7 +434,7 @@ fn serve_jobs(rx: &mpsc::Receiver<Job>, sessions: &mut dyn Sessions) {
                     continue;
                 }
                 let r = guarded(sessions, id, |s| s.infer(id, seed, &req));
-                let _ = reply.send(r);
+                let _ = reply.send(check_reply(r, shape));
             }
             Job::Reset { id, reply } => {
                 let r = guarded(sessions, id, |s| s.reset(id));
@@ -511,6 +542,8 @@ impl PolicySessions {
             cameras: c.cameras.clone(),
             empty_cameras: c.empty_cameras,
             preprocessor: Arc::new(pre),
+            cold_start: c.cold_start,
+            action_bounds: self.policy.action_bounds().cloned(),
         }
     }
 
@@ -558,7 +591,17 @@ impl Sessions for PolicySessions {
                 }
                 let rows = cfg.stream.chunk_size;
                 let mut out = vec![0.0; rows * cfg.action_dim];
-                let chunk = s.step_into(&mut out)?;
+                let chunk = match s.step_into(&mut out) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        // An unsafe chunk restarts the stream's cold start (Streamer::collect);
+                        // the session's count follows it.
+                        if matches!(e, Error::UnsafeAction(_)) {
+                            st.inferences = 0;
+                        }
+                        return Err(e);
+                    }
+                };
                 (out, rows, !chunk)
             }
             Decoder::Isolated { decoder, seed } => {

@@ -7,40 +7,85 @@
 //! request gets a text frame with the error and a close with code 1011. Arrays follow openpi's
 //! msgpack-numpy convention ([`msgpack`]).
 //!
-//! Every connection is an episode with its own streaming state (a worker [`Session`]); the GPU is
+//! Every connection is a session with its own streaming state (a worker [`Session`](crate::control::worker::Session)); the GPU is
 //! shared through the one [`PolicyWorker`]. A connection's task waits for its inference while still
 //! reading the socket, so pings are answered and a client that leaves mid-request is noticed.
+//! Episodes inside one connection: an observation with `reset: true` starts a new episode before
+//! it is used, and the control frame `{"__ctrl__": "episode_start"}` does so on its own (answered
+//! with `{"__ctrl__": "ack", "episode_start": true}`).
+//!
+//! Hostile clients ([`guard`]): handshake, idle, read and write timeouts; caps on pending sockets
+//! (the oldest is pushed out) and on sessions (an idle one is evicted when full); a budget on
+//! partly received bytes over all connections; a msgpack element budget checked before any value
+//! is built; decoding on blocking threads, not the reactor's; browser `Origin`s refused unless
+//! allowed; an optional shared-secret token; client-controlled text escaped and cut in errors and
+//! logs. Every limit is a field of [`ServeOptions`] and a `flashvla serve` flag.
 
 pub mod client;
+mod connection;
+#[doc(hidden)]
+pub mod guard;
 pub mod keys;
 pub mod msgpack;
 
-use crate::control::worker::{InferReply, PolicyWorker, Session};
+use crate::control::worker::PolicyWorker;
 use crate::error::{Error, Result};
 use futures_util::{SinkExt, StreamExt};
-use keys::{parse_request, KeyChoice};
+use guard::{sanitize, Meter, Metered};
+use keys::{parse_request, KeyChoice, WireRequest};
 use rmpv::Value;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
+use tokio_tungstenite::tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
-use tokio_tungstenite::tungstenite::{self, Message};
+use tokio_tungstenite::tungstenite::{self, http, Message};
 use tokio_tungstenite::WebSocketStream;
 
-/// Server settings.
+/// Longest error text sent in a frame or written to the log, in characters.
+pub const MAX_ERROR_CHARS: usize = 1024;
+
+/// Server settings. The defaults are `flashvla serve`'s (README, "Server limits").
 #[derive(Clone, Debug)]
 pub struct ServeOptions {
     /// Which observation keys feed which input.
     pub keys: KeyChoice,
     /// Largest observation frame accepted; a larger one fails its request.
     pub max_message_bytes: usize,
+    /// Most msgpack values (every map key, value, array item) one frame may hold. Counted before
+    /// anything is built: decoding costs about 40 bytes a value on top of the frame.
+    pub max_elements: usize,
+    /// Partly received frame bytes held over all connections at once.
+    pub max_buffered_bytes: usize,
+    /// Websocket sessions at once (each holds decoder state on the worker).
+    pub max_connections: usize,
+    /// Sockets not yet upgraded at once; at the cap the oldest is closed for a new one.
+    pub max_pending: usize,
+    /// From accept to a finished websocket upgrade (or health check).
+    pub handshake_timeout: Duration,
+    /// No byte from the client (pings included) for this long closes the connection.
+    pub idle_timeout: Duration,
+    /// A data frame whose first byte has arrived must be complete within this.
+    pub read_timeout: Duration,
+    /// A reply (or error, or close) must be written within this.
+    pub write_timeout: Duration,
+    /// When every session is taken, a newcomer evicts the session idle longest if it has made
+    /// no request for this long.
+    pub evict_idle_after: Duration,
+    /// `Origin` values accepted on the upgrade (`*`: any). Browsers always send one and other
+    /// clients do not, so the default (none) refuses every web page.
+    pub allowed_origins: Vec<String>,
+    /// A shared secret every upgrade must carry as `Authorization: Api-Key <token>` (what
+    /// openpi-client's `api_key` sends) or `Bearer <token>`. `None`: no check (openpi's default).
+    pub token: Option<String>,
     /// Noise seed of every connection's stream (the same inputs give the same actions).
     pub seed: u64,
-    /// Log one line per connection and per failed request (`tracing`, target `flashvla::serve`).
+    /// Print one line per connection and per failed request on stderr.
     pub log: bool,
 }
 
@@ -49,9 +94,57 @@ impl Default for ServeOptions {
         ServeOptions {
             keys: KeyChoice::Auto,
             max_message_bytes: 64 << 20,
+            max_elements: 1 << 18,
+            max_buffered_bytes: 256 << 20,
+            max_connections: 16,
+            max_pending: 64,
+            handshake_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(300),
+            read_timeout: Duration::from_secs(30),
+            write_timeout: Duration::from_secs(30),
+            evict_idle_after: Duration::from_secs(30),
+            allowed_origins: Vec::new(),
+            token: None,
             seed: 0,
             log: true,
         }
+    }
+}
+
+impl ServeOptions {
+    /// Rejects settings the server cannot run with.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.max_message_bytes == 0 || self.max_elements == 0 || self.max_buffered_bytes == 0 {
+            return bad(
+                "max_message_bytes, max_elements and max_buffered_bytes must be positive".into(),
+            );
+        }
+        if self.max_buffered_bytes < self.max_message_bytes {
+            return bad(format!(
+                "max_buffered_bytes ({}) must hold at least one whole frame of max_message_bytes ({})",
+                self.max_buffered_bytes, self.max_message_bytes
+            ));
+        }
+        if self.max_connections == 0 || self.max_pending == 0 {
+            return bad("max_connections and max_pending must be at least 1".into());
+        }
+        for (name, d) in [
+            ("handshake_timeout", self.handshake_timeout),
+            ("idle_timeout", self.idle_timeout),
+            ("read_timeout", self.read_timeout),
+            ("write_timeout", self.write_timeout),
+        ] {
+            if d.is_zero() {
+                return bad(format!("{name} must be positive"));
+            }
+        }
+        if let Some(t) = &self.token {
+            if t.trim().is_empty() || t.trim() != t {
+                return bad("the token must be non-empty, without surrounding spaces".into());
+            }
+        }
+        Ok(())
     }
 }
 
@@ -66,6 +159,18 @@ pub struct ServerStats {
     pub failed_requests: AtomicU64,
     /// `GET /healthz` answered.
     pub health_checks: AtomicU64,
+    /// Upgrades refused: Origin, token, or no session free.
+    pub refused: AtomicU64,
+    /// Pending sockets closed to make room for newer ones.
+    pub pushed_out: AtomicU64,
+    /// Sessions evicted for a newcomer.
+    pub evicted: AtomicU64,
+    /// Connections closed by a handshake, idle, read or write timeout.
+    pub timeouts: AtomicU64,
+    /// Episode starts inside a connection (`reset: true`, `__ctrl__: episode_start`).
+    pub episode_resets: AtomicU64,
+    /// Sockets open now (pending + upgraded).
+    pub open_sockets: AtomicU64,
 }
 
 struct Shared {
@@ -73,6 +178,10 @@ struct Shared {
     opts: ServeOptions,
     metadata: Vec<u8>,
     stats: Arc<ServerStats>,
+    pending: guard::PendingSockets,
+    sessions: guard::Sessions,
+    session_slots: Arc<Semaphore>,
+    buffered: Arc<AtomicUsize>,
 }
 
 /// A bound, not yet running server.
@@ -84,7 +193,7 @@ pub struct Server {
 /// The metadata frame sent on connect: what the policy is and how to talk to it.
 pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
     let i = worker.info();
-    msgpack::map(vec![
+    let mut m = vec![
         ("server", Value::from("flashvla")),
         ("version", Value::from(env!("CARGO_PKG_VERSION"))),
         ("family", Value::from(i.family.as_str())),
@@ -102,12 +211,38 @@ pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
         ),
         ("backend", Value::from(i.backend.name())),
         ("adapter", Value::from(i.adapter.as_str())),
-    ])
+        // How a client starts a new episode without reconnecting.
+        (
+            "episode_reset",
+            Value::Array(vec![
+                Value::from(RESET_KEY),
+                Value::from(format!("{CTRL_KEY}:{EPISODE_START}")),
+            ]),
+        ),
+    ];
+    if let Some(b) = &i.action_bounds {
+        let list = |v: &[f32]| Value::Array(v.iter().map(|&x| Value::from(x as f64)).collect());
+        m.push((
+            "action_bounds",
+            msgpack::map(vec![("low", list(&b.low)), ("high", list(&b.high))]),
+        ));
+    }
+    msgpack::map(m)
 }
+
+/// The observation key that starts a new episode before the observation is used.
+pub const RESET_KEY: &str = "reset";
+/// The key of a control frame (a map holding only it).
+pub const CTRL_KEY: &str = "__ctrl__";
+/// The control frame's value that starts a new episode.
+pub const EPISODE_START: &str = "episode_start";
+/// The control frame's value that ends one.
+pub const EPISODE_END: &str = "episode_end";
 
 impl Server {
     /// Binds `addr` (`host:port`; port 0 picks a free one).
     pub async fn bind(addr: &str, worker: Arc<PolicyWorker>, opts: ServeOptions) -> Result<Server> {
+        opts.validate()?;
         let listener = TcpListener::bind(addr).await.map_err(|e| {
             Error::Io(std::io::Error::new(
                 e.kind(),
@@ -119,18 +254,20 @@ impl Server {
             listener,
             shared: Arc::new(Shared {
                 worker,
+                session_slots: Arc::new(Semaphore::new(opts.max_connections)),
                 opts,
                 metadata,
                 stats: Arc::default(),
+                pending: Default::default(),
+                sessions: Default::default(),
+                buffered: Arc::default(),
             }),
         })
     }
-
     /// The bound address.
     pub fn local_addr(&self) -> Result<SocketAddr> {
         Ok(self.listener.local_addr()?)
     }
-
     /// The server's counters.
     pub fn stats(&self) -> Arc<ServerStats> {
         Arc::clone(&self.shared.stats)
@@ -142,10 +279,29 @@ impl Server {
             match self.listener.accept().await {
                 Ok((stream, peer)) => {
                     let shared = Arc::clone(&self.shared);
-                    tokio::spawn(async move { connection(stream, peer, shared).await });
+                    // Admitted at once, pushing out the oldest pending socket at the cap: the
+                    // accept loop itself never waits on a slot.
+                    let (id, cancel, pushed_out) = shared.pending.admit(shared.opts.max_pending);
+                    if pushed_out {
+                        shared.stats.pushed_out.fetch_add(1, Ordering::Relaxed);
+                    }
+                    tokio::spawn(async move {
+                        shared.stats.open_sockets.fetch_add(1, Ordering::Relaxed);
+                        connection::connection(stream, peer, id, cancel, &shared).await;
+                        shared.pending.leave(id);
+                        shared.stats.open_sockets.fetch_sub(1, Ordering::Relaxed);
+                    });
                 }
                 Err(e) => {
-                    // Out of file descriptors and the like: back off, keep serving the rest.
+                    // Out of file descriptors: close the oldest socket still in its handshake,
+                    // so sockets that never finish one cannot starve `accept` (and healthz)
+                    // under a low fd limit; retry soon. Other errors: back off.
+                    let out_of_fds = matches!(e.raw_os_error(), Some(23 | 24)); // ENFILE, EMFILE
+                    if out_of_fds && self.shared.pending.push_out_oldest() {
+                        self.shared.stats.pushed_out.fetch_add(1, Ordering::Relaxed);
+                        tokio::time::sleep(Duration::from_millis(2)).await;
+                        continue;
+                    }
                     if self.shared.opts.log {
                         tracing::warn!("accept failed: {e}");
                     }
@@ -154,214 +310,4 @@ impl Server {
             }
         }
     }
-}
-
-const HEALTH_RESPONSE: &[u8] =
-    b"HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 3\r\nConnection: close\r\n\r\nOK\n";
-
-/// Whether the connection opens with a plain `GET /healthz` (no websocket upgrade); reads only
-/// with `peek`, so a websocket handshake is left in the socket for tungstenite.
-async fn is_health_check(stream: &TcpStream) -> bool {
-    let mut buf = [0u8; 4096];
-    let deadline = Instant::now() + Duration::from_secs(5);
-    loop {
-        let n = match tokio::time::timeout_at(deadline.into(), stream.peek(&mut buf)).await {
-            Ok(Ok(n)) if n > 0 => n,
-            _ => return false,
-        };
-        let mut headers = [httparse::EMPTY_HEADER; 64];
-        let mut req = httparse::Request::new(&mut headers);
-        match req.parse(&buf[..n]) {
-            Ok(httparse::Status::Complete(_)) => {
-                let path = req.path.unwrap_or("").split('?').next().unwrap_or("");
-                let upgrade = req
-                    .headers
-                    .iter()
-                    .any(|h| h.name.eq_ignore_ascii_case("upgrade"));
-                return req.method == Some("GET") && path == "/healthz" && !upgrade;
-            }
-            // Not all of the head has arrived yet: peek again shortly.
-            Ok(httparse::Status::Partial) if n < buf.len() && Instant::now() < deadline => {
-                tokio::time::sleep(Duration::from_millis(2)).await
-            }
-            _ => return false,
-        }
-    }
-}
-
-async fn connection(mut stream: TcpStream, peer: SocketAddr, shared: Arc<Shared>) {
-    let _ = stream.set_nodelay(true);
-    if is_health_check(&stream).await {
-        shared.stats.health_checks.fetch_add(1, Ordering::Relaxed);
-        // Consume the request head so closing does not reset the connection under the reply.
-        let mut sink = [0u8; 4096];
-        let _ = stream.try_read(&mut sink);
-        let _ = stream.write_all(HEALTH_RESPONSE).await;
-        let _ = stream.shutdown().await;
-        return;
-    }
-    let limit = shared.opts.max_message_bytes;
-    let mut config = WebSocketConfig::default();
-    config.max_message_size = Some(limit);
-    config.max_frame_size = Some(limit);
-    let ws = match tokio_tungstenite::accept_async_with_config(stream, Some(config)).await {
-        Ok(ws) => ws,
-        Err(e) => {
-            if shared.opts.log {
-                tracing::warn!("{peer}: websocket handshake failed: {e}");
-            }
-            return;
-        }
-    };
-    shared.stats.connections.fetch_add(1, Ordering::Relaxed);
-    if shared.opts.log {
-        tracing::info!("{peer} connected");
-    }
-    let session = shared.worker.session(shared.opts.seed);
-    let served = episode(ws, &session, &shared).await;
-    if shared.opts.log {
-        tracing::info!("{peer} closed after {served} requests");
-    }
-}
-
-/// Why a connection's loop ended.
-enum End {
-    /// The client closed or vanished.
-    Gone,
-    /// A request failed: tell the client, then close with 1011.
-    Failed(String),
-}
-
-/// One connection's lock-step request loop; returns the requests served.
-async fn episode(mut ws: WebSocketStream<TcpStream>, session: &Session, shared: &Shared) -> u64 {
-    let mut served = 0;
-    if ws
-        .send(Message::Binary(shared.metadata.clone().into()))
-        .await
-        .is_err()
-    {
-        return 0;
-    }
-    let mut prev_total: Option<Duration> = None;
-    let end = loop {
-        let frame = match ws.next().await {
-            None | Some(Ok(Message::Close(_))) => break End::Gone,
-            Some(Ok(Message::Binary(b))) => b,
-            Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_))) => continue,
-            Some(Ok(Message::Text(_))) => {
-                break End::Failed(
-                    "text frames are not part of the protocol: send the observation as a binary msgpack frame".into(),
-                )
-            }
-            Some(Err(tungstenite::Error::Capacity(e))) => {
-                break End::Failed(format!(
-                    "the observation frame is too large ({e}); this server accepts up to {} bytes (--max-message-mb)",
-                    shared.opts.max_message_bytes
-                ))
-            }
-            Some(Err(_)) => break End::Gone,
-        };
-        let started = Instant::now();
-        shared.stats.requests.fetch_add(1, Ordering::Relaxed);
-        let info = shared.worker.info();
-        let wire = match msgpack::decode(&frame)
-            .and_then(|v| parse_request(&v, &shared.opts.keys, info))
-        {
-            Ok(w) => w,
-            Err(e) => break End::Failed(e.to_string()),
-        };
-        drop(frame);
-        let pending = session.infer(wire.request);
-        // Wait for the worker while still reading: pings get their pongs (tungstenite queues them
-        // and writes them on the next read), and a vanished client ends the wait.
-        let recv = pending.recv();
-        tokio::pin!(recv);
-        let reply = loop {
-            tokio::select! {
-                r = &mut recv => break r.map_err(|e| End::Failed(e.to_string())),
-                m = ws.next() => match m {
-                    Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_))) => continue,
-                    Some(Ok(Message::Binary(_) | Message::Text(_))) => break Err(End::Failed(
-                        "a second frame arrived before the reply: the protocol is lock-step, one request at a time".into(),
-                    )),
-                    // Gone mid-request: the session (and its queued work) goes with the connection.
-                    None | Some(Ok(Message::Close(_))) | Some(Err(_)) => break Err(End::Gone),
-                },
-            }
-        };
-        let reply = match reply {
-            Ok(r) => r,
-            Err(end) => break end,
-        };
-        let server_ms = started.elapsed().as_secs_f64() * 1e3;
-        let result = result_map(&reply, server_ms, prev_total, &wire.keys);
-        if ws
-            .send(Message::Binary(msgpack::encode(&result).into()))
-            .await
-            .is_err()
-        {
-            break End::Gone;
-        }
-        served += 1;
-        prev_total = Some(started.elapsed());
-    };
-    if let End::Failed(msg) = end {
-        shared.stats.failed_requests.fetch_add(1, Ordering::Relaxed);
-        if shared.opts.log {
-            tracing::warn!("request failed: {msg}");
-        }
-        let _ = ws.send(Message::Text(msg.into())).await;
-        let _ = ws
-            .send(Message::Close(Some(CloseFrame {
-                code: CloseCode::Error,
-                reason: "Internal server error. The error is in the previous frame.".into(),
-            })))
-            .await;
-        // Lingering close: stop writing, then read and discard what the client still sends (the
-        // rest of an oversized frame, its close reply) until it hangs up or 2 s pass. Dropping a
-        // socket with unread input would reset the connection under the client's feet, and the
-        // client might never see the error frame.
-        let tcp = ws.get_mut();
-        let _ = tcp.shutdown().await;
-        let mut sink = vec![0u8; 64 << 10];
-        let _ = tokio::time::timeout(Duration::from_secs(2), async {
-            while let Ok(n) = tcp.read(&mut sink).await {
-                if n == 0 {
-                    break;
-                }
-            }
-        })
-        .await;
-    }
-    served
-}
-
-/// The result frame: `actions` (rows, action_dim) f32, openpi's timing maps, and flashvla's
-/// cold-start flag.
-fn result_map(
-    reply: &InferReply,
-    server_ms: f64,
-    prev_total: Option<Duration>,
-    keys: &str,
-) -> Value {
-    let infer_ms = reply.infer.as_secs_f64() * 1e3;
-    let mut server_timing = vec![("infer_ms", Value::from(server_ms))];
-    if let Some(p) = prev_total {
-        server_timing.push(("prev_total_ms", Value::from(p.as_secs_f64() * 1e3)));
-    }
-    msgpack::map(vec![
-        (
-            "actions",
-            msgpack::ndarray_f32(&[reply.rows, reply.action_dim], &reply.actions),
-        ),
-        (
-            "policy_timing",
-            msgpack::map(vec![("infer_ms", Value::from(infer_ms))]),
-        ),
-        ("server_timing", msgpack::map(server_timing)),
-        // Cold start: `actions` is the hold chunk, not a policy chunk.
-        ("hold", Value::from(reply.hold)),
-        ("inference_index", Value::from(reply.index)),
-        ("keys", Value::from(keys)),
-    ])
 }

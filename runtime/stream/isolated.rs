@@ -2,6 +2,7 @@
 
 use super::{check_noise, Chunk, Engine, Policy};
 use crate::error::Result;
+use crate::guard::check_chunk;
 use crate::kernels::flow::{gaussian_ref, FlowState};
 use crate::model::reference::SuffixSpec;
 use crate::model::schedule::{DecodeMode, Schedule};
@@ -38,14 +39,22 @@ impl IsolatedDecoder {
 
     /// One chunk from pure noise (`noise` `[H, max_action_dim]`, or Philox at `seed`), S Euler
     /// steps t = 1, 1 − 1/S, …, 1/S, with the family's own suffix mask (π0.5 bidirectional,
-    /// SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`.
+    /// SmolVLA token-causal). Returns un-normalised actions `[H][action_dim]`, checked: a
+    /// non-finite or out-of-bounds chunk is [`crate::Error::UnsafeAction`].
     pub fn decode(&mut self, obs: &Observation, noise: Option<&[f32]>, seed: u64) -> Result<Chunk> {
         let x = self.decode_normalized(obs, noise, seed)?;
-        Ok(self.policy.un_normalize(&x))
+        let chunk = self.policy.un_normalize(&x);
+        check_chunk(
+            &chunk.concat(),
+            self.policy.config().action_dim,
+            self.policy.bounds.as_ref(),
+        )?;
+        Ok(chunk)
     }
 
     /// [`IsolatedDecoder::decode`] before un-normalisation: `[H, max_action_dim]` as the model
-    /// emits it (LeRobot's `action` before its postprocessor).
+    /// emits it (LeRobot's `action` before its postprocessor). Checked finite; the caller
+    /// un-normalising it checks the bounds ([`crate::guard::check_chunk`]).
     pub fn decode_normalized(
         &mut self,
         obs: &Observation,
@@ -103,6 +112,7 @@ impl IsolatedDecoder {
             }
             (None, Engine::Gpu { .. }) => unreachable!("a GPU policy builds a GPU decoder"),
         };
+        check_chunk(&x, cfg.max_action_dim, None)?;
         Ok(x)
     }
 }

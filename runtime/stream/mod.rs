@@ -20,6 +20,7 @@ pub use streamer::{PendingStep, Streamer};
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::gpu::{Gpu, GpuOptions};
+use crate::guard::{ActionBounds, BoundsChoice};
 use crate::model::reference::Oracle;
 use crate::plan::GpuModel;
 use crate::preprocess::Preprocessor;
@@ -77,6 +78,12 @@ impl Backend {
             Backend::Gpu => "gpu",
             Backend::Cpu => "cpu",
         }
+    }
+}
+
+impl std::fmt::Display for Backend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -189,6 +196,9 @@ pub(crate) struct Inner {
 #[derive(Clone)]
 pub struct Policy {
     pub(crate) inner: Arc<Inner>,
+    /// What every chunk must stay inside ([`crate::guard`]); `None`: finiteness only. Per handle:
+    /// streamers and decoders take the bounds of the handle that made them.
+    pub(crate) bounds: Option<ActionBounds>,
 }
 
 const _: () = {
@@ -255,12 +265,26 @@ impl Policy {
             None => Engine::Cpu(Box::new(Oracle::with_progress(&config, src, progress)?)),
         };
         Ok(Policy {
+            bounds: BoundsChoice::default().resolve(&config.action_norm, config.action_dim)?,
             inner: Arc::new(Inner {
                 config,
                 source: None,
                 engine,
             }),
         })
+    }
+
+    /// The action bounds every chunk is checked against (`None`: finiteness only). By default
+    /// they come from the checkpoint's statistics ([`BoundsChoice::default`]).
+    pub fn action_bounds(&self) -> Option<&ActionBounds> {
+        self.bounds.as_ref()
+    }
+
+    /// Chooses the action bounds (before making streamers or decoders: they take them then).
+    pub fn set_action_bounds(&mut self, choice: &BoundsChoice) -> Result<()> {
+        let cfg = &self.inner.config;
+        self.bounds = choice.resolve(&cfg.action_norm, cfg.action_dim)?;
+        Ok(())
     }
 
     /// The policy's config.
@@ -362,6 +386,10 @@ impl Policy {
     }
 }
 
+/// Largest |value| accepted in caller noise: it is standard normal, which never comes near 100 σ
+/// (noise of 1e30 gave actions of 1e30).
+pub const MAX_NOISE: f32 = 100.0;
+
 pub(crate) fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     if n.len() != len {
         return Err(Error::Input(format!(
@@ -371,6 +399,12 @@ pub(crate) fn check_noise(n: &[f32], len: usize) -> Result<&[f32]> {
     }
     if n.iter().any(|v| !v.is_finite()) {
         return Err(Error::Input("noise contains NaN or Inf".into()));
+    }
+    if let Some(i) = n.iter().position(|v| v.abs() > MAX_NOISE) {
+        return Err(Error::Input(format!(
+            "noise[{i}] = {} is not standard normal noise (|noise| ≤ {MAX_NOISE})",
+            n[i]
+        )));
     }
     Ok(n)
 }

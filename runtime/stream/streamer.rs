@@ -3,6 +3,7 @@
 use super::{check_noise, Engine, Policy, Step, StreamOptions};
 use crate::config::ColdStartHold;
 use crate::error::{Error, Result};
+use crate::guard::check_chunk;
 use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
 use crate::model::reference::{PrefixCache, SuffixSpec};
 use crate::model::schedule::{level_pattern, DecodeMode, Schedule};
@@ -42,6 +43,9 @@ pub struct Streamer {
     next_noise: Option<Vec<f32>>,
     /// Readback target for the popped chunk (reused every tick).
     popped: Vec<f32>,
+    /// A chunk failed the action check: its buffer is not to be trusted, and the next tick
+    /// starts the episode over (cold start).
+    poisoned: bool,
     /// Token → noise-level index with `r` real slots, at index r − 1 ([`level_pattern`]).
     level_patterns: Vec<Vec<u32>>,
 }
@@ -73,6 +77,7 @@ impl Streamer {
             raw_state: Vec::new(),
             next_noise: None,
             popped,
+            poisoned: false,
             level_patterns,
         };
         s.reset()?;
@@ -111,6 +116,7 @@ impl Streamer {
             StreamEngine::Cpu { buffer, .. } => *buffer = init,
         }
         self.ticks = 0;
+        self.poisoned = false;
         Ok(())
     }
 
@@ -172,6 +178,9 @@ impl Streamer {
         if !self.observed {
             return Err(Error::Input("step() before the first observe()".into()));
         }
+        if self.poisoned {
+            self.reset()?;
+        }
         let p = self.policy.clone();
         let cfg = p.config();
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
@@ -228,6 +237,10 @@ impl Streamer {
 
     /// Finishes a [`Streamer::submit`]ted tick into `out` (`[C · action_dim]`, un-normalised):
     /// `true` for an executable chunk, `false` for the cold-start hold.
+    ///
+    /// Every chunk is checked ([`crate::guard`]): a NaN, an Inf or a value outside the action
+    /// bounds is [`Error::UnsafeAction`], `out` then holds the (finite) hold action instead, and
+    /// the next tick restarts the episode's cold start, since the buffer produced it.
     pub fn collect(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
         let p = self.policy.clone();
         let cfg = p.config();
@@ -252,6 +265,17 @@ impl Streamer {
                 } else {
                     self.hold_value(i)
                 };
+            }
+        }
+        if pending.chunk {
+            if let Err(e) = check_chunk(out, dim, self.policy.bounds.as_ref()) {
+                self.poisoned = true;
+                for o in out.chunks_mut(dim) {
+                    for (i, v) in o.iter_mut().enumerate() {
+                        *v = self.hold_value(i);
+                    }
+                }
+                return Err(e);
             }
         }
         Ok(pending.chunk)

@@ -1,6 +1,7 @@
 //! `flashvla bench` and `flashvla bench-serve`.
 
-use crate::ui::{self, demo_dir};
+use crate::args::count;
+use crate::ui::{self, model_or_demo};
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
 use flashvla::Backend;
 use std::path::PathBuf;
@@ -17,10 +18,10 @@ pub struct BenchArgs {
     #[arg(long, value_enum, default_value_t = Backend::Gpu)]
     backend: Backend,
     /// Steady streaming ticks to time.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = count::<1, 1_000_000>)]
     ticks: usize,
     /// Isolated decodes to time.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = 3, value_parser = count::<1, 10_000>)]
     reps: usize,
     #[arg(long)]
     json: bool,
@@ -39,7 +40,7 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             }
         },
         None => {
-            let dir = a.model.clone().unwrap_or_else(demo_dir);
+            let dir = model_or_demo(&a.model)?;
             let device = gpu
                 .clone()
                 .map_or(flashvla::Device::CpuTwins, flashvla::Device::Gpu);
@@ -114,14 +115,14 @@ pub struct BenchServeArgs {
     checkpoint: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = Backend::Gpu)]
     backend: Backend,
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 500, value_parser = count::<1, 10_000_000>)]
     requests: usize,
     #[arg(long)]
     json: bool,
 }
 
 pub fn bench_serve(a: BenchServeArgs) -> flashvla::Result<ExitCode> {
-    let dir = a.checkpoint.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.checkpoint)?;
     let worker = PolicyWorker::spawn(WorkerOptions::new(
         PolicySource::Dir(dir.clone()),
         a.backend,

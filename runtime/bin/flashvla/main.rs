@@ -1,11 +1,13 @@
 //! The `flashvla` command line: `info` (adapters), `check` (kernels vs CPU twins), `run` (stream a
 //! policy), `bench`, `serve`, `predict`, `make-demo` (regenerate the demo checkpoint).
 
+mod args;
 mod bench;
 mod run;
 mod serve;
 mod ui;
 
+use args::{count, BoundsArgs};
 use clap::{Parser, Subcommand};
 use flashvla::check::{check_cases, CheckRow};
 use flashvla::gpu::{wanted_features, AdapterReport};
@@ -45,6 +47,8 @@ enum Command {
     Predict(PredictCliArgs),
 }
 
+/// `--flag N` as a count in `LO..=HI`: every numeric flag has a range, so none can ask for an
+/// allocation or a duration the process cannot make.
 fn main() -> ExitCode {
     let cli = Cli::parse();
     ui::init_logging();
@@ -215,7 +219,7 @@ struct PredictCliArgs {
     #[arg(long, value_enum)]
     mode: Option<DecodeMode>,
     /// Streaming: ticks to run on the observation (at least the cold start + 1).
-    #[arg(long)]
+    #[arg(long, value_parser = count::<1, { flashvla::predict::MAX_TICKS }>)]
     ticks: Option<usize>,
     /// A tokenizer.json (or a directory holding one), when neither the checkpoint nor
     /// vlm_model_name's directory has it.
@@ -225,6 +229,11 @@ struct PredictCliArgs {
     backend: Backend,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Largest --inputs file read, MiB.
+    #[arg(long, default_value_t = 256, value_parser = count::<1, 16384>)]
+    max_inputs_mb: usize,
+    #[command(flatten)]
+    bounds: BoundsArgs,
 }
 
 fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
@@ -239,6 +248,8 @@ fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
         ticks: a.ticks,
         tokenizer: a.tokenizer,
         seed: a.seed,
+        max_inputs_bytes: (a.max_inputs_mb as u64) << 20,
+        action_bounds: a.bounds.choice()?,
     };
     let t = Instant::now();
     let r = flashvla::predict::predict(gpu, &args)?;

@@ -1,7 +1,8 @@
 //! `flashvla run`: the demo (or any) policy over a synthetic observation stream, directly or
 //! under the async controller.
 
-use crate::ui::{self, demo_dir};
+use crate::args::{count, hz, latency_ms, BoundsArgs};
+use crate::ui::{self, model_or_demo};
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
 use flashvla::control::{ActionSource, ControlOptions, Controller};
 use flashvla::{Backend, DecodeMode, Observation};
@@ -15,7 +16,7 @@ pub struct RunArgs {
     #[arg(long)]
     model: Option<PathBuf>,
     /// Ticks to run (streaming) or chunks to decode (isolated).
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 12, value_parser = count::<1, 10_000_000>)]
     ticks: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -32,21 +33,24 @@ pub struct RunArgs {
     /// control steps at `--hz`), inference on its own thread; prints the controller's metrics.
     #[arg(long = "async")]
     run_async: bool,
-    /// Control rate of the simulated robot (with --async).
-    #[arg(long, default_value_t = 30.0)]
+    /// Control rate of the simulated robot (with --async), 0.01 to 10,000 Hz.
+    #[arg(long, default_value_t = 30.0, value_parser = hz)]
     hz: f64,
     /// E: actions executed per chunk (with --async; default: the policy's chunk).
-    #[arg(long)]
+    #[arg(long, value_parser = count::<1, 1024>)]
     horizon: Option<usize>,
     /// d: actions executed from the current chunk while the next is inferred (with --async).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count::<0, 1024>)]
     delay: usize,
     /// Consume each new chunk from row d (FlashVLA's skip_stale_actions, with --async).
     #[arg(long)]
     skip_stale: bool,
-    /// Extra latency added to every inference, to see deadline handling (with --async).
-    #[arg(long, default_value_t = 0.0)]
+    /// Extra latency added to every inference, to see deadline handling (with --async), 0 to
+    /// 60,000 ms.
+    #[arg(long, default_value_t = 0.0, value_parser = latency_ms)]
     extra_latency_ms: f64,
+    #[command(flatten)]
+    bounds: BoundsArgs,
 }
 
 #[derive(Clone, Copy)]
@@ -117,9 +121,14 @@ pub fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
     if a.run_async {
         return run_async(a);
     }
-    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.model)?;
     let t0 = Instant::now();
-    let policy = ui::load_policy(&dir, a.backend)?;
+    let mut policy = ui::load_policy(&dir, a.backend)?;
+    policy.set_action_bounds(&a.bounds.choice()?)?;
+    let adapter = policy
+        .gpu()
+        .map(|g| g.describe())
+        .unwrap_or_else(|| "cpu twins".into());
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let cfg = policy.config().clone();
     let mode = a.mode.unwrap_or(DecodeMode::of(&cfg));
@@ -135,7 +144,7 @@ pub fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
             }
         );
         println!(
-            "mode {:?}, backend {}, {} ticks, seed {}",
+            "mode {:?}, backend {} ({adapter}), {} ticks, seed {}",
             mode.name(),
             policy.backend().name(),
             a.ticks,
@@ -221,16 +230,12 @@ pub fn fmt_pct(p: &Option<flashvla::control::Percentiles>) -> String {
 /// `run --async`: the demo (or `--model`) policy driven by the async controller at `--hz`, with a
 /// sleep-to-deadline loop standing in for the robot.
 fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
-    let dir = a.model.clone().unwrap_or_else(demo_dir);
+    let dir = model_or_demo(&a.model)?;
     let mut opts = WorkerOptions::new(PolicySource::Dir(dir.clone()), a.backend);
     opts.mode = a.mode;
-    opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms.max(0.0) / 1e3);
-    if !(a.hz > 0.0 && a.hz.is_finite()) {
-        return Err(flashvla::Error::Input(format!(
-            "--hz {} must be positive",
-            a.hz
-        )));
-    }
+    // Both ranges are checked by clap, so these durations cannot overflow.
+    opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms / 1e3);
+    opts.action_bounds = a.bounds.choice()?;
     let worker = PolicyWorker::spawn(opts)?;
     let info = worker.info().clone();
     let horizon = a.horizon.unwrap_or(info.chunk_rows);
@@ -279,7 +284,13 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             ActionSource::Policy => "policy",
             ActionSource::ColdHold => "cold_hold",
             ActionSource::DeadlineMiss => "deadline_miss",
+            ActionSource::Fault => "fault",
         };
+        if act.source == ActionSource::Fault {
+            if let Some(e) = ctl.take_error() {
+                eprintln!("step {step}: inference failed, holding: {e}");
+            }
+        }
         *sources.entry(name).or_default() += 1;
         if a.json {
             println!(
@@ -309,8 +320,8 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             sources
         );
         println!(
-            "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {}",
-            r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors
+            "  inferences {} (chunks {}, cold-start hold chunks {}), deadline misses {}, errors {} (hold steps for them: {})",
+            r.inferences, r.chunks, r.hold_chunks, r.deadline_misses, r.errors, r.faults
         );
         if a.delay > 0 {
             println!(

@@ -63,12 +63,69 @@ pub fn load_with(dir: &Path, device: Device) -> flashvla::Result<Policy> {
     policy
 }
 
-/// The shipped demo checkpoint.
-pub fn demo_dir() -> PathBuf {
-    let local = PathBuf::from("weights/demo");
-    if local.join("config.json").exists() {
-        local
-    } else {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("weights/demo")
+pub fn demo_dir() -> flashvla::Result<PathBuf> {
+    let mut candidates = Vec::new();
+    if let Some(root) = std::env::var_os("CARGO_MANIFEST_DIR") {
+        candidates.push(PathBuf::from(root).join("weights/demo"));
+    }
+    if let Ok(exe) = std::env::current_exe().and_then(|e| e.canonicalize()) {
+        for dir in exe.ancestors().skip(1).take(4) {
+            candidates.push(dir.join("weights/demo"));
+        }
+    }
+    let mut refused = Vec::new();
+    for c in &candidates {
+        if !c.join("config.json").is_file() {
+            continue;
+        }
+        match world_writable_ancestor(c) {
+            None => return Ok(c.clone()),
+            Some(w) => refused.push(format!(
+                "{} (under world-writable {})",
+                c.display(),
+                w.display()
+            )),
+        }
+    }
+    Err(flashvla::Error::Input(format!(
+        "no demo checkpoint found: looked in {}{}; pass --model/--checkpoint DIR",
+        candidates
+            .iter()
+            .map(|c| c.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        if refused.is_empty() {
+            String::new()
+        } else {
+            format!("; refused {}", refused.join(", "))
+        }
+    )))
+}
+
+/// The first directory at or above `p` that anyone may write to.
+fn world_writable_ancestor(p: &std::path::Path) -> Option<PathBuf> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let p = p.canonicalize().ok()?;
+        p.ancestors()
+            .find(|a| {
+                std::fs::metadata(a)
+                    .map(|m| m.permissions().mode() & 0o002 != 0)
+                    .unwrap_or(false)
+            })
+            .map(PathBuf::from)
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = p;
+        None
+    }
+}
+
+pub fn model_or_demo(dir: &Option<PathBuf>) -> flashvla::Result<PathBuf> {
+    match dir {
+        Some(d) => Ok(d.clone()),
+        None => demo_dir(),
     }
 }
