@@ -47,7 +47,7 @@ impl IsolatedDecoder {
         check_chunk(
             &chunk.concat(),
             self.policy.config().action_dim,
-            self.policy.bounds.as_ref(),
+            self.policy.bounds.as_deref(),
         )?;
         Ok(chunk)
     }

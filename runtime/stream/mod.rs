@@ -198,7 +198,8 @@ pub struct Policy {
     pub(crate) inner: Arc<Inner>,
     /// What every chunk must stay inside ([`crate::guard`]); `None`: finiteness only. Per handle:
     /// streamers and decoders take the bounds of the handle that made them.
-    pub(crate) bounds: Option<ActionBounds>,
+    /// (Shared: cloning a policy, as every tick may, allocates nothing.)
+    pub(crate) bounds: Option<Arc<ActionBounds>>,
 }
 
 const _: () = {
@@ -265,7 +266,9 @@ impl Policy {
             None => Engine::Cpu(Box::new(Oracle::with_progress(&config, src, progress)?)),
         };
         Ok(Policy {
-            bounds: BoundsChoice::default().resolve(&config.action_norm, config.action_dim)?,
+            bounds: BoundsChoice::default()
+                .resolve(&config.action_norm, config.action_dim)?
+                .map(Arc::new),
             inner: Arc::new(Inner {
                 config,
                 source: None,
@@ -277,13 +280,15 @@ impl Policy {
     /// The action bounds every chunk is checked against (`None`: finiteness only). By default
     /// they come from the checkpoint's statistics ([`BoundsChoice::default`]).
     pub fn action_bounds(&self) -> Option<&ActionBounds> {
-        self.bounds.as_ref()
+        self.bounds.as_deref()
     }
 
     /// Chooses the action bounds (before making streamers or decoders: they take them then).
     pub fn set_action_bounds(&mut self, choice: &BoundsChoice) -> Result<()> {
         let cfg = &self.inner.config;
-        self.bounds = choice.resolve(&cfg.action_norm, cfg.action_dim)?;
+        self.bounds = choice
+            .resolve(&cfg.action_norm, cfg.action_dim)?
+            .map(Arc::new);
         Ok(())
     }
 

@@ -268,7 +268,7 @@ impl Streamer {
             }
         }
         if pending.chunk {
-            if let Err(e) = check_chunk(out, dim, self.policy.bounds.as_ref()) {
+            if let Err(e) = check_chunk(out, dim, self.policy.bounds.as_deref()) {
                 self.poisoned = true;
                 for o in out.chunks_mut(dim) {
                     for (i, v) in o.iter_mut().enumerate() {
