@@ -692,20 +692,8 @@ impl PolicyConfig {
         }
         self.action_norm.validate("action_norm", self.action_dim)?;
         self.state_norm.validate("state_norm", self.state_dim)?;
-        // Every weight tensor, with checked arithmetic: the field caps above keep each product
-        // in range; this names the tensor when their combination is still too large.
-        for (name, shape) in super::weights::schema(self) {
-            let n = product(&name, &shape)?;
-            if n > limits::TENSOR_ELEMENTS {
-                return Err(field(
-                    &name,
-                    format!(
-                        "shape {shape:?} has {n} elements, beyond flashvla's limit of {} per tensor",
-                        limits::TENSOR_ELEMENTS
-                    ),
-                ));
-            }
-        }
+        // The per-tensor size limit is checked with the schema, where the tensors are named
+        // (`weights::schema::check_sizes`, at checkpoint open and before any weight is read).
         Ok(())
     }
 }

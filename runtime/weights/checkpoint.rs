@@ -75,6 +75,7 @@ impl Checkpoint {
             }
             None => (PolicyConfig::from_json(&text)?, None, Layout::Canonical),
         };
+        super::schema::check_sizes(&config)?;
         let st_path = dir.join("model.safetensors");
         let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
         // SAFETY: the file is opened read-only; a checkpoint rewritten while mapped is the

@@ -118,6 +118,23 @@ pub fn is_cross_layer(cfg: &PolicyConfig, i: usize) -> bool {
     }
 }
 
+/// Every weight tensor of `cfg` within flashvla's per-tensor limit, with checked arithmetic: the
+/// config's field caps keep each product in range; this names the tensor when their combination
+/// is still too large. Checked when a checkpoint opens and before any weight is resolved.
+pub fn check_sizes(cfg: &PolicyConfig) -> Result<()> {
+    use crate::config::{limits, product};
+    for (name, shape) in schema(cfg) {
+        let n = product(&name, &shape)?;
+        if n > limits::TENSOR_ELEMENTS {
+            return Err(crate::error::Error::Config(format!(
+                "{name}: shape {shape:?} has {n} elements, beyond flashvla's limit of {} per tensor",
+                limits::TENSOR_ELEMENTS
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Norm sites of the expert, in order: layer i input = 2i, layer i post-attention = 2i + 1,
 /// final norm = 2·depth.
 pub fn norm_sites(cfg: &PolicyConfig) -> Vec<String> {
@@ -428,6 +445,7 @@ pub fn resolve<S: Store>(
     store: &mut S,
     progress: &mut dyn FnMut(&str),
 ) -> Result<(PolicyWeights<S::W>, HostSide)> {
+    check_sizes(cfg)?;
     let mut r = Resolver {
         src,
         store,
