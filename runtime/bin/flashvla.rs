@@ -360,13 +360,17 @@ fn model_or_demo(dir: &Option<PathBuf>) -> flashvla::Result<PathBuf> {
 }
 
 /// What a synthetic observation must look like for a policy.
-#[derive(Clone, Copy)]
+#[derive(Clone)]
 struct ObsShape {
     vocab_size: usize,
     state_dim: usize,
     /// Cameras and the side of their model-ready images (0 cameras: no vision tower).
     cameras: usize,
     image_size: usize,
+    /// The state's normalisation: synthetic states move in normalised units around its centre,
+    /// so they stay inside the statistics whatever their scale (a feature constant in the
+    /// training data, std 0, gets exactly its mean).
+    state_norm: Option<flashvla::model::config::NormStats>,
 }
 
 impl ObsShape {
@@ -376,6 +380,7 @@ impl ObsShape {
             state_dim: c.state_dim,
             cameras: c.cameras.len(),
             image_size: c.vision.as_ref().map_or(0, |v| v.image_size),
+            state_norm: Some(c.state_norm.clone()),
         }
     }
 
@@ -389,18 +394,22 @@ impl ObsShape {
                 0
             },
             image_size: i.image.map_or(0, |(s, _)| s),
+            state_norm: i.state_norm.clone(),
         }
     }
 }
 
 /// The synthetic observation stream: a fixed prompt, a slowly moving state and, for policies
 /// with cameras, slowly drifting model-ready images.
-fn synthetic_observation(shape: ObsShape, tick: usize) -> Observation {
+fn synthetic_observation(shape: &ObsShape, tick: usize) -> Observation {
     let tokens = (0..12u32)
         .map(|i| (7 * i + 3) % shape.vocab_size as u32)
         .collect();
     let state = (0..shape.state_dim)
-        .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
+        .map(|i| {
+            let z = (0.1 * tick as f32 + i as f32).sin() * 0.5;
+            shape.state_norm.as_ref().map_or(z, |n| n.unnormalize(i, z))
+        })
         .collect();
     let n = 3 * shape.image_size * shape.image_size;
     let images = (0..shape.cameras)
@@ -472,9 +481,10 @@ fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
     let (mut observe_ms, mut step_ms) = (0.0, 0.0);
     let mut streamer = policy.streamer(StreamOptions { seed: a.seed })?;
     let mut isolated = policy.isolated_decoder()?;
+    let shape = ObsShape::of_config(&cfg);
     let started = Instant::now();
     for tick in 0..a.ticks {
-        let obs = synthetic_observation(ObsShape::of_config(&cfg), tick);
+        let obs = synthetic_observation(&shape, tick);
         let t = Instant::now();
         let (phase, actions) = if a.mode == ModeArg::Streaming {
             streamer.observe(&obs)?;
@@ -707,7 +717,7 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
     }
     // Warm the pipelines outside the timed episode (first dispatches compile shaders), then reset.
     let shape = ObsShape::of_info(&info);
-    let obs_at = |step| synthetic_observation(shape, step);
+    let obs_at = |step| synthetic_observation(&shape, step);
     ctl.act(&obs_at(0))?;
     ctl.reset()?;
     let copts = ctl.options().clone();
@@ -873,7 +883,7 @@ fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     {
         let info = worker.info();
         let warm = worker.session(a.seed);
-        let mut obs = synthetic_observation(ObsShape::of_info(info), 0);
+        let mut obs = synthetic_observation(&ObsShape::of_info(info), 0);
         obs.tokens = flashvla::serve::keys::encode_prompt(info, "warm up", &obs.state)?;
         warm.infer(flashvla::control::worker::InferRequest { obs, noise: None })
             .wait()?;

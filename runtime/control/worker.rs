@@ -114,6 +114,9 @@ pub struct PolicyInfo {
     pub cold_start: ColdStartHold,
     /// The bounds every reply's actions were checked against (`None`: finiteness only).
     pub action_bounds: Option<ActionBounds>,
+    /// The state's normalisation (`None` for custom backends): what a synthetic or warm-up
+    /// observation un-normalises from, so that it stays inside the statistics.
+    pub state_norm: Option<crate::model::config::NormStats>,
 }
 
 impl PolicyInfo {
@@ -144,6 +147,7 @@ impl PolicyInfo {
             tokenizer: None,
             cold_start: ColdStartHold::ZeroDelta,
             action_bounds: None,
+            state_norm: None,
         }
     }
 }
@@ -593,6 +597,7 @@ impl<'p, 'g> PolicySessions<'p, 'g> {
             tokenizer: None,
             cold_start: c.cold_start,
             action_bounds: self.policy.action_bounds().cloned(),
+            state_norm: Some(c.state_norm.clone()),
         }
     }
 
