@@ -1,0 +1,84 @@
+//! The trained Meta-World policies flashvla ships (`weights/metaworld-*`, made by `train/`) against
+//! PyTorch on a real Meta-World observation (`train/export.py` writes the fixtures):
+//! - the stock SmolVLA's isolated chunk equals LeRobot's `predict_action_chunk` with the same noise;
+//! - the FlashVLA fine-tune's stream, and the no-causal ablation's, equal the reference stream whose
+//!   every tick is the training model's packed forward (the tick's buffer in the config of its
+//!   cold-start call), on the CPU twins and on the GPU.
+
+mod common;
+use common::parity::{check_isolated, check_streaming};
+use flashvla::model::weights::Checkpoint;
+use flashvla::stream::Policy;
+use std::path::PathBuf;
+
+fn checkpoint(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("weights")
+        .join(name)
+}
+
+fn fixtures(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/metaworld")
+        .join(name)
+}
+
+/// The shipped checkpoints load as-is with Meta-World's dims: the 39-number state, 4 actions, the
+/// corner camera; the FlashVLA ones stream with the mask they were trained with.
+#[test]
+fn shipped_checkpoints_have_meta_worlds_dims_and_their_masks() {
+    for (name, streaming, causal) in [
+        ("metaworld-stock", false, true),
+        ("metaworld-flashvla", true, true),
+        ("metaworld-nocausal", true, false),
+    ] {
+        let ck = Checkpoint::open(checkpoint(name)).unwrap();
+        let c = &ck.config;
+        assert_eq!((c.state_dim, c.action_dim), (39, 4), "{name}");
+        assert_eq!(
+            c.cameras,
+            vec!["observation.images.corner".to_string()],
+            "{name}"
+        );
+        assert_eq!(c.streaming, streaming, "{name}");
+        if streaming {
+            assert_eq!(c.stream.chunk_causal, causal, "{name}");
+        }
+    }
+}
+
+#[test]
+fn stock_chunk_equals_lerobot_on_the_cpu_twins() {
+    let p = Policy::load(checkpoint("metaworld-stock")).unwrap();
+    check_isolated(&p, &fixtures("metaworld-stock"), 1e-4);
+}
+
+#[test]
+fn stock_chunk_equals_lerobot_on_the_gpu() {
+    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-stock")).unwrap();
+    check_isolated(&p, &fixtures("metaworld-stock"), 1e-4);
+}
+
+#[test]
+fn flashvla_stream_equals_the_training_forward_on_the_cpu_twins() {
+    let p = Policy::load(checkpoint("metaworld-flashvla")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-flashvla"), 1e-4);
+}
+
+#[test]
+fn flashvla_stream_equals_the_training_forward_on_the_gpu() {
+    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-flashvla")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-flashvla"), 1e-4);
+}
+
+#[test]
+fn nocausal_stream_equals_the_training_forward_on_the_cpu_twins() {
+    let p = Policy::load(checkpoint("metaworld-nocausal")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-nocausal"), 1e-4);
+}
+
+#[test]
+fn nocausal_stream_equals_the_training_forward_on_the_gpu() {
+    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-nocausal")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-nocausal"), 1e-4);
+}
