@@ -104,6 +104,9 @@ pub struct PolicyInfo {
     pub cold_start: ColdStartHold,
     /// The bounds every reply's actions were checked against (`None`: finiteness only).
     pub action_bounds: Option<ActionBounds>,
+    /// The state's normalisation (`None` for custom backends): what a synthetic or warm-up
+    /// observation un-normalises from, so that it stays inside the statistics.
+    pub state_norm: Option<crate::config::NormStats>,
 }
 
 impl PolicyInfo {
@@ -132,6 +135,7 @@ impl PolicyInfo {
             preprocessor: Arc::new(Preprocessor::bytes_only(256)),
             cold_start: ColdStartHold::ZeroDelta,
             action_bounds: None,
+            state_norm: None,
         }
     }
 }
@@ -544,6 +548,7 @@ impl PolicySessions {
             preprocessor: Arc::new(pre),
             cold_start: c.cold_start,
             action_bounds: self.policy.action_bounds().cloned(),
+            state_norm: Some(c.state_norm.clone()),
         }
     }
 

@@ -53,13 +53,17 @@ pub struct RunArgs {
     bounds: BoundsArgs,
 }
 
-#[derive(Clone, Copy)]
+#[derive(Clone)]
 pub struct ObsShape {
     vocab_size: usize,
     state_dim: usize,
     /// Cameras and the side of their model-ready images (0 cameras: no vision tower).
     cameras: usize,
     image_size: usize,
+    /// The state's normalisation: synthetic states move in normalised units around its centre,
+    /// so they stay inside the statistics whatever their scale (a feature constant in the
+    /// training data, std 0, gets exactly its mean).
+    state_norm: Option<flashvla::config::NormStats>,
 }
 
 impl ObsShape {
@@ -69,6 +73,7 @@ impl ObsShape {
             state_dim: c.state_dim,
             cameras: c.cameras.len(),
             image_size: c.vision.as_ref().map_or(0, |v| v.image_size),
+            state_norm: Some(c.state_norm.clone()),
         }
     }
 
@@ -82,18 +87,22 @@ impl ObsShape {
                 0
             },
             image_size: i.preprocessor.image().map_or(0, |(s, _)| s),
+            state_norm: i.state_norm.clone(),
         }
     }
 }
 
 /// The synthetic observation stream: a fixed prompt, a slowly moving state and, for policies
 /// with cameras, slowly drifting model-ready images.
-pub fn synthetic_observation(shape: ObsShape, tick: usize) -> Observation {
+pub fn synthetic_observation(shape: &ObsShape, tick: usize) -> Observation {
     let tokens = (0..12u32)
         .map(|i| (7 * i + 3) % shape.vocab_size as u32)
         .collect();
     let state = (0..shape.state_dim)
-        .map(|i| (0.1 * tick as f32 + i as f32).sin() * 0.5)
+        .map(|i| {
+            let z = (0.1 * tick as f32 + i as f32).sin() * 0.5;
+            shape.state_norm.as_ref().map_or(z, |n| n.unnormalize(i, z))
+        })
         .collect();
     let n = 3 * shape.image_size * shape.image_size;
     let images = (0..shape.cameras)
@@ -161,9 +170,10 @@ pub fn run(a: RunArgs) -> flashvla::Result<ExitCode> {
         DecodeMode::Isolated => Some(policy.isolated_decoder()?),
         DecodeMode::Streaming => None,
     };
+    let shape = ObsShape::of_config(&cfg);
     let started = Instant::now();
     for tick in 0..a.ticks {
-        let obs = synthetic_observation(ObsShape::of_config(&cfg), tick);
+        let obs = synthetic_observation(&shape, tick);
         let t = Instant::now();
         let (phase, actions) = if let Some(streamer) = &mut streamer {
             streamer.observe(&obs)?;
@@ -260,7 +270,7 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
     }
     // Warm the pipelines outside the timed episode (first dispatches compile shaders), then reset.
     let shape = ObsShape::of_info(&info);
-    let obs_at = |step| synthetic_observation(shape, step);
+    let obs_at = |step| synthetic_observation(&shape, step);
     ctl.act(&obs_at(0))?;
     ctl.reset()?;
     let copts = ctl.options().clone();

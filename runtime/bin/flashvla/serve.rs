@@ -95,7 +95,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     {
         let info = worker.info();
         let warm = worker.session(a.seed);
-        let mut obs = synthetic_observation(ObsShape::of_info(info), 0);
+        let mut obs = synthetic_observation(&ObsShape::of_info(info), 0);
         obs.tokens = flashvla::serve::keys::encode_prompt(info, "warm up", &obs.state)?;
         warm.infer(flashvla::control::worker::InferRequest { obs, noise: None })
             .wait()?;
