@@ -176,10 +176,24 @@ fn action_bounds_come_from_the_stats_and_refuse_chunks_outside_them() {
     assert!(ActionBounds::new(vec![f32::NAN], vec![0.0]).is_err());
 }
 
+/// The error opening the demo checkpoint with its config.json edited: field checks run when the
+/// config parses, the per-tensor size limit when the checkpoint opens (`schema::check_sizes`), so
+/// both go through `Checkpoint::open`, as a user's load does.
 fn config_error(edit: impl FnOnce(&mut serde_json::Value)) -> String {
+    static CASE: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let mut v = demo_config_json();
     edit(&mut v);
-    match PolicyConfig::from_json(&v.to_string()) {
+    let n = CASE.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = tmp(&format!("config-{n}"));
+    std::fs::write(dir.join("config.json"), v.to_string()).unwrap();
+    std::fs::copy(
+        format!("{DEMO}/model.safetensors"),
+        dir.join("model.safetensors"),
+    )
+    .unwrap();
+    let result = Checkpoint::open(&dir);
+    std::fs::remove_dir_all(&dir).ok();
+    match result {
         Ok(_) => panic!("config accepted: {v}"),
         Err(e) => e.to_string(),
     }
