@@ -384,18 +384,27 @@ def plot(results, path):
         fam = m.get("family", name)
         lines.setdefault(fam, []).append((m.get("delay", 0), m["mean_success"], m["ci95"]))
     fig, ax = plt.subplots(figsize=(6, 3.8), dpi=110)
+    curves = [fam for fam, pts in sorted(lines.items()) if len(pts) > 1]
     for fam, pts in sorted(lines.items()):
         pts.sort()
         d = [p[0] for p in pts]
         y = [100 * p[1] for p in pts]
         if len(pts) > 1:
-            ax.plot(d, y, marker="o", label=fam)
+            # Families often lie within a point of each other: a small horizontal offset and the
+            # 95% interval as error bars keep every line and its uncertainty visible.
+            shift = 0.08 * (curves.index(fam) - (len(curves) - 1) / 2)
+            err = [[100 * (p[1] - p[2][0]) for p in pts], [100 * (p[2][1] - p[1]) for p in pts]]
+            ax.errorbar([x + shift for x in d], y, yerr=err, marker="os^vD"[curves.index(fam) % 5],
+                        capsize=3, ms=5, label=fam)
         else:
             ax.axhline(y[0], ls="--", lw=1, label=f"{fam} (d = {d[0]})", color="gray" if "lerobot" in fam else None)
     ax.set_xlabel("delay d (control periods)")
     ax.set_ylabel("mean success (%)")
     ax.set_title(f"Meta-World, {results['config']['episodes']} seeds × {len(results['config']['tasks'])} tasks, E = {results['config']['horizon']}")
-    ax.set_ylim(0, 105)
+    # The axis starts 5-15 points under the lowest interval rather than at 0, so near-ceiling results
+    # stay readable; the error bars show how much of any gap is noise.
+    lowest = min(100 * p[2][0] for pts in lines.values() for p in pts)
+    ax.set_ylim(max(0, 10 * ((lowest - 5) // 10)), 101)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
