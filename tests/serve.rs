@@ -472,8 +472,27 @@ async fn each_connection_is_its_own_episode() {
     }
 }
 
+/// RSS belongs to the whole process, and the other tests of this binary run beside this one and
+/// allocate (it failed with 21 MB of their growth while passing alone): the soak runs in a child
+/// process of this test binary with only its body selected.
+#[test]
+fn soak_5000_requests_well_formed_and_memory_flat() {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "soak_5000_body", "--ignored", "--nocapture"])
+        .output()
+        .unwrap();
+    let log = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "the soak failed:\n{log}");
+    assert!(log.contains("1 passed"), "the soak did not run:\n{log}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn soak_5000_requests_well_formed_and_memory_flat() {
+#[ignore = "run in a process of its own by soak_5000_requests_well_formed_and_memory_flat"]
+async fn soak_5000_body() {
     let (worker, _) = scripted(None);
     let (url, _) = start(worker, quiet(KeyChoice::Auto)).await;
     let mut c = PolicyClient::connect(&url).await.unwrap();
