@@ -8,7 +8,7 @@ use crate::error::Result;
 use crate::model::demo::{stack, RandomWeights};
 use crate::model::Observation;
 use crate::DType;
-use crate::{Policy, StreamOptions};
+use crate::{Policy, Profile, ProfileOptions, StreamOptions};
 use std::time::{Duration, Instant};
 
 fn identity_stats() -> NormStats {
@@ -234,9 +234,8 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Runs `ticks` steady streaming ticks and `reps` isolated decodes on `policy`.
-pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<BenchReport> {
-    let cfg = policy.config();
+/// The bench's observation: a synthetic image per camera, 15 prompt tokens, a constant state.
+fn observation(cfg: &PolicyConfig) -> Observation {
     let images = match &cfg.vision {
         Some(v) => cfg
             .cameras
@@ -250,11 +249,37 @@ pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<
             .collect(),
         None => Vec::new(),
     };
-    let obs = Observation {
+    Observation {
         images,
         tokens: (0..15u32).map(|i| i % cfg.vocab_size as u32).collect(),
         state: vec![0.1; cfg.state_dim],
-    };
+    }
+}
+
+/// `flashvla bench --profile`: the bench's observation through the cold start and one steady
+/// tick, then a profile of every dispatch of a vision pass, the prefill and a tick
+/// ([`crate::Streamer::profile`]), medians of `reps`.
+pub fn profile(policy: &Policy, reps: usize) -> Result<Profile> {
+    if policy.gpu().is_none() {
+        return Err(crate::Error::Input(
+            "--profile times GPU dispatches, and this policy runs on the CPU twins: use --backend gpu"
+                .into(),
+        ));
+    }
+    let obs = observation(policy.config());
+    let mut s = policy.streamer(StreamOptions { seed: 1 })?;
+    s.observe(&obs)?;
+    while s.is_cold() {
+        s.step()?;
+    }
+    s.step()?;
+    s.profile(&obs, &ProfileOptions { reps, peak: true })
+}
+
+/// Runs `ticks` steady streaming ticks and `reps` isolated decodes on `policy`.
+pub fn run(policy: &Policy, adapter: &str, ticks: usize, reps: usize) -> Result<BenchReport> {
+    let cfg = policy.config();
+    let obs = observation(cfg);
     // Observed, through the cold start and one warm-up tick.
     let warm_streamer = |native: bool| -> Result<_> {
         let mut s = policy.streamer(StreamOptions { seed: 1 })?;

@@ -33,6 +33,7 @@
 //! - [`guard`]: the finiteness and action-bounds check every chunk passes before it leaves.
 //! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
 //! - `serve` (feature `serve`): the openpi-protocol websocket policy server and a client.
+//! - [`profile`]: per-dispatch profiles of a policy's passes ([`Streamer::profile`]).
 //! - [`check`] and [`bench`]: the kernel self-test a user runs on a new GPU, and `flashvla bench`.
 
 #![warn(missing_docs)]
@@ -53,6 +54,7 @@ pub mod model;
 pub mod plan;
 pub mod predict;
 pub mod preprocess;
+pub mod profile;
 #[cfg(feature = "serve")]
 pub mod serve;
 mod stream;
@@ -64,6 +66,7 @@ pub use error::{Error, Result};
 pub use gpu::{DType, Gpu, GpuOptions, Tensor, WeightStorage};
 pub use model::{DecodeMode, Observation};
 pub use preprocess::{Frame, Preprocessor};
+pub use profile::{Profile, ProfileOptions};
 pub use stream::{
     Backend, Chunk, Device, IsolatedDecoder, LoadProgress, PendingStep, Policy, PolicyBuilder,
     Step, StreamOptions, Streamer,

@@ -237,3 +237,30 @@ fn serve_answers_healthz_under_a_low_fd_limit_with_150_idle_sockets() {
         t.elapsed()
     );
 }
+
+/// `bench --profile` on the demo prints each pass's dispatches by family and by stage with the
+/// sum-vs-wall gap; on the CPU twins it is refused with a message, not a panic.
+#[test]
+fn bench_profile_prints_the_tables_and_refuses_the_cpu_twins() {
+    let o = flashvla(&["bench", "--profile", "--reps", "1"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    for want in [
+        "timing: ",
+        "FMA probe peak (this run)",
+        "#### prefill:",
+        "#### tick:",
+        "wall − sum",
+        "| family | dispatches |",
+        "| stage | dispatches |",
+        "| expert.0 |",
+        "| flow |",
+    ] {
+        assert!(out.contains(want), "{want:?} missing from:\n{out}");
+    }
+    let o = flashvla(&["bench", "--profile", "--backend", "cpu"]);
+    let (_, err) = text(&o);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("CPU twins"), "{err}");
+}

@@ -7,11 +7,50 @@ use super::{Gpu, Tensor};
 use crate::error::{Error, Result};
 use std::sync::Arc;
 
+/// Where in the forward pass a dispatch was recorded: a part of the pass and, inside a stack of
+/// layers, the layer. Set once when the plan is recorded (`plan::recorder`); carried by the
+/// dispatch for profiles, never read on the tick path.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Stage {
+    /// `vision`, `vision.embed`, `prefix.embed`, `vlm`, `expert.in`, `expert`, `flow`, ...
+    /// Empty for a dispatch recorded outside a plan.
+    pub part: &'static str,
+    /// The layer (or camera, for `prefix.image`) within `part`.
+    pub layer: Option<u32>,
+}
+
+impl Stage {
+    /// A part of the pass outside any layer stack.
+    pub const fn part(part: &'static str) -> Stage {
+        Stage { part, layer: None }
+    }
+    /// Layer `layer` of the stack `part`.
+    pub const fn layer(part: &'static str, layer: usize) -> Stage {
+        Stage {
+            part,
+            layer: Some(layer as u32),
+        }
+    }
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.layer {
+            Some(l) => write!(f, "{}.{l}", self.part),
+            None => f.write_str(self.part),
+        }
+    }
+}
+
 /// A resolved unit of GPU work: pipeline, bind group and grid, encodable any number of times.
 /// The buffers it binds stay alive as long as it does.
 pub struct Dispatch {
     /// What it computes, for logs and benchmark tables.
     pub label: String,
+    /// Its kernel family (`linear`, `linear/pack_x`, `attention`, `norm/rms`, ...), for profiles.
+    pub family: &'static str,
+    /// Where the plan recorded it (empty outside a plan), for profiles.
+    pub stage: Stage,
     /// A dispatch that must run right before this one (e.g. the tiled GEMM's staging of x into
     /// a texture on CPU adapters); part of this dispatch wherever it is encoded or replayed.
     pub(crate) pre: Option<Box<Dispatch>>,
@@ -33,6 +72,11 @@ impl Dispatch {
         if let Some(pre) = &self.pre {
             pre.encode(pass);
         }
+        self.encode_alone(pass);
+    }
+    /// Encodes this dispatch alone, without its `pre` step (profiles time each GPU dispatch of
+    /// [`Dispatch::steps`] on its own).
+    pub(crate) fn encode_alone(&self, pass: &mut wgpu::ComputePass<'_>) {
         pass.set_pipeline(&self.pipeline.wgpu);
         pass.set_bind_group(0, &self.bind_group, &[]);
         pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
@@ -174,6 +218,8 @@ pub(crate) fn build<P: bytemuck::Pod>(
     })?;
     Ok(Dispatch {
         label: kernel.to_string(),
+        family: kernel,
+        stage: Stage::default(),
         pre: None,
         pipeline,
         bind_group,

@@ -11,9 +11,10 @@ mod options;
 mod pipeline;
 mod tensor;
 mod timing;
+pub use timing::TimingMethod;
 
-pub use dispatch::Dispatch;
 pub(crate) use dispatch::{build, grid, Bind, Bound};
+pub use dispatch::{Dispatch, Stage};
 pub use options::{Api, GpuOptions, KernelKnobs, ReplayPath};
 #[cfg(test)]
 pub(crate) use pipeline::wgsl_struct_layout;

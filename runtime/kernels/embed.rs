@@ -190,6 +190,7 @@ pub fn time_embedding(
         grid(KERNEL, gpu, (m * half).div_ceil(64) as u64)?,
     )?;
     d.label = format!("embed[time {m}x{dim}]");
+    d.family = "embed/time";
     // The phase reduction (sin/cos not counted).
     d.flops = 12.0 * (m * half) as f64;
     d.bytes = (4 * m + 8 * half + 4 * m * dim) as f64;
@@ -320,6 +321,7 @@ pub fn gather_into(
         if accumulate { "+=" } else { "" },
         table.dtype.name()
     );
+    d.family = "embed/gather";
     d.flops = (m * dim) as f64;
     d.bytes = (4 * m + m * dim * (table.dtype.size() + 4)) as f64;
     Ok(d)
@@ -420,6 +422,7 @@ pub fn im2col(gpu: &Gpu, image: &Tensor, patch: usize, out: &Tensor) -> Result<D
         grid(KERNEL, gpu, (n * k).div_ceil(64) as u64)?,
     )?;
     d.label = format!("embed[im2col {c}x{h}x{w} p{patch}]");
+    d.family = "embed/im2col";
     d.bytes = (8 * n * k) as f64;
     Ok(d)
 }
@@ -494,6 +497,7 @@ pub fn pixel_shuffle(gpu: &Gpu, x: &Tensor, scale: usize, out: &Tensor) -> Resul
         grid(KERNEL, gpu, (rows * cols).div_ceil(64) as u64)?,
     )?;
     d.label = format!("embed[pixel_shuffle {seq}x{dim} s{scale}]");
+    d.family = "embed/pixel_shuffle";
     d.bytes = (8 * rows * cols) as f64;
     Ok(d)
 }

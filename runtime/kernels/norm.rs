@@ -229,6 +229,10 @@ pub fn norm(gpu: &Gpu, a: &Norm) -> Result<Dispatch> {
         grid(KERNEL, gpu, m as u64)?,
     )?;
     disp.label = format!("norm[{:?} {:?} {m}x{d}]", a.kind, a.weight_mode);
+    disp.family = match a.kind {
+        NormKind::Rms => "norm/rms",
+        NormKind::Layer => "norm/layer",
+    };
     disp.flops = 5.0 * (m * d) as f64;
     disp.bytes = (3 * m * d * 4) as f64;
     Ok(disp)

@@ -6,7 +6,9 @@
 //! embedding and each camera's tower once per observation, the VLM layers after them, the expert
 //! every tick (its input projection recorded once per ping-pong buffer).
 
-use super::ops::{linear_new, Attention, Levels, Linear, Modulation, Norm, Ops, Shaped, View};
+use super::ops::{
+    linear_new, Attention, Levels, Linear, Modulation, Norm, Ops, Shaped, Stage, View,
+};
 use super::PrefixLayout;
 use crate::config::vision::{Connector, VisionConfig};
 use crate::config::{PolicyConfig, StackConfig, TimeConditioning};
@@ -164,6 +166,7 @@ pub fn vision_tower<O: Ops>(
     image: &O::T,
 ) -> Result<O::T> {
     let (d, inter, n) = (cfg.hidden_size, cfg.intermediate_size, cfg.patches());
+    o.stage(Stage::part("vision.embed"));
     let cols = o.im2col(image, cfg.patch_size)?;
     // h = position embedding + (patches · Wᵀ + b).
     let ids = o.indices(&(0..n as u32).collect::<Vec<_>>())?;
@@ -188,7 +191,8 @@ pub fn vision_tower<O: Ops>(
         })
     };
     let shape = cfg.attention_shape();
-    for l in &w.layers {
+    for (i, l) in w.layers.iter().enumerate() {
+        o.stage(Stage::layer("vision", i));
         let x = layer_norm(o, &h, &l.norm1)?;
         let qkv = linear_new(
             o,
@@ -221,6 +225,7 @@ pub fn vision_tower<O: Ops>(
         let fc2 = Linear::new(&m, &l.fc2.weight, Some(&l.fc2.bias), Epilogue::Residual);
         o.linear(fc2, &mut h)?;
     }
+    o.stage(Stage::part("vision.connector"));
     let y = layer_norm(o, &h, &w.post_norm)?;
     let out_dim = cfg.connector.out_dim();
     match cfg.connector {
@@ -264,6 +269,7 @@ pub fn embed_prefix<O: Ops>(
 ) -> Result<O::T> {
     let (p, width) = (layout.len, cfg.vlm.width);
     let (image_rows, text_rows) = (layout.image_rows, layout.text_rows);
+    o.stage(Stage::part("prefix.embed"));
     // Image and state rows get out-of-range ids: the gather writes zeros there.
     let ids: Vec<u32> = (0..p)
         .map(|r| {
@@ -314,6 +320,7 @@ pub fn add_image_tokens<O: Ops>(
     h: &mut O::T,
 ) -> Result<()> {
     let t = cfg.tokens();
+    o.stage(Stage::layer("prefix.image", camera));
     let ids: Vec<u32> = (0..layout.len)
         .map(|r| {
             if r >= camera * t && r < (camera + 1) * t {
@@ -350,6 +357,7 @@ where
     let mut kv = Vec::with_capacity(w.vlm.len());
     let mut qkvs = Vec::with_capacity(w.vlm.len());
     for (i, (l, e)) in w.vlm.iter().zip(&w.expert).enumerate() {
+        o.stage(Stage::layer("vlm", i));
         let x = rms(
             o,
             &h,
@@ -458,6 +466,7 @@ pub fn embed_suffix<O: Ops>(
     h: &mut O::T,
 ) -> Result<()> {
     let a = &w.action_in;
+    o.stage(Stage::part("expert.in"));
     o.linear(Linear::new(x, &a.weight, Some(&a.bias), Epilogue::None), h)
 }
 
@@ -475,6 +484,7 @@ pub fn expert<O: Ops>(
     let s = &cfg.expert;
     let (width, hq, d, t) = (s.width, s.num_heads, s.head_dim, h.rows());
     let adarms = cfg.time_conditioning == TimeConditioning::AdaRms;
+    o.stage(Stage::part("expert.in"));
     let mut hs = match (&w.action_time, cond.action_time_bias) {
         // SmolVLA: SiLU(W_action·a + [W_time·emb(t) + b](level)), then action_time_mlp_out.
         (Some(at), Some(atb)) if !adarms => {
@@ -533,6 +543,7 @@ pub fn expert<O: Ops>(
     let table = o.rope_table(s.rope_theta, d, p + t)?;
     let mut attn = o.zeros(&[t, hq * d])?;
     for (i, (l, kv)) in w.expert.iter().zip(prefix).enumerate() {
+        o.stage(Stage::layer("expert", i));
         let x = rms(
             o,
             &hs,
@@ -576,6 +587,7 @@ pub fn expert<O: Ops>(
             &mut hs,
         )?;
     }
+    o.stage(Stage::part("expert.out"));
     let x = rms(
         o,
         &hs,

@@ -9,6 +9,7 @@
 //! *kernels*: the forward pass decides what runs, each implementation only how.
 
 use crate::error::Result;
+pub use crate::gpu::Stage;
 use crate::kernels::attention::AttentionShape;
 use crate::kernels::linear::Epilogue;
 use crate::kernels::norm::{NormKind, WeightMode};
@@ -169,6 +170,10 @@ pub trait Ops {
     type Idx;
     /// A RoPE cos/sin table.
     type Rope;
+
+    /// Names the part of the pass (and the layer) the next operations belong to, until the next
+    /// call. The step plan labels its dispatches with it (for profiles); eager ops ignore it.
+    fn stage(&mut self, _stage: Stage) {}
 
     /// A zero-filled tensor.
     fn zeros(&mut self, shape: &[usize]) -> Result<Self::T>;

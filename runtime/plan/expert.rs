@@ -7,7 +7,7 @@ use super::recorder::Recorder;
 use super::upload::GpuModel;
 use super::Buffers;
 use crate::error::Result;
-use crate::gpu::{Dispatch, Gpu, Tensor};
+use crate::gpu::{Dispatch, Gpu, Stage, Tensor};
 use crate::kernels::flow::{self, FlowMode, FlowStep, Noise};
 use crate::model::forward::{self, Conditioning};
 
@@ -48,8 +48,8 @@ impl ExpertPass {
             forward::expert_attention(cfg, pf.layout.len, t, sch.block_len, sch.suffix_keys);
         let v = forward::expert(&mut r, cfg, w, &cond, &pf.kv, h.clone(), shape)?;
         let middle = r.take();
-        let flow = |from: usize, mode: FlowMode<&Tensor>| {
-            flow::flow_step(
+        let flow = |from: usize, mode: FlowMode<&Tensor>| -> Result<Dispatch> {
+            let mut d = flow::flow_step(
                 gpu,
                 &FlowStep {
                     x_in: &bufs.x[from],
@@ -61,7 +61,9 @@ impl ExpertPass {
                     mode,
                     state: &bufs.state,
                 },
-            )
+            )?;
+            d.stage = Stage::part("flow");
+            Ok(d)
         };
         let flow_philox = [
             flow(0, FlowMode::Shift(Noise::Philox))?,
@@ -112,6 +114,6 @@ impl ExpertPass {
 
     /// GPU dispatches one tick encodes (a linear's `pack_x` counts as one).
     pub fn dispatches(&self) -> usize {
-        self.middle.iter().map(Dispatch::count).sum::<usize>() + 2
+        self.list(0, false).map(Dispatch::count).sum()
     }
 }

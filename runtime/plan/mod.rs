@@ -12,6 +12,7 @@
 
 pub mod expert;
 pub mod prefill;
+mod profiling;
 pub(crate) mod recorder;
 pub mod ticks;
 pub mod upload;

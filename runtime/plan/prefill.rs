@@ -71,6 +71,15 @@ impl Prefill {
         })
     }
 
+    /// Every recorded dispatch in the order an observation runs them, the towers aside: the
+    /// prefix embedding, each camera's image-token gather, the VLM layers.
+    pub fn dispatches(&self) -> impl Iterator<Item = &Dispatch> {
+        self.embed
+            .iter()
+            .chain(&self.image_gathers)
+            .chain(&self.layers)
+    }
+
     /// Runs the prefill for one observation: the prompt rows gathered from the host's token
     /// table, the state, each camera's tower, the VLM layers. Returns the time of the towers and
     /// of the VLM layers.

@@ -2,7 +2,7 @@
 //! dispatch to a list, allocating its outputs once. Lists are taken per phase and replayed.
 
 use crate::error::Result;
-use crate::gpu::{Dispatch, Gpu, Tensor};
+use crate::gpu::{Dispatch, Gpu, Stage, Tensor};
 use crate::kernels::attention::{self, View as KView};
 use crate::kernels::linear::{self, LinearPath};
 use crate::kernels::rope::{self, RopeTable};
@@ -13,6 +13,8 @@ use crate::model::ops::{Attention, Levels, Linear, Norm, Ops, View};
 pub(crate) struct Recorder<'g> {
     gpu: &'g Gpu,
     list: Vec<Dispatch>,
+    /// The stage the forward pass last named: every dispatch recorded is labelled with it.
+    stage: Stage,
     /// Every tensor the recording allocated: the dispatches bind their buffers, and holding the
     /// tensors keeps the device's memory accounting honest while they live.
     keep: Vec<Tensor>,
@@ -23,6 +25,7 @@ impl<'g> Recorder<'g> {
         Recorder {
             gpu,
             list: Vec::new(),
+            stage: Stage::default(),
             keep: Vec::new(),
         }
     }
@@ -37,7 +40,11 @@ impl<'g> Recorder<'g> {
         self.keep
     }
 
-    fn push(&mut self, d: Dispatch) {
+    fn push(&mut self, mut d: Dispatch) {
+        d.stage = self.stage;
+        if let Some(pre) = &mut d.pre {
+            pre.stage = self.stage;
+        }
         self.list.push(d);
     }
 
@@ -68,6 +75,10 @@ impl Ops for Recorder<'_> {
     type T = Tensor;
     type Idx = Tensor;
     type Rope = RopeTable;
+
+    fn stage(&mut self, stage: Stage) {
+        self.stage = stage;
+    }
 
     fn zeros(&mut self, shape: &[usize]) -> Result<Tensor> {
         let t = self.gpu.zeros(shape)?;

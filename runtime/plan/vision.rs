@@ -45,11 +45,21 @@ impl VisionEncoder {
         self.dispatches.iter().map(Dispatch::count).sum()
     }
 
+    /// The recorded dispatches, in order.
+    pub(crate) fn list(&self) -> &[Dispatch] {
+        &self.dispatches
+    }
+
+    /// Checks one model-ready image and writes it into the tower's input.
+    pub(crate) fn write_image(&self, gpu: &Gpu, image: &[f32]) -> Result<()> {
+        check_image(&self.cfg, image)?;
+        gpu.write(&self.image, image)
+    }
+
     /// Runs the tower on one model-ready image, then `after` (e.g. the prefix's image gather)
     /// in the same submission.
     pub fn run_with(&self, gpu: &Gpu, image: &[f32], after: &[&Dispatch]) -> Result<()> {
-        check_image(&self.cfg, image)?;
-        gpu.write(&self.image, image)?;
+        self.write_image(gpu, image)?;
         let mut list: Vec<&Dispatch> = self.dispatches.iter().collect();
         list.extend_from_slice(after);
         gpu.run(&list)

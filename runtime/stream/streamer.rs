@@ -10,6 +10,7 @@ use crate::model::schedule::{level_pattern, DecodeMode, Schedule};
 use crate::model::time::TimeTables;
 use crate::model::{prepare_state, Observation};
 use crate::plan::{GpuDecoder, Ticket};
+use crate::profile::{Profile, ProfileOptions};
 use std::time::Duration;
 
 /// A submitted, not yet collected tick.
@@ -347,5 +348,41 @@ impl Streamer {
             StreamEngine::Gpu(dec) => dec.dispatches_per_tick(),
             StreamEngine::Cpu { .. } => 0,
         }
+    }
+
+    /// Dispatches of one camera's vision tower and connector (GPU backend, after the first
+    /// observation; 0 otherwise or without cameras).
+    pub fn dispatches_per_vision_pass(&self) -> usize {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => dec.dispatches_per_vision_pass(),
+            StreamEngine::Cpu { .. } => 0,
+        }
+    }
+
+    /// Dispatches of an observation's prefill, the towers aside (GPU backend, after the first
+    /// observation; 0 otherwise).
+    pub fn dispatches_per_prefill(&self) -> usize {
+        match &self.engine {
+            StreamEngine::Gpu(dec) => dec.dispatches_per_prefill(),
+            StreamEngine::Cpu { .. } => 0,
+        }
+    }
+
+    /// Profiles this stream on the GPU: observes `obs` (as [`Streamer::observe`] does), then
+    /// times every dispatch of a vision pass (the first camera), of the prefill and of one tick
+    /// of the buffer as it stands, each on its own and each pass whole, in one run
+    /// ([`crate::profile`]). The stream is left as `observe(obs)` alone leaves it: the next tick
+    /// computes exactly what it would have without the profile.
+    pub fn profile(&mut self, obs: &Observation, opts: &ProfileOptions) -> Result<Profile> {
+        let StreamEngine::Gpu(dec) = &mut self.engine else {
+            return Err(Error::Input(
+                "profile() times GPU dispatches, and this policy runs on the CPU twins: load it on a GPU".into(),
+            ));
+        };
+        let state = prepare_state(self.policy.config(), obs)?;
+        let profile = dec.profile(&obs.images, &obs.tokens, &state, opts)?;
+        self.observed = true;
+        self.raw_state = obs.state.clone();
+        Ok(profile)
     }
 }

@@ -20,9 +20,15 @@ pub struct BenchArgs {
     /// Steady streaming ticks to time.
     #[arg(long, default_value_t = 10, value_parser = count::<1, 1_000_000>)]
     ticks: usize,
-    /// Isolated decodes to time.
+    /// Isolated decodes to time (with --profile: timed repetitions of every dispatch and pass,
+    /// at most 1000).
     #[arg(long, default_value_t = 3, value_parser = count::<1, 10_000>)]
     reps: usize,
+    /// Instead of the streaming vs isolated comparison: time every dispatch of a vision pass
+    /// (policies with cameras), a prefill and a streaming tick, and print them by kernel family
+    /// and by layer, with the whole passes' wall times.
+    #[arg(long)]
+    profile: bool,
     #[arg(long)]
     json: bool,
 }
@@ -51,6 +57,19 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
     let adapter = gpu
         .map(|g| g.describe())
         .unwrap_or_else(|| "cpu twins".into());
+    if a.profile {
+        let spinner = ui::spinner("profiling every dispatch");
+        let p = flashvla::bench::profile(&policy, a.reps);
+        spinner.finish_and_clear();
+        let p = p?;
+        if a.json {
+            println!("{}", serde_json::json!({ "policy": name, "profile": p }));
+        } else {
+            println!("profile of {name}");
+            print!("{}", p.markdown());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     let spinner = ui::spinner("benchmarking streaming and isolated decoding");
     let r = flashvla::bench::run(&policy, &adapter, a.ticks, a.reps);
     spinner.finish_and_clear();

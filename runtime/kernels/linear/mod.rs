@@ -491,6 +491,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
                 grid(KERNEL, gpu, (m * texels).div_ceil(64) as u64)?,
             )?;
             pd.label = format!("linear[pack_x {m}x{k}]");
+            pd.family = "linear/pack_x";
             pd.bytes = (2 * m * k * 4) as f64;
             Some(Box::new(pd))
         }
