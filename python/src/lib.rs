@@ -1,0 +1,816 @@
+//! `flashvla_rs._native`: the flashvla runtime as a Python extension module (PyO3, abi3).
+//!
+//! Everything here owns what it holds ([`Policy`], [`Streamer`], [`Controller`] are `Send`, with
+//! no lifetimes), so the Python objects are plain `#[pyclass]`es over a `Mutex`. Three rules run
+//! through the file:
+//! - the GIL is released (`Python::detach`) around every call into the model, and a class's mutex
+//!   is only ever taken after that, without the GIL (a thread holding the GIL while it waits on
+//!   the mutex would deadlock the one that holds the mutex and wants the GIL back);
+//! - numpy inputs are read in place where their layout allows (C-contiguous, aligned, the right
+//!   dtype), while the GIL is held, and turned into owned, model-ready inputs (the images resized)
+//!   before the GIL is released, so no Python thread can write to them while Rust reads;
+//! - flashvla's errors become exceptions (subclasses of `FlashVLAError`) carrying the same
+//!   message `flashvla` itself prints.
+
+use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
+use flashvla::control::{ActionSource, ControlOptions, Controller as RsController, HoldAction};
+use flashvla::preprocess::Frame;
+use flashvla::{
+    DecodeMode, Device, Error, Gpu, GpuOptions, IsolatedDecoder, Observation, Policy as RsPolicy,
+    Preprocessor, Step as RsStep, StreamOptions, Streamer as RsStreamer,
+};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyException, PyTypeError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyString, PyTuple};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+create_exception!(
+    flashvla_rs,
+    FlashVLAError,
+    PyException,
+    "Base of every error flashvla raises; the message is flashvla's own."
+);
+create_exception!(
+    flashvla_rs,
+    InputError,
+    FlashVLAError,
+    "A bad observation, noise or argument (flashvla's `invalid input`)."
+);
+create_exception!(
+    flashvla_rs,
+    ConfigError,
+    FlashVLAError,
+    "A bad policy config, or options the policy cannot serve."
+);
+create_exception!(
+    flashvla_rs,
+    CheckpointError,
+    FlashVLAError,
+    "A checkpoint that cannot be read or does not match its config."
+);
+create_exception!(
+    flashvla_rs,
+    GpuError,
+    FlashVLAError,
+    "No adapter, a device that would not open, or a GPU failure."
+);
+create_exception!(
+    flashvla_rs,
+    UnsafeActionError,
+    FlashVLAError,
+    "A chunk that was not finite or left the action bounds: withheld."
+);
+create_exception!(
+    flashvla_rs,
+    WorkerError,
+    FlashVLAError,
+    "The inference worker behind a Controller failed."
+);
+
+/// flashvla's error as the matching Python exception, with the same message.
+fn err(e: Error) -> PyErr {
+    let msg = e.to_string();
+    match e {
+        Error::Input(_) | Error::Request(_) => InputError::new_err(msg),
+        Error::Config(_) => ConfigError::new_err(msg),
+        Error::Checkpoint { .. } => CheckpointError::new_err(msg),
+        Error::NoAdapter(_)
+        | Error::Device(_)
+        | Error::Launch { .. }
+        | Error::Gpu { .. }
+        | Error::Shader { .. } => GpuError::new_err(msg),
+        Error::UnsafeAction(_) => UnsafeActionError::new_err(msg),
+        Error::Worker(_) => WorkerError::new_err(msg),
+        _ => FlashVLAError::new_err(msg),
+    }
+}
+
+fn input(msg: impl Into<String>) -> PyErr {
+    err(Error::Input(msg.into()))
+}
+
+fn lock<T>(m: &Mutex<T>) -> Result<MutexGuard<'_, T>, Error> {
+    // Nothing here panics while holding a lock; a poisoned one is reported, never unwrapped.
+    m.lock()
+        .map_err(|_| Error::Worker("a previous call panicked while holding this object".into()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// numpy in and out, through `__array_interface__` (the abi3 ABI has no buffer protocol before
+// Python 3.11, and numpy's C API is not part of it).
+
+/// A numpy array read in place: `ptr` stays valid while `_keep` (the array) is alive.
+struct View<'py> {
+    _keep: Bound<'py, PyAny>,
+    ptr: usize,
+    shape: Vec<usize>,
+    len: usize,
+    /// Whether `numpy.ascontiguousarray` had to copy or convert the caller's array.
+    copied: bool,
+}
+
+impl View<'_> {
+    /// # Safety
+    /// `T` must be the element type this view was made for.
+    unsafe fn slice<T>(&self) -> &[T] {
+        if self.len == 0 {
+            return &[];
+        }
+        std::slice::from_raw_parts(self.ptr as *const T, self.len)
+    }
+}
+
+/// `obj` as a C-contiguous, aligned numpy array of `dtype` (`"float32"`, `"uint8"`, `"int64"`),
+/// read in place when it already is one, converted (a copy) otherwise. `what` names it in errors.
+fn view<'py>(obj: &Bound<'py, PyAny>, dtype: &str, what: &str) -> PyResult<View<'py>> {
+    let py = obj.py();
+    let np = py.import("numpy")?;
+    let ndarray = np.getattr("ndarray")?;
+    let want = np.getattr("dtype")?.call1((dtype,))?;
+    let usable = |a: &Bound<'py, PyAny>| -> PyResult<bool> {
+        if !a.is_instance(&ndarray)? || !a.getattr("dtype")?.eq(&want)? {
+            return Ok(false);
+        }
+        let flags = a.getattr("flags")?;
+        Ok(flags.getattr("c_contiguous")?.extract::<bool>()?
+            && flags.getattr("aligned")?.extract::<bool>()?)
+    };
+    let (arr, copied) = if usable(obj)? {
+        (obj.clone(), false)
+    } else {
+        let a = np
+            .call_method1("ascontiguousarray", (obj, dtype))
+            .map_err(|e| {
+                input(format!(
+                    "`{what}` cannot be read as a {dtype} array: {}",
+                    e.value(py)
+                ))
+            })?;
+        if !usable(&a)? {
+            // ascontiguousarray can hand back an unaligned view; a fresh copy is aligned.
+            (np.call_method1("array", (&a, dtype))?, true)
+        } else {
+            (a, true)
+        }
+    };
+    let iface = arr.getattr("__array_interface__")?;
+    let data = iface.get_item("data")?;
+    let ptr: usize = data.get_item(0)?.extract()?;
+    let shape: Vec<usize> = iface.get_item("shape")?.extract()?;
+    let len = shape.iter().product();
+    Ok(View {
+        _keep: arr,
+        ptr,
+        shape,
+        len,
+        copied,
+    })
+}
+
+/// A new `float32` numpy array of `shape` filled from `data`.
+fn to_numpy<'py>(py: Python<'py>, shape: &[usize], data: &[f32]) -> PyResult<Bound<'py, PyAny>> {
+    debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+    let np = py.import("numpy")?;
+    let arr = np.call_method1("empty", (PyTuple::new(py, shape)?, "float32"))?;
+    let iface = arr.getattr("__array_interface__")?;
+    let ptr: usize = iface.get_item("data")?.get_item(0)?.extract()?;
+    if !data.is_empty() {
+        // SAFETY: a fresh C-contiguous float32 array of exactly data.len() elements.
+        unsafe { std::ptr::copy_nonoverlapping(data.as_ptr(), ptr as *mut f32, data.len()) };
+    }
+    Ok(arr)
+}
+
+/// Drops a leading batch dimension of 1 (LeRobot's batches carry one); a larger batch is refused.
+fn unbatch(shape: &[usize], rank: usize, what: &str) -> PyResult<Vec<usize>> {
+    match shape.len() {
+        r if r == rank => Ok(shape.to_vec()),
+        r if r == rank + 1 && shape[0] == 1 => Ok(shape[1..].to_vec()),
+        r if r == rank + 1 => Err(input(format!(
+            "`{what}` has a batch of {}: flashvla_rs decodes one observation at a time",
+            shape[0]
+        ))),
+        _ => Err(input(format!(
+            "`{what}` has shape {shape:?}; expected {rank} dimensions (or {} with a batch of 1)",
+            rank + 1
+        ))),
+    }
+}
+
+/// Flat float32 values (noise, state) of any shape.
+fn floats(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<f32>> {
+    let v = view(obj, "float32", what)?;
+    // SAFETY: made for float32.
+    Ok(unsafe { v.slice::<f32>() }.to_vec())
+}
+
+/// A LeRobot-named observation dict → flashvla's model-ready [`Observation`], with the GIL held
+/// (the caller's arrays are read in place, then only owned data leaves).
+///
+/// Keys: `observation.images.<camera>` (uint8 `[H, W, 3]`, or floats `[3, H, W]` in [0, 1];
+/// a batch of 1 allowed), `observation.state` (raw), and either `task` (a string, or a list of
+/// one) or `observation.language.tokens` (with an optional `observation.language.attention_mask`).
+/// Other keys are ignored: LeRobot batches carry more.
+fn observation(pre: &Preprocessor, obs: &Bound<'_, PyAny>) -> PyResult<Observation> {
+    let dict = obs.cast::<PyDict>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "an observation is a dict of LeRobot names (observation.images.<camera>, \
+             observation.state, task), not {}",
+            obs.get_type().name().map_or("?".into(), |n| n.to_string())
+        ))
+    })?;
+    let mut u8s: Vec<(String, View)> = Vec::new();
+    let mut f32s: Vec<(String, View)> = Vec::new();
+    for (k, v) in dict.iter() {
+        let Ok(key) = k.extract::<String>() else {
+            continue;
+        };
+        if !key.starts_with("observation.images.") {
+            continue;
+        }
+        let is_u8 = v
+            .getattr("dtype")
+            .and_then(|d| d.str().map(|s| s.to_string()))
+            .is_ok_and(|s| s == "uint8" || s == "torch.uint8");
+        if is_u8 {
+            let view = view(&v, "uint8", &key)?;
+            let s = unbatch(&view.shape, 3, &key)?;
+            if s[2] != 3 {
+                return Err(input(format!(
+                    "camera `{key}` is uint8 {:?}; expected [H, W, 3] (or floats [3, H, W])",
+                    view.shape
+                )));
+            }
+            u8s.push((key, view));
+        } else {
+            let view = view(&v, "float32", &key)?;
+            let s = unbatch(&view.shape, 3, &key)?;
+            if s[0] != 3 {
+                return Err(input(format!(
+                    "camera `{key}` is {:?}; expected floats [3, H, W] in [0, 1] (or uint8 [H, W, 3])",
+                    view.shape
+                )));
+            }
+            f32s.push((key, view));
+        }
+    }
+    let mut frames: Vec<(&str, Frame)> = Vec::new();
+    for (key, v) in &u8s {
+        let s = unbatch(&v.shape, 3, key)?;
+        frames.push((
+            key,
+            Frame::U8Hwc {
+                height: s[0],
+                width: s[1],
+                // SAFETY: made for uint8.
+                data: unsafe { v.slice::<u8>() },
+            },
+        ));
+    }
+    for (key, v) in &f32s {
+        let s = unbatch(&v.shape, 3, key)?;
+        frames.push((
+            key,
+            Frame::F32Chw {
+                height: s[1],
+                width: s[2],
+                // SAFETY: made for float32.
+                data: unsafe { v.slice::<f32>() },
+            },
+        ));
+    }
+    let images = pre.images(frames).map_err(err)?;
+    let state_obj = dict
+        .get_item("observation.state")?
+        .ok_or_else(|| input("the observation has no `observation.state`"))?;
+    let sv = view(&state_obj, "float32", "observation.state")?;
+    unbatch(&sv.shape, 1, "observation.state")?;
+    // SAFETY: made for float32.
+    let state = unsafe { sv.slice::<f32>() }.to_vec();
+    let tokens = match dict.get_item("observation.language.tokens")? {
+        Some(ids) => tokens_from_ids(&ids, dict.get_item("observation.language.attention_mask")?)?,
+        None => {
+            let task = dict.get_item("task")?.ok_or_else(|| {
+                input("the observation has neither `task` nor `observation.language.tokens`")
+            })?;
+            let task = task_string(&task)?;
+            pre.tokens(&task, &state).map_err(err)?
+        }
+    };
+    Ok(Observation {
+        images,
+        tokens,
+        state,
+    })
+}
+
+/// `task` as LeRobot passes it: a string, or a batch of one.
+fn task_string(task: &Bound<'_, PyAny>) -> PyResult<String> {
+    if let Ok(s) = task.cast::<PyString>() {
+        return Ok(s.to_string());
+    }
+    if let Ok(l) = task.cast::<PyList>() {
+        if l.len() == 1 {
+            if let Ok(s) = l.get_item(0)?.cast::<PyString>() {
+                return Ok(s.to_string());
+            }
+        }
+        return Err(input(format!(
+            "`task` is a list of {} items; flashvla_rs decodes one observation (one task string) at a time",
+            l.len()
+        )));
+    }
+    Err(input("`task` must be a string (or a list of one string)"))
+}
+
+/// Prompt ids with their attention mask (LeRobot's tokenizer output): padding leaves the prefix.
+fn tokens_from_ids(ids: &Bound<'_, PyAny>, mask: Option<Bound<'_, PyAny>>) -> PyResult<Vec<u32>> {
+    let iv = view(ids, "int64", "observation.language.tokens")?;
+    unbatch(&iv.shape, 1, "observation.language.tokens")?;
+    // SAFETY: made for int64.
+    let ids = unsafe { iv.slice::<i64>() };
+    let mask: Vec<i64> = match mask {
+        Some(m) => {
+            let mv = view(&m, "int64", "observation.language.attention_mask")?;
+            // SAFETY: made for int64.
+            unsafe { mv.slice::<i64>() }.to_vec()
+        }
+        None => vec![1; ids.len()],
+    };
+    if mask.len() != ids.len() {
+        return Err(input(format!(
+            "observation.language.tokens ({}) and attention_mask ({}) differ in length",
+            ids.len(),
+            mask.len()
+        )));
+    }
+    ids.iter()
+        .zip(&mask)
+        .filter(|(_, &m)| m != 0)
+        .map(|(&t, _)| u32::try_from(t).map_err(|_| input(format!("token id {t} is out of range"))))
+        .collect()
+}
+
+/// `"auto"`, `"cpu"` (the CPU twins), or a case-insensitive substring of an adapter's name.
+fn device(name: &str) -> Result<Device, Error> {
+    match name.to_ascii_lowercase().as_str() {
+        "auto" | "gpu" => Ok(Device::Auto),
+        "cpu" | "cpu-twins" | "cpu_twins" => Ok(Device::CpuTwins),
+        _ => {
+            let opts = GpuOptions {
+                adapter: Some(name.to_string()),
+                ..GpuOptions::from_env()?
+            };
+            Ok(Device::Gpu(Arc::new(Gpu::new(&opts)?)))
+        }
+    }
+}
+
+fn chunk_to_numpy<'py>(
+    py: Python<'py>,
+    chunk: &[Vec<f32>],
+    dim: usize,
+) -> PyResult<Bound<'py, PyAny>> {
+    to_numpy(py, &[chunk.len(), dim], &chunk.concat())
+}
+
+// ---------------------------------------------------------------------------------------------
+
+/// A loaded policy: a checkpoint directory (canonical, LeRobot, openpi or a FlashVLA fine-tune)
+/// on a device.
+#[pyclass(module = "flashvla_rs", name = "Policy", frozen)]
+struct Policy {
+    policy: RsPolicy,
+    pre: Arc<Preprocessor>,
+    /// The isolated decoder, built on first use (its GPU plan is reused across calls).
+    isolated: Mutex<Option<IsolatedDecoder>>,
+    path: PathBuf,
+}
+
+#[pymethods]
+impl Policy {
+    /// Loads `path` on `device` (`"auto"`: the adapter `FLASHVLA_*` picks, an error without
+    /// one; `"cpu"`: the CPU twins; anything else names an adapter). `tokenizer` names a
+    /// tokenizer.json (or its directory) where the checkpoint has none.
+    #[new]
+    #[pyo3(signature = (path, device = "auto", tokenizer = None))]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        device: &str,
+        tokenizer: Option<PathBuf>,
+    ) -> PyResult<Self> {
+        let dev = device.to_string();
+        let dir = path.clone();
+        let (policy, pre) = py
+            .detach(move || -> Result<_, Error> {
+                let policy = RsPolicy::builder(&dir).device(self::device(&dev)?).load()?;
+                let pre = policy.preprocessor(tokenizer.as_deref())?;
+                Ok((policy, pre))
+            })
+            .map_err(err)?;
+        Ok(Policy {
+            policy,
+            pre: Arc::new(pre),
+            isolated: Mutex::new(None),
+            path,
+        })
+    }
+
+    /// One isolated chunk, `[chunk_size, action_dim]` float32, un-normalised: S Euler steps
+    /// from `noise` (`[chunk_size, max_action_dim]`, standard normal) or from Philox at `seed`.
+    #[pyo3(signature = (observation, noise = None, seed = 0))]
+    fn predict_action_chunk<'py>(
+        &self,
+        py: Python<'py>,
+        observation: &Bound<'py, PyAny>,
+        noise: Option<&Bound<'py, PyAny>>,
+        seed: u64,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let obs = self::observation(&self.pre, observation)?;
+        let noise = noise.map(|n| floats(n, "noise")).transpose()?;
+        let chunk = py
+            .detach(|| -> Result<_, Error> {
+                let mut slot = lock(&self.isolated)?;
+                if slot.is_none() {
+                    *slot = Some(self.policy.isolated_decoder()?);
+                }
+                slot.as_mut()
+                    .expect("set above")
+                    .decode(&obs, noise.as_deref(), seed)
+            })
+            .map_err(err)?;
+        chunk_to_numpy(py, &chunk, self.policy.config().action_dim)
+    }
+
+    /// A streaming decoder for one episode at a time (FlashVLA checkpoints; `stock=True`
+    /// streams a stock one anyway, as an experiment).
+    #[pyo3(signature = (seed = 0, stock = false))]
+    fn streamer(&self, py: Python<'_>, seed: u64, stock: bool) -> PyResult<Streamer> {
+        let s = py
+            .detach(|| {
+                let opts = StreamOptions { seed };
+                if stock {
+                    self.policy.stock_streamer(opts)
+                } else {
+                    self.policy.streamer(opts)
+                }
+            })
+            .map_err(err)?;
+        Ok(Streamer {
+            inner: Mutex::new(s),
+            pre: Arc::clone(&self.pre),
+            rows: self.policy.config().stream.chunk_size,
+            dim: self.policy.config().action_dim,
+        })
+    }
+
+    /// `smolvla` or `pi05`.
+    #[getter]
+    fn family(&self) -> String {
+        format!("{:?}", self.policy.config().family).to_lowercase()
+    }
+    /// Whether this is a FlashVLA streaming fine-tune.
+    #[getter]
+    fn streaming(&self) -> bool {
+        self.policy.config().streaming
+    }
+    /// `gpu` or `cpu`.
+    #[getter]
+    fn backend(&self) -> &'static str {
+        self.policy.backend().name()
+    }
+    /// The GPU adapter's name (`None` on the CPU twins).
+    #[getter]
+    fn adapter(&self) -> Option<String> {
+        self.policy.gpu().map(|g| g.info().name.clone())
+    }
+    /// Action dims of a chunk row.
+    #[getter]
+    fn action_dim(&self) -> usize {
+        self.policy.config().action_dim
+    }
+    /// The padded action width the noise has.
+    #[getter]
+    fn max_action_dim(&self) -> usize {
+        self.policy.config().max_action_dim
+    }
+    /// Raw state dims.
+    #[getter]
+    fn state_dim(&self) -> usize {
+        self.policy.config().state_dim
+    }
+    /// Rows of an isolated chunk.
+    #[getter]
+    fn chunk_size(&self) -> usize {
+        self.policy.config().isolated.chunk_size
+    }
+    /// Isolated denoising steps S.
+    #[getter]
+    fn num_steps(&self) -> usize {
+        self.policy.config().isolated.num_steps
+    }
+    /// Rows of a streamed chunk (C).
+    #[getter]
+    fn stream_chunk_size(&self) -> usize {
+        self.policy.config().stream.chunk_size
+    }
+    /// Slots N of the streaming buffer (N − 1 cold ticks hold after a reset).
+    #[getter]
+    fn num_slots(&self) -> usize {
+        self.policy.config().stream.num_slots
+    }
+    /// Camera names, in prefix order.
+    #[getter]
+    fn cameras(&self) -> Vec<String> {
+        self.policy.config().cameras.clone()
+    }
+    /// How many cameras may be absent.
+    #[getter]
+    fn empty_cameras(&self) -> usize {
+        self.policy.config().empty_cameras
+    }
+    /// The checkpoint directory.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.path.clone()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Policy({:?}, family={}, streaming={}, backend={})",
+            self.path.display().to_string(),
+            self.family(),
+            self.streaming(),
+            self.backend()
+        )
+    }
+}
+
+/// What one streaming tick produced.
+#[pyclass(module = "flashvla_rs", name = "Step", frozen)]
+struct Step {
+    hold: bool,
+    actions: Py<PyAny>,
+}
+
+#[pymethods]
+impl Step {
+    /// `"hold"` (the cold start's hold action) or `"chunk"` (an executable chunk).
+    #[getter]
+    fn kind(&self) -> &'static str {
+        if self.hold {
+            "hold"
+        } else {
+            "chunk"
+        }
+    }
+    /// Whether this is the cold start's hold action.
+    #[getter]
+    fn is_hold(&self) -> bool {
+        self.hold
+    }
+    /// `[rows, action_dim]` float32, un-normalised.
+    #[getter]
+    fn actions(&self, py: Python<'_>) -> Py<PyAny> {
+        self.actions.clone_ref(py)
+    }
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let shape = self.actions.bind(py).getattr("shape")?.repr()?.to_string();
+        Ok(format!(
+            "Step(kind={:?}, actions shape {shape})",
+            self.kind()
+        ))
+    }
+}
+
+/// FlashVLA's streaming decoder for one episode at a time.
+#[pyclass(module = "flashvla_rs", name = "Streamer", frozen)]
+struct Streamer {
+    inner: Mutex<RsStreamer>,
+    pre: Arc<Preprocessor>,
+    rows: usize,
+    dim: usize,
+}
+
+#[pymethods]
+impl Streamer {
+    /// Starts a new episode: slot 0 gets `noise` (`[C, max_action_dim]`) or the seed's Philox
+    /// noise; the next N − 1 ticks are the cold start.
+    #[pyo3(signature = (noise = None))]
+    fn reset(&self, py: Python<'_>, noise: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+        let noise = noise.map(|n| floats(n, "noise")).transpose()?;
+        py.detach(|| lock(&self.inner)?.reset_with_noise(noise.as_deref()))
+            .map_err(err)
+    }
+
+    /// The fresh slot the next tick puts in the buffer (`[C, max_action_dim]`) instead of Philox.
+    fn set_next_noise(&self, py: Python<'_>, noise: &Bound<'_, PyAny>) -> PyResult<()> {
+        let noise = floats(noise, "noise")?;
+        py.detach(|| lock(&self.inner)?.set_next_noise(&noise))
+            .map_err(err)
+    }
+
+    /// One tick: `observation` (if given) is encoded first (vision tower and prefill), then one
+    /// expert pass; returns the popped chunk or, during the cold start, the hold action.
+    #[pyo3(signature = (observation = None))]
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        observation: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Step> {
+        let obs = observation
+            .map(|o| self::observation(&self.pre, o))
+            .transpose()?;
+        let step = py
+            .detach(|| -> Result<RsStep, Error> {
+                let mut s = lock(&self.inner)?;
+                if let Some(obs) = &obs {
+                    s.observe(obs)?;
+                }
+                s.step()
+            })
+            .map_err(err)?;
+        let actions = chunk_to_numpy(py, step.actions(), self.dim)?.unbind();
+        Ok(Step {
+            hold: step.is_hold(),
+            actions,
+        })
+    }
+
+    /// Encodes an observation without ticking (the next `step()` decodes against it).
+    fn observe(&self, py: Python<'_>, observation: &Bound<'_, PyAny>) -> PyResult<()> {
+        let obs = self::observation(&self.pre, observation)?;
+        py.detach(|| lock(&self.inner)?.observe(&obs)).map_err(err)
+    }
+
+    /// Whether the next tick is still a cold-start tick.
+    #[getter]
+    fn is_cold(&self, py: Python<'_>) -> PyResult<bool> {
+        py.detach(|| lock(&self.inner).map(|s| s.is_cold()))
+            .map_err(err)
+    }
+    /// Rows of a chunk (C).
+    #[getter]
+    fn chunk_size(&self) -> usize {
+        self.rows
+    }
+}
+
+/// The async controller (horizon E, delay d): inference runs on a worker thread while `act`
+/// hands out the current chunk's actions.
+#[pyclass(module = "flashvla_rs", name = "Controller", frozen)]
+struct Controller {
+    inner: Mutex<RsController>,
+    pre: Arc<Preprocessor>,
+    dim: usize,
+    _worker: Arc<PolicyWorker>,
+}
+
+#[pymethods]
+impl Controller {
+    /// Loads `path` on its own inference worker. `horizon` E actions run from each chunk; the
+    /// next inference starts `delay` d actions before the boundary. `period` (seconds) is the
+    /// loop's nominal period, for the jitter metric; `hold` a fixed action for deadline misses
+    /// (default: repeat the last one); `mode` `"streaming"` or `"isolated"` (default: the
+    /// checkpoint's own).
+    #[new]
+    #[pyo3(signature = (path, horizon, delay, device = "auto", skip_stale = false, period = None, seed = 0, hold = None, mode = None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        horizon: usize,
+        delay: usize,
+        device: &str,
+        skip_stale: bool,
+        period: Option<f64>,
+        seed: u64,
+        hold: Option<&Bound<'_, PyAny>>,
+        mode: Option<&str>,
+    ) -> PyResult<Self> {
+        let hold = hold.map(|h| floats(h, "hold")).transpose()?;
+        let mode = match mode {
+            None => None,
+            Some("streaming") => Some(DecodeMode::Streaming),
+            Some("isolated") => Some(DecodeMode::Isolated),
+            Some(m) => {
+                return Err(input(format!(
+                    "mode `{m}`: expected \"streaming\" or \"isolated\""
+                )))
+            }
+        };
+        let period = match period {
+            Some(p) if !(p.is_finite() && p > 0.0 && p < 3600.0) => {
+                return Err(input(format!(
+                    "period {p} s: expected a positive number of seconds"
+                )))
+            }
+            p => p.map(Duration::from_secs_f64),
+        };
+        let dev = device.to_string();
+        let (ctl, worker) = py
+            .detach(move || -> Result<_, Error> {
+                let mut wo = WorkerOptions::new(PolicySource::Dir(path), self::device(&dev)?);
+                wo.mode = mode;
+                let worker = PolicyWorker::spawn(wo)?;
+                let mut opts = ControlOptions::new(horizon, delay);
+                opts.skip_stale = skip_stale;
+                opts.period = period;
+                opts.seed = seed;
+                if let Some(h) = hold {
+                    opts.on_miss = HoldAction::Fixed(h);
+                }
+                let ctl = RsController::new(&worker, opts)?;
+                Ok((ctl, worker))
+            })
+            .map_err(err)?;
+        let info = worker.info();
+        Ok(Controller {
+            pre: Arc::clone(&info.preprocessor),
+            dim: info.action_dim,
+            inner: Mutex::new(ctl),
+            _worker: worker,
+        })
+    }
+
+    /// One control step: `(action [action_dim] float32, source)`, source one of `"policy"`,
+    /// `"cold_hold"`, `"deadline_miss"`, `"fault"`. Never waits for an inference (except the
+    /// first step of an episode, and every boundary when d = 0, which are synchronous).
+    fn act<'py>(
+        &self,
+        py: Python<'py>,
+        observation: &Bound<'py, PyAny>,
+    ) -> PyResult<(Bound<'py, PyAny>, &'static str)> {
+        let obs = self::observation(&self.pre, observation)?;
+        let mut out = vec![0.0f32; self.dim];
+        let src = py
+            .detach(|| lock(&self.inner)?.act_into(&obs, &mut out))
+            .map_err(err)?;
+        let src = match src {
+            ActionSource::Policy => "policy",
+            ActionSource::ColdHold => "cold_hold",
+            ActionSource::DeadlineMiss => "deadline_miss",
+            ActionSource::Fault => "fault",
+        };
+        Ok((to_numpy(py, &[self.dim], &out)?, src))
+    }
+
+    /// Ends the episode (waits for an in-flight inference to end).
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| lock(&self.inner)?.reset()).map_err(err)
+    }
+
+    /// Counters and latency percentiles (milliseconds) as a dict.
+    fn metrics<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let json = py
+            .detach(|| -> Result<String, Error> {
+                let r = lock(&self.inner)?.metrics().report();
+                serde_json::to_string(&r).map_err(|e| Error::Worker(e.to_string()))
+            })
+            .map_err(err)?;
+        py.import("json")?.call_method1("loads", (json,))
+    }
+
+    /// The latest failed inference's message, if any, until taken.
+    fn take_error(&self, py: Python<'_>) -> PyResult<Option<String>> {
+        py.detach(|| lock(&self.inner).map(|mut c| c.take_error().map(|e| e.to_string())))
+            .map_err(err)
+    }
+
+    /// Whether an inference is running.
+    #[getter]
+    fn in_flight(&self, py: Python<'_>) -> PyResult<bool> {
+        py.detach(|| lock(&self.inner).map(|c| c.in_flight()))
+            .map_err(err)
+    }
+}
+
+/// Whether the `copied` flag of a read says the input was read in place (for tests): returns
+/// `True` when `array` can be read without a copy as `dtype`.
+#[pyfunction]
+fn _reads_in_place(array: &Bound<'_, PyAny>, dtype: &str) -> PyResult<bool> {
+    Ok(!view(array, dtype, "array")?.copied)
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add_class::<Policy>()?;
+    m.add_class::<Streamer>()?;
+    m.add_class::<Step>()?;
+    m.add_class::<Controller>()?;
+    m.add_function(wrap_pyfunction!(_reads_in_place, m)?)?;
+    m.add("FlashVLAError", py.get_type::<FlashVLAError>())?;
+    m.add("InputError", py.get_type::<InputError>())?;
+    m.add("ConfigError", py.get_type::<ConfigError>())?;
+    m.add("CheckpointError", py.get_type::<CheckpointError>())?;
+    m.add("GpuError", py.get_type::<GpuError>())?;
+    m.add("UnsafeActionError", py.get_type::<UnsafeActionError>())?;
+    m.add("WorkerError", py.get_type::<WorkerError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}
