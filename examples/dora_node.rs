@@ -18,7 +18,8 @@ use dora_node_api::{dora_core::config::DataId, into_vec, DoraNode, Event, Metada
 use dora_node_api::{get_integer_param, Parameter};
 use flashvla::prelude::*;
 
-fn main() -> Result<(), Box<dyn std::error::Error>> {
+// `std::result::Result`: the prelude brings flashvla's one-parameter `Result` alias.
+fn main() -> std::result::Result<(), Box<dyn std::error::Error>> {
     let dir = std::env::args()
         .nth(1)
         .ok_or("usage: dora_node CHECKPOINT_DIR")?;
