@@ -473,12 +473,26 @@ async fn each_connection_is_its_own_episode() {
 }
 
 /// RSS belongs to the whole process, and the other tests of this binary run beside this one and
-/// allocate (it failed with 21 MB of their growth while passing alone): the soak runs in a child
-/// process of this test binary with only its body selected.
+/// allocate (it failed with 21 MB of their growth while passing alone): the test re-runs itself in
+/// a child process of this test binary, alone, and the child does the soak.
 #[test]
 fn soak_5000_requests_well_formed_and_memory_flat() {
+    const CHILD: &str = "FLASHVLA_SOAK_CHILD";
+    if std::env::var_os(CHILD).is_some() {
+        return tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap()
+            .block_on(soak_5000_body());
+    }
     let out = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "soak_5000_body", "--ignored", "--nocapture"])
+        .args([
+            "--exact",
+            "soak_5000_requests_well_formed_and_memory_flat",
+            "--nocapture",
+        ])
+        .env(CHILD, "1")
         .output()
         .unwrap();
     let log = format!(
@@ -490,8 +504,6 @@ fn soak_5000_requests_well_formed_and_memory_flat() {
     assert!(log.contains("1 passed"), "the soak did not run:\n{log}");
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "run in a process of its own by soak_5000_requests_well_formed_and_memory_flat"]
 async fn soak_5000_body() {
     let (worker, _) = scripted(None);
     let (url, _) = start(worker, quiet(KeyChoice::Auto)).await;
