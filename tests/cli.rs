@@ -109,6 +109,27 @@ fn the_demo_is_found_at_run_time_and_never_under_a_world_writable_directory() {
     assert!(!o.status.success());
     assert!(err.contains("no demo checkpoint found"), "{err}");
     assert!(err.contains("under world-writable"), "{err}");
+    // Our own 0700 directory under a sticky /tmp (a `mktemp -d` clone) is nobody else's to plant in.
+    let own = std::env::temp_dir().join(format!("flashvla-cli-own-{}", std::process::id()));
+    std::fs::create_dir_all(own.join("weights/demo")).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(Path::new(DEMO).join(f), own.join("weights/demo").join(f)).unwrap();
+    }
+    std::fs::set_permissions(&own, std::fs::Permissions::from_mode(0o700)).unwrap();
+    std::fs::copy(EXE, own.join("flashvla")).unwrap();
+    let o = Command::new(own.join("flashvla"))
+        .args(["run", "--ticks", "1", "--backend", "cpu"])
+        .env_remove("CARGO_MANIFEST_DIR")
+        .output()
+        .unwrap();
+    let (_, err) = text(&o);
+    std::fs::remove_dir_all(&own).unwrap();
+    let tmp = std::fs::metadata(std::env::temp_dir())
+        .unwrap()
+        .permissions()
+        .mode();
+    let plantable = tmp & 0o002 != 0 && tmp & 0o1000 == 0;
+    assert_eq!(o.status.success(), !plantable, "{err}");
     // The built binary sits under target/: found by walking up from the executable.
     let o = Command::new(EXE)
         .args(["run", "--ticks", "1", "--backend", "cpu"])

@@ -102,19 +102,36 @@ pub fn demo_dir() -> flashvla::Result<PathBuf> {
     )))
 }
 
-/// The first directory at or above `p` that anyone may write to.
+/// The first directory at or above `p` through which someone else could plant a checkpoint: one
+/// anyone may write to, unless it is sticky (as /tmp is) and the entry under it on the way to `p`
+/// is ours or root's, which nobody else can then replace (`mktemp -d` clones live there).
 fn world_writable_ancestor(p: &std::path::Path) -> Option<PathBuf> {
     #[cfg(unix)]
     {
-        use std::os::unix::fs::PermissionsExt;
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
         let p = p.canonicalize().ok()?;
-        p.ancestors()
-            .find(|a| {
-                std::fs::metadata(a)
-                    .map(|m| m.permissions().mode() & 0o002 != 0)
-                    .unwrap_or(false)
-            })
-            .map(PathBuf::from)
+        // Linux: /proc/self belongs to the process's effective user; elsewhere nobody is trusted
+        // under a world-writable directory.
+        let me = std::fs::metadata("/proc/self").map(|m| m.uid()).ok();
+        let mut below: Option<&std::path::Path> = None;
+        for a in p.ancestors() {
+            let Ok(m) = std::fs::metadata(a) else {
+                below = Some(a);
+                continue;
+            };
+            let mode = m.permissions().mode();
+            if mode & 0o002 != 0 {
+                let protected = mode & 0o1000 != 0
+                    && below
+                        .and_then(|b| std::fs::metadata(b).ok())
+                        .is_some_and(|b| b.uid() == 0 || Some(b.uid()) == me);
+                if !protected {
+                    return Some(a.to_path_buf());
+                }
+            }
+            below = Some(a);
+        }
+        None
     }
     #[cfg(not(unix))]
     {
