@@ -5,8 +5,9 @@
 
 mod common;
 use flashvla::model::config::PolicyConfig;
-use flashvla::model::demo::{pi05_flashvla_tiny, smolvla_flashvla_tiny, write_random};
-use flashvla::model::vision::{Connector, VisionConfig};
+use flashvla::model::demo::{
+    pi05_flashvla_tiny, smolvla_flashvla_tiny, smolvla_vision_tiny, write_random,
+};
 use flashvla::model::Observation;
 use flashvla::profile::PassProfile;
 use flashvla::{DType, Error, Policy, ProfileOptions, StreamOptions, Streamer};
@@ -20,19 +21,7 @@ const OPTS: ProfileOptions = ProfileOptions {
 /// The tiny SmolVLA with a small SigLIP tower and `cameras` cameras.
 fn smolvla_cameras(cameras: usize) -> PolicyConfig {
     let mut cfg = smolvla_flashvla_tiny();
-    cfg.vision = Some(VisionConfig {
-        hidden_size: 32,
-        intermediate_size: 48,
-        num_hidden_layers: 2,
-        num_attention_heads: 2,
-        patch_size: 4,
-        image_size: 16,
-        layer_norm_eps: 1e-6,
-        connector: Connector::PixelShuffle {
-            scale: 2,
-            out_dim: 64,
-        },
-    });
+    cfg.vision = Some(smolvla_vision_tiny());
     cfg.cameras = (0..cameras)
         .map(|c| format!("observation.images.cam{c}"))
         .collect();

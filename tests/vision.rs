@@ -3,7 +3,7 @@
 
 mod common;
 use flashvla::model::config::PolicyConfig;
-use flashvla::model::demo::{random_tensors, smolvla_flashvla_tiny};
+use flashvla::model::demo::{random_tensors, smolvla_flashvla_tiny, smolvla_vision_tiny};
 use flashvla::model::reference::Oracle;
 use flashvla::model::vision::{Connector, VisionConfig};
 use flashvla::plan::vision::VisionEncoder;
@@ -17,22 +17,6 @@ fn with_vision(v: VisionConfig) -> PolicyConfig {
     cfg.cameras = vec!["observation.images.top".into()];
     cfg.validate().unwrap();
     cfg
-}
-
-fn smol_tiny() -> VisionConfig {
-    VisionConfig {
-        hidden_size: 32,
-        intermediate_size: 48,
-        num_hidden_layers: 2,
-        num_attention_heads: 2,
-        patch_size: 4,
-        image_size: 16,
-        layer_norm_eps: 1e-6,
-        connector: Connector::PixelShuffle {
-            scale: 2,
-            out_dim: 64,
-        },
-    }
 }
 
 fn pi_tiny() -> VisionConfig {
@@ -58,7 +42,7 @@ fn image(v: &VisionConfig, seed: u32) -> Vec<f32> {
 #[test]
 fn gpu_tower_matches_its_cpu_twin() {
     let gpu = common::gpu();
-    for (name, v) in [("smolvla", smol_tiny()), ("pi05", pi_tiny())] {
+    for (name, v) in [("smolvla", smolvla_vision_tiny()), ("pi05", pi_tiny())] {
         for dtype in [DType::F32, DType::Bf16] {
             let cfg = with_vision(v.clone());
             let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), dtype).unwrap();
@@ -92,13 +76,13 @@ fn gpu_tower_matches_its_cpu_twin() {
 #[test]
 fn bad_configs_and_images_are_errors() {
     let gpu = common::gpu();
-    let mut v = smol_tiny();
+    let mut v = smolvla_vision_tiny();
     v.num_attention_heads = 3;
     assert!(matches!(v.validate(), Err(Error::Config(_))));
-    let mut v = smol_tiny();
+    let mut v = smolvla_vision_tiny();
     v.patch_size = 5;
     assert!(v.validate().unwrap_err().to_string().contains("image_size"));
-    let mut v = smol_tiny();
+    let mut v = smolvla_vision_tiny();
     v.connector = Connector::PixelShuffle {
         scale: 3,
         out_dim: 64,
@@ -115,7 +99,7 @@ fn bad_configs_and_images_are_errors() {
         .to_string()
         .contains("VLM width"));
 
-    let v = smol_tiny();
+    let v = smolvla_vision_tiny();
     let cfg = with_vision(v.clone());
     let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
     let gw = GpuModel::upload(gpu, &cfg, &hw).unwrap();

@@ -159,17 +159,7 @@ impl Gpu {
         let cmds = self.scoped("profile", || {
             steps
                 .iter()
-                .map(|d| {
-                    let mut enc = self
-                        .device
-                        .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-                    {
-                        let mut pass =
-                            enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-                        d.encode_alone(&mut pass);
-                    }
-                    enc.finish()
-                })
+                .map(|d| self.one_pass(&[*d]))
                 .collect::<Vec<_>>()
         })?;
         self.flush_queued_writes();
@@ -234,40 +224,44 @@ impl Gpu {
     /// Wall time of `steps` in one compute pass and one submit (encoded beforehand), from the
     /// submit to the end of the wait: one warm-up, then `reps` times.
     pub(crate) fn time_pass_wall(&self, steps: &[&Dispatch], reps: usize) -> Result<Vec<Duration>> {
-        let mut out = Vec::with_capacity(reps);
-        for rep in 0..=reps {
-            let cmd = self.scoped("profile", || {
-                let mut enc = self
-                    .device
-                    .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-                {
-                    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
-                    for d in steps {
-                        d.encode_alone(&mut pass);
-                    }
-                }
-                enc.finish()
-            })?;
-            self.flush_queued_writes();
-            let started = Instant::now();
-            let idx = self.submit([cmd]);
-            self.wait(idx)?;
-            if rep > 0 {
-                out.push(started.elapsed());
+        self.time_submits(reps, || self.scoped("profile", || self.one_pass(steps)))
+    }
+
+    /// `steps` in one compute pass of a new command buffer, each without its `pre` step.
+    fn one_pass(&self, steps: &[&Dispatch]) -> wgpu::CommandBuffer {
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+            for d in steps {
+                d.encode_alone(&mut pass);
             }
         }
-        Ok(out)
+        enc.finish()
     }
 
     /// Round trip of an empty submission (submit, wait): the floor under every split-submit
     /// time. One warm-up, then `reps` times.
     pub(crate) fn time_empty_submit(&self, reps: usize) -> Result<Vec<Duration>> {
-        let mut out = Vec::with_capacity(reps);
-        for rep in 0..=reps {
-            let cmd = self
+        self.time_submits(reps, || {
+            Ok(self
                 .device
                 .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
-                .finish();
+                .finish())
+        })
+    }
+
+    /// Wall time from submit to the end of the wait of the command buffer `record` makes: one
+    /// warm-up, then `reps` timed.
+    fn time_submits(
+        &self,
+        reps: usize,
+        record: impl Fn() -> Result<wgpu::CommandBuffer>,
+    ) -> Result<Vec<Duration>> {
+        let mut out = Vec::with_capacity(reps);
+        for rep in 0..=reps {
+            let cmd = record()?;
             self.flush_queued_writes();
             let started = Instant::now();
             let idx = self.submit([cmd]);

@@ -268,3 +268,21 @@ impl crate::weights::WeightSource for RandomWeights {
 pub fn write_random(dir: &Path, cfg: &PolicyConfig, seed: u64, dtype: DType) -> Result<()> {
     write_checkpoint(dir, cfg, &random_tensors(cfg, seed), dtype)
 }
+
+/// A SmolVLA-shaped vision tower (SigLIP with a pixel-shuffle connector) shrunk to 16×16 images
+/// and two layers: what the tests put on [`smolvla_flashvla_tiny`] to exercise cameras.
+pub fn smolvla_vision_tiny() -> crate::model::vision::VisionConfig {
+    crate::model::vision::VisionConfig {
+        hidden_size: 32,
+        intermediate_size: 48,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        patch_size: 4,
+        image_size: 16,
+        layer_norm_eps: 1e-6,
+        connector: crate::model::vision::Connector::PixelShuffle {
+            scale: 2,
+            out_dim: 64,
+        },
+    }
+}

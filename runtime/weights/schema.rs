@@ -588,19 +588,7 @@ mod tests {
     #[test]
     fn the_resolver_reads_what_the_schema_lists() {
         let mut vision_cfg = smolvla_flashvla_tiny();
-        vision_cfg.vision = Some(VisionConfig {
-            hidden_size: 32,
-            intermediate_size: 48,
-            num_hidden_layers: 2,
-            num_attention_heads: 2,
-            patch_size: 4,
-            image_size: 16,
-            layer_norm_eps: 1e-6,
-            connector: Connector::PixelShuffle {
-                scale: 2,
-                out_dim: 64,
-            },
-        });
+        vision_cfg.vision = Some(crate::model::demo::smolvla_vision_tiny());
         vision_cfg.cameras = vec!["top".into()];
         let mut deep = pi05_flashvla_tiny();
         deep.vlm.depth += 2;
