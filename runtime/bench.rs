@@ -9,7 +9,8 @@ use crate::model::demo::{stack, RandomWeights};
 use crate::model::Observation;
 use crate::DType;
 use crate::{Policy, Profile, ProfileOptions, StreamOptions};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 
 fn identity_stats() -> NormStats {
     NormStats::identity()

@@ -14,7 +14,7 @@ fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
 // t·f reaches hundreds of turns, where an f32 angle and GPU sin lose accuracy, so the phase is
 // reduced in turns first: t = t_hi + t_lo and f = f_hi + f_lo with t_hi, f_hi of 12 significant bits,
 // so t_hi·f_hi and t_lo·f_hi are exact in f32 and so is dropping their whole turns (x − round(x)).
-// Only t·f_lo (≤ 2^-11 of the total) is rounded. The angle handed to sin/cos is within [−π, π].
+// Only t·f_lo (≤ 2^-11 of the total) is rounded. The turns handed to sincos_turns are within ±½.
 struct Params {
     m: u32,
     dim: u32,
@@ -45,9 +45,9 @@ fn time_embedding(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups
     let t_hi = bitcast<f32>(bitcast<u32>(tv) & 0xfffff000u);
     let t_lo = tv - t_hi;
     let turns = centered(centered(t_hi * f.x) + centered(t_lo * f.x) + tv * f.y);
-    let angle = 6.283185307179586 * turns;
-    out[m * p.dim + j] = sin(angle);
-    out[m * p.dim + p.half + j] = cos(angle);
+    let sc = sincos_turns(turns);
+    out[m * p.dim + j] = sc.x;
+    out[m * p.dim + p.half + j] = sc.y;
 }
 #endif
 

@@ -95,10 +95,10 @@ fn block_bits(b: u32) -> vec4<u32> {
 
 #if !BITS
 const TWO_NEG24: f32 = 5.9604644775390625e-8;
-const TWO_PI: f32 = 6.283185307179586;
 
 // Two N(0, 1) values from two words. u1 = (top 24 bits of a + 1)·2^-24 ∈ (0, 1]; θ is taken
-// directly in [−π, π), where GPU sin/cos are accurate, and −r·cos(2π(u2 − ½)) = r·cos(2πu2).
+// directly in [−½, ½) turns (sincos_turns, exact to f32 rounding on any device), and
+// −r·cos(2π(u2 − ½)) = r·cos(2πu2).
 fn box_muller(a: u32, b: u32) -> vec2<f32> {
     let m = a >> 8u;
     let u1 = (f32(m) + 1.0) * TWO_NEG24;
@@ -110,8 +110,8 @@ fn box_muller(a: u32, b: u32) -> vec2<f32> {
         ln_u1 = -w * (1.0 + w * (0.5 + w * (1.0 / 3.0 + w * 0.25)));
     }
     let r = sqrt(-2.0 * ln_u1);
-    let theta = TWO_PI * (f32(b >> 8u) * TWO_NEG24 - 0.5);
-    return vec2<f32>(-r * cos(theta), -r * sin(theta));
+    let sc = sincos_turns(f32(b >> 8u) * TWO_NEG24 - 0.5);
+    return vec2<f32>(-r * sc.y, -r * sc.x);
 }
 
 fn gaussian4(b: u32) -> vec4<f32> {

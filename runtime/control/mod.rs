@@ -29,7 +29,8 @@ use crate::model::Observation;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 use worker::{InferReply, InferRequest, Pending, PolicyInfo, PolicyWorker, Session};
 
 /// What a deadline miss executes.

@@ -6,6 +6,7 @@
 
 mod dispatch;
 #[doc(hidden)]
+#[cfg(not(target_arch = "wasm32"))]
 pub mod native;
 mod options;
 mod pipeline;
@@ -13,12 +14,16 @@ mod tensor;
 mod timing;
 pub use timing::TimingMethod;
 
-pub(crate) use dispatch::{build, grid, Bind, Bound};
+#[cfg(not(target_arch = "wasm32"))]
+pub(crate) use dispatch::Bound;
+pub(crate) use dispatch::{build, grid, Bind};
 pub use dispatch::{Dispatch, Stage};
 pub use options::{Api, GpuOptions, KernelKnobs, ReplayPath};
+#[cfg(not(target_arch = "wasm32"))]
+pub(crate) use pipeline::parse_wgsl;
 #[cfg(test)]
 pub(crate) use pipeline::wgsl_struct_layout;
-pub(crate) use pipeline::{parse_wgsl, PipelineKey};
+pub(crate) use pipeline::PipelineKey;
 pub use pipeline::{
     preprocess, validate_wgsl, Access, Pipeline, ShaderFamily, ShaderParams, ShaderSpec,
 };
@@ -72,11 +77,16 @@ pub struct Gpu {
     pub(crate) dummy: wgpu::Buffer,
     /// Storage-tensor bytes held now and at most (see `Gpu::memory`).
     memory: Arc<tensor::MemoryStats>,
+    /// In the browser, where error scopes resolve later: the first GPU error a scope caught,
+    /// reported by the next awaited readback (see [`Gpu::scoped`]).
+    #[cfg(target_arch = "wasm32")]
+    deferred: Arc<Mutex<Option<(String, String)>>>,
     /// Held around every queue submission (wgpu's and the native replay's share one queue).
     pub(crate) submit_lock: Mutex<()>,
     /// Set when wgpu may hold uploads not yet submitted (created or written buffers).
     queued_writes: std::sync::atomic::AtomicBool,
-    /// The Vulkan device under wgpu, for the native replay (see [`native`]).
+    /// The Vulkan device under wgpu, for the native replay (see `native`).
+    #[cfg(not(target_arch = "wasm32"))]
     native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
     /// Where [`Gpu::upload_weight`] puts weight matrices.
     weight_storage: WeightStorage,
@@ -124,6 +134,7 @@ pub struct AdapterReport {
 
 impl Gpu {
     /// Every adapter wgpu can see, for `flashvla info`.
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn list_adapters(opts: &GpuOptions) -> Result<Vec<AdapterReport>> {
         let backends = match opts.api {
             Some(a) => a.backends(),
@@ -142,28 +153,33 @@ impl Gpu {
 
     /// Opens the adapter [`GpuOptions::from_env`] describes (default: the highest performance
     /// adapter).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn from_env() -> Result<Gpu> {
         Gpu::new(&GpuOptions::from_env()?)
     }
 
-    /// Opens the adapter `opts` describes.
+    /// Opens the adapter `opts` describes (blocking; native targets).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn new(opts: &GpuOptions) -> Result<Gpu> {
+        pollster::block_on(Gpu::request(opts))
+    }
+
+    /// Opens the adapter `opts` describes, awaited: the browser's way (WebGPU's adapter and
+    /// device requests are promises), and the same choice as [`Gpu::new`] elsewhere.
+    pub async fn request(opts: &GpuOptions) -> Result<Gpu> {
         // Without a named backend, look at the primary APIs first and fall back to GL only when
         // they offer nothing (probing GL/EGL is slow and noisy on headless machines).
         let (backends, adapters) = match opts.api {
             Some(a) => {
                 let b = a.backends();
-                (b, pollster::block_on(instance(b).enumerate_adapters(b)))
+                (b, instance(b).enumerate_adapters(b).await)
             }
             None => {
                 let p = wgpu::Backends::PRIMARY;
-                let found = pollster::block_on(instance(p).enumerate_adapters(p));
+                let found = instance(p).enumerate_adapters(p).await;
                 if found.is_empty() {
                     let all = wgpu::Backends::all();
-                    (
-                        all,
-                        pollster::block_on(instance(all).enumerate_adapters(all)),
-                    )
+                    (all, instance(all).enumerate_adapters(all).await)
                 } else {
                     (p, found)
                 }
@@ -220,10 +236,10 @@ impl Gpu {
             std::cmp::Reverse((type_rank(i.device_type), backend_rank))
         });
         let adapter = candidates.swap_remove(0);
-        Gpu::open(adapter, opts)
+        Gpu::open(adapter, opts).await
     }
 
-    fn open(adapter: wgpu::Adapter, opts: &GpuOptions) -> Result<Gpu> {
+    async fn open(adapter: wgpu::Adapter, opts: &GpuOptions) -> Result<Gpu> {
         let info = adapter.get_info();
         let offered = adapter.features();
         let features = offered & wanted_features();
@@ -244,15 +260,17 @@ impl Gpu {
             max_bind_groups: 4,
             ..limits
         };
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("flashvla"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| Error::Device(format!("{} ({:?}): {e}", info.name, info.backend)))?;
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("flashvla"),
+                required_features: features,
+                required_limits: limits.clone(),
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .map_err(|e| Error::Device(format!("{} ({:?}): {e}", info.name, info.backend)))?;
         // Errors are caught with error scopes where they can happen; anything that escapes is
         // logged instead of aborting the process (wgpu's default handler panics).
         device.on_uncaptured_error(Arc::new(|e: wgpu::Error| {
@@ -348,7 +366,10 @@ impl Gpu {
             layouts: Mutex::new(HashMap::new()),
             dummy,
             submit_lock: Mutex::new(()),
+            #[cfg(target_arch = "wasm32")]
+            deferred: Arc::default(),
             queued_writes: Default::default(),
+            #[cfg(not(target_arch = "wasm32"))]
             native: Default::default(),
         })
     }
@@ -471,6 +492,7 @@ impl Gpu {
 
     /// Runs `f` inside validation + out-of-memory error scopes and turns a captured error into
     /// [`Error::Gpu`], so bad requests surface as errors instead of being logged and ignored.
+    #[cfg(not(target_arch = "wasm32"))]
     pub(crate) fn scoped<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let val = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -483,6 +505,80 @@ impl Gpu {
                 message: e.to_string(),
             }),
             None => Ok(out),
+        }
+    }
+
+    /// The browser's [`Gpu::scoped`]: nothing may block there, so the scopes' verdicts are
+    /// awaited in the background and the first error is reported by the next awaited readback
+    /// (or the next scoped call), instead of by this one.
+    #[cfg(target_arch = "wasm32")]
+    pub(crate) fn scoped<T>(&self, context: &str, f: impl FnOnce() -> T) -> Result<T> {
+        self.take_deferred_error()?;
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let val = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let (v, o) = (val.pop(), oom.pop());
+        let (slot, context) = (Arc::clone(&self.deferred), context.to_string());
+        wasm_bindgen_futures::spawn_local(async move {
+            let (v, o) = (v.await, o.await);
+            if let Some(e) = v.or(o) {
+                slot.lock().unwrap().get_or_insert((context, e.to_string()));
+            }
+        });
+        Ok(out)
+    }
+
+    /// The first error a background scope caught since the last call (browser only; native
+    /// scopes report at once).
+    pub(crate) fn take_deferred_error(&self) -> Result<()> {
+        #[cfg(target_arch = "wasm32")]
+        if let Some((context, message)) = self.deferred.lock().unwrap().take() {
+            return Err(Error::Gpu { context, message });
+        }
+        Ok(())
+    }
+
+    /// Maps `slice` for reading once `submission` (which wrote it) is done, awaited. Native
+    /// devices deliver the map callback from a poll, so this waits for the submission there; the
+    /// browser's device runs on its own and the future resolves with the promise.
+    pub(crate) async fn map_read(
+        &self,
+        slice: wgpu::BufferSlice<'_>,
+        submission: wgpu::SubmissionIndex,
+    ) -> Result<()> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait(submission)?;
+        let mapped = rx.await.map_err(|e| Error::Gpu {
+            context: "readback".into(),
+            message: e.to_string(),
+        })?;
+        self.take_deferred_error()?;
+        mapped.map_err(|e| Error::Gpu {
+            context: "readback".into(),
+            message: e.to_string(),
+        })
+    }
+
+    /// [`Gpu::map_read`], blocking: native targets only. In the browser blocking would hang the
+    /// page's only thread, so it is an error naming the awaited call to use instead.
+    pub(crate) fn map_read_blocking(
+        &self,
+        slice: wgpu::BufferSlice<'_>,
+        submission: wgpu::SubmissionIndex,
+    ) -> Result<()> {
+        #[cfg(not(target_arch = "wasm32"))]
+        return pollster::block_on(self.map_read(slice, submission));
+        #[cfg(target_arch = "wasm32")]
+        {
+            let _ = (slice, submission);
+            Err(Error::Input(
+                "a blocking readback in the browser; use the awaited calls (Streamer::step_async, \
+                 Gpu::read_async)"
+                    .into(),
+            ))
         }
     }
 
@@ -519,6 +615,7 @@ impl Gpu {
 
     /// The native Vulkan replay context, when the device is on Vulkan and the options allow
     /// native replay ([`ReplayPath::Native`]).
+    #[cfg(not(target_arch = "wasm32"))]
     pub fn native(&self) -> Option<Arc<native::NativeContext>> {
         self.native
             .get_or_init(|| {
@@ -548,8 +645,15 @@ impl Gpu {
         .and_then(|idx| self.wait(idx))
     }
 
-    /// Blocks until `submission` has finished on the GPU.
+    /// Blocks until `submission` has finished on the GPU. In the browser this returns at once:
+    /// its queue runs in order on its own, and results are awaited through a mapping.
     pub fn wait(&self, submission: wgpu::SubmissionIndex) -> Result<()> {
+        #[cfg(target_arch = "wasm32")]
+        {
+            let _ = submission;
+            Ok(())
+        }
+        #[cfg(not(target_arch = "wasm32"))]
         self.device
             .poll(wgpu::PollType::Wait {
                 submission_index: Some(submission),

@@ -54,8 +54,15 @@ impl ShaderFamily {
             ShaderFamily::Norm => include_str!("../../shaders/norm.wgsl"),
             ShaderFamily::Attention => include_str!("../../shaders/attention.wgsl"),
             ShaderFamily::Rope => include_str!("../../shaders/rope.wgsl"),
-            ShaderFamily::Embed => include_str!("../../shaders/embed.wgsl"),
-            ShaderFamily::Flow => include_str!("../../shaders/flow.wgsl"),
+            // The families that take sines prepend the precise sin/cos (shaders/turns.wgsl).
+            ShaderFamily::Embed => concat!(
+                include_str!("../../shaders/turns.wgsl"),
+                include_str!("../../shaders/embed.wgsl")
+            ),
+            ShaderFamily::Flow => concat!(
+                include_str!("../../shaders/turns.wgsl"),
+                include_str!("../../shaders/flow.wgsl")
+            ),
             ShaderFamily::Roofline => include_str!("../../shaders/roofline.wgsl"),
         }
     }
@@ -250,11 +257,13 @@ impl ShaderSpec {
 /// A compiled kernel variant, and the source it came from.
 pub struct Pipeline {
     pub(crate) wgpu: wgpu::ComputePipeline,
+    #[cfg_attr(target_arch = "wasm32", allow(dead_code))]
     pub(crate) source: PipelineSource,
 }
 
 /// What compiling a kernel variant took: enough for [`super::native`] to compile the same kernel
 /// for its own replay, with the same constants and binding layout.
+#[cfg_attr(target_arch = "wasm32", allow(dead_code))]
 pub(crate) struct PipelineSource {
     /// The spec's cache key.
     pub key: PipelineKey,

@@ -491,32 +491,21 @@ impl Gpu {
         })
     }
 
-    /// Copies a tensor back to the host as f32 (padding stripped). Waits for queued work.
+    /// Copies a tensor back to the host as f32 (padding stripped). Waits for queued work (native
+    /// targets; in the browser use [`Gpu::read_async`]).
     pub fn read(&self, t: &Tensor) -> Result<Vec<f32>> {
-        if t.texture.is_some() {
-            return Err(Error::Input(format!(
-                "read: the {} weight {} lives in a texture; read back buffers only",
-                t.dtype.name(),
-                t.shape_str()
-            )));
-        }
+        check_readable(t)?;
         let raw = self.read_bytes(&t.buffer)?;
-        let (rows, cols) = (t.rows(), t.cols());
-        let get = |i: usize| -> f32 {
-            match t.dtype {
-                DType::F32 => f32::from_le_bytes(raw[4 * i..4 * i + 4].try_into().unwrap()),
-                DType::U32 => u32::from_le_bytes(raw[4 * i..4 * i + 4].try_into().unwrap()) as f32,
-                DType::F16 => f16::from_le_bytes([raw[2 * i], raw[2 * i + 1]]).to_f32(),
-                DType::Bf16 => bf16::from_le_bytes([raw[2 * i], raw[2 * i + 1]]).to_f32(),
-            }
-        };
-        let mut out = Vec::with_capacity(rows * cols);
-        for r in 0..rows {
-            for c in 0..cols {
-                out.push(get(r * t.row_stride + c));
-            }
-        }
-        Ok(out)
+        Ok(decode(t, &raw))
+    }
+
+    /// [`Gpu::read`], awaited instead of blocked on: every target, the browser included.
+    pub async fn read_async(&self, t: &Tensor) -> Result<Vec<f32>> {
+        check_readable(t)?;
+        let (staging, idx) = self.stage_readback(&t.buffer);
+        self.map_read(staging.slice(..), idx).await?;
+        let raw = mapped_bytes(&staging)?;
+        Ok(decode(t, &raw))
     }
 
     /// Copies a u32 tensor back to the host. Waits for queued work.
@@ -543,7 +532,8 @@ impl Gpu {
         Ok(())
     }
 
-    pub(crate) fn read_bytes(&self, buf: &wgpu::Buffer) -> Result<Vec<u8>> {
+    /// A mappable copy of `buf`, submitted.
+    fn stage_readback(&self, buf: &wgpu::Buffer) -> (wgpu::Buffer, wgpu::SubmissionIndex) {
         let size = buf.size();
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
@@ -556,31 +546,59 @@ impl Gpu {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
         enc.copy_buffer_to_buffer(buf, 0, &staging, 0, size);
         let idx = self.submit([enc.finish()]);
-        let slice = staging.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait(idx)?;
-        rx.recv()
-            .map_err(|e| Error::Gpu {
-                context: "readback".into(),
-                message: e.to_string(),
-            })?
-            .map_err(|e| Error::Gpu {
-                context: "readback".into(),
-                message: e.to_string(),
-            })?;
-        let out = slice
-            .get_mapped_range()
-            .map_err(|e| Error::Gpu {
-                context: "readback".into(),
-                message: format!("{e:?}"),
-            })?
-            .to_vec();
-        staging.unmap();
-        Ok(out)
+        (staging, idx)
     }
+
+    pub(crate) fn read_bytes(&self, buf: &wgpu::Buffer) -> Result<Vec<u8>> {
+        let (staging, idx) = self.stage_readback(buf);
+        self.map_read_blocking(staging.slice(..), idx)?;
+        mapped_bytes(&staging)
+    }
+}
+
+fn check_readable(t: &Tensor) -> Result<()> {
+    if t.texture.is_some() {
+        return Err(Error::Input(format!(
+            "read: the {} weight {} lives in a texture; read back buffers only",
+            t.dtype.name(),
+            t.shape_str()
+        )));
+    }
+    Ok(())
+}
+
+/// The raw bytes of `t`'s buffer as f32, row padding stripped.
+fn decode(t: &Tensor, raw: &[u8]) -> Vec<f32> {
+    let (rows, cols) = (t.rows(), t.cols());
+    let get = |i: usize| -> f32 {
+        match t.dtype {
+            DType::F32 => f32::from_le_bytes(raw[4 * i..4 * i + 4].try_into().unwrap()),
+            DType::U32 => u32::from_le_bytes(raw[4 * i..4 * i + 4].try_into().unwrap()) as f32,
+            DType::F16 => f16::from_le_bytes([raw[2 * i], raw[2 * i + 1]]).to_f32(),
+            DType::Bf16 => bf16::from_le_bytes([raw[2 * i], raw[2 * i + 1]]).to_f32(),
+        }
+    };
+    let mut out = Vec::with_capacity(rows * cols);
+    for r in 0..rows {
+        for c in 0..cols {
+            out.push(get(r * t.row_stride + c));
+        }
+    }
+    out
+}
+
+/// A mapped staging buffer's bytes; unmaps it.
+fn mapped_bytes(staging: &wgpu::Buffer) -> Result<Vec<u8>> {
+    let out = staging
+        .slice(..)
+        .get_mapped_range()
+        .map_err(|e| Error::Gpu {
+            context: "readback".into(),
+            message: format!("{e:?}"),
+        })?
+        .to_vec();
+    staging.unmap();
+    Ok(out)
 }
 
 fn check_len(len: usize, shape: &[usize]) -> Result<()> {

@@ -10,7 +10,8 @@
 use super::Dispatch;
 use super::Gpu;
 use crate::error::{Error, Result};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 
 impl Gpu {
     /// Time for `reps` back-to-back repetitions of `dispatches`, all in one compute pass and one

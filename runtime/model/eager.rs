@@ -52,10 +52,6 @@ impl Ops for Eager {
         Ok(data.to_vec())
     }
 
-    fn read(&mut self, t: &HostTensor) -> Result<Vec<f32>> {
-        Ok(t.data.clone())
-    }
-
     fn linear(&mut self, a: Linear<'_, Self>, out: &mut HostTensor) -> Result<()> {
         let k = a.w.cols();
         let m = a.x.rows();

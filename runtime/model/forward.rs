@@ -291,14 +291,11 @@ pub fn embed_prefix<O: Ops>(
     )?;
     if let (Some(sp), Some(rows)) = (&w.state_proj, &inputs.state_rows) {
         // The state projection over every row (zeros but the last), its bias only on the last
-        // row through a two-level bias table: one dispatch, and the rows it adds to stay exact.
-        let mut table = vec![0.0; width];
-        table.extend(o.read(&sp.bias)?);
-        let table = o.constant(&table, &[2, width])?;
+        // row through its two-level bias table: one dispatch, and the rows it adds to stay exact.
         let levels = o.indices(&(0..p).map(|i| u32::from(i + 1 == p)).collect::<Vec<_>>())?;
         let lin = Linear {
             level_bias: Some(Levels {
-                table: &table,
+                table: &sp.bias_levels,
                 levels: &levels,
                 row_stride: width,
                 col_offset: 0,

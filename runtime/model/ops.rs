@@ -181,8 +181,6 @@ pub trait Ops {
     fn constant(&mut self, data: &[f32], shape: &[usize]) -> Result<Self::T>;
     /// A u32 tensor holding `data`.
     fn indices(&mut self, data: &[u32]) -> Result<Self::Idx>;
-    /// `t`'s values (for tables built from weights at build time).
-    fn read(&mut self, t: &Self::T) -> Result<Vec<f32>>;
 
     /// The linear kernel into `out`.
     fn linear(&mut self, a: Linear<'_, Self>, out: &mut Self::T) -> Result<()>;

@@ -11,6 +11,8 @@
 //! buffer survives that.
 
 pub mod expert;
+#[cfg(not(target_arch = "wasm32"))]
+mod native_ticks;
 pub mod prefill;
 mod profiling;
 pub(crate) mod recorder;
@@ -28,10 +30,12 @@ use crate::model::schedule::{DecodeMode, Schedule};
 use crate::model::time::TimeTables;
 use crate::model::PrefixLayout;
 use expert::ExpertPass;
+#[cfg(not(target_arch = "wasm32"))]
+use native_ticks::NativeTicks;
 use prefill::Prefill;
 use std::sync::Arc;
 use std::time::Duration;
-use ticks::{NativeTicks, TickArgs, TickRunner, WgpuTicks};
+use ticks::{TickArgs, TickRunner, WgpuTicks};
 
 /// Readback slots (ticks that may be in flight with a pending readback).
 pub const RING: usize = 2;
@@ -209,6 +213,7 @@ impl GpuDecoder {
         }
         let gpu = &*self.gpu;
         // The first tick after a pass is built records it for the native replay, where allowed.
+        #[cfg(not(target_arch = "wasm32"))]
         if self.runner.name() == "wgpu" && self.native_allowed && gpu.native().is_some() {
             match NativeTicks::record(gpu, &self.bufs, pass) {
                 Ok(r) => self.runner = Box::new(r),
@@ -251,6 +256,21 @@ impl GpuDecoder {
         Ok(())
     }
 
+    /// [`GpuDecoder::collect`], awaited (the browser's path; a natively replayed tick is
+    /// collected as `collect` does).
+    pub async fn collect_async(&mut self, t: Ticket, out: Option<&mut [f32]>) -> Result<()> {
+        let (parity, pops) = (t.parity, t.pops);
+        if self.runner.name() == "wgpu" {
+            ticks::collect_wgpu_async(&self.gpu, &self.bufs, t, out).await?;
+        } else {
+            self.runner.collect(&self.gpu, &self.bufs, t, out)?;
+        }
+        if pops {
+            self.bufs.in_use[parity] = false;
+        }
+        Ok(())
+    }
+
     /// How ticks reach the GPU: `"vulkan-native"` (recorded once, replayed) or `"wgpu"`
     /// (re-encoded every tick). Native replay starts at the first tick on a Vulkan device.
     pub fn replay(&self) -> &'static str {
@@ -276,7 +296,7 @@ impl GpuDecoder {
             .ok_or_else(|| Error::Input("no plan built yet: observe() first".into()))?;
         let mut best = Duration::MAX;
         for _ in 0..reps.max(1) {
-            let started = std::time::Instant::now();
+            let started = web_time::Instant::now();
             let cmd = pass.encoder(&self.gpu, self.cur, false).finish();
             best = best.min(started.elapsed());
             drop(cmd);

@@ -9,7 +9,8 @@ use crate::error::Result;
 use crate::gpu::{Dispatch, Gpu, Tensor};
 use crate::model::forward::{self, PrefixInputs, PrefixKv};
 use crate::model::PrefixLayout;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 
 /// The prefill for one prefix layout.
 pub(crate) struct Prefill {

@@ -95,10 +95,6 @@ impl Ops for Recorder<'_> {
         Ok(self.alloc(t))
     }
 
-    fn read(&mut self, t: &Tensor) -> Result<Vec<f32>> {
-        self.gpu.read(t)
-    }
-
     fn linear(&mut self, a: Linear<'_, Self>, out: &mut Tensor) -> Result<()> {
         let d = linear::linear(
             self.gpu,

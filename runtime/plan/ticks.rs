@@ -1,22 +1,23 @@
 //! Tick runners: how a recorded `ExpertPass` reaches the GPU every tick. One interface, two
 //! implementations: `WgpuTicks` re-encodes the pass through wgpu every tick (every backend);
 //! `NativeTicks` records it once into Vulkan command buffers and replays them
-//! (`gpu::native`: no host allocation, no per-dispatch host work).
+//! (`gpu::native`: no host allocation, no per-dispatch host work; `native_ticks.rs`, native
+//! targets only).
 
 use super::expert::ExpertPass;
 use super::Buffers;
 use crate::error::{Error, Result};
-use crate::gpu::native::{Replay, ReplaySpec, TickInputs};
-use crate::gpu::{Dispatch, Gpu};
+use crate::gpu::Gpu;
 use crate::kernels::flow::FlowState;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 
 /// A submitted tick whose popped chunk (if any) has not been read yet.
 #[must_use = "collect the tick to read its chunk and free its readback slot"]
 pub struct Ticket {
     pub(crate) parity: usize,
     /// The wgpu submission, or `None` for a natively replayed tick (its parity names its fence).
-    submission: Option<wgpu::SubmissionIndex>,
+    pub(super) submission: Option<wgpu::SubmissionIndex>,
     pub(crate) pops: bool,
 }
 
@@ -126,8 +127,8 @@ impl TickRunner for WgpuTicks {
     }
 }
 
-/// Waits for a wgpu-submitted tick and maps its readback slot.
-fn collect_wgpu(
+/// Waits for a wgpu-submitted tick and maps its readback slot (blocking: native targets).
+pub(super) fn collect_wgpu(
     gpu: &Gpu,
     bufs: &Buffers,
     submission: wgpu::SubmissionIndex,
@@ -139,114 +140,46 @@ fn collect_wgpu(
     let (true, Some(out)) = (pops, out) else {
         return Ok(());
     };
-    let gpu_err = |e: String| Error::Gpu {
-        context: "readback".into(),
-        message: e,
-    };
     let staging = &bufs.staging[parity];
-    let slice = staging.slice(..bufs.popped.bytes());
-    let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    gpu.device()
-        .poll(wgpu::PollType::Wait {
-            submission_index: Some(submission),
-            timeout: None,
-        })
-        .map_err(|e| gpu_err(e.to_string()))?;
-    rx.recv()
-        .map_err(|e| gpu_err(e.to_string()))?
-        .map_err(|e| gpu_err(e.to_string()))?;
+    gpu.map_read_blocking(staging.slice(..bufs.popped.bytes()), submission)?;
+    copy_out(bufs, parity, out)
+}
+
+/// [`collect_wgpu`] awaited: the browser's tick, whose chunk arrives with the mapping's promise.
+pub(crate) async fn collect_wgpu_async(
+    gpu: &Gpu,
+    bufs: &Buffers,
+    t: Ticket,
+    out: Option<&mut [f32]>,
+) -> Result<()> {
+    let Some(submission) = t.submission else {
+        return Err(Error::Input(
+            "an awaited collect of a natively replayed tick; collect it with collect()".into(),
+        ));
+    };
+    let (true, Some(out)) = (t.pops, out) else {
+        gpu.take_deferred_error()?;
+        return Ok(());
+    };
+    let staging = &bufs.staging[t.parity];
+    gpu.map_read(staging.slice(..bufs.popped.bytes()), submission)
+        .await?;
+    copy_out(bufs, t.parity, out)
+}
+
+/// Copies the mapped readback slot `parity` into `out` and unmaps it.
+fn copy_out(bufs: &Buffers, parity: usize, out: &mut [f32]) -> Result<()> {
+    let staging = &bufs.staging[parity];
     {
-        let view = slice
+        let view = staging
+            .slice(..bufs.popped.bytes())
             .get_mapped_range()
-            .map_err(|e| gpu_err(format!("{e:?}")))?;
+            .map_err(|e| Error::Gpu {
+                context: "readback".into(),
+                message: format!("{e:?}"),
+            })?;
         out.copy_from_slice(bytemuck::cast_slice(&view));
     }
     staging.unmap();
     Ok(())
-}
-
-/// The native Vulkan path: the pass recorded once per parity and noise source, replayed.
-pub(crate) struct NativeTicks {
-    replay: Replay,
-}
-
-impl NativeTicks {
-    /// Records `pass` (the same dispatch lists [`ExpertPass::list`] gives the wgpu path).
-    pub fn record(gpu: &Gpu, bufs: &Buffers, pass: &ExpertPass) -> Result<NativeTicks> {
-        let list = |cur: usize, noise: bool| -> Vec<&Dispatch> { pass.list(cur, noise).collect() };
-        let replay = Replay::new(
-            gpu,
-            &ReplaySpec {
-                lists: [
-                    [list(0, false), list(0, true)],
-                    [list(1, false), list(1, true)],
-                ],
-                inputs: TickInputs {
-                    levels: &bufs.levels.buffer,
-                    state: &bufs.state.buffer,
-                    noise: &bufs.noise.buffer,
-                },
-                popped: &bufs.popped.buffer,
-                popped_bytes: bufs.popped.bytes(),
-            },
-        )?;
-        Ok(NativeTicks { replay })
-    }
-}
-
-impl TickRunner for NativeTicks {
-    fn name(&self) -> &'static str {
-        "vulkan-native"
-    }
-
-    fn submit(
-        &mut self,
-        gpu: &Gpu,
-        _: &Buffers,
-        _: &ExpertPass,
-        parity: usize,
-        a: &TickArgs,
-    ) -> Result<(Ticket, HostCost)> {
-        a.state.check()?;
-        let started = Instant::now();
-        let inputs = TickInputs {
-            levels: Some(bytemuck::cast_slice(a.levels)),
-            state: Some(bytemuck::bytes_of(a.state)),
-            noise: a.noise.map(bytemuck::cast_slice),
-        };
-        self.replay
-            .submit(gpu, parity, inputs, a.noise.is_some(), a.pop)?;
-        // Nothing is encoded: the tick's host cost is the input copy and the submit.
-        let cost = HostCost {
-            encode: Duration::ZERO,
-            encode_submit: started.elapsed(),
-        };
-        let t = Ticket {
-            parity,
-            submission: None,
-            pops: a.pop,
-        };
-        Ok((t, cost))
-    }
-
-    fn collect(
-        &mut self,
-        gpu: &Gpu,
-        bufs: &Buffers,
-        t: Ticket,
-        out: Option<&mut [f32]>,
-    ) -> Result<()> {
-        // A tick submitted through wgpu before this replay was recorded.
-        if let Some(submission) = t.submission {
-            return collect_wgpu(gpu, bufs, submission, t.parity, t.pops, out);
-        }
-        self.replay.wait(t.parity)?;
-        if let (true, Some(out)) = (t.pops, out) {
-            self.replay.read(t.parity, out)?;
-        }
-        Ok(())
-    }
 }

@@ -5,6 +5,7 @@
 
 pub mod image;
 pub mod prompt;
+pub mod synthetic;
 
 pub use image::{Frame, Padding};
 pub use prompt::{PromptFormat, PromptTokenizer};

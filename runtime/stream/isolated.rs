@@ -8,7 +8,8 @@ use crate::model::reference::SuffixSpec;
 use crate::model::schedule::{DecodeMode, Schedule};
 use crate::model::{prepare_state, Observation};
 use crate::plan::GpuDecoder;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use web_time::Instant;
 
 /// The stock decoder, reusable across observations.
 pub struct IsolatedDecoder {

@@ -19,7 +19,7 @@ pub use streamer::{PendingStep, Streamer};
 
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
-use crate::gpu::{Gpu, GpuOptions};
+use crate::gpu::Gpu;
 use crate::guard::{ActionBounds, BoundsChoice};
 use crate::model::reference::Oracle;
 use crate::plan::GpuModel;
@@ -113,7 +113,15 @@ impl Device {
     /// Opens what this names: `None` for the CPU twins.
     pub fn open(&self) -> Result<Option<Arc<Gpu>>> {
         match self {
-            Device::Auto => Ok(Some(Arc::new(Gpu::new(&GpuOptions::from_env()?)?))),
+            #[cfg(not(target_arch = "wasm32"))]
+            Device::Auto => Ok(Some(Arc::new(Gpu::from_env()?))),
+            // Opening a device is a promise in the browser: the page awaits Gpu::request.
+            #[cfg(target_arch = "wasm32")]
+            Device::Auto => Err(Error::Device(
+                "in the browser, open the device with `Gpu::request(..).await` and pass \
+                 Device::Gpu"
+                    .into(),
+            )),
             Device::CpuTwins => Ok(None),
             Device::Gpu(g) => Ok(Some(Arc::clone(g))),
         }
@@ -136,9 +144,19 @@ type ProgressFn = Box<dyn FnMut(LoadProgress) + Send>;
 
 /// Chooses the device and loads a policy; see [`Policy::builder`].
 pub struct PolicyBuilder {
-    dir: PathBuf,
+    source: Source,
     device: Device,
     progress: Option<ProgressFn>,
+}
+
+/// Where a builder's checkpoint comes from.
+enum Source {
+    Dir(PathBuf),
+    /// A canonical `config.json`'s text and the `model.safetensors` bytes.
+    Bytes {
+        config: String,
+        weights: Vec<u8>,
+    },
 }
 
 impl PolicyBuilder {
@@ -156,7 +174,10 @@ impl PolicyBuilder {
 
     /// Opens the checkpoint (flashvla's canonical layout, LeRobot's or openpi's) and loads it.
     pub fn load(self) -> Result<Policy> {
-        let ck = Checkpoint::open(&self.dir)?;
+        let (ck, from_dir) = match self.source {
+            Source::Dir(dir) => (Checkpoint::open(dir)?, true),
+            Source::Bytes { config, weights } => (Checkpoint::from_bytes(&config, weights)?, false),
+        };
         let gpu = self.device.open()?;
         let mut progress = self.progress;
         let total = crate::weights::schema(&ck.config).len();
@@ -173,7 +194,9 @@ impl PolicyBuilder {
         };
         let mut p = Policy::build(gpu, ck.config.clone(), &ck, &mut report)?;
         let inner = Arc::get_mut(&mut p.inner).expect("not shared yet");
-        inner.source = Some((ck.dir.clone(), ck.prompt.clone()));
+        if from_dir {
+            inner.source = Some((ck.dir.clone(), ck.prompt.clone()));
+        }
         Ok(p)
     }
 }
@@ -214,7 +237,21 @@ impl Policy {
     /// A builder for the checkpoint in `dir`: choose the device and a progress callback.
     pub fn builder(dir: impl AsRef<Path>) -> PolicyBuilder {
         PolicyBuilder {
-            dir: dir.as_ref().to_path_buf(),
+            source: Source::Dir(dir.as_ref().to_path_buf()),
+            device: Device::Auto,
+            progress: None,
+        }
+    }
+
+    /// A builder for a checkpoint already in memory: a canonical `config.json`'s text and the
+    /// `model.safetensors` bytes (what a web page fetched). LeRobot and openpi layouts load from
+    /// their directory only ([`crate::weights::Checkpoint::from_bytes`]).
+    pub fn from_bytes(config_json: impl Into<String>, safetensors: Vec<u8>) -> PolicyBuilder {
+        PolicyBuilder {
+            source: Source::Bytes {
+                config: config_json.into(),
+                weights: safetensors,
+            },
             device: Device::Auto,
             progress: None,
         }

@@ -243,9 +243,42 @@ impl Streamer {
     /// bounds is [`Error::UnsafeAction`], `out` then holds the (finite) hold action instead, and
     /// the next tick restarts the episode's cold start, since the buffer produced it.
     pub fn collect(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
-        let p = self.policy.clone();
-        let cfg = p.config();
-        let (c, a, dim) = (cfg.stream.chunk_size, cfg.max_action_dim, cfg.action_dim);
+        self.check_out(out)?;
+        if let (Some(t), StreamEngine::Gpu(dec)) = (pending.ticket, &mut self.engine) {
+            dec.collect(t, pending.chunk.then_some(&mut self.popped[..]))?;
+        }
+        self.finish(pending.popped, pending.chunk, out)
+    }
+
+    /// One tick, awaited: [`Streamer::submit`], then the popped chunk arrives through an awaited
+    /// readback instead of a blocking one. The browser's `step` (nothing may block there); on
+    /// native targets it computes exactly what [`Streamer::step`] does.
+    pub async fn step_async(&mut self) -> Result<Step> {
+        let dim = self.policy.config().action_dim;
+        let mut out = vec![0.0; self.policy.config().stream.chunk_size * dim];
+        let pending = self.submit()?;
+        let chunk = self.collect_async(pending, &mut out).await?;
+        let rows = out.chunks(dim).map(<[f32]>::to_vec).collect();
+        Ok(if chunk {
+            Step::Chunk(rows)
+        } else {
+            Step::Hold(rows)
+        })
+    }
+
+    /// [`Streamer::collect`], awaited.
+    pub async fn collect_async(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
+        self.check_out(out)?;
+        if let (Some(t), StreamEngine::Gpu(dec)) = (pending.ticket, &mut self.engine) {
+            dec.collect_async(t, pending.chunk.then_some(&mut self.popped[..]))
+                .await?;
+        }
+        self.finish(pending.popped, pending.chunk, out)
+    }
+
+    fn check_out(&self, out: &[f32]) -> Result<()> {
+        let cfg = self.policy.config();
+        let (c, dim) = (cfg.stream.chunk_size, cfg.action_dim);
         if out.len() != c * dim {
             return Err(Error::Input(format!(
                 "step output holds {} values, expected {}",
@@ -253,22 +286,27 @@ impl Streamer {
                 c * dim
             )));
         }
-        if let (Some(t), StreamEngine::Gpu(dec)) = (pending.ticket, &mut self.engine) {
-            dec.collect(t, pending.chunk.then_some(&mut self.popped[..]))?;
-        }
-        if let Some(p) = pending.popped {
+        Ok(())
+    }
+
+    /// Un-normalises the popped chunk (or the hold) into `out` and checks it.
+    fn finish(&mut self, popped: Option<Vec<f32>>, chunk: bool, out: &mut [f32]) -> Result<bool> {
+        let p = self.policy.clone();
+        let cfg = p.config();
+        let (a, dim) = (cfg.max_action_dim, cfg.action_dim);
+        if let Some(p) = popped {
             self.popped = p;
         }
         for (row, o) in out.chunks_mut(dim).enumerate() {
             for (i, v) in o.iter_mut().enumerate() {
-                *v = if pending.chunk {
+                *v = if chunk {
                     cfg.action_norm.unnormalize(i, self.popped[row * a + i])
                 } else {
                     self.hold_value(i)
                 };
             }
         }
-        if pending.chunk {
+        if chunk {
             if let Err(e) = check_chunk(out, dim, self.policy.bounds.as_deref()) {
                 self.poisoned = true;
                 for o in out.chunks_mut(dim) {
@@ -279,7 +317,7 @@ impl Streamer {
                 return Err(e);
             }
         }
-        Ok(pending.chunk)
+        Ok(chunk)
     }
 
     /// Dim `i` of the hold action (un-normalised).

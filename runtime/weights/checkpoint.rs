@@ -32,8 +32,26 @@ pub struct Checkpoint {
     pub config: PolicyConfig,
     /// For layouts translated from LeRobot: how its prompts are built.
     pub prompt: Option<super::layouts::PromptInfo>,
-    map: memmap2::Mmap,
+    map: Bytes,
     entries: HashMap<String, Entry>,
+}
+
+/// A checkpoint's tensor bytes: the mapped file, or bytes handed over (the browser fetches them).
+enum Bytes {
+    #[cfg(not(target_arch = "wasm32"))]
+    Mapped(memmap2::Mmap),
+    Owned(Vec<u8>),
+}
+
+impl std::ops::Deref for Bytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            #[cfg(not(target_arch = "wasm32"))]
+            Bytes::Mapped(m) => m,
+            Bytes::Owned(v) => v,
+        }
+    }
 }
 
 fn ckpt_err(path: &Path, message: impl std::fmt::Display) -> Error {
@@ -77,12 +95,68 @@ impl Checkpoint {
         };
         super::schema::check_sizes(&config)?;
         let st_path = dir.join("model.safetensors");
-        let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
-        // SAFETY: the file is opened read-only; a checkpoint rewritten while mapped is the
-        // caller's problem, as with every mmap-based loader.
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ckpt_err(&st_path, e))?;
-        let (header, meta) = safetensors::SafeTensors::read_metadata(&map)
-            .map_err(|e| ckpt_err(&st_path, format!("not a valid safetensors file ({e:?})")))?;
+        #[cfg(not(target_arch = "wasm32"))]
+        let map = {
+            let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
+            // SAFETY: the file is opened read-only; a checkpoint rewritten while mapped is the
+            // caller's problem, as with every mmap-based loader.
+            Bytes::Mapped(unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ckpt_err(&st_path, e))?)
+        };
+        #[cfg(target_arch = "wasm32")]
+        let map = Bytes::Owned(std::fs::read(&st_path).map_err(|e| ckpt_err(&st_path, e))?);
+        Checkpoint::index(dir, config, prompt, layout, map)
+    }
+
+    /// A checkpoint from bytes already in memory: a canonical `config.json`'s text and the
+    /// `model.safetensors` bytes, checked as [`Checkpoint::open`] checks a directory. This is how
+    /// the browser loads a policy it fetched. LeRobot and openpi layouts need the files beside
+    /// their config (statistics, prompt settings) and are refused: convert them to flashvla's
+    /// canonical layout first.
+    pub fn from_bytes(config_json: &str, safetensors: Vec<u8>) -> Result<Checkpoint> {
+        let dir = PathBuf::from("(in memory)");
+        let cfg_path = dir.join("config.json");
+        let raw: serde_json::Value = serde_json::from_str(config_json)
+            .map_err(|e| ckpt_err(&cfg_path, format!("not JSON: {e}")))?;
+        if raw.get("type").is_some() || raw.get("family").is_none() {
+            return Err(ckpt_err(
+                &cfg_path,
+                "from bytes only flashvla's canonical config loads (it has a `family`); a \
+                 LeRobot or openpi checkpoint needs the files beside its config: load it from \
+                 its directory",
+            ));
+        }
+        let config = PolicyConfig::from_json(config_json)?;
+        super::schema::check_sizes(&config)?;
+        use super::layouts::Layout;
+        Checkpoint::index(
+            dir,
+            config,
+            None,
+            Layout::Canonical,
+            Bytes::Owned(safetensors),
+        )
+    }
+
+    /// Indexes and validates the tensors in `map` against `config`'s schema.
+    fn index(
+        dir: PathBuf,
+        config: PolicyConfig,
+        prompt: Option<super::layouts::PromptInfo>,
+        layout: super::layouts::Layout,
+        map: Bytes,
+    ) -> Result<Checkpoint> {
+        use super::layouts;
+        let st_path = dir.join("model.safetensors");
+        let (header, meta) = safetensors::SafeTensors::read_metadata(&map).map_err(|e| {
+            let why = match e {
+                safetensors::SafeTensorError::MetadataIncompleteBuffer => format!(
+                    "truncated: its header describes more bytes than the file's {}",
+                    map.len()
+                ),
+                e => format!("not a valid safetensors file ({e:?})"),
+            };
+            ckpt_err(&st_path, why)
+        })?;
         let data_start = 8 + header;
         let mut entries = HashMap::new();
         let mut stored_as: HashMap<String, String> = HashMap::new();

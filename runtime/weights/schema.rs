@@ -254,13 +254,25 @@ pub struct VisionWeights<W> {
     pub connector_bias: Option<W>,
 }
 
+/// SmolVLA's state projection. It runs over every prefix row (zeros but the state row) in one
+/// dispatch, its bias added on the state row alone through a two-level bias table built here, at
+/// load, so recording the forward reads nothing back from the device (the browser cannot block
+/// on a readback).
+#[derive(Clone, Debug)]
+pub struct StateProj<W> {
+    /// `[width, max_state_dim]`.
+    pub weight: W,
+    /// `[2 · width]`: level 0 zeros (the prompt and image rows), level 1 the bias (the state row).
+    pub bias_levels: W,
+}
+
 /// Every weight the forward pass reads, resolved at load.
 #[derive(Clone, Debug)]
 pub struct PolicyWeights<W> {
     /// The VLM layers whose K/V the expert reads.
     pub vlm: Vec<VlmLayer<W>>,
     /// SmolVLA's state token projection.
-    pub state_proj: Option<Affine<W>>,
+    pub state_proj: Option<StateProj<W>>,
     /// The expert layers.
     pub expert: Vec<ExpertLayer<W>>,
     /// The expert's final norm gain (none under adaRMS).
@@ -468,7 +480,13 @@ pub fn resolve<S: Store>(
         });
     }
     let state_proj = if cfg.state_token {
-        Some(r.affine("state_proj", cfg.max_state_dim)?)
+        let weight = r.matrix("state_proj.weight", cfg.max_state_dim)?;
+        let mut levels = vec![0.0; vl.width];
+        levels.extend(r.values("state_proj.bias")?);
+        Some(StateProj {
+            weight,
+            bias_levels: r.store.vector(levels)?,
+        })
     } else {
         None
     };
