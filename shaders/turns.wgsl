@@ -1,4 +1,5 @@
-// Shared by the embed and flow families (prepended to their source): sin and cos of an angle given
+
+// Shared by the embed and flow families (appended to their source): sin and cos of an angle given
 // in turns, to f32 rounding on any device. WGSL only promises an absolute error of 2^-11 for the
 // built-in sin/cos, and the browsers' CPU adapter (SwiftShader) is that loose: ~5e-4 at the
 // actions. The quarter turns come off exactly (turns·4 is exact, and so is the subtraction, by
@@ -17,4 +18,3 @@ fn sincos_turns(turns: f32) -> vec2<f32> {
         default: { return vec2<f32>(-c, s); }
     }
 }
-

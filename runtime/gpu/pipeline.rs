@@ -54,14 +54,16 @@ impl ShaderFamily {
             ShaderFamily::Norm => include_str!("../../shaders/norm.wgsl"),
             ShaderFamily::Attention => include_str!("../../shaders/attention.wgsl"),
             ShaderFamily::Rope => include_str!("../../shaders/rope.wgsl"),
-            // The families that take sines prepend the precise sin/cos (shaders/turns.wgsl).
+            // The families that take sines append the precise sin/cos (shaders/turns.wgsl; after
+            // the source, whose `enable` directives must come first; WGSL declarations may be used
+            // before they appear).
             ShaderFamily::Embed => concat!(
-                include_str!("../../shaders/turns.wgsl"),
-                include_str!("../../shaders/embed.wgsl")
+                include_str!("../../shaders/embed.wgsl"),
+                include_str!("../../shaders/turns.wgsl")
             ),
             ShaderFamily::Flow => concat!(
-                include_str!("../../shaders/turns.wgsl"),
-                include_str!("../../shaders/flow.wgsl")
+                include_str!("../../shaders/flow.wgsl"),
+                include_str!("../../shaders/turns.wgsl")
             ),
             ShaderFamily::Roofline => include_str!("../../shaders/roofline.wgsl"),
         }
