@@ -7,15 +7,18 @@ use crate::model::Observation;
 /// What a synthetic observation must fit: the policy's vocabulary, state and cameras.
 #[derive(Clone)]
 pub struct ObsShape {
-    vocab_size: usize,
-    state_dim: usize,
+    /// Prompt ids are drawn below this.
+    pub vocab_size: usize,
+    /// Raw state dims.
+    pub state_dim: usize,
     /// Cameras and the side of their model-ready images (0 cameras: no vision tower).
-    cameras: usize,
-    image_size: usize,
+    pub cameras: usize,
+    /// See `cameras`.
+    pub image_size: usize,
     /// The state's normalisation: synthetic states move in normalised units around its centre,
     /// so they stay inside the statistics whatever their scale (a feature constant in the
     /// training data, std 0, gets exactly its mean).
-    state_norm: Option<crate::config::NormStats>,
+    pub state_norm: Option<crate::config::NormStats>,
 }
 
 impl ObsShape {
@@ -27,21 +30,6 @@ impl ObsShape {
             cameras: c.cameras.len(),
             image_size: c.vision.as_ref().map_or(0, |v| v.image_size),
             state_norm: Some(c.state_norm.clone()),
-        }
-    }
-
-    /// The shape a worker's policy reports.
-    pub fn of_info(i: &crate::control::worker::PolicyInfo) -> ObsShape {
-        ObsShape {
-            vocab_size: i.vocab_size,
-            state_dim: i.state_dim,
-            cameras: if i.preprocessor.image().is_some() {
-                i.cameras.len()
-            } else {
-                0
-            },
-            image_size: i.preprocessor.image().map_or(0, |(s, _)| s),
-            state_norm: i.state_norm.clone(),
         }
     }
 }

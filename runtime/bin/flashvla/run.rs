@@ -54,6 +54,21 @@ pub struct RunArgs {
     bounds: BoundsArgs,
 }
 
+/// The synthetic observation shape of a worker's policy (what it reports, not its config).
+pub fn obs_shape_of_info(i: &flashvla::control::worker::PolicyInfo) -> ObsShape {
+    ObsShape {
+        vocab_size: i.vocab_size,
+        state_dim: i.state_dim,
+        cameras: if i.preprocessor.image().is_some() {
+            i.cameras.len()
+        } else {
+            0
+        },
+        image_size: i.preprocessor.image().map_or(0, |(s, _)| s),
+        state_norm: i.state_norm.clone(),
+    }
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -204,7 +219,7 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
         );
     }
     // Warm the pipelines outside the timed episode (first dispatches compile shaders), then reset.
-    let shape = ObsShape::of_info(&info);
+    let shape = obs_shape_of_info(&info);
     let obs_at = |step| synthetic_observation(&shape, step);
     ctl.act(&obs_at(0))?;
     ctl.reset()?;

@@ -1,7 +1,7 @@
 //! `flashvla serve`: the openpi-protocol websocket server.
 
 use crate::args::{age, count, seconds, BoundsArgs};
-use crate::run::{synthetic_observation, ObsShape};
+use crate::run::{obs_shape_of_info, synthetic_observation};
 use crate::ui::model_or_demo;
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
 use flashvla::serve::keys::KeyChoice;
@@ -95,7 +95,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     {
         let info = worker.info();
         let warm = worker.session(a.seed);
-        let mut obs = synthetic_observation(&ObsShape::of_info(info), 0);
+        let mut obs = synthetic_observation(&obs_shape_of_info(info), 0);
         obs.tokens = flashvla::serve::keys::encode_prompt(info, "warm up", &obs.state)?;
         warm.infer(flashvla::control::worker::InferRequest { obs, noise: None })
             .wait()?;
