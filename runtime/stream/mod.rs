@@ -90,7 +90,7 @@ impl std::fmt::Display for Backend {
 /// Where a policy runs.
 #[derive(Clone, Default)]
 pub enum Device {
-    /// The adapter [`GpuOptions::from_env`] picks (an error without one: the CPU twins are never
+    /// The adapter [`GpuOptions::from_env`](crate::GpuOptions::from_env) picks (an error without one: the CPU twins are never
     /// chosen silently).
     #[default]
     Auto,
@@ -257,7 +257,7 @@ impl Policy {
         }
     }
 
-    /// Loads `dir` on the adapter [`GpuOptions::from_env`] picks.
+    /// Loads `dir` on the adapter [`GpuOptions::from_env`](crate::GpuOptions::from_env) picks.
     pub fn load(dir: impl AsRef<Path>) -> Result<Policy> {
         Policy::builder(dir).load()
     }
