@@ -7,6 +7,7 @@ mod common;
 use common::{gpu, F32_TOL};
 use flashvla::kernels::attention::{
     attention, attention_ref, Attention, AttentionCpu, AttentionShape, SuffixKeys, View, ViewCpu,
+    HEAD_DIMS,
 };
 use flashvla::util::{assert_close, SplitMix};
 use flashvla::Tensor;
@@ -253,18 +254,58 @@ fn head_dims_gqa_and_mask_modes_match_the_twin() {
     }
 }
 
+/// Every head dim: key ranges over 64 long and not a multiple of it, queries over several
+/// workgroups with a partial last one, GQA ratios 1, 3 and 8, every suffix-key mode, padding on
+/// both sides, and prefix queries that also see suffix keys.
+#[test]
+fn every_head_dim_matches_the_twin() {
+    let mut rng = SplitMix::new(17);
+    let modes = [
+        SuffixKeys::UpToOwnBlock,
+        SuffixKeys::OwnBlock,
+        SuffixKeys::None,
+    ];
+    for (n, &d) in HEAD_DIMS.iter().enumerate() {
+        let (hq, hkv) = [(3, 1), (8, 1), (2, 2), (6, 2)][n % 4];
+        // Prefix keys: past 64 and ragged, some padded.
+        let p = 65 + n % 7;
+        let sl = 9 + 2 * (n % 5);
+        let mut s = shape(
+            (hq, hkv, d),
+            (p, p - n % 3),
+            (sl, sl - n % 2),
+            ([1, 4, sl][n % 3], n % 3),
+        );
+        s.prefix_tail_block1 = n % 2 == 0;
+        s.suffix_keys = modes[n % 3];
+        Inputs::new(s, n % 2 == 1, &mut rng).check();
+        // Prefix queries past 64 (two workgroups), tail query seeing suffix block 1.
+        let q = 67 + n % 5;
+        let mut s = shape((hq, hkv, d), (q, q - 1 - n % 2), (5, 4), (2, 1));
+        s.queries_are_prefix = true;
+        s.prefix_tail_block1 = n % 2 == 1;
+        s.prefix_valid = if s.prefix_tail_block1 {
+            q
+        } else {
+            s.prefix_valid
+        };
+        s.suffix_keys = modes[(n + 1) % 3];
+        Inputs::new(s, true, &mut rng).check();
+    }
+}
+
 #[test]
 fn random_shapes_match_the_twin() {
     let mut rng = SplitMix::new(12);
-    for _ in 0..12 {
-        let d = [8, 12, 16, 24, 32, 64, 72][rng.below(7)];
+    for _ in 0..16 {
+        let d = HEAD_DIMS[rng.below(HEAD_DIMS.len())];
         let hkv = 1 + rng.below(3);
-        let hq = hkv * (1 + rng.below(4));
-        let p = rng.below(24);
+        let hq = hkv * [1, 2, 3, 8][rng.below(4)];
+        let p = rng.below(100);
         let s_len = if p == 0 {
-            1 + rng.below(20)
+            1 + rng.below(60)
         } else {
-            rng.below(20)
+            rng.below(60)
         };
         let mut s = shape(
             (hq, hkv, d),
