@@ -7,21 +7,29 @@
 // (block 1 for j == P-1 under TAIL_BLOCK1), suffix token i < suffix_valid is block
 // suffix_block_base + i / block_len, and a key is visible iff block(key) <= block(query). Because
 // every prefix key but the tail is block 0 and suffix blocks never decrease, the visible keys of a
-// query are two index ranges computed up front: no per-key mask test, and the suffix loop stops at
-// the first later block. Under OWN_BLOCK a suffix query sees only the suffix keys of its own block
-// (block-diagonal between chunks: FlashVLA's causal-mask ablation), a range too.
+// query are two index ranges computed up front (`visible`): the per-key mask is two compares. Under
+// OWN_BLOCK a suffix query sees only the suffix keys of its own block (block-diagonal between
+// chunks: FlashVLA's causal-mask ablation), a range too.
 //
-// One invocation per (query, head); a workgroup is 64 consecutive queries of one head, so all lanes
-// read the same K/V rows (what CPU adapters like lavapipe run best: no workgroup memory, no
-// barriers). q and the accumulator live in private arrays sized by HEAD_DIM, specialised per
-// pipeline. Every operand is read as vec4 (offsets and strides are multiples of 4 elements).
-// Normalisation is deferred to the end; a query that sees no key writes exact zeros.
+// Flash-style tiling. A workgroup owns one kv head and WG·R consecutive query slots of it, a slot
+// being a (query row, query head) pair of that kv head's G heads: GQA reads each K/V row once for
+// all G heads, never a repeated copy. K/V rows are staged BK at a time in workgroup memory (BK
+// sized per head dim by the launcher so both tiles fit 32 KiB); each lane keeps R slots' queries
+// and accumulators in private arrays, so every K/V element it reads from the tile feeds R
+// multiply-adds. Why R slots per lane: on CPU adapters (lavapipe) every load inside a loop is a
+// loop over the SIMD lanes with a branch per lane, ten-odd times the cost of a multiply-add; the
+// R-fold reuse amortises part of it (docs/kernels.md has the measurements). Every private array is indexed only by the counter of a
+// loop whose trip count is that array's length, which lavapipe's NIR unrolls into constant
+// indices (head dims above 128 are split into NCH chunks of CH ≤ 32 vec4s for that).
+// The workgroup walks the union of its rows' key ranges (the ranges grow with the row, so the
+// union is spanned by the first and last valid rows) and each slot masks the keys outside its
+// own. Normalisation is deferred to the end; a slot that sees no key writes exact zeros.
 
 struct Params {
     n_heads: u32,
     group: u32,             // query heads per kv head
     n_queries: u32,
-    q_tiles: u32,           // workgroups per head: ceil(n_queries / 64)
+    tiles: u32,             // workgroups per kv head: ceil(n_queries · group / (WG · R))
     prefix_len: u32,
     prefix_valid: u32,
     suffix_valid: u32,
@@ -41,8 +49,8 @@ struct Params {
     sk_stride4: u32,
     sv_off4: u32,
     sv_stride4: u32,
+    n_kv_heads: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -55,45 +63,22 @@ struct Params {
 
 const HEAD_DIM: u32 = ${HEAD_DIM}u;
 const D4: u32 = HEAD_DIM / 4u;
+const NCH: u32 = ${NCH}u;   // head-dim chunks
+const CH: u32 = D4 / NCH;   // vec4s per chunk (≤ 32)
+const WG: u32 = ${WG}u;     // lanes per workgroup
+const R: u32 = ${R}u;       // query slots per lane
+const BK: u32 = ${BK}u;     // keys per K/V tile
 // TAIL_BLOCK1, DROP_SUFFIX_KEYS, QUERIES_ARE_PREFIX and OWN_BLOCK (the `flags` bits) are emitted
 // ahead of this source from the Rust launcher's flag enum.
 // Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
 const LOWEST: f32 = -3.4028234663852886e38;
 
-var<private> q: array<vec4<f32>, D4>;    // query row, pre-multiplied by the softmax scale
-var<private> acc: array<vec4<f32>, D4>;  // Σ exp(s - m) · v
-var<private> m: f32;                     // running max score
-var<private> l: f32;                     // Σ exp(s - m)
+var<workgroup> kt: array<vec4<f32>, BK * D4>;
+var<workgroup> vt: array<vec4<f32>, BK * D4>;
 
-// Folds score `s` into the running max and sum; returns the weight of this key's value row.
-// The accumulator is rescaled only when the max grows, which is rare after the first few keys.
-fn online(s: f32) -> f32 {
-    if (s > m) {
-        let c = exp(m - s);
-        l *= c;
-        for (var i = 0u; i < D4; i++) {
-            acc[i] *= c;
-        }
-        m = s;
-    }
-    let w = exp(s - m);
-    l += w;
-    return w;
-}
-
-@compute @workgroup_size(64)
-fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-             @builtin(local_invocation_index) lid: u32) {
-    let wg = wid.x + wid.y * nwg.x;
-    let h = wg / p.q_tiles;
-    let r = (wg % p.q_tiles) * 64u + lid;
-    if (h >= p.n_heads || r >= p.n_queries) {
-        return;
-    }
-    let kvh = h / p.group;
+// Visible keys of query row r (zero ranges for a padded or out-of-range row).
+fn visible(r: u32) -> vec3<u32> {
     let tail = (p.flags & TAIL_BLOCK1) != 0u;
-
-    // The query's block and validity, by the same rules as the keys of its part of the sequence.
     var valid: bool;
     var qb: u32;
     if ((p.flags & QUERIES_ARE_PREFIX) != 0u) {
@@ -103,66 +88,145 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         valid = r < p.suffix_valid;
         qb = p.suffix_block_base + r / p.block_len;
     }
-
-    // Visible keys: prefix 0..n_prefix, suffix s_start..n_suffix.
-    var n_prefix = 0u;
-    var n_suffix = 0u;
-    var s_start = 0u;
+    var v = vec3<u32>(0u);
     if (valid) {
-        n_prefix = p.prefix_valid;
+        v.x = p.prefix_valid;
         if (tail && qb == 0u) {
-            n_prefix = min(n_prefix, p.prefix_len - 1u);
+            v.x = min(v.x, p.prefix_len - 1u);
         }
         if ((p.flags & DROP_SUFFIX_KEYS) == 0u && qb >= p.suffix_block_base) {
             let seen = qb - p.suffix_block_base + 1u;                      // suffix blocks visible
             let blocks = (p.suffix_valid + p.block_len - 1u) / p.block_len; // blocks with valid tokens
-            n_suffix = select(seen * p.block_len, p.suffix_valid, seen >= blocks);
+            v.z = select(seen * p.block_len, p.suffix_valid, seen >= blocks);
             if ((p.flags & OWN_BLOCK) != 0u) {
-                s_start = min((seen - 1u) * p.block_len, n_suffix);
+                v.y = min((seen - 1u) * p.block_len, v.z);
+            }
+        }
+    }
+    return v;
+}
+
+@compute @workgroup_size(WG)
+fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32) {
+    let wg = wid.x + wid.y * nwg.x;
+    let kvh = wg / p.tiles;
+    if (kvh >= p.n_kv_heads) {
+        return; // grid padding (uniform: the whole workgroup leaves)
+    }
+    let n_slots = p.n_queries * p.group;
+    let slot0 = (wg % p.tiles) * WG * R;
+
+    // Function-local arrays, indexed only by counters of loops as long as they are, which
+    // lavapipe unrolls into constant indices.
+    var q: array<array<array<vec4<f32>, CH>, NCH>, R>;    // pre-multiplied by the scale
+    var acc: array<array<array<vec4<f32>, CH>, NCH>, R>;  // Σ exp(s - m) · v
+    var m: array<f32, R>;          // running max score
+    var l: array<f32, R>;          // Σ exp(s - m)
+    var rng: array<vec3<u32>, R>;  // visible keys: prefix 0..x, suffix y..z
+
+    for (var i = 0u; i < R; i++) {
+        let s = slot0 + i * WG + lid;
+        m[i] = LOWEST;
+        l[i] = 0.0;
+        rng[i] = vec3<u32>(0u);
+        let r = s / p.group;
+        let qb = p.q_off4 + r * p.q_stride4 + (kvh * p.group + s % p.group) * D4;
+        let live = s < n_slots;
+        if (live) {
+            rng[i] = visible(r);
+        }
+        for (var h = 0u; h < NCH; h++) {
+            for (var c = 0u; c < CH; c++) {
+                acc[i][h][c] = vec4<f32>(0.0);
+                q[i][h][c] = vec4<f32>(0.0);
+                if (live) {
+                    q[i][h][c] = qs[qb + h * CH + c] * p.scale;
+                }
             }
         }
     }
 
-    let qbase = p.q_off4 + r * p.q_stride4 + h * D4;
-    for (var c = 0u; c < D4; c++) {
-        q[c] = qs[qbase + c] * p.scale;
+    // The workgroup's key ranges: every range bound grows with the row, so the first row and
+    // the last valid one span them (all empty when the first row is padding).
+    let r_lo = slot0 / p.group;
+    let n_valid = select(p.suffix_valid, p.prefix_valid, (p.flags & QUERIES_ARE_PREFIX) != 0u);
+    var lo = vec3<u32>(0u);
+    var hi = vec3<u32>(0u);
+    if (r_lo < n_valid) {
+        let r_hi = min((min(slot0 + WG * R, n_slots) - 1u) / p.group, n_valid - 1u);
+        lo = visible(r_lo);
+        hi = visible(r_hi);
     }
-    m = LOWEST;
-    l = 0.0;
+    // Prefix keys 0..hi.x, then suffix keys lo.y..hi.z, BK at a time. Every key in range is valid
+    // (the ranges stop at the valid counts), so the tiles hold no padding: a masked key's weight
+    // is an exact 0 against a finite value row.
+    for (var phase = 0u; phase < 2u; phase++) {
+        let suffix = phase == 1u;
+        let begin = select(0u, lo.y, suffix);
+        let end = select(hi.x, hi.z, suffix);
+        for (var t0 = begin; t0 < end; t0 += BK) {
+            let n = min(BK, end - t0);
+            workgroupBarrier(); // the previous tile is consumed
+            for (var e = lid; e < n * D4; e += WG) {
+                let j = t0 + e / D4;
+                let c = kvh * D4 + e % D4;
+                if (suffix) {
+                    kt[e] = sk[p.sk_off4 + j * p.sk_stride4 + c];
+                    vt[e] = sv[p.sv_off4 + j * p.sv_stride4 + c];
+                } else {
+                    kt[e] = pk[p.pk_off4 + j * p.pk_stride4 + c];
+                    vt[e] = pv[p.pv_off4 + j * p.pv_stride4 + c];
+                }
+            }
+            workgroupBarrier();
+            for (var j = 0u; j < n; j++) {
+                let key = t0 + j;
+                var sc: array<f32, R>;
+                for (var h = 0u; h < NCH; h++) {
+                    for (var c = 0u; c < CH; c++) {
+                        let kv = kt[j * D4 + h * CH + c];
+                        for (var i = 0u; i < R; i++) {
+                            sc[i] += dot(q[i][h][c], kv);
+                        }
+                    }
+                }
+                // Online softmax: rescale by exp(m_old - m_new) every key (a branch on a growing max
+                // saves nothing on SIMD CPU adapters, which run both sides).
+                var cf: array<f32, R>;
+                var w: array<f32, R>;
+                for (var i = 0u; i < R; i++) {
+                    let rg = rng[i];
+                    let ok = select((key < rg.x), (key >= rg.y) && (key < rg.z), suffix);
+                    let mn = select(m[i], max(m[i], sc[i]), ok);
+                    cf[i] = exp(m[i] - mn);
+                    w[i] = select(0.0, exp(sc[i] - mn), ok);
+                    l[i] = l[i] * cf[i] + w[i];
+                    m[i] = mn;
+                }
+                for (var h = 0u; h < NCH; h++) {
+                    for (var c = 0u; c < CH; c++) {
+                        let vv = vt[j * D4 + h * CH + c];
+                        for (var i = 0u; i < R; i++) {
+                            acc[i][h][c] = acc[i][h][c] * cf[i] + w[i] * vv;
+                        }
+                    }
+                }
+            }
+        }
+    }
 
-    let pkb = p.pk_off4 + kvh * D4;
-    let pvb = p.pv_off4 + kvh * D4;
-    for (var j = 0u; j < n_prefix; j++) {
-        let kb = pkb + j * p.pk_stride4;
-        var s = 0.0;
-        for (var c = 0u; c < D4; c++) {
-            s += dot(q[c], pk[kb + c]);
+    for (var i = 0u; i < R; i++) {
+        let s = slot0 + i * WG + lid;
+        // l == 0 means no visible key: acc is still zero, and so is the row.
+        let inv = select(0.0, 1.0 / l[i], l[i] > 0.0);
+        let ob = (s / p.group) * p.out_stride4 + (kvh * p.group + s % p.group) * D4;
+        if (s < n_slots) {
+            for (var h = 0u; h < NCH; h++) {
+                for (var c = 0u; c < CH; c++) {
+                    out[ob + h * CH + c] = acc[i][h][c] * inv;
+                }
+            }
         }
-        let w = online(s);
-        let vb = pvb + j * p.pv_stride4;
-        for (var c = 0u; c < D4; c++) {
-            acc[c] += w * pv[vb + c];
-        }
-    }
-    let skb = p.sk_off4 + kvh * D4;
-    let svb = p.sv_off4 + kvh * D4;
-    for (var i = s_start; i < n_suffix; i++) {
-        let kb = skb + i * p.sk_stride4;
-        var s = 0.0;
-        for (var c = 0u; c < D4; c++) {
-            s += dot(q[c], sk[kb + c]);
-        }
-        let w = online(s);
-        let vb = svb + i * p.sv_stride4;
-        for (var c = 0u; c < D4; c++) {
-            acc[c] += w * sv[vb + c];
-        }
-    }
-
-    // l == 0 means no visible key: acc is still zero, and so is the row.
-    let inv = select(0.0, 1.0 / l, l > 0.0);
-    let ob = r * p.out_stride4 + h * D4;
-    for (var c = 0u; c < D4; c++) {
-        out[ob + c] = acc[c] * inv;
     }
 }

@@ -11,6 +11,11 @@
 //!
 //! Operands are [`View`]s (tensor, offset of head 0 within a row, row stride), so Q, K and V are
 //! read straight out of a packed QKV projection without a split.
+//!
+//! The kernel is flash-style: a workgroup takes one kv head and a run of (query, query head)
+//! slots of its GQA group, stages K/V in tiles of [`Tiling::keys`] rows in workgroup memory (read
+//! once for all the group's heads) and folds each tile into every slot with an online softmax;
+//! each lane carries [`Tiling::slots`] slots. Tile sizes are per head dim (one pipeline each).
 
 use super::expect_f32;
 use crate::error::{Error, Result};
@@ -32,8 +37,46 @@ const LAYOUT: &[Access] = &[
 /// Head dims with a compiled variant (the shader sizes its private arrays by the head dim).
 pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 160, 192, 256];
 
-/// Queries per workgroup (the shader's `@workgroup_size`).
-const QUERIES_PER_WORKGROUP: usize = 64;
+/// Lanes per workgroup (the shader's `@workgroup_size`). With [`Tiling::slots`] slots per lane a
+/// workgroup takes 128 (query, head) slots: an expert layer's 40–50 queries × a GQA group of 3
+/// (SmolVLA) or 8 (π0.5) heads is one to four workgroups per kv head, not mostly idle lanes.
+const WORKGROUP: usize = 32;
+
+/// Workgroup memory the K and V tiles may take together (the adapter guarantees 16 KiB, lavapipe
+/// and every desktop GPU 32 KiB; the rest is headroom).
+const TILE_BYTES: usize = 24 * 1024;
+
+/// How the shader tiles one head dim (`HEAD_DIM`'s variant).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Tiling {
+    /// Query slots (query row, query head) per lane: each K/V element read from the tile feeds
+    /// this many multiply-adds.
+    pub slots: usize,
+    /// Keys per K/V tile in workgroup memory.
+    pub keys: usize,
+    /// Head-dim chunks, so no chunk exceeds 32 vec4s (the loop length lavapipe's NIR still
+    /// unrolls into constant private-array indices).
+    pub chunks: usize,
+}
+
+impl Tiling {
+    pub fn of(head_dim: usize) -> Tiling {
+        let d4 = head_dim / 4;
+        Tiling {
+            slots: 4,
+            keys: (TILE_BYTES / (2 * 4 * head_dim)).min(64),
+            chunks: d4.div_ceil(32),
+        }
+    }
+    /// Bytes of workgroup memory the variant declares (K and V tiles).
+    pub fn workgroup_bytes(&self, head_dim: usize) -> usize {
+        2 * self.keys * head_dim * 4
+    }
+    /// Query slots per workgroup.
+    fn slots_per_workgroup(&self) -> usize {
+        WORKGROUP * self.slots
+    }
+}
 
 /// Which suffix keys a query may see, on top of the block rule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -198,7 +241,7 @@ struct Params {
     n_heads: u32,
     group: u32,
     n_queries: u32,
-    q_tiles: u32,
+    tiles: u32,
     prefix_len: u32,
     prefix_valid: u32,
     suffix_valid: u32,
@@ -217,8 +260,8 @@ struct Params {
     sk_stride4: u32,
     sv_off4: u32,
     sv_stride4: u32,
+    n_kv_heads: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 }
 
@@ -250,8 +293,15 @@ impl Flag {
 }
 
 fn spec(head_dim: usize) -> ShaderSpec {
+    let t = Tiling::of(head_dim);
     ShaderSpec {
-        defines: vec![("HEAD_DIM", head_dim.to_string())],
+        defines: vec![
+            ("HEAD_DIM", head_dim.to_string()),
+            ("NCH", t.chunks.to_string()),
+            ("WG", WORKGROUP.to_string()),
+            ("R", t.slots.to_string()),
+            ("BK", t.keys.to_string()),
+        ],
         consts: Flag::ALL.iter().map(|&(f, n)| (n, f as u32)).collect(),
         ..ShaderSpec::new(ShaderFamily::Attention, "attention", LAYOUT)
     }
@@ -402,7 +452,8 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         ));
     }
 
-    let q_tiles = nq.div_ceil(QUERIES_PER_WORKGROUP);
+    // One workgroup per kv head and per WG·R (query, query head) slots of its group.
+    let tiles = (nq * (hq / hkv)).div_ceil(Tiling::of(d).slots_per_workgroup());
     let flags = Flag::TailBlock1.bit(s.prefix_tail_block1)
         | Flag::OwnBlock.bit(s.suffix_keys == SuffixKeys::OwnBlock)
         | Flag::DropSuffixKeys.bit(s.suffix_keys == SuffixKeys::None)
@@ -411,7 +462,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         n_heads: hq as u32,
         group: (hq / hkv) as u32,
         n_queries: nq as u32,
-        q_tiles: q_tiles as u32,
+        tiles: to_u32("workgroups per kv head", tiles)?,
         prefix_len: s.prefix_len as u32,
         prefix_valid: s.prefix_valid as u32,
         suffix_valid: s.suffix_valid as u32,
@@ -432,8 +483,8 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         sk_stride4,
         sv_off4,
         sv_stride4,
+        n_kv_heads: hkv as u32,
         _pad0: 0,
-        _pad1: 0,
     };
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
@@ -453,7 +504,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
             bind(&suffix_v),
             Bind::Tensor(a.out),
         ],
-        grid(KERNEL, gpu, (hq * q_tiles) as u64)?,
+        grid(KERNEL, gpu, (hkv * tiles) as u64)?,
     )?;
     disp.label = format!(
         "attention[{} {nq}q {hq}/{hkv}h d{d} P{} S{} L{}]",
@@ -467,7 +518,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         s.block_len
     );
     // Per visible (query, key, head): a QK dot and a PV update. K/V are counted once per
-    // workgroup-shared read, Q and out once.
+    // kv head (every workgroup of it reads them again, but the tiles are shared), Q and out once.
     let pairs: usize = (0..nq)
         .map(|r| {
             let (a, b) = s.visible(r);
@@ -535,6 +586,21 @@ pub fn attention_ref(a: &AttentionCpu, out: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every variant fits 32 KiB of workgroup memory and splits its head dim into equal chunks of
+    /// at most 32 vec4s.
+    #[test]
+    fn tilings_fit_workgroup_memory() {
+        for &d in HEAD_DIMS {
+            let t = Tiling::of(d);
+            assert!(t.workgroup_bytes(d) <= 32 * 1024, "head_dim {d}: {t:?}");
+            assert!(t.keys >= 8 && t.slots >= 1, "head_dim {d}: {t:?}");
+            assert!(
+                (d / 4).is_multiple_of(t.chunks) && d / 4 / t.chunks <= 32,
+                "head_dim {d}: {t:?}"
+            );
+        }
+    }
 
     /// The shader's closed-form key ranges agree with the mask definition on every flag mix.
     #[test]
