@@ -5,12 +5,13 @@
 
 mod common;
 use common::{gpu, F32_TOL};
+use flashvla::gpu::KernelKnobs;
 use flashvla::kernels::attention::{
     attention, attention_ref, Attention, AttentionCpu, AttentionShape, SuffixKeys, View, ViewCpu,
     HEAD_DIMS,
 };
 use flashvla::util::{assert_close, SplitMix};
-use flashvla::Tensor;
+use flashvla::{Gpu, GpuOptions, Tensor};
 
 fn shape(
     (n_heads, n_kv_heads, head_dim): (usize, usize, usize),
@@ -77,7 +78,10 @@ impl Inputs {
     }
 
     fn gpu(&self) -> Vec<f32> {
-        let g = gpu();
+        self.gpu_on(gpu())
+    }
+
+    fn gpu_on(&self, g: &Gpu) -> Vec<f32> {
         let s = &self.s;
         let w = Self::width(s);
         let kv = s.n_kv_heads * s.head_dim;
@@ -166,7 +170,12 @@ impl Inputs {
 
     /// Runs the GPU kernel, checks it against the twin and returns the GPU output.
     fn check(&self) -> Vec<f32> {
-        let got = self.gpu();
+        self.check_on(gpu())
+    }
+
+    /// [`Inputs::check`] on device `g`.
+    fn check_on(&self, g: &Gpu) -> Vec<f32> {
+        let got = self.gpu_on(g);
         let want = self.cpu();
         assert_close(&format!("{:?}", self.s), &got, &want, F32_TOL, F32_TOL);
         got
@@ -291,6 +300,28 @@ fn every_head_dim_matches_the_twin() {
         };
         s.suffix_keys = modes[(n + 1) % 3];
         Inputs::new(s, true, &mut rng).check();
+    }
+}
+
+/// The tiling a WebGPU device with the guaranteed 16 KiB of workgroup memory gets (smaller K/V
+/// tiles: more of them per key range), on this device, against the twin at every head dim.
+#[test]
+fn the_16_kib_tiling_matches_the_twin() {
+    let opts = GpuOptions {
+        kernels: KernelKnobs {
+            attention_workgroup_bytes: Some(16 * 1024),
+            ..GpuOptions::from_env().unwrap().kernels
+        },
+        ..GpuOptions::from_env().unwrap()
+    };
+    let small = Gpu::new(&opts).unwrap();
+    let mut rng = SplitMix::new(23);
+    for (n, &d) in HEAD_DIMS.iter().enumerate() {
+        let (hq, hkv) = [(3, 1), (8, 1), (2, 2)][n % 3];
+        let p = 41 + n % 5;
+        let mut s = shape((hq, hkv, d), (p, p - n % 2), (10, 9), (5, 1));
+        s.prefix_tail_block1 = n % 2 == 0;
+        Inputs::new(s, n % 2 == 0, &mut rng).check_on(&small);
     }
 }
 

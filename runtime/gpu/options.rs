@@ -66,6 +66,9 @@ pub struct KernelKnobs {
     pub linear_sgx: bool,
     /// With texture weights, the tiled GEMM stages x in a texture first (`pack_x`).
     pub linear_x_staging: bool,
+    /// Caps the workgroup memory the attention kernel tiles for (bytes; `None`: the device's). 16
+    /// KiB gives the tiling a WebGPU device with only the guaranteed minimum gets, on any device.
+    pub attention_workgroup_bytes: Option<u32>,
 }
 
 impl Default for KernelKnobs {
@@ -75,6 +78,7 @@ impl Default for KernelKnobs {
             linear_out4: true,
             linear_sgx: true,
             linear_x_staging: true,
+            attention_workgroup_bytes: None,
         }
     }
 }
@@ -146,6 +150,7 @@ impl GpuOptions {
                 linear_out4: !off("FLASHVLA_LINEAR_OUT4"),
                 linear_sgx: !off("FLASHVLA_LINEAR_SGX"),
                 linear_x_staging: !off("FLASHVLA_LINEAR_XSTAGE"),
+                attention_workgroup_bytes: None,
             },
         })
     }

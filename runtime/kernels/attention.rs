@@ -42,9 +42,15 @@ pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 16
 /// (SmolVLA) or 8 (π0.5) heads is one to four workgroups per kv head, not mostly idle lanes.
 const WORKGROUP: usize = 32;
 
-/// Workgroup memory the K and V tiles may take together (the adapter guarantees 16 KiB, lavapipe
-/// and every desktop GPU 32 KiB; the rest is headroom).
-const TILE_BYTES: usize = 24 * 1024;
+/// Workgroup memory the K and V tiles may take together on a device with `max_workgroup_storage`
+/// bytes of it: 24 KiB where it has 32 KiB (lavapipe, desktop GPUs), 12 KiB on the 16 KiB WebGPU
+/// guarantees (many browsers and phones); the rest is headroom.
+pub fn tile_budget(max_workgroup_storage: u32) -> usize {
+    (max_workgroup_storage as usize * 3 / 4).min(24 * 1024)
+}
+
+/// The budget of a 32 KiB device, for checks that have no device (naga validation, parameters).
+const DEFAULT_BUDGET: usize = 24 * 1024;
 
 /// How the shader tiles one head dim (`HEAD_DIM`'s variant).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -60,11 +66,12 @@ pub struct Tiling {
 }
 
 impl Tiling {
-    pub fn of(head_dim: usize) -> Tiling {
+    /// The tiling of `head_dim` within `budget` bytes of workgroup memory ([`tile_budget`]).
+    pub fn of(head_dim: usize, budget: usize) -> Tiling {
         let d4 = head_dim / 4;
         Tiling {
             slots: 4,
-            keys: (TILE_BYTES / (2 * 4 * head_dim)).min(64),
+            keys: (budget / (2 * 4 * head_dim)).clamp(1, 64),
             chunks: d4.div_ceil(32),
         }
     }
@@ -292,8 +299,8 @@ impl Flag {
     }
 }
 
-fn spec(head_dim: usize) -> ShaderSpec {
-    let t = Tiling::of(head_dim);
+fn spec(head_dim: usize, budget: usize) -> ShaderSpec {
+    let t = Tiling::of(head_dim, budget);
     ShaderSpec {
         defines: vec![
             ("HEAD_DIM", head_dim.to_string()),
@@ -309,12 +316,15 @@ fn spec(head_dim: usize) -> ShaderSpec {
 
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
-    vec![super::ParamCheck::of::<Params>(spec(64), 0)]
+    vec![super::ParamCheck::of::<Params>(spec(64, DEFAULT_BUDGET), 0)]
 }
 
 /// All WGSL variants this launcher can request (for naga validation).
 pub fn variants() -> Vec<ShaderSpec> {
-    HEAD_DIMS.iter().map(|&d| spec(d)).collect()
+    HEAD_DIMS
+        .iter()
+        .flat_map(|&d| [spec(d, DEFAULT_BUDGET), spec(d, tile_budget(16 * 1024))])
+        .collect()
 }
 
 fn to_u32(what: &str, v: usize) -> Result<u32> {
@@ -453,7 +463,13 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     }
 
     // One workgroup per kv head and per WG·R (query, query head) slots of its group.
-    let tiles = (nq * (hq / hkv)).div_ceil(Tiling::of(d).slots_per_workgroup());
+    let limit = gpu.caps().max_workgroup_storage;
+    let budget = tile_budget(
+        gpu.knobs()
+            .attention_workgroup_bytes
+            .map_or(limit, |cap| cap.min(limit)),
+    );
+    let tiles = (nq * (hq / hkv)).div_ceil(Tiling::of(d, budget).slots_per_workgroup());
     let flags = Flag::TailBlock1.bit(s.prefix_tail_block1)
         | Flag::OwnBlock.bit(s.suffix_keys == SuffixKeys::OwnBlock)
         | Flag::DropSuffixKeys.bit(s.suffix_keys == SuffixKeys::None)
@@ -489,7 +505,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
     }
-    let pipeline = gpu.pipeline(&spec(d))?;
+    let pipeline = gpu.pipeline(&spec(d, budget))?;
     let mut disp = build(
         gpu,
         KERNEL,
@@ -587,14 +603,23 @@ pub fn attention_ref(a: &AttentionCpu, out: &mut [f32]) {
 mod tests {
     use super::*;
 
-    /// Every variant fits 32 KiB of workgroup memory and splits its head dim into equal chunks of
-    /// at most 32 vec4s.
+    /// Every variant fits its device's workgroup memory (32 KiB, and WebGPU's guaranteed 16 KiB)
+    /// and splits its head dim into equal chunks of at most 32 vec4s.
     #[test]
     fn tilings_fit_workgroup_memory() {
-        for &d in HEAD_DIMS {
-            let t = Tiling::of(d);
-            assert!(t.workgroup_bytes(d) <= 32 * 1024, "head_dim {d}: {t:?}");
-            assert!(t.keys >= 8 && t.slots >= 1, "head_dim {d}: {t:?}");
+        for (&d, limit) in HEAD_DIMS
+            .iter()
+            .flat_map(|d| [(d, 32 * 1024), (d, 16 * 1024)])
+        {
+            let t = Tiling::of(d, tile_budget(limit));
+            assert!(
+                t.workgroup_bytes(d) <= limit,
+                "head_dim {d}, {limit} B: {t:?}"
+            );
+            assert!(
+                t.keys >= 4 && t.slots >= 1,
+                "head_dim {d}, {limit} B: {t:?}"
+            );
             assert!(
                 (d / 4).is_multiple_of(t.chunks) && d / 4 / t.chunks <= 32,
                 "head_dim {d}: {t:?}"
