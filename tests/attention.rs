@@ -77,10 +77,6 @@ impl Inputs {
         self.s.suffix_len > 0 && self.s.suffix_keys != SuffixKeys::None
     }
 
-    fn gpu(&self) -> Vec<f32> {
-        self.gpu_on(gpu())
-    }
-
     fn gpu_on(&self, g: &Gpu) -> Vec<f32> {
         let s = &self.s;
         let w = Self::width(s);

@@ -613,7 +613,7 @@ mod tests {
         {
             let t = Tiling::of(d, tile_budget(limit));
             assert!(
-                t.workgroup_bytes(d) <= limit,
+                t.workgroup_bytes(d) <= limit as usize,
                 "head_dim {d}, {limit} B: {t:?}"
             );
             assert!(
