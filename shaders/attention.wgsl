@@ -182,7 +182,9 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
             workgroupBarrier();
             for (var j = 0u; j < n; j++) {
                 let key = t0 + j;
-                var sc: array<f32, R>;
+                // Initialised explicitly: Chromium's Tint does not re-zero an uninitialised `var`
+                // declared in a loop on each iteration (naga does), so scores leaked across keys.
+                var sc = array<f32, R>();
                 for (var h = 0u; h < NCH; h++) {
                     for (var c = 0u; c < CH; c++) {
                         let kv = kt[j * D4 + h * CH + c];
