@@ -73,8 +73,43 @@ const BK: u32 = ${BK}u;     // keys per K/V tile
 // Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
 const LOWEST: f32 = -3.4028234663852886e38;
 
+#if SGKV
+// Subgroup-shared K/V rows (CPU adapters with one fixed subgroup size SG): no tiles. Each lane loads
+// vec4s sid, sid + SG, … of every head-dim chunk of a row, and subgroupShuffle hands each vec4 to
+// every lane: one load instruction per lane yields SG vec4s instead of one. On lavapipe a load is
+// a loop over the SIMD lanes while a shuffle by a constant lane (these loops unroll) is a vector
+// permute, so the per-key cost falls by about SG× on the loads that dominate it.
+const SG: u32 = ${SG}u;
+const PER: u32 = (CH + SG - 1u) / SG;  // loads per lane per chunk
+
+// This lane's share of row `key` of kv head `kvh`: K when `value` is false, else V.
+fn row_share(suffix: bool, value: bool, key: u32, kvh: u32, sid: u32) -> array<vec4<f32>, NCH * PER> {
+    var mine: array<vec4<f32>, NCH * PER>;
+    for (var h = 0u; h < NCH; h++) {
+        for (var u = 0u; u < PER; u++) {
+            // Lanes past the chunk's end repeat its last vec4 (never shuffled out).
+            let c = kvh * D4 + h * CH + min(sid + u * SG, CH - 1u);
+            if (suffix) {
+                if (value) {
+                    mine[h * PER + u] = sv[p.sv_off4 + key * p.sv_stride4 + c];
+                } else {
+                    mine[h * PER + u] = sk[p.sk_off4 + key * p.sk_stride4 + c];
+                }
+            } else {
+                if (value) {
+                    mine[h * PER + u] = pv[p.pv_off4 + key * p.pv_stride4 + c];
+                } else {
+                    mine[h * PER + u] = pk[p.pk_off4 + key * p.pk_stride4 + c];
+                }
+            }
+        }
+    }
+    return mine;
+}
+#else
 var<workgroup> kt: array<vec4<f32>, BK * D4>;
 var<workgroup> vt: array<vec4<f32>, BK * D4>;
+#endif
 
 // Visible keys of query row r (zero ranges for a padded or out-of-range row).
 fn visible(r: u32) -> vec3<u32> {
@@ -107,8 +142,13 @@ fn visible(r: u32) -> vec3<u32> {
 }
 
 @compute @workgroup_size(WG)
+#if SGKV
+fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) lid: u32, @builtin(subgroup_invocation_id) sid: u32) {
+#else
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_index) lid: u32) {
+#endif
     let wg = wid.x + wid.y * nwg.x;
     let kvh = wg / p.tiles;
     if (kvh >= p.n_kv_heads) {
@@ -167,6 +207,7 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         let end = select(hi.x, hi.z, suffix);
         for (var t0 = begin; t0 < end; t0 += BK) {
             let n = min(BK, end - t0);
+#if !SGKV
             workgroupBarrier(); // the previous tile is consumed
             for (var e = lid; e < n * D4; e += WG) {
                 let j = t0 + e / D4;
@@ -180,14 +221,23 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
                 }
             }
             workgroupBarrier();
+#endif
             for (var j = 0u; j < n; j++) {
                 let key = t0 + j;
+#if SGKV
+                let kmine = row_share(suffix, false, key, kvh, sid);
+                let vmine = row_share(suffix, true, key, kvh, sid);
+#endif
                 // Initialised explicitly: Chromium's Tint does not re-zero an uninitialised `var`
                 // declared in a loop on each iteration (naga does), so scores leaked across keys.
                 var sc = array<f32, R>();
                 for (var h = 0u; h < NCH; h++) {
                     for (var c = 0u; c < CH; c++) {
+#if SGKV
+                        let kv = subgroupShuffle(kmine[h * PER + c / SG], c % SG);
+#else
                         let kv = kt[j * D4 + h * CH + c];
+#endif
                         for (var i = 0u; i < R; i++) {
                             sc[i] += dot(q[i][h][c], kv);
                         }
@@ -208,7 +258,11 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
                 }
                 for (var h = 0u; h < NCH; h++) {
                     for (var c = 0u; c < CH; c++) {
+#if SGKV
+                        let vv = subgroupShuffle(vmine[h * PER + c / SG], c % SG);
+#else
                         let vv = vt[j * D4 + h * CH + c];
+#endif
                         for (var i = 0u; i < R; i++) {
                             acc[i][h][c] = acc[i][h][c] * cf[i] + w[i] * vv;
                         }

@@ -299,25 +299,31 @@ fn every_head_dim_matches_the_twin() {
     }
 }
 
-/// The tiling a WebGPU device with the guaranteed 16 KiB of workgroup memory gets (smaller K/V
-/// tiles: more of them per key range), on this device, against the twin at every head dim.
+/// The workgroup-memory tiles (what GPUs and the browser run; lavapipe, with its fixed subgroup
+/// size, runs the subgroup-shared variant by default), on this device against the twin at every
+/// head dim: with the device's workgroup memory, and with the tiling a WebGPU device with only the
+/// guaranteed 16 KiB gets (smaller K/V tiles: more of them per key range).
 #[test]
-fn the_16_kib_tiling_matches_the_twin() {
-    let opts = GpuOptions {
-        kernels: KernelKnobs {
-            attention_workgroup_bytes: Some(16 * 1024),
-            ..GpuOptions::from_env().unwrap().kernels
-        },
-        ..GpuOptions::from_env().unwrap()
-    };
-    let small = Gpu::new(&opts).unwrap();
-    let mut rng = SplitMix::new(23);
-    for (n, &d) in HEAD_DIMS.iter().enumerate() {
-        let (hq, hkv) = [(3, 1), (8, 1), (2, 2)][n % 3];
-        let p = 41 + n % 5;
-        let mut s = shape((hq, hkv, d), (p, p - n % 2), (10, 9), (5, 1));
-        s.prefix_tail_block1 = n % 2 == 0;
-        Inputs::new(s, n % 2 == 0, &mut rng).check_on(&small);
+fn the_workgroup_memory_tilings_match_the_twin() {
+    for bytes in [None, Some(16 * 1024)] {
+        let opts = GpuOptions {
+            kernels: KernelKnobs {
+                attention_workgroup_bytes: bytes,
+                attention_sg: false,
+                ..GpuOptions::from_env().unwrap().kernels
+            },
+            ..GpuOptions::from_env().unwrap()
+        };
+        let tiled = Gpu::new(&opts).unwrap();
+        let mut rng = SplitMix::new(23);
+        for (n, &d) in HEAD_DIMS.iter().enumerate() {
+            let (hq, hkv) = [(3, 1), (8, 1), (2, 2)][n % 3];
+            let p = 41 + n % 5;
+            let mut s = shape((hq, hkv, d), (p, p - n % 2), (10, 9), (5, 1));
+            s.prefix_tail_block1 = n % 2 == 0;
+            s.suffix_keys = [SuffixKeys::UpToOwnBlock, SuffixKeys::OwnBlock][n % 2];
+            Inputs::new(s, n % 2 == 0, &mut rng).check_on(&tiled);
+        }
     }
 }
 

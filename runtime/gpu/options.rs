@@ -69,6 +69,9 @@ pub struct KernelKnobs {
     /// Caps the workgroup memory the attention kernel tiles for (bytes; `None`: the device's). 16
     /// KiB gives the tiling a WebGPU device with only the guaranteed minimum gets, on any device.
     pub attention_workgroup_bytes: Option<u32>,
+    /// On CPU adapters with a fixed subgroup size, attention shares K/V rows through subgroup
+    /// shuffles instead of workgroup-memory tiles.
+    pub attention_sg: bool,
 }
 
 impl Default for KernelKnobs {
@@ -79,6 +82,7 @@ impl Default for KernelKnobs {
             linear_sgx: true,
             linear_x_staging: true,
             attention_workgroup_bytes: None,
+            attention_sg: true,
         }
     }
 }
@@ -151,6 +155,7 @@ impl GpuOptions {
                 linear_sgx: !off("FLASHVLA_LINEAR_SGX"),
                 linear_x_staging: !off("FLASHVLA_LINEAR_XSTAGE"),
                 attention_workgroup_bytes: None,
+                attention_sg: !off("FLASHVLA_ATTENTION_SG"),
             },
         })
     }
@@ -180,6 +185,7 @@ mod tests {
             ("FLASHVLA_REPLAY", "wgpu"),
             ("FLASHVLA_LINEAR_ROWS", "8"),
             ("FLASHVLA_LINEAR_SGX", "0"),
+            ("FLASHVLA_ATTENTION_SG", "0"),
             ("FLASHVLA_ADAPTER", ""),
         ]))
         .unwrap();
@@ -188,6 +194,7 @@ mod tests {
         assert_eq!(o.replay, ReplayPath::Wgpu);
         assert_eq!(o.kernels.linear_rows, Some(8));
         assert!(!o.kernels.linear_sgx && o.kernels.linear_out4);
+        assert!(!o.kernels.attention_sg);
         assert_eq!(o.adapter, None);
         for (k, v) in [
             ("FLASHVLA_LINEAR_ROWS", "17"),

@@ -299,16 +299,45 @@ impl Flag {
     }
 }
 
-fn spec(head_dim: usize, budget: usize) -> ShaderSpec {
+/// Subgroup sizes the subgroup-shared K/V variant is built for (they divide [`WORKGROUP`]).
+const SG_SIZES: [u32; 3] = [4, 8, 16];
+
+/// Largest head dim the subgroup-shared K/V variant is used for. Measured on lavapipe (256-bit,
+/// subgroup 8) against the tiles: 1.3–1.45× faster at d = 64 (SmolVLA, SigLIP), 0.7–0.8× at
+/// d = 256 (π0.5), whose 2·64 shuffles per key no longer unroll cheaply and whose pipelines take
+/// many seconds to compile.
+const SG_MAX_HEAD_DIM: usize = 64;
+
+/// The subgroup size for the subgroup-shared K/V variant, when it applies: a CPU adapter (where
+/// every load in a loop is a gather over the SIMD lanes) with subgroups of one fixed size, and a
+/// head dim up to [`SG_MAX_HEAD_DIM`]. Elsewhere (GPUs, the browser, which has no subgroups) the
+/// K/V tiles in workgroup memory. [`crate::gpu::KernelKnobs::attention_sg`] can turn it off.
+fn sg_size(gpu: &Gpu, head_dim: usize) -> Option<u32> {
+    let c = gpu.caps();
+    (gpu.knobs().attention_sg
+        && head_dim <= SG_MAX_HEAD_DIM
+        && c.is_cpu
+        && c.subgroup
+        && c.subgroup_min_size == c.subgroup_max_size
+        && SG_SIZES.contains(&c.subgroup_min_size))
+    .then_some(c.subgroup_min_size)
+}
+
+fn spec(head_dim: usize, budget: usize, sg: Option<u32>) -> ShaderSpec {
     let t = Tiling::of(head_dim, budget);
+    let mut defines = vec![
+        ("HEAD_DIM", head_dim.to_string()),
+        ("NCH", t.chunks.to_string()),
+        ("WG", WORKGROUP.to_string()),
+        ("R", t.slots.to_string()),
+        ("BK", t.keys.to_string()),
+    ];
+    if let Some(sg) = sg {
+        defines.push(("SGKV", "1".into()));
+        defines.push(("SG", sg.to_string()));
+    }
     ShaderSpec {
-        defines: vec![
-            ("HEAD_DIM", head_dim.to_string()),
-            ("NCH", t.chunks.to_string()),
-            ("WG", WORKGROUP.to_string()),
-            ("R", t.slots.to_string()),
-            ("BK", t.keys.to_string()),
-        ],
+        defines,
         consts: Flag::ALL.iter().map(|&(f, n)| (n, f as u32)).collect(),
         ..ShaderSpec::new(ShaderFamily::Attention, "attention", LAYOUT)
     }
@@ -316,14 +345,21 @@ fn spec(head_dim: usize, budget: usize) -> ShaderSpec {
 
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
-    vec![super::ParamCheck::of::<Params>(spec(64, DEFAULT_BUDGET), 0)]
+    vec![super::ParamCheck::of::<Params>(spec(64, DEFAULT_BUDGET, None), 0)]
 }
 
 /// All WGSL variants this launcher can request (for naga validation).
 pub fn variants() -> Vec<ShaderSpec> {
     HEAD_DIMS
         .iter()
-        .flat_map(|&d| [spec(d, DEFAULT_BUDGET), spec(d, tile_budget(16 * 1024))])
+        .flat_map(|&d| {
+            let tiled = [DEFAULT_BUDGET, tile_budget(16 * 1024)].map(|b| spec(d, b, None));
+            let shared = SG_SIZES
+                .into_iter()
+                .filter(move |_| d <= SG_MAX_HEAD_DIM)
+                .map(move |sg| spec(d, DEFAULT_BUDGET, Some(sg)));
+            tiled.into_iter().chain(shared)
+        })
         .collect()
 }
 
@@ -505,7 +541,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
     }
-    let pipeline = gpu.pipeline(&spec(d, budget))?;
+    let pipeline = gpu.pipeline(&spec(d, budget, sg_size(gpu, d)))?;
     let mut disp = build(
         gpu,
         KERNEL,
