@@ -153,7 +153,8 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
         .unwrap(),
     );
     // Attention: streaming (N=4, C=10) and isolated (H=50) expert layers over prefixes of 16–1024
-    // keys, SmolVLA (15/5 heads of 64) and π0.5 (8/1 of 256); SigLIP prefix self-attention.
+    // keys, SmolVLA (15/5 heads of 64) and π0.5 (8/1 of 256); a short VLM prompt; SigLIP prefix
+    // self-attention.
     let mut prefixes = vec![16, 256];
     if full {
         prefixes.push(1024);
@@ -202,6 +203,17 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
             "smolvla-cross",
             streaming_attention_shape(15, 5, 64, 256, 4, 10, true, true),
             13,
+        )
+        .unwrap(),
+    );
+    // SmolVLA's VLM over a short prompt (no image): few (query, head) slots per kv head, where
+    // the launcher gives each lane fewer of them.
+    v.push(
+        attention_case(
+            gpu,
+            "smolvla-prompt",
+            prefix_attention_shape(15, 5, 64, 24),
+            21,
         )
         .unwrap(),
     );

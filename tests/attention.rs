@@ -327,6 +327,37 @@ fn the_workgroup_memory_tilings_match_the_twin() {
     }
 }
 
+/// Every query-slot count per lane (the launcher picks one per launch from the slot count), on
+/// both K/V sharing variants, against the twin: short prefixes, GQA groups, several workgroups.
+#[test]
+fn every_slot_count_matches_the_twin() {
+    let mut rng = SplitMix::new(29);
+    for slots in flashvla::kernels::attention::SLOTS {
+        for sg in [true, false] {
+            let base = GpuOptions::from_env().unwrap();
+            let g = Gpu::new(&GpuOptions {
+                kernels: KernelKnobs {
+                    attention_slots: Some(slots),
+                    attention_sg: sg,
+                    ..base.kernels
+                },
+                ..base
+            })
+            .unwrap();
+            for (n, (heads, d)) in [((5, 5), 64), ((15, 5), 64), ((8, 1), 32), ((4, 2), 16)]
+                .into_iter()
+                .enumerate()
+            {
+                let p = [16, 41, 23, 12][n];
+                let mut s = shape((heads.0, heads.1, d), (p, p - n % 2), (50, 47), (10, 1));
+                s.queries_are_prefix = n == 0;
+                s.suffix_keys = [SuffixKeys::None, SuffixKeys::UpToOwnBlock][n % 2];
+                Inputs::new(s, n % 2 == 0, &mut rng).check_on(&g);
+            }
+        }
+    }
+}
+
 #[test]
 fn random_shapes_match_the_twin() {
     let mut rng = SplitMix::new(12);

@@ -72,6 +72,8 @@ pub struct KernelKnobs {
     /// On CPU adapters with a fixed subgroup size, attention shares K/V rows through subgroup
     /// shuffles instead of workgroup-memory tiles.
     pub attention_sg: bool,
+    /// Query slots per attention lane (1, 2 or 4; `None`: chosen per launch).
+    pub attention_slots: Option<usize>,
 }
 
 impl Default for KernelKnobs {
@@ -83,6 +85,7 @@ impl Default for KernelKnobs {
             linear_x_staging: true,
             attention_workgroup_bytes: None,
             attention_sg: true,
+            attention_slots: None,
         }
     }
 }
@@ -106,8 +109,8 @@ impl GpuOptions {
     /// Options from `FLASHVLA_ADAPTER`, `FLASHVLA_BACKEND` (vulkan, metal, dx12, gl),
     /// `FLASHVLA_WEIGHTS` (buffer, texture), `FLASHVLA_REPLAY` (`wgpu` forces per-tick encoding)
     /// and the A/B knobs `FLASHVLA_LINEAR_ROWS` (1–16), `FLASHVLA_LINEAR_OUT4`,
-    /// `FLASHVLA_LINEAR_SGX`, `FLASHVLA_LINEAR_XSTAGE` (`0` turns each off). An unset or empty
-    /// variable keeps the default; a bad value is an error naming it.
+    /// `FLASHVLA_LINEAR_SGX`, `FLASHVLA_LINEAR_XSTAGE`, `FLASHVLA_ATTENTION_SG` (`0` turns each
+    /// off). An unset or empty variable keeps the default; a bad value is an error naming it.
     pub fn from_env() -> Result<GpuOptions> {
         GpuOptions::from_vars(|name| std::env::var(name).ok())
     }
@@ -135,6 +138,17 @@ impl GpuOptions {
             },
             None => None,
         };
+        let attention_slots = match get("FLASHVLA_ATTENTION_SLOTS") {
+            Some(v) => match v.parse::<usize>() {
+                Ok(r @ (1 | 2 | 4)) => Some(r),
+                _ => {
+                    return Err(Error::Device(format!(
+                        "FLASHVLA_ATTENTION_SLOTS={v:?}: expected 1, 2 or 4 query slots per lane"
+                    )))
+                }
+            },
+            None => None,
+        };
         let replay = match get("FLASHVLA_REPLAY").as_deref() {
             None | Some("native") | Some("vulkan-native") => ReplayPath::Native,
             Some("wgpu") => ReplayPath::Wgpu,
@@ -156,6 +170,7 @@ impl GpuOptions {
                 linear_x_staging: !off("FLASHVLA_LINEAR_XSTAGE"),
                 attention_workgroup_bytes: None,
                 attention_sg: !off("FLASHVLA_ATTENTION_SG"),
+                attention_slots,
             },
         })
     }
@@ -186,6 +201,7 @@ mod tests {
             ("FLASHVLA_LINEAR_ROWS", "8"),
             ("FLASHVLA_LINEAR_SGX", "0"),
             ("FLASHVLA_ATTENTION_SG", "0"),
+            ("FLASHVLA_ATTENTION_SLOTS", "2"),
             ("FLASHVLA_ADAPTER", ""),
         ]))
         .unwrap();
@@ -195,11 +211,13 @@ mod tests {
         assert_eq!(o.kernels.linear_rows, Some(8));
         assert!(!o.kernels.linear_sgx && o.kernels.linear_out4);
         assert!(!o.kernels.attention_sg);
+        assert_eq!(o.kernels.attention_slots, Some(2));
         assert_eq!(o.adapter, None);
         for (k, v) in [
             ("FLASHVLA_LINEAR_ROWS", "17"),
             ("FLASHVLA_REPLAY", "tape"),
             ("FLASHVLA_BACKEND", "glide"),
+            ("FLASHVLA_ATTENTION_SLOTS", "3"),
         ] {
             let e = GpuOptions::from_vars(|n| (n == k).then(|| v.to_string()))
                 .unwrap_err()

@@ -38,9 +38,34 @@ const LAYOUT: &[Access] = &[
 pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 160, 192, 256];
 
 /// Lanes per workgroup (the shader's `@workgroup_size`). With [`Tiling::slots`] slots per lane a
-/// workgroup takes 128 (query, head) slots: an expert layer's 40–50 queries × a GQA group of 3
+/// workgroup takes 32–128 (query, head) slots: an expert layer's 40–50 queries × a GQA group of 3
 /// (SmolVLA) or 8 (π0.5) heads is one to four workgroups per kv head, not mostly idle lanes.
 const WORKGROUP: usize = 32;
+
+/// Query slots per lane the launcher chooses from ([`slots_per_lane`]).
+pub const SLOTS: [usize; 3] = [4, 2, 1];
+
+/// Query slots per lane for `n` (query, head) slots per kv head, `shared` when K/V rows come
+/// through subgroup shuffles.
+/// - Shared rows: 1. Their loads are already SG-fold amortised, and more slots only add private
+///   arrays (q and the accumulator, R·D4 vec4s each) that spill; measured on lavapipe, R = 1 was
+///   1.3–3.6× faster than R = 4 on every SmolVLA shape of the kernel bench.
+/// - Tiles: every lane runs all its R slots over the workgroup's keys, live or not, so R = 4 wastes
+///   most of the work on a short prefix (16 queries of 5 heads: 16 of 128 slots live) while it
+///   amortises the tile loads 4× on full ones (π0.5's d = 256: R = 4 about 2× faster than R = 1).
+///   Modelled like the GEMM's block height: the workgroups times (R + 1), the least wins, ties
+///   to the larger R. 16 slots → 1, 150 (SmolVLA isolated) → 2, 120 and 320 (streaming) → 4.
+///
+/// [`crate::gpu::KernelKnobs::attention_slots`] overrides it.
+pub fn slots_per_lane(n: usize, shared: bool) -> usize {
+    if shared {
+        return 1;
+    }
+    SLOTS
+        .into_iter()
+        .min_by_key(|&r| n.max(1).div_ceil(WORKGROUP * r) * (r + 1))
+        .unwrap_or(4)
+}
 
 /// Workgroup memory the K and V tiles may take together on a device with `max_workgroup_storage`
 /// bytes of it: 24 KiB where it has 32 KiB (lavapipe, desktop GPUs), 12 KiB on the 16 KiB WebGPU
@@ -66,11 +91,12 @@ pub struct Tiling {
 }
 
 impl Tiling {
-    /// The tiling of `head_dim` within `budget` bytes of workgroup memory ([`tile_budget`]).
-    pub fn of(head_dim: usize, budget: usize) -> Tiling {
+    /// The tiling of `head_dim` within `budget` bytes of workgroup memory ([`tile_budget`]), with
+    /// `slots` query slots per lane.
+    pub fn of(head_dim: usize, budget: usize, slots: usize) -> Tiling {
         let d4 = head_dim / 4;
         Tiling {
-            slots: 4,
+            slots,
             keys: (budget / (2 * 4 * head_dim)).clamp(1, 64),
             chunks: d4.div_ceil(32),
         }
@@ -303,9 +329,10 @@ impl Flag {
 const SG_SIZES: [u32; 3] = [4, 8, 16];
 
 /// Largest head dim the subgroup-shared K/V variant is used for. Measured on lavapipe (256-bit,
-/// subgroup 8) against the tiles: 1.3–1.45× faster at d = 64 (SmolVLA, SigLIP), 0.7–0.8× at
-/// d = 256 (π0.5), whose 2·64 shuffles per key no longer unroll cheaply and whose pipelines take
-/// many seconds to compile.
+/// subgroup 8) against the tiles: 1.3–1.45× faster at d = 64 (SmolVLA, SigLIP) with 4 slots per
+/// lane each, and faster still with 1 ([`slots_per_lane`]); at d = 256 (π0.5) 2–3× slower with 1
+/// slot and 0.7–0.8× with 4 (2·64 shuffles per key), and its pipelines took seconds to compile.
+/// d = 96–192 was not measured, so it keeps the tiles.
 const SG_MAX_HEAD_DIM: usize = 64;
 
 /// The subgroup size for the subgroup-shared K/V variant, when it applies: a CPU adapter (where
@@ -323,8 +350,7 @@ fn sg_size(gpu: &Gpu, head_dim: usize) -> Option<u32> {
     .then_some(c.subgroup_min_size)
 }
 
-fn spec(head_dim: usize, budget: usize, sg: Option<u32>) -> ShaderSpec {
-    let t = Tiling::of(head_dim, budget);
+fn spec(t: Tiling, head_dim: usize, sg: Option<u32>) -> ShaderSpec {
     let mut defines = vec![
         ("HEAD_DIM", head_dim.to_string()),
         ("NCH", t.chunks.to_string()),
@@ -345,19 +371,24 @@ fn spec(head_dim: usize, budget: usize, sg: Option<u32>) -> ShaderSpec {
 
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
-    vec![super::ParamCheck::of::<Params>(spec(64, DEFAULT_BUDGET, None), 0)]
+    vec![super::ParamCheck::of::<Params>(
+        spec(Tiling::of(64, DEFAULT_BUDGET, 4), 64, None),
+        0,
+    )]
 }
 
 /// All WGSL variants this launcher can request (for naga validation).
 pub fn variants() -> Vec<ShaderSpec> {
     HEAD_DIMS
         .iter()
-        .flat_map(|&d| {
-            let tiled = [DEFAULT_BUDGET, tile_budget(16 * 1024)].map(|b| spec(d, b, None));
+        .flat_map(|&d| SLOTS.map(|r| (d, r)))
+        .flat_map(|(d, r)| {
+            let tiled = [DEFAULT_BUDGET, tile_budget(16 * 1024)]
+                .map(|b| spec(Tiling::of(d, b, r), d, None));
             let shared = SG_SIZES
                 .into_iter()
                 .filter(move |_| d <= SG_MAX_HEAD_DIM)
-                .map(move |sg| spec(d, DEFAULT_BUDGET, Some(sg)));
+                .map(move |sg| spec(Tiling::of(d, DEFAULT_BUDGET, r), d, Some(sg)));
             tiled.into_iter().chain(shared)
         })
         .collect()
@@ -505,7 +536,16 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
             .attention_workgroup_bytes
             .map_or(limit, |cap| cap.min(limit)),
     );
-    let tiles = (nq * (hq / hkv)).div_ceil(Tiling::of(d, budget).slots_per_workgroup());
+    let slots = nq * (hq / hkv);
+    let sg = sg_size(gpu, d);
+    let tiling = Tiling::of(
+        d,
+        budget,
+        gpu.knobs()
+            .attention_slots
+            .unwrap_or_else(|| slots_per_lane(slots, sg.is_some())),
+    );
+    let tiles = slots.div_ceil(tiling.slots_per_workgroup());
     let flags = Flag::TailBlock1.bit(s.prefix_tail_block1)
         | Flag::OwnBlock.bit(s.suffix_keys == SuffixKeys::OwnBlock)
         | Flag::DropSuffixKeys.bit(s.suffix_keys == SuffixKeys::None)
@@ -541,7 +581,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
     }
-    let pipeline = gpu.pipeline(&spec(d, budget, sg_size(gpu, d)))?;
+    let pipeline = gpu.pipeline(&spec(tiling, d, sg))?;
     let mut disp = build(
         gpu,
         KERNEL,
@@ -647,7 +687,7 @@ mod tests {
             .iter()
             .flat_map(|d| [(d, 32 * 1024), (d, 16 * 1024)])
         {
-            let t = Tiling::of(d, tile_budget(limit));
+            let t = Tiling::of(d, tile_budget(limit), 4);
             assert!(
                 t.workgroup_bytes(d) <= limit as usize,
                 "head_dim {d}, {limit} B: {t:?}"
@@ -660,6 +700,15 @@ mod tests {
                 (d / 4).is_multiple_of(t.chunks) && d / 4 / t.chunks <= 32,
                 "head_dim {d}: {t:?}"
             );
+        }
+    }
+
+    /// The slot counts the doc of `slots_per_lane` quotes.
+    #[test]
+    fn slots_per_lane_follows_the_occupancy_model() {
+        for (n, r) in [(1, 1), (16, 1), (80, 4), (120, 4), (150, 2), (320, 4), (3000, 4)] {
+            assert_eq!(slots_per_lane(n, false), r, "{n} slots");
+            assert_eq!(slots_per_lane(n, true), 1, "{n} slots");
         }
     }
 
