@@ -706,7 +706,15 @@ mod tests {
     /// The slot counts the doc of `slots_per_lane` quotes.
     #[test]
     fn slots_per_lane_follows_the_occupancy_model() {
-        for (n, r) in [(1, 1), (16, 1), (80, 4), (120, 4), (150, 2), (320, 4), (3000, 4)] {
+        for (n, r) in [
+            (1, 1),
+            (16, 1),
+            (80, 4),
+            (120, 4),
+            (150, 2),
+            (320, 4),
+            (3000, 4),
+        ] {
             assert_eq!(slots_per_lane(n, false), r, "{n} slots");
             assert_eq!(slots_per_lane(n, true), 1, "{n} slots");
         }
