@@ -11,20 +11,85 @@
 // OWN_BLOCK a suffix query sees only the suffix keys of its own block (block-diagonal between
 // chunks: FlashVLA's causal-mask ablation), a range too.
 //
-// Flash-style tiling. A workgroup owns one kv head and WG·R consecutive query slots of it, a slot
+// Two paths compute it (kernels/attention.rs's `Path`, chosen per adapter), both below:
+// - GEMM (`#if GEMM`): three GEMM-shaped passes over Q, K and V staged in textures, with the
+//   score matrix materialised. CPU adapters, where it is 2–6× faster than the fused kernel.
+// - fused (the rest): one flash-style dispatch with an online softmax. GPUs and the browser.
+//
+// The fused kernel. A workgroup owns one kv head and WG·R consecutive query slots of it, a slot
 // being a (query row, query head) pair of that kv head's G heads: GQA reads each K/V row once for
-// all G heads, never a repeated copy. K/V rows are staged BK at a time in workgroup memory (BK
-// sized per head dim by the launcher so both tiles fit 32 KiB); each lane keeps R slots' queries
-// and accumulators in private arrays, so every K/V element it reads from the tile feeds R
-// multiply-adds. Why R slots per lane: on CPU adapters (lavapipe) every load inside a loop is a
-// loop over the SIMD lanes with a branch per lane, ten-odd times the cost of a multiply-add; the
-// R-fold reuse amortises part of it (docs/kernels.md has the measurements). Every private array is indexed only by the counter of a
-// loop whose trip count is that array's length, which lavapipe's NIR unrolls into constant
-// indices (head dims above 128 are split into NCH chunks of CH ≤ 32 vec4s for that).
-// The workgroup walks the union of its rows' key ranges (the ranges grow with the row, so the
-// union is spanned by the first and last valid rows) and each slot masks the keys outside its
-// own. Normalisation is deferred to the end; a slot that sees no key writes exact zeros.
+// all G heads, never a repeated copy. The K/V rows reach every lane in one of two ways:
+// - tiles: BK rows at a time in workgroup memory (BK sized per head dim by the launcher so both
+//   tiles fit the device's budget);
+// - SGKV: each lane loads 1/SG of a row and subgroupShuffle hands it round (CPU adapters with one
+//   fixed subgroup size; no tiles, no barriers).
+// Each lane keeps R slots' queries and accumulators in private arrays, so every K/V element it
+// reads feeds R multiply-adds. Every private array is indexed only by the counter of a loop
+// whose trip count is that array's length, which lavapipe's NIR unrolls into constant indices
+// (head dims above 128 are split into NCH chunks of CH ≤ 32 vec4s for that). The workgroup walks
+// the union of its rows' key ranges (the ranges grow with the row, so the union is spanned by the
+// first and last valid rows) and each slot masks the keys outside its own. Normalisation is
+// deferred to the end; a slot that sees no key writes exact zeros. docs/kernels.md has the
+// measurements behind each choice.
 
+#if GEMM
+// ---- Attention as three GEMM-shaped passes (CPU adapters; kernels/attention.rs's `Path::Gemm`).
+// Q, K and V arrive staged in rgba32float textures by linear.wgsl's pack_x (texel c of line t =
+// elements 4c .. 4c + 3 of token t's row, heads side by side; K and V lines are global key
+// indices, prefix then suffix). On lavapipe a per-lane buffer load is a loop over the SIMD lanes
+// while a texture load is vector code, and a block of rows × columns per invocation reuses every
+// loaded texel many times: the tiled GEMM's recipe, which reaches half the FMA peak there.
+//   scores:  S[h][r, j] = scale · q[r, h] · k[j, h/G], QR rows × 8 keys per invocation, into a
+//            texture (head h's keys at texels h·KT .. h·KT + KT - 1, KT = key_texels).
+//   softmax: each (row, head) of S over the keys the mask leaves it (`visible`), into P (same
+//            layout); masked keys, the keys past the end and rows that see nothing get exact 0.
+//   pv:      out[r, h] = P[h][r, ·] · v[·, h/G], QR rows × 4·DB dims per invocation.
+// Every texture line read is clamped to the lines staged, and padding tokens are staged as zeros,
+// so a 0 weight never meets garbage (0 · NaN is NaN). The score matrix is materialised: at
+// SigLIP's 1024 tokens × 12 heads it is 48 MiB, which a CPU adapter's memory takes in its stride;
+// GPUs keep the fused kernel.
+struct Params {
+    n_heads: u32,
+    group: u32,             // query heads per kv head
+    n_queries: u32,
+    n_keys: u32,            // staged key lines (prefix, then suffix when it is read)
+    prefix_len: u32,
+    prefix_valid: u32,
+    suffix_valid: u32,
+    block_len: u32,
+    suffix_block_base: u32,
+    flags: u32,
+    scale: f32,
+    out_stride4: u32,       // vec4s per output row
+    key_texels: u32,        // texels per head in S and P: 2 · ceil(n_keys / 8)
+    row_blocks: u32,        // ceil(n_queries / QR)
+    col_blocks: u32,        // scores: key_texels / 2; pv: D4 / DB
+    total: u32,             // invocations of this pass
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+
+const HEAD_DIM: u32 = ${HEAD_DIM}u;
+const D4: u32 = HEAD_DIM / 4u;
+const QR: u32 = ${QR}u;     // query rows per invocation
+#if SCORES
+const KB: u32 = ${KB}u;     // keys per invocation
+const KT: u32 = KB / 4u;    // their texels in S
+@group(0) @binding(1) var q_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(2) var k_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(3) var s_tex: texture_storage_2d<rgba32float, write>;
+#endif
+#if SOFTMAX
+@group(0) @binding(1) var s_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(2) var p_tex: texture_storage_2d<rgba32float, write>;
+#endif
+#if PV
+const DB: u32 = ${DB}u;     // output texels (4 dims each) per invocation
+@group(0) @binding(1) var p_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(2) var v_tex: texture_storage_2d<rgba32float, read>;
+@group(0) @binding(3) var<storage, read_write> out: array<vec4<f32>>;
+#endif
+#else
 struct Params {
     n_heads: u32,
     group: u32,             // query heads per kv head
@@ -70,8 +135,6 @@ const R: u32 = ${R}u;       // query slots per lane
 const BK: u32 = ${BK}u;     // keys per K/V tile
 // TAIL_BLOCK1, DROP_SUFFIX_KEYS, QUERIES_ARE_PREFIX and OWN_BLOCK (the `flags` bits) are emitted
 // ahead of this source from the Rust launcher's flag enum.
-// Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
-const LOWEST: f32 = -3.4028234663852886e38;
 
 #if SGKV
 // Subgroup-shared K/V rows (CPU adapters with one fixed subgroup size SG): no tiles. Each lane loads
@@ -111,6 +174,11 @@ var<workgroup> kt: array<vec4<f32>, BK * D4>;
 var<workgroup> vt: array<vec4<f32>, BK * D4>;
 #endif
 
+#endif
+
+// Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
+const LOWEST: f32 = -3.4028234663852886e38;
+
 // Visible keys of query row r (zero ranges for a padded or out-of-range row).
 fn visible(r: u32) -> vec3<u32> {
     let tail = (p.flags & TAIL_BLOCK1) != 0u;
@@ -141,6 +209,149 @@ fn visible(r: u32) -> vec3<u32> {
     return v;
 }
 
+#if GEMM
+// Invocation i of a pass over `p.total`; the x-major grid of 64-lane workgroups.
+fn invocation(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
+    return (wid.x + wid.y * nwg.x) * 64u + lid;
+}
+
+// (head, first query row, column block) of invocation i: column blocks fastest, so neighbouring
+// lanes share the query rows they load.
+fn block_of(i: u32) -> vec3<u32> {
+    let rest = i / p.col_blocks;
+    return vec3<u32>(rest / p.row_blocks, (rest % p.row_blocks) * QR, i % p.col_blocks);
+}
+
+#if SCORES
+@compute @workgroup_size(64)
+fn scores(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let i = invocation(wid, nwg, lid);
+    if (i >= p.total) {
+        return;
+    }
+    let b = block_of(i);
+    let qx = b.x * D4;
+    let kx = (b.x / p.group) * D4;
+    let j0 = b.z * KB;
+    var qrow: array<u32, QR>;
+    for (var r = 0u; r < QR; r++) {
+        qrow[r] = min(b.y + r, p.n_queries - 1u);
+    }
+    var krow: array<u32, KB>;
+    for (var j = 0u; j < KB; j++) {
+        krow[j] = min(j0 + j, p.n_keys - 1u);
+    }
+    // acc[r][t]: row r's scores against keys j0 + 4t .. j0 + 4t + 3.
+    var acc: array<array<vec4<f32>, KT>, QR>;
+    for (var c = 0u; c < D4; c++) {
+        var kt: array<vec4<f32>, KB>;
+        for (var j = 0u; j < KB; j++) {
+            kt[j] = textureLoad(k_tex, vec2<u32>(kx + c, krow[j]));
+        }
+        for (var r = 0u; r < QR; r++) {
+            let q = textureLoad(q_tex, vec2<u32>(qx + c, qrow[r]));
+            for (var t = 0u; t < KT; t++) {
+                acc[r][t] += vec4<f32>(dot(q, kt[4u * t]), dot(q, kt[4u * t + 1u]),
+                                       dot(q, kt[4u * t + 2u]), dot(q, kt[4u * t + 3u]));
+            }
+        }
+    }
+    let sx = b.x * p.key_texels + KT * b.z;
+    for (var r = 0u; r < QR; r++) {
+        if (b.y + r < p.n_queries) {
+            for (var t = 0u; t < KT; t++) {
+                textureStore(s_tex, vec2<u32>(sx + t, b.y + r), acc[r][t] * p.scale);
+            }
+        }
+    }
+}
+#endif
+
+#if SOFTMAX
+// Which of keys 4c .. 4c + 3 (global indices) a row with visible ranges v sees.
+fn seen4(v: vec3<u32>, c: u32) -> vec4<bool> {
+    let g = vec4<u32>(4u * c) + vec4<u32>(0u, 1u, 2u, 3u);
+    let sfx = g - vec4<u32>(p.prefix_len);
+    return (g < vec4<u32>(v.x))
+        | ((g >= vec4<u32>(p.prefix_len)) & (sfx >= vec4<u32>(v.y)) & (sfx < vec4<u32>(v.z)));
+}
+
+@compute @workgroup_size(64)
+fn softmax(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(local_invocation_index) lid: u32) {
+    let i = invocation(wid, nwg, lid);
+    if (i >= p.total) {
+        return;
+    }
+    let r = i % p.n_queries;
+    let x0 = (i / p.n_queries) * p.key_texels;
+    let v = visible(r);
+    var m = LOWEST;
+    for (var c = 0u; c < p.key_texels; c++) {
+        let s = select(vec4<f32>(LOWEST), textureLoad(s_tex, vec2<u32>(x0 + c, r)), seen4(v, c));
+        m = max(m, max(max(s.x, s.y), max(s.z, s.w)));
+    }
+    var l = 0.0;
+    for (var c = 0u; c < p.key_texels; c++) {
+        let s = textureLoad(s_tex, vec2<u32>(x0 + c, r));
+        let e = select(vec4<f32>(0.0), exp(s - m), seen4(v, c));
+        l += e.x + e.y + e.z + e.w;
+    }
+    // l == 0: the row sees no key, and its weights (hence its output) are exact zeros.
+    let inv = select(0.0, 1.0 / l, l > 0.0);
+    for (var c = 0u; c < p.key_texels; c++) {
+        let s = textureLoad(s_tex, vec2<u32>(x0 + c, r));
+        let e = select(vec4<f32>(0.0), exp(s - m), seen4(v, c));
+        textureStore(p_tex, vec2<u32>(x0 + c, r), e * inv);
+    }
+}
+#endif
+
+#if PV
+@compute @workgroup_size(64)
+fn pv(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+      @builtin(local_invocation_index) lid: u32) {
+    let i = invocation(wid, nwg, lid);
+    if (i >= p.total) {
+        return;
+    }
+    let b = block_of(i);
+    let px = b.x * p.key_texels;
+    let vx = (b.x / p.group) * D4 + b.z * DB;
+    var qrow: array<u32, QR>;
+    for (var r = 0u; r < QR; r++) {
+        qrow[r] = min(b.y + r, p.n_queries - 1u);
+    }
+    var acc: array<array<vec4<f32>, DB>, QR>;
+    for (var c = 0u; c < p.key_texels; c++) {
+        // Keys 4c .. 4c + 3; lines past the last key repeat it (their weights are 0, and every
+        // staged line is finite: padding tokens are staged as zeros).
+        var vt: array<array<vec4<f32>, DB>, 4>;
+        for (var j = 0u; j < 4u; j++) {
+            let line = min(4u * c + j, p.n_keys - 1u);
+            for (var e = 0u; e < DB; e++) {
+                vt[j][e] = textureLoad(v_tex, vec2<u32>(vx + e, line));
+            }
+        }
+        for (var r = 0u; r < QR; r++) {
+            let w = textureLoad(p_tex, vec2<u32>(px + c, qrow[r]));
+            for (var e = 0u; e < DB; e++) {
+                acc[r][e] += w.x * vt[0][e] + w.y * vt[1][e] + w.z * vt[2][e] + w.w * vt[3][e];
+            }
+        }
+    }
+    let o = b.x * D4 + b.z * DB;
+    for (var r = 0u; r < QR; r++) {
+        if (b.y + r < p.n_queries) {
+            for (var e = 0u; e < DB; e++) {
+                out[(b.y + r) * p.out_stride4 + o + e] = acc[r][e];
+            }
+        }
+    }
+}
+#endif
+#else
 @compute @workgroup_size(WG)
 #if SGKV
 fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -286,3 +497,4 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         }
     }
 }
+#endif

@@ -30,8 +30,8 @@ struct PackParams {
     x_offset: u32,
     texels: u32, // per row
     total: u32,  // m · texels
-    _a: u32,
-    _b: u32,
+    row_offset: u32, // texture line of row 0
+    valid_rows: u32, // rows from here on are staged as zeros (padding that may hold anything)
 }
 
 @group(0) @binding(0) var<uniform> pp: PackParams;
@@ -52,17 +52,18 @@ fn pack_x(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let row = i / pp.texels;
     let c = i % pp.texels;
     let base = row * pp.x_stride + pp.x_offset + 4u * c;
+    let live = row < pp.valid_rows;
 #if VEC4_X
-    let v = select(vec4<f32>(0.0), xs4[base / 4u], 4u * c < pp.k);
+    let v = select(vec4<f32>(0.0), xs4[base / 4u], live && 4u * c < pp.k);
 #else
     var v = vec4<f32>(0.0);
     for (var j = 0u; j < 4u; j++) {
-        if (4u * c + j < pp.k) {
+        if (live && 4u * c + j < pp.k) {
             v[j] = xs[base + j];
         }
     }
 #endif
-    textureStore(x_out, vec2<u32>(c, row), v);
+    textureStore(x_out, vec2<u32>(c, row + pp.row_offset), v);
 }
 #else
 struct Params {

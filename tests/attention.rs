@@ -1,17 +1,19 @@
-//! Fused attention vs its CPU twin: head dims 8..256, GQA/MQA, every mask mode (chunk-causal,
-//! token-causal, bidirectional, tail block, cross-attention, padding), prefix queries, and Q/K/V read
-//! out of packed QKV rows at offsets. Property tests check the mask on the GPU output itself: later
-//! blocks and masked tokens change nothing, and rows with no visible key are exactly zero.
+//! Attention vs its CPU twin, on both of its paths (the fused flash-style kernel and the
+//! GEMM-shaped passes, each forced whatever the adapter would pick): head dims 8..256, GQA/MQA,
+//! every mask mode (chunk-causal, token-causal, bidirectional, tail block, cross-attention,
+//! padding), prefix queries, and Q/K/V read out of packed QKV rows at offsets. Property tests
+//! check the mask on the GPU outputs themselves: later blocks and masked tokens change nothing,
+//! and rows with no visible key are exactly zero.
 
 mod common;
-use common::{gpu, F32_TOL};
-use flashvla::gpu::KernelKnobs;
+use common::{gpu, gpu_with, F32_TOL};
 use flashvla::kernels::attention::{
     attention, attention_ref, Attention, AttentionCpu, AttentionShape, SuffixKeys, View, ViewCpu,
     HEAD_DIMS,
 };
 use flashvla::util::{assert_close, SplitMix};
-use flashvla::{Gpu, GpuOptions, Tensor};
+use flashvla::{Gpu, Tensor};
+use std::sync::Arc;
 
 fn shape(
     (n_heads, n_kv_heads, head_dim): (usize, usize, usize),
@@ -164,9 +166,9 @@ impl Inputs {
         out
     }
 
-    /// Runs the GPU kernel, checks it against the twin and returns the GPU output.
-    fn check(&self) -> Vec<f32> {
-        self.check_on(gpu())
+    /// Runs both paths, checks each against the twin and returns their outputs.
+    fn check(&self) -> Vec<Vec<f32>> {
+        paths().iter().map(|g| self.check_on(g)).collect()
     }
 
     /// [`Inputs::check`] on device `g`.
@@ -193,6 +195,14 @@ impl Inputs {
             fill(&mut self.suffix[i * w..(i + 1) * w]);
         }
     }
+}
+
+/// Devices that force each attention path: the fused kernel, the GEMM-shaped passes.
+fn paths() -> [Arc<Gpu>; 2] {
+    [
+        gpu_with("attention fused", |k| k.attention_gemm = Some(false)),
+        gpu_with("attention gemm", |k| k.attention_gemm = Some(true)),
+    ]
 }
 
 /// Output rows of `out` (one per query) for which `keep(row)` holds.
@@ -305,16 +315,12 @@ fn every_head_dim_matches_the_twin() {
 /// guaranteed 16 KiB gets (smaller K/V tiles: more of them per key range).
 #[test]
 fn the_workgroup_memory_tilings_match_the_twin() {
-    for bytes in [None, Some(16 * 1024)] {
-        let opts = GpuOptions {
-            kernels: KernelKnobs {
-                attention_workgroup_bytes: bytes,
-                attention_sg: false,
-                ..GpuOptions::from_env().unwrap().kernels
-            },
-            ..GpuOptions::from_env().unwrap()
-        };
-        let tiled = Gpu::new(&opts).unwrap();
+    for (key, bytes) in [("tiles", None), ("tiles 16 KiB", Some(16 * 1024))] {
+        let tiled = gpu_with(key, |k| {
+            k.attention_workgroup_bytes = bytes;
+            k.attention_sg = false;
+            k.attention_gemm = Some(false);
+        });
         let mut rng = SplitMix::new(23);
         for (n, &d) in HEAD_DIMS.iter().enumerate() {
             let (hq, hkv) = [(3, 1), (8, 1), (2, 2)][n % 3];
@@ -334,16 +340,12 @@ fn every_slot_count_matches_the_twin() {
     let mut rng = SplitMix::new(29);
     for slots in flashvla::kernels::attention::SLOTS {
         for sg in [true, false] {
-            let base = GpuOptions::from_env().unwrap();
-            let g = Gpu::new(&GpuOptions {
-                kernels: KernelKnobs {
-                    attention_slots: Some(slots),
-                    attention_sg: sg,
-                    ..base.kernels
-                },
-                ..base
-            })
-            .unwrap();
+            let key = format!("fused, {slots} slots, subgroup-shared {sg}");
+            let g = gpu_with(Box::leak(key.into_boxed_str()), |k| {
+                k.attention_slots = Some(slots);
+                k.attention_sg = sg;
+                k.attention_gemm = Some(false);
+            });
             for (n, (heads, d)) in [((5, 5), 64), ((15, 5), 64), ((8, 1), 32), ((4, 2), 16)]
                 .into_iter()
                 .enumerate()
@@ -405,11 +407,13 @@ fn later_blocks_change_nothing_in_earlier_ones() {
         }
         let after = inp.check();
         let early = |r: usize| r / l < first / l;
-        assert_eq!(rows(&s, &before, early), rows(&s, &after, early), "{s:?}");
-        assert_ne!(
-            rows(&s, &before, |r| !early(r)),
-            rows(&s, &after, |r| !early(r))
-        );
+        for (before, after) in before.iter().zip(&after) {
+            assert_eq!(rows(&s, before, early), rows(&s, after, early), "{s:?}");
+            assert_ne!(
+                rows(&s, before, |r| !early(r)),
+                rows(&s, after, |r| !early(r))
+            );
+        }
     }
 }
 
@@ -428,20 +432,29 @@ fn own_block_chunks_do_not_see_each_other() {
     }
     let after = inp.check();
     let block1 = |r: usize| r / l == 1;
-    assert_eq!(
-        rows(&s, &before, |r| !block1(r)),
-        rows(&s, &after, |r| !block1(r))
-    );
-    assert_ne!(rows(&s, &before, block1), rows(&s, &after, block1));
+    for (before, after) in before.iter().zip(&after) {
+        assert_eq!(
+            rows(&s, before, |r| !block1(r)),
+            rows(&s, after, |r| !block1(r))
+        );
+        assert_ne!(rows(&s, before, block1), rows(&s, after, block1));
+    }
 }
 
 #[test]
 fn masked_tokens_change_nothing() {
     let mut rng = SplitMix::new(14);
-    for queries_are_prefix in [false, true] {
+    // Cross-attention (no suffix keys) too: its padded prefix tail is the last key line a
+    // GEMM-shaped pass could clamp to.
+    for (queries_are_prefix, suffix_keys) in [
+        (false, SuffixKeys::UpToOwnBlock),
+        (true, SuffixKeys::UpToOwnBlock),
+        (false, SuffixKeys::None),
+    ] {
         let mut s = shape((3, 1, 12), (9, 6), (8, 5), (2, 1));
         s.prefix_tail_block1 = true;
         s.queries_are_prefix = queries_are_prefix;
+        s.suffix_keys = suffix_keys;
         let mut inp = Inputs::new(s, queries_are_prefix, &mut rng);
         let before = inp.check();
         // Invalid prefix tokens (the tail among them) and invalid suffix tokens, K, V and Q
@@ -452,7 +465,9 @@ fn masked_tokens_change_nothing() {
         let after = inp.check();
         assert_eq!(before, after, "{s:?}");
         let invalid = |r: usize| s.block(s.query_token(r)).is_none();
-        assert!(rows(&s, &after, invalid).iter().all(|&x| x == 0.0));
+        for after in &after {
+            assert!(rows(&s, after, invalid).iter().all(|&x| x == 0.0));
+        }
     }
 }
 
@@ -462,20 +477,23 @@ fn rows_without_visible_keys_are_exactly_zero() {
     // No valid prefix key and suffix keys dropped: every row is masked.
     let mut s = shape((4, 2, 16), (5, 0), (7, 7), (7, 1));
     s.suffix_keys = SuffixKeys::None;
-    let out = Inputs::new(s, false, &mut rng).check();
-    assert!(out.iter().all(|&x| x == 0.0 && x.is_sign_positive()));
+    for out in Inputs::new(s, false, &mut rng).check() {
+        assert!(out.iter().all(|&x| x == 0.0 && x.is_sign_positive()));
+    }
     // Only the state token (block 1) as prefix, suffix keys dropped, suffix blocks 0 and 1:
     // block-0 queries see nothing, block-1 queries see the state token.
     let mut s = shape((2, 1, 8), (1, 1), (6, 6), (3, 0));
     s.prefix_tail_block1 = true;
     s.suffix_keys = SuffixKeys::None;
-    let out = Inputs::new(s, false, &mut rng).check();
-    assert!(rows(&s, &out, |r| r < 3).iter().all(|&x| x == 0.0));
-    assert!(rows(&s, &out, |r| r >= 3).iter().all(|&x| x != 0.0));
+    for out in Inputs::new(s, false, &mut rng).check() {
+        assert!(rows(&s, &out, |r| r < 3).iter().all(|&x| x == 0.0));
+        assert!(rows(&s, &out, |r| r >= 3).iter().all(|&x| x != 0.0));
+    }
     // Padded (invalid) suffix queries.
     let s = shape((2, 2, 8), (0, 0), (6, 4), (2, 0));
-    let out = Inputs::new(s, false, &mut rng).check();
-    assert!(rows(&s, &out, |r| r >= 4).iter().all(|&x| x == 0.0));
+    for out in Inputs::new(s, false, &mut rng).check() {
+        assert!(rows(&s, &out, |r| r >= 4).iter().all(|&x| x == 0.0));
+    }
 }
 
 #[test]

@@ -51,9 +51,10 @@ pub struct Dispatch {
     pub family: &'static str,
     /// Where the plan recorded it (empty outside a plan), for profiles.
     pub stage: Stage,
-    /// A dispatch that must run right before this one (e.g. the tiled GEMM's staging of x into
-    /// a texture on CPU adapters); part of this dispatch wherever it is encoded or replayed.
-    pub(crate) pre: Option<Box<Dispatch>>,
+    /// Dispatches that must run right before this one, in order (the tiled GEMM's staging of x
+    /// into a texture on CPU adapters; attention's staging and score passes): part of this
+    /// dispatch wherever it is encoded or replayed.
+    pub(crate) pre: Vec<Dispatch>,
     pub(crate) pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
     /// What is bound, in binding order (0 = the kernel's parameter block), for a native
@@ -70,8 +71,8 @@ pub struct Dispatch {
 impl Dispatch {
     /// Encodes the dispatch (and its `pre` step) into `pass`.
     pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
-        if let Some(pre) = &self.pre {
-            pre.encode(pass);
+        for pre in &self.pre {
+            pre.encode_alone(pass);
         }
         self.encode_alone(pass);
     }
@@ -86,14 +87,14 @@ impl Dispatch {
     pub fn workgroups(&self) -> [u32; 3] {
         self.workgroups
     }
-    /// The GPU dispatches this encodes, in order: [`Dispatch::pre`] (if any), then this one.
-    /// Each yielded dispatch's own `pre` is to be ignored.
+    /// The GPU dispatches this encodes, in order: [`Dispatch::pre`], then this one. Each
+    /// yielded dispatch's own `pre` is to be ignored (a `pre` step has none).
     pub(crate) fn steps(&self) -> impl Iterator<Item = &Dispatch> {
-        self.pre.as_deref().into_iter().chain(std::iter::once(self))
+        self.pre.iter().chain(std::iter::once(self))
     }
     /// How many GPU dispatches this encodes.
     pub fn count(&self) -> usize {
-        1 + usize::from(self.pre.is_some())
+        1 + self.pre.len()
     }
 }
 
@@ -221,7 +222,7 @@ pub(crate) fn build<P: bytemuck::Pod>(
         label: kernel.to_string(),
         family: kernel,
         stage: Stage::default(),
-        pre: None,
+        pre: Vec::new(),
         pipeline,
         bind_group,
         bindings,

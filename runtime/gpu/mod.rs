@@ -92,7 +92,7 @@ pub struct Gpu {
     weight_storage: WeightStorage,
     /// Staging textures for activations, by (width, height) in texels (see
     /// [`Gpu::activation_texture`]).
-    act_textures: Mutex<HashMap<(u32, u32), wgpu::TextureView>>,
+    act_textures: Mutex<HashMap<(&'static str, u32, u32), wgpu::TextureView>>,
 }
 
 fn instance(backends: wgpu::Backends) -> wgpu::Instance {
@@ -421,11 +421,13 @@ impl Gpu {
     }
 
     /// A `rgba32float` texture of at least `width × height` texels (height rounded up to a power
-    /// of two), shared by every dispatch that stages an activation of that size: staging and use
-    /// are back to back in one queue, so sharing is safe and keeps the memory bounded. `None`
-    /// where it would pass the adapter's texture limits.
+    /// of two), shared by every dispatch that stages an activation of that size under the same
+    /// `role`: staging and use are back to back in one queue, so sharing is safe and keeps the
+    /// memory bounded. Roles keep apart the textures one launch needs at once (attention's Q, K,
+    /// V, scores and weights). `None` where it would pass the adapter's texture limits.
     pub(crate) fn activation_texture(
         &self,
+        role: &'static str,
         width: u32,
         height: u32,
     ) -> Result<Option<wgpu::TextureView>> {
@@ -435,12 +437,12 @@ impl Gpu {
             return Ok(None);
         }
         let mut cache = self.act_textures.lock().unwrap();
-        if let Some(v) = cache.get(&(width, height)) {
+        if let Some(v) = cache.get(&(role, width, height)) {
             return Ok(Some(v.clone()));
         }
         let texture = self.scoped("activation texture", || {
             self.device.create_texture(&wgpu::TextureDescriptor {
-                label: Some("activation staging"),
+                label: Some(role),
                 size: wgpu::Extent3d {
                     width,
                     height,
@@ -457,7 +459,7 @@ impl Gpu {
         self.settle_storage_texture(&texture, wgpu::TextureUses::STORAGE_WRITE_ONLY);
         self.memory.add(width as u64 * height as u64 * 16);
         let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
-        cache.insert((width, height), view.clone());
+        cache.insert((role, width, height), view.clone());
         Ok(Some(view))
     }
 

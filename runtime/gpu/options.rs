@@ -74,6 +74,9 @@ pub struct KernelKnobs {
     pub attention_sg: bool,
     /// Query slots per attention lane (1, 2 or 4; `None`: chosen per launch).
     pub attention_slots: Option<usize>,
+    /// Attention as GEMM-shaped passes over staged textures (`Some(true)`), or always the fused
+    /// kernel (`Some(false)`); `None`: chosen per launch (`kernels::attention::Path`).
+    pub attention_gemm: Option<bool>,
 }
 
 impl Default for KernelKnobs {
@@ -86,6 +89,7 @@ impl Default for KernelKnobs {
             attention_workgroup_bytes: None,
             attention_sg: true,
             attention_slots: None,
+            attention_gemm: None,
         }
     }
 }
@@ -110,7 +114,9 @@ impl GpuOptions {
     /// `FLASHVLA_WEIGHTS` (buffer, texture), `FLASHVLA_REPLAY` (`wgpu` forces per-tick encoding)
     /// and the A/B knobs `FLASHVLA_LINEAR_ROWS` (1–16), `FLASHVLA_LINEAR_OUT4`,
     /// `FLASHVLA_LINEAR_SGX`, `FLASHVLA_LINEAR_XSTAGE`, `FLASHVLA_ATTENTION_SG` (`0` turns each
-    /// off). An unset or empty variable keeps the default; a bad value is an error naming it.
+    /// off), `FLASHVLA_ATTENTION_SLOTS` (1, 2, 4) and `FLASHVLA_ATTENTION_GEMM` (`1` forces the
+    /// GEMM-shaped attention passes where they can run, `0` the fused kernel). An unset or empty
+    /// variable keeps the default; a bad value is an error naming it.
     pub fn from_env() -> Result<GpuOptions> {
         GpuOptions::from_vars(|name| std::env::var(name).ok())
     }
@@ -149,6 +155,16 @@ impl GpuOptions {
             },
             None => None,
         };
+        let attention_gemm = match get("FLASHVLA_ATTENTION_GEMM").as_deref() {
+            None => None,
+            Some("1") => Some(true),
+            Some("0") => Some(false),
+            Some(v) => {
+                return Err(Error::Device(format!(
+                    "FLASHVLA_ATTENTION_GEMM={v:?}: expected 1 (GEMM-shaped passes) or 0 (fused)"
+                )))
+            }
+        };
         let replay = match get("FLASHVLA_REPLAY").as_deref() {
             None | Some("native") | Some("vulkan-native") => ReplayPath::Native,
             Some("wgpu") => ReplayPath::Wgpu,
@@ -171,6 +187,7 @@ impl GpuOptions {
                 attention_workgroup_bytes: None,
                 attention_sg: !off("FLASHVLA_ATTENTION_SG"),
                 attention_slots,
+                attention_gemm,
             },
         })
     }
@@ -202,6 +219,7 @@ mod tests {
             ("FLASHVLA_LINEAR_SGX", "0"),
             ("FLASHVLA_ATTENTION_SG", "0"),
             ("FLASHVLA_ATTENTION_SLOTS", "2"),
+            ("FLASHVLA_ATTENTION_GEMM", "0"),
             ("FLASHVLA_ADAPTER", ""),
         ]))
         .unwrap();
@@ -212,12 +230,14 @@ mod tests {
         assert!(!o.kernels.linear_sgx && o.kernels.linear_out4);
         assert!(!o.kernels.attention_sg);
         assert_eq!(o.kernels.attention_slots, Some(2));
+        assert_eq!(o.kernels.attention_gemm, Some(false));
         assert_eq!(o.adapter, None);
         for (k, v) in [
             ("FLASHVLA_LINEAR_ROWS", "17"),
             ("FLASHVLA_REPLAY", "tape"),
             ("FLASHVLA_BACKEND", "glide"),
             ("FLASHVLA_ATTENTION_SLOTS", "3"),
+            ("FLASHVLA_ATTENTION_GEMM", "yes"),
         ] {
             let e = GpuOptions::from_vars(|n| (n == k).then(|| v.to_string()))
                 .unwrap_err()

@@ -42,7 +42,7 @@ impl<'g> Recorder<'g> {
 
     fn push(&mut self, mut d: Dispatch) {
         d.stage = self.stage;
-        if let Some(pre) = &mut d.pre {
+        for pre in &mut d.pre {
             pre.stage = self.stage;
         }
         self.list.push(d);

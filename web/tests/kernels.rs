@@ -3,6 +3,7 @@
 //! wrong under Tint; the stream test would only say "the chunk is off", this says which kernel.
 #![cfg(target_arch = "wasm32")]
 
+use flashvla::gpu::KernelKnobs;
 use flashvla::kernels::attention::{
     attention, attention_ref, Attention, AttentionCpu, AttentionShape, SuffixKeys, View, ViewCpu,
 };
@@ -106,7 +107,22 @@ async fn check(g: &Gpu, s: AttentionShape, seed: u64) -> Result<f32, String> {
 
 #[wasm_bindgen_test]
 async fn attention_matches_its_twin() {
-    let g = Gpu::request(&GpuOptions::default()).await.unwrap();
+    // Both paths, forced: the fused kernel (what GPUs run) and the GEMM-shaped passes over
+    // storage textures (what CPU adapters run; SwiftShader may report itself as one).
+    for gemm in [false, true] {
+        let opts = GpuOptions {
+            kernels: KernelKnobs {
+                attention_gemm: Some(gemm),
+                ..KernelKnobs::default()
+            },
+            ..GpuOptions::default()
+        };
+        let g = Gpu::request(&opts).await.unwrap();
+        attention_cases(&g, if gemm { "gemm" } else { "fused" }).await;
+    }
+}
+
+async fn attention_cases(g: &Gpu, path: &str) {
     // The demo's shapes (4 query heads over 2 kv heads, d 16): the expert's self-attention over
     // the prefix and its own chunks, its cross-attention (prefix keys only), the VLM's prefix; then
     // a SmolVLA-sized GQA group, longer sequences than one K/V tile, and a wide head dim.
@@ -121,9 +137,9 @@ async fn attention_matches_its_twin() {
     ];
     let mut failures = vec![];
     for (i, s) in cases.into_iter().enumerate() {
-        match check(&g, s, 7 + i as u64).await {
-            Ok(e) => web_sys_log(&format!("case {i}: ok, max abs err {e:e}")),
-            Err(e) => failures.push(format!("case {i}: {e}")),
+        match check(g, s, 7 + i as u64).await {
+            Ok(e) => web_sys_log(&format!("{path} case {i}: ok, max abs err {e:e}")),
+            Err(e) => failures.push(format!("{path} case {i}: {e}")),
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));

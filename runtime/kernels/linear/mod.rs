@@ -186,8 +186,8 @@ struct PackParams {
     x_offset: u32,
     texels: u32,
     total: u32,
-    _a: u32,
-    _b: u32,
+    row_offset: u32,
+    valid_rows: u32,
 }
 }
 
@@ -394,7 +394,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     let staged_texels = 2 * k.div_ceil(8);
     let staging = match (tex, small) {
         (Some(_), false) if gpu.knobs().linear_x_staging => {
-            gpu.activation_texture(staged_texels as u32, m as u32)?
+            gpu.activation_texture("linear.x", staged_texels as u32, m as u32)?
         }
         _ => None,
     };
@@ -469,33 +469,20 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     };
     let [gt, gl] = gate_binds;
     let pre = match &staging {
-        Some(view) => {
-            let texels = staged_texels;
-            let pp = PackParams {
-                m: m as u32,
-                k: k as u32,
-                x_stride: x_stride as u32,
-                x_offset: x_offset as u32,
-                texels: texels as u32,
-                total: (m * texels) as u32,
-                _a: 0,
-                _b: 0,
-            };
-            let mut pd = build(
-                gpu,
-                KERNEL,
-                gpu.pipeline(&pack_spec(vec4_x))?,
-                LAYOUT_PACK,
-                &pp,
-                &[Bind::Tensor(x), Bind::View(view)],
-                grid(KERNEL, gpu, (m * texels).div_ceil(64) as u64)?,
-            )?;
-            pd.label = format!("linear[pack_x {m}x{k}]");
-            pd.family = "linear/pack_x";
-            pd.bytes = (2 * m * k * 4) as f64;
-            Some(Box::new(pd))
-        }
-        None => None,
+        Some(view) => vec![stage_rows(
+            gpu,
+            &StagedRows {
+                x,
+                rows: m,
+                k,
+                x_stride,
+                x_offset,
+                row_offset: 0,
+                valid_rows: m,
+            },
+            view,
+        )?],
+        None => Vec::new(),
     };
     let mut d = build(
         gpu,
@@ -532,7 +519,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         n,
         k,
         w.dtype.name(),
-        match (tex.is_some(), d.pre.is_some()) {
+        match (tex.is_some(), !d.pre.is_empty()) {
             (true, true) => " texture x-staged",
             (true, false) => " texture",
             _ => "",
@@ -542,6 +529,70 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     d.flops = 2.0 * (m * w_rows * k) as f64;
     d.bytes = (w.bytes() + (m * k * 4) as u64 + (m * n * 4) as u64) as f64;
     Ok(d)
+}
+
+/// Rows of an f32 activation to stage in a texture ([`stage_rows`]).
+pub(crate) struct StagedRows<'a> {
+    pub x: &'a Tensor,
+    pub rows: usize,
+    /// Elements per row to stage (zero-padded to whole steps of 8).
+    pub k: usize,
+    /// Elements between rows of `x`, and the column where the staged window starts.
+    pub x_stride: usize,
+    pub x_offset: usize,
+    /// The texture line of row 0.
+    pub row_offset: usize,
+    /// Rows from this one on are staged as zeros (padding tokens, which may hold anything).
+    pub valid_rows: usize,
+}
+
+/// `pack_x`: stages `r.rows` rows of `r.x` (`r.k` columns from `r.x_offset`) in `texture`, one
+/// line per row from line `r.row_offset`, texel `c` holding elements 4c .. 4c + 3 and zeros past
+/// `k`. The tiled GEMM stages its x this way on CPU adapters; attention's GEMM-shaped passes
+/// stage Q, K and V with it (`kernels::attention`).
+pub(crate) fn stage_rows(
+    gpu: &Gpu,
+    r: &StagedRows,
+    texture: &wgpu::TextureView,
+) -> Result<Dispatch> {
+    let StagedRows {
+        x,
+        rows,
+        k,
+        x_stride,
+        x_offset,
+        row_offset,
+        valid_rows,
+    } = *r;
+    let texels = 2 * k.div_ceil(8);
+    let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
+    let to_u32 = |what: &str, v: usize| {
+        u32::try_from(v)
+            .map_err(|_| Error::launch(KERNEL, format!("pack_x {what} = {v} overflows u32")))
+    };
+    let pp = PackParams {
+        m: to_u32("rows", rows)?,
+        k: to_u32("k", k)?,
+        x_stride: to_u32("x_stride", x_stride)?,
+        x_offset: to_u32("x_offset", x_offset)?,
+        texels: to_u32("texels", texels)?,
+        total: to_u32("texels in all", rows.saturating_mul(texels))?,
+        row_offset: to_u32("row_offset", row_offset)?,
+        valid_rows: to_u32("valid_rows", valid_rows.min(rows))?,
+    };
+    let mut pd = build(
+        gpu,
+        KERNEL,
+        gpu.pipeline(&pack_spec(vec4_x))?,
+        LAYOUT_PACK,
+        &pp,
+        &[Bind::Tensor(x), Bind::View(texture)],
+        grid(KERNEL, gpu, (rows * texels).div_ceil(64) as u64)?,
+    )?;
+    pd.label = format!("linear[pack_x {rows}x{k}]");
+    pd.family = "linear/pack_x";
+    pd.bytes = (2 * rows * k * 4) as f64;
+    Ok(pd)
 }
 
 pub fn gelu_tanh(v: f32) -> f32 {

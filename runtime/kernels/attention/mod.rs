@@ -1,5 +1,4 @@
-//! Fused attention with online softmax, GQA/MQA and index-computed block masks
-//! (`shaders/attention.wgsl`).
+//! Attention with GQA/MQA and index-computed block masks (`shaders/attention.wgsl`).
 //!
 //! Keys are the global sequence `[prefix ; suffix]`: a per-layer prefix K/V cache followed by the
 //! suffix tokens' own K/V. Queries are the suffix tokens (action expert) or the prefix tokens
@@ -12,104 +11,30 @@
 //! Operands are [`View`]s (tensor, offset of head 0 within a row, row stride), so Q, K and V are
 //! read straight out of a packed QKV projection without a split.
 //!
-//! The kernel is flash-style: a workgroup takes one kv head and a run of (query, query head)
-//! slots of its GQA group, stages K/V in tiles of [`Tiling::keys`] rows in workgroup memory (read
-//! once for all the group's heads) and folds each tile into every slot with an online softmax;
-//! each lane carries [`Tiling::slots`] slots. Tile sizes are per head dim (one pipeline each).
+//! Two paths compute it ([`Path`], [`choose_path`]), one CPU twin checks both:
+//! - **fused** (GPUs, the browser): one flash-style dispatch. A workgroup takes one kv head and a
+//!   run of (query, query head) slots of its GQA group; K/V rows reach its lanes through tiles of
+//!   [`Tiling::keys`] rows in workgroup memory or, on CPU adapters with a fixed subgroup size,
+//!   through subgroup shuffles, read once for all the group's heads, and fold into every slot with
+//!   an online softmax; each lane carries [`Tiling::slots`] slots.
+//! - **GEMM-shaped passes** (CPU adapters): Q, K and V staged in textures by the linear family's
+//!   `pack_x`, then scores (Q·Kᵀ), a masked softmax and P·V, each a blocked GEMM-like dispatch
+//!   that reads only textures (a texture load is vector code on lavapipe, a buffer load a loop
+//!   over the lanes). 2–6× faster there than the fused kernel; docs/kernels.md has the numbers.
 
 use super::expect_f32;
 use crate::error::{Error, Result};
-use crate::gpu::{
-    build, grid, Access, Bind, DType, Dispatch, Gpu, ShaderFamily, ShaderSpec, Tensor,
-};
+use crate::gpu::{build, grid, Bind, DType, Dispatch, Gpu, ShaderSpec, Tensor};
+
+mod fused;
+mod gemm;
+use fused::{sg_size, spec, DEFAULT_BUDGET, LAYOUT, SG_MAX_HEAD_DIM, SG_SIZES};
+pub use fused::{slots_per_lane, tile_budget, Tiling, SLOTS};
 
 const KERNEL: &str = "attention";
-const LAYOUT: &[Access] = &[
-    Access::Uniform,
-    Access::Read,      // q
-    Access::Read,      // prefix k
-    Access::Read,      // prefix v
-    Access::Read,      // suffix k
-    Access::Read,      // suffix v
-    Access::ReadWrite, // out
-];
 
 /// Head dims with a compiled variant (the shader sizes its private arrays by the head dim).
 pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 160, 192, 256];
-
-/// Lanes per workgroup (the shader's `@workgroup_size`). With [`Tiling::slots`] slots per lane a
-/// workgroup takes 32–128 (query, head) slots: an expert layer's 40–50 queries × a GQA group of 3
-/// (SmolVLA) or 8 (π0.5) heads is one to four workgroups per kv head, not mostly idle lanes.
-const WORKGROUP: usize = 32;
-
-/// Query slots per lane the launcher chooses from ([`slots_per_lane`]).
-pub const SLOTS: [usize; 3] = [4, 2, 1];
-
-/// Query slots per lane for `n` (query, head) slots per kv head, `shared` when K/V rows come
-/// through subgroup shuffles.
-/// - Shared rows: 1. Their loads are already SG-fold amortised, and more slots only add private
-///   arrays (q and the accumulator, R·D4 vec4s each) that spill; measured on lavapipe, R = 1 was
-///   1.3–3.6× faster than R = 4 on every SmolVLA shape of the kernel bench.
-/// - Tiles: every lane runs all its R slots over the workgroup's keys, live or not, so R = 4 wastes
-///   most of the work on a short prefix (16 queries of 5 heads: 16 of 128 slots live) while it
-///   amortises the tile loads 4× on full ones (π0.5's d = 256: R = 4 about 2× faster than R = 1).
-///   Modelled like the GEMM's block height: the workgroups times (R + 1), the least wins, ties
-///   to the larger R. 16 slots → 1, 150 (SmolVLA isolated) → 2, 120 and 320 (streaming) → 4.
-///
-/// [`crate::gpu::KernelKnobs::attention_slots`] overrides it.
-pub fn slots_per_lane(n: usize, shared: bool) -> usize {
-    if shared {
-        return 1;
-    }
-    SLOTS
-        .into_iter()
-        .min_by_key(|&r| n.max(1).div_ceil(WORKGROUP * r) * (r + 1))
-        .unwrap_or(4)
-}
-
-/// Workgroup memory the K and V tiles may take together on a device with `max_workgroup_storage`
-/// bytes of it: 24 KiB where it has 32 KiB (lavapipe, desktop GPUs), 12 KiB on the 16 KiB WebGPU
-/// guarantees (many browsers and phones); the rest is headroom.
-pub fn tile_budget(max_workgroup_storage: u32) -> usize {
-    (max_workgroup_storage as usize * 3 / 4).min(24 * 1024)
-}
-
-/// The budget of a 32 KiB device, for checks that have no device (naga validation, parameters).
-const DEFAULT_BUDGET: usize = 24 * 1024;
-
-/// How the shader tiles one head dim (`HEAD_DIM`'s variant).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Tiling {
-    /// Query slots (query row, query head) per lane: each K/V element read from the tile feeds
-    /// this many multiply-adds.
-    pub slots: usize,
-    /// Keys per K/V tile in workgroup memory.
-    pub keys: usize,
-    /// Head-dim chunks, so no chunk exceeds 32 vec4s (the loop length lavapipe's NIR still
-    /// unrolls into constant private-array indices).
-    pub chunks: usize,
-}
-
-impl Tiling {
-    /// The tiling of `head_dim` within `budget` bytes of workgroup memory ([`tile_budget`]), with
-    /// `slots` query slots per lane.
-    pub fn of(head_dim: usize, budget: usize, slots: usize) -> Tiling {
-        let d4 = head_dim / 4;
-        Tiling {
-            slots,
-            keys: (budget / (2 * 4 * head_dim)).clamp(1, 64),
-            chunks: d4.div_ceil(32),
-        }
-    }
-    /// Bytes of workgroup memory the variant declares (K and V tiles).
-    pub fn workgroup_bytes(&self, head_dim: usize) -> usize {
-        2 * self.keys * head_dim * 4
-    }
-    /// Query slots per workgroup.
-    fn slots_per_workgroup(&self) -> usize {
-        WORKGROUP * self.slots
-    }
-}
 
 /// Which suffix keys a query may see, on top of the block rule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -325,56 +250,14 @@ impl Flag {
     }
 }
 
-/// Subgroup sizes the subgroup-shared K/V variant is built for (they divide [`WORKGROUP`]).
-const SG_SIZES: [u32; 3] = [4, 8, 16];
-
-/// Largest head dim the subgroup-shared K/V variant is used for. Measured on lavapipe (256-bit,
-/// subgroup 8) against the tiles: 1.3–1.45× faster at d = 64 (SmolVLA, SigLIP) with 4 slots per
-/// lane each, and faster still with 1 ([`slots_per_lane`]); at d = 256 (π0.5) 2–3× slower with 1
-/// slot and 0.7–0.8× with 4 (2·64 shuffles per key), and its pipelines took seconds to compile.
-/// d = 96–192 was not measured, so it keeps the tiles.
-const SG_MAX_HEAD_DIM: usize = 64;
-
-/// The subgroup size for the subgroup-shared K/V variant, when it applies: a CPU adapter (where
-/// every load in a loop is a gather over the SIMD lanes) with subgroups of one fixed size, and a
-/// head dim up to [`SG_MAX_HEAD_DIM`]. Elsewhere (GPUs, the browser, which has no subgroups) the
-/// K/V tiles in workgroup memory. [`crate::gpu::KernelKnobs::attention_sg`] can turn it off.
-fn sg_size(gpu: &Gpu, head_dim: usize) -> Option<u32> {
-    let c = gpu.caps();
-    (gpu.knobs().attention_sg
-        && head_dim <= SG_MAX_HEAD_DIM
-        && c.is_cpu
-        && c.subgroup
-        && c.subgroup_min_size == c.subgroup_max_size
-        && SG_SIZES.contains(&c.subgroup_min_size))
-    .then_some(c.subgroup_min_size)
-}
-
-fn spec(t: Tiling, head_dim: usize, sg: Option<u32>) -> ShaderSpec {
-    let mut defines = vec![
-        ("HEAD_DIM", head_dim.to_string()),
-        ("NCH", t.chunks.to_string()),
-        ("WG", WORKGROUP.to_string()),
-        ("R", t.slots.to_string()),
-        ("BK", t.keys.to_string()),
-    ];
-    if let Some(sg) = sg {
-        defines.push(("SGKV", "1".into()));
-        defines.push(("SG", sg.to_string()));
-    }
-    ShaderSpec {
-        defines,
-        consts: Flag::ALL.iter().map(|&(f, n)| (n, f as u32)).collect(),
-        ..ShaderSpec::new(ShaderFamily::Attention, "attention", LAYOUT)
-    }
-}
-
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
-    vec![super::ParamCheck::of::<Params>(
+    let mut v = vec![super::ParamCheck::of::<Params>(
         spec(Tiling::of(64, DEFAULT_BUDGET, 4), 64, None),
         0,
-    )]
+    )];
+    v.extend(gemm::specs(64).map(|spec| super::ParamCheck::of::<gemm::GemmParams>(spec, 0)));
+    v
 }
 
 /// All WGSL variants this launcher can request (for naga validation).
@@ -391,6 +274,7 @@ pub fn variants() -> Vec<ShaderSpec> {
                 .map(move |sg| spec(Tiling::of(d, DEFAULT_BUDGET, r), d, Some(sg)));
             tiled.into_iter().chain(shared)
         })
+        .chain(HEAD_DIMS.iter().flat_map(|&d| gemm::specs(d)))
         .collect()
 }
 
@@ -581,34 +465,44 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
     }
-    let pipeline = gpu.pipeline(&spec(tiling, d, sg))?;
-    let mut disp = build(
-        gpu,
-        KERNEL,
-        pipeline,
-        LAYOUT,
-        &params,
-        &[
-            Bind::Tensor(a.q.tensor),
-            bind(&prefix_k),
-            bind(&prefix_v),
-            bind(&suffix_k),
-            bind(&suffix_v),
-            Bind::Tensor(a.out),
-        ],
-        grid(KERNEL, gpu, (hkv * tiles) as u64)?,
-    )?;
-    disp.label = format!(
-        "attention[{} {nq}q {hq}/{hkv}h d{d} P{} S{} L{}]",
-        if s.queries_are_prefix {
-            "prefix"
-        } else {
-            "suffix"
-        },
-        s.prefix_len,
-        s.suffix_len,
-        s.block_len
-    );
+    let n_keys = s.prefix_len + if suffix_keys { s.suffix_len } else { 0 };
+    let gemm = match choose_path(gpu, nq, n_keys) {
+        Path::Gemm => gemm::dispatch(gpu, a, suffix_keys, &params)?,
+        Path::Fused => None,
+    };
+    let mut disp = match gemm {
+        Some(d) => d,
+        None => {
+            let mut disp = build(
+                gpu,
+                KERNEL,
+                gpu.pipeline(&spec(tiling, d, sg))?,
+                LAYOUT,
+                &params,
+                &[
+                    Bind::Tensor(a.q.tensor),
+                    bind(&prefix_k),
+                    bind(&prefix_v),
+                    bind(&suffix_k),
+                    bind(&suffix_v),
+                    Bind::Tensor(a.out),
+                ],
+                grid(KERNEL, gpu, (hkv * tiles) as u64)?,
+            )?;
+            disp.label = format!(
+                "attention[{} {nq}q {hq}/{hkv}h d{d} P{} S{} L{}]",
+                if s.queries_are_prefix {
+                    "prefix"
+                } else {
+                    "suffix"
+                },
+                s.prefix_len,
+                s.suffix_len,
+                s.block_len
+            );
+            disp
+        }
+    };
     // Per visible (query, key, head): a QK dot and a PV update. K/V are counted once per
     // kv head (every workgroup of it reads them again, but the tiles are shared), Q and out once.
     let pairs: usize = (0..nq)
@@ -621,6 +515,30 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     disp.flops = 4.0 * (pairs * hq * d) as f64;
     disp.bytes = 4.0 * (2 * nq * hq * d + 2 * kv_rows * kv_width) as f64;
     Ok(disp)
+}
+
+/// How a launch computes attention.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Path {
+    /// One fused flash-style dispatch (online softmax, K/V shared in tiles or subgroups).
+    Fused,
+    /// Three GEMM-shaped passes over textures (scores, softmax, P·V) after staging Q, K and V:
+    /// CPU adapters, where it runs at several times the fused kernel's rate (docs/kernels.md).
+    Gemm,
+}
+
+/// The path for a launch of `queries × keys` (visible or not) per query head on `gpu`.
+/// [`crate::gpu::KernelKnobs::attention_gemm`] overrides it; even then the GEMM passes need a
+/// texture for the score matrix within the adapter's limits, and fall back to the fused kernel
+/// where there is none.
+pub fn choose_path(gpu: &Gpu, queries: usize, keys: usize) -> Path {
+    let _ = (queries, keys);
+    match gpu.knobs().attention_gemm {
+        Some(true) => Path::Gemm,
+        Some(false) => Path::Fused,
+        None if gpu.caps().is_cpu => Path::Gemm,
+        None => Path::Fused,
+    }
 }
 
 /// CPU twin: the mask straight from [`AttentionShape::allowed`], a plain (not online) softmax in
