@@ -6,7 +6,7 @@
 //   modulated: y ← y · (1 + scale[level(m)]) + shift[level(m)]
 //
 // One workgroup per row; the row is read twice (statistics, then output) and the statistics are
-// reduced in workgroup memory. Variants: LAYER (LayerNorm), WEIGHT (a WEIGHT_* mode, emitted from Rust),
+// reduced in workgroup memory, or (SG) by one subgroup's subgroupAdd. Variants: LAYER (LayerNorm), WEIGHT (a WEIGHT_* mode, emitted from Rust),
 // BIAS, MODULATE.
 
 struct Params {
@@ -28,8 +28,19 @@ struct Params {
 @group(0) @binding(5) var<storage, read> levels: array<u32>;
 @group(0) @binding(6) var<storage, read_write> out: array<f32>;
 
-const WG: u32 = 64u;
 const WEIGHT: u32 = ${WEIGHT}u;
+
+#if SG
+// One subgroup per row (CPU adapters with one fixed subgroup size, the launcher's choice): the
+// sums are subgroupAdd, with no workgroup memory and no barrier. On lavapipe a barrier splits the
+// shader into resumable pieces, and the 64-lane tree below costs seven of them per sum.
+const WG: u32 = ${SG}u;
+
+fn wg_sum(lid: u32, v: f32) -> f32 {
+    return subgroupAdd(v);
+}
+#else
+const WG: u32 = 64u;
 var<workgroup> red: array<f32, 64>;
 
 // Sum of `v` over the workgroup (every invocation gets the result).
@@ -46,8 +57,9 @@ fn wg_sum(lid: u32, v: f32) -> f32 {
     workgroupBarrier();
     return r;
 }
+#endif
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(local_invocation_index) lid: u32) {
     let row = wid.x + wid.y * nwg.x;

@@ -86,8 +86,27 @@ struct Params {
 }
 }
 
-fn spec(kind: NormKind, wm: WeightMode, bias: bool, modulate: bool) -> ShaderSpec {
+/// Subgroup sizes the one-subgroup-per-row variant is built for.
+const SG_SIZES: [u32; 3] = [4, 8, 16];
+
+/// The subgroup size of the one-subgroup-per-row variant where it applies: a CPU adapter with
+/// subgroups of one fixed size (lavapipe: 8, or 4 at 128-bit vectors). GPUs keep the 64-lane
+/// workgroup tree (a subgroup per row would leave most of a GPU's lanes idle); the browser has no
+/// subgroups.
+fn sg_size(gpu: &Gpu) -> Option<u32> {
+    let c = gpu.caps();
+    (c.is_cpu
+        && c.subgroup
+        && c.subgroup_min_size == c.subgroup_max_size
+        && SG_SIZES.contains(&c.subgroup_min_size))
+    .then_some(c.subgroup_min_size)
+}
+
+fn spec(kind: NormKind, wm: WeightMode, bias: bool, modulate: bool, sg: Option<u32>) -> ShaderSpec {
     let mut defines = vec![("WEIGHT", (wm as u32).to_string())];
+    if let Some(sg) = sg {
+        defines.push(("SG", sg.to_string()));
+    }
     if kind == NormKind::Layer {
         defines.push(("LAYER", "1".into()));
     }
@@ -106,7 +125,7 @@ fn spec(kind: NormKind, wm: WeightMode, bias: bool, modulate: bool) -> ShaderSpe
 
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
-    let spec = spec(NormKind::Rms, WeightMode::Plain, false, false);
+    let spec = spec(NormKind::Rms, WeightMode::Plain, false, false, None);
     vec![super::ParamCheck::of::<Params>(spec, 0)]
 }
 
@@ -116,7 +135,8 @@ pub fn variants() -> Vec<ShaderSpec> {
         for wm in [WeightMode::None, WeightMode::Plain, WeightMode::OnePlus] {
             for bias in [false, true] {
                 for m in [false, true] {
-                    v.push(spec(kind, wm, bias, m));
+                    v.push(spec(kind, wm, bias, m, None));
+                    v.extend(SG_SIZES.map(|sg| spec(kind, wm, bias, m, Some(sg))));
                 }
             }
         }
@@ -197,6 +217,7 @@ pub fn norm(gpu: &Gpu, a: &Norm) -> Result<Dispatch> {
         a.weight_mode,
         a.bias.is_some(),
         a.modulation.is_some(),
+        sg_size(gpu),
     ))?;
     let params = Params {
         rows: m as u32,
