@@ -136,6 +136,20 @@ const BK: u32 = ${BK}u;     // keys per K/V tile
 // TAIL_BLOCK1, DROP_SUFFIX_KEYS, QUERIES_ARE_PREFIX and OWN_BLOCK (the `flags` bits) are emitted
 // ahead of this source from the Rust launcher's flag enum.
 
+// vec4 `c` of key `key`'s row: suffix or prefix, V (`value`) or K.
+fn kv_vec4(suffix: bool, value: bool, key: u32, c: u32) -> vec4<f32> {
+    if (suffix) {
+        if (value) {
+            return sv[p.sv_off4 + key * p.sv_stride4 + c];
+        }
+        return sk[p.sk_off4 + key * p.sk_stride4 + c];
+    }
+    if (value) {
+        return pv[p.pv_off4 + key * p.pv_stride4 + c];
+    }
+    return pk[p.pk_off4 + key * p.pk_stride4 + c];
+}
+
 #if SGKV
 // Subgroup-shared K/V rows (CPU adapters with one fixed subgroup size SG): no tiles. Each lane loads
 // vec4s sid, sid + SG, … of every head-dim chunk of a row, and subgroupShuffle hands each vec4 to
@@ -152,19 +166,7 @@ fn row_share(suffix: bool, value: bool, key: u32, kvh: u32, sid: u32) -> array<v
         for (var u = 0u; u < PER; u++) {
             // Lanes past the chunk's end repeat its last vec4 (never shuffled out).
             let c = kvh * D4 + h * CH + min(sid + u * SG, CH - 1u);
-            if (suffix) {
-                if (value) {
-                    mine[h * PER + u] = sv[p.sv_off4 + key * p.sv_stride4 + c];
-                } else {
-                    mine[h * PER + u] = sk[p.sk_off4 + key * p.sk_stride4 + c];
-                }
-            } else {
-                if (value) {
-                    mine[h * PER + u] = pv[p.pv_off4 + key * p.pv_stride4 + c];
-                } else {
-                    mine[h * PER + u] = pk[p.pk_off4 + key * p.pk_stride4 + c];
-                }
-            }
+            mine[h * PER + u] = kv_vec4(suffix, value, key, c);
         }
     }
     return mine;
@@ -423,13 +425,8 @@ fn attention(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
             for (var e = lid; e < n * D4; e += WG) {
                 let j = t0 + e / D4;
                 let c = kvh * D4 + e % D4;
-                if (suffix) {
-                    kt[e] = sk[p.sk_off4 + j * p.sk_stride4 + c];
-                    vt[e] = sv[p.sv_off4 + j * p.sv_stride4 + c];
-                } else {
-                    kt[e] = pk[p.pk_off4 + j * p.pk_stride4 + c];
-                    vt[e] = pv[p.pv_off4 + j * p.pv_stride4 + c];
-                }
+                kt[e] = kv_vec4(suffix, false, j, c);
+                vt[e] = kv_vec4(suffix, true, j, c);
             }
             workgroupBarrier();
 #endif

@@ -333,6 +333,51 @@ fn the_workgroup_memory_tilings_match_the_twin() {
     }
 }
 
+/// The GEMM-shaped passes where their score texture would be wider than the device allows
+/// (heads × keys / 4 texels): the launch falls back to the fused kernel, one dispatch, and still
+/// matches the twin; a narrower launch on the same device takes the passes.
+#[test]
+fn a_score_matrix_too_wide_for_a_texture_falls_back_to_the_fused_kernel() {
+    let g = gpu_with("attention gemm", |k| k.attention_gemm = Some(true));
+    let (hq, hkv, d) = (8, 1, 8);
+    // Keys past the texture's width: hq · 2·ceil(keys / 8) > max_texture_dim.
+    let p = 4 * g.caps().max_texture_dim as usize / hq + 8;
+    let mut rng = SplitMix::new(31);
+    for (p, want_steps_over_one) in [(p, false), (40, true)] {
+        let s = shape((hq, hkv, d), (p, p - 3), (4, 4), (4, 1));
+        let inp = Inputs::new(s, false, &mut rng);
+        inp.check_on(&g);
+        let kv = g.zeros(&[p, hkv * d]).unwrap();
+        let qkv = g.zeros(&[4, (hq + 2 * hkv) * d]).unwrap();
+        let out = g.zeros(&[4, hq * d]).unwrap();
+        let view = |tensor, offset, stride| View {
+            tensor,
+            offset,
+            stride,
+        };
+        let w = (hq + 2 * hkv) * d;
+        let disp = attention(
+            &g,
+            &Attention {
+                q: view(&qkv, 0, w),
+                prefix_k: Some(view(&kv, 0, hkv * d)),
+                prefix_v: Some(view(&kv, 0, hkv * d)),
+                suffix_k: Some(view(&qkv, hq * d, w)),
+                suffix_v: Some(view(&qkv, (hq + hkv) * d, w)),
+                out: &out,
+                shape: s,
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            disp.count() > 1,
+            want_steps_over_one,
+            "{p} keys: {}",
+            disp.label
+        );
+    }
+}
+
 /// Every query-slot count per lane (the launcher picks one per launch from the slot count), on
 /// both K/V sharing variants, against the twin: short prefixes, GQA groups, several workgroups.
 #[test]

@@ -32,10 +32,18 @@ impl Case {
         (self.verify)(gpu, &self.refs())
     }
     pub fn flops(&self) -> f64 {
-        self.dispatches.iter().map(|d| d.flops).sum()
+        self.dispatches
+            .iter()
+            .flat_map(|d| d.steps())
+            .map(|d| d.flops)
+            .sum()
     }
     pub fn bytes(&self) -> f64 {
-        self.dispatches.iter().map(|d| d.bytes).sum()
+        self.dispatches
+            .iter()
+            .flat_map(|d| d.steps())
+            .map(|d| d.bytes)
+            .sum()
     }
     pub fn refs(&self) -> Vec<&Dispatch> {
         self.dispatches.iter().collect()

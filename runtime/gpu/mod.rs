@@ -56,6 +56,8 @@ pub struct Caps {
     pub max_workgroups_per_dim: u32,
     /// Alignment of storage-buffer binding offsets.
     pub min_storage_offset_alignment: u32,
+    /// Texels per side of a 2D texture (staging textures stay within it).
+    pub max_texture_dim: u32,
     /// A CPU rasteriser (lavapipe, WARP, SwiftShader): prefer barrier-free kernels.
     pub is_cpu: bool,
 }
@@ -334,6 +336,7 @@ impl Gpu {
             max_invocations: granted.max_compute_invocations_per_workgroup,
             max_workgroups_per_dim: granted.max_compute_workgroups_per_dimension,
             min_storage_offset_alignment: granted.min_storage_buffer_offset_alignment,
+            max_texture_dim: granted.max_texture_dimension_2d,
             is_cpu: info.device_type == wgpu::DeviceType::Cpu,
         };
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
@@ -431,7 +434,7 @@ impl Gpu {
         width: u32,
         height: u32,
     ) -> Result<Option<wgpu::TextureView>> {
-        let max = self.device.limits().max_texture_dimension_2d;
+        let max = self.caps.max_texture_dim;
         let height = height.max(1).next_power_of_two();
         if width == 0 || width > max || height > max {
             return Ok(None);

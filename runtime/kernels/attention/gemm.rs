@@ -86,9 +86,10 @@ pub(super) struct GemmParams {
 }
 }
 
-/// The GEMM-shaped passes of `a` ([`super::Path::Gemm`]): the staging of Q, K and V, the scores and the
-/// softmax as `pre` steps of the P·V dispatch. `None` where a texture would pass the adapter's
-/// limits. `params` is the validated fused-kernel parameter block (the mask fields are shared).
+/// The GEMM-shaped passes of `a` ([`super::Path::Gemm`]): the staging of Q, K and V, the scores
+/// and the softmax as `pre` steps of the P·V dispatch. `None` where a texture would pass the
+/// adapter's limits. `base` is the validated fused-kernel parameter block (the mask fields are
+/// shared).
 pub(super) fn dispatch(
     gpu: &Gpu,
     a: &Attention,
@@ -198,15 +199,13 @@ pub(super) fn dispatch(
         Ok(disp)
     };
     let score_cols = key_texels / (GEMM_KEYS / 4);
-    let mut scores = pass(
+    pre.push(pass(
         "scores",
         LAYOUT_SCORES,
         score_cols,
         hq * row_blocks * score_cols,
         &[Bind::View(&qt), Bind::View(&kt), Bind::View(&st)],
-    )?;
-    scores.flops = 2.0 * (hq * nq * nk * d) as f64;
-    pre.push(scores);
+    )?);
     pre.push(pass(
         "softmax",
         LAYOUT_SOFTMAX,

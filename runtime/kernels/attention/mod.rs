@@ -414,18 +414,24 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     }
 
     // One workgroup per kv head and per WG·R (query, query head) slots of its group.
+    let knobs = gpu.knobs();
     let limit = gpu.caps().max_workgroup_storage;
-    let budget = tile_budget(
-        gpu.knobs()
-            .attention_workgroup_bytes
-            .map_or(limit, |cap| cap.min(limit)),
-    );
     let slots = nq * (hq / hkv);
     let sg = sg_size(gpu, d);
+    // The subgroup-shared variant has no tiles: its key loop's stride is the default budget's
+    // tile length whatever the device, the variant `variants()` validates.
+    let budget = match sg {
+        Some(_) => DEFAULT_BUDGET,
+        None => tile_budget(
+            knobs
+                .attention_workgroup_bytes
+                .map_or(limit, |cap| cap.min(limit)),
+        ),
+    };
     let tiling = Tiling::of(
         d,
         budget,
-        gpu.knobs()
+        knobs
             .attention_slots
             .unwrap_or_else(|| slots_per_lane(slots, sg.is_some())),
     );
@@ -465,8 +471,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
     }
-    let n_keys = s.prefix_len + if suffix_keys { s.suffix_len } else { 0 };
-    let gemm = match choose_path(gpu, nq, n_keys) {
+    let gemm = match choose_path(gpu) {
         Path::Gemm => gemm::dispatch(gpu, a, suffix_keys, &params)?,
         Path::Fused => None,
     };
@@ -514,6 +519,11 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     let kv_rows = s.prefix_valid + if suffix_keys { s.suffix_valid } else { 0 };
     disp.flops = 4.0 * (pairs * hq * d) as f64;
     disp.bytes = 4.0 * (2 * nq * hq * d + 2 * kv_rows * kv_width) as f64;
+    // The GEMM passes: half the multiply-adds are the scores' (a profile times each step).
+    if let Some(scores) = disp.pre.iter_mut().find(|p| p.family == "attention/scores") {
+        disp.flops /= 2.0;
+        scores.flops = disp.flops;
+    }
     Ok(disp)
 }
 
@@ -527,12 +537,13 @@ pub enum Path {
     Gemm,
 }
 
-/// The path for a launch of `queries × keys` (visible or not) per query head on `gpu`.
-/// [`crate::gpu::KernelKnobs::attention_gemm`] overrides it; even then the GEMM passes need a
-/// texture for the score matrix within the adapter's limits, and fall back to the fused kernel
-/// where there is none.
-pub fn choose_path(gpu: &Gpu, queries: usize, keys: usize) -> Path {
-    let _ = (queries, keys);
+/// The path for attention launches on `gpu`: the GEMM-shaped passes on CPU adapters, where they
+/// were 1.5–10.6× faster than the fused kernel at every SmolVLA, π0.5 and SigLIP shape of the
+/// kernel bench (docs/kernels.md), including the expert's 40-query ones; the fused kernel on GPUs
+/// and in the browser. [`crate::gpu::KernelKnobs::attention_gemm`] overrides it; even then the
+/// GEMM passes need textures within the adapter's limits (the score texture is `heads × keys / 4`
+/// texels wide) and fall back to the fused kernel where they would pass them.
+pub fn choose_path(gpu: &Gpu) -> Path {
     match gpu.knobs().attention_gemm {
         Some(true) => Path::Gemm,
         Some(false) => Path::Fused,
