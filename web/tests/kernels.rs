@@ -105,21 +105,30 @@ async fn check(g: &Gpu, s: AttentionShape, seed: u64) -> Result<f32, String> {
     }
 }
 
+// Both paths, forced, one test each (wasm-bindgen-test-runner gives a test 20 s by default, and
+// the two together took 16–19 s on a quiet machine): the fused kernel (what GPUs run) and the
+// GEMM-shaped passes over storage textures (what CPU adapters run; SwiftShader may report itself
+// as one).
 #[wasm_bindgen_test]
-async fn attention_matches_its_twin() {
-    // Both paths, forced: the fused kernel (what GPUs run) and the GEMM-shaped passes over
-    // storage textures (what CPU adapters run; SwiftShader may report itself as one).
-    for gemm in [false, true] {
-        let opts = GpuOptions {
-            kernels: KernelKnobs {
-                attention_gemm: Some(gemm),
-                ..KernelKnobs::default()
-            },
-            ..GpuOptions::default()
-        };
-        let g = Gpu::request(&opts).await.unwrap();
-        attention_cases(&g, if gemm { "gemm" } else { "fused" }).await;
-    }
+async fn fused_attention_matches_its_twin() {
+    attention_on(false).await;
+}
+
+#[wasm_bindgen_test]
+async fn gemm_shaped_attention_matches_its_twin() {
+    attention_on(true).await;
+}
+
+async fn attention_on(gemm: bool) {
+    let opts = GpuOptions {
+        kernels: KernelKnobs {
+            attention_gemm: Some(gemm),
+            ..KernelKnobs::default()
+        },
+        ..GpuOptions::default()
+    };
+    let g = Gpu::request(&opts).await.unwrap();
+    attention_cases(&g, if gemm { "gemm" } else { "fused" }).await;
 }
 
 async fn attention_cases(g: &Gpu, path: &str) {
