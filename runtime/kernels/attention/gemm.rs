@@ -1,7 +1,7 @@
 //! Attention as three GEMM-shaped passes over staged textures ([`super::Path::Gemm`]): the
 //! shader's `#if GEMM` half.
 
-use super::{to_u32, Attention, Flag, Params, View, KERNEL};
+use super::{to_u32, Attention, Flag, Params, View, Work, KERNEL};
 use crate::error::Result;
 use crate::gpu::{build, grid, Access, Bind, Dispatch, Gpu, ShaderFamily, ShaderSpec};
 
@@ -89,12 +89,13 @@ pub(super) struct GemmParams {
 /// The GEMM-shaped passes of `a` ([`super::Path::Gemm`]): the staging of Q, K and V, the scores
 /// and the softmax as `pre` steps of the P·V dispatch. `None` where a texture would pass the
 /// adapter's limits. `base` is the validated fused-kernel parameter block (the mask fields are
-/// shared).
+/// shared); `work` is the launch's, half of its FLOPs the scores', half P·V's.
 pub(super) fn dispatch(
     gpu: &Gpu,
     a: &Attention,
     suffix_keys: bool,
     base: &Params,
+    work: Work,
 ) -> Result<Option<Dispatch>> {
     use crate::kernels::linear::{stage_rows, StagedRows};
     let s = &a.shape;
@@ -199,13 +200,15 @@ pub(super) fn dispatch(
         Ok(disp)
     };
     let score_cols = key_texels / (GEMM_KEYS / 4);
-    pre.push(pass(
+    let mut scores = pass(
         "scores",
         LAYOUT_SCORES,
         score_cols,
         hq * row_blocks * score_cols,
         &[Bind::View(&qt), Bind::View(&kt), Bind::View(&st)],
-    )?);
+    )?;
+    scores.flops = work.flops / 2.0;
+    pre.push(scores);
     pre.push(pass(
         "softmax",
         LAYOUT_SOFTMAX,
@@ -221,6 +224,8 @@ pub(super) fn dispatch(
         hq * row_blocks * dim_cols,
         &[Bind::View(&pt), Bind::View(&vt), Bind::Tensor(a.out)],
     )?;
+    pv.flops = work.flops / 2.0;
+    pv.bytes = work.bytes;
     pv.pre = pre;
     Ok(Some(pv))
 }

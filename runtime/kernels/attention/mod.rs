@@ -20,7 +20,8 @@
 //! - **GEMM-shaped passes** (CPU adapters): Q, K and V staged in textures by the linear family's
 //!   `pack_x`, then scores (Q·Kᵀ), a masked softmax and P·V, each a blocked GEMM-like dispatch
 //!   that reads only textures (a texture load is vector code on lavapipe, a buffer load a loop
-//!   over the lanes). 2–6× faster there than the fused kernel; docs/kernels.md has the numbers.
+//!   over the lanes). 1.5–10.6× faster there than the fused kernel; docs/kernels.md has the
+//!   numbers.
 
 use super::expect_f32;
 use crate::error::{Error, Result};
@@ -471,43 +472,6 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
     }
-    let gemm = match choose_path(gpu) {
-        Path::Gemm => gemm::dispatch(gpu, a, suffix_keys, &params)?,
-        Path::Fused => None,
-    };
-    let mut disp = match gemm {
-        Some(d) => d,
-        None => {
-            let mut disp = build(
-                gpu,
-                KERNEL,
-                gpu.pipeline(&spec(tiling, d, sg))?,
-                LAYOUT,
-                &params,
-                &[
-                    Bind::Tensor(a.q.tensor),
-                    bind(&prefix_k),
-                    bind(&prefix_v),
-                    bind(&suffix_k),
-                    bind(&suffix_v),
-                    Bind::Tensor(a.out),
-                ],
-                grid(KERNEL, gpu, (hkv * tiles) as u64)?,
-            )?;
-            disp.label = format!(
-                "attention[{} {nq}q {hq}/{hkv}h d{d} P{} S{} L{}]",
-                if s.queries_are_prefix {
-                    "prefix"
-                } else {
-                    "suffix"
-                },
-                s.prefix_len,
-                s.suffix_len,
-                s.block_len
-            );
-            disp
-        }
-    };
     // Per visible (query, key, head): a QK dot and a PV update. K/V are counted once per
     // kv head (every workgroup of it reads them again, but the tiles are shared), Q and out once.
     let pairs: usize = (0..nq)
@@ -517,14 +481,56 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         })
         .sum();
     let kv_rows = s.prefix_valid + if suffix_keys { s.suffix_valid } else { 0 };
-    disp.flops = 4.0 * (pairs * hq * d) as f64;
-    disp.bytes = 4.0 * (2 * nq * hq * d + 2 * kv_rows * kv_width) as f64;
-    // The GEMM passes: half the multiply-adds are the scores' (a profile times each step).
-    if let Some(scores) = disp.pre.iter_mut().find(|p| p.family == "attention/scores") {
-        disp.flops /= 2.0;
-        scores.flops = disp.flops;
+    let work = Work {
+        flops: 4.0 * (pairs * hq * d) as f64,
+        bytes: 4.0 * (2 * nq * hq * d + 2 * kv_rows * kv_width) as f64,
+    };
+    let gemm = match choose_path(gpu) {
+        Path::Gemm => gemm::dispatch(gpu, a, suffix_keys, &params, work)?,
+        Path::Fused => None,
+    };
+    if let Some(d) = gemm {
+        return Ok(d);
     }
+    let mut disp = build(
+        gpu,
+        KERNEL,
+        gpu.pipeline(&spec(tiling, d, sg))?,
+        LAYOUT,
+        &params,
+        &[
+            Bind::Tensor(a.q.tensor),
+            bind(&prefix_k),
+            bind(&prefix_v),
+            bind(&suffix_k),
+            bind(&suffix_v),
+            Bind::Tensor(a.out),
+        ],
+        grid(KERNEL, gpu, (hkv * tiles) as u64)?,
+    )?;
+    disp.label = format!(
+        "attention[{} {nq}q {hq}/{hkv}h d{d} P{} S{} L{}]",
+        if s.queries_are_prefix {
+            "prefix"
+        } else {
+            "suffix"
+        },
+        s.prefix_len,
+        s.suffix_len,
+        s.block_len
+    );
+    disp.flops = work.flops;
+    disp.bytes = work.bytes;
     Ok(disp)
+}
+
+/// A launch's counted work, for benchmarks and profiles (the GEMM passes split it over their
+/// steps).
+#[derive(Clone, Copy)]
+struct Work {
+    /// FLOPs of the visible (query, key, head) pairs: a QK dot and a PV update each.
+    flops: f64,
+    bytes: f64,
 }
 
 /// How a launch computes attention.
