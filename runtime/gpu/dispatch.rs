@@ -58,8 +58,8 @@ pub struct Dispatch {
     pub(crate) pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
     /// What is bound, in binding order (0 = the kernel's parameter block), for a native
-    /// replay's descriptor sets (not read in the browser build).
-    #[cfg_attr(target_arch = "wasm32", allow(dead_code))]
+    /// replay's descriptor sets (not read where there is none: Apple targets, the browser).
+    #[cfg_attr(not(vulkan_replay), allow(dead_code))]
     pub(crate) bindings: Vec<Bound>,
     workgroups: [u32; 3],
     /// Multiply-adds (×2 = FLOPs) and bytes moved, for benchmarks.

@@ -6,7 +6,7 @@
 
 mod dispatch;
 #[doc(hidden)]
-#[cfg(not(target_arch = "wasm32"))]
+#[cfg(vulkan_replay)]
 pub mod native;
 mod options;
 mod pipeline;
@@ -14,12 +14,12 @@ mod tensor;
 mod timing;
 pub use timing::TimingMethod;
 
-#[cfg(not(target_arch = "wasm32"))]
+#[cfg(vulkan_replay)]
 pub(crate) use dispatch::Bound;
 pub(crate) use dispatch::{build, grid, Bind};
 pub use dispatch::{Dispatch, Stage};
 pub use options::{Api, GpuOptions, KernelKnobs, ReplayPath};
-#[cfg(not(target_arch = "wasm32"))]
+#[cfg(vulkan_replay)]
 pub(crate) use pipeline::parse_wgsl;
 #[cfg(test)]
 pub(crate) use pipeline::wgsl_struct_layout;
@@ -88,7 +88,7 @@ pub struct Gpu {
     /// Set when wgpu may hold uploads not yet submitted (created or written buffers).
     queued_writes: std::sync::atomic::AtomicBool,
     /// The Vulkan device under wgpu, for the native replay (see `native`).
-    #[cfg(not(target_arch = "wasm32"))]
+    #[cfg(vulkan_replay)]
     native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
     /// Where [`Gpu::upload_weight`] puts weight matrices.
     weight_storage: WeightStorage,
@@ -106,7 +106,8 @@ fn instance(backends: wgpu::Backends) -> wgpu::Instance {
 }
 
 const HOW_TO_GET_ONE: &str = "install a GPU driver with Vulkan, Metal, DX12 or GL support; on a machine \
-without a GPU, install Mesa's software Vulkan device (`apt-get install mesa-vulkan-drivers`, lavapipe)";
+without a GPU, install Mesa's software Vulkan device (`apt-get install mesa-vulkan-drivers`, lavapipe), \
+or run on the CPU twins (`--backend cpu`, `Device::CpuTwins`)";
 
 /// Higher is preferred when no adapter is named: discrete > integrated > virtual > cpu > other.
 fn type_rank(t: wgpu::DeviceType) -> u32 {
@@ -372,7 +373,7 @@ impl Gpu {
             #[cfg(target_arch = "wasm32")]
             deferred: Arc::default(),
             queued_writes: Default::default(),
-            #[cfg(not(target_arch = "wasm32"))]
+            #[cfg(vulkan_replay)]
             native: Default::default(),
         })
     }
@@ -620,7 +621,7 @@ impl Gpu {
 
     /// The native Vulkan replay context, when the device is on Vulkan and the options allow
     /// native replay ([`ReplayPath::Native`]).
-    #[cfg(not(target_arch = "wasm32"))]
+    #[cfg(vulkan_replay)]
     pub fn native(&self) -> Option<Arc<native::NativeContext>> {
         self.native
             .get_or_init(|| {

@@ -259,13 +259,13 @@ impl ShaderSpec {
 /// A compiled kernel variant, and the source it came from.
 pub struct Pipeline {
     pub(crate) wgpu: wgpu::ComputePipeline,
-    #[cfg_attr(target_arch = "wasm32", allow(dead_code))]
+    #[cfg_attr(not(vulkan_replay), allow(dead_code))]
     pub(crate) source: PipelineSource,
 }
 
 /// What compiling a kernel variant took: enough for [`super::native`] to compile the same kernel
 /// for its own replay, with the same constants and binding layout.
-#[cfg_attr(target_arch = "wasm32", allow(dead_code))]
+#[cfg_attr(not(vulkan_replay), allow(dead_code))]
 pub(crate) struct PipelineSource {
     /// The spec's cache key.
     pub key: PipelineKey,

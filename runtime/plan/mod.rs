@@ -11,7 +11,7 @@
 //! buffer survives that.
 
 pub mod expert;
-#[cfg(not(target_arch = "wasm32"))]
+#[cfg(vulkan_replay)]
 mod native_ticks;
 pub mod prefill;
 mod profiling;
@@ -30,7 +30,7 @@ use crate::model::schedule::{DecodeMode, Schedule};
 use crate::model::time::TimeTables;
 use crate::model::PrefixLayout;
 use expert::ExpertPass;
-#[cfg(not(target_arch = "wasm32"))]
+#[cfg(vulkan_replay)]
 use native_ticks::NativeTicks;
 use prefill::Prefill;
 use std::sync::Arc;
@@ -213,7 +213,7 @@ impl GpuDecoder {
         }
         let gpu = &*self.gpu;
         // The first tick after a pass is built records it for the native replay, where allowed.
-        #[cfg(not(target_arch = "wasm32"))]
+        #[cfg(vulkan_replay)]
         if self.runner.name() == "wgpu" && self.native_allowed && gpu.native().is_some() {
             match NativeTicks::record(gpu, &self.bufs, pass) {
                 Ok(r) => self.runner = Box::new(r),
