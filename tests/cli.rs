@@ -85,6 +85,55 @@ fn run_names_the_backend_it_used() {
     }
 }
 
+/// `flashvla` with every GPU driver hidden from the loaders (Vulkan ICDs, EGL vendors): as on a
+/// machine with only a Rust toolchain.
+fn without_gpu_drivers(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut c = Command::new(EXE);
+    c.args(args)
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
+        .env("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent/egl.json")
+        .env_remove("FLASHVLA_BACKEND")
+        .env_remove("FLASHVLA_ADAPTER");
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().expect("the flashvla binary runs")
+}
+
+/// The README's first command on a machine without any GPU driver streams the demo on the CPU
+/// twins and says so in one line; asking for the GPU there is the clear no-adapter error.
+#[test]
+fn without_a_gpu_driver_run_falls_back_to_the_cpu_twins_and_says_so() {
+    let (out, err) = text(&without_gpu_drivers(&["info"], &[]));
+    assert!(
+        !out.contains("backend Vulkan") && !out.contains("backend Gl"),
+        "the loaders still found an adapter, so this test proves nothing: {out}"
+    );
+    let o = without_gpu_drivers(&["run", "--ticks", "4"], &[]);
+    let (out, err2) = text(&o);
+    assert!(o.status.success(), "{err}{err2}");
+    assert!(out.contains("backend cpu (cpu twins)"), "{out}");
+    assert!(out.contains("tick    3 steady"), "{out}");
+    let notices: Vec<_> = err2.lines().filter(|l| l.contains("CPU twins")).collect();
+    assert_eq!(notices.len(), 1, "one notice: {err2}");
+    assert!(notices[0].contains("no GPU adapter found"), "{err2}");
+    for (args, env) in [
+        (&["run", "--ticks", "1", "--backend", "gpu"][..], &[][..]),
+        (
+            &["run", "--ticks", "1"][..],
+            &[("FLASHVLA_BACKEND", "vulkan")][..],
+        ),
+    ] {
+        let o = without_gpu_drivers(args, env);
+        let (_, err) = text(&o);
+        assert!(!err.contains("panicked"), "{args:?} {env:?}: {err}");
+        assert_eq!(o.status.code(), Some(1), "{args:?} {env:?}: {err}");
+        assert!(err.contains("no adapter"), "{args:?} {env:?}: {err}");
+    }
+}
+
 /// A copy of the binary with nothing around it finds no demo; one under a world-writable
 /// directory (a planted `weights/demo` in /tmp) refuses it; the real one finds the shipped demo
 /// without any build-time path.

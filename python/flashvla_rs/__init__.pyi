@@ -34,8 +34,9 @@ class Policy:
         device: str = "auto",
         tokenizer: str | PathLike[str] | None = None,
     ) -> None:
-        """``device``: ``"auto"`` (the adapter FLASHVLA_* picks; an error without one), ``"cpu"``
-        (the CPU twins), or a case-insensitive substring of an adapter name."""
+        """``device``: ``"auto"`` (the adapter FLASHVLA_* picks, else the CPU twins with a
+        notice), ``"gpu"`` (that adapter, an error without one), ``"cpu"`` (the CPU twins), or a
+        case-insensitive substring of an adapter name."""
     def predict_action_chunk(
         self,
         observation: Observation,

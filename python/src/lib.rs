@@ -354,10 +354,12 @@ fn tokens_from_ids(ids: &Bound<'_, PyAny>, mask: Option<Bound<'_, PyAny>>) -> Py
         .collect()
 }
 
-/// `"auto"`, `"cpu"` (the CPU twins), or a case-insensitive substring of an adapter's name.
+/// `"auto"` (the GPU, else the CPU twins), `"gpu"` (the GPU or an error), `"cpu"` (the CPU
+/// twins), or a case-insensitive substring of an adapter's name.
 fn device(name: &str) -> Result<Device, Error> {
     match name.to_ascii_lowercase().as_str() {
-        "auto" | "gpu" => Ok(Device::Auto),
+        "auto" => Ok(Device::Auto),
+        "gpu" => Ok(Device::AnyGpu),
         "cpu" | "cpu-twins" | "cpu_twins" => Ok(Device::CpuTwins),
         _ => {
             let opts = GpuOptions {
@@ -392,8 +394,9 @@ struct Policy {
 
 #[pymethods]
 impl Policy {
-    /// Loads `path` on `device` (`"auto"`: the adapter `FLASHVLA_*` picks, an error without
-    /// one; `"cpu"`: the CPU twins; anything else names an adapter). `tokenizer` names a
+    /// Loads `path` on `device` (`"auto"`: the adapter `FLASHVLA_*` picks, else the CPU twins;
+    /// `"gpu"`: that adapter or an error; `"cpu"`: the CPU twins; anything else names an
+    /// adapter). `tokenizer` names a
     /// tokenizer.json (or its directory) where the checkpoint has none.
     #[new]
     #[pyo3(signature = (path, device = "auto", tokenizer = None))]

@@ -16,12 +16,12 @@ FIXTURES = ROOT / "tests" / "fixtures" / "lerobot"
 os.environ.setdefault("XDG_RUNTIME_DIR", "/tmp")
 
 # GPU tests run on whatever adapter FLASHVLA_* picks (lavapipe in CI) and fail, never skip,
-# without one: "auto" is an error when no adapter exists.
+# without one: "gpu" is an error when no adapter exists ("auto" would fall back to the twins).
 BACKENDS = ["cpu", "gpu"]
 
 
 def device_of(backend: str) -> str:
-    return "cpu" if backend == "cpu" else "auto"
+    return "cpu" if backend == "cpu" else "gpu"
 
 
 def fixture(name: str) -> Path:

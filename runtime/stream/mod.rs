@@ -62,19 +62,24 @@ pub struct StreamOptions {
 }
 
 /// Which kernels run a policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum Backend {
-    /// The replayed GPU step plan.
+    /// The GPU when wgpu finds an adapter, else the CPU twins with a one-line notice (see
+    /// [`Device::Auto`]). A loaded policy reports `Gpu` or `Cpu`, never `Auto`.
+    #[default]
+    Auto,
+    /// The replayed GPU step plan; an error without an adapter.
     Gpu,
-    /// The kernels' CPU twins: exact and slow.
+    /// The kernels' CPU twins: exact, no GPU needed; slower than a GPU on large models.
     Cpu,
 }
 
 impl Backend {
-    /// `gpu` or `cpu`.
+    /// `auto`, `gpu` or `cpu`.
     pub fn name(self) -> &'static str {
         match self {
+            Backend::Auto => "auto",
             Backend::Gpu => "gpu",
             Backend::Cpu => "cpu",
         }
@@ -90,11 +95,15 @@ impl std::fmt::Display for Backend {
 /// Where a policy runs.
 #[derive(Clone, Default)]
 pub enum Device {
-    /// The adapter [`GpuOptions::from_env`](crate::GpuOptions::from_env) picks (an error without one: the CPU twins are never
-    /// chosen silently).
+    /// The adapter [`GpuOptions::from_env`](crate::GpuOptions::from_env) picks; where wgpu finds
+    /// none and no `FLASHVLA_BACKEND` / `FLASHVLA_ADAPTER` asks for one, the CPU twins, with a
+    /// one-line `tracing` warning. A machine with only a Rust toolchain runs every policy this way.
     #[default]
     Auto,
-    /// The kernels' CPU twins: exact, slow, no GPU needed.
+    /// The adapter [`GpuOptions::from_env`](crate::GpuOptions::from_env) picks, and an error
+    /// ([`Error::NoAdapter`]) without one: the GPU asked for explicitly (`--backend gpu`).
+    AnyGpu,
+    /// The kernels' CPU twins: exact, no GPU needed.
     CpuTwins,
     /// A device the application opened ([`Gpu::new`], [`Gpu::from_wgpu`]).
     Gpu(Arc<Gpu>),
@@ -103,21 +112,42 @@ pub enum Device {
 impl From<Backend> for Device {
     fn from(b: Backend) -> Device {
         match b {
-            Backend::Gpu => Device::Auto,
+            Backend::Auto => Device::Auto,
+            Backend::Gpu => Device::AnyGpu,
             Backend::Cpu => Device::CpuTwins,
         }
     }
 }
+
+/// The notice [`Device::Auto`] logs when it falls back to the CPU twins.
+pub const CPU_FALLBACK_NOTICE: &str = "no GPU adapter found: running on the CPU twins (exact; \
+     a GPU driver, or Mesa's software Vulkan device `apt-get install mesa-vulkan-drivers`, is \
+     faster on large models; `--backend gpu` / FLASHVLA_BACKEND requires a GPU)";
 
 impl Device {
     /// Opens what this names: `None` for the CPU twins.
     pub fn open(&self) -> Result<Option<Arc<Gpu>>> {
         match self {
             #[cfg(not(target_arch = "wasm32"))]
-            Device::Auto => Ok(Some(Arc::new(Gpu::from_env()?))),
+            Device::Auto => {
+                let opts = crate::GpuOptions::from_env()?;
+                match Gpu::new(&opts) {
+                    Ok(gpu) => Ok(Some(Arc::new(gpu))),
+                    // Only "no adapter at all": a named adapter or API that is missing, or a
+                    // device that fails to open, stays an error.
+                    Err(Error::NoAdapter(why)) if opts.adapter.is_none() && opts.api.is_none() => {
+                        tracing::debug!("{why}");
+                        tracing::warn!("{CPU_FALLBACK_NOTICE}");
+                        Ok(None)
+                    }
+                    Err(e) => Err(e),
+                }
+            }
+            #[cfg(not(target_arch = "wasm32"))]
+            Device::AnyGpu => Ok(Some(Arc::new(Gpu::from_env()?))),
             // Opening a device is a promise in the browser: the page awaits Gpu::request.
             #[cfg(target_arch = "wasm32")]
-            Device::Auto => Err(Error::Device(
+            Device::Auto | Device::AnyGpu => Err(Error::Device(
                 "in the browser, open the device with `Gpu::request(..).await` and pass \
                  Device::Gpu"
                     .into(),

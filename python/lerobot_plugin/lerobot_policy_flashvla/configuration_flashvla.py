@@ -11,7 +11,8 @@ class FlashVLAConfig(PreTrainedConfig):
     """A flashvla checkpoint as a LeRobot policy.
 
     checkpoint: the checkpoint directory (canonical, LeRobot, openpi or FlashVLA layout).
-    backend: where flashvla runs it: "auto" (the GPU FLASHVLA_* picks), "cpu" (the CPU twins) or
+    backend: where flashvla runs it: "auto" (the GPU FLASHVLA_* picks, else the CPU twins), "gpu"
+        (that GPU or an error), "cpu" (the CPU twins) or
         an adapter name. (LeRobot's own `device` is where tensors are handed back: keep "cpu"
         unless the rest of your pipeline wants them elsewhere.)
     mode: "auto" (streaming for FlashVLA checkpoints, isolated for stock ones), "streaming" or

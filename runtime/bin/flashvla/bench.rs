@@ -15,7 +15,7 @@ pub struct BenchArgs {
     /// A checkpoint directory instead of a preset (default: the demo policy).
     #[arg(long)]
     model: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = Backend::Gpu)]
+    #[arg(long, value_enum, default_value_t = Backend::Auto)]
     backend: Backend,
     /// Steady streaming ticks to time.
     #[arg(long, default_value_t = 10, value_parser = count::<1, 1_000_000>)]
@@ -127,12 +127,12 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The adapter for `--backend gpu`, none for `--backend cpu` (the CPU twins).
+/// `flashvla bench-serve`: the server's per-request overhead.
 #[derive(clap::Args)]
 pub struct BenchServeArgs {
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = Backend::Gpu)]
+    #[arg(long, value_enum, default_value_t = Backend::Auto)]
     backend: Backend,
     #[arg(long, default_value_t = 500, value_parser = count::<1, 10_000_000>)]
     requests: usize,

@@ -21,8 +21,9 @@ pub struct RunArgs {
     ticks: usize,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// gpu: the replayed step plan on the chosen adapter; cpu: the kernels' CPU twins (exact, slow).
-    #[arg(long, value_enum, default_value_t = Backend::Gpu)]
+    /// auto: the GPU when an adapter exists, else the CPU twins (with a notice); gpu: the GPU or
+    /// an error; cpu: the kernels' CPU twins (exact, slower on large models).
+    #[arg(long, value_enum, default_value_t = Backend::Auto)]
     backend: Backend,
     /// Default: streaming for FlashVLA checkpoints, isolated for stock ones.
     #[arg(long, value_enum)]

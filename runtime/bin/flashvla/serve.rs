@@ -24,7 +24,7 @@ pub struct ServeArgs {
     /// Observation key set: auto, libero, aloha, droid, or a JSON key-map file.
     #[arg(long, default_value = "auto")]
     keys: String,
-    #[arg(long, value_enum, default_value_t = Backend::Gpu)]
+    #[arg(long, value_enum, default_value_t = Backend::Auto)]
     backend: Backend,
     /// Noise seed of every connection's stream.
     #[arg(long, default_value_t = 0)]

@@ -10,7 +10,11 @@ use std::time::Duration;
 /// otherwise.
 pub fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        // The Vulkan loader's own complaints (no ICD, a missing JSON) reach wgpu-hal's debug
+        // messenger as errors; without a driver they would bury the one-line CPU notice.
+        .unwrap_or_else(|_| {
+            tracing_subscriber::EnvFilter::new("info,wgpu_hal::vulkan::instance=off")
+        });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -38,7 +42,7 @@ pub fn spinner(what: &str) -> ProgressBar {
     s
 }
 
-/// The device for `--backend gpu`, none for `--backend cpu` (the CPU twins).
+/// The device `--backend` names: none for the CPU twins (`cpu`, or `auto` without an adapter).
 pub fn open_gpu(b: Backend) -> flashvla::Result<Option<Arc<Gpu>>> {
     Device::from(b).open()
 }
