@@ -7,22 +7,32 @@
 //! un-normalised chunk. Checking C × action_dim values on the host costs nanoseconds.
 //!
 //! Bounds are raw (un-normalised) units, per action dim. By default they come from the
-//! checkpoint's statistics ([`ActionBounds::from_stats`]): the recorded min/max widened by a
-//! margin where the stats carry them (LeRobot's do), else a wide band of the normalised range
-//! (|z| ≤ [`Z_LIMIT`]) that no trained policy reaches and every absurd value leaves. They are
-//! meant to catch absurd outputs, not to clip ordinary ones.
+//! checkpoint's statistics in the policy's own normalised space ([`ActionBounds::from_stats`]):
+//! |z| ≤ [`Z_LIMIT`], so 20 σ for mean/std and 9.5 ranges beyond the quantiles or min/max. A
+//! working policy never gets near it, whatever its normalisation lets it produce (π0.5's
+//! quantile outputs pass q99, and even the recorded max, in ordinary use), while absurd values
+//! leave it. The recorded min/max widened by a margin is an opt-in, tighter bound
+//! ([`BoundsChoice::MinMax`]). `predict` withholds only NaN/Inf by default and reports values
+//! outside the band instead ([`find_fault`]): it returns what LeRobot's own code returns.
+//!
+//! Statistics whose band would overflow or exceed [`MAX_ACTION_MAGNITUDE`] are refused when the
+//! config loads (`config::NormStats`), so no bound ever switches itself off.
 
 use crate::config::{NormMode, NormStats};
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-/// The normalised band used when the stats hold no min/max: ±20 σ (mean/std) or ±10 ranges
-/// beyond the quantiles.
+/// The normalised band of the default bound: |z| ≤ 20 (20 σ for mean/std, 9.5 ranges beyond
+/// the quantiles or min/max).
 pub const Z_LIMIT: f32 = 20.0;
 
-/// The default margin beyond the stats' min/max, as a fraction of max − min.
+/// The default margin of [`BoundsChoice::MinMax`], as a fraction of max − min.
 pub const DEFAULT_MARGIN: f32 = 0.25;
+
+/// No action statistic's band may reach past this raw magnitude: f32 resolves 1 unit there, and
+/// no actuator is commanded in such numbers. Stats beyond it are refused at load.
+pub const MAX_ACTION_MAGNITUDE: f32 = 1e7;
 
 /// Per-dim limits on un-normalised actions, `low[i] ≤ a[i] ≤ high[i]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -68,41 +78,59 @@ impl ActionBounds {
         self.low.len()
     }
 
-    /// Bounds derived from the action statistics of `dim` features: `[min − m·r, max + m·r]`
-    /// (r = max − min, m = `margin`) where the stats carry min/max, else the raw values of
-    /// z = ±[`Z_LIMIT`]. `None` for identity normalisation without min/max: nothing says what
-    /// the raw scale is, so only finiteness is checked.
-    pub fn from_stats(stats: &NormStats, dim: usize, margin: f32) -> Option<ActionBounds> {
-        let mut low = Vec::with_capacity(dim);
-        let mut high = Vec::with_capacity(dim);
-        let minmax = stats.min.len() == dim && stats.max.len() == dim;
-        for i in 0..dim {
-            let (l, h) = if minmax {
-                let (lo, hi) = (stats.min[i], stats.max[i]);
-                let r = (hi - lo).abs();
-                (lo - margin * r, hi + margin * r)
-            } else if stats.mode == NormMode::Identity {
-                return None;
-            } else {
-                let (a, b) = (
-                    stats.unnormalize(i, -Z_LIMIT),
-                    stats.unnormalize(i, Z_LIMIT),
-                );
-                (a.min(b), a.max(b))
-            };
-            // Stats so large that the band overflows: no bound in that dim (finiteness still).
-            low.push(if l.is_finite() { l } else { f32::MIN });
-            high.push(if h.is_finite() { h } else { f32::MAX });
+    /// The default bound: the raw values of z = ±`z_limit` in the stats' own normalisation,
+    /// per dim. `None` for identity normalisation: nothing says what the raw scale is, so only
+    /// finiteness is checked. An error where the band is not finite (stats a validated config
+    /// refuses).
+    pub fn from_stats(stats: &NormStats, dim: usize, z_limit: f32) -> Result<Option<ActionBounds>> {
+        if stats.mode == NormMode::Identity {
+            return Ok(None);
         }
-        ActionBounds::new(low, high).ok()
+        let (mut low, mut high) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
+        for i in 0..dim {
+            let (a, b) = (
+                stats.unnormalize(i, -z_limit),
+                stats.unnormalize(i, z_limit),
+            );
+            low.push(a.min(b));
+            high.push(a.max(b));
+        }
+        ActionBounds::new(low, high).map(Some)
+    }
+
+    /// The recorded min/max widened by `margin`·(max − min) on each side, where the stats carry
+    /// min/max (LeRobot's do); else the default band ([`ActionBounds::from_stats`] at
+    /// [`Z_LIMIT`]).
+    pub fn from_min_max(
+        stats: &NormStats,
+        dim: usize,
+        margin: f32,
+    ) -> Result<Option<ActionBounds>> {
+        if stats.min.len() != dim || stats.max.len() != dim {
+            return ActionBounds::from_stats(stats, dim, Z_LIMIT);
+        }
+        let (mut low, mut high) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
+        for i in 0..dim {
+            let (lo, hi) = (stats.min[i], stats.max[i]);
+            let r = (hi - lo).abs();
+            low.push(lo - margin * r);
+            high.push(hi + margin * r);
+        }
+        ActionBounds::new(low, high).map(Some)
     }
 }
 
 /// How a runtime chooses its action bounds.
 #[derive(Clone, Debug, PartialEq)]
 pub enum BoundsChoice {
-    /// From the checkpoint's statistics ([`ActionBounds::from_stats`]) with this margin.
+    /// |z| ≤ `z_limit` in the policy's normalised space ([`ActionBounds::from_stats`]): the
+    /// default of `serve`, `run`, the controller and library streamers.
     Stats {
+        /// The normalised band's half-width.
+        z_limit: f32,
+    },
+    /// The stats' recorded min/max widened by a margin ([`ActionBounds::from_min_max`]).
+    MinMax {
         /// The allowed overshoot beyond min/max, as a fraction of max − min.
         margin: f32,
     },
@@ -114,15 +142,13 @@ pub enum BoundsChoice {
 
 impl Default for BoundsChoice {
     fn default() -> Self {
-        BoundsChoice::Stats {
-            margin: DEFAULT_MARGIN,
-        }
+        BoundsChoice::Stats { z_limit: Z_LIMIT }
     }
 }
 
 impl BoundsChoice {
-    /// `stats`, `none`, or a JSON file `{"low": [...], "high": [...]}` (the CLI's
-    /// `--action-bounds`); `margin` applies to `stats`.
+    /// `stats`, `minmax`, `none`, or a JSON file `{"low": [...], "high": [...]}` (the CLI's
+    /// `--action-bounds`); `margin` applies to `minmax`.
     pub fn parse(s: &str, margin: f32) -> Result<BoundsChoice> {
         if !(margin.is_finite() && (0.0..=100.0).contains(&margin)) {
             return Err(Error::Config(format!(
@@ -130,7 +156,8 @@ impl BoundsChoice {
             )));
         }
         Ok(match s {
-            "stats" => BoundsChoice::Stats { margin },
+            "stats" => BoundsChoice::default(),
+            "minmax" => BoundsChoice::MinMax { margin },
             "none" => BoundsChoice::Off,
             path => BoundsChoice::Fixed(ActionBounds::from_json_file(path.as_ref())?),
         })
@@ -139,8 +166,11 @@ impl BoundsChoice {
     /// The bounds for a policy with these action stats.
     pub fn resolve(&self, stats: &NormStats, action_dim: usize) -> Result<Option<ActionBounds>> {
         match self {
-            BoundsChoice::Stats { margin } => {
-                Ok(ActionBounds::from_stats(stats, action_dim, *margin))
+            BoundsChoice::Stats { z_limit } => {
+                ActionBounds::from_stats(stats, action_dim, *z_limit)
+            }
+            BoundsChoice::MinMax { margin } => {
+                ActionBounds::from_min_max(stats, action_dim, *margin)
             }
             BoundsChoice::Off => Ok(None),
             BoundsChoice::Fixed(b) if b.dim() != action_dim => Err(Error::Config(format!(
@@ -187,6 +217,20 @@ pub fn check_chunk(
     action_dim: usize,
     bounds: Option<&ActionBounds>,
 ) -> Result<()> {
+    match find_fault(actions, action_dim, bounds)? {
+        None => Ok(()),
+        Some(f) => Err(Error::UnsafeAction(f.to_string())),
+    }
+}
+
+/// The first value of a `[rows, action_dim]` chunk that is NaN/Inf or (with `bounds`) outside
+/// them, with the count of such values; `None` when the chunk is clean. What `predict` reports
+/// without withholding.
+pub fn find_fault(
+    actions: &[f32],
+    action_dim: usize,
+    bounds: Option<&ActionBounds>,
+) -> Result<Option<ActionFault>> {
     if action_dim == 0 || !actions.len().is_multiple_of(action_dim) {
         return Err(Error::UnsafeAction(format!(
             "a chunk of {} values is not whole rows of {action_dim} action dims",
@@ -214,11 +258,8 @@ pub fn check_chunk(
             });
         }
     }
-    match first {
-        None => Ok(()),
-        Some(mut f) => {
-            f.count = count;
-            Err(Error::UnsafeAction(f.to_string()))
-        }
-    }
+    Ok(first.map(|mut f| {
+        f.count = count;
+        f
+    }))
 }

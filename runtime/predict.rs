@@ -10,7 +10,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::guard::{check_chunk, BoundsChoice};
+use crate::guard::{check_chunk, find_fault, BoundsChoice};
 use crate::model::Observation;
 use crate::preprocess::prompt::{find_tokenizer, PromptTokenizer};
 use crate::preprocess::{Frame, Preprocessor};
@@ -38,7 +38,9 @@ pub struct PredictArgs {
     pub seed: u64,
     /// Largest `inputs` file read ([`DEFAULT_MAX_INPUTS_BYTES`]); it is read whole.
     pub max_inputs_bytes: u64,
-    /// The bounds the chunk is checked against ([`crate::guard`]).
+    /// The bounds the chunk is withheld outside of ([`crate::guard`]; default
+    /// [`BoundsChoice::Off`]: NaN/Inf only, so the actions are LeRobot's). Values outside the
+    /// default band are reported ([`Prediction::out_of_bounds`]) either way.
     pub action_bounds: BoundsChoice,
 }
 
@@ -60,7 +62,7 @@ impl PredictArgs {
             tokenizer: None,
             seed: 0,
             max_inputs_bytes: DEFAULT_MAX_INPUTS_BYTES,
-            action_bounds: BoundsChoice::default(),
+            action_bounds: BoundsChoice::Off,
         }
     }
 }
@@ -77,6 +79,10 @@ pub struct Prediction {
     pub action_normalized: Vec<f32>,
     /// How it was decoded.
     pub mode: DecodeMode,
+    /// The first value outside the default action band (|z| ≤ [`crate::guard::Z_LIMIT`]) and
+    /// how many there are, when any: reported (also in OUT's metadata, `out_of_bounds`), not
+    /// withheld.
+    pub out_of_bounds: Option<String>,
 }
 
 fn bad_input(path: &Path, msg: impl std::fmt::Display) -> Error {
@@ -388,13 +394,23 @@ pub fn predict(gpu: Option<&Arc<Gpu>>, a: &PredictArgs) -> Result<Prediction> {
             (rows, out, norm)
         }
     };
-    write_outputs(&a.out, rows, dim, &action, &normalized)?;
+    let band = BoundsChoice::default().resolve(&cfg.action_norm, dim)?;
+    let out_of_bounds = find_fault(&action, dim, band.as_ref())?.map(|f| f.to_string());
+    write_outputs(
+        &a.out,
+        rows,
+        dim,
+        &action,
+        &normalized,
+        out_of_bounds.as_deref(),
+    )?;
     Ok(Prediction {
         rows,
         action_dim: dim,
         action,
         action_normalized: normalized,
         mode,
+        out_of_bounds,
     })
 }
 
@@ -446,7 +462,14 @@ fn same_file(a: &Path, b: &Path) -> bool {
 
 /// Writes OUT through a temporary file in the same directory and a rename, so a failed write
 /// never leaves a half-written file under the requested name.
-fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f32]) -> Result<()> {
+fn write_outputs(
+    path: &Path,
+    rows: usize,
+    dim: usize,
+    action: &[f32],
+    norm: &[f32],
+    out_of_bounds: Option<&str>,
+) -> Result<()> {
     let a: Vec<u8> = action.iter().flat_map(|x| x.to_le_bytes()).collect();
     let n: Vec<u8> = norm.iter().flat_map(|x| x.to_le_bytes()).collect();
     fn view(b: &[u8], rows: usize, dim: usize) -> Result<safetensors::tensor::TensorView<'_>> {
@@ -460,7 +483,8 @@ fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(format!(".{}.tmp", std::process::id()));
     let tmp = PathBuf::from(tmp);
-    let written = safetensors::serialize_to_file(views, None, &tmp)
+    let metadata = out_of_bounds.map(|m| [("out_of_bounds".to_string(), m.to_string())].into());
+    let written = safetensors::serialize_to_file(views, metadata, &tmp)
         .map_err(|e| Error::Input(format!("cannot write {}: {e:?}", path.display())))
         .and_then(|()| Ok(std::fs::rename(&tmp, path)?));
     if written.is_err() {

@@ -141,12 +141,32 @@ fn action_bounds_come_from_the_stats_and_refuse_chunks_outside_them() {
         let want = (n.mean[i] - 20.0 * n.std[i], n.mean[i] + 20.0 * n.std[i]);
         assert!((b.low[i] - want.0).abs() < 1e-4 && (b.high[i] - want.1).abs() < 1e-4);
     }
-    // With min/max in the stats (LeRobot's carry them): min/max widened by the margin.
+    // With min/max in the stats (LeRobot's carry them) the default still bounds in normalised
+    // space; min/max widened by the margin is the opt-in `minmax`.
     let mut stats = n.clone();
     stats.min = vec![-1.0; 7];
     stats.max = vec![3.0; 7];
-    let b = ActionBounds::from_stats(&stats, 7, 0.25).unwrap();
+    let d = ActionBounds::from_stats(&stats, 7, 20.0).unwrap().unwrap();
+    assert_eq!((d.low[0], d.high[0]), (b.low[0], b.high[0]));
+    let m = BoundsChoice::parse("minmax", 0.25).unwrap();
+    let b = m.resolve(&stats, 7).unwrap().unwrap();
     assert_eq!((b.low[0], b.high[0]), (-2.0, 4.0));
+    // Quantile stats (π0.5): q01 + (z + 1)/2 · (q99 − q01) at z = ±20, i.e. 9.5 ranges beyond
+    // each quantile. A value past q99 and past the recorded max is inside it.
+    let mut q = flashvla::config::NormStats::identity();
+    q.mode = flashvla::config::NormMode::Quantiles;
+    q.q01 = vec![-1.0];
+    q.q99 = vec![1.0];
+    q.min = vec![-1.2];
+    q.max = vec![1.2];
+    let b = BoundsChoice::default().resolve(&q, 1).unwrap().unwrap();
+    assert!(
+        (b.low[0] + 20.0).abs() < 1e-4 && (b.high[0] - 20.0).abs() < 1e-4,
+        "{b:?}"
+    );
+    flashvla::guard::check_chunk(&[1.5], 1, Some(&b)).unwrap();
+    assert!(flashvla::guard::check_chunk(&[20.5], 1, Some(&b)).is_err());
+    assert!(flashvla::guard::check_chunk(&[f32::NAN], 1, None).is_err());
 
     // Bounds no chunk fits: every executable chunk is refused; `none` lets them through.
     let dim = policy.config().action_dim;
@@ -232,6 +252,24 @@ fn degenerate_stats_periods_and_norms_fail_at_load_naming_the_field() {
             "rms_norm_eps 1e39 (inf as f32)",
             Box::new(|v| v["expert"]["rms_norm_eps"] = 1e39.into()),
             "expert.rms_norm_eps",
+        ),
+        (
+            "an action mean of 3e38 (the band overflows)",
+            Box::new(|v| v["action_norm"]["mean"][1] = 3e38.into()),
+            "action_norm: dim 1: z = -20 un-normalises to",
+        ),
+        (
+            "an action std of 1e37 (finite, absurd)",
+            Box::new(|v| v["action_norm"]["std"][3] = 1e37.into()),
+            "cannot describe actions",
+        ),
+        (
+            "an action max of 3e38 riding along",
+            Box::new(|v| {
+                v["action_norm"]["min"] = vec![-1.0; 7].into();
+                v["action_norm"]["max"] = vec![3e38; 7].into();
+            }),
+            "action_norm.max: max[0] = 3e38 is past ±1e7",
         ),
         (
             "quantiles reversed",

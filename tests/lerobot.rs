@@ -786,3 +786,66 @@ fn predict_streams_the_reference_with_its_noise() {
         .to_string();
     assert!(e.contains("`noise.fresh` holds"), "{e}");
 }
+
+/// A LeRobot π0.5 whose stats record min/max (LeRobot's always do) at its q01/q99: the tiny
+/// random policy's own chunk passes q99 by up to 0.9 ranges, as quantile-normalised outputs
+/// may. `predict` returns LeRobot's actions as they are and reports nothing (the default band
+/// is |z| ≤ 20 in quantile space); the same chunk passes the serve/run default bound; only the
+/// opt-in `minmax` bound withholds it (it was the default, and `predict` refused LeRobot's
+/// actions).
+#[test]
+fn predict_returns_lerobots_quantile_actions_past_the_recorded_max() {
+    let src = fixture("pi05_tiny");
+    let d = std::env::temp_dir().join(format!("flashvla-pi05-minmax-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), d.join(e.file_name())).unwrap();
+    }
+    let stats_file = d.join("policy_postprocessor_step_0_unnormalizer_processor.safetensors");
+    let bytes = std::fs::read(&stats_file).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut ts: Vec<(String, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.shape().to_vec(), t.data().to_vec()))
+        .collect();
+    for (q, m) in [("action.q01", "action.min"), ("action.q99", "action.max")] {
+        let (_, shape, data) = ts.iter().find(|(n, ..)| n == q).unwrap().clone();
+        ts.push((m.to_string(), shape, data));
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView)> = ts
+        .iter()
+        .map(|(n, s, b)| {
+            let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b);
+            (n.clone(), v.unwrap())
+        })
+        .collect();
+    safetensors::serialize_to_file(views, None, &stats_file).unwrap();
+
+    let want = load(d.join("outputs.safetensors")).get("action").1.clone();
+    let mut a = predict_args(d.join("inputs.safetensors"), "pi05minmax");
+    a.checkpoint = d.clone();
+    let r = flashvla::predict::predict(Some(common::gpu()), &a).unwrap();
+    let e = max_err(&r.action, &want);
+    assert!(e <= 1e-4, "actions: max abs err {e} against LeRobot");
+    assert_eq!(r.out_of_bounds, None);
+
+    let policy = Policy::load_cpu(&d).unwrap();
+    let n = &policy.config().action_norm;
+    assert_eq!(n.max.len(), policy.config().action_dim, "min/max were read");
+    let dim = policy.config().action_dim;
+    flashvla::guard::check_chunk(&want, dim, policy.action_bounds()).unwrap();
+
+    a.action_bounds = flashvla::guard::BoundsChoice::MinMax { margin: 0.25 };
+    match flashvla::predict::predict(None, &a) {
+        Err(flashvla::Error::UnsafeAction(m)) => {
+            assert!(m.contains("outside the action bounds"), "{m}")
+        }
+        other => panic!(
+            "minmax should withhold LeRobot's chunk: {:?}",
+            other.map(|r| r.rows)
+        ),
+    }
+    std::fs::remove_dir_all(&d).ok();
+}

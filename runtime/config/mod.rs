@@ -511,6 +511,40 @@ impl NormStats {
         Ok(())
     }
 
+    /// Action statistics must describe actions: the default guard's band (|z| ≤
+    /// [`crate::guard::Z_LIMIT`], un-normalised) and any min/max riding along stay finite and
+    /// within [`crate::guard::MAX_ACTION_MAGNITUDE`]. Stats of 3e38 used to overflow the band,
+    /// which then switched the bound off and let 3e38 actions out.
+    fn validate_action_band(&self, name: &str, dim: usize) -> Result<()> {
+        use crate::guard::{MAX_ACTION_MAGNITUDE as MAX, Z_LIMIT};
+        let sane = |x: f32| x.is_finite() && x.abs() <= MAX;
+        if self.mode != NormMode::Identity {
+            for i in 0..dim {
+                for z in [-Z_LIMIT, Z_LIMIT] {
+                    let x = self.unnormalize(i, z);
+                    if !sane(x) {
+                        return Err(field(
+                            name,
+                            format!(
+                                "dim {i}: z = {z} un-normalises to {x}, past ±{MAX:e}: these \
+                                 statistics cannot describe actions"
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
+        for (f, v) in [("min", &self.min), ("max", &self.max)] {
+            if let Some((i, x)) = v.iter().enumerate().find(|(_, &x)| !sane(x)) {
+                return Err(field(
+                    &format!("{name}.{f}"),
+                    format!("{f}[{i}] = {x:e} is past ±{MAX:e}: it cannot describe an action"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Normalised value of raw feature `i`.
     pub fn normalize(&self, i: usize, x: f32) -> f32 {
         match self.mode {
@@ -691,6 +725,8 @@ impl PolicyConfig {
             ));
         }
         self.action_norm.validate("action_norm", self.action_dim)?;
+        self.action_norm
+            .validate_action_band("action_norm", self.action_dim)?;
         self.state_norm.validate("state_norm", self.state_dim)?;
         // The per-tensor size limit is checked with the schema, where the tensors are named
         // (`weights::schema::check_sizes`, at checkpoint open and before any weight is read).

@@ -161,8 +161,8 @@ fn lerobot_stats(json_path: &Path, registry: &str, feature_type: &str) -> Result
             _ => s.max = v,
         }
     }
-    // LeRobot's stats carry min/max for every feature: kept (when whole) as the default action
-    // bounds (crate::guard), whatever the normalisation mode.
+    // LeRobot's stats carry min/max for every feature: kept (when whole) for the opt-in
+    // `minmax` action bounds (crate::guard), whatever the normalisation mode.
     if let (Some(lo), Some(hi)) = (
         stats.get(&format!("{feature}.min")),
         stats.get(&format!("{feature}.max")),

@@ -46,18 +46,33 @@ pub fn age(s: &str) -> Result<Duration, String> {
 /// `--action-bounds` and `--action-margin`, shared by run, serve and predict.
 #[derive(clap::Args, Clone)]
 pub struct BoundsArgs {
-    /// What every action chunk is checked against before it leaves: `stats` (the checkpoint's
-    /// min/max widened by --action-margin, else ±20 σ of its normalisation), `none` (finiteness
-    /// only), or a JSON file {"low": [...], "high": [...]}.
-    #[arg(long, default_value = "stats")]
-    action_bounds: String,
-    /// With `--action-bounds stats`: allowed overshoot beyond min/max, as a fraction of max − min.
+    /// What every action chunk is checked against before it leaves: `stats` (|z| ≤ 20 in the
+    /// policy's normalised space: 20 σ, or 9.5 ranges beyond its quantiles or min/max), `minmax`
+    /// (the recorded min/max widened by --action-margin), `none` (finiteness only), or a JSON
+    /// file {"low": [...], "high": [...]}. Default: `stats` for run and serve; `none` for
+    /// predict, which returns what LeRobot returns and reports values outside `stats` instead.
+    /// NaN and Inf are always withheld.
+    #[arg(long)]
+    action_bounds: Option<String>,
+    /// With `--action-bounds minmax`: allowed overshoot beyond min/max, as a fraction of max − min.
     #[arg(long, default_value_t = flashvla::guard::DEFAULT_MARGIN as f64, value_parser = margin)]
     action_margin: f64,
 }
 
 impl BoundsArgs {
+    /// The choice, `default` where no `--action-bounds` was given.
+    pub fn choice_or(
+        &self,
+        default: flashvla::guard::BoundsChoice,
+    ) -> flashvla::Result<flashvla::guard::BoundsChoice> {
+        match &self.action_bounds {
+            Some(s) => flashvla::guard::BoundsChoice::parse(s, self.action_margin as f32),
+            None => Ok(default),
+        }
+    }
+
+    /// The choice for run and serve (default `stats`).
     pub fn choice(&self) -> flashvla::Result<flashvla::guard::BoundsChoice> {
-        flashvla::guard::BoundsChoice::parse(&self.action_bounds, self.action_margin as f32)
+        self.choice_or(flashvla::guard::BoundsChoice::default())
     }
 }

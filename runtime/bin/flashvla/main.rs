@@ -225,7 +225,7 @@ struct PredictCliArgs {
     /// vlm_model_name's directory has it.
     #[arg(long)]
     tokenizer: Option<PathBuf>,
-    #[arg(long, value_enum, default_value_t = Backend::Gpu)]
+    #[arg(long, value_enum, default_value_t = Backend::Auto)]
     backend: Backend,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -249,7 +249,8 @@ fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
         tokenizer: a.tokenizer,
         seed: a.seed,
         max_inputs_bytes: (a.max_inputs_mb as u64) << 20,
-        action_bounds: a.bounds.choice()?,
+        // predict returns what LeRobot returns: NaN/Inf withheld, the band only reported.
+        action_bounds: a.bounds.choice_or(flashvla::guard::BoundsChoice::Off)?,
     };
     let t = Instant::now();
     let r = flashvla::predict::predict(gpu, &args)?;
@@ -262,5 +263,11 @@ fn predict(a: PredictCliArgs) -> flashvla::Result<ExitCode> {
         t.elapsed().as_secs_f64() * 1e3,
         &r.action[..r.action_dim]
     );
+    if let Some(m) = &r.out_of_bounds {
+        tracing::warn!(
+            "outside the default action band (reported, not withheld; --action-bounds stats \
+             withholds): {m}"
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
