@@ -12,9 +12,10 @@ mod common;
 use flashvla::model::demo::{smolvla_flashvla_tiny, write_random};
 use flashvla::model::Observation;
 use flashvla::DType;
-use flashvla::{Policy, StreamOptions};
+use flashvla::{Gpu, Policy, StreamOptions};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
+use std::sync::Arc;
 
 struct Counting;
 thread_local! {
@@ -48,13 +49,14 @@ unsafe impl GlobalAlloc for Counting {
 static A: Counting = Counting;
 
 fn allocations_per_tick(
+    gpu: &Arc<Gpu>,
     cfg: &flashvla::model::config::PolicyConfig,
     name: &str,
     native: bool,
 ) -> (f64, usize) {
     let dir = std::env::temp_dir().join(format!("flashvla-alloc-{name}-{}", std::process::id()));
     write_random(&dir, cfg, 1, DType::F32).unwrap();
-    let p = Policy::load_on(common::gpu(), &dir).unwrap();
+    let p = Policy::load_on(gpu, &dir).unwrap();
     let mut s = p.streamer(StreamOptions::default()).unwrap();
     s.set_native_replay(native);
     let obs = Observation {
@@ -90,15 +92,20 @@ fn configs() -> [flashvla::model::config::PolicyConfig; 2] {
 
 #[test]
 fn a_replayed_steady_tick_allocates_nothing() {
+    // A device of its own: a replayed tick that finds uploads another user of its device left
+    // queued flushes them through wgpu first (`Gpu::flush_queued_writes`), and that allocates.
+    // On the shared test device the parallel wgpu-path test's uploads made this count 1.8 per
+    // tick now and then; the guarantee is about the tick, so it is measured alone.
+    let gpu = common::gpu_with("alloc-native-alone", |_| {});
     // CI runs on lavapipe, a Vulkan device: the native replay must be what runs there.
     assert_eq!(
-        common::gpu().info().backend,
+        gpu.info().backend,
         wgpu::Backend::Vulkan,
         "this test needs a Vulkan adapter (set FLASHVLA_BACKEND=vulkan)"
     );
     let [small, deep] = configs();
-    let (a_small, d_small) = allocations_per_tick(&small, "native-small", true);
-    let (a_deep, d_deep) = allocations_per_tick(&deep, "native-deep", true);
+    let (a_small, d_small) = allocations_per_tick(&gpu, &small, "native-small", true);
+    let (a_deep, d_deep) = allocations_per_tick(&gpu, &deep, "native-deep", true);
     eprintln!("native replay: {a_small} allocations per tick for {d_small} dispatches, {a_deep} for {d_deep}");
     assert_eq!(a_small, 0.0);
     assert_eq!(a_deep, 0.0);
@@ -107,8 +114,9 @@ fn a_replayed_steady_tick_allocates_nothing() {
 #[test]
 fn wgpu_path_allocations_are_bounded() {
     let [small, deep] = configs();
-    let (a_small, d_small) = allocations_per_tick(&small, "small", false);
-    let (a_deep, d_deep) = allocations_per_tick(&deep, "deep", false);
+    let gpu = common::gpu();
+    let (a_small, d_small) = allocations_per_tick(gpu, &small, "small", false);
+    let (a_deep, d_deep) = allocations_per_tick(gpu, &deep, "deep", false);
     eprintln!(
         "wgpu path: allocations per steady tick: {a_small} for {d_small} dispatches, {a_deep} for {d_deep}"
     );
