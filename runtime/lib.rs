@@ -58,6 +58,8 @@ pub mod profile;
 #[cfg(feature = "serve")]
 pub mod serve;
 mod stream;
+#[cfg(not(target_arch = "wasm32"))]
+pub mod tune;
 #[doc(hidden)]
 pub mod util;
 pub mod weights;

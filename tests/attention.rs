@@ -318,7 +318,7 @@ fn the_workgroup_memory_tilings_match_the_twin() {
     for (key, bytes) in [("tiles", None), ("tiles 16 KiB", Some(16 * 1024))] {
         let tiled = gpu_with(key, |k| {
             k.attention_workgroup_bytes = bytes;
-            k.attention_sg = false;
+            k.attention_sg = Some(false);
             k.attention_gemm = Some(false);
         });
         let mut rng = SplitMix::new(23);
@@ -388,7 +388,7 @@ fn every_slot_count_matches_the_twin() {
             let key = format!("fused, {slots} slots, subgroup-shared {sg}");
             let g = gpu_with(Box::leak(key.into_boxed_str()), |k| {
                 k.attention_slots = Some(slots);
-                k.attention_sg = sg;
+                k.attention_sg = Some(sg);
                 k.attention_gemm = Some(false);
             });
             for (n, (heads, d)) in [((5, 5), 64), ((15, 5), 64), ((8, 1), 32), ((4, 2), 16)]

@@ -13,6 +13,7 @@ fn flashvla(args: &[&str]) -> Output {
     Command::new(EXE)
         .args(args)
         .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .env("FLASHVLA_TUNE", "off")
         .output()
         .expect("the flashvla binary runs")
 }
@@ -94,6 +95,7 @@ fn without_gpu_drivers(args: &[&str], env: &[(&str, &str)]) -> Output {
         .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
         .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
         .env("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent/egl.json")
+        .env("FLASHVLA_TUNE", "off")
         .env_remove("FLASHVLA_BACKEND")
         .env_remove("FLASHVLA_ADAPTER");
     for (k, v) in env {

@@ -14,6 +14,8 @@ FIXTURES = ROOT / "tests" / "fixtures" / "lerobot"
 
 # Mesa's WSI complains on stderr without it; compute does not need it.
 os.environ.setdefault("XDG_RUNTIME_DIR", "/tmp")
+# The kernel variants stay the deterministic defaults (no tuning measured or read from a cache).
+os.environ.setdefault("FLASHVLA_TUNE", "off")
 
 # GPU tests run on whatever adapter FLASHVLA_* picks (lavapipe in CI) and fail, never skip,
 # without one: "gpu" is an error when no adapter exists ("auto" would fall back to the twins).

@@ -12,7 +12,12 @@ mod options;
 mod pipeline;
 mod tensor;
 mod timing;
+mod tuning;
 pub use timing::TimingMethod;
+pub use tuning::{
+    AttentionPath, AttentionTuning, BlockRows, FewRows, KvSharing, LinearTuning, NormTuning,
+    NormVariant, TuneMode, Tuning,
+};
 
 #[cfg(vulkan_replay)]
 pub(crate) use dispatch::Bound;
@@ -71,7 +76,10 @@ pub struct Gpu {
     queue: wgpu::Queue,
     info: wgpu::AdapterInfo,
     caps: Caps,
-    knobs: KernelKnobs,
+    /// Every kernel family's variant on this device (see [`Tuning`]).
+    tuning: std::sync::RwLock<Tuning>,
+    /// The overrides it was opened with, kept over any tuning set later.
+    knobs: (KernelKnobs, Option<WeightStorage>),
     replay: ReplayPath,
     pipelines: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
     layouts: Mutex<HashMap<Vec<Access>, pipeline::Layouts>>,
@@ -90,8 +98,6 @@ pub struct Gpu {
     /// The Vulkan device under wgpu, for the native replay (see `native`).
     #[cfg(vulkan_replay)]
     native: std::sync::OnceLock<Option<Arc<native::NativeContext>>>,
-    /// Where [`Gpu::upload_weight`] puts weight matrices.
-    weight_storage: WeightStorage,
     /// Staging textures for activations, by (width, height) in texels (see
     /// [`Gpu::activation_texture`]).
     act_textures: Mutex<HashMap<(&'static str, u32, u32), wgpu::TextureView>>,
@@ -346,24 +352,16 @@ impl Gpu {
             usage: wgpu::BufferUsages::STORAGE,
             mapped_at_creation: false,
         });
-        // Textures where per-lane buffer loads are slow (CPU adapters; see WeightStorage). GL's
-        // read-only storage textures are not relied on.
-        let weight_storage =
-            opts.weights
-                .unwrap_or(if caps.is_cpu && info.backend != wgpu::Backend::Gl {
-                    WeightStorage::Texture
-                } else {
-                    WeightStorage::Buffer
-                });
+        let tuning = Tuning::defaults(&caps, info.backend).with_knobs(&opts.kernels, opts.weights);
         Ok(Gpu {
             act_textures: Mutex::default(),
-            weight_storage,
             adapter,
             device,
             queue,
             info,
             caps,
-            knobs: opts.kernels,
+            tuning: std::sync::RwLock::new(tuning),
+            knobs: (opts.kernels, opts.weights),
             replay: opts.replay,
             pipelines: Mutex::new(HashMap::new()),
             memory: Arc::default(),
@@ -404,9 +402,21 @@ impl Gpu {
         &self.caps
     }
 
-    /// Kernel variant overrides in force.
-    pub fn knobs(&self) -> &KernelKnobs {
-        &self.knobs
+    /// The variant each kernel family runs on this device (a copy: launchers read it once).
+    pub fn tuning(&self) -> Tuning {
+        *self.tuning.read().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// `t` with the overrides this device was opened with (`FLASHVLA_*` knobs) applied: what a
+    /// measured or cached tuning becomes here.
+    pub fn knobs_over(&self, t: Tuning) -> Tuning {
+        t.with_knobs(&self.knobs.0, self.knobs.1)
+    }
+
+    /// Replaces the device's tuning: launches built from now on read it (plans already built
+    /// keep their variants, and uploaded weights stay where they are).
+    pub fn set_tuning(&self, t: Tuning) {
+        *self.tuning.write().unwrap_or_else(|e| e.into_inner()) = t;
     }
 
     /// How streaming ticks are submitted on this device (see [`ReplayPath`]).
@@ -416,7 +426,7 @@ impl Gpu {
 
     /// Where [`Gpu::upload_weight`] puts weight matrices.
     pub fn weight_storage(&self) -> WeightStorage {
-        self.weight_storage
+        self.tuning().weights
     }
 
     /// Storage-tensor bytes held now and at most.

@@ -55,43 +55,29 @@ pub enum ReplayPath {
     Wgpu,
 }
 
-/// Kernel variant overrides, for A/B timing. The defaults are what the launchers pick.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Kernel variant overrides, for A/B timing: each set field replaces its part of the device's
+/// [`super::Tuning`] ([`super::Tuning::with_knobs`]), on any adapter; `None` keeps it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct KernelKnobs {
-    /// Rows per block of the tiled GEMM (1–16; `None`: chosen per M and adapter).
+    /// Rows per block of the tiled GEMM (1–16).
     pub linear_rows: Option<usize>,
     /// The tiled GEMM's epilogue works 4 columns at a time where N allows.
-    pub linear_out4: bool,
-    /// Subgroup-shared x in the tiled GEMM on CPU adapters.
-    pub linear_sgx: bool,
+    pub linear_out4: Option<bool>,
+    /// Subgroup-shared x in the tiled GEMM (where subgroups have one fixed size).
+    pub linear_sgx: Option<bool>,
     /// With texture weights, the tiled GEMM stages x in a texture first (`pack_x`).
-    pub linear_x_staging: bool,
-    /// Caps the workgroup memory the attention kernel tiles for (bytes; `None`: the device's). 16
-    /// KiB gives the tiling a WebGPU device with only the guaranteed minimum gets, on any device.
+    pub linear_x_staging: Option<bool>,
+    /// Caps the workgroup memory the attention kernel tiles for (bytes). 16 KiB gives the tiling
+    /// a WebGPU device with only the guaranteed minimum gets, on any device.
     pub attention_workgroup_bytes: Option<u32>,
-    /// On CPU adapters with a fixed subgroup size, attention shares K/V rows through subgroup
-    /// shuffles instead of workgroup-memory tiles.
-    pub attention_sg: bool,
-    /// Query slots per attention lane (1, 2 or 4; `None`: chosen per launch).
+    /// The fused attention kernel shares K/V rows through subgroup shuffles (`true`) or
+    /// workgroup-memory tiles (`false`).
+    pub attention_sg: Option<bool>,
+    /// Query slots per attention lane (1, 2 or 4).
     pub attention_slots: Option<usize>,
-    /// Attention as GEMM-shaped passes over staged textures (`Some(true)`), or always the fused
-    /// kernel (`Some(false)`); `None`: chosen per launch (`kernels::attention::Path`).
+    /// Attention as GEMM-shaped passes over staged textures (`true`), or the fused kernel
+    /// (`false`).
     pub attention_gemm: Option<bool>,
-}
-
-impl Default for KernelKnobs {
-    fn default() -> Self {
-        KernelKnobs {
-            linear_rows: None,
-            linear_out4: true,
-            linear_sgx: true,
-            linear_x_staging: true,
-            attention_workgroup_bytes: None,
-            attention_sg: true,
-            attention_slots: None,
-            attention_gemm: None,
-        }
-    }
 }
 
 /// How to pick and configure a device.
@@ -101,22 +87,26 @@ pub struct GpuOptions {
     pub adapter: Option<String>,
     /// Restrict to one graphics API.
     pub api: Option<Api>,
-    /// Where weight matrices go (default: textures on CPU adapters, see [`WeightStorage`]).
+    /// Where weight matrices go (default: the device's [`super::Tuning`]).
     pub weights: Option<WeightStorage>,
     /// How streaming ticks are submitted.
     pub replay: ReplayPath,
     /// Kernel variant overrides.
     pub kernels: KernelKnobs,
+    /// Whether [`crate::Device`] measures the kernel variants when it opens this device
+    /// (`FLASHVLA_TUNE`).
+    pub tune: super::TuneMode,
 }
 
 impl GpuOptions {
     /// Options from `FLASHVLA_ADAPTER`, `FLASHVLA_BACKEND` (vulkan, metal, dx12, gl),
     /// `FLASHVLA_WEIGHTS` (buffer, texture), `FLASHVLA_REPLAY` (`wgpu` forces per-tick encoding)
-    /// and the A/B knobs `FLASHVLA_LINEAR_ROWS` (1–16), `FLASHVLA_LINEAR_OUT4`,
-    /// `FLASHVLA_LINEAR_SGX`, `FLASHVLA_LINEAR_XSTAGE`, `FLASHVLA_ATTENTION_SG` (`0` turns each
-    /// off), `FLASHVLA_ATTENTION_SLOTS` (1, 2, 4) and `FLASHVLA_ATTENTION_GEMM` (`1` forces the
-    /// GEMM-shaped attention passes where they can run, `0` the fused kernel). An unset or empty
-    /// variable keeps the default; a bad value is an error naming it.
+    /// and the A/B knobs over the device's tuning: `FLASHVLA_LINEAR_ROWS` (1–16),
+    /// `FLASHVLA_LINEAR_OUT4`, `FLASHVLA_LINEAR_SGX`, `FLASHVLA_LINEAR_XSTAGE`,
+    /// `FLASHVLA_ATTENTION_SG` (`1` turns each on, `0` off, on any adapter),
+    /// `FLASHVLA_ATTENTION_SLOTS` (1, 2, 4) and `FLASHVLA_ATTENTION_GEMM` (`1` the GEMM-shaped
+    /// attention passes where they can run, `0` the fused kernel). An unset or empty variable
+    /// keeps the tuning's choice; a bad value is an error naming it.
     pub fn from_env() -> Result<GpuOptions> {
         GpuOptions::from_vars(|name| std::env::var(name).ok())
     }
@@ -124,7 +114,16 @@ impl GpuOptions {
     /// [`GpuOptions::from_env`] over any variable lookup (tests, config files).
     pub fn from_vars(var: impl Fn(&str) -> Option<String>) -> Result<GpuOptions> {
         let get = |name: &str| var(name).filter(|v| !v.is_empty());
-        let off = |name: &str| get(name).is_some_and(|v| v == "0");
+        let switch = |name: &str| -> Result<Option<bool>> {
+            match get(name).as_deref() {
+                None => Ok(None),
+                Some("1") => Ok(Some(true)),
+                Some("0") => Ok(Some(false)),
+                Some(v) => Err(Error::Device(format!(
+                    "{name}={v:?}: expected 1 (on) or 0 (off)"
+                ))),
+            }
+        };
         let weights = match get("FLASHVLA_WEIGHTS") {
             Some(w) => Some(WeightStorage::parse(&w).ok_or_else(|| {
                 Error::Device(format!(
@@ -155,16 +154,7 @@ impl GpuOptions {
             },
             None => None,
         };
-        let attention_gemm = match get("FLASHVLA_ATTENTION_GEMM").as_deref() {
-            None => None,
-            Some("1") => Some(true),
-            Some("0") => Some(false),
-            Some(v) => {
-                return Err(Error::Device(format!(
-                    "FLASHVLA_ATTENTION_GEMM={v:?}: expected 1 (GEMM-shaped passes) or 0 (fused)"
-                )))
-            }
-        };
+        let attention_gemm = switch("FLASHVLA_ATTENTION_GEMM")?;
         let replay = match get("FLASHVLA_REPLAY").as_deref() {
             None | Some("native") | Some("vulkan-native") => ReplayPath::Native,
             Some("wgpu") => ReplayPath::Wgpu,
@@ -174,18 +164,23 @@ impl GpuOptions {
                 )))
             }
         };
+        let tune = match get("FLASHVLA_TUNE") {
+            Some(v) => super::TuneMode::parse(&v)?,
+            None => super::TuneMode::default(),
+        };
         Ok(GpuOptions {
+            tune,
             adapter: get("FLASHVLA_ADAPTER"),
             api: get("FLASHVLA_BACKEND").map(|b| b.parse()).transpose()?,
             weights,
             replay,
             kernels: KernelKnobs {
                 linear_rows,
-                linear_out4: !off("FLASHVLA_LINEAR_OUT4"),
-                linear_sgx: !off("FLASHVLA_LINEAR_SGX"),
-                linear_x_staging: !off("FLASHVLA_LINEAR_XSTAGE"),
+                linear_out4: switch("FLASHVLA_LINEAR_OUT4")?,
+                linear_sgx: switch("FLASHVLA_LINEAR_SGX")?,
+                linear_x_staging: switch("FLASHVLA_LINEAR_XSTAGE")?,
                 attention_workgroup_bytes: None,
-                attention_sg: !off("FLASHVLA_ATTENTION_SG"),
+                attention_sg: switch("FLASHVLA_ATTENTION_SG")?,
                 attention_slots,
                 attention_gemm,
             },
@@ -227,8 +222,9 @@ mod tests {
         assert_eq!(o.weights, Some(WeightStorage::Buffer));
         assert_eq!(o.replay, ReplayPath::Wgpu);
         assert_eq!(o.kernels.linear_rows, Some(8));
-        assert!(!o.kernels.linear_sgx && o.kernels.linear_out4);
-        assert!(!o.kernels.attention_sg);
+        assert_eq!(o.kernels.linear_sgx, Some(false));
+        assert_eq!(o.kernels.linear_out4, None);
+        assert_eq!(o.kernels.attention_sg, Some(false));
         assert_eq!(o.kernels.attention_slots, Some(2));
         assert_eq!(o.kernels.attention_gemm, Some(false));
         assert_eq!(o.adapter, None);
@@ -238,6 +234,8 @@ mod tests {
             ("FLASHVLA_BACKEND", "glide"),
             ("FLASHVLA_ATTENTION_SLOTS", "3"),
             ("FLASHVLA_ATTENTION_GEMM", "yes"),
+            ("FLASHVLA_LINEAR_SGX", "on"),
+            ("FLASHVLA_TUNE", "sometimes"),
         ] {
             let e = GpuOptions::from_vars(|n| (n == k).then(|| v.to_string()))
                 .unwrap_err()

@@ -65,7 +65,8 @@ pub struct Tensor {
 }
 
 /// Where [`Gpu::upload_weight`] puts a weight matrix.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum WeightStorage {
     /// A storage buffer, rows padded to 8 elements: what GPUs read fastest.
     Buffer,
@@ -331,7 +332,7 @@ impl Gpu {
     /// are too long for a texture line here (16384 texels on lavapipe: K > 16384 for 16-bit
     /// weights, K > 8192 for f32). Every reader of weights takes either.
     pub fn upload_weight(&self, data: &[f32], shape: &[usize], dtype: DType) -> Result<Tensor> {
-        let storage = match self.weight_storage {
+        let storage = match self.weight_storage() {
             WeightStorage::Texture if self.weight_texture_extent(shape, dtype).is_err() => {
                 WeightStorage::Buffer
             }

@@ -89,13 +89,14 @@ struct Params {
 /// Subgroup sizes the one-subgroup-per-row variant is built for.
 const SG_SIZES: [u32; 3] = [4, 8, 16];
 
-/// The subgroup size of the one-subgroup-per-row variant where it applies: a CPU adapter with
+/// The subgroup size of the one-subgroup-per-row variant, where the tuning asks for it
+/// ([`crate::gpu::NormVariant::SubgroupRow`], the default on CPU adapters) and the device has
 /// subgroups of one fixed size (lavapipe: 8, or 4 at 128-bit vectors). GPUs keep the 64-lane
-/// workgroup tree (a subgroup per row would leave most of a GPU's lanes idle); the browser has no
-/// subgroups.
+/// workgroup tree by default (a subgroup per row would leave most of a GPU's lanes idle); the
+/// browser has no subgroups.
 fn sg_size(gpu: &Gpu) -> Option<u32> {
     let c = gpu.caps();
-    (c.is_cpu
+    (gpu.tuning().norm.variant == crate::gpu::NormVariant::SubgroupRow
         && c.subgroup
         && c.subgroup_min_size == c.subgroup_max_size
         && SG_SIZES.contains(&c.subgroup_min_size))

@@ -132,7 +132,7 @@ impl Device {
             Device::Auto => {
                 let opts = crate::GpuOptions::from_env()?;
                 match Gpu::new(&opts) {
-                    Ok(gpu) => Ok(Some(Arc::new(gpu))),
+                    Ok(gpu) => Ok(Some(tuned(gpu, opts.tune)?)),
                     // Only "no adapter at all": a named adapter or API that is missing, or a
                     // device that fails to open, stays an error.
                     Err(Error::NoAdapter(why)) if opts.adapter.is_none() && opts.api.is_none() => {
@@ -144,7 +144,10 @@ impl Device {
                 }
             }
             #[cfg(not(target_arch = "wasm32"))]
-            Device::AnyGpu => Ok(Some(Arc::new(Gpu::from_env()?))),
+            Device::AnyGpu => {
+                let opts = crate::GpuOptions::from_env()?;
+                Ok(Some(tuned(Gpu::new(&opts)?, opts.tune)?))
+            }
             // Opening a device is a promise in the browser: the page awaits Gpu::request.
             #[cfg(target_arch = "wasm32")]
             Device::Auto | Device::AnyGpu => Err(Error::Device(
@@ -156,6 +159,19 @@ impl Device {
             Device::Gpu(g) => Ok(Some(Arc::clone(g))),
         }
     }
+}
+
+/// A device opened by [`Device::open`], its kernel variants from the tuning cache or measured
+/// (`FLASHVLA_TUNE`, [`crate::tune::prepare`]).
+#[cfg(not(target_arch = "wasm32"))]
+fn tuned(gpu: Gpu, mode: crate::gpu::TuneMode) -> Result<Arc<Gpu>> {
+    match crate::tune::prepare(&gpu, mode)? {
+        crate::tune::Source::Measured => {
+            tracing::info!("kernel variants: {}", gpu.tuning().describe())
+        }
+        s => tracing::debug!("kernel variants ({s:?}): {}", gpu.tuning().describe()),
+    }
+    Ok(Arc::new(gpu))
 }
 
 /// How far a load has come: tensors read so far out of all of them.

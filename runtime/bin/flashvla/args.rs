@@ -34,6 +34,10 @@ pub fn latency_ms(s: &str) -> Result<f64, String> {
 pub fn margin(s: &str) -> Result<f64, String> {
     number(s, 0.0, 100.0)
 }
+/// A tuning budget in seconds (0.1 s to an hour).
+pub fn seconds_f64(s: &str) -> Result<f64, String> {
+    number(s, 0.1, 3600.0)
+}
 /// A timeout in seconds, at most a day.
 pub fn seconds(s: &str) -> Result<Duration, String> {
     number(s, 0.001, 86_400.0).map(Duration::from_secs_f64)

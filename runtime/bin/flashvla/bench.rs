@@ -55,17 +55,25 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
         }
     };
     let adapter = gpu
+        .as_ref()
         .map(|g| g.describe())
         .unwrap_or_else(|| "cpu twins".into());
+    let tuning = gpu.as_ref().map(|g| g.tuning());
     if a.profile {
         let spinner = ui::spinner("profiling every dispatch");
         let p = flashvla::bench::profile(&policy, a.reps);
         spinner.finish_and_clear();
         let p = p?;
         if a.json {
-            println!("{}", serde_json::json!({ "policy": name, "profile": p }));
+            println!(
+                "{}",
+                serde_json::json!({ "policy": name, "tuning": tuning, "profile": p })
+            );
         } else {
             println!("profile of {name}");
+            if let Some(t) = &tuning {
+                println!("kernel variants: {}", t.describe());
+            }
             print!("{}", p.markdown());
         }
         return Ok(ExitCode::SUCCESS);
@@ -75,9 +83,15 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
     spinner.finish_and_clear();
     let r = r?;
     if a.json {
-        println!("{}", serde_json::json!({ "policy": name, "report": r }));
+        println!(
+            "{}",
+            serde_json::json!({ "policy": name, "tuning": tuning, "report": r })
+        );
     } else {
         println!("policy {name} on {adapter}");
+        if let Some(t) = &tuning {
+            println!("  kernel variants: {}", t.describe());
+        }
         println!(
             "  prefix {} tokens; streaming {} tokens per tick vs isolated {} tokens x {} steps",
             r.prefix_tokens, r.stream_tokens, r.isolated_tokens, r.isolated_steps

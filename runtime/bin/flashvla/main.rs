@@ -5,6 +5,7 @@ mod args;
 mod bench;
 mod run;
 mod serve;
+mod tune;
 mod ui;
 
 use args::{count, BoundsArgs};
@@ -45,6 +46,9 @@ enum Command {
     BenchServe(bench::BenchServeArgs),
     /// One observation file (LeRobot's names) in, one action chunk out: LeRobot checkpoints as-is.
     Predict(PredictCliArgs),
+    /// Measure every kernel variant this adapter can run at a policy's shapes (each checked
+    /// against its CPU twin first), keep the fastest, cache it, and print the table.
+    Tune(tune::TuneArgs),
 }
 
 /// `--flag N` as a count in `LO..=HI`: every numeric flag has a range, so none can ask for an
@@ -68,6 +72,7 @@ fn main() -> ExitCode {
         Command::Serve(a) => serve::serve(a),
         Command::BenchServe(a) => bench::bench_serve(a),
         Command::Predict(a) => predict(a),
+        Command::Tune(a) => tune::tune(a),
     };
     match result {
         Ok(code) => code,
@@ -138,8 +143,8 @@ fn info() -> flashvla::Result<ExitCode> {
         c.max_storage_binding >> 20
     );
     println!(
-        "weight matrices in: {} (FLASHVLA_WEIGHTS=buffer|texture; textures are the default on CPU adapters)",
-        gpu.weight_storage().name()
+        "kernel variants: {} (FLASHVLA_WEIGHTS, FLASHVLA_LINEAR_*, FLASHVLA_ATTENTION_* override them)",
+        gpu.tuning().describe()
     );
     Ok(ExitCode::SUCCESS)
 }

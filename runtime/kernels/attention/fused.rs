@@ -33,7 +33,7 @@ pub const SLOTS: [usize; 3] = [4, 2, 1];
 ///   Modelled like the GEMM's block height: the workgroups times (R + 1), the least wins, ties
 ///   to the larger R. 16 slots → 1, 150 (SmolVLA isolated) → 2, 120 and 320 (streaming) → 4.
 ///
-/// [`crate::gpu::KernelKnobs::attention_slots`] overrides it.
+/// The tuning's [`crate::gpu::AttentionTuning::slots`] overrides it.
 pub fn slots_per_lane(n: usize, shared: bool) -> usize {
     if shared {
         return 1;
@@ -98,15 +98,15 @@ pub(super) const SG_SIZES: [u32; 3] = [4, 8, 16];
 /// d = 96–192 was not measured, so it keeps the tiles.
 pub(super) const SG_MAX_HEAD_DIM: usize = 64;
 
-/// The subgroup size for the subgroup-shared K/V variant, when it applies: a CPU adapter (where
-/// every load in a loop is a gather over the SIMD lanes) with subgroups of one fixed size, and a
+/// The subgroup size for the subgroup-shared K/V variant, when the tuning asks for it
+/// ([`crate::gpu::KvSharing::Shuffle`], the default on CPU adapters, where every load in a loop
+/// is a gather over the SIMD lanes) and the launch can run it: subgroups of one fixed size and a
 /// head dim up to [`SG_MAX_HEAD_DIM`]. Elsewhere (GPUs, the browser, which has no subgroups) the
-/// K/V tiles in workgroup memory. [`crate::gpu::KernelKnobs::attention_sg`] can turn it off.
+/// K/V tiles in workgroup memory.
 pub(super) fn sg_size(gpu: &Gpu, head_dim: usize) -> Option<u32> {
     let c = gpu.caps();
-    (gpu.knobs().attention_sg
+    (gpu.tuning().attention.kv == crate::gpu::KvSharing::Shuffle
         && head_dim <= SG_MAX_HEAD_DIM
-        && c.is_cpu
         && c.subgroup
         && c.subgroup_min_size == c.subgroup_max_size
         && SG_SIZES.contains(&c.subgroup_min_size))

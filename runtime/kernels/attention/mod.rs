@@ -415,7 +415,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     }
 
     // One workgroup per kv head and per WG·R (query, query head) slots of its group.
-    let knobs = gpu.knobs();
+    let tuning = gpu.tuning().attention;
     let limit = gpu.caps().max_workgroup_storage;
     let slots = nq * (hq / hkv);
     let sg = sg_size(gpu, d);
@@ -423,17 +423,14 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
     // tile length whatever the device, the variant `variants()` validates.
     let budget = match sg {
         Some(_) => DEFAULT_BUDGET,
-        None => tile_budget(
-            knobs
-                .attention_workgroup_bytes
-                .map_or(limit, |cap| cap.min(limit)),
-        ),
+        None => tile_budget(tuning.workgroup_bytes.map_or(limit, |cap| cap.min(limit))),
     };
     let tiling = Tiling::of(
         d,
         budget,
-        knobs
-            .attention_slots
+        tuning
+            .slots
+            .map(usize::from)
             .unwrap_or_else(|| slots_per_lane(slots, sg.is_some())),
     );
     let tiles = slots.div_ceil(tiling.slots_per_workgroup());
@@ -543,18 +540,17 @@ pub enum Path {
     Gemm,
 }
 
-/// The path for attention launches on `gpu`: the GEMM-shaped passes on CPU adapters, where they
-/// were 1.5–10.6× faster than the fused kernel at every SmolVLA, π0.5 and SigLIP shape of the
-/// kernel bench (docs/kernels.md), including the expert's 40-query ones; the fused kernel on GPUs
-/// and in the browser. [`crate::gpu::KernelKnobs::attention_gemm`] overrides it; even then the
-/// GEMM passes need textures within the adapter's limits (the score texture is `heads × keys / 4`
-/// texels wide) and fall back to the fused kernel where they would pass them.
+/// The path for attention launches on `gpu`, as its tuning says
+/// ([`crate::gpu::AttentionTuning::path`]): by default the GEMM-shaped passes on CPU adapters,
+/// where they were 1.5–10.6× faster than the fused kernel at every SmolVLA, π0.5 and SigLIP shape
+/// of the kernel bench (docs/kernels.md), including the expert's 40-query ones; the fused kernel
+/// on GPUs and in the browser. The GEMM passes need textures within the adapter's limits (the
+/// score texture is `heads × keys / 4` texels wide) and fall back to the fused kernel where they
+/// would pass them.
 pub fn choose_path(gpu: &Gpu) -> Path {
-    match gpu.knobs().attention_gemm {
-        Some(true) => Path::Gemm,
-        Some(false) => Path::Fused,
-        None if gpu.caps().is_cpu => Path::Gemm,
-        None => Path::Fused,
+    match gpu.tuning().attention.path {
+        crate::gpu::AttentionPath::Gemm => Path::Gemm,
+        crate::gpu::AttentionPath::Fused => Path::Fused,
     }
 }
 

@@ -220,25 +220,26 @@ pub(crate) fn param_checks() -> Vec<crate::kernels::ParamCheck> {
 /// must share their rows, so 8 only where subgroups are at most 8 wide.
 fn strip_blocks(gpu: &Gpu, k: usize, dtype: DType) -> usize {
     let strip_bytes = 128 * k * dtype.size();
-    if gpu.caps().is_cpu && gpu.caps().subgroup_max_size <= 8 && strip_bytes > 512 << 10 {
+    let cache_strips = gpu.tuning().linear.cache_strips;
+    if cache_strips && gpu.caps().subgroup_max_size <= 8 && strip_bytes > 512 << 10 {
         8
     } else {
         16
     }
 }
 
-/// Rows per block of `tiled` for `m` rows: 4 on GPUs, where registers per thread bound
-/// occupancy; on CPU adapters with subgroup-shared x, one of 4, 8, 9, 10 by [`cpu_tile_rows`]
-/// (10 at M = 40 and 50, the expert's token counts): there every weight texel a lane loads is a
+/// Rows per block of `tiled` for `m` rows, as the device's tuning says
+/// ([`crate::gpu::BlockRows`]): a fixed height (4 by default on GPUs, where registers per thread
+/// bound occupancy), or one of 4, 8, 9, 10 by [`cpu_tile_rows`] (10 at M = 40 and 50, the
+/// expert's token counts; the CPU adapters' default): there every weight texel a lane loads is a
 /// gather costing about as much as the multiply-adds it feeds, so taller blocks amortise it
-/// (docs/kernels.md has the measurements). [`crate::gpu::KernelKnobs::linear_rows`] overrides it.
+/// (docs/kernels.md has the measurements). The model sizes blocks whose x is subgroup-shared
+/// (`sgx`); without it, 4 rows.
 fn tile_rows(gpu: &Gpu, m: usize, sgx: Option<u32>) -> usize {
-    if let Some(r) = gpu.knobs().linear_rows {
-        return r;
-    }
-    match sgx {
-        None => 4,
-        Some(_) => cpu_tile_rows(m),
+    match (gpu.tuning().linear.rows, sgx) {
+        (crate::gpu::BlockRows::Fixed(r), _) => usize::from(r).clamp(1, 16),
+        (crate::gpu::BlockRows::GatherModel, Some(_)) => cpu_tile_rows(m),
+        (crate::gpu::BlockRows::GatherModel, None) => 4,
     }
 }
 
@@ -256,13 +257,12 @@ pub fn cpu_tile_rows(m: usize) -> usize {
 /// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
 const SGX_SIZES: [u32; 3] = [4, 8, 16];
 
-/// The subgroup size for `tiled`'s shared-x variant, when it applies: a CPU adapter (where every
-/// per-lane load is a gather) with subgroups of one fixed size that divides 16.
-/// [`crate::gpu::KernelKnobs::linear_sgx`] can turn it off.
+/// The subgroup size for `tiled`'s shared-x variant, when the tuning asks for it (the default on
+/// CPU adapters, where every per-lane load is a gather) and the device can run it: subgroups of
+/// one fixed size that divides 16.
 fn sgx_size(gpu: &Gpu) -> Option<u32> {
     let c = gpu.caps();
-    (gpu.knobs().linear_sgx
-        && c.is_cpu
+    (gpu.tuning().linear.shared_x
         && c.subgroup
         && c.subgroup_min_size == c.subgroup_max_size
         && SGX_SIZES.contains(&c.subgroup_min_size))
@@ -272,13 +272,14 @@ fn sgx_size(gpu: &Gpu) -> Option<u32> {
 /// The most rows the small-M path takes.
 pub const SMALL_M_ROWS: usize = 8;
 
-/// What [`LinearPath::Auto`] runs for `m` rows. On GPUs, few rows go to `small_m`, whose grid has one
-/// workgroup per 8 columns (`tiled` would launch a handful of workgroups). On CPU adapters
-/// (lavapipe) `tiled` wins at every M: measured 3.4× faster at M = 1 and 3.6× at M = 8 (2048×720,
-/// bf16), because `small_m`'s workgroup-memory reduction and barrier cost more than the
-/// arithmetic there. Kept free of GPU types so it unit-tests.
-pub fn choose_path(m: usize, is_cpu_adapter: bool) -> LinearPath {
-    if m <= SMALL_M_ROWS && !is_cpu_adapter {
+/// What [`LinearPath::Auto`] runs for `m` rows under `few_rows`, the tuning's choice for
+/// M ≤ [`SMALL_M_ROWS`]: `small_m` by default on GPUs, whose grid has one workgroup per 8
+/// columns (`tiled` would launch a handful of workgroups); `tiled` on CPU adapters (lavapipe),
+/// where it won at every M: measured 3.4× faster at M = 1 and 3.6× at M = 8 (2048×720, bf16),
+/// because `small_m`'s workgroup-memory reduction and barrier cost more than the arithmetic
+/// there. Kept free of GPU types so it unit-tests.
+pub fn choose_path(m: usize, few_rows: crate::gpu::FewRows) -> LinearPath {
+    if m <= SMALL_M_ROWS && few_rows == crate::gpu::FewRows::SmallM {
         LinearPath::SmallM
     } else {
         LinearPath::Tiled
@@ -376,7 +377,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         None => (0, 0, 1),
     };
     let small = match path {
-        LinearPath::Auto => choose_path(m, gpu.caps().is_cpu) == LinearPath::SmallM,
+        LinearPath::Auto => choose_path(m, gpu.tuning().linear.few_rows) == LinearPath::SmallM,
         LinearPath::SmallM => true,
         LinearPath::Tiled => false,
     };
@@ -393,7 +394,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     // of vec4 texels per x row, zero-padded to whole K steps of 8.
     let staged_texels = 2 * k.div_ceil(8);
     let staging = match (tex, small) {
-        (Some(_), false) if gpu.knobs().linear_x_staging => {
+        (Some(_), false) if gpu.tuning().linear.stage_x => {
             gpu.activation_texture("linear.x", staged_texels as u32, m as u32)?
         }
         _ => None,
@@ -414,7 +415,7 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
             rows: tile_rows(gpu, m, sgx),
             // Only a GLU has an up half; one pipeline for the others whatever N.
             up_aligned: !glu || n % 4 == 0,
-            out4: gpu.knobs().linear_out4
+            out4: gpu.tuning().linear.out4
                 && n % 4 == 0
                 && table
                     .as_ref()
@@ -659,11 +660,12 @@ mod tests {
 
     #[test]
     fn auto_path_choice() {
-        assert_eq!(choose_path(1, false), LinearPath::SmallM);
-        assert_eq!(choose_path(8, false), LinearPath::SmallM);
-        assert_eq!(choose_path(9, false), LinearPath::Tiled);
-        assert_eq!(choose_path(1, true), LinearPath::Tiled);
-        assert_eq!(choose_path(50, true), LinearPath::Tiled);
+        use crate::gpu::FewRows;
+        assert_eq!(choose_path(1, FewRows::SmallM), LinearPath::SmallM);
+        assert_eq!(choose_path(8, FewRows::SmallM), LinearPath::SmallM);
+        assert_eq!(choose_path(9, FewRows::SmallM), LinearPath::Tiled);
+        assert_eq!(choose_path(1, FewRows::Tiled), LinearPath::Tiled);
+        assert_eq!(choose_path(50, FewRows::Tiled), LinearPath::Tiled);
     }
 
     #[test]
