@@ -232,3 +232,42 @@ def test_controller_act_metrics_reset():
     with pytest.raises(flashvla_rs.InputError):
         ctl.act({**obs, "observation.state": np.zeros(1, np.float32)})
     ctl.act(obs)
+
+
+def test_auto_falls_back_to_the_cpu_twins_without_a_gpu_driver():
+    """With every GPU driver hidden from the loaders, device="auto" loads on the CPU twins (and
+    says so in the same chunk the twins give), while device="gpu" is the clear GpuError."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json",
+           "VK_DRIVER_FILES": "/nonexistent/icd.json",
+           "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl.json"}
+    env.pop("FLASHVLA_BACKEND", None)
+    env.pop("FLASHVLA_ADAPTER", None)
+    script = """
+import sys, numpy as np, flashvla_rs
+sys.path.insert(0, sys.argv[2])
+from conftest import observation, read_inputs
+d = sys.argv[1]
+auto = flashvla_rs.Policy(d, device="auto")
+twins = flashvla_rs.Policy(d, device="cpu")
+t, m = read_inputs(d + "/inputs.safetensors")
+o = observation(t, m)
+a = auto.predict_action_chunk(o, noise=t["noise"])
+b = twins.predict_action_chunk(o, noise=t["noise"])
+np.testing.assert_array_equal(a, b)
+print("auto:", auto.backend)
+try:
+    flashvla_rs.Policy(d, device="gpu")
+    print("gpu: loaded")
+except flashvla_rs.GpuError as e:
+    print("gpu: GpuError", e)
+"""
+    here = os.path.dirname(os.path.abspath(__file__))
+    r = subprocess.run([sys.executable, "-c", script, str(fixture("smolvla_tiny")), here],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "auto: cpu" in r.stdout, r.stdout
+    assert "gpu: GpuError" in r.stdout and "no adapter" in r.stdout, r.stdout
