@@ -1,8 +1,10 @@
 //! `flashvla predict`: one observation file in LeRobot's names, one action chunk out.
 //!
-//! IN (safetensors, batch 1): `observation.images.<camera>` (f32 `[3, H, W]` in [0, 1] or u8
-//! `[H, W, 3]`), `observation.state` (f32, raw), either `observation.language.tokens` (i64 `[L]`)
-//! with `observation.language.attention_mask` (`[L]`) or the task string in the metadata key
+//! IN (safetensors, batch 1, decoded by [`crate::preprocess::lerobot`] as the wheel's and
+//! `serve`'s observations are): `observation.images.<camera>` (f32 `[3, H, W]` in [0, 1] or u8
+//! `[H, W, 3]`, among the layouts it takes), `observation.state` (raw; integers only where f32
+//! holds them exactly), either `observation.language.tokens` (integer `[L]`) with
+//! `observation.language.attention_mask` (`[L]`) or the task string in the metadata key
 //! `task`, and optionally `noise` (f32 `[chunk, max_action_dim]`: the chunk's noise when isolated,
 //! slot 0's at the reset when streaming) and, streaming, `noise.fresh` (f32 `[ticks, C,
 //! max_action_dim]`: each tick's fresh slot), so a reference stream is reproduced exactly.
@@ -12,10 +14,12 @@ use crate::error::{Error, Result};
 use crate::gpu::Gpu;
 use crate::guard::{check_chunk, BoundsChoice};
 use crate::model::Observation;
+use crate::preprocess::lerobot::{self, Decoded, Expect, RawObservation};
 use crate::preprocess::prompt::{find_tokenizer, PromptTokenizer};
-use crate::preprocess::{Frame, Preprocessor};
+use crate::preprocess::raw::{Dtype, RawArray};
+use crate::preprocess::Preprocessor;
 use crate::{DecodeMode, Device, Policy, StreamOptions};
-use std::collections::HashMap;
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -83,45 +87,6 @@ fn bad_input(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Input(format!("{}: {msg}", path.display()))
 }
 
-struct InputTensor {
-    shape: Vec<usize>,
-    dtype: safetensors::Dtype,
-    data: Vec<u8>,
-}
-
-impl InputTensor {
-    fn f32s(&self, name: &str, path: &Path) -> Result<Vec<f32>> {
-        crate::weights::decode::decode_floats(self.dtype, &self.data).ok_or_else(|| {
-            bad_input(
-                path,
-                format!("`{name}` is {:?}; expected floats", self.dtype),
-            )
-        })
-    }
-
-    fn ints(&self, name: &str, path: &Path) -> Result<Vec<i64>> {
-        match self.dtype {
-            safetensors::Dtype::I64 => Ok(self
-                .data
-                .chunks_exact(8)
-                .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")))
-                .collect()),
-            safetensors::Dtype::I32 => Ok(self
-                .data
-                .chunks_exact(4)
-                .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64)
-                .collect()),
-            safetensors::Dtype::BOOL | safetensors::Dtype::U8 => {
-                Ok(self.data.iter().map(|&b| b as i64).collect())
-            }
-            d => Err(bad_input(
-                path,
-                format!("`{name}` is {d:?}; expected integers"),
-            )),
-        }
-    }
-}
-
 /// Reads `path` whole, refusing more than `cap` bytes (`/dev/zero` must not eat the memory; its
 /// metadata says 0 bytes, so the read itself is bounded too).
 pub fn read_capped(path: &Path, cap: u64) -> Result<Vec<u8>> {
@@ -146,27 +111,6 @@ pub fn read_capped(path: &Path, cap: u64) -> Result<Vec<u8>> {
     Ok(bytes)
 }
 
-type Inputs = (HashMap<String, InputTensor>, HashMap<String, String>);
-
-fn read_inputs(bytes: &[u8], path: &Path) -> Result<Inputs> {
-    let st = safetensors::SafeTensors::deserialize(bytes)
-        .map_err(|e| bad_input(path, format!("not a safetensors file: {e}")))?;
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-        .map_err(|e| bad_input(path, format!("not a safetensors file: {e}")))?;
-    let mut m = HashMap::new();
-    for (name, t) in st.tensors() {
-        m.insert(
-            name,
-            InputTensor {
-                shape: t.shape().to_vec(),
-                dtype: t.dtype(),
-                data: t.data().to_vec(),
-            },
-        );
-    }
-    Ok((m, meta.metadata().clone().unwrap_or_default()))
-}
-
 /// What an inputs file holds, checked against the policy.
 pub struct PredictInputs {
     /// The model-ready observation.
@@ -188,122 +132,86 @@ pub fn read_observation(
     tokenizer: Option<&Path>,
 ) -> Result<PredictInputs> {
     let cfg = policy.config();
-    let (inputs, meta) = read_inputs(bytes, label)?;
     let p = label;
-    // Cameras as frames, by name; the preprocessor prepares them in the policy's camera order
-    // (an unknown camera, or a missing one beyond `empty_cameras`, is an error naming it).
-    let mut floats: Vec<(&str, Vec<f32>)> = Vec::new();
-    for (name, t) in &inputs {
-        if !name.starts_with("observation.images.") {
+    let not_st =
+        |e: safetensors::SafeTensorError| bad_input(p, format!("not a safetensors file: {e}"));
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(not_st)?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(not_st)?;
+    let meta = meta.metadata().clone().unwrap_or_default();
+    // The file's tensors as raw arrays, in place; the one decoder does the rest
+    // (`preprocess::lerobot`). Its errors name the key; here they also name the file.
+    let in_file = |e: Error| match e {
+        Error::Input(m) => bad_input(p, m),
+        e => e,
+    };
+    let tensors = st.tensors();
+    let mut named = Vec::new();
+    let mut fresh = None;
+    for (name, t) in &tensors {
+        if !lerobot::is_input_key(name) && name != "noise.fresh" {
             continue;
         }
-        match (t.dtype, &t.shape[..]) {
-            (safetensors::Dtype::U8, &[_, _, 3]) => {}
-            (safetensors::Dtype::F32, &[3, _, _]) => floats.push((name, t.f32s(name, p)?)),
-            (d, s) => {
-                return Err(bad_input(
-                    p,
-                    format!(
-                        "camera `{name}` is {d:?} {s:?}; expected f32 [3, H, W] or u8 [H, W, 3]"
-                    ),
-                ))
-            }
+        let dtype = dtype_of(t.dtype()).ok_or_else(|| {
+            bad_input(
+                p,
+                format!(
+                    "`{name}` is {:?}, a dtype flashvla does not read",
+                    t.dtype()
+                ),
+            )
+        })?;
+        let raw = RawArray::new(name, dtype, t.shape(), t.data()).map_err(in_file)?;
+        if name == "noise.fresh" {
+            fresh = Some(raw.to_f32(name).map_err(in_file)?.into_owned());
+        } else {
+            named.push((name.as_str(), raw));
         }
     }
-    let mut frames: Vec<(&str, Frame)> = Vec::new();
-    for (name, t) in &inputs {
-        if let (safetensors::Dtype::U8, &[h, w, 3]) = (t.dtype, &t.shape[..]) {
-            let data = &t.data;
-            let (height, width) = (h, w);
-            frames.push((
-                name,
-                Frame::U8Hwc {
-                    height,
-                    width,
-                    data,
-                },
-            ));
-        }
-    }
-    for (name, data) in &floats {
-        let t = &inputs[*name];
-        let (height, width) = (t.shape[1], t.shape[2]);
-        frames.push((
-            name,
-            Frame::F32Chw {
-                height,
-                width,
-                data,
-            },
-        ));
-    }
-    let images = Preprocessor::new(cfg, None)
-        .images(frames)
-        .map_err(|e| bad_input(p, e))?;
-    let state = inputs
-        .get("observation.state")
-        .ok_or_else(|| bad_input(p, "missing `observation.state`"))?
-        .f32s("observation.state", p)?;
-    let tokens: Vec<u32> = match inputs.get("observation.language.tokens") {
-        Some(t) => {
-            let ids = t.ints("observation.language.tokens", p)?;
-            let mask = match inputs.get("observation.language.attention_mask") {
-                Some(m) => m.ints("observation.language.attention_mask", p)?,
-                None => vec![1; ids.len()],
-            };
-            if mask.len() != ids.len() {
-                return Err(bad_input(p, "tokens and attention_mask differ in length"));
-            }
-            // Padding leaves the prefix: exact, since positions skip pads.
-            ids.iter()
-                .zip(&mask)
-                .filter(|(_, &m)| m != 0)
-                .map(|(&t, _)| {
-                    u32::try_from(t).map_err(|_| {
-                        let why = if t < 0 {
-                            "is negative"
-                        } else {
-                            "does not fit in 32 bits"
-                        };
-                        bad_input(p, format!("token id {t} {why}"))
-                    })
-                })
-                .collect::<Result<_>>()?
-        }
-        None => {
-            let task = meta.get("task").ok_or_else(|| {
-                bad_input(
-                    p,
-                    "neither `observation.language.tokens` nor a `task` metadata entry",
-                )
-            })?;
-            // The tokenizer is looked for only when the prompt is to be built here.
-            let prompt = policy.prompt_info().cloned().unwrap_or_default();
-            let path = find_tokenizer(
-                checkpoint,
-                prompt.vlm_dir.as_deref().and_then(|d| d.to_str()),
-                tokenizer,
-            )?;
-            let tok = PromptTokenizer::load(&path, prompt.tokenizer_max_length.max(1))?;
-            Preprocessor::new(cfg, Some(tok)).tokens(task, &state)?
-        }
+    let task = meta.get(lerobot::TASK).map(|t| Cow::Borrowed(t.as_str()));
+    let raw = RawObservation::from_lerobot(named, task).map_err(in_file)?;
+    // The tokenizer is looked for only when the prompt is to be built here.
+    let tokenizer = if raw.needs_tokenizer() {
+        let prompt = policy.prompt_info().cloned().unwrap_or_default();
+        let path = find_tokenizer(
+            checkpoint,
+            prompt.vlm_dir.as_deref().and_then(|d| d.to_str()),
+            tokenizer,
+        )?;
+        Some(PromptTokenizer::load(
+            &path,
+            prompt.tokenizer_max_length.max(1),
+        )?)
+    } else {
+        None
     };
-    let noise = inputs
-        .get("noise")
-        .map(|t| t.f32s("noise", p))
-        .transpose()?;
-    let fresh = inputs
-        .get("noise.fresh")
-        .map(|t| t.f32s("noise.fresh", p))
-        .transpose()?;
-    Ok(PredictInputs {
-        obs: Observation {
-            images,
-            tokens,
-            state,
-        },
-        noise,
-        fresh,
+    let expect = Expect {
+        state_dim: cfg.state_dim,
+        noise_shape: None,
+    };
+    let Decoded { obs, noise } = raw
+        .decode(&Preprocessor::new(cfg, tokenizer), &expect)
+        .map_err(in_file)?;
+    Ok(PredictInputs { obs, noise, fresh })
+}
+
+/// safetensors' element types as the decoder's.
+fn dtype_of(d: safetensors::Dtype) -> Option<Dtype> {
+    use safetensors::Dtype as S;
+    Some(match d {
+        S::BOOL => Dtype::Bool,
+        S::U8 => Dtype::U8,
+        S::I8 => Dtype::I8,
+        S::U16 => Dtype::U16,
+        S::I16 => Dtype::I16,
+        S::U32 => Dtype::U32,
+        S::I32 => Dtype::I32,
+        S::U64 => Dtype::U64,
+        S::I64 => Dtype::I64,
+        S::F16 => Dtype::F16,
+        S::BF16 => Dtype::BF16,
+        S::F32 => Dtype::F32,
+        S::F64 => Dtype::F64,
+        _ => return None,
     })
 }
 

@@ -289,7 +289,7 @@ fn predict_rejects_bad_inputs_by_name() {
             edited_inputs("nostate", |ts, _| {
                 ts.retain(|(n, ..)| n != "observation.state")
             }),
-            "missing `observation.state`",
+            "the observation has no `observation.state`",
         ),
         (
             "no prompt",
@@ -297,7 +297,7 @@ fn predict_rejects_bad_inputs_by_name() {
                 ts.retain(|(n, ..)| !n.starts_with("observation.language"));
                 meta.clear();
             }),
-            "nor a `task`",
+            "neither `task` nor `observation.language.tokens`",
         ),
         (
             "image as i64",
@@ -309,7 +309,7 @@ fn predict_rejects_bad_inputs_by_name() {
                     t.1 = safetensors::Dtype::I32;
                 }
             }),
-            "expected f32 [3, H, W] or u8 [H, W, 3]",
+            "an integer image holds pixel values 0..=255",
         ),
     ];
     for (what, path, needle) in cases {

@@ -339,15 +339,31 @@ async fn bad_requests_get_an_error_frame_and_close_1011_and_the_server_carries_o
                 "observation/image",
                 Some(msgpack::ndarray_u8(&[4, 4], &[0; 16])),
             )),
-            "expected [H, W, 3] or [3, H, W]",
+            "expected floats in [0, 1] or uint8, as [H, W, 3] or [3, H, W]",
         ),
         (
-            "image int32",
+            "image int32 past 255",
             msgpack::encode(&libero_with(
                 "observation/image",
-                Some(raw_state("<i4", vec![0; 4 * 12], vec![2, 2, 3])),
+                Some(raw_state(
+                    "<i4",
+                    [[0i32; 5].as_slice(), &[300], &[0; 6]]
+                        .concat()
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect(),
+                    vec![2, 2, 3],
+                )),
             )),
-            "expected uint8 or float",
+            "`observation/image` element 5 is 300; an integer image holds pixel values 0..=255",
+        ),
+        (
+            "image bool",
+            msgpack::encode(&libero_with(
+                "observation/image",
+                Some(raw_state("|b1", vec![0; 12], vec![2, 2, 3])),
+            )),
+            "camera `observation/image` is bool [2, 2, 3]; expected floats",
         ),
         (
             "image NaN",
@@ -355,7 +371,7 @@ async fn bad_requests_get_an_error_frame_and_close_1011_and_the_server_carries_o
                 "observation/image",
                 Some(msgpack::ndarray_f32(&[2, 2, 3], &[f32::NAN; 12])),
             )),
-            "NaN or Inf",
+            "`observation/image` element 0 is NaN (images hold finite values in [0, 1])",
         ),
         (
             "noise wrong shape",
@@ -408,7 +424,7 @@ async fn bad_requests_get_an_error_frame_and_close_1011_and_the_server_carries_o
     let s = stats
         .failed_requests
         .load(std::sync::atomic::Ordering::Relaxed);
-    assert_eq!(s, 19);
+    assert_eq!(s, 20);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -732,8 +748,14 @@ async fn episodes_inside_one_connection_reproduce_bit_for_bit() {
         let Value::Map(mut m) = example_observation(&KeyMap::libero(), &state8(k), "stack") else {
             unreachable!()
         };
+        // `true` as openpi's packer sends `np.bool_(True)` (a numpy scalar), `false` plain.
         if let Some(r) = reset {
-            m.push((Value::from("reset"), Value::from(r)));
+            let v = if r {
+                np_scalar(Value::from(true), "|b1")
+            } else {
+                Value::from(false)
+            };
+            m.push((Value::from("reset"), v));
         }
         Value::Map(m)
     };
@@ -790,9 +812,106 @@ async fn episodes_inside_one_connection_reproduce_bit_for_bit() {
             obs_with_reset_value(Value::from(1)),
             "`reset` must be a bool",
         ),
+        (
+            obs_with_reset_value(np_scalar(Value::from(1), "<i8")),
+            "`reset` must be a bool",
+        ),
     ] {
         let mut c = PolicyClient::connect(&url).await.unwrap();
         let e = c.infer(&frame).await.unwrap_err().to_string();
+        assert!(e.contains(needle), "{e}");
+    }
+}
+
+/// A numpy scalar as openpi's msgpack-numpy packs it.
+fn np_scalar(data: Value, dtype: &str) -> Value {
+    Value::Map(vec![
+        (bin("__npgeneric__"), Value::Boolean(true)),
+        (bin("data"), data),
+        (bin("dtype"), Value::from(dtype)),
+    ])
+}
+
+/// Issue 26: integer states reach the policy exactly or are refused by key and value (a
+/// uint64 2^64 - 1 used to arrive as -1.0), numpy scalars count as numbers, and an f64 past
+/// f32's range is reported as itself.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn integer_and_numpy_scalar_states_are_exact_or_refused_by_value() {
+    let (worker, seen) = scripted(None);
+    let (url, _) = start(worker, quiet(KeyChoice::Fixed(KeyMap::libero()))).await;
+    let u64s = |v: &[u64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let nd = |dtype: &str, data: Vec<u8>| {
+        Value::Map(vec![
+            (bin("__ndarray__"), Value::Boolean(true)),
+            (bin("data"), Value::Binary(data)),
+            (bin("dtype"), Value::from(dtype)),
+            (bin("shape"), Value::Array(vec![Value::from(8u64)])),
+        ])
+    };
+    // Exact: uint64s f32 holds, a list of numpy scalars and plain ints.
+    let big = [1u64 << 40, 16_777_216, 0, 1, 2, 3, 4, 5];
+    let lists = Value::Array(vec![
+        np_scalar(Value::F64(0.5), "<f4"),
+        np_scalar(Value::from(u64::MAX - (1 << 40) + 1), "<u8"),
+        Value::from(-3),
+        np_scalar(Value::from(true), "|b1"),
+        Value::from(4),
+        Value::F32(0.25),
+        Value::from(1u64 << 63),
+        Value::from(7),
+    ]);
+    for (state, want) in [
+        (nd("<u8", u64s(&big)), big.map(|v| v as f32).to_vec()),
+        (
+            lists,
+            vec![
+                0.5,
+                2f32.powi(64) - 2f32.powi(40),
+                -3.0,
+                1.0,
+                4.0,
+                0.25,
+                2f32.powi(63),
+                7.0,
+            ],
+        ),
+    ] {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        c.infer(&libero_with("observation/state", Some(state)))
+            .await
+            .unwrap();
+        assert_eq!(seen.lock().unwrap().last().unwrap().state, want);
+    }
+    // Not exact: refused naming the key, the element and the value.
+    let mut eight = [0u64; 8];
+    eight[3] = u64::MAX;
+    let f64s = [0.0f64, 1e300, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let mut list = vec![Value::from(0); 8];
+    list[6] = Value::from(u64::MAX);
+    let mut odd = vec![Value::from(0); 8];
+    odd[2] = np_scalar(Value::from(16_777_217), "<i8");
+    for (state, needle) in [
+        (
+            nd("<u8", u64s(&eight)),
+            "`observation/state` element 3 is 18446744073709551615, an integer f32 cannot hold exactly",
+        ),
+        (
+            nd("<i8", u64s(&[i64::MAX as u64; 8])),
+            "element 0 is 9223372036854775807",
+        ),
+        (
+            nd("<f8", f64s.iter().flat_map(|x| x.to_le_bytes()).collect()),
+            "`observation/state` element 1 is 1e300, beyond f32's range",
+        ),
+        (Value::Array(list), "element 6 is 18446744073709551615"),
+        (Value::Array(odd), "element 2 is 16777217"),
+    ] {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        let e = c
+            .infer(&libero_with("observation/state", Some(state)))
+            .await
+            .unwrap_err()
+            .to_string();
         assert!(e.contains(needle), "{e}");
     }
 }

@@ -14,7 +14,8 @@
 
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
 use flashvla::control::{ActionSource, ControlOptions, Controller as RsController, HoldAction};
-use flashvla::preprocess::Frame;
+use flashvla::preprocess::lerobot::{self, Expect, RawObservation};
+use flashvla::preprocess::raw::{Dtype, RawArray};
 use flashvla::{
     DecodeMode, Device, Error, Gpu, GpuOptions, IsolatedDecoder, Observation, Policy as RsPolicy,
     Preprocessor, Step as RsStep, StreamOptions, Streamer as RsStreamer,
@@ -23,6 +24,7 @@ use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyTypeError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyString, PyTuple};
+use std::borrow::Cow;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -112,17 +114,6 @@ struct View<'py> {
     copied: bool,
 }
 
-impl View<'_> {
-    /// # Safety
-    /// `T` must be the element type this view was made for.
-    unsafe fn slice<T>(&self) -> &[T] {
-        if self.len == 0 {
-            return &[];
-        }
-        std::slice::from_raw_parts(self.ptr as *const T, self.len)
-    }
-}
-
 /// `obj` as a C-contiguous, aligned numpy array of `dtype` (`"float32"`, `"uint8"`, `"int64"`),
 /// read in place when it already is one, converted (a copy) otherwise. `what` names it in errors.
 fn view<'py>(obj: &Bound<'py, PyAny>, dtype: &str, what: &str) -> PyResult<View<'py>> {
@@ -184,37 +175,69 @@ fn to_numpy<'py>(py: Python<'py>, shape: &[usize], data: &[f32]) -> PyResult<Bou
     Ok(arr)
 }
 
-/// Drops a leading batch dimension of 1 (LeRobot's batches carry one); a larger batch is refused.
-fn unbatch(shape: &[usize], rank: usize, what: &str) -> PyResult<Vec<usize>> {
-    match shape.len() {
-        r if r == rank => Ok(shape.to_vec()),
-        r if r == rank + 1 && shape[0] == 1 => Ok(shape[1..].to_vec()),
-        r if r == rank + 1 => Err(input(format!(
-            "`{what}` has a batch of {}: flashvla_rs decodes one observation at a time",
-            shape[0]
-        ))),
-        _ => Err(input(format!(
-            "`{what}` has shape {shape:?}; expected {rank} dimensions (or {} with a batch of 1)",
-            rank + 1
-        ))),
+/// A numpy array (or anything `numpy.asarray` takes) in its own dtype, for the observation
+/// decoder: read in place where it is a C-contiguous, aligned ndarray, converted to the
+/// native-order dtype otherwise, and to float32 (as before the decoder) where the decoder has no
+/// such dtype. `what` names it in errors.
+struct RawView<'py> {
+    view: View<'py>,
+    dtype: Dtype,
+}
+
+fn raw_view<'py>(obj: &Bound<'py, PyAny>, what: &str) -> PyResult<RawView<'py>> {
+    let np = obj.py().import("numpy")?;
+    let name = np
+        .call_method1("asarray", (obj,))
+        .and_then(|a| a.getattr("dtype")?.getattr("name")?.extract::<String>())
+        .ok();
+    Ok(match name.as_deref().and_then(Dtype::from_name) {
+        Some(dtype) => RawView {
+            view: view(obj, dtype.name(), what)?,
+            dtype,
+        },
+        None => RawView {
+            view: view(obj, "float32", what)?,
+            dtype: Dtype::F32,
+        },
+    })
+}
+
+impl RawView<'_> {
+    /// The decoder's view of the array (numpy's native order is little-endian on every target
+    /// the wheel is built for).
+    fn raw(&self, what: &str) -> PyResult<RawArray<'_>> {
+        let n = self.view.len * self.dtype.size();
+        let bytes: &[u8] = if n == 0 {
+            &[]
+        } else {
+            // SAFETY: a live, C-contiguous array of `len` elements of `dtype`.
+            unsafe { std::slice::from_raw_parts(self.view.ptr as *const u8, n) }
+        };
+        RawArray::new(what, self.dtype, self.view.shape.clone(), bytes).map_err(err)
     }
 }
 
-/// Flat float32 values (noise, state) of any shape.
+/// Flat values (noise, a hold action) of any shape and numeric dtype, converted to f32 by the
+/// decoder's exact rule.
 fn floats(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<f32>> {
-    let v = view(obj, "float32", what)?;
-    // SAFETY: made for float32.
-    Ok(unsafe { v.slice::<f32>() }.to_vec())
+    let v = raw_view(obj, what)?;
+    let raw = v.raw(what)?;
+    Ok(raw.to_f32(what).map_err(err)?.into_owned())
 }
 
 /// A LeRobot-named observation dict → flashvla's model-ready [`Observation`], with the GIL held
-/// (the caller's arrays are read in place, then only owned data leaves).
+/// (the caller's arrays are read in place, then only owned data leaves), by the observation
+/// decoder `predict` and `serve` share ([`flashvla::preprocess::lerobot`]).
 ///
-/// Keys: `observation.images.<camera>` (uint8 `[H, W, 3]`, or floats `[3, H, W]` in [0, 1];
-/// a batch of 1 allowed), `observation.state` (raw), and either `task` (a string, or a list of
-/// one) or `observation.language.tokens` (with an optional `observation.language.attention_mask`).
-/// Other keys are ignored: LeRobot batches carry more.
-fn observation(pre: &Preprocessor, obs: &Bound<'_, PyAny>) -> PyResult<Observation> {
+/// Keys: `observation.images.<camera>` (uint8 `[H, W, 3]`, or floats `[3, H, W]` in [0, 1],
+/// among the layouts the decoder takes; a batch of 1 allowed), `observation.state` (raw), and
+/// either `task` (a string, or a list of one) or `observation.language.tokens` (with an optional
+/// `observation.language.attention_mask`). Other keys are ignored: LeRobot batches carry more.
+fn observation(
+    pre: &Preprocessor,
+    expect: &Expect,
+    obs: &Bound<'_, PyAny>,
+) -> PyResult<Observation> {
     let dict = obs.cast::<PyDict>().map_err(|_| {
         PyTypeError::new_err(format!(
             "an observation is a dict of LeRobot names (observation.images.<camera>, \
@@ -222,89 +245,31 @@ fn observation(pre: &Preprocessor, obs: &Bound<'_, PyAny>) -> PyResult<Observati
             obs.get_type().name().map_or("?".into(), |n| n.to_string())
         ))
     })?;
-    let mut u8s: Vec<(String, View)> = Vec::new();
-    let mut f32s: Vec<(String, View)> = Vec::new();
+    let mut views: Vec<(String, RawView)> = Vec::new();
     for (k, v) in dict.iter() {
         let Ok(key) = k.extract::<String>() else {
             continue;
         };
-        if !key.starts_with("observation.images.") {
+        if key == lerobot::NOISE || !lerobot::is_input_key(&key) {
             continue;
         }
-        let is_u8 = v
-            .getattr("dtype")
-            .and_then(|d| d.str().map(|s| s.to_string()))
-            .is_ok_and(|s| s == "uint8" || s == "torch.uint8");
-        if is_u8 {
-            let view = view(&v, "uint8", &key)?;
-            let s = unbatch(&view.shape, 3, &key)?;
-            if s[2] != 3 {
-                return Err(input(format!(
-                    "camera `{key}` is uint8 {:?}; expected [H, W, 3] (or floats [3, H, W])",
-                    view.shape
-                )));
-            }
-            u8s.push((key, view));
-        } else {
-            let view = view(&v, "float32", &key)?;
-            let s = unbatch(&view.shape, 3, &key)?;
-            if s[0] != 3 {
-                return Err(input(format!(
-                    "camera `{key}` is {:?}; expected floats [3, H, W] in [0, 1] (or uint8 [H, W, 3])",
-                    view.shape
-                )));
-            }
-            f32s.push((key, view));
-        }
+        let view = raw_view(&v, &key)?;
+        views.push((key, view));
     }
-    let mut frames: Vec<(&str, Frame)> = Vec::new();
-    for (key, v) in &u8s {
-        let s = unbatch(&v.shape, 3, key)?;
-        frames.push((
-            key,
-            Frame::U8Hwc {
-                height: s[0],
-                width: s[1],
-                // SAFETY: made for uint8.
-                data: unsafe { v.slice::<u8>() },
-            },
-        ));
-    }
-    for (key, v) in &f32s {
-        let s = unbatch(&v.shape, 3, key)?;
-        frames.push((
-            key,
-            Frame::F32Chw {
-                height: s[1],
-                width: s[2],
-                // SAFETY: made for float32.
-                data: unsafe { v.slice::<f32>() },
-            },
-        ));
-    }
-    let images = pre.images(frames).map_err(err)?;
-    let state_obj = dict
-        .get_item("observation.state")?
-        .ok_or_else(|| input("the observation has no `observation.state`"))?;
-    let sv = view(&state_obj, "float32", "observation.state")?;
-    unbatch(&sv.shape, 1, "observation.state")?;
-    // SAFETY: made for float32.
-    let state = unsafe { sv.slice::<f32>() }.to_vec();
-    let tokens = match dict.get_item("observation.language.tokens")? {
-        Some(ids) => tokens_from_ids(&ids, dict.get_item("observation.language.attention_mask")?)?,
-        None => {
-            let task = dict.get_item("task")?.ok_or_else(|| {
-                input("the observation has neither `task` nor `observation.language.tokens`")
-            })?;
-            let task = task_string(&task)?;
-            pre.tokens(&task, &state).map_err(err)?
-        }
+    // The task is read only where no token ids are given.
+    let task = match dict.get_item(lerobot::TOKENS)? {
+        Some(_) => None,
+        None => match dict.get_item(lerobot::TASK)? {
+            Some(t) => Some(Cow::Owned(task_string(&t)?)),
+            None => None,
+        },
     };
-    Ok(Observation {
-        images,
-        tokens,
-        state,
-    })
+    let arrays = views
+        .iter()
+        .map(|(k, v)| Ok((k.as_str(), v.raw(k)?)))
+        .collect::<PyResult<Vec<_>>>()?;
+    let raw = RawObservation::from_lerobot(arrays, task).map_err(err)?;
+    Ok(raw.decode(pre, expect).map_err(err)?.obs)
 }
 
 /// `task` as LeRobot passes it: a string, or a batch of one.
@@ -326,32 +291,12 @@ fn task_string(task: &Bound<'_, PyAny>) -> PyResult<String> {
     Err(input("`task` must be a string (or a list of one string)"))
 }
 
-/// Prompt ids with their attention mask (LeRobot's tokenizer output): padding leaves the prefix.
-fn tokens_from_ids(ids: &Bound<'_, PyAny>, mask: Option<Bound<'_, PyAny>>) -> PyResult<Vec<u32>> {
-    let iv = view(ids, "int64", "observation.language.tokens")?;
-    unbatch(&iv.shape, 1, "observation.language.tokens")?;
-    // SAFETY: made for int64.
-    let ids = unsafe { iv.slice::<i64>() };
-    let mask: Vec<i64> = match mask {
-        Some(m) => {
-            let mv = view(&m, "int64", "observation.language.attention_mask")?;
-            // SAFETY: made for int64.
-            unsafe { mv.slice::<i64>() }.to_vec()
-        }
-        None => vec![1; ids.len()],
-    };
-    if mask.len() != ids.len() {
-        return Err(input(format!(
-            "observation.language.tokens ({}) and attention_mask ({}) differ in length",
-            ids.len(),
-            mask.len()
-        )));
+/// What the decoder checks an observation against.
+fn expect(state_dim: usize) -> Expect {
+    Expect {
+        state_dim,
+        noise_shape: None,
     }
-    ids.iter()
-        .zip(&mask)
-        .filter(|(_, &m)| m != 0)
-        .map(|(&t, _)| u32::try_from(t).map_err(|_| input(format!("token id {t} is out of range"))))
-        .collect()
 }
 
 /// `"auto"`, `"cpu"` (the CPU twins), or a case-insensitive substring of an adapter's name.
@@ -430,7 +375,11 @@ impl Policy {
         noise: Option<&Bound<'py, PyAny>>,
         seed: u64,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let obs = self::observation(&self.pre, observation)?;
+        let obs = self::observation(
+            &self.pre,
+            &expect(self.policy.config().state_dim),
+            observation,
+        )?;
         let noise = noise.map(|n| floats(n, "noise")).transpose()?;
         let chunk = py
             .detach(|| -> Result<_, Error> {
@@ -465,6 +414,7 @@ impl Policy {
             pre: Arc::clone(&self.pre),
             rows: self.policy.config().stream.chunk_size,
             dim: self.policy.config().action_dim,
+            state_dim: self.policy.config().state_dim,
         })
     }
 
@@ -594,6 +544,7 @@ struct Streamer {
     pre: Arc<Preprocessor>,
     rows: usize,
     dim: usize,
+    state_dim: usize,
 }
 
 #[pymethods]
@@ -623,7 +574,7 @@ impl Streamer {
         observation: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Step> {
         let obs = observation
-            .map(|o| self::observation(&self.pre, o))
+            .map(|o| self::observation(&self.pre, &expect(self.state_dim), o))
             .transpose()?;
         let step = py
             .detach(|| -> Result<RsStep, Error> {
@@ -643,7 +594,7 @@ impl Streamer {
 
     /// Encodes an observation without ticking (the next `step()` decodes against it).
     fn observe(&self, py: Python<'_>, observation: &Bound<'_, PyAny>) -> PyResult<()> {
-        let obs = self::observation(&self.pre, observation)?;
+        let obs = self::observation(&self.pre, &expect(self.state_dim), observation)?;
         py.detach(|| lock(&self.inner)?.observe(&obs)).map_err(err)
     }
 
@@ -667,6 +618,7 @@ struct Controller {
     inner: Mutex<RsController>,
     pre: Arc<Preprocessor>,
     dim: usize,
+    state_dim: usize,
     _worker: Arc<PolicyWorker>,
 }
 
@@ -732,6 +684,7 @@ impl Controller {
         Ok(Controller {
             pre: Arc::clone(&info.preprocessor),
             dim: info.action_dim,
+            state_dim: info.state_dim,
             inner: Mutex::new(ctl),
             _worker: worker,
         })
@@ -745,7 +698,7 @@ impl Controller {
         py: Python<'py>,
         observation: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyAny>, &'static str)> {
-        let obs = self::observation(&self.pre, observation)?;
+        let obs = self::observation(&self.pre, &expect(self.state_dim), observation)?;
         let mut out = vec![0.0f32; self.dim];
         let src = py
             .detach(|| lock(&self.inner)?.act_into(&obs, &mut out))

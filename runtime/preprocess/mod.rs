@@ -1,10 +1,13 @@
 //! From what a robot has to what the policy takes: named camera frames (u8 HWC or f32 CHW), a
 //! task string and the raw state become an [`Observation`], exactly as LeRobot's preprocessor
 //! builds it for the family (resize with padding, [−1, 1]; the prompt format and tokenizer).
-//! `predict`, `serve` and the inference worker all go through [`Preprocessor`].
+//! `predict`, `serve` and the inference worker all go through [`Preprocessor`]; the wheel,
+//! `predict` and `serve` hand their arrays to one decoder ([`lerobot`], over [`raw`] arrays).
 
 pub mod image;
+pub mod lerobot;
 pub mod prompt;
+pub mod raw;
 pub mod synthetic;
 
 pub use image::{Frame, Padding};

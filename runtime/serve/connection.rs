@@ -286,12 +286,12 @@ fn decode_frame(frame: &[u8], shared: &Shared) -> Result<Ask> {
     }
     let reset = match v.as_map().and_then(|m| msgpack::get(m, RESET_KEY)) {
         None | Some(Value::Nil) => false,
-        Some(Value::Boolean(b)) => *b,
-        Some(_) => {
-            return Err(Error::Request(format!(
+        // A bool, or openpi's `np.bool_(True)` scalar.
+        Some(v) => msgpack::as_bool(v).ok_or_else(|| {
+            Error::Request(format!(
                 "`{RESET_KEY}` must be a bool (true starts a new episode with this observation)"
-            )))
-        }
+            ))
+        })?,
     };
     let wire = parse_request(&v, &shared.opts.keys, shared.worker.info())?;
     Ok(Ask::Infer { wire, reset })

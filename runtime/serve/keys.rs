@@ -10,12 +10,14 @@
 //! Images are checked (u8 or float, `[H, W, 3]` or `[3, H, W]`, floats finite) and then passed
 //! over by policies without a vision tower, like the shipped demo; the metadata frame says so.
 
-use super::msgpack::{self, as_number, NdArray};
+use super::msgpack::{self, as_scalar, NdArray};
 use crate::control::worker::{InferRequest, PolicyInfo};
 use crate::error::{Error, Result};
-use crate::model::Observation;
+use crate::preprocess::lerobot::{Decoded, Expect, Image, Prompt, RawObservation};
+use crate::preprocess::raw::RawArray;
 use rmpv::Value;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
 /// One image key and the camera it feeds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -239,8 +241,7 @@ pub struct WireRequest {
     pub images: Vec<ImageSeen>,
 }
 
-/// Longest prompt text accepted, in bytes (a tokenizer must not be handed megabytes).
-pub const MAX_PROMPT_BYTES: usize = 16 << 10;
+pub use crate::preprocess::lerobot::MAX_PROMPT_BYTES;
 
 pub use crate::preprocess::MAX_PROMPT_TOKENS;
 
@@ -252,119 +253,58 @@ pub fn encode_prompt(info: &PolicyInfo, prompt: &str, raw_state: &[f32]) -> Resu
     info.preprocessor.tokens(prompt, raw_state)
 }
 
-fn numbers(v: &Value, key: &str) -> Result<Vec<f32>> {
+/// A state part as the decoder's raw array: an ndarray in place, or a list (or one number) of
+/// msgpack numbers converted one by one by the decoder's exact rule.
+fn numbers<'a>(v: &'a Value, key: &str) -> Result<RawArray<'a>> {
     let bad = |m: &str| Error::Request(format!("`{key}`: {m}"));
-    let out = if let Some(a) = NdArray::from_value(v, &format!("`{key}`")) {
-        a?.to_f32()
-    } else if let Some(items) = v.as_array() {
-        items
-            .iter()
-            .map(|x| as_number(x).map(|f| f as f32))
-            .collect::<Option<Vec<f32>>>()
-            .ok_or_else(|| bad("a list holding a non-number"))?
-    } else if let Some(x) = as_number(v) {
-        vec![x as f32]
-    } else {
-        return Err(bad("expected a numeric array, list or number"));
-    };
-    if let Some(i) = out.iter().position(|x| !x.is_finite()) {
-        return Err(bad(&format!("element {i} is {}", out[i])));
+    if let Some(a) = NdArray::from_value(v, &format!("`{key}`")) {
+        return Ok(a?.raw());
     }
-    Ok(out)
+    let (items, why) = match v.as_array() {
+        Some(items) => (&items[..], "a list holding a non-number"),
+        None => (
+            std::slice::from_ref(v),
+            "expected a numeric array, list or number",
+        ),
+    };
+    let values = items
+        .iter()
+        .enumerate()
+        .map(|(i, x)| as_scalar(x).ok_or_else(|| bad(why))?.to_f32(key, i))
+        .collect::<Result<Vec<f32>>>()?;
+    Ok(RawArray::from_f32s(&values))
 }
 
-/// A wire image, checked once: an ndarray of u8 or finite floats, `[H, W, 3]` or `[3, H, W]`.
-struct WireImage<'a> {
-    key: &'a str,
-    array: NdArray<'a>,
-    chw: bool,
-    height: usize,
-    width: usize,
-}
-
-fn wire_image<'a>(v: &'a Value, key: &'a str) -> Result<WireImage<'a>> {
+/// A wire image, checked once by the decoder (`Image::decode`): an ndarray, u8 or finite
+/// floats (or integer pixel values), `[H, W, 3]` or `[3, H, W]`.
+fn wire_image<'a>(v: &'a Value, key: &str) -> Result<Image<'a>> {
     let what = format!("image `{key}`");
     let array = NdArray::from_value(v, &what)
         .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
-    let (chw, height, width) = match array.shape[..] {
-        [h, w, 3] => (false, h, w),
-        [3, h, w] => (true, h, w),
-        _ => {
-            return Err(Error::Request(format!(
-                "{what} has shape {:?}; expected [H, W, 3] or [3, H, W]",
-                array.shape
-            )))
-        }
-    };
-    if height == 0 || width == 0 {
-        return Err(Error::Request(format!("{what} is empty")));
-    }
-    if array.dtype.is_float() {
-        if array.to_f32().iter().any(|x| !x.is_finite()) {
-            return Err(Error::Request(format!("{what} holds NaN or Inf")));
-        }
-    } else if array.dtype != msgpack::NpDtype::U8 {
-        return Err(Error::Request(format!(
-            "{what} has dtype {}; expected uint8 or float",
-            array.dtype.descr()
-        )));
-    }
-    Ok(WireImage {
-        key,
-        array,
-        chw,
-        height,
-        width,
-    })
+    Image::decode(key, array.raw())
 }
 
-impl WireImage<'_> {
-    /// The model-ready `[3, S, S]` input (floats are taken as [0, 1]).
-    fn prepare(&self, pre: &crate::preprocess::Preprocessor) -> Result<Vec<f32>> {
-        use crate::preprocess::Frame;
-        let (a, h, w) = (&self.array, self.height, self.width);
-        let err = |e: Error| Error::Request(format!("image `{}`: {e}", self.key));
-        if a.dtype == msgpack::NpDtype::U8 {
-            let hwc: Vec<u8> = if self.chw {
-                (0..h * w)
-                    .flat_map(|p| (0..3).map(move |c| (c, p)))
-                    .map(|(c, p)| a.data[c * h * w + p])
-                    .collect()
-            } else {
-                a.data.to_vec()
-            };
-            let f = Frame::U8Hwc {
-                height: h,
-                width: w,
-                data: &hwc,
-            };
-            return pre.image_input(&f).map_err(err);
-        }
-        let x = a.to_f32();
-        let data: Vec<f32> = if self.chw {
-            x
-        } else {
-            (0..3)
-                .flat_map(|c| (0..h * w).map(move |p| (c, p)))
-                .map(|(c, p)| x[p * 3 + c])
-                .collect()
-        };
-        let f = Frame::F32Chw {
-            height: h,
-            width: w,
-            data: &data,
-        };
-        pre.image_input(&f).map_err(err)
+/// The decoder's errors as this surface's (`bad request`), the same message.
+fn request(e: Error) -> Error {
+    match e {
+        Error::Input(m) => Error::Request(m),
+        e => e,
     }
 }
 
-/// Decodes one observation map into a policy request.
+/// Decodes one observation map into a policy request: the key map names its parts, and the
+/// observation decoder shared with `predict` and the wheel ([`crate::preprocess::lerobot`])
+/// checks and converts them.
 pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Result<WireRequest> {
+    parse(value, choice, info).map_err(request)
+}
+
+fn parse(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Result<WireRequest> {
     let root = value.as_map().ok_or_else(|| {
         Error::Request("the observation must be a msgpack map of named inputs".into())
     })?;
     let keys = choice.resolve(root)?;
-    let mut state = Vec::new();
+    let mut raw = RawObservation::default();
     for k in &keys.state {
         let v = lookup(root, k).ok_or_else(|| {
             Error::Request(format!(
@@ -373,50 +313,33 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
                 key_names(root)
             ))
         })?;
-        state.extend(numbers(v, k)?);
+        raw.state.push((Cow::Borrowed(k.as_str()), numbers(v, k)?));
     }
-    if state.len() != info.state_dim {
-        return Err(Error::Request(format!(
-            "the state ({}) has {} values, the policy expects {}",
-            keys.state.join(" + "),
-            state.len(),
-            info.state_dim
-        )));
-    }
-    let prompt = match lookup(root, &keys.prompt) {
-        Some(Value::String(s)) if s.as_bytes().len() > MAX_PROMPT_BYTES => {
-            return Err(Error::Request(format!(
-                "`{}` is {} bytes; at most {MAX_PROMPT_BYTES}",
-                keys.prompt,
-                s.as_bytes().len()
-            )))
-        }
-        Some(Value::Binary(b)) if b.len() > MAX_PROMPT_BYTES => {
-            return Err(Error::Request(format!(
-                "`{}` is {} bytes; at most {MAX_PROMPT_BYTES}",
-                keys.prompt,
-                b.len()
-            )))
-        }
-        Some(Value::String(s)) => s
-            .as_str()
-            .ok_or_else(|| Error::Request(format!("`{}` is not valid UTF-8", keys.prompt)))?
-            .to_string(),
-        Some(Value::Binary(b)) => String::from_utf8(b.clone())
-            .map_err(|_| Error::Request(format!("`{}` is not valid UTF-8", keys.prompt)))?,
+    let utf8 = || Error::Request(format!("`{}` is not valid UTF-8", keys.prompt));
+    let prompt: Cow<'_, str> = match lookup(root, &keys.prompt) {
+        Some(Value::String(s)) => s.as_str().ok_or_else(utf8)?.into(),
+        Some(Value::Binary(b)) => std::str::from_utf8(b).map_err(|_| utf8())?.into(),
         Some(_) => {
             return Err(Error::Request(format!(
                 "`{}` must be a string",
                 keys.prompt
             )))
         }
-        None => keys.default_prompt.clone().ok_or_else(|| {
-            Error::Request(format!(
-                "missing key `{}` (the task prompt); the key map has no default_prompt",
-                keys.prompt
-            ))
-        })?,
+        None => keys
+            .default_prompt
+            .as_deref()
+            .ok_or_else(|| {
+                Error::Request(format!(
+                    "missing key `{}` (the task prompt); the key map has no default_prompt",
+                    keys.prompt
+                ))
+            })?
+            .into(),
     };
+    raw.prompt = Some(Prompt::Task {
+        key: Cow::Borrowed(keys.prompt.as_str()),
+        text: prompt,
+    });
     let mut images = Vec::new();
     let mut present = Vec::new();
     for ik in &keys.images {
@@ -424,16 +347,16 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
             let img = wire_image(v, &ik.key)?;
             images.push(ImageSeen {
                 camera: ik.camera.clone(),
-                height: img.height,
-                width: img.width,
+                height: img.height(),
+                width: img.width(),
             });
             present.push((ik, img));
         }
     }
     // A policy with cameras: each takes the image whose camera name matches it (in full or after
     // `observation.images.`); when no image names a policy camera, the present images in
-    // key-map order. Up to `empty_cameras` may be absent (model::select_cameras).
-    let mut model_images = Vec::new();
+    // key-map order. Up to `empty_cameras` may be absent (model::select_cameras, through the
+    // decoder); without a vision tower the images are only checked.
     if info.preprocessor.image().is_some() {
         let short = |cam: &str| {
             cam.strip_prefix("observation.images.")
@@ -445,60 +368,49 @@ pub fn parse_request(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Re
                 .iter()
                 .any(|c| ik.camera == *c || ik.camera == short(c))
         });
-        let mut order = 0;
-        model_images = crate::model::select_cameras(&info.cameras, info.empty_cameras, |cam| {
+        for (i, cam) in info.cameras.iter().enumerate() {
             let found = if named {
                 present
                     .iter()
-                    .find(|(ik, _)| ik.camera == cam || ik.camera == short(cam))
+                    .find(|(ik, _)| ik.camera == *cam || ik.camera == short(cam))
             } else {
-                order += 1;
-                present.get(order - 1)
+                present.get(i)
             };
-            found
-                .map(|(_, img)| img.prepare(&info.preprocessor))
-                .transpose()
-        })
-        .map_err(|e| {
-            Error::Request(format!(
-                "{e}: the key set {} maps no image onto it (images: {})",
+            if let Some((_, img)) = found {
+                raw.cameras.push((Cow::Borrowed(cam.as_str()), img.clone()));
+            }
+        }
+    }
+    raw.noise = match lookup(root, &keys.noise) {
+        None | Some(Value::Nil) => None,
+        Some(v) => {
+            let what = format!("`{}`", keys.noise);
+            let a = NdArray::from_value(v, &what)
+                .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
+            Some((Cow::Borrowed(keys.noise.as_str()), a.raw()))
+        }
+    };
+    let expect = Expect {
+        state_dim: info.state_dim,
+        noise_shape: Some([info.chunk_rows, info.max_action_dim]),
+    };
+    let Decoded { obs, noise } = raw
+        .decode(&info.preprocessor, &expect)
+        .map_err(|e| match e {
+            Error::Input(m) if m.starts_with("missing camera") => Error::Request(format!(
+                "{m}: the key set {} maps no image onto it (images: {})",
                 keys.name,
                 keys.images
                     .iter()
                     .map(|i| i.key.as_str())
                     .collect::<Vec<_>>()
                     .join(", ")
-            ))
+            )),
+            e => e,
         })?;
-    }
-    let noise = match lookup(root, &keys.noise) {
-        None | Some(Value::Nil) => None,
-        Some(v) => {
-            let what = format!("`{}`", keys.noise);
-            let a = NdArray::from_value(v, &what)
-                .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
-            let want = [info.chunk_rows, info.max_action_dim];
-            if a.shape != want || !a.dtype.is_float() {
-                return Err(Error::Request(format!(
-                    "{what} is {} {:?}; expected float {want:?}",
-                    a.dtype.descr(),
-                    a.shape
-                )));
-            }
-            Some(numbers(v, &keys.noise)?)
-        }
-    };
-    let tokens = encode_prompt(info, &prompt, &state)?;
     Ok(WireRequest {
         keys: keys.name,
-        request: InferRequest {
-            obs: Observation {
-                images: model_images,
-                tokens,
-                state,
-            },
-            noise,
-        },
+        request: InferRequest { obs, noise },
         images,
     })
 }

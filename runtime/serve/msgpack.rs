@@ -7,7 +7,9 @@
 //! which is what openpi's decoder matches.
 
 use crate::error::{Error, Result};
+use crate::preprocess::raw::{Dtype, RawArray, Scalar};
 use rmpv::Value;
+use std::borrow::Cow;
 
 /// Nesting beyond this is refused while decoding (a hostile frame cannot blow the stack).
 pub const MAX_DEPTH: usize = 32;
@@ -273,6 +275,31 @@ pub fn as_str(v: &Value) -> Option<&str> {
     }
 }
 
+/// A numeric value (or `__npgeneric__` scalar, as openpi's packer sends `np.float32(…)`), as
+/// stored: no integer goes through f64 on its way to the decoder's exact rule.
+pub fn as_scalar(v: &Value) -> Option<Scalar> {
+    match v {
+        Value::F32(x) => Some(Scalar::Float((*x).into())),
+        Value::F64(x) => Some(Scalar::Float(*x)),
+        Value::Integer(i) => i
+            .as_i64()
+            .map(Scalar::Int)
+            .or_else(|| i.as_u64().map(Scalar::UInt)),
+        Value::Boolean(b) => Some(Scalar::Bool(*b)),
+        Value::Map(m) if get(m, "__npgeneric__").is_some() => get(m, "data").and_then(as_scalar),
+        _ => None,
+    }
+}
+
+/// A bool, or openpi's `np.bool_` scalar (`{__npgeneric__: true, data: bool}`).
+pub fn as_bool(v: &Value) -> Option<bool> {
+    match v {
+        Value::Boolean(b) => Some(*b),
+        Value::Map(m) if get(m, "__npgeneric__").is_some() => get(m, "data").and_then(as_bool),
+        _ => None,
+    }
+}
+
 /// A numeric value (or `__npgeneric__` scalar) as f64.
 pub fn as_number(v: &Value) -> Option<f64> {
     match v {
@@ -358,34 +385,56 @@ impl<'a> NdArray<'a> {
             NpDtype::F64 => floats
                 .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
                 .collect(),
-            _ => self.ints().into_iter().map(|v| v as f32).collect(),
+            _ => self.ints().map(|v| v as f32).collect(),
         }
     }
 
-    /// The elements as i64, for integer dtypes only.
+    /// The elements as i64, for integer dtypes only (`None` also where a uint64 exceeds it).
     pub fn to_i64(&self) -> Option<Vec<i64>> {
         if self.dtype.is_float() {
             return None;
         }
-        Some(self.ints())
+        self.ints().map(|v| i64::try_from(v).ok()).collect()
     }
 
-    fn ints(&self) -> Vec<i64> {
+    // In i128, so a uint64 past i64::MAX keeps its value (2^64 - 1 must not read as -1).
+    fn ints(&self) -> impl Iterator<Item = i128> + '_ {
         let n = self.dtype.size();
-        self.data
-            .chunks_exact(n)
-            .map(|b| match self.dtype {
-                NpDtype::U8 | NpDtype::Bool => b[0] as i64,
-                NpDtype::I8 => b[0] as i8 as i64,
-                NpDtype::U16 => u16::from_le_bytes([b[0], b[1]]) as i64,
-                NpDtype::I16 => i16::from_le_bytes([b[0], b[1]]) as i64,
-                NpDtype::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64,
-                NpDtype::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as i64,
-                NpDtype::U64 => u64::from_le_bytes(b.try_into().expect("8 bytes")) as i64,
-                NpDtype::I64 => i64::from_le_bytes(b.try_into().expect("8 bytes")),
-                NpDtype::F16 | NpDtype::F32 | NpDtype::F64 => unreachable!("integer dtypes only"),
-            })
-            .collect()
+        self.data.chunks_exact(n).map(|b| match self.dtype {
+            NpDtype::U8 | NpDtype::Bool => b[0].into(),
+            NpDtype::I8 => (b[0] as i8).into(),
+            NpDtype::U16 => u16::from_le_bytes([b[0], b[1]]).into(),
+            NpDtype::I16 => i16::from_le_bytes([b[0], b[1]]).into(),
+            NpDtype::U32 => u32::from_le_bytes([b[0], b[1], b[2], b[3]]).into(),
+            NpDtype::I32 => i32::from_le_bytes([b[0], b[1], b[2], b[3]]).into(),
+            NpDtype::U64 => u64::from_le_bytes(b.try_into().expect("8 bytes")).into(),
+            NpDtype::I64 => i64::from_le_bytes(b.try_into().expect("8 bytes")).into(),
+            // Floats never reach here (`to_f32` and `to_i64` branch first); 0 is not read.
+            NpDtype::F16 | NpDtype::F32 | NpDtype::F64 => 0,
+        })
+    }
+
+    /// The array for the observation decoder ([`crate::preprocess::lerobot`]), in place.
+    pub fn raw(&self) -> RawArray<'a> {
+        let dtype = match self.dtype {
+            NpDtype::F16 => Dtype::F16,
+            NpDtype::F32 => Dtype::F32,
+            NpDtype::F64 => Dtype::F64,
+            NpDtype::U8 => Dtype::U8,
+            NpDtype::I8 => Dtype::I8,
+            NpDtype::U16 => Dtype::U16,
+            NpDtype::I16 => Dtype::I16,
+            NpDtype::U32 => Dtype::U32,
+            NpDtype::I32 => Dtype::I32,
+            NpDtype::U64 => Dtype::U64,
+            NpDtype::I64 => Dtype::I64,
+            NpDtype::Bool => Dtype::Bool,
+        };
+        RawArray {
+            dtype,
+            shape: Cow::Owned(self.shape.clone()),
+            bytes: Cow::Borrowed(self.data),
+        }
     }
 }
 
