@@ -522,3 +522,27 @@ fn caller_noise_at_reset_and_per_tick_reproduces_the_philox_stream() {
         assert!(fed.reset_with_noise(Some(&[0.0; 2])).is_err());
     }
 }
+
+/// A tick belongs to the stream that submitted it: a GPU tick handed to a CPU-twin stream is an
+/// error (each stream's decoder is built from its own policy, so nothing inside can mismatch).
+#[test]
+fn a_tick_collected_by_another_backends_stream_is_an_error_not_a_panic() {
+    let cfg = smolvla_flashvla_tiny();
+    let gpu = tiny("foreign-gpu", &cfg, DType::F32, true);
+    let cpu = tiny("foreign-cpu", &cfg, DType::F32, false);
+    let (mut g, mut c) = (
+        gpu.streamer(StreamOptions::default()).unwrap(),
+        cpu.streamer(StreamOptions::default()).unwrap(),
+    );
+    g.observe(&obs(&gpu, 0)).unwrap();
+    let mut out = vec![0.0; cfg.stream.chunk_size * cfg.action_dim];
+    let pending = g.submit().unwrap();
+    let e = c.collect(pending, &mut out).unwrap_err().to_string();
+    assert!(e.contains("submitted to a GPU stream"), "{e}");
+    // The profile is a GPU measurement: the CPU twins say so before reading the observation.
+    let e = c
+        .profile(&obs(&cpu, 0), &Default::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("runs on the CPU twins"), "{e}");
+}

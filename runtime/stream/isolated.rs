@@ -1,21 +1,19 @@
 //! The stock (isolated) decoder: one chunk from pure noise in S Euler steps, every observation.
 
-use super::{check_noise, Chunk, Engine, Policy};
+use super::decoder::Decoder;
+use super::{check_noise, Chunk, Policy};
 use crate::error::Result;
 use crate::guard::check_chunk;
-use crate::kernels::flow::{gaussian_ref, FlowState};
-use crate::model::reference::SuffixSpec;
-use crate::model::schedule::{DecodeMode, Schedule};
+use crate::kernels::flow::gaussian_ref;
+use crate::model::schedule::DecodeMode;
 use crate::model::{prepare_state, Observation};
-use crate::plan::GpuDecoder;
 use std::time::Duration;
 use web_time::Instant;
 
 /// The stock decoder, reusable across observations.
 pub struct IsolatedDecoder {
     policy: Policy,
-    gpu: Option<GpuDecoder>,
-    schedule: Schedule,
+    decoder: Box<dyn Decoder>,
     /// Phases of the last `decode`: the prefill, and the S denoising steps (action decoding).
     pub last_prefill: Duration,
     /// See `last_prefill`.
@@ -24,15 +22,13 @@ pub struct IsolatedDecoder {
 
 impl IsolatedDecoder {
     pub(crate) fn new(policy: Policy) -> Result<IsolatedDecoder> {
-        let gpu = match &policy.inner.engine {
-            Engine::Gpu { gpu, model } => Some(GpuDecoder::new(gpu, model, DecodeMode::Isolated)?),
-            Engine::Cpu(_) => None,
-        };
-        let schedule = Schedule::new(policy.config(), DecodeMode::Isolated);
+        let decoder = policy
+            .inner
+            .engine
+            .decoder(policy.config(), DecodeMode::Isolated)?;
         Ok(IsolatedDecoder {
             policy,
-            gpu,
-            schedule,
+            decoder,
             last_prefill: Duration::ZERO,
             last_decode: Duration::ZERO,
         })
@@ -74,45 +70,15 @@ impl IsolatedDecoder {
             Some(n) => check_noise(n, h * a)?.to_vec(),
             None => gaussian_ref(seed, 0, h * a),
         };
-        let x = match (&mut self.gpu, &p.inner.engine) {
-            (Some(dec), _) => {
-                dec.set_buffer(&x0)?;
-                let t0 = Instant::now();
-                dec.observe(&obs.images, &obs.tokens, &state)?;
-                self.last_prefill = t0.elapsed();
-                let levels: Vec<Vec<u32>> = (0..steps).map(|s| vec![s as u32; h]).collect();
-                let t1 = Instant::now();
-                for (s, lv) in levels.iter().enumerate() {
-                    dec.tick(lv, &FlowState::euler(seed, s as u32 + 1, 1), None, None)?;
-                }
-                let x = dec.read_buffer()?;
-                self.last_decode = t1.elapsed();
-                x
-            }
-            (None, Engine::Cpu(oracle)) => {
-                let mut x = x0;
-                let t0 = Instant::now();
-                let prefix = oracle.prefill(&obs.images, &obs.tokens, &state)?;
-                self.last_prefill = t0.elapsed();
-                let t1 = Instant::now();
-                let tables = oracle.time_tables(&self.schedule.t);
-                for s in 0..steps {
-                    let spec = SuffixSpec {
-                        levels: vec![s as u32; h],
-                        block_len: self.schedule.block_len,
-                        suffix_keys: self.schedule.suffix_keys,
-                    };
-                    let v = oracle.expert(&tables, &prefix, &x, &spec)?;
-                    let dt = self.schedule.delta[0];
-                    for (xi, vi) in x.iter_mut().zip(&v) {
-                        *xi -= dt * vi;
-                    }
-                }
-                self.last_decode = t1.elapsed();
-                x
-            }
-            (None, Engine::Gpu { .. }) => unreachable!("a GPU policy builds a GPU decoder"),
-        };
+        let dec = &mut self.decoder;
+        dec.set_buffer(&x0)?;
+        let t0 = Instant::now();
+        dec.observe(&obs.images, &obs.tokens, &state)?;
+        self.last_prefill = t0.elapsed();
+        let t1 = Instant::now();
+        dec.euler_steps(h, steps, seed)?;
+        let x = dec.read_buffer()?;
+        self.last_decode = t1.elapsed();
         check_chunk(&x, cfg.max_action_dim, None)?;
         Ok(x)
     }

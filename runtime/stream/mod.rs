@@ -11,6 +11,7 @@
 //! Noise comes from Philox keyed by (seed, tick, element): `reset()` fills slot 0 at tick 0 and the
 //! k-th step after it draws at tick k + 1, so the same seed gives the same stream.
 
+mod decoder;
 mod isolated;
 mod streamer;
 
@@ -202,9 +203,14 @@ impl PolicyBuilder {
 }
 
 /// How a policy computes.
+/// A policy's loaded weights: what its decoders ([`decoder::Decoder`]) are built from.
 pub(crate) enum Engine {
-    Cpu(Box<Oracle>),
-    Gpu { gpu: Arc<Gpu>, model: Arc<GpuModel> },
+    /// Shared with every CPU-twin decoder built from it.
+    Cpu(Arc<Oracle>),
+    Gpu {
+        gpu: Arc<Gpu>,
+        model: Arc<GpuModel>,
+    },
 }
 
 pub(crate) struct Inner {
@@ -300,7 +306,7 @@ impl Policy {
                     model: Arc::new(model),
                 }
             }
-            None => Engine::Cpu(Box::new(Oracle::with_progress(&config, src, progress)?)),
+            None => Engine::Cpu(Arc::new(Oracle::with_progress(&config, src, progress)?)),
         };
         Ok(Policy {
             bounds: BoundsChoice::default()

@@ -1,15 +1,14 @@
 //! One episode's FlashVLA stream: the cold start, then a chunk every tick.
 
-use super::{check_noise, Engine, Policy, Step, StreamOptions};
+use super::decoder::Decoder;
+use super::{check_noise, Policy, Step, StreamOptions};
 use crate::config::ColdStartHold;
 use crate::error::{Error, Result};
 use crate::guard::check_chunk;
-use crate::kernels::flow::{flow_step_ref, gaussian_ref, FlowMode, FlowState, Noise};
-use crate::model::reference::{PrefixCache, SuffixSpec};
-use crate::model::schedule::{level_pattern, DecodeMode, Schedule};
-use crate::model::time::TimeTables;
+use crate::kernels::flow::{gaussian_ref, FlowState};
+use crate::model::schedule::{level_pattern, DecodeMode};
 use crate::model::{prepare_state, Observation};
-use crate::plan::{GpuDecoder, Ticket};
+use crate::plan::Ticket;
 use crate::profile::{Profile, ProfileOptions};
 use std::time::Duration;
 
@@ -22,20 +21,12 @@ pub struct PendingStep {
     chunk: bool,
 }
 
-enum StreamEngine {
-    Cpu {
-        tables: TimeTables,
-        buffer: Vec<f32>,
-        prefix: Option<PrefixCache>,
-    },
-    Gpu(Box<GpuDecoder>),
-}
-
 /// One episode's streaming state. Owns what it needs (its policy's shared weights, its device
 /// buffers): store it in a node, move it to a thread.
 pub struct Streamer {
     policy: Policy,
-    engine: StreamEngine,
+    /// The GPU plan or the CPU twins, built from the policy's engine.
+    decoder: Box<dyn Decoder>,
     seed: u64,
     /// Ticks since `reset()`.
     ticks: u32,
@@ -55,23 +46,12 @@ impl Streamer {
     pub(crate) fn new(policy: Policy, opts: StreamOptions) -> Result<Streamer> {
         let cfg = policy.config();
         let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
-        let engine = match &policy.inner.engine {
-            Engine::Gpu { gpu, model } => StreamEngine::Gpu(Box::new(GpuDecoder::new(
-                gpu,
-                model,
-                DecodeMode::Streaming,
-            )?)),
-            Engine::Cpu(oracle) => StreamEngine::Cpu {
-                tables: oracle.time_tables(&Schedule::new(cfg, DecodeMode::Streaming).t),
-                buffer: Vec::new(),
-                prefix: None,
-            },
-        };
+        let decoder = policy.inner.engine.decoder(cfg, DecodeMode::Streaming)?;
         let popped = vec![0.0; c * cfg.max_action_dim];
         let level_patterns = (1..=n).map(|real| level_pattern(n, c, real)).collect();
         let mut s = Streamer {
             policy,
-            engine,
+            decoder,
             seed: opts.seed,
             ticks: 0,
             observed: false,
@@ -112,10 +92,7 @@ impl Streamer {
             Some(z) => init[..sl].copy_from_slice(check_noise(z, sl)?),
             None => init[..sl].copy_from_slice(&gaussian_ref(self.seed, 0, sl)),
         }
-        match &mut self.engine {
-            StreamEngine::Gpu(dec) => dec.set_buffer(&init)?,
-            StreamEngine::Cpu { buffer, .. } => *buffer = init,
-        }
+        self.decoder.set_buffer(&init)?;
         self.ticks = 0;
         self.poisoned = false;
         Ok(())
@@ -125,15 +102,7 @@ impl Streamer {
     /// observation reuses its K/V.
     pub fn observe(&mut self, obs: &Observation) -> Result<()> {
         let state = prepare_state(self.policy.config(), obs)?;
-        match (&mut self.engine, &self.policy.inner.engine) {
-            (StreamEngine::Gpu(dec), _) => dec.observe(&obs.images, &obs.tokens, &state)?,
-            (StreamEngine::Cpu { prefix, .. }, Engine::Cpu(oracle)) => {
-                *prefix = Some(oracle.prefill(&obs.images, &obs.tokens, &state)?)
-            }
-            (StreamEngine::Cpu { .. }, Engine::Gpu { .. }) => {
-                unreachable!("the engine follows the policy's backend")
-            }
-        }
+        self.decoder.observe(&obs.images, &obs.tokens, &state)?;
         self.observed = true;
         self.raw_state = obs.state.clone();
         Ok(())
@@ -184,7 +153,7 @@ impl Streamer {
         }
         let p = self.policy.clone();
         let cfg = p.config();
-        let (n, c) = (cfg.stream.num_slots, cfg.stream.chunk_size);
+        let n = cfg.stream.num_slots;
         let cold = self.is_cold();
         let real = if cold { self.ticks as usize + 1 } else { n };
         let tick = self.ticks + 1;
@@ -195,43 +164,13 @@ impl Streamer {
         };
         let noise = self.next_noise.take();
         let levels = &self.level_patterns[real - 1];
-        let ticket = match (&mut self.engine, &p.inner.engine) {
-            (StreamEngine::Gpu(dec), _) => (
-                Some(dec.submit(levels, &state, noise.as_deref(), !cold)?),
-                None,
-            ),
-            (
-                StreamEngine::Cpu {
-                    tables,
-                    buffer,
-                    prefix,
-                },
-                Engine::Cpu(oracle),
-            ) => {
-                let prefix = prefix.as_ref().expect("observed");
-                let spec = SuffixSpec {
-                    levels: levels.clone(),
-                    block_len: c,
-                    suffix_keys: cfg.stream.suffix_keys(),
-                };
-                let v = oracle.expert(tables, prefix, buffer, &spec)?;
-                let delta = vec![1.0 / n as f32; n];
-                let mode = match &noise {
-                    Some(b) => FlowMode::Shift(Noise::Buffer(&b[..])),
-                    None => FlowMode::Shift(Noise::Philox),
-                };
-                let (next, popped) = flow_step_ref(buffer, &v, &delta, n, mode, &state);
-                *buffer = next;
-                (None, (!cold).then_some(popped))
-            }
-            (StreamEngine::Cpu { .. }, Engine::Gpu { .. }) => {
-                unreachable!("the engine follows the policy's backend")
-            }
-        };
+        let submitted = self
+            .decoder
+            .submit(levels, &state, noise.as_deref(), !cold)?;
         self.ticks += 1;
         Ok(PendingStep {
-            ticket: ticket.0,
-            popped: ticket.1,
+            ticket: submitted.ticket,
+            popped: submitted.popped,
             chunk: !cold,
         })
     }
@@ -244,8 +183,9 @@ impl Streamer {
     /// the next tick restarts the episode's cold start, since the buffer produced it.
     pub fn collect(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
         self.check_out(out)?;
-        if let (Some(t), StreamEngine::Gpu(dec)) = (pending.ticket, &mut self.engine) {
-            dec.collect(t, pending.chunk.then_some(&mut self.popped[..]))?;
+        if let Some(t) = pending.ticket {
+            self.decoder
+                .collect(t, pending.chunk.then_some(&mut self.popped[..]))?;
         }
         self.finish(pending.popped, pending.chunk, out)
     }
@@ -269,8 +209,9 @@ impl Streamer {
     /// [`Streamer::collect`], awaited.
     pub async fn collect_async(&mut self, pending: PendingStep, out: &mut [f32]) -> Result<bool> {
         self.check_out(out)?;
-        if let (Some(t), StreamEngine::Gpu(dec)) = (pending.ticket, &mut self.engine) {
-            dec.collect_async(t, pending.chunk.then_some(&mut self.popped[..]))
+        if let Some(t) = pending.ticket {
+            self.decoder
+                .collect_async(t, pending.chunk.then_some(&mut self.popped[..]))
                 .await?;
         }
         self.finish(pending.popped, pending.chunk, out)
@@ -332,78 +273,52 @@ impl Streamer {
 
     /// The raw buffer (normalised actions, `[N·C, max_action_dim]`), for tests and inspection.
     pub fn buffer(&self) -> Result<Vec<f32>> {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => dec.read_buffer(),
-            StreamEngine::Cpu { buffer, .. } => Ok(buffer.clone()),
-        }
+        self.decoder.read_buffer()
     }
 
     /// Host time the last tick spent encoding its pass, and encoding + submitting it (GPU backend).
     pub fn last_encode_submit(&self) -> Option<(Duration, Duration)> {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => Some((dec.last_host.encode, dec.last_host.encode_submit)),
-            StreamEngine::Cpu { .. } => None,
-        }
+        self.decoder.last_encode_submit()
     }
 
     /// Wall time of the last observation's vision towers and of its VLM prefill (GPU backend).
     pub fn last_observe_phases(&self) -> Option<(Duration, Duration)> {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => Some((dec.last_vision, dec.last_prefill)),
-            StreamEngine::Cpu { .. } => None,
-        }
+        self.decoder.last_observe_phases()
     }
 
     /// Best-of-`reps` host time to encode one tick's pass without submitting it (GPU backend).
     pub fn measure_encode(&self, reps: usize) -> Result<Option<Duration>> {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => dec.measure_encode(reps).map(Some),
-            StreamEngine::Cpu { .. } => Ok(None),
-        }
+        self.decoder.measure_encode(reps)
     }
 
     /// How ticks reach the GPU (GPU backend): `"vulkan-native"` — recorded once into Vulkan
     /// command buffers and replayed, zero host allocations — or `"wgpu"`, re-encoded per tick.
     /// Before the first tick a Vulkan streamer still reports `"wgpu"`.
     pub fn replay(&self) -> Option<&'static str> {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => Some(dec.replay()),
-            StreamEngine::Cpu { .. } => None,
-        }
+        self.decoder.replay()
     }
 
     /// Allows (default) or forbids native Vulkan replay for this streamer; call between ticks.
     /// [`crate::gpu::ReplayPath::Wgpu`] forbids it for the whole device.
     pub fn set_native_replay(&mut self, on: bool) {
-        if let StreamEngine::Gpu(dec) = &mut self.engine {
-            dec.allow_native(on);
-        }
+        self.decoder.allow_native(on);
     }
 
     /// Dispatches one tick encodes (GPU backend; 0 on the CPU backend).
     pub fn dispatches_per_tick(&self) -> usize {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => dec.dispatches_per_tick(),
-            StreamEngine::Cpu { .. } => 0,
-        }
+        self.decoder.dispatches_per_tick()
     }
 
     /// Dispatches of one camera's vision tower and connector (GPU backend, after the first
     /// observation; 0 otherwise or without cameras).
     pub fn dispatches_per_vision_pass(&self) -> usize {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => dec.dispatches_per_vision_pass(),
-            StreamEngine::Cpu { .. } => 0,
-        }
+        self.decoder.dispatches_per_vision_pass()
     }
 
     /// Dispatches of an observation's prefill, the towers aside (GPU backend, after the first
     /// observation; 0 otherwise).
     pub fn dispatches_per_prefill(&self) -> usize {
-        match &self.engine {
-            StreamEngine::Gpu(dec) => dec.dispatches_per_prefill(),
-            StreamEngine::Cpu { .. } => 0,
-        }
+        self.decoder.dispatches_per_prefill()
     }
 
     /// Profiles this stream on the GPU: observes `obs` (as [`Streamer::observe`] does), then
@@ -412,13 +327,7 @@ impl Streamer {
     /// ([`crate::profile`]). The stream is left as `observe(obs)` alone leaves it: the next tick
     /// computes exactly what it would have without the profile.
     pub fn profile(&mut self, obs: &Observation, opts: &ProfileOptions) -> Result<Profile> {
-        let StreamEngine::Gpu(dec) = &mut self.engine else {
-            return Err(Error::Input(
-                "profile() times GPU dispatches, and this policy runs on the CPU twins: load it on a GPU".into(),
-            ));
-        };
-        let state = prepare_state(self.policy.config(), obs)?;
-        let profile = dec.profile(&obs.images, &obs.tokens, &state, opts)?;
+        let profile = self.decoder.profile(self.policy.config(), obs, opts)?;
         self.observed = true;
         self.raw_state = obs.state.clone();
         Ok(profile)
