@@ -145,6 +145,31 @@ def test_bad_inputs_raise_clear_exceptions_and_the_objects_stay_usable():
     assert s.step(good).kind == "hold"
 
 
+def test_integer_states_are_exact_or_refused_by_value():
+    # Arrays are read in their own dtype: integers f32 holds exactly give what the same floats
+    # give; others are refused naming the key, the element and the value (issue 26).
+    d = fixture("smolvla_tiny")
+    policy = flashvla_rs.Policy(d, device="cpu")
+    tensors, meta = read_inputs(d / "inputs.safetensors")
+    good = observation(tensors, meta, use_tokens=False)
+    noise = tensors["noise"]
+    n = good["observation.state"].shape[-1]
+    ints = np.arange(n, dtype=np.int64) - 2
+    want = policy.predict_action_chunk({**good, "observation.state": ints.astype(np.float32)}, noise=noise)
+    for state in (ints, ints.astype(np.int16)[None], ints.tolist()):
+        got = policy.predict_action_chunk({**good, "observation.state": state}, noise=noise)
+        np.testing.assert_array_equal(got, want)
+    big = np.zeros(n, np.uint64)
+    big[1] = 2**64 - 1
+    with pytest.raises(flashvla_rs.InputError,
+                       match="`observation.state` element 1 is 18446744073709551615"):
+        policy.predict_action_chunk({**good, "observation.state": big}, noise=noise)
+    huge = np.zeros(n, np.float64)
+    huge[0] = 1e300
+    with pytest.raises(flashvla_rs.InputError, match="element 0 is 1e300, beyond f32's range"):
+        policy.predict_action_chunk({**good, "observation.state": huge}, noise=noise)
+
+
 def test_numpy_inputs_are_read_in_place_when_the_layout_allows():
     from flashvla_rs._native import _reads_in_place
 
