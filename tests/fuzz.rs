@@ -377,6 +377,80 @@ fn fuzz_the_key_mapping_with_hostile_values() {
     report("fuzz_the_key_mapping_with_hostile_values");
 }
 
+/// Issue 26: every integer state element reaches the policy exactly, or the request is refused
+/// naming the first element f32 cannot hold and its value — whatever its width, its sign and
+/// its wire form (a uint64 2^64 - 1 used to arrive as -1.0).
+#[test]
+fn fuzz_integer_states_arrive_exactly_or_are_refused_by_value() {
+    let info = PolicyInfo::custom("fuzz", 8, 2, 8);
+    let choice = KeyChoice::Fixed(KeyMap::libero());
+    let bin = |s: &str| Value::Binary(s.as_bytes().to_vec());
+    let nd = |dtype: &str, data: Vec<u8>| {
+        Value::Map(vec![
+            (bin("__ndarray__"), Value::Boolean(true)),
+            (bin("data"), Value::Binary(data)),
+            (bin("dtype"), Value::from(dtype)),
+            (bin("shape"), Value::Array(vec![Value::from(8u64)])),
+        ])
+    };
+    let int = prop_oneof![
+        any::<u64>(),
+        0u64..1 << 25,
+        Just(u64::MAX),
+        Just(1u64 << 63),
+        Just((1u64 << 24) + 1)
+    ];
+    runner(256)
+        .run(&(prop::collection::vec(int, 8), 0..4usize), |(v, form)| {
+            let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+            let signed = || v.iter().map(|&x| x as i64 as i128).collect::<Vec<_>>();
+            let (state, want) = match form {
+                0 => (nd("<u8", bytes), v.iter().map(|&x| x as i128).collect()),
+                1 => (nd("<i8", bytes), signed()),
+                2 => (
+                    Value::Array(v.iter().map(|&x| Value::from(x)).collect()),
+                    v.iter().map(|&x| x as i128).collect(),
+                ),
+                _ => (
+                    Value::Array(
+                        v.iter()
+                            .map(|&x| {
+                                Value::Map(vec![
+                                    (bin("__npgeneric__"), Value::Boolean(true)),
+                                    (bin("data"), Value::from(x as i64)),
+                                    (bin("dtype"), Value::from("<i8")),
+                                ])
+                            })
+                            .collect(),
+                    ),
+                    signed(),
+                ),
+            };
+            let Value::Map(mut m) = example_observation(&KeyMap::libero(), &[0.0; 8], "x") else {
+                unreachable!()
+            };
+            m.retain(|(k, _)| k.as_str() != Some("observation/state"));
+            m.push((Value::from("observation/state"), state));
+            let fits = |w: i128| (w as f32) as i128 == w;
+            match parse_request(&Value::Map(m), &choice, &info) {
+                Ok(r) => {
+                    let got: Vec<i128> = r.request.obs.state.iter().map(|&x| x as i128).collect();
+                    assert_eq!(got, want, "form {form}");
+                }
+                Err(e) => {
+                    let i = want
+                        .iter()
+                        .position(|&w| !fits(w))
+                        .expect("refused, yet exact");
+                    let needle = format!("`observation/state` element {i} is {}", want[i]);
+                    assert!(e.to_string().contains(&needle), "form {form}: {e}");
+                }
+            }
+            Ok(())
+        })
+        .unwrap();
+}
+
 // ---- the checkpoint loader (config.json + model.safetensors) ----
 
 fn scratch(tag: &str) -> PathBuf {
