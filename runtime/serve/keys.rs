@@ -7,8 +7,10 @@
 //! first; if absent and it contains `/`, it is looked up as a path through nested maps, so
 //! `images/cam_high` reaches `{"images": {"cam_high": …}}`.
 //!
-//! Images are checked (u8 or float, `[H, W, 3]` or `[3, H, W]`, floats finite) and then passed
-//! over by policies without a vision tower, like the shipped demo; the metadata frame says so.
+//! The key map only names the parts; the observation decoder `predict` and the wheel share
+//! ([`crate::preprocess::lerobot`]) checks and converts them. Images are checked (u8, integers in
+//! 0..=255 or finite floats, `[H, W, 3]` or `[3, H, W]`) and then passed over by policies
+//! without a vision tower, like the shipped demo; the metadata frame says so.
 
 use super::msgpack::{self, as_scalar, NdArray};
 use crate::control::worker::{InferRequest, PolicyInfo};
