@@ -30,7 +30,23 @@ TASK_PROMPTS = {
     "window-open-v3": "slide the window open",
     "door-open-v3": "open the door",
     "pick-place-v3": "pick up the puck and place it at the goal",
+    # Meta-World's multi-stage tasks (the hard protocol, eval/configs/hard.json, and its candidates).
+    "assembly-v3": "pick up the nut and place it onto the peg",
+    "disassemble-v3": "pick the nut up off the peg",
+    "pick-place-wall-v3": "pick up the puck, pass the wall and place it at the goal",
+    "shelf-place-v3": "pick up the puck and place it on the shelf",
+    "stick-pull-v3": "grasp the stick and pull the box with it",
+    "stick-push-v3": "grasp the stick and push the box with it",
+    "bin-picking-v3": "move the puck from one bin into the other",
+    "peg-insert-side-v3": "insert the peg into the hole sideways",
+    "box-close-v3": "grasp the lid and close the box",
+    "hammer-v3": "hammer the nail into the wall",
+    "basketball-v3": "dunk the ball into the basket",
+    "pick-out-of-hole-v3": "pick the puck up out of the hole",
 }
+
+# Scripted experts whose class name does not follow the task's name.
+EXPERT_CLASSES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
 
 STATE_DIM = 39
 ACTION_DIM = 4
@@ -43,7 +59,8 @@ IMAGE_KEY = "observation.images.corner"
 def _expert_class(task):
     import metaworld.policies as policies
 
-    name = "Sawyer" + "".join(p.capitalize() for p in task.removesuffix("-v3").split("-")) + "V3Policy"
+    name = EXPERT_CLASSES.get(task) or (
+        "Sawyer" + "".join(p.capitalize() for p in task.removesuffix("-v3").split("-")) + "V3Policy")
     return getattr(policies, name)
 
 
@@ -98,3 +115,25 @@ class Task:
             self.renderer.close()
             self.renderer = None
         self.env.close()
+
+
+def expert_episode(task, seed, noise_std=0.0, max_steps=MAX_STEPS, observe=None):
+    """The scripted expert's episode of `seed` as the demonstrations run it; returns
+    (success, steps). With `noise_std` > 0 the executed action is the expert's plus Gaussian noise
+    (DART-style), seeded per episode; `observe(state, label)` sees every step's state and the
+    expert's clean action before it is executed. Stops at the first success, at `max_steps` or at
+    Meta-World's own limit."""
+    rng = np.random.default_rng([seed, 7])
+    state = task.reset(seed)
+    steps = 0
+    for steps in range(1, max_steps + 1):
+        label = task.expert_action(state)
+        if observe is not None:
+            observe(state, label)
+        executed = label + (rng.normal(0.0, noise_std, size=label.shape).astype(np.float32) if noise_std else 0.0)
+        state, success, truncated = task.step(executed)
+        if success:
+            return True, steps
+        if truncated:
+            break
+    return False, steps

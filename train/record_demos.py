@@ -27,8 +27,6 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import numpy as np  # noqa: E402
-
 import mw  # noqa: E402
 
 DEFAULTS = {
@@ -63,21 +61,17 @@ def features(image_size):
     }
 
 
-def record_episode(task, seed, noise_std):
-    """One expert episode; returns its frames, or None when the expert does not succeed."""
-    rng = np.random.default_rng([seed, 7])
-    state = task.reset(seed)
+def record_episode(task, seed, noise_std, max_steps=mw.MAX_STEPS):
+    """One expert episode; returns its frames, or None when the expert does not succeed within
+    `max_steps`."""
     frames = []
-    for _ in range(mw.MAX_STEPS):
-        label = task.expert_action(state)
-        frames.append({mw.IMAGE_KEY: task.image(), "observation.state": state.copy(), "action": label, "task": task.prompt})
-        executed = label + (rng.normal(0.0, noise_std, size=label.shape).astype(np.float32) if noise_std else 0.0)
-        state, success, truncated = task.step(executed)
-        if success:
-            return frames
-        if truncated:
-            break
-    return None
+
+    def observe(state, label):
+        frames.append({mw.IMAGE_KEY: task.image(), "observation.state": state.copy(), "action": label,
+                       "task": task.prompt})
+
+    success, _ = mw.expert_episode(task, seed, noise_std, max_steps, observe)
+    return frames if success else None
 
 
 def main():
