@@ -21,6 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 # A plain-language instruction per task: the prompt the policy is trained and evaluated with.
+# `train.py` trains the tiny tokenizer on exactly these prompts, so this dict stays as the shipped
+# easy-task checkpoints were made with; further tasks' prompts go in MULTI_STAGE_PROMPTS.
 TASK_PROMPTS = {
     "reach-v3": "reach the goal",
     "push-v3": "push the puck to the goal",
@@ -30,7 +32,10 @@ TASK_PROMPTS = {
     "window-open-v3": "slide the window open",
     "door-open-v3": "open the door",
     "pick-place-v3": "pick up the puck and place it at the goal",
-    # Meta-World's multi-stage tasks (the hard protocol, eval/configs/hard.json, and its candidates).
+}
+
+# Meta-World's multi-stage tasks: the hard protocol's (eval/configs/hard.json) and its candidates'.
+MULTI_STAGE_PROMPTS = {
     "assembly-v3": "pick up the nut and place it onto the peg",
     "disassemble-v3": "pick the nut up off the peg",
     "pick-place-wall-v3": "pick up the puck, pass the wall and place it at the goal",
@@ -44,6 +49,8 @@ TASK_PROMPTS = {
     "basketball-v3": "dunk the ball into the basket",
     "pick-out-of-hole-v3": "pick the puck up out of the hole",
 }
+
+PROMPTS = {**TASK_PROMPTS, **MULTI_STAGE_PROMPTS}  # every known task's prompt
 
 # Scripted experts whose class name does not follow the task's name.
 EXPERT_CLASSES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
@@ -74,10 +81,10 @@ class Task:
         key = f"{name}-goal-observable"
         if key not in envs:
             raise ValueError(f"unknown Meta-World v3 task {name!r}; known: {sorted(k.removesuffix('-goal-observable') for k in envs)}")
-        if name not in TASK_PROMPTS:
-            raise ValueError(f"task {name!r} has no prompt in mw.TASK_PROMPTS; add one")
+        if name not in PROMPTS:
+            raise ValueError(f"task {name!r} has no prompt in mw.PROMPTS; add one")
         self.name = name
-        self.prompt = TASK_PROMPTS[name]
+        self.prompt = PROMPTS[name]
         self.env = envs[key]()
         self.env.model.vis.quality.offsamples = 0
         self.image_size = image_size

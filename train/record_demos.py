@@ -113,7 +113,7 @@ def main():
             frames_total += len(frames)
             bar.set_postfix(kept=kept, failed=len(failed), mean_len=f"{frames_total / kept:.0f}")
         task.close()
-        summary["tasks"][name] = {"prompt": mw.TASK_PROMPTS[name], "episodes": kept, "frames": frames_total,
+        summary["tasks"][name] = {"prompt": mw.PROMPTS[name], "episodes": kept, "frames": frames_total,
                                   "expert_failed_seeds": failed}
     ds.finalize()
     summary["seconds"] = round(time.time() - start, 1)

@@ -46,7 +46,7 @@ def test_tasks_are_four_to_six_from_lerobots_harder_groups(proto):
     for t in tasks + reserves:
         group = proto["task_groups"][t]
         assert t in LEROBOT_GROUPS[group], (t, group)
-        assert t in mw.TASK_PROMPTS and proto["task_stages"][t]
+        assert t in mw.PROMPTS and proto["task_stages"][t]
         assert mw._expert_class(t).__name__.endswith("V3Policy")
 
 
