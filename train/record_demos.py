@@ -6,7 +6,9 @@
 Each task's episodes use seeds `seed + e` (e = 0 .. episodes-1) for the object layout, so the same
 config gives the same dataset. The evaluation (`eval/closed_loop.py`) draws its seeds from a
 disjoint range. An episode is kept from reset up to and including its first successful step.
-Episodes in which the expert fails within Meta-World's 500 steps are skipped and counted.
+Episodes in which the expert fails within Meta-World's 500 steps, or within the task's entry in
+`episode_limits` (the hard protocol's limits, `train/configs/demos-hard.json`), are skipped and
+counted.
 
 With `action_noise` > 0 the executed action is the expert's plus Gaussian noise (DART-style), while
 the recorded label stays the expert's clean action. The policy then sees the small
@@ -35,6 +37,7 @@ DEFAULTS = {
     "seed": 0,
     "image_size": 64,
     "action_noise": 0.1,
+    "episode_limits": {},
     "out": "train/out/metaworld-demos",
     "repo_id": "flashvla/metaworld-demos",
 }
@@ -51,6 +54,18 @@ def load_config(path, defaults):
         cfg.update(given)
     cfg.pop("_comment", None)
     return cfg
+
+
+def episode_limits(cfg):
+    """Each task's step limit: its `episode_limits` entry, else Meta-World's 500."""
+    given = cfg.get("episode_limits", {})
+    stray = sorted(set(given) - set(cfg["tasks"]))
+    if stray:
+        raise SystemExit(f"episode_limits names {stray}, which are not among the tasks {cfg['tasks']}")
+    bad = {t: n for t, n in given.items() if not 1 <= n <= mw.MAX_STEPS}
+    if bad:
+        raise SystemExit(f"episode_limits {bad}: each must lie in 1..{mw.MAX_STEPS} (Meta-World's own limit)")
+    return {t: given.get(t, mw.MAX_STEPS) for t in cfg["tasks"]}
 
 
 def features(image_size):
@@ -85,6 +100,7 @@ def main():
         cfg["out"] = args.out
     if args.episodes:
         cfg["episodes_per_task"] = args.episodes
+    limits = episode_limits(cfg)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
@@ -102,7 +118,7 @@ def main():
         bar = tqdm(range(cfg["episodes_per_task"]), desc=f"{name:>24}", unit="ep")
         for e in bar:
             seed = cfg["seed"] + e
-            frames = record_episode(task, seed, cfg["action_noise"])
+            frames = record_episode(task, seed, cfg["action_noise"], limits[name])
             if frames is None:
                 failed.append(seed)
                 continue
@@ -114,7 +130,7 @@ def main():
             bar.set_postfix(kept=kept, failed=len(failed), mean_len=f"{frames_total / kept:.0f}")
         task.close()
         summary["tasks"][name] = {"prompt": mw.PROMPTS[name], "episodes": kept, "frames": frames_total,
-                                  "expert_failed_seeds": failed}
+                                  "episode_limit": limits[name], "expert_failed_seeds": failed}
     ds.finalize()
     summary["seconds"] = round(time.time() - start, 1)
     with open(os.path.join(out, "recording.json"), "w") as f:

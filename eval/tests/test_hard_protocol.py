@@ -111,3 +111,13 @@ def test_expert_episode_is_seeded():
     finally:
         task.close()
     assert clean[0] and noised[0] == noised[1] and noised[0][0]
+
+
+def test_the_demo_config_records_what_the_protocol_says(proto):
+    demos = load(proto["demos"]["config"])
+    assert demos["tasks"] == proto["tasks"] + proto["reserves"]
+    assert demos["episode_limits"] == {t: proto["episode_limits"][t] for t in demos["tasks"]}
+    assert demos["action_noise"] == proto["demos"]["action_noise"]
+    assert demos["episodes_per_task"] == proto["demos"]["episodes_per_task"]
+    used = set(range(demos["seed"], demos["seed"] + demos["episodes_per_task"]))
+    assert used <= seed_range(proto["seeds"]["demos"])
