@@ -42,6 +42,19 @@ KEYS = os.path.join(HERE, "metaworld_keys.json")
 EVAL_SEED_BASE = 10_000  # demonstrations use seeds 0..99
 
 
+def eval_seeds(cfg):
+    """The config's evaluation seeds: `episodes` of them from its `seeds.eval.start` (the hard
+    protocol's 20000) or from EVAL_SEED_BASE."""
+    start = cfg.get("seeds", {}).get("eval", {}).get("start", EVAL_SEED_BASE)
+    return [start + i for i in range(cfg["episodes"])]
+
+
+def episode_limit(cfg, task):
+    """The task's step limit: the config's `episode_limits` entry (the hard protocol's) or
+    Meta-World's 500."""
+    return cfg.get("episode_limits", {}).get(task, mw.MAX_STEPS)
+
+
 def wilson(successes, n, z=1.96):
     """95% Wilson score interval of a success rate."""
     if n == 0:
@@ -211,22 +224,23 @@ def summarize(episodes, latencies):
             "failed_seeds": [e["seed"] for e in episodes if not e["success"]]}
 
 
-def controls(tasks, seeds):
-    """The scripted expert and a zero-action policy on the same seeds: the task is solvable, and
-    not solved by doing nothing."""
+def controls(tasks, seeds, limits=None):
+    """The scripted expert and a zero-action policy on the same seeds and step limits: the task is
+    solvable, and not solved by doing nothing."""
     out = {}
     for name in tasks:
         task = mw.Task(name, image_size=0)
+        limit = (limits or {}).get(name, mw.MAX_STEPS)
         exp = zero = 0
         for s in seeds:
             state = task.reset(s)
-            for _ in range(mw.MAX_STEPS):
+            for _ in range(limit):
                 state, ok, trunc = task.step(task.expert_action(state))
                 if ok or trunc:
                     break
             exp += ok
             task.reset(s)
-            for _ in range(mw.MAX_STEPS):
+            for _ in range(limit):
                 _, ok0, trunc = task.step(np.zeros(mw.ACTION_DIM, np.float32))
                 if ok0 or trunc:
                     break
@@ -246,7 +260,7 @@ def make_policy(mode, binary, backend):
 
 
 def evaluate(cfg, binary, backend, only=None, log=print):
-    seeds = [EVAL_SEED_BASE + i for i in range(cfg["episodes"])]
+    seeds = eval_seeds(cfg)
     results = {"config": cfg, "backend": backend, "modes": {}}
     tasks = {name: mw.Task(name, cfg.get("image_size", 64)) for name in cfg["tasks"]}
     try:
@@ -259,7 +273,8 @@ def evaluate(cfg, binary, backend, only=None, log=print):
                 t0 = time.time()
                 for name, task in tasks.items():
                     policy.latencies_ms = []
-                    eps = [run_episode(task, s, policy, cfg["horizon"], mode.get("delay", 0)) for s in seeds]
+                    eps = [run_episode(task, s, policy, cfg["horizon"], mode.get("delay", 0), episode_limit(cfg, name))
+                           for s in seeds]
                     per_task[name] = summarize(eps, policy.latencies_ms)
                     log(f"{mode['name']:>28} {name:>24}: {per_task[name]['successes']}/{len(eps)}"
                         f" (mean length {per_task[name]['mean_length']:.0f}, {time.time() - t0:.0f} s)")
@@ -310,7 +325,7 @@ def record_lerobot(cfg, log=print):
     task = mw.Task(name, cfg.get("image_size", 64))
     rec = _Recorder(LeRobotPolicy(ck))
     try:
-        ep = run_episode(task, seed, rec, cfg["horizon"], 0, record=True)
+        ep = run_episode(task, seed, rec, cfg["horizon"], 0, episode_limit(cfg, name), record=True)
     finally:
         task.close()
     np.savez_compressed(ref_path, actions=np.stack(ep["actions"]), task=name, seed=seed, horizon=cfg["horizon"],
@@ -345,7 +360,7 @@ def check_lerobot(cfg, binary, backend, tol=1e-4, log=print):
         for state, image, chunk in zip(ref["states"], ref["images"], ref["chunks"]):
             ours, _ = policy((state, image, str(ref["prompt"])))
             per_inference.append(float(np.abs(ours[:e] - chunk[:e]).max()))
-        ep = run_episode(task, seed, policy, e, 0, record=True)
+        ep = run_episode(task, seed, policy, e, 0, episode_limit(cfg, name), record=True)
         policy.close()
     finally:
         server.close()
@@ -435,13 +450,17 @@ def main():
     cfg.pop("_comment", None)
     if args.episodes:
         cfg["episodes"] = args.episodes
+    rtc = [m["name"] for m in cfg["modes"] if m.get("rtc") and (not args.modes or m["name"] in args.modes)]
+    if rtc:
+        raise SystemExit(f"{rtc}: RTC modes are not driven by closed_loop.py yet (issue 27, part 3); "
+                         "run the others with --modes")
     needs_flashvla = args.check_lerobot or any(
         m["runtime"] == "flashvla" and (not args.modes or m["name"] in args.modes) for m in cfg["modes"])
     if needs_flashvla and not os.path.exists(args.flashvla):
         raise SystemExit(f"no flashvla binary at {args.flashvla}: cargo build --release first")
     out = args.out or cfg.get("out")
     started = time.time()
-    results = {"controls": controls(cfg["tasks"], [EVAL_SEED_BASE + i for i in range(cfg["episodes"])])}
+    results = {"controls": controls(cfg["tasks"], eval_seeds(cfg), cfg.get("episode_limits"))}
     print("controls (scripted expert / zero actions):", json.dumps(results["controls"]))
     results.update(evaluate(cfg, args.flashvla, args.backend, args.modes))
     if args.record_lerobot:
@@ -465,7 +484,7 @@ def main():
         print(f"{name:>28}: {100 * m['mean_success']:5.1f}% [{100 * lo:.0f}, {100 * hi:.0f}]")
     failed = []
     for c in results["controls"].values():
-        if c["expert"] < 1.0 or c["zero_action"] > 0.0:
+        if c["expert"] < cfg.get("expert_floor", 1.0) or c["zero_action"] > 0.0:
             failed.append(f"controls off: {results['controls']}")
             break
     for fl in args.floor:
