@@ -137,3 +137,9 @@ def test_closed_loop_runs_the_protocols_seeds_and_limits_and_refuses_rtc_for_now
     r = subprocess.run([sys.executable, os.path.join(ROOT, "eval/closed_loop.py"), "--config",
                         os.path.join(ROOT, "eval/configs/hard.json")], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "RTC modes are not driven" in r.stderr
+
+
+def test_every_version_is_listed_with_its_reason(proto):
+    versions = proto["versions"]
+    assert [v["version"] for v in versions] == list(range(1, proto["version"] + 1))
+    assert all(v["change"] and v["reason"] and v["date"] for v in versions)
