@@ -56,8 +56,8 @@ impl ActionBounds {
 
     /// Reads `{"low": [...], "high": [...]}`.
     pub fn from_json_file(path: &std::path::Path) -> Result<ActionBounds> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| Error::Config(format!("action bounds {}: {e}", path.display())))?;
+        let text = crate::fsio::read_to_string(path, crate::fsio::Kind::Bounds)
+            .map_err(|e| Error::Config(format!("action bounds: {e}")))?;
         let b: ActionBounds = serde_json::from_str(&text)
             .map_err(|e| Error::Config(format!("action bounds {}: {e}", path.display())))?;
         ActionBounds::new(b.low, b.high)

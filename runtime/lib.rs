@@ -30,6 +30,8 @@
 //!   eagerly on the CPU twins or recorded into the GPU step plan (`plan`).
 //! - [`preprocess`]: camera frames, a task string and a raw state → an [`Observation`].
 //! - [`Policy`], [`Streamer`], [`IsolatedDecoder`]: the owned public API.
+//! - [`fsio`]: the one way files a checkpoint or a flag names are read (regular files only,
+//!   bounded), and the one way outputs are written (never replacing a device or a FIFO).
 //! - [`guard`]: the finiteness and action-bounds check every chunk passes before it leaves.
 //! - [`control`]: the inference worker thread and the async controller (horizon E, delay d).
 //! - `serve` (feature `serve`): the openpi-protocol websocket policy server and a client.
@@ -45,6 +47,7 @@ pub mod check;
 pub mod config;
 pub mod control;
 pub mod error;
+pub mod fsio;
 pub mod gpu;
 pub mod guard;
 #[doc(hidden)]

@@ -122,28 +122,10 @@ impl InputTensor {
     }
 }
 
-/// Reads `path` whole, refusing more than `cap` bytes (`/dev/zero` must not eat the memory; its
-/// metadata says 0 bytes, so the read itself is bounded too).
+/// Reads `path` whole through [`crate::fsio`]: a regular file only (a FIFO must not block, a
+/// device not eat the memory), at most `cap` bytes.
 pub fn read_capped(path: &Path, cap: u64) -> Result<Vec<u8>> {
-    use std::io::Read;
-    let f = std::fs::File::open(path).map_err(|e| bad_input(path, e))?;
-    let too_big = || {
-        bad_input(
-            path,
-            format!("is larger than the {cap}-byte limit on inputs (--max-inputs-mb)"),
-        )
-    };
-    if f.metadata().map(|m| m.len() > cap).unwrap_or(false) {
-        return Err(too_big());
-    }
-    let mut bytes = Vec::new();
-    f.take(cap.saturating_add(1))
-        .read_to_end(&mut bytes)
-        .map_err(|e| bad_input(path, e))?;
-    if bytes.len() as u64 > cap {
-        return Err(too_big());
-    }
-    Ok(bytes)
+    crate::fsio::read_limited(path, crate::fsio::Kind::Inputs, cap)
 }
 
 type Inputs = (HashMap<String, InputTensor>, HashMap<String, String>);
@@ -444,8 +426,9 @@ fn same_file(a: &Path, b: &Path) -> bool {
     }
 }
 
-/// Writes OUT through a temporary file in the same directory and a rename, so a failed write
-/// never leaves a half-written file under the requested name.
+/// Writes OUT through [`crate::fsio::write_file`]: a regular file is replaced by a rename, so a
+/// failed write never leaves a half-written file under the requested name; a FIFO or a device
+/// is written in place, never replaced.
 fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f32]) -> Result<()> {
     let a: Vec<u8> = action.iter().flat_map(|x| x.to_le_bytes()).collect();
     let n: Vec<u8> = norm.iter().flat_map(|x| x.to_le_bytes()).collect();
@@ -457,14 +440,7 @@ fn write_outputs(path: &Path, rows: usize, dim: usize, action: &[f32], norm: &[f
         ("action".to_string(), view(&a, rows, dim)?),
         ("action.normalized".to_string(), view(&n, rows, dim)?),
     ];
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(format!(".{}.tmp", std::process::id()));
-    let tmp = PathBuf::from(tmp);
-    let written = safetensors::serialize_to_file(views, None, &tmp)
-        .map_err(|e| Error::Input(format!("cannot write {}: {e:?}", path.display())))
-        .and_then(|()| Ok(std::fs::rename(&tmp, path)?));
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written
+    let bytes = safetensors::serialize(views, None)
+        .map_err(|e| Error::Input(format!("cannot write {}: {e:?}", path.display())))?;
+    crate::fsio::write_file(path, &bytes)
 }

@@ -496,8 +496,14 @@ fn predict_bounds_what_it_reads_and_never_overwrites_its_inputs() {
     .to_string();
     assert!(e.contains("model.safetensors"), "{e}");
     assert_eq!(std::fs::read(&inputs).unwrap(), before);
-    // The size cap: an endless file (whose metadata says 0 bytes), and a file over the cap.
-    let mut a = args(Path::new("/dev/zero"), &out);
+    // The size cap: a file of holes over it (refused from its size, unread), and a file over
+    // a small cap. (A FIFO or device is refused outright: tests/files.rs.)
+    let holes = d.join("holes.safetensors");
+    std::fs::File::create(&holes)
+        .unwrap()
+        .set_len(4 << 20)
+        .unwrap();
+    let mut a = args(&holes, &out);
     a.max_inputs_bytes = 1 << 20;
     let e = predict(None, &a).err().unwrap().to_string();
     assert!(e.contains("larger than the 1048576-byte limit"), "{e}");

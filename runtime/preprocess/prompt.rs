@@ -114,7 +114,8 @@ impl PromptTokenizer {
             path: path.display().to_string(),
             message: format!("not a usable tokenizer.json: {e}"),
         };
-        let mut tokenizer = tokenizers::Tokenizer::from_file(path).map_err(|e| bad(&e))?;
+        let bytes = crate::fsio::read(path, crate::fsio::Kind::Tokenizer)?;
+        let mut tokenizer = tokenizers::Tokenizer::from_bytes(bytes).map_err(|e| bad(&e))?;
         if max_length == 0 {
             return Err(Error::Config(
                 "tokenizer_max_length must be positive".into(),
@@ -158,7 +159,9 @@ impl PromptTokenizer {
 
 /// Where the tokenizer for a checkpoint is: `explicit` (a file or a directory holding
 /// `tokenizer.json`), else `<checkpoint>/tokenizer.json`, else `<vlm_model_name>/tokenizer.json`
-/// when that names a local directory. The error says where to put one.
+/// when that names a local directory. Those two must lie inside the checkpoint (links included):
+/// a checkpoint does not get to name files elsewhere; `explicit` may. The error says where to
+/// put one.
 pub fn find_tokenizer(
     checkpoint: &Path,
     vlm_model_name: Option<&str>,
@@ -187,7 +190,8 @@ pub fn find_tokenizer(
         tried.push(Path::new(name).join("tokenizer.json"));
     }
     for f in &tried {
-        if f.is_file() {
+        // `exists`, not `is_file`: a FIFO or device there is refused by the read, not skipped.
+        if f.exists() && crate::fsio::within(checkpoint, f) {
             return Ok(f.clone());
         }
     }

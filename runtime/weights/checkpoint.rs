@@ -7,6 +7,7 @@ use super::decode::decode_floats;
 use super::schema::schema;
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
+use crate::fsio;
 use crate::gpu::DType;
 use half::{bf16, f16};
 use std::collections::{BTreeMap, HashMap};
@@ -66,7 +67,7 @@ impl Checkpoint {
     pub fn open(dir: impl AsRef<Path>) -> Result<Checkpoint> {
         let dir = dir.as_ref().to_path_buf();
         let cfg_path = dir.join("config.json");
-        let text = std::fs::read_to_string(&cfg_path).map_err(|e| ckpt_err(&cfg_path, e))?;
+        let text = fsio::read_to_string(&cfg_path, fsio::Kind::ConfigJson)?;
         let raw: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| ckpt_err(&cfg_path, format!("not JSON: {e}")))?;
         // LeRobot's draccus configs carry a `type`; flashvla's canonical ones a `family`.
@@ -97,13 +98,15 @@ impl Checkpoint {
         let st_path = dir.join("model.safetensors");
         #[cfg(not(target_arch = "wasm32"))]
         let map = {
-            let file = std::fs::File::open(&st_path).map_err(|e| ckpt_err(&st_path, e))?;
+            // Regular files only (a FIFO would block, a device map garbage); no size cap: the
+            // file is mapped, not read.
+            let file = fsio::open_regular(&st_path, fsio::Kind::Model)?;
             // SAFETY: the file is opened read-only; a checkpoint rewritten while mapped is the
             // caller's problem, as with every mmap-based loader.
             Bytes::Mapped(unsafe { memmap2::Mmap::map(&file) }.map_err(|e| ckpt_err(&st_path, e))?)
         };
         #[cfg(target_arch = "wasm32")]
-        let map = Bytes::Owned(std::fs::read(&st_path).map_err(|e| ckpt_err(&st_path, e))?);
+        let map = Bytes::Owned(fsio::read(&st_path, fsio::Kind::Model)?);
         Checkpoint::index(dir, config, prompt, layout, map)
     }
 
@@ -334,7 +337,7 @@ pub fn write_checkpoint(
     dtype: DType,
 ) -> Result<()> {
     std::fs::create_dir_all(dir)?;
-    std::fs::write(dir.join("config.json"), cfg.to_json() + "\n")?;
+    crate::fsio::write_file(&dir.join("config.json"), (cfg.to_json() + "\n").as_bytes())?;
     let st_dtype = match dtype {
         DType::F32 => safetensors::Dtype::F32,
         DType::Bf16 => safetensors::Dtype::BF16,
@@ -368,7 +371,6 @@ pub fn write_checkpoint(
             ))
         })
         .collect::<Result<_>>()?;
-    safetensors::serialize_to_file(views, None, &dir.join("model.safetensors"))
-        .map_err(|e| ckpt_err(dir, format!("{e:?}")))?;
-    Ok(())
+    let st = safetensors::serialize(views, None).map_err(|e| ckpt_err(dir, format!("{e:?}")))?;
+    crate::fsio::write_file(&dir.join("model.safetensors"), &st)
 }

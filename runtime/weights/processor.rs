@@ -10,6 +10,7 @@
 
 use crate::config::{NormMode, NormStats};
 use crate::error::{Error, Result};
+use crate::fsio;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -78,7 +79,7 @@ fn parse_mode(s: &str, path: &Path) -> Result<NormMode> {
 
 /// Reads every f32-convertible tensor of a small stats safetensors file.
 fn read_stats(path: &Path) -> Result<std::collections::HashMap<String, Vec<f32>>> {
-    let bytes = std::fs::read(path).map_err(|e| bad(path, format!("cannot read: {e}")))?;
+    let bytes = fsio::read(path, fsio::Kind::StateFile)?;
     let st = safetensors::SafeTensors::deserialize(&bytes)
         .map_err(|e| bad(path, format!("not a safetensors file: {e}")))?;
     let mut out = std::collections::HashMap::new();
@@ -95,7 +96,7 @@ fn read_stats(path: &Path) -> Result<std::collections::HashMap<String, Vec<f32>>
 /// One feature's stats from a LeRobot processor file: the step `registry`, the feature of
 /// `feature_type` (`STATE` / `ACTION`).
 fn lerobot_stats(json_path: &Path, registry: &str, feature_type: &str) -> Result<NormStats> {
-    let text = std::fs::read_to_string(json_path)?;
+    let text = fsio::read_to_string(json_path, fsio::Kind::ProcessorJson)?;
     let v: Value =
         serde_json::from_str(&text).map_err(|e| bad(json_path, format!("not JSON: {e}")))?;
     let steps = v["steps"]
@@ -133,7 +134,8 @@ fn lerobot_stats(json_path: &Path, registry: &str, feature_type: &str) -> Result
     let file = step["state_file"]
         .as_str()
         .ok_or_else(|| bad(json_path, format!("`{registry}` has no state_file")))?;
-    let stats_path = json_path.with_file_name(file);
+    let dir = json_path.parent().unwrap_or(Path::new("."));
+    let stats_path = fsio::inside(dir, file, &format!("`{registry}`'s state_file"))?;
     let stats = read_stats(&stats_path)?;
     let need: &[&str] = match mode {
         NormMode::MeanStd => &["mean", "std"],
@@ -197,7 +199,7 @@ pub fn load_lerobot(dir: &Path) -> Result<Option<Normalization>> {
 
 /// Statistics from openpi's `norm_stats.json`, applied with `mode`.
 pub fn load_openpi(path: &Path, mode: NormMode) -> Result<Normalization> {
-    let text = std::fs::read_to_string(path)?;
+    let text = fsio::read_to_string(path, fsio::Kind::Stats)?;
     let v: Value = serde_json::from_str(&text).map_err(|e| bad(path, format!("not JSON: {e}")))?;
     let root = v.get("norm_stats").unwrap_or(&v);
     let one = |key: &str| -> Result<NormStats> {

@@ -73,13 +73,13 @@ pub struct ServeArgs {
 
 /// The serve token: `--token-file`, else FLASHVLA_SERVE_TOKEN, else none.
 fn serve_token(file: &Option<PathBuf>) -> flashvla::Result<Option<String>> {
-    let t =
-        match file {
-            Some(f) => Some(std::fs::read_to_string(f).map_err(|e| {
-                flashvla::Error::Config(format!("--token-file {}: {e}", f.display()))
-            })?),
-            None => std::env::var("FLASHVLA_SERVE_TOKEN").ok(),
-        };
+    let t = match file {
+        Some(f) => Some(
+            flashvla::fsio::read_to_string(f, flashvla::fsio::Kind::Token)
+                .map_err(|e| flashvla::Error::Config(format!("--token-file: {e}")))?,
+        ),
+        None => std::env::var("FLASHVLA_SERVE_TOKEN").ok(),
+    };
     Ok(t.map(|t| t.trim().to_string()))
 }
 

@@ -12,6 +12,7 @@
 //! SmolVLA-FlashVLA's time MLP and FiLM layers.
 
 use super::processor;
+use crate::fsio;
 
 mod pi05;
 mod smolvla;
@@ -77,7 +78,7 @@ fn architecture(dir: &Path) -> Result<Option<Value>> {
     if !f.is_file() {
         return Ok(None);
     }
-    let text = std::fs::read_to_string(&f)?;
+    let text = fsio::read_to_string(&f, fsio::Kind::ConfigJson)?;
     let v: Value = serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
     match v.get("architecture") {
         Some(a) if a.is_object() => Ok(Some(a.clone())),
@@ -279,20 +280,25 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
     Ok(Some((stream, cold)))
 }
 
-/// The tokenizer the preprocessor names (`tokenizer_processor.tokenizer_name`), if any: a hub
-/// name, or a local directory that may hold its `tokenizer.json`.
-fn tokenizer_name(dir: &Path) -> Option<String> {
+/// The tokenizer the preprocessor names (`tokenizer_processor.tokenizer_name`), if any, as a
+/// directory inside the checkpoint that may hold its `tokenizer.json` (a hub name such as
+/// `google/paligemma-3b-pt-224` is looked for there too). A name leading out of the checkpoint
+/// is ignored with a warning: `--tokenizer` names one outside.
+fn tokenizer_dir(dir: &Path) -> Option<PathBuf> {
     let f = std::fs::read_dir(dir).ok()?.flatten().find(|e| {
         let n = e.file_name().to_string_lossy().to_string();
         n.starts_with("policy_preprocessor") && n.ends_with(".json")
     })?;
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(f.path()).ok()?).ok()?;
-    v["steps"]
+    let text = fsio::read_to_string(&f.path(), fsio::Kind::ProcessorJson).ok()?;
+    let v: Value = serde_json::from_str(&text).ok()?;
+    let name = v["steps"]
         .as_array()?
         .iter()
         .find(|s| s["registry_name"] == "tokenizer_processor")?["config"]["tokenizer_name"]
-        .as_str()
-        .map(str::to_string)
+        .as_str()?;
+    fsio::inside(dir, name, "tokenizer_name")
+        .map_err(|e| tracing::warn!("{e}"))
+        .ok()
 }
 
 /// Which stored naming a checkpoint uses.

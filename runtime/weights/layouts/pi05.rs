@@ -4,10 +4,11 @@
 use super::{
     architecture, assemble, bad, get_usize, merge_into, robot_side, FamilyParts, PromptInfo,
 };
-use super::{processor, rename, tokenizer_name, RobotSide, GEMMA_TO_HF, SIGLIP};
+use super::{processor, rename, tokenizer_dir, RobotSide, GEMMA_TO_HF, SIGLIP};
 use crate::config::vision::{Connector, VisionConfig};
 use crate::config::*;
 use crate::error::Result;
+use crate::fsio;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -157,7 +158,7 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
     config.validate()?;
     let prompt = PromptInfo {
         tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(200) as usize,
-        vlm_dir: tokenizer_name(dir).map(PathBuf::from),
+        vlm_dir: tokenizer_dir(dir),
     };
     Ok((config, prompt))
 }
@@ -175,7 +176,7 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
     let cfg_path = dir.join("config.json");
     let fj = dir.join("flashvla.json");
     let over: Value = if fj.is_file() {
-        let v: Value = serde_json::from_str(&std::fs::read_to_string(&fj)?)
+        let v: Value = serde_json::from_str(&fsio::read_to_string(&fj, fsio::Kind::ConfigJson)?)
             .map_err(|e| bad(&fj, format!("not JSON: {e}")))?;
         v.get("openpi").cloned().unwrap_or(Value::Null)
     } else {
@@ -202,7 +203,7 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
     }
     // The statistics: the one assets/*/norm_stats.json, or the one flashvla.json names.
     let stats = match over["norm_stats"].as_str() {
-        Some(p) => dir.join(p),
+        Some(p) => fsio::inside(dir, p, "flashvla.json openpi.norm_stats")?,
         None => {
             let mut found: Vec<PathBuf> = std::fs::read_dir(dir.join("assets"))
                 .map(|rd| {

@@ -7,6 +7,7 @@ use super::{rename, GEMMA_TO_HF, SIGLIP};
 use crate::config::vision::{Connector, VisionConfig};
 use crate::config::*;
 use crate::error::Result;
+use crate::fsio;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
@@ -17,18 +18,17 @@ fn smolvla_expert_mlp(width: usize) -> usize {
     h.div_ceil(256).saturating_mul(256)
 }
 
-/// The SmolVLM2 text and vision dims: from `<dir>/config.json` (HF SmolVLM/Idefics3), or the
-/// built-in table for the public model.
+/// The SmolVLM2 text and vision dims: from `<ckpt>/<name>/config.json` (HF SmolVLM/Idefics3;
+/// `name` must stay inside the checkpoint), or the built-in table for the public model.
 fn smolvlm_config(ckpt: &Path, name: &str) -> Result<(Value, Option<PathBuf>)> {
-    let candidates = [ckpt.join(name), PathBuf::from(name)];
-    for d in &candidates {
-        let f = d.join("config.json");
-        if f.is_file() {
-            let text = std::fs::read_to_string(&f)?;
-            let v: Value =
-                serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
-            return Ok((v, Some(d.clone())));
-        }
+    let d = fsio::inside(ckpt, name, "vlm_model_name")?;
+    let f = d.join("config.json");
+    // Whatever sits there (a FIFO, a device) is read through fsio, which refuses it.
+    if f.exists() {
+        let text = fsio::read_to_string(&f, fsio::Kind::ConfigJson)?;
+        let v: Value =
+            serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
+        return Ok((v, Some(d)));
     }
     if name == "HuggingFaceTB/SmolVLM2-500M-Video-Instruct" {
         let v = serde_json::json!({
@@ -44,10 +44,9 @@ fn smolvlm_config(ckpt: &Path, name: &str) -> Result<(Value, Option<PathBuf>)> {
     Err(bad(
         ckpt,
         format!(
-            "vlm_model_name {name:?} is neither a built-in variant nor a local directory with an HF \
-             config.json (looked in {} and {}); put the VLM's config.json there",
-            candidates[0].display(),
-            candidates[1].display()
+            "vlm_model_name {name:?} is neither a built-in variant nor a directory in the \
+             checkpoint with an HF config.json (looked at {}); put the VLM's config.json there",
+            f.display()
         ),
     ))
 }
