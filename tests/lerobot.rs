@@ -786,3 +786,154 @@ fn predict_streams_the_reference_with_its_noise() {
         .to_string();
     assert!(e.contains("`noise.fresh` holds"), "{e}");
 }
+
+/// A copy of a fixture whose `file` (a JSON object) has `key` set to `value`, or removed for
+/// `None`.
+fn with_field(
+    fixture_name: &str,
+    file: &str,
+    key: &str,
+    value: Option<serde_json::Value>,
+) -> PathBuf {
+    fn copy(src: &Path, dst: &Path) {
+        std::fs::create_dir_all(dst).unwrap();
+        for e in std::fs::read_dir(src).unwrap().flatten() {
+            if e.path().is_dir() {
+                copy(&e.path(), &dst.join(e.file_name()));
+            } else {
+                std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+            }
+        }
+    }
+    let tag: String = format!("{key}-{value:?}")
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    let dst = std::env::temp_dir().join(format!(
+        "flashvla-typed-{fixture_name}-{tag}-{}",
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&dst);
+    copy(&fixture(fixture_name), &dst);
+    let p = dst.join(file);
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let obj = v.as_object_mut().unwrap();
+    match value {
+        Some(x) => obj.insert(key.into(), x),
+        None => obj.remove(key),
+    };
+    std::fs::write(&p, v.to_string()).unwrap();
+    dst
+}
+
+/// A LeRobot field of the wrong type is an error naming it, never its default (issue 26): `"4"`,
+/// `null` and `4.7` slots used to become 5 and change the outputs. A missing field keeps its
+/// documented default.
+#[test]
+fn wrong_typed_lerobot_fields_are_errors_naming_the_field() {
+    use serde_json::json;
+    let cases = [
+        ("num_buffer_slots", json!("4")),
+        ("num_buffer_slots", json!(null)),
+        ("num_buffer_slots", json!(4.7)),
+        ("num_vlm_layers", json!("4")),
+        ("num_vlm_layers", json!(2.5)),
+        ("num_expert_layers", json!("4")),
+        ("expert_width_multiplier", json!("0.75")),
+        ("expert_width_multiplier", json!(null)),
+        ("self_attn_every_n_layers", json!(true)),
+        ("cold_start_mode", json!(1)),
+        ("chunk_causal", json!("false")),
+        ("use_adarms_time_cond", json!("true")),
+        ("tokenizer_max_length", json!(-1)),
+        ("min_period", json!("0.004")),
+        ("empty_cameras", json!(1.5)),
+        ("vlm_model_name", json!(7)),
+        ("resize_imgs_with_padding", json!(["16", "16"])),
+    ];
+    for (key, value) in cases {
+        let d = with_field(
+            "smolvla_flashvla_tiny",
+            "config.json",
+            key,
+            Some(value.clone()),
+        );
+        let e = match Checkpoint::open(&d) {
+            Ok(_) => panic!("{key} = {value} loaded"),
+            Err(e) => e.to_string(),
+        };
+        assert!(e.contains(&format!("`{key}`")), "{key} = {value}: {e}");
+        let _ = std::fs::remove_dir_all(d);
+    }
+    // π0.5's fields and the HF text config go through the same check.
+    for (fixture_name, file, key, value) in [
+        (
+            "pi05_tiny",
+            "config.json",
+            "paligemma_variant",
+            json!(["gemma_2b"]),
+        ),
+        (
+            "pi05_tiny",
+            "config.json",
+            "use_relative_actions",
+            json!("yes"),
+        ),
+        (
+            "smolvla_tiny",
+            "tiny_smolvlm/config.json",
+            "scale_factor",
+            json!("4"),
+        ),
+    ] {
+        let d = with_field(fixture_name, file, key, Some(value.clone()));
+        let e = match Checkpoint::open(&d) {
+            Ok(_) => panic!("{fixture_name} {key} = {value} loaded"),
+            Err(e) => e.to_string(),
+        };
+        assert!(e.contains(&format!("`{key}`")), "{key} = {value}: {e}");
+        let _ = std::fs::remove_dir_all(d);
+    }
+    // Missing: the default (5 slots), as documented.
+    let d = with_field(
+        "smolvla_flashvla_tiny",
+        "config.json",
+        "num_buffer_slots",
+        None,
+    );
+    assert_eq!(Checkpoint::open(&d).unwrap().config.stream.num_slots, 5);
+    let _ = std::fs::remove_dir_all(d);
+}
+
+/// The processor files' fields too: `eps` as a string, a non-string normalisation mode.
+#[test]
+fn wrong_typed_processor_fields_are_errors_naming_the_field() {
+    let d = fixture("smolvla_tiny");
+    for (key, value) in [
+        ("eps", serde_json::json!("1e-8")),
+        ("norm_map", serde_json::json!({"STATE": 3})),
+    ] {
+        let dst = with_field("smolvla_tiny", "config.json", "unused", None);
+        let p = dst.join("policy_preprocessor.json");
+        let mut v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(d.join("policy_preprocessor.json")).unwrap(),
+        )
+        .unwrap();
+        for s in v["steps"].as_array_mut().unwrap() {
+            if s["registry_name"] == "normalizer_processor" {
+                s["config"][key] = value.clone();
+            }
+        }
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = match Checkpoint::open(&dst) {
+            Ok(_) => panic!("{key} = {value} loaded"),
+            Err(e) => e.to_string(),
+        };
+        assert!(
+            e.contains(&format!("`{key}`")) && e.contains("policy_preprocessor.json"),
+            "{key} = {value}: {e}"
+        );
+        let _ = std::fs::remove_dir_all(dst);
+    }
+}

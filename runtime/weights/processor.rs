@@ -107,9 +107,14 @@ fn lerobot_stats(json_path: &Path, registry: &str, feature_type: &str) -> Result
         .find(|s| s["registry_name"] == registry)
         .ok_or_else(|| bad(json_path, format!("no `{registry}` step")))?;
     let cfg = &step["config"];
-    let mode_name = cfg["norm_map"][feature_type].as_str().unwrap_or("IDENTITY");
+    let norm_map: Option<std::collections::HashMap<String, String>> =
+        super::layouts::field(cfg, "norm_map", json_path)?;
+    let mode_name = norm_map
+        .as_ref()
+        .and_then(|m| m.get(feature_type))
+        .map_or("IDENTITY", String::as_str);
     let mode = parse_mode(mode_name, json_path)?;
-    let eps = cfg["eps"].as_f64().unwrap_or(1e-8) as f32;
+    let eps = super::layouts::field::<f64>(cfg, "eps", json_path)?.unwrap_or(1e-8) as f32;
     let feature = cfg["features"]
         .as_object()
         .and_then(|f| {

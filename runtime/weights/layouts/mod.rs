@@ -49,6 +49,27 @@ fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
         .ok_or_else(|| bad(path, format!("`{key}` is missing or not a count")))
 }
 
+/// `v[key]` as a `T`, `None` where the key is absent: a value of another type (`"4"`, `null` or
+/// `4.7` for a count) is an error naming the key, never a silent default.
+pub(in crate::weights) fn field<T: serde::de::DeserializeOwned>(
+    v: &Value,
+    key: &str,
+    path: &Path,
+) -> Result<Option<T>> {
+    v.get(key)
+        .map(|x| T::deserialize(x).map_err(|e| bad(path, format!("`{key}`: {e}"))))
+        .transpose()
+}
+
+/// [`field`] in an HF config, which writes an unset value as `null`.
+fn hf_field<T: serde::de::DeserializeOwned>(
+    v: &Value,
+    key: &str,
+    path: &Path,
+) -> Result<Option<T>> {
+    Ok(field::<Option<T>>(v, key, path)?.flatten())
+}
+
 fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
     let mut out = Vec::new();
     for key in ["input_features", "output_features"] {
@@ -201,8 +222,8 @@ fn assemble(v: &Value, cfg_path: &Path, robot: RobotSide, f: FamilyParts) -> Res
         cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
         action_norm: robot.action_norm,
         state_norm: robot.state_norm,
-        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
-        max_period: v["max_period"].as_f64().unwrap_or(4.0),
+        min_period: field(v, "min_period", cfg_path)?.unwrap_or(4e-3),
+        max_period: field(v, "max_period", cfg_path)?.unwrap_or(4.0),
         vision: Some(f.vision),
         cameras: robot.cameras,
         empty_cameras: robot.empty_cameras,
@@ -236,7 +257,7 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
             .map(|(n, _)| n)
             .filter(|n| !is_placeholder_camera(n))
             .collect(),
-        empty_cameras: v["empty_cameras"].as_u64().unwrap_or(0) as usize,
+        empty_cameras: field(v, "empty_cameras", &cfg_path)?.unwrap_or(0),
         state_norm,
         action_norm,
     })
@@ -251,8 +272,9 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
     if !kind.ends_with("-flashvla") {
         return Ok(None);
     }
-    let slots = v["num_buffer_slots"].as_u64().unwrap_or(5) as usize;
-    let cold = match v["cold_start_mode"].as_str().unwrap_or("zero_delta") {
+    let slots = field(v, "num_buffer_slots", path)?.unwrap_or(5);
+    let cold_mode: Option<String> = field(v, "cold_start_mode", path)?;
+    let cold = match cold_mode.as_deref().unwrap_or("zero_delta") {
         "zero_delta" => ColdStartHold::ZeroDelta,
         "current_state" => ColdStartHold::CurrentState,
         other => {
@@ -262,16 +284,7 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
             ))
         }
     };
-    let chunk_causal = match &v["chunk_causal"] {
-        Value::Null => true,
-        Value::Bool(b) => *b,
-        other => {
-            return Err(bad(
-                path,
-                format!("chunk_causal must be true or false, not {other}"),
-            ))
-        }
-    };
+    let chunk_causal = field(v, "chunk_causal", path)?.unwrap_or(true);
     let stream = StreamConfig {
         chunk_size: get_usize(v, "chunk_size", path)?,
         num_slots: slots,

@@ -2,7 +2,8 @@
 //! translation and the tensor names.
 
 use super::{
-    architecture, assemble, bad, get_usize, merge_into, robot_side, FamilyParts, PromptInfo,
+    architecture, assemble, bad, field, get_usize, hf_field, merge_into, robot_side, FamilyParts,
+    PromptInfo,
 };
 use super::{processor, rename, tokenizer_dir, RobotSide, GEMMA_TO_HF, SIGLIP};
 use crate::config::vision::{Connector, VisionConfig};
@@ -41,8 +42,8 @@ fn gemma_stack(hf: &Value, path: &Path) -> Result<StackConfig> {
         mlp_dim: get_usize(hf, "intermediate_size", path)?,
         activation: Activation::GeluTanh,
         norm: NormStyle::Gemma,
-        rms_norm_eps: hf["rms_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
-        rope_theta: hf["rope_theta"].as_f64().unwrap_or(10000.0) as f32,
+        rms_norm_eps: hf_field::<f64>(hf, "rms_norm_eps", path)?.unwrap_or(1e-6) as f32,
+        rope_theta: hf_field::<f64>(hf, "rope_theta", path)?.unwrap_or(10000.0) as f32,
     })
 }
 
@@ -61,14 +62,14 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
     let cfg_path = dir.join("config.json");
     let arch_path = dir.join("flashvla.json");
     let arch = architecture(dir)?;
-    let variant =
-        |key: &str, default: &str| gemma_variant(v[key].as_str().unwrap_or(default), &cfg_path);
+    let variant = |key: &str, default: &str| {
+        let name: Option<String> = field(v, key, &cfg_path)?;
+        gemma_variant(name.as_deref().unwrap_or(default), &cfg_path)
+    };
     let mut vlm = variant("paligemma_variant", "gemma_2b")?;
     let mut ex = variant("action_expert_variant", "gemma_300m")?;
-    let resolution = v["image_resolution"]
-        .as_array()
-        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect::<Vec<_>>())
-        .unwrap_or_else(|| vec![224, 224]);
+    let resolution: Vec<u64> =
+        field(v, "image_resolution", &cfg_path)?.unwrap_or_else(|| vec![224, 224]);
     if resolution.len() != 2 || resolution[0] != resolution[1] {
         return Err(bad(
             &cfg_path,
@@ -104,7 +105,7 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
         num_attention_heads: get_usize(&vc, "num_attention_heads", &arch_path)?,
         patch_size: get_usize(&vc, "patch_size", &arch_path)?,
         image_size: get_usize(&vc, "image_size", &arch_path)?,
-        layer_norm_eps: vc["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        layer_norm_eps: hf_field::<f64>(&vc, "layer_norm_eps", &arch_path)?.unwrap_or(1e-6) as f32,
         connector: Connector::Linear {
             out_dim: vlm_stack.width,
         },
@@ -127,13 +128,13 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
             ),
         ));
     }
-    if v["use_relative_actions"].as_bool() == Some(true) {
+    if field(v, "use_relative_actions", &cfg_path)? == Some(true) {
         return Err(bad(
             &cfg_path,
             "use_relative_actions is not supported (actions relative to the state)",
         ));
     }
-    if v["state_cond"].as_bool() == Some(true) {
+    if field(v, "state_cond", &cfg_path)? == Some(true) {
         return Err(bad(
             &cfg_path,
             "state_cond = true (the state added to the time condition) is not supported",
@@ -157,7 +158,7 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
     )?;
     config.validate()?;
     let prompt = PromptInfo {
-        tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(200) as usize,
+        tokenizer_max_length: field(v, "tokenizer_max_length", &cfg_path)?.unwrap_or(200),
         vlm_dir: tokenizer_dir(dir),
     };
     Ok((config, prompt))
@@ -189,20 +190,20 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
             }
         }
     }
-    if v["pi05"].as_bool() == Some(false) {
+    if field(v, "pi05", &cfg_path)? == Some(false) {
         return Err(bad(
             &cfg_path,
             "this is an openpi π0 checkpoint; only π0.5 is supported",
         ));
     }
-    if v["discrete_state_input"].as_bool() == Some(false) {
+    if field(v, "discrete_state_input", &cfg_path)? == Some(false) {
         return Err(bad(
             &cfg_path,
             "discrete_state_input = false (a prompt without the state) is not supported",
         ));
     }
     // The statistics: the one assets/*/norm_stats.json, or the one flashvla.json names.
-    let stats = match over["norm_stats"].as_str() {
+    let stats = match field::<String>(&over, "norm_stats", &fj)?.as_deref() {
         Some(p) => fsio::inside(dir, p, "flashvla.json openpi.norm_stats")?,
         None => {
             let mut found: Vec<PathBuf> = std::fs::read_dir(dir.join("assets"))
@@ -252,9 +253,7 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
             .map(|c| format!("observation.images.{c}"))
             .collect(),
     };
-    let empty = over["empty_cameras"]
-        .as_u64()
-        .map_or(cameras.len().saturating_sub(1), |n| n as usize);
+    let empty = field(&over, "empty_cameras", &fj)?.unwrap_or(cameras.len().saturating_sub(1));
     let robot = RobotSide {
         action_dim: norm.action.q01.len(),
         state_dim: norm.state.q01.len(),
@@ -268,15 +267,18 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
     let side = architecture(dir)?
         .and_then(|a| a["vision"]["image_size"].as_u64())
         .unwrap_or(224);
+    let text = |key: &str, default: &str| -> Result<String> {
+        Ok(field(v, key, &cfg_path)?.unwrap_or_else(|| default.to_string()))
+    };
     let lerobot_like = serde_json::json!({
         "type": "pi05",
-        "paligemma_variant": v["paligemma_variant"].as_str().unwrap_or("gemma_2b"),
-        "action_expert_variant": v["action_expert_variant"].as_str().unwrap_or("gemma_300m"),
+        "paligemma_variant": text("paligemma_variant", "gemma_2b")?,
+        "action_expert_variant": text("action_expert_variant", "gemma_300m")?,
         "chunk_size": get_usize(v, "action_horizon", &cfg_path)?,
         "max_action_dim": pad,
         "max_state_dim": pad,
-        "num_inference_steps": over["num_steps"].as_u64().unwrap_or(10),
-        "tokenizer_max_length": v["max_token_len"].as_u64().unwrap_or(200),
+        "num_inference_steps": field::<u64>(&over, "num_steps", &fj)?.unwrap_or(10),
+        "tokenizer_max_length": field::<u64>(v, "max_token_len", &cfg_path)?.unwrap_or(200),
         "image_resolution": [side, side],
     });
     let (config, prompt) = pi05_config(dir, &lerobot_like, robot)?;

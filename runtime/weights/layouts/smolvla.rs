@@ -1,7 +1,8 @@
 //! LeRobot SmolVLA (and SmolVLA-FlashVLA): the config translation and the tensor names.
 
 use super::{
-    architecture, assemble, bad, get_usize, merge_into, robot_side, FamilyParts, PromptInfo,
+    architecture, assemble, bad, field, get_usize, hf_field, merge_into, robot_side, FamilyParts,
+    PromptInfo,
 };
 use super::{rename, GEMMA_TO_HF, SIGLIP};
 use crate::config::vision::{Connector, VisionConfig};
@@ -58,8 +59,9 @@ fn smolvlm_config(ckpt: &Path, name: &str) -> Result<(Value, Option<PathBuf>)> {
 pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
     let cfg_path = dir.join("config.json");
     let arch_path = dir.join("flashvla.json");
-    let name = v["vlm_model_name"]
-        .as_str()
+    let name: Option<String> = field(v, "vlm_model_name", &cfg_path)?;
+    let name = name
+        .as_deref()
         .unwrap_or("HuggingFaceTB/SmolVLM2-500M-Video-Instruct");
     let arch = architecture(dir)?;
     let (mut vlm, vlm_dir) = match (smolvlm_config(dir, name), &arch) {
@@ -87,20 +89,14 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     if heads == 0 {
         return Err(bad(&cfg_path, "`num_attention_heads` must be positive"));
     }
-    let head_dim = tc["head_dim"]
-        .as_u64()
-        .map(|x| x as usize)
-        .unwrap_or(width / heads);
-    let kv = tc["num_key_value_heads"]
-        .as_u64()
-        .map(|x| x as usize)
-        .unwrap_or(heads);
+    let head_dim = hf_field(tc, "head_dim", &cfg_path)?.unwrap_or(width / heads);
+    let kv = hf_field(tc, "num_key_value_heads", &cfg_path)?.unwrap_or(heads);
     let total_layers = get_usize(tc, "num_hidden_layers", &cfg_path)?;
-    let vlm_layers = match v["num_vlm_layers"].as_i64() {
+    let vlm_layers = match field::<i64>(v, "num_vlm_layers", &cfg_path)? {
         Some(n) if n > 0 => n as usize,
         _ => total_layers,
     };
-    if let Some(n) = v["num_expert_layers"].as_i64() {
+    if let Some(n) = field::<i64>(v, "num_expert_layers", &cfg_path)? {
         if n > 0 && n as usize != vlm_layers {
             return Err(bad(
                 &cfg_path,
@@ -108,15 +104,25 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             ));
         }
     }
-    let mode = v["attention_mode"].as_str().unwrap_or("cross_attn");
+    let mode: Option<String> = field(v, "attention_mode", &cfg_path)?;
+    let mode = mode.as_deref().unwrap_or("cross_attn");
     if mode != "cross_attn" {
         return Err(bad(
             &cfg_path,
             format!("attention_mode {mode:?} is not supported (cross_attn only)"),
         ));
     }
-    let every = v["self_attn_every_n_layers"].as_i64().unwrap_or(2).max(1) as usize;
-    let mult = v["expert_width_multiplier"].as_f64().unwrap_or(0.75);
+    let every = field::<i64>(v, "self_attn_every_n_layers", &cfg_path)?
+        .unwrap_or(2)
+        .max(1) as usize;
+    let mult: f64 = field(v, "expert_width_multiplier", &cfg_path)?.unwrap_or(0.75);
+    if !(mult.is_finite() && mult > 0.0) {
+        return Err(bad(
+            &cfg_path,
+            format!("`expert_width_multiplier` is {mult}; it must be positive"),
+        ));
+    }
+    let rms_norm_eps: f64 = hf_field(tc, "rms_norm_eps", &cfg_path)?.unwrap_or(1e-5);
     let ex_width = (width as f64 * mult) as usize;
     // LeRobot applies its own RoPE with base 10 000 to both stacks, whatever the VLM config says.
     let stack = |w: usize, mlp: usize| StackConfig {
@@ -128,14 +134,12 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         mlp_dim: mlp,
         activation: Activation::Silu,
         norm: NormStyle::Llama,
-        rms_norm_eps: tc["rms_norm_eps"].as_f64().unwrap_or(1e-5) as f32,
+        rms_norm_eps: rms_norm_eps as f32,
         rope_theta: 10000.0,
     };
-    let image = v["resize_imgs_with_padding"]
-        .as_array()
-        .and_then(|a| a.first())
-        .and_then(|x| x.as_u64())
-        .map(|x| x as usize);
+    // LeRobot's `tuple[int, int] | None`: null means no resize.
+    let image = hf_field::<Vec<usize>>(v, "resize_imgs_with_padding", &cfg_path)?
+        .and_then(|a| a.first().copied());
     let vision = VisionConfig {
         hidden_size: get_usize(vc, "hidden_size", &cfg_path)?,
         intermediate_size: get_usize(vc, "intermediate_size", &cfg_path)?,
@@ -143,9 +147,9 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         num_attention_heads: get_usize(vc, "num_attention_heads", &cfg_path)?,
         patch_size: get_usize(vc, "patch_size", &cfg_path)?,
         image_size: get_usize(vc, "image_size", &cfg_path)?,
-        layer_norm_eps: vc["layer_norm_eps"].as_f64().unwrap_or(1e-6) as f32,
+        layer_norm_eps: hf_field::<f64>(vc, "layer_norm_eps", &cfg_path)?.unwrap_or(1e-6) as f32,
         connector: Connector::PixelShuffle {
-            scale: vlm["scale_factor"].as_u64().unwrap_or(4) as usize,
+            scale: hf_field(&vlm, "scale_factor", &cfg_path)?.unwrap_or(4),
             out_dim: width,
         },
     };
@@ -162,7 +166,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     }
     let robot = robot_side(dir, v)?;
     // FlashVLA's SmolVLA adds a time MLP and FiLM in every expert norm.
-    let time_conditioning = if v["use_adarms_time_cond"].as_bool() == Some(true) {
+    let time_conditioning = if field(v, "use_adarms_time_cond", &cfg_path)? == Some(true) {
         TimeConditioning::ConcatFilm
     } else {
         TimeConditioning::Concat
@@ -215,7 +219,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     }
     config.validate()?;
     let prompt = PromptInfo {
-        tokenizer_max_length: v["tokenizer_max_length"].as_u64().unwrap_or(48) as usize,
+        tokenizer_max_length: field(v, "tokenizer_max_length", &cfg_path)?.unwrap_or(48),
         vlm_dir,
     };
     Ok((config, prompt))
