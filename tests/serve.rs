@@ -1,7 +1,9 @@
 //! The openpi-protocol server, driven in-process by a websocket client: the metadata frame,
 //! lock-step results equal to a directly driven `Streamer`, `/healthz`, the key sets, error frames
 //! with close code 1011 for every kind of bad request (and the server carrying on), pings during
-//! inference, clients vanishing mid-request, per-connection episodes, and a 5,000-request soak.
+//! inference, clients vanishing mid-request, per-connection episodes, and a 5,000-request soak;
+//! HTTP requests that are not upgrades get status lines (405, 404, 426, 431, 400), close frames
+//! are echoed, and protocol violations close with 1002.
 
 use flashvla::control::worker::{
     Backend, InferReply, InferRequest, PolicyInfo, PolicySource, PolicyWorker, SessionId, Sessions,
@@ -1414,4 +1416,127 @@ async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_refere
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(s(&stats.open_sockets), 0);
+}
+
+/// `request` sent raw; the whole answer, read until the server closes (within 5 s).
+async fn http_answer(addr: &str, request: &[u8]) -> String {
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    // The server may answer (and stop reading) before an oversized head is all written.
+    let _ = tcp.write_all(request).await;
+    let mut got = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(5), tcp.read_to_end(&mut got)).await;
+    String::from_utf8_lossy(&got).into_owned()
+}
+
+/// A request that is not a websocket upgrade gets a status line (issue 26), not a bare close:
+/// 405 for another method (HEAD without a body), 404 for an unknown path, 426 for `/` without
+/// the upgrade, 431 for an oversized head, 400 for garbage. The server carries on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_that_are_not_upgrades_get_a_status_line() {
+    let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
+    let addr = url.trim_start_matches("ws://").to_string();
+    let head = http_answer(&addr, b"HEAD / HTTP/1.1\r\nHost: x\r\n\r\n").await;
+    assert!(
+        head.starts_with("HTTP/1.1 405 Method Not Allowed\r\n"),
+        "{head}"
+    );
+    assert!(
+        head.contains("\r\nAllow: GET\r\n") && head.ends_with("\r\n\r\n"),
+        "{head}"
+    );
+    let post = http_answer(
+        &addr,
+        b"POST /healthz HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\nhi",
+    )
+    .await;
+    assert!(post.starts_with("HTTP/1.1 405 "), "{post}");
+    assert!(post.contains("websocket"), "{post}");
+    let missing = http_answer(&addr, b"GET /nope HTTP/1.1\r\nHost: x\r\n\r\n").await;
+    assert!(
+        missing.starts_with("HTTP/1.1 404 Not Found\r\n"),
+        "{missing}"
+    );
+    let root = http_answer(&addr, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n").await;
+    assert!(root.starts_with("HTTP/1.1 426 "), "{root}");
+    let mut big = b"GET / HTTP/1.1\r\nHost: x\r\nX-Big: ".to_vec();
+    big.extend(vec![b'a'; 20 << 10]);
+    big.extend(b"\r\n\r\n");
+    let large = http_answer(&addr, &big).await;
+    assert!(
+        large.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"),
+        "{large}"
+    );
+    let mut many = b"GET / HTTP/1.1\r\nHost: x\r\n".to_vec();
+    for i in 0..100 {
+        many.extend(format!("X-{i}: y\r\n").as_bytes());
+    }
+    many.extend(b"\r\n");
+    let many = http_answer(&addr, &many).await;
+    assert!(many.starts_with("HTTP/1.1 431 "), "{many}");
+    let garbage = http_answer(
+        &addr,
+        b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03\r\n\r\n",
+    )
+    .await;
+    assert!(garbage.starts_with("HTTP/1.1 400 "), "{garbage}");
+    // The health check and the websocket still work.
+    assert!(healthz(&addr).await.starts_with("HTTP/1.1 200 OK"));
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    c.infer(&example_observation(&KeyMap::libero(), &[0.5; 8], "x"))
+        .await
+        .unwrap();
+}
+
+/// A client's close frame is echoed (its code and reason), not answered by a bare EOF.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_close_frame_is_echoed() {
+    use tokio_tungstenite::tungstenite::protocol::CloseFrame;
+    let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let bye = CloseFrame {
+        code: CloseCode::Normal,
+        reason: "bye".into(),
+    };
+    c.socket().send(Message::Close(Some(bye))).await.unwrap();
+    match tokio::time::timeout(Duration::from_secs(3), c.socket().next()).await {
+        Ok(Some(Ok(Message::Close(Some(f))))) => {
+            assert_eq!(f.code, CloseCode::Normal);
+            assert_eq!(f.reason.as_str(), "bye");
+        }
+        other => panic!("expected the close echoed, got {other:?}"),
+    }
+}
+
+/// A frame that breaks the websocket protocol is answered with close 1002 (1007 for text that is
+/// not UTF-8), not a bare EOF.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn protocol_violations_close_with_1002() {
+    let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
+    let cases: [(&[u8], CloseCode, &str); 4] = [
+        // RSV1 set without an extension.
+        (&[0xC2, 0x80, 0, 0, 0, 0], CloseCode::Protocol, "reserved"),
+        // An unmasked frame from a client.
+        (&[0x82, 0x01, 0x00], CloseCode::Protocol, "unmasked"),
+        // Data opcode 3 is reserved.
+        (
+            &[0x83, 0x80, 0, 0, 0, 0],
+            CloseCode::Protocol,
+            "protocol violation",
+        ),
+        // A text frame of bytes that are not UTF-8 (mask 0: payload as is).
+        (
+            &[0x81, 0x82, 0, 0, 0, 0, 0xff, 0xfe],
+            CloseCode::Invalid,
+            "UTF-8",
+        ),
+    ];
+    for (bytes, code, needle) in cases {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        raw(&mut c).write_all(bytes).await.unwrap();
+        let reason = expect_close(&mut c, code, Duration::from_secs(3)).await;
+        assert!(
+            reason.to_lowercase().contains(&needle.to_lowercase()),
+            "{bytes:x?}: {reason}"
+        );
+    }
 }

@@ -1,5 +1,6 @@
-//! One connection: the health check, the websocket handshake and its refusals, the session slot,
-//! the lock-step request loop and the close.
+//! One connection: the health check, the status line for any other HTTP request, the websocket
+//! handshake and its refusals, the session slot, the lock-step request loop and the close (the
+//! client's close echoed, 1002 for a protocol violation).
 
 use super::*;
 use crate::control::worker::{InferReply, Pending, Session};
@@ -7,18 +8,108 @@ use crate::control::worker::{InferReply, Pending, Session};
 const HEALTH_RESPONSE: &[u8] =
     b"HTTP/1.1 200 OK\r\nContent-Type: text/plain\r\nContent-Length: 3\r\nConnection: close\r\n\r\nOK\n";
 
+/// The most bytes a request head may take; a longer one is answered 431.
+const MAX_HEAD_BYTES: usize = 8192;
+
 /// What the request head says, read with `peek` (a websocket handshake stays in the socket for
 /// tungstenite).
-#[derive(Default)]
 struct Head {
-    health: bool,
     origin: Option<String>,
     authorization: Option<String>,
 }
 
+/// What to do with a request head.
+enum Route {
+    /// A websocket upgrade (or something tungstenite will refuse itself).
+    Upgrade(Head),
+    /// `GET /healthz`.
+    Health,
+    /// Not something this server serves: an HTTP answer with a status line, then close.
+    Answer(Answer),
+}
+
+/// An HTTP answer to a request that is not an upgrade.
+struct Answer {
+    status: http::StatusCode,
+    /// Extra header lines, each ending in CRLF.
+    headers: &'static str,
+    body: &'static str,
+    /// HEAD gets the head only.
+    head_only: bool,
+}
+
+impl Answer {
+    fn new(status: http::StatusCode, body: &'static str) -> Answer {
+        Answer {
+            status,
+            headers: "",
+            body,
+            head_only: false,
+        }
+    }
+
+    fn bytes(&self) -> Vec<u8> {
+        let mut r = format!(
+            "HTTP/1.1 {} {}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n{}\r\n",
+            self.status.as_u16(),
+            self.status.canonical_reason().unwrap_or(""),
+            self.body.len(),
+            self.headers
+        );
+        if !self.head_only {
+            r.push_str(self.body);
+        }
+        r.into_bytes()
+    }
+}
+
+/// Where a complete request head goes: `GET` with an `Upgrade` header to the websocket (on any
+/// path, as openpi clients connect to `/`), `GET /healthz` to the health check; anything else
+/// gets a status line rather than a bare close.
+fn route(req: &httparse::Request) -> Route {
+    let path = req.path.unwrap_or("").split('?').next().unwrap_or("");
+    let header = |name: &str| {
+        req.headers
+            .iter()
+            .find(|h| h.name.eq_ignore_ascii_case(name))
+            .map(|h| String::from_utf8_lossy(h.value).into_owned())
+    };
+    let upgrade = header("upgrade").is_some();
+    if req.method != Some("GET") {
+        return Route::Answer(Answer {
+            headers: "Allow: GET\r\n",
+            head_only: req.method == Some("HEAD"),
+            ..Answer::new(
+                http::StatusCode::METHOD_NOT_ALLOWED,
+                "this server answers GET: a websocket upgrade, or /healthz\n",
+            )
+        });
+    }
+    if upgrade {
+        return Route::Upgrade(Head {
+            origin: header("origin"),
+            authorization: header("authorization"),
+        });
+    }
+    match path {
+        "/healthz" => Route::Health,
+        "/" => Route::Answer(Answer {
+            headers: "Upgrade: websocket\r\n",
+            ..Answer::new(
+                http::StatusCode::UPGRADE_REQUIRED,
+                "this is a websocket policy server (openpi protocol); GET /healthz for a health check\n",
+            )
+        }),
+        _ => Route::Answer(Answer::new(
+            http::StatusCode::NOT_FOUND,
+            "not found: this server answers websocket upgrades and GET /healthz\n",
+        )),
+    }
+}
+
 /// Peeks at the request head until it is complete (the caller bounds the wait).
-async fn peek_head(stream: &TcpStream) -> Option<Head> {
-    let mut buf = vec![0u8; 8192];
+async fn peek_head(stream: &TcpStream) -> Option<Route> {
+    let mut buf = vec![0u8; MAX_HEAD_BYTES];
     loop {
         let n = match stream.peek(&mut buf).await {
             Ok(n) if n > 0 => n,
@@ -26,28 +117,27 @@ async fn peek_head(stream: &TcpStream) -> Option<Head> {
         };
         let mut headers = [httparse::EMPTY_HEADER; 64];
         let mut req = httparse::Request::new(&mut headers);
+        let too_large = || {
+            Some(Route::Answer(Answer::new(
+                http::StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+                "the request head is too large (at most 8192 bytes and 64 headers)\n",
+            )))
+        };
         match req.parse(&buf[..n]) {
-            Ok(httparse::Status::Complete(_)) => {
-                let path = req.path.unwrap_or("").split('?').next().unwrap_or("");
-                let header = |name: &str| {
-                    req.headers
-                        .iter()
-                        .find(|h| h.name.eq_ignore_ascii_case(name))
-                        .map(|h| String::from_utf8_lossy(h.value).into_owned())
-                };
-                let upgrade = header("upgrade").is_some();
-                return Some(Head {
-                    health: req.method == Some("GET") && path == "/healthz" && !upgrade,
-                    origin: header("origin"),
-                    authorization: header("authorization"),
-                });
-            }
+            Ok(httparse::Status::Complete(_)) => return Some(route(&req)),
             // Not all of the head has arrived yet: peek again shortly.
             Ok(httparse::Status::Partial) if n < buf.len() => {
                 tokio::time::sleep(Duration::from_millis(2)).await
             }
-            // Garbage or an oversized head: let tungstenite refuse it.
-            _ => return Some(Head::default()),
+            Ok(httparse::Status::Partial) | Err(httparse::Error::TooManyHeaders) => {
+                return too_large()
+            }
+            Err(_) => {
+                return Some(Route::Answer(Answer::new(
+                    http::StatusCode::BAD_REQUEST,
+                    "not an HTTP request\n",
+                )))
+            }
         }
     }
 }
@@ -146,16 +236,29 @@ async fn handshake(
     shared: &Arc<Shared>,
 ) -> Option<(Ws, Arc<Meter>, Option<OwnedSemaphorePermit>)> {
     let opts = &shared.opts;
-    let head = peek_head(&stream).await?;
-    if head.health {
-        shared.stats.health_checks.fetch_add(1, Ordering::Relaxed);
-        // Consume the request head so closing does not reset the connection under the reply.
-        let mut sink = [0u8; 8192];
-        let _ = stream.try_read(&mut sink);
-        let _ = stream.write_all(HEALTH_RESPONSE).await;
-        let _ = stream.shutdown().await;
-        return None;
-    }
+    let head = match peek_head(&stream).await? {
+        Route::Upgrade(head) => head,
+        Route::Health => {
+            shared.stats.health_checks.fetch_add(1, Ordering::Relaxed);
+            // Consume the request head so closing does not reset the connection under the reply.
+            let mut sink = [0u8; 8192];
+            let _ = stream.try_read(&mut sink);
+            let _ = stream.write_all(HEALTH_RESPONSE).await;
+            let _ = stream.shutdown().await;
+            return None;
+        }
+        Route::Answer(a) => {
+            if opts.log {
+                tracing::warn!("{peer}: not an upgrade; answered {}", a.status);
+            }
+            let _ = stream.write_all(&a.bytes()).await;
+            let _ = stream.shutdown().await;
+            // Read what the client still sends (the rest of an oversized head) so the close
+            // does not reset the connection under the answer; the handshake timeout bounds it.
+            drain(&mut stream).await;
+            return None;
+        }
+    };
     // Refusals are decided before a session slot is sought, so an unauthorised client can
     // never evict anyone.
     let mut refuse = refusal(&head, opts);
@@ -194,7 +297,6 @@ async fn handshake(
                     .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
             };
             let again = Head {
-                health: false,
                 origin: header("origin"),
                 authorization: header("authorization"),
             };
@@ -245,8 +347,13 @@ async fn session_slot(shared: &Arc<Shared>) -> Option<OwnedSemaphorePermit> {
 
 /// Why a connection's loop ended.
 enum End {
-    /// The client closed or vanished.
+    /// The client vanished.
     Gone,
+    /// The client sent a close frame: tungstenite has queued its echo, to be flushed.
+    ClosedByClient,
+    /// The client broke the websocket protocol: close with this code (1002, or 1007 for a text
+    /// frame that is not UTF-8), no error frame.
+    Violation(CloseCode, String),
     /// A request failed: tell the client, then close with 1011.
     Failed(String),
     /// A timeout or eviction: close with this code and reason, no error frame.
@@ -310,7 +417,8 @@ async fn next_frame(
     loop {
         tokio::select! {
             m = ws.next() => match m {
-                None | Some(Ok(Message::Close(_))) => return Err(End::Gone),
+                None => return Err(End::Gone),
+                Some(Ok(Message::Close(_))) => return Err(End::ClosedByClient),
                 Some(Ok(Message::Binary(b))) => {
                     meter.settle();
                     return Ok(b);
@@ -333,7 +441,7 @@ async fn next_frame(
                     // The buffered-bytes budget (guard::Meter) refused this read.
                     return Err(End::Failed(sanitize(&e.to_string(), MAX_ERROR_CHARS)));
                 }
-                Some(Err(_)) => return Err(End::Gone),
+                Some(Err(e)) => return Err(read_error(e)),
             },
             _ = evict.notified() => {
                 return Err(End::Closed(
@@ -361,6 +469,24 @@ async fn next_frame(
     }
 }
 
+/// How a failed websocket read ends the connection: a protocol violation is answered with close
+/// 1002 (1007 for text that is not UTF-8) rather than a bare EOF; anything else means the client
+/// is gone.
+fn read_error(e: tungstenite::Error) -> End {
+    use tungstenite::error::ProtocolError;
+    match e {
+        // A reset without a close frame: nobody left to tell.
+        tungstenite::Error::Protocol(ProtocolError::ResetWithoutClosingHandshake) => End::Gone,
+        tungstenite::Error::Protocol(p) => {
+            End::Violation(CloseCode::Protocol, format!("protocol violation: {p}"))
+        }
+        tungstenite::Error::Utf8(_) => {
+            End::Violation(CloseCode::Invalid, "a text frame that is not UTF-8".into())
+        }
+        _ => End::Gone,
+    }
+}
+
 /// Waits for a worker reply while still reading the socket: pings get their pongs (tungstenite
 /// queues them and writes them on the next read), and a vanished client ends the wait.
 async fn wait_reading<T>(
@@ -380,7 +506,9 @@ async fn wait_reading<T>(
                     "a second frame arrived before the reply: the protocol is lock-step, one request at a time".into(),
                 )),
                 // Gone mid-request: the session (and its queued work) goes with the connection.
-                None | Some(Ok(Message::Close(_))) | Some(Err(_)) => return Err(End::Gone),
+                None => return Err(End::Gone),
+                Some(Ok(Message::Close(_))) => return Err(End::ClosedByClient),
+                Some(Err(e)) => return Err(read_error(e)),
             },
         }
     }
@@ -497,6 +625,18 @@ async fn finish(ws: Ws, end: End, shared: &Shared) {
     let opts = &shared.opts;
     match end {
         End::Gone => {}
+        End::ClosedByClient => {
+            // Flushing sends the echo tungstenite queued (the client's own code and reason).
+            let mut ws = ws;
+            let _ = tokio::time::timeout(opts.write_timeout, ws.flush()).await;
+            hang_up(ws).await;
+        }
+        End::Violation(code, reason) => {
+            if opts.log {
+                tracing::warn!("closing a connection: {reason}");
+            }
+            close(ws, code, &reason, opts).await;
+        }
         End::Failed(msg) => {
             shared.stats.failed_requests.fetch_add(1, Ordering::Relaxed);
             // Client-controlled text (key names, dtype strings) may be in the message: escaped
@@ -538,8 +678,18 @@ async fn close(mut ws: Ws, code: CloseCode, reason: &str, opts: &ServeOptions) {
         reason: sanitize(reason, 120).into(),
     };
     let _ = send(&mut ws, Message::Close(Some(frame)), opts).await;
+    hang_up(ws).await;
+}
+
+/// Stops writing, then [`drain`]s.
+async fn hang_up(mut ws: Ws) {
     let tcp = ws.get_mut().get_mut();
     let _ = tcp.shutdown().await;
+    drain(tcp).await;
+}
+
+/// Reads and discards until the client hangs up or 2 s pass.
+async fn drain(tcp: &mut TcpStream) {
     let mut sink = vec![0u8; 64 << 10];
     let _ = tokio::time::timeout(Duration::from_secs(2), async {
         while let Ok(n) = tcp.read(&mut sink).await {

@@ -5,7 +5,10 @@
 //! before any upgrade; after the upgrade the server sends one binary msgpack frame of metadata,
 //! then strict lock-step — one binary observation frame in, one binary result frame out. A failed
 //! request gets a text frame with the error and a close with code 1011. Arrays follow openpi's
-//! msgpack-numpy convention ([`msgpack`]).
+//! msgpack-numpy convention ([`msgpack`]). Anything else gets an answer, never a bare close: a
+//! status line for other HTTP requests (405 for another method, 404 for an unknown path, 426 for
+//! `/` without the upgrade, 431 for an oversized head), the client's close frame echoed, close
+//! 1002 for a websocket protocol violation (1007 for text that is not UTF-8).
 //!
 //! Every connection is a session with its own streaming state (a worker [`Session`](crate::control::worker::Session)); the GPU is
 //! shared through the one [`PolicyWorker`]. A connection's task waits for its inference while still
