@@ -285,3 +285,52 @@ fn bench_profile_prints_the_tables_and_refuses_the_cpu_twins() {
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(err.contains("CPU twins"), "{err}");
 }
+
+/// `serve`'s files (`--token-file`, `--keys`) must be regular files under a size limit: a FIFO
+/// used to block it forever, `/dev/zero` to grow it without bound (issue 26). Both are refused,
+/// naming the flag, before the policy even loads.
+#[cfg(unix)]
+#[test]
+fn serve_refuses_a_fifo_or_a_huge_file_as_its_token_or_key_map() {
+    let d = std::env::temp_dir().join(format!("flashvla-cli-files-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    let fifo = d.join("fifo");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let huge = d.join("huge");
+    std::fs::File::create(&huge)
+        .unwrap()
+        .set_len(1 << 30)
+        .unwrap();
+    let (fifo, huge) = (fifo.to_str().unwrap(), huge.to_str().unwrap());
+    for (args, needles) in [
+        (["--token-file", fifo], ["--token-file", "a FIFO"]),
+        (["--token-file", huge], ["--token-file", "byte limit"]),
+        (["--keys", fifo], ["--keys", "a FIFO"]),
+    ] {
+        let mut child = Command::new(EXE)
+            .args(["serve", "--port", "0"])
+            .args(args)
+            .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let t = std::time::Instant::now();
+        while child.try_wait().unwrap().is_none() {
+            if t.elapsed() > std::time::Duration::from_secs(60) {
+                let _ = child.kill();
+                panic!("serve {args:?} still running after 60 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        let o = child.wait_with_output().unwrap();
+        let (_, err) = text(&o);
+        assert!(!o.status.success(), "{args:?}: {err}");
+        for n in needles {
+            assert!(err.contains(n), "{args:?}: {err}");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -84,6 +84,9 @@ fn serve_token(file: &Option<PathBuf>) -> flashvla::Result<Option<String>> {
 }
 
 pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
+    // The files flags name are read first: a bad one fails before the policy loads.
+    let keys = KeyChoice::parse(&a.keys)?;
+    let token = serve_token(&a.token_file)?;
     let dir = model_or_demo(&a.checkpoint)?;
     let mut wopts = WorkerOptions::new(PolicySource::Dir(dir.clone()), a.backend);
     // One more than the connections: the warm-up session below, closed before serving.
@@ -101,7 +104,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
             .wait()?;
     }
     let opts = ServeOptions {
-        keys: KeyChoice::parse(&a.keys)?,
+        keys,
         // In range by clap: 4096 MiB at most, so this cannot wrap.
         max_message_bytes: a.max_message_mb << 20,
         max_elements: a.max_elements,
@@ -114,7 +117,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
         write_timeout: a.write_timeout_s,
         evict_idle_after: a.evict_idle_s,
         allowed_origins: a.allow_origins.clone(),
-        token: serve_token(&a.token_file)?,
+        token,
         seed: a.seed,
         log: true,
     };
