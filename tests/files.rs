@@ -34,6 +34,14 @@ fn mkfifo(p: &Path) {
     );
 }
 
+/// The error of a call that must fail.
+fn refused<T>(r: flashvla::Result<T>, what: &str) -> String {
+    match r {
+        Ok(_) => panic!("{what} succeeded"),
+        Err(e) => e.to_string(),
+    }
+}
+
 fn is_fifo(p: &Path) -> bool {
     std::fs::symlink_metadata(p)
         .map(|m| m.file_type().is_fifo())
@@ -313,10 +321,7 @@ fn a_fifo_in_place_of_a_checkpoint_file_fails_instead_of_blocking() {
     mkfifo(&tok);
     let e = within_a_minute("the preprocessor", move || {
         let p = flashvla::Policy::load_cpu(&dir).unwrap();
-        p.preprocessor(None)
-            .err()
-            .expect("a FIFO tokenizer")
-            .to_string()
+        refused(p.preprocessor(None), "a FIFO tokenizer")
     });
     assert!(e.contains("tokenizer.json") && e.contains("a FIFO"), "{e}");
 }
@@ -337,10 +342,7 @@ fn files_flags_name_must_be_regular_and_small() {
         (big.clone(), format!("{}-byte limit", Kind::Bounds.limit())),
     ] {
         let e = within_a_minute("--action-bounds", move || {
-            flashvla::guard::ActionBounds::from_json_file(&p)
-                .err()
-                .expect("refused")
-                .to_string()
+            refused(flashvla::guard::ActionBounds::from_json_file(&p), "bounds")
         });
         assert!(e.contains(&needle), "{e}");
     }
@@ -351,10 +353,10 @@ fn files_flags_name_must_be_regular_and_small() {
         (big.clone(), format!("{}-byte limit", Kind::KeyMap.limit())),
     ] {
         let e = within_a_minute("--keys", move || {
-            flashvla::serve::keys::KeyChoice::parse(p.to_str().unwrap())
-                .err()
-                .expect("refused")
-                .to_string()
+            refused(
+                flashvla::serve::keys::KeyChoice::parse(p.to_str().unwrap()),
+                "keys",
+            )
         });
         assert!(
             e.contains(&needle) && e.contains(d.to_str().unwrap()),
@@ -364,7 +366,7 @@ fn files_flags_name_must_be_regular_and_small() {
     // predict --inputs
     let out = d.join("out.safetensors");
     let e = within_a_minute("--inputs", move || {
-        predict_to(&fifo, &out).err().expect("refused").to_string()
+        refused(predict_to(&fifo, &out), "inputs")
     });
     assert!(e.contains("a FIFO"), "{e}");
 }
