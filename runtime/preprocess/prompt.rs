@@ -8,8 +8,8 @@
 //!   LeRobot pads to 200; flashvla drops the padding, which is exact because positions skip pads.
 //!
 //! The tokenizer is an HF `tokenizer.json`, read by the `tokenizers` crate. Where it is looked for:
-//! the `--tokenizer` path, the checkpoint directory, then the local directory `vlm_model_name`
-//! names ([`find_tokenizer`]).
+//! the `--tokenizer` path, the checkpoint directory, then the directory inside the checkpoint
+//! that `vlm_model_name` (or the preprocessor's `tokenizer_name`) names ([`find_tokenizer`]).
 
 use crate::error::{Error, Result};
 use std::path::{Path, PathBuf};
