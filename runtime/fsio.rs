@@ -259,8 +259,11 @@ pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
         .to_string_lossy()
         .into_owned();
     let (tmp, mut f) = create_temp(&dir, &name).map_err(|e| err(&e))?;
-    let written = f
-        .write_all(bytes)
+    // A replaced file keeps its permissions (a private 0600 output stays private).
+    let keep = std::fs::metadata(&target).map(|m| m.permissions());
+    let written = keep
+        .map_or(Ok(()), |p| f.set_permissions(p))
+        .and_then(|()| f.write_all(bytes))
         .and_then(|()| f.sync_all())
         .and_then(|()| std::fs::rename(&tmp, &target));
     if let Err(e) = written {

@@ -236,6 +236,15 @@ fn writes_keep_a_link_and_refuse_sockets_directories_and_dangling_links() {
     let e = fsio::write_file(&dangling, b"x").unwrap_err().to_string();
     assert!(e.contains("link to nothing"), "{e}");
     assert!(!d.join("nowhere").exists());
+    // A replaced file keeps its permissions.
+    use std::os::unix::fs::PermissionsExt;
+    let private = d.join("private");
+    std::fs::write(&private, b"old").unwrap();
+    std::fs::set_permissions(&private, std::fs::Permissions::from_mode(0o600)).unwrap();
+    fsio::write_file(&private, b"new").unwrap();
+    let m = std::fs::metadata(&private).unwrap();
+    assert_eq!(m.permissions().mode() & 0o777, 0o600);
+    assert_eq!(std::fs::read(&private).unwrap(), b"new");
     // A new file appears whole.
     fsio::write_file(&d.join("new"), b"fresh").unwrap();
     assert_eq!(std::fs::read(d.join("new")).unwrap(), b"fresh");

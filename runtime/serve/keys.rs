@@ -137,7 +137,8 @@ impl KeyChoice {
         if let Some(k) = KeyMap::presets().into_iter().find(|k| k.name == s) {
             return Ok(KeyChoice::Fixed(k));
         }
-        let text = crate::fsio::read_to_string(std::path::Path::new(s), crate::fsio::Kind::KeyMap).map_err(|e| {
+        let file = std::path::Path::new(s);
+        let text = crate::fsio::read_to_string(file, crate::fsio::Kind::KeyMap).map_err(|e| {
             Error::Config(format!(
                 "--keys {s:?} is neither auto, libero, aloha, droid nor a readable JSON key map: {e}"
             ))
