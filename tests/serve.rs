@@ -1430,7 +1430,8 @@ async fn http_answer(addr: &str, request: &[u8]) -> String {
 
 /// A request that is not a websocket upgrade gets a status line (issue 26), not a bare close:
 /// 405 for another method (HEAD without a body), 404 for an unknown path, 426 for `/` without
-/// the upgrade, 431 for an oversized head, 400 for garbage. The server carries on.
+/// the upgrade (or for a websocket version but 13), 431 for an oversized head, 400 for garbage or
+/// an upgrade missing what RFC 6455 requires. The server carries on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn requests_that_are_not_upgrades_get_a_status_line() {
     let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
@@ -1473,6 +1474,18 @@ async fn requests_that_are_not_upgrades_get_a_status_line() {
     many.extend(b"\r\n");
     let many = http_answer(&addr, &many).await;
     assert!(many.starts_with("HTTP/1.1 431 "), "{many}");
+    // Upgrades tungstenite would refuse without a status line.
+    let key = "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n";
+    for (req, status) in [
+        (format!("GET / HTTP/1.0\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n{key}Sec-WebSocket-Version: 13\r\n\r\n"), "400"),
+        ("GET / HTTP/1.1\r\nUpgrade: websocket\r\n\r\n".to_string(), "400"),
+        (format!("GET / HTTP/1.1\r\nUpgrade: h2c\r\nConnection: Upgrade\r\n{key}\r\n"), "400"),
+        ("GET / HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n\r\n".to_string(), "400"),
+        (format!("GET / HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n{key}Sec-WebSocket-Version: 8\r\n\r\n"), "426"),
+    ] {
+        let got = http_answer(&addr, req.as_bytes()).await;
+        assert!(got.starts_with(&format!("HTTP/1.1 {status} ")), "{req:?}: {got}");
+    }
     let garbage = http_answer(
         &addr,
         b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03\r\n\r\n",

@@ -86,6 +86,9 @@ fn route(req: &httparse::Request) -> Route {
         });
     }
     if upgrade {
+        if let Some(a) = bad_upgrade(req.version, &header) {
+            return Route::Answer(a);
+        }
         return Route::Upgrade(Head {
             origin: header("origin"),
             authorization: header("authorization"),
@@ -105,6 +108,39 @@ fn route(req: &httparse::Request) -> Route {
             "not found: this server answers websocket upgrades and GET /healthz\n",
         )),
     }
+}
+
+/// What is wrong with an upgrade request, checked as tungstenite checks it (which refuses such a
+/// request without a status line): HTTP/1.1, `Upgrade: websocket`, `Connection: upgrade`, a
+/// `Sec-WebSocket-Key` and version 13.
+fn bad_upgrade(version: Option<u8>, header: &dyn Fn(&str) -> Option<String>) -> Option<Answer> {
+    let bad = |body| Some(Answer::new(http::StatusCode::BAD_REQUEST, body));
+    if version != Some(1) {
+        return bad("a websocket upgrade needs HTTP/1.1\n");
+    }
+    if !header("upgrade").is_some_and(|u| u.trim().eq_ignore_ascii_case("websocket")) {
+        return bad("only `Upgrade: websocket` is served\n");
+    }
+    let connection_upgrade = header("connection").is_some_and(|c| {
+        c.split(',')
+            .any(|t| t.trim().eq_ignore_ascii_case("upgrade"))
+    });
+    if !connection_upgrade {
+        return bad("a websocket upgrade needs `Connection: Upgrade`\n");
+    }
+    if header("sec-websocket-key").is_none() {
+        return bad("a websocket upgrade needs a Sec-WebSocket-Key\n");
+    }
+    if header("sec-websocket-version").as_deref().map(str::trim) != Some("13") {
+        return Some(Answer {
+            headers: "Sec-WebSocket-Version: 13\r\n",
+            ..Answer::new(
+                http::StatusCode::UPGRADE_REQUIRED,
+                "this server speaks websocket version 13\n",
+            )
+        });
+    }
+    None
 }
 
 /// Peeks at the request head until it is complete (the caller bounds the wait).
