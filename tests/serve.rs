@@ -1332,9 +1332,13 @@ async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_refere
         "disconnect mid-inference",
         "reconnect and request, five times",
         "truncated observation",
+        "HEAD, POST or an unknown path",
+        "close frame",
+        "protocol violation",
     ];
     for f in 0..24 * scale {
         let kind = rng.below(kinds.len());
+        let rng_pick = rng.below(3);
         let delay = Duration::from_millis(rng.below(400) as u64);
         let garbage: Vec<u8> = (0..1 + rng.below(4096))
             .map(|_| rng.next_u64() as u8)
@@ -1354,6 +1358,34 @@ async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_refere
                     let mut b = [0u8; 16];
                     let r = tokio::time::timeout(Duration::from_secs(5), s.read(&mut b)).await;
                     assert!(matches!(r, Ok(Ok(0)) | Ok(Err(_))), "fault {f}: {r:?}");
+                }
+                8 => {
+                    let (head, status): (&[u8], &str) = match rng_pick {
+                        0 => (b"HEAD / HTTP/1.1\r\nHost: x\r\n\r\n", "405"),
+                        1 => (b"POST / HTTP/1.1\r\nContent-Length: 0\r\n\r\n", "405"),
+                        _ => (b"GET /nope HTTP/1.1\r\nHost: x\r\n\r\n", "404"),
+                    };
+                    let got = http_answer(&addr, head).await;
+                    assert!(
+                        got.starts_with(&format!("HTTP/1.1 {status} ")),
+                        "fault {f}: {got:?}"
+                    );
+                }
+                9 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    c.socket().send(Message::Close(None)).await.unwrap();
+                    match c.socket().next().await {
+                        Some(Ok(Message::Close(_))) => {}
+                        other => panic!("fault {f}: expected the close echoed, got {other:?}"),
+                    }
+                }
+                10 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    raw(&mut c)
+                        .write_all(&[0xC2, 0x80, 0, 0, 0, 0])
+                        .await
+                        .unwrap();
+                    expect_close(&mut c, CloseCode::Protocol, Duration::from_secs(3)).await;
                 }
                 2 | 3 | 7 => {
                     let mut c = PolicyClient::connect(&url).await.unwrap();
