@@ -316,9 +316,11 @@ fn a_fifo_in_place_of_a_checkpoint_file_fails_instead_of_blocking() {
         "config.json",
         "model.safetensors",
         "policy_postprocessor.json",
+        // Optional: a FIFO there is refused, not taken for "no flashvla.json".
+        "flashvla.json",
     ] {
         let dir = smolvla_copy(&format!("fifo-{file}"));
-        std::fs::remove_file(dir.join(file)).unwrap();
+        let _ = std::fs::remove_file(dir.join(file));
         mkfifo(&dir.join(file));
         let e = open_err(&dir);
         assert!(e.contains(file) && e.contains("a FIFO"), "{file}: {e}");

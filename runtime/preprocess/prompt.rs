@@ -176,7 +176,7 @@ pub fn find_tokenizer(
     };
     if let Some(p) = explicit {
         let f = in_dir(p);
-        return if f.is_file() {
+        return if f.exists() {
             Ok(f)
         } else {
             Err(Error::Input(format!(

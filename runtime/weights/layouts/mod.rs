@@ -96,7 +96,8 @@ fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
 /// `<dir>/flashvla.json`'s `"architecture"` object, if the checkpoint carries one.
 fn architecture(dir: &Path) -> Result<Option<Value>> {
     let f = dir.join("flashvla.json");
-    if !f.is_file() {
+    // `exists`, not `is_file`: a FIFO or device there is refused by the read, not ignored.
+    if !f.exists() {
         return Ok(None);
     }
     let text = fsio::read_to_string(&f, fsio::Kind::ConfigJson)?;

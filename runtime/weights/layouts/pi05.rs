@@ -176,7 +176,7 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
 pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
     let cfg_path = dir.join("config.json");
     let fj = dir.join("flashvla.json");
-    let over: Value = if fj.is_file() {
+    let over: Value = if fj.exists() {
         let v: Value = serde_json::from_str(&fsio::read_to_string(&fj, fsio::Kind::ConfigJson)?)
             .map_err(|e| bad(&fj, format!("not JSON: {e}")))?;
         v.get("openpi").cloned().unwrap_or(Value::Null)
@@ -210,11 +210,11 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
                 .map(|rd| {
                     rd.flatten()
                         .map(|e| e.path().join("norm_stats.json"))
-                        .filter(|p| p.is_file())
+                        .filter(|p| p.exists())
                         .collect()
                 })
                 .unwrap_or_default();
-            if dir.join("norm_stats.json").is_file() {
+            if dir.join("norm_stats.json").exists() {
                 found.push(dir.join("norm_stats.json"));
             }
             match found.len() {
