@@ -145,6 +145,31 @@ def test_bad_inputs_raise_clear_exceptions_and_the_objects_stay_usable():
     assert s.step(good).kind == "hold"
 
 
+def test_integer_states_are_exact_or_refused_by_value():
+    # Arrays are read in their own dtype: integers f32 holds exactly give what the same floats
+    # give; others are refused naming the key, the element and the value (issue 26).
+    d = fixture("smolvla_tiny")
+    policy = flashvla_rs.Policy(d, device="cpu")
+    tensors, meta = read_inputs(d / "inputs.safetensors")
+    good = observation(tensors, meta, use_tokens=False)
+    noise = tensors["noise"]
+    n = good["observation.state"].shape[-1]
+    ints = np.arange(n, dtype=np.int64) - 2
+    want = policy.predict_action_chunk({**good, "observation.state": ints.astype(np.float32)}, noise=noise)
+    for state in (ints, ints.astype(np.int16)[None], ints.tolist()):
+        got = policy.predict_action_chunk({**good, "observation.state": state}, noise=noise)
+        np.testing.assert_array_equal(got, want)
+    big = np.zeros(n, np.uint64)
+    big[1] = 2**64 - 1
+    with pytest.raises(flashvla_rs.InputError,
+                       match="`observation.state` element 1 is 18446744073709551615"):
+        policy.predict_action_chunk({**good, "observation.state": big}, noise=noise)
+    huge = np.zeros(n, np.float64)
+    huge[0] = 1e300
+    with pytest.raises(flashvla_rs.InputError, match="element 0 is 1e300, beyond f32's range"):
+        policy.predict_action_chunk({**good, "observation.state": huge}, noise=noise)
+
+
 def test_numpy_inputs_are_read_in_place_when_the_layout_allows():
     from flashvla_rs._native import _reads_in_place
 
@@ -232,3 +257,42 @@ def test_controller_act_metrics_reset():
     with pytest.raises(flashvla_rs.InputError):
         ctl.act({**obs, "observation.state": np.zeros(1, np.float32)})
     ctl.act(obs)
+
+
+def test_auto_falls_back_to_the_cpu_twins_without_a_gpu_driver():
+    """With every GPU driver hidden from the loaders, device="auto" loads on the CPU twins (and
+    says so in the same chunk the twins give), while device="gpu" is the clear GpuError."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json",
+           "VK_DRIVER_FILES": "/nonexistent/icd.json",
+           "__EGL_VENDOR_LIBRARY_FILENAMES": "/nonexistent/egl.json"}
+    env.pop("FLASHVLA_BACKEND", None)
+    env.pop("FLASHVLA_ADAPTER", None)
+    script = """
+import sys, numpy as np, flashvla_rs
+sys.path.insert(0, sys.argv[2])
+from conftest import observation, read_inputs
+d = sys.argv[1]
+auto = flashvla_rs.Policy(d, device="auto")
+twins = flashvla_rs.Policy(d, device="cpu")
+t, m = read_inputs(d + "/inputs.safetensors")
+o = observation(t, m)
+a = auto.predict_action_chunk(o, noise=t["noise"])
+b = twins.predict_action_chunk(o, noise=t["noise"])
+np.testing.assert_array_equal(a, b)
+print("auto:", auto.backend)
+try:
+    flashvla_rs.Policy(d, device="gpu")
+    print("gpu: loaded")
+except flashvla_rs.GpuError as e:
+    print("gpu: GpuError", e)
+"""
+    here = os.path.dirname(os.path.abspath(__file__))
+    r = subprocess.run([sys.executable, "-c", script, str(fixture("smolvla_tiny")), here],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "auto: cpu" in r.stdout, r.stdout
+    assert "gpu: GpuError" in r.stdout and "no adapter" in r.stdout, r.stdout

@@ -11,6 +11,7 @@
 //! Noise comes from Philox keyed by (seed, tick, element): `reset()` fills slot 0 at tick 0 and the
 //! k-th step after it draws at tick k + 1, so the same seed gives the same stream.
 
+mod decoder;
 mod isolated;
 mod streamer;
 
@@ -132,7 +133,7 @@ impl Device {
             Device::Auto => {
                 let opts = crate::GpuOptions::from_env()?;
                 match Gpu::new(&opts) {
-                    Ok(gpu) => Ok(Some(Arc::new(gpu))),
+                    Ok(gpu) => Ok(Some(tuned(gpu, opts.tune)?)),
                     // Only "no adapter at all": a named adapter or API that is missing, or a
                     // device that fails to open, stays an error.
                     Err(Error::NoAdapter(why)) if opts.adapter.is_none() && opts.api.is_none() => {
@@ -144,7 +145,10 @@ impl Device {
                 }
             }
             #[cfg(not(target_arch = "wasm32"))]
-            Device::AnyGpu => Ok(Some(Arc::new(Gpu::from_env()?))),
+            Device::AnyGpu => {
+                let opts = crate::GpuOptions::from_env()?;
+                Ok(Some(tuned(Gpu::new(&opts)?, opts.tune)?))
+            }
             // Opening a device is a promise in the browser: the page awaits Gpu::request.
             #[cfg(target_arch = "wasm32")]
             Device::Auto | Device::AnyGpu => Err(Error::Device(
@@ -156,6 +160,19 @@ impl Device {
             Device::Gpu(g) => Ok(Some(Arc::clone(g))),
         }
     }
+}
+
+/// A device opened by [`Device::open`], its kernel variants from the tuning cache or measured
+/// (`FLASHVLA_TUNE`, [`crate::tune::prepare`]).
+#[cfg(not(target_arch = "wasm32"))]
+fn tuned(gpu: Gpu, mode: crate::gpu::TuneMode) -> Result<Arc<Gpu>> {
+    match crate::tune::prepare(&gpu, mode)? {
+        crate::tune::Source::Measured => {
+            tracing::info!("kernel variants: {}", gpu.tuning().describe())
+        }
+        s => tracing::debug!("kernel variants ({s:?}): {}", gpu.tuning().describe()),
+    }
+    Ok(Arc::new(gpu))
 }
 
 /// How far a load has come: tensors read so far out of all of them.
@@ -232,9 +249,14 @@ impl PolicyBuilder {
 }
 
 /// How a policy computes.
+/// A policy's loaded weights: what its decoders ([`decoder::Decoder`]) are built from.
 pub(crate) enum Engine {
-    Cpu(Box<Oracle>),
-    Gpu { gpu: Arc<Gpu>, model: Arc<GpuModel> },
+    /// Shared with every CPU-twin decoder built from it.
+    Cpu(Arc<Oracle>),
+    Gpu {
+        gpu: Arc<Gpu>,
+        model: Arc<GpuModel>,
+    },
 }
 
 pub(crate) struct Inner {
@@ -330,7 +352,7 @@ impl Policy {
                     model: Arc::new(model),
                 }
             }
-            None => Engine::Cpu(Box::new(Oracle::with_progress(&config, src, progress)?)),
+            None => Engine::Cpu(Arc::new(Oracle::with_progress(&config, src, progress)?)),
         };
         Ok(Policy {
             bounds: BoundsChoice::default()
