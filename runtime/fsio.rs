@@ -43,6 +43,8 @@ pub enum Kind {
     Bounds,
     /// `predict --inputs` (its limit is the caller's, `--max-inputs-mb`).
     Inputs,
+    /// A kernel tuning cache file (`runtime/tune/cache.rs`).
+    TuningCache,
 }
 
 impl Kind {
@@ -54,7 +56,7 @@ impl Kind {
             Kind::ConfigJson | Kind::ProcessorJson | Kind::Stats => 16 * MIB,
             Kind::StateFile => 64 * MIB,
             Kind::Tokenizer => 128 * MIB,
-            Kind::KeyMap | Kind::Bounds => MIB,
+            Kind::KeyMap | Kind::Bounds | Kind::TuningCache => MIB,
             Kind::Token => 64 << 10,
             Kind::Inputs => 256 * MIB,
         }
@@ -73,6 +75,7 @@ impl Kind {
             Kind::Token => "token files (--token-file)",
             Kind::Bounds => "action bounds (--action-bounds)",
             Kind::Inputs => "inputs (--max-inputs-mb)",
+            Kind::TuningCache => "tuning caches",
         }
     }
 
@@ -88,7 +91,7 @@ impl Kind {
                 path: path.display().to_string(),
                 message: message.to_string(),
             },
-            Kind::KeyMap | Kind::Token | Kind::Bounds | Kind::Inputs => {
+            Kind::KeyMap | Kind::Token | Kind::Bounds | Kind::Inputs | Kind::TuningCache => {
                 Error::Input(format!("{}: {message}", path.display()))
             }
         }

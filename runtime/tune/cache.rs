@@ -111,19 +111,13 @@ pub fn load(
     key: &CacheKey,
     shapes: Option<&str>,
 ) -> std::result::Result<CacheEntry, Miss> {
-    // Small and ours, but a cache directory is writable by others on some setups: bounded.
-    const MAX_BYTES: u64 = 1 << 20;
-    let text = match std::fs::metadata(path) {
-        Err(_) => return Err(Miss::Absent),
-        Ok(m) if !m.is_file() => return Err(Miss::Corrupt("not a regular file".into())),
-        Ok(m) if m.len() > MAX_BYTES => {
-            return Err(Miss::Corrupt(format!(
-                "{} bytes, over the limit of {MAX_BYTES}",
-                m.len()
-            )))
-        }
-        Ok(_) => std::fs::read_to_string(path).map_err(|e| Miss::Corrupt(e.to_string()))?,
-    };
+    // Small and ours, but a cache directory is writable by others on some setups: a regular
+    // file, bounded (fsio).
+    if std::fs::metadata(path).is_err() {
+        return Err(Miss::Absent);
+    }
+    let text = crate::fsio::read_to_string(path, crate::fsio::Kind::TuningCache)
+        .map_err(|e| Miss::Corrupt(e.to_string()))?;
     let entry: CacheEntry =
         serde_json::from_str(&text).map_err(|e| Miss::Corrupt(e.to_string()))?;
     let k = &entry.key;
@@ -146,34 +140,15 @@ pub fn load(
     }
 }
 
-/// Writes `entry` to `path` (a temporary file in the same directory, then a rename: a reader
-/// sees the old file or the new one, never half of one).
+/// Writes `entry` to `path` through [`crate::fsio::write_file`] (a temporary file created
+/// exclusively in the same directory, then a rename: a reader sees the old file or the new one,
+/// never half of one).
 pub fn store(path: &Path, entry: &CacheEntry) -> Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)
         .map_err(|e| Error::Device(format!("tuning cache {}: {e}", dir.display())))?;
     let text = serde_json::to_string_pretty(entry)
         .map_err(|e| Error::Device(format!("tuning cache: {e}")))?;
-    let tmp = dir.join(format!(
-        ".{}.{}.{:x}.tmp",
-        path.file_name()
-            .and_then(|n| n.to_str())
-            .unwrap_or("tuning"),
-        std::process::id(),
-        super::fnv1a(format!("{:?}", std::time::SystemTime::now()).as_bytes())
-    ));
-    let written = (|| -> std::io::Result<()> {
-        use std::io::Write;
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)?;
-        f.write_all(text.as_bytes())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written.map_err(|e| Error::Device(format!("tuning cache {}: {e}", path.display())))
+    crate::fsio::write_file(path, text.as_bytes())
+        .map_err(|e| Error::Device(format!("tuning cache: {e}")))
 }
