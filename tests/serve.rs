@@ -1,7 +1,9 @@
 //! The openpi-protocol server, driven in-process by a websocket client: the metadata frame,
 //! lock-step results equal to a directly driven `Streamer`, `/healthz`, the key sets, error frames
 //! with close code 1011 for every kind of bad request (and the server carrying on), pings during
-//! inference, clients vanishing mid-request, per-connection episodes, and a 5,000-request soak.
+//! inference, clients vanishing mid-request, per-connection episodes, and a 5,000-request soak;
+//! HTTP requests that are not upgrades get status lines (405, 404, 426, 431, 400), close frames
+//! are echoed, and protocol violations close with 1002.
 
 use flashvla::control::worker::{
     Backend, InferReply, InferRequest, PolicyInfo, PolicySource, PolicyWorker, SessionId, Sessions,
@@ -1449,9 +1451,13 @@ async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_refere
         "disconnect mid-inference",
         "reconnect and request, five times",
         "truncated observation",
+        "HEAD, POST or an unknown path",
+        "close frame",
+        "protocol violation",
     ];
     for f in 0..24 * scale {
         let kind = rng.below(kinds.len());
+        let rng_pick = rng.below(3);
         let delay = Duration::from_millis(rng.below(400) as u64);
         let garbage: Vec<u8> = (0..1 + rng.below(4096))
             .map(|_| rng.next_u64() as u8)
@@ -1471,6 +1477,34 @@ async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_refere
                     let mut b = [0u8; 16];
                     let r = tokio::time::timeout(Duration::from_secs(5), s.read(&mut b)).await;
                     assert!(matches!(r, Ok(Ok(0)) | Ok(Err(_))), "fault {f}: {r:?}");
+                }
+                8 => {
+                    let (head, status): (&[u8], &str) = match rng_pick {
+                        0 => (b"HEAD / HTTP/1.1\r\nHost: x\r\n\r\n", "405"),
+                        1 => (b"POST / HTTP/1.1\r\nContent-Length: 0\r\n\r\n", "405"),
+                        _ => (b"GET /nope HTTP/1.1\r\nHost: x\r\n\r\n", "404"),
+                    };
+                    let got = http_answer(&addr, head).await;
+                    assert!(
+                        got.starts_with(&format!("HTTP/1.1 {status} ")),
+                        "fault {f}: {got:?}"
+                    );
+                }
+                9 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    c.socket().send(Message::Close(None)).await.unwrap();
+                    match c.socket().next().await {
+                        Some(Ok(Message::Close(_))) => {}
+                        other => panic!("fault {f}: expected the close echoed, got {other:?}"),
+                    }
+                }
+                10 => {
+                    let mut c = PolicyClient::connect(&url).await.unwrap();
+                    raw(&mut c)
+                        .write_all(&[0xC2, 0x80, 0, 0, 0, 0])
+                        .await
+                        .unwrap();
+                    expect_close(&mut c, CloseCode::Protocol, Duration::from_secs(3)).await;
                 }
                 2 | 3 | 7 => {
                     let mut c = PolicyClient::connect(&url).await.unwrap();
@@ -1533,4 +1567,140 @@ async fn soak_with_a_fault_schedule_every_good_reply_matches_a_sequential_refere
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(s(&stats.open_sockets), 0);
+}
+
+/// `request` sent raw; the whole answer, read until the server closes (within 5 s).
+async fn http_answer(addr: &str, request: &[u8]) -> String {
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    // The server may answer (and stop reading) before an oversized head is all written.
+    let _ = tcp.write_all(request).await;
+    let mut got = Vec::new();
+    let _ = tokio::time::timeout(Duration::from_secs(5), tcp.read_to_end(&mut got)).await;
+    String::from_utf8_lossy(&got).into_owned()
+}
+
+/// A request that is not a websocket upgrade gets a status line (issue 26), not a bare close:
+/// 405 for another method (HEAD without a body), 404 for an unknown path, 426 for `/` without
+/// the upgrade (or for a websocket version but 13), 431 for an oversized head, 400 for garbage or
+/// an upgrade missing what RFC 6455 requires. The server carries on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_that_are_not_upgrades_get_a_status_line() {
+    let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
+    let addr = url.trim_start_matches("ws://").to_string();
+    let head = http_answer(&addr, b"HEAD / HTTP/1.1\r\nHost: x\r\n\r\n").await;
+    assert!(
+        head.starts_with("HTTP/1.1 405 Method Not Allowed\r\n"),
+        "{head}"
+    );
+    assert!(
+        head.contains("\r\nAllow: GET\r\n") && head.ends_with("\r\n\r\n"),
+        "{head}"
+    );
+    let post = http_answer(
+        &addr,
+        b"POST /healthz HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\nhi",
+    )
+    .await;
+    assert!(post.starts_with("HTTP/1.1 405 "), "{post}");
+    assert!(post.contains("websocket"), "{post}");
+    let missing = http_answer(&addr, b"GET /nope HTTP/1.1\r\nHost: x\r\n\r\n").await;
+    assert!(
+        missing.starts_with("HTTP/1.1 404 Not Found\r\n"),
+        "{missing}"
+    );
+    let root = http_answer(&addr, b"GET / HTTP/1.1\r\nHost: x\r\n\r\n").await;
+    assert!(root.starts_with("HTTP/1.1 426 "), "{root}");
+    let mut big = b"GET / HTTP/1.1\r\nHost: x\r\nX-Big: ".to_vec();
+    big.extend(vec![b'a'; 20 << 10]);
+    big.extend(b"\r\n\r\n");
+    let large = http_answer(&addr, &big).await;
+    assert!(
+        large.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"),
+        "{large}"
+    );
+    let mut many = b"GET / HTTP/1.1\r\nHost: x\r\n".to_vec();
+    for i in 0..100 {
+        many.extend(format!("X-{i}: y\r\n").as_bytes());
+    }
+    many.extend(b"\r\n");
+    let many = http_answer(&addr, &many).await;
+    assert!(many.starts_with("HTTP/1.1 431 "), "{many}");
+    // Upgrades tungstenite would refuse without a status line.
+    let key = "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n";
+    for (req, status) in [
+        (format!("GET / HTTP/1.0\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n{key}Sec-WebSocket-Version: 13\r\n\r\n"), "400"),
+        ("GET / HTTP/1.1\r\nUpgrade: websocket\r\n\r\n".to_string(), "400"),
+        (format!("GET / HTTP/1.1\r\nUpgrade: h2c\r\nConnection: Upgrade\r\n{key}\r\n"), "400"),
+        ("GET / HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Version: 13\r\n\r\n".to_string(), "400"),
+        (format!("GET / HTTP/1.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n{key}Sec-WebSocket-Version: 8\r\n\r\n"), "426"),
+    ] {
+        let got = http_answer(&addr, req.as_bytes()).await;
+        assert!(got.starts_with(&format!("HTTP/1.1 {status} ")), "{req:?}: {got}");
+    }
+    let garbage = http_answer(
+        &addr,
+        b"\x16\x03\x01\x02\x00\x01\x00\x01\xfc\x03\x03\r\n\r\n",
+    )
+    .await;
+    assert!(garbage.starts_with("HTTP/1.1 400 "), "{garbage}");
+    // The health check and the websocket still work.
+    assert!(healthz(&addr).await.starts_with("HTTP/1.1 200 OK"));
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    c.infer(&example_observation(&KeyMap::libero(), &[0.5; 8], "x"))
+        .await
+        .unwrap();
+}
+
+/// A client's close frame is echoed (its code and reason), not answered by a bare EOF.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_close_frame_is_echoed() {
+    use tokio_tungstenite::tungstenite::protocol::CloseFrame;
+    let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let bye = CloseFrame {
+        code: CloseCode::Normal,
+        reason: "bye".into(),
+    };
+    c.socket().send(Message::Close(Some(bye))).await.unwrap();
+    match tokio::time::timeout(Duration::from_secs(3), c.socket().next()).await {
+        Ok(Some(Ok(Message::Close(Some(f))))) => {
+            assert_eq!(f.code, CloseCode::Normal);
+            assert_eq!(f.reason.as_str(), "bye");
+        }
+        other => panic!("expected the close echoed, got {other:?}"),
+    }
+}
+
+/// A frame that breaks the websocket protocol is answered with close 1002 (1007 for text that is
+/// not UTF-8), not a bare EOF.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn protocol_violations_close_with_1002() {
+    let (url, _) = start(scripted(None).0, hardened(KeyChoice::Auto)).await;
+    let cases: [(&[u8], CloseCode, &str); 4] = [
+        // RSV1 set without an extension.
+        (&[0xC2, 0x80, 0, 0, 0, 0], CloseCode::Protocol, "reserved"),
+        // An unmasked frame from a client.
+        (&[0x82, 0x01, 0x00], CloseCode::Protocol, "unmasked"),
+        // Data opcode 3 is reserved.
+        (
+            &[0x83, 0x80, 0, 0, 0, 0],
+            CloseCode::Protocol,
+            "protocol violation",
+        ),
+        // A text frame of bytes that are not UTF-8 (mask 0: payload as is).
+        (
+            &[0x81, 0x82, 0, 0, 0, 0, 0xff, 0xfe],
+            CloseCode::Invalid,
+            "UTF-8",
+        ),
+    ];
+    for (bytes, code, needle) in cases {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        raw(&mut c).write_all(bytes).await.unwrap();
+        let reason = expect_close(&mut c, code, Duration::from_secs(3)).await;
+        assert!(
+            reason.to_lowercase().contains(&needle.to_lowercase()),
+            "{bytes:x?}: {reason}"
+        );
+    }
 }

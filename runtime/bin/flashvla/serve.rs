@@ -73,17 +73,20 @@ pub struct ServeArgs {
 
 /// The serve token: `--token-file`, else FLASHVLA_SERVE_TOKEN, else none.
 fn serve_token(file: &Option<PathBuf>) -> flashvla::Result<Option<String>> {
-    let t =
-        match file {
-            Some(f) => Some(std::fs::read_to_string(f).map_err(|e| {
-                flashvla::Error::Config(format!("--token-file {}: {e}", f.display()))
-            })?),
-            None => std::env::var("FLASHVLA_SERVE_TOKEN").ok(),
-        };
+    let t = match file {
+        Some(f) => Some(
+            flashvla::fsio::read_to_string(f, flashvla::fsio::Kind::Token)
+                .map_err(|e| flashvla::Error::Config(format!("--token-file: {e}")))?,
+        ),
+        None => std::env::var("FLASHVLA_SERVE_TOKEN").ok(),
+    };
     Ok(t.map(|t| t.trim().to_string()))
 }
 
 pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
+    // The files flags name are read first: a bad one fails before the policy loads.
+    let keys = KeyChoice::parse(&a.keys)?;
+    let token = serve_token(&a.token_file)?;
     let dir = model_or_demo(&a.checkpoint)?;
     let mut wopts = WorkerOptions::new(PolicySource::Dir(dir.clone()), a.backend);
     // One more than the connections: the warm-up session below, closed before serving.
@@ -101,7 +104,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
             .wait()?;
     }
     let opts = ServeOptions {
-        keys: KeyChoice::parse(&a.keys)?,
+        keys,
         // In range by clap: 4096 MiB at most, so this cannot wrap.
         max_message_bytes: a.max_message_mb << 20,
         max_elements: a.max_elements,
@@ -114,7 +117,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
         write_timeout: a.write_timeout_s,
         evict_idle_after: a.evict_idle_s,
         allowed_origins: a.allow_origins.clone(),
-        token: serve_token(&a.token_file)?,
+        token,
         seed: a.seed,
         log: true,
     };

@@ -12,6 +12,7 @@
 //! SmolVLA-FlashVLA's time MLP and FiLM layers.
 
 use super::processor;
+use crate::fsio;
 
 mod pi05;
 mod smolvla;
@@ -48,6 +49,27 @@ fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
         .ok_or_else(|| bad(path, format!("`{key}` is missing or not a count")))
 }
 
+/// `v[key]` as a `T`, `None` where the key is absent: a value of another type (`"4"`, `null` or
+/// `4.7` for a count) is an error naming the key, never a silent default.
+pub(in crate::weights) fn field<T: serde::de::DeserializeOwned>(
+    v: &Value,
+    key: &str,
+    path: &Path,
+) -> Result<Option<T>> {
+    v.get(key)
+        .map(|x| T::deserialize(x).map_err(|e| bad(path, format!("`{key}`: {e}"))))
+        .transpose()
+}
+
+/// [`field`] in an HF config, which writes an unset value as `null`.
+fn hf_field<T: serde::de::DeserializeOwned>(
+    v: &Value,
+    key: &str,
+    path: &Path,
+) -> Result<Option<T>> {
+    Ok(field::<Option<T>>(v, key, path)?.flatten())
+}
+
 fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
     let mut out = Vec::new();
     for key in ["input_features", "output_features"] {
@@ -74,10 +96,11 @@ fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
 /// `<dir>/flashvla.json`'s `"architecture"` object, if the checkpoint carries one.
 fn architecture(dir: &Path) -> Result<Option<Value>> {
     let f = dir.join("flashvla.json");
-    if !f.is_file() {
+    // `exists`, not `is_file`: a FIFO or device there is refused by the read, not ignored.
+    if !f.exists() {
         return Ok(None);
     }
-    let text = std::fs::read_to_string(&f)?;
+    let text = fsio::read_to_string(&f, fsio::Kind::ConfigJson)?;
     let v: Value = serde_json::from_str(&text).map_err(|e| bad(&f, format!("not JSON: {e}")))?;
     match v.get("architecture") {
         Some(a) if a.is_object() => Ok(Some(a.clone())),
@@ -200,8 +223,8 @@ fn assemble(v: &Value, cfg_path: &Path, robot: RobotSide, f: FamilyParts) -> Res
         cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
         action_norm: robot.action_norm,
         state_norm: robot.state_norm,
-        min_period: v["min_period"].as_f64().unwrap_or(4e-3),
-        max_period: v["max_period"].as_f64().unwrap_or(4.0),
+        min_period: field(v, "min_period", cfg_path)?.unwrap_or(4e-3),
+        max_period: field(v, "max_period", cfg_path)?.unwrap_or(4.0),
         vision: Some(f.vision),
         cameras: robot.cameras,
         empty_cameras: robot.empty_cameras,
@@ -235,7 +258,7 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
             .map(|(n, _)| n)
             .filter(|n| !is_placeholder_camera(n))
             .collect(),
-        empty_cameras: v["empty_cameras"].as_u64().unwrap_or(0) as usize,
+        empty_cameras: field(v, "empty_cameras", &cfg_path)?.unwrap_or(0),
         state_norm,
         action_norm,
     })
@@ -250,8 +273,9 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
     if !kind.ends_with("-flashvla") {
         return Ok(None);
     }
-    let slots = v["num_buffer_slots"].as_u64().unwrap_or(5) as usize;
-    let cold = match v["cold_start_mode"].as_str().unwrap_or("zero_delta") {
+    let slots = field(v, "num_buffer_slots", path)?.unwrap_or(5);
+    let cold_mode: Option<String> = field(v, "cold_start_mode", path)?;
+    let cold = match cold_mode.as_deref().unwrap_or("zero_delta") {
         "zero_delta" => ColdStartHold::ZeroDelta,
         "current_state" => ColdStartHold::CurrentState,
         other => {
@@ -261,16 +285,7 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
             ))
         }
     };
-    let chunk_causal = match &v["chunk_causal"] {
-        Value::Null => true,
-        Value::Bool(b) => *b,
-        other => {
-            return Err(bad(
-                path,
-                format!("chunk_causal must be true or false, not {other}"),
-            ))
-        }
-    };
+    let chunk_causal = field(v, "chunk_causal", path)?.unwrap_or(true);
     let stream = StreamConfig {
         chunk_size: get_usize(v, "chunk_size", path)?,
         num_slots: slots,
@@ -279,20 +294,25 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
     Ok(Some((stream, cold)))
 }
 
-/// The tokenizer the preprocessor names (`tokenizer_processor.tokenizer_name`), if any: a hub
-/// name, or a local directory that may hold its `tokenizer.json`.
-fn tokenizer_name(dir: &Path) -> Option<String> {
+/// The tokenizer the preprocessor names (`tokenizer_processor.tokenizer_name`), if any, as a
+/// directory inside the checkpoint that may hold its `tokenizer.json` (a hub name such as
+/// `google/paligemma-3b-pt-224` is looked for there too). A name leading out of the checkpoint
+/// is ignored with a warning: `--tokenizer` names one outside.
+fn tokenizer_dir(dir: &Path) -> Option<PathBuf> {
     let f = std::fs::read_dir(dir).ok()?.flatten().find(|e| {
         let n = e.file_name().to_string_lossy().to_string();
         n.starts_with("policy_preprocessor") && n.ends_with(".json")
     })?;
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(f.path()).ok()?).ok()?;
-    v["steps"]
+    let text = fsio::read_to_string(&f.path(), fsio::Kind::ProcessorJson).ok()?;
+    let v: Value = serde_json::from_str(&text).ok()?;
+    let name = v["steps"]
         .as_array()?
         .iter()
         .find(|s| s["registry_name"] == "tokenizer_processor")?["config"]["tokenizer_name"]
-        .as_str()
-        .map(str::to_string)
+        .as_str()?;
+    fsio::inside(dir, name, "tokenizer_name")
+        .map_err(|e| tracing::warn!("{e}"))
+        .ok()
 }
 
 /// Which stored naming a checkpoint uses.
