@@ -121,7 +121,8 @@ impl From<Backend> for Device {
 }
 
 /// The notice [`Device::Auto`] logs when it falls back to the CPU twins.
-pub const CPU_FALLBACK_NOTICE: &str = "no GPU adapter found: running on the CPU twins (exact; \
+#[cfg(not(target_arch = "wasm32"))]
+const CPU_FALLBACK_NOTICE: &str = "no GPU adapter found: running on the CPU twins (exact; \
      a GPU driver, or Mesa's software Vulkan device `apt-get install mesa-vulkan-drivers`, is \
      faster on large models; `--backend gpu` / FLASHVLA_BACKEND requires a GPU)";
 
