@@ -23,16 +23,12 @@ use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-/// The normalised band of the default bound: |z| ≤ 20 (20 σ for mean/std, 9.5 ranges beyond
-/// the quantiles or min/max).
-pub const Z_LIMIT: f32 = 20.0;
-
 /// The default margin of [`BoundsChoice::MinMax`], as a fraction of max − min.
 pub const DEFAULT_MARGIN: f32 = 0.25;
 
-/// No action statistic's band may reach past this raw magnitude: f32 resolves 1 unit there, and
-/// no actuator is commanded in such numbers. Stats beyond it are refused at load.
-pub const MAX_ACTION_MAGNITUDE: f32 = 1e7;
+/// The default band and the largest raw action statistics may describe: the config refuses
+/// statistics past them at load, so they live with the statistics.
+pub use crate::config::{MAX_ACTION_MAGNITUDE, Z_LIMIT};
 
 /// Per-dim limits on un-normalised actions, `low[i] ≤ a[i] ≤ high[i]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -308,6 +308,14 @@ fn default_max_period() -> f64 {
     4.0
 }
 
+/// The normalised band of the action guard's default bound (`crate::guard`): |z| ≤ 20 (20 σ for
+/// mean/std, 9.5 ranges beyond the quantiles or min/max).
+pub const Z_LIMIT: f32 = 20.0;
+
+/// No action statistic's band may reach past this raw magnitude: f32 resolves 1 unit there, and
+/// no actuator is commanded in such numbers. Stats beyond it are refused at load.
+pub const MAX_ACTION_MAGNITUDE: f32 = 1e7;
+
 fn field(name: &str, msg: impl std::fmt::Display) -> Error {
     Error::Config(format!("{name}: {msg}"))
 }
@@ -511,12 +519,12 @@ impl NormStats {
         Ok(())
     }
 
-    /// Action statistics must describe actions: the default guard's band (|z| ≤
-    /// [`crate::guard::Z_LIMIT`], un-normalised) and any min/max riding along stay finite and
-    /// within [`crate::guard::MAX_ACTION_MAGNITUDE`]. Stats of 3e38 used to overflow the band,
+    /// Action statistics must describe actions: the default guard's band (|z| ≤ [`Z_LIMIT`],
+    /// un-normalised) and any min/max riding along stay finite and within
+    /// [`MAX_ACTION_MAGNITUDE`]. Stats of 3e38 used to overflow the band,
     /// which then switched the bound off and let 3e38 actions out.
     fn validate_action_band(&self, name: &str, dim: usize) -> Result<()> {
-        use crate::guard::{MAX_ACTION_MAGNITUDE as MAX, Z_LIMIT};
+        const MAX: f32 = MAX_ACTION_MAGNITUDE;
         let sane = |x: f32| x.is_finite() && x.abs() <= MAX;
         if self.mode != NormMode::Identity {
             for i in 0..dim {

@@ -23,6 +23,18 @@ pub struct Normalization {
     pub action: NormStats,
 }
 
+/// `v[key]` as a `T` (LeRobot JSON: processors here, configs in `layouts`), `None` where the key is absent: a value of another type (`"4"`, `null` or
+/// `4.7` for a count) is an error naming the key, never a silent default.
+pub(in crate::weights) fn field<T: serde::de::DeserializeOwned>(
+    v: &Value,
+    key: &str,
+    path: &Path,
+) -> Result<Option<T>> {
+    v.get(key)
+        .map(|x| T::deserialize(x).map_err(|e| bad(path, format!("`{key}`: {e}"))))
+        .transpose()
+}
+
 fn bad(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Checkpoint {
         path: path.display().to_string(),
@@ -108,13 +120,13 @@ fn lerobot_stats(json_path: &Path, registry: &str, feature_type: &str) -> Result
         .ok_or_else(|| bad(json_path, format!("no `{registry}` step")))?;
     let cfg = &step["config"];
     let norm_map: Option<std::collections::HashMap<String, String>> =
-        super::layouts::field(cfg, "norm_map", json_path)?;
+        field(cfg, "norm_map", json_path)?;
     let mode_name = norm_map
         .as_ref()
         .and_then(|m| m.get(feature_type))
         .map_or("IDENTITY", String::as_str);
     let mode = parse_mode(mode_name, json_path)?;
-    let eps = super::layouts::field::<f64>(cfg, "eps", json_path)?.unwrap_or(1e-8) as f32;
+    let eps = field::<f64>(cfg, "eps", json_path)?.unwrap_or(1e-8) as f32;
     let feature = cfg["features"]
         .as_object()
         .and_then(|f| {

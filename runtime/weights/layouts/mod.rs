@@ -13,6 +13,7 @@
 
 use super::processor;
 use crate::fsio;
+pub(in crate::weights) use processor::field;
 
 mod pi05;
 mod smolvla;
@@ -47,18 +48,6 @@ fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
         .as_u64()
         .map(|x| x as usize)
         .ok_or_else(|| bad(path, format!("`{key}` is missing or not a count")))
-}
-
-/// `v[key]` as a `T`, `None` where the key is absent: a value of another type (`"4"`, `null` or
-/// `4.7` for a count) is an error naming the key, never a silent default.
-pub(in crate::weights) fn field<T: serde::de::DeserializeOwned>(
-    v: &Value,
-    key: &str,
-    path: &Path,
-) -> Result<Option<T>> {
-    v.get(key)
-        .map(|x| T::deserialize(x).map_err(|e| bad(path, format!("`{key}`: {e}"))))
-        .transpose()
 }
 
 /// [`field`] in an HF config, which writes an unset value as `null`.
