@@ -68,7 +68,7 @@ pub mod util;
 pub mod weights;
 
 pub use error::{Error, Result};
-pub use gpu::{DType, Gpu, GpuOptions, Tensor, WeightStorage};
+pub use gpu::{DType, Gpu, GpuOptions, SharedTile, Tensor, WeightStorage};
 pub use model::{DecodeMode, Observation};
 pub use preprocess::{Frame, Preprocessor};
 pub use profile::{Profile, ProfileOptions};

@@ -13,8 +13,15 @@
 // adapters; the launcher writes the per-row code out, linear::Tiling::text), no workgroup
 // memory and no barriers (what CPU adapters like lavapipe run fastest); `small_m` — M ≤ 8 rows, 8 columns per
 // workgroup with the K loop split over 8 lanes and reduced in workgroup memory (GEMV-like, W read once).
+// GPU-class entry points, each behind its own define: `gemm_shared` (GEMM_SHARED: workgroup tiles in
+// workgroup memory, register blocking; many rows), `skinny` / `skinny_reduce` (SKINNY, SPLIT:
+// weight-streaming split-K with a subgroup reduction; a tick's rows) and `coop` (COOP: 8×8 f32
+// cooperative matrices). The tuner (runtime/tune) times them against `tiled` on the user's device.
 #if W_F16
 enable f16;
+#endif
+#if COOP
+enable wgpu_cooperative_matrix;
 #endif
 
 #if PACK_X
@@ -591,6 +598,279 @@ fn small_m(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
             su += partial[((cl * 8u + l) * 8u + i) * 2u + 1u];
         }
         store(i, col, s, su);
+    }
+}
+#endif
+
+#if GEMM_SHARED
+// ---- gemm_shared: many rows (prefill, vision; GPUs). A BM×BN output tile per workgroup of
+// (BM/TM)·(BN/TN) invocations, each owning TM×TN outputs strided across the tile. x and W tiles of
+// 16 K columns are staged in workgroup memory as vec4s, so each value is read from memory once per
+// tile, not once per invocation; a GLU tile stages the up rows too. Three tile shapes are built
+// (linear::SharedTile); the tuner picks among them. ----
+const BM: u32 = ${BM}u;
+const BN: u32 = ${BN}u;
+const TM: u32 = ${TM}u;
+const TN: u32 = ${TN}u;
+const TX: u32 = BN / TN;     // invocations along N
+const TY: u32 = BM / TM;     // invocations along M
+const WG: u32 = TX * TY;
+const BK4: u32 = 4u;         // vec4 steps of K per stage: 16 columns
+var<workgroup> x_tile: array<vec4<f32>, BM * BK4>;
+var<workgroup> w_tile: array<vec4<f32>, 2u * BN * BK4>; // [gate rows; up rows]
+
+@compute @workgroup_size(WG)
+fn gemm_shared(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let t = wid.x + wid.y * nwg.x;
+    let row0 = (t % p.row_blocks) * BM;
+    let col0 = (t / p.row_blocks) * BN;
+    let tx = lid % TX;
+    let ty = lid / TX;
+    var acc: array<f32, TM * TN>;
+    var acc_up: array<f32, TM * TN>;
+    for (var k0 = 0u; k0 < p.k4; k0 += BK4) {
+        for (var i = lid; i < BM * BK4; i += WG) {
+            let k4 = k0 + i % BK4;
+            let v = load_x4(min(row0 + i / BK4, p.m - 1u), min(k4, p.k4 - 1u));
+            x_tile[i] = select(vec4<f32>(0.0), v, k4 < p.k4);
+        }
+        for (var i = lid; i < BN * BK4; i += WG) {
+            let k4 = k0 + i % BK4;
+            let live = k4 < p.k4;
+            let c = min(col0 + i / BK4, p.n - 1u);
+            let kk = min(k4, p.k4 - 1u);
+            w_tile[i] = select(vec4<f32>(0.0), load_w4(c, kk), live);
+            if (GLU) {
+                w_tile[BN * BK4 + i] = select(vec4<f32>(0.0), load_w4(c + p.up_offset, kk), live);
+            }
+        }
+        workgroupBarrier();
+        for (var kq = 0u; kq < BK4; kq++) {
+            var wv: array<vec4<f32>, TN>;
+            var wu: array<vec4<f32>, TN>;
+            for (var j = 0u; j < TN; j++) {
+                wv[j] = w_tile[(tx + j * TX) * BK4 + kq];
+                if (GLU) {
+                    wu[j] = w_tile[(BN + tx + j * TX) * BK4 + kq];
+                }
+            }
+            for (var i = 0u; i < TM; i++) {
+                let xv = x_tile[(ty + i * TY) * BK4 + kq];
+                for (var j = 0u; j < TN; j++) {
+                    acc[i * TN + j] += dot(xv, wv[j]);
+                    if (GLU) {
+                        acc_up[i * TN + j] += dot(xv, wu[j]);
+                    }
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < TM; i++) {
+        let row = row0 + ty + i * TY;
+        for (var j = 0u; j < TN; j++) {
+            let col = col0 + tx + j * TX;
+            if (row < p.m && col < p.n) {
+                store(row, col, acc[i * TN + j], acc_up[i * TN + j]);
+            }
+        }
+    }
+}
+#endif
+
+#if SKINNY
+// ---- skinny: up to MAXR rows (a streaming tick's 40–50 tokens; GPUs), weight-streaming: each
+// weight is read once. A workgroup is 8 columns × 8 K-lanes (as small_m) over one of the slices of
+// K (split-K: more workgroups for a narrow N), and every lane keeps all rows' sums for its column.
+// The 8 lanes of a column are reduced by subgroup shuffles (SG_REDUCE: subgroups of at least 8
+// lanes) or in workgroup memory, 8 rows at a time. With one slice the epilogue runs here; with more
+// (SPLIT), each slice writes raw sums to `partials` and skinny_reduce adds them and applies it.
+// Params: strips = column blocks of 8, strip_blocks = vec4 K steps per slice, row_blocks = slices. ----
+const MAXR: u32 = ${MAXR}u;
+#if SPLIT
+@group(0) @binding(7) var<storage, read_write> partials: array<f32>; // [slice][M][rows of W]
+#endif
+#if !SG_REDUCE
+var<workgroup> lane_sums: array<f32, 1024>; // [column 8][lane 8][row 8][gate, up]
+#endif
+
+fn skinny_out(slice: u32, row: u32, col: u32, s: f32, s_up: f32) {
+#if SPLIT
+    let base = (slice * p.m + row) * p.w_rows;
+    partials[base + col] = s;
+    if (GLU) {
+        partials[base + p.up_offset + col] = s_up;
+    }
+#else
+    store(row, col, s, s_up);
+#endif
+}
+
+@compute @workgroup_size(64)
+fn skinny(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_index) lid: u32) {
+    let t = wid.x + wid.y * nwg.x;
+    let slice = t / p.strips;
+    let cl = lid / 8u;
+    let lane = lid % 8u;
+    let col = (t % p.strips) * 8u + cl;
+    let cc = min(col, p.n - 1u);
+    let k_lo = slice * p.strip_blocks;
+    let k_hi = min(k_lo + p.strip_blocks, p.k4);
+    var acc: array<f32, MAXR>;
+    var acc_up: array<f32, MAXR>;
+    for (var k4 = k_lo + lane; k4 < k_hi; k4 += 8u) {
+        let wv = load_w4(cc, k4);
+        var wu = vec4<f32>(0.0);
+        if (GLU) {
+            wu = load_w4(cc + p.up_offset, k4);
+        }
+        for (var i = 0u; i < MAXR; i++) {
+            if (i < p.m) {
+                let xv = load_x4(i, k4);
+                acc[i] += dot(xv, wv);
+                if (GLU) {
+                    acc_up[i] += dot(xv, wu);
+                }
+            }
+        }
+    }
+#if SG_REDUCE
+    // The 8 lanes of a column are 8 consecutive invocations, inside one subgroup of >= 8: a
+    // butterfly leaves every lane with the column's sums; lane l stores rows l, l + 8, ...
+    for (var i = 0u; i < MAXR; i++) {
+        var s = acc[i];
+        s += subgroupShuffleXor(s, 1u);
+        s += subgroupShuffleXor(s, 2u);
+        s += subgroupShuffleXor(s, 4u);
+        var su = acc_up[i];
+        if (GLU) {
+            su += subgroupShuffleXor(su, 1u);
+            su += subgroupShuffleXor(su, 2u);
+            su += subgroupShuffleXor(su, 4u);
+        }
+        if (i % 8u == lane && i < p.m && col < p.n) {
+            skinny_out(slice, i, col, s, su);
+        }
+    }
+#else
+    for (var r0 = 0u; r0 < MAXR; r0 += 8u) {
+        for (var i = 0u; i < 8u; i++) {
+            lane_sums[((cl * 8u + lane) * 8u + i) * 2u] = acc[r0 + i];
+            lane_sums[((cl * 8u + lane) * 8u + i) * 2u + 1u] = acc_up[r0 + i];
+        }
+        workgroupBarrier();
+        let row = r0 + lane;
+        if (row < p.m && col < p.n) {
+            var s = 0.0;
+            var su = 0.0;
+            for (var l = 0u; l < 8u; l++) {
+                s += lane_sums[((cl * 8u + l) * 8u + lane) * 2u];
+                su += lane_sums[((cl * 8u + l) * 8u + lane) * 2u + 1u];
+            }
+            skinny_out(slice, row, col, s, su);
+        }
+        workgroupBarrier();
+    }
+#endif
+}
+
+#if SPLIT
+// One invocation per output: the slices' sums, then the epilogue.
+@compute @workgroup_size(64)
+fn skinny_reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                 @builtin(local_invocation_index) lid: u32) {
+    let i = (wid.x + wid.y * nwg.x) * 64u + lid;
+    if (i >= p.m * p.n) {
+        return;
+    }
+    let row = i / p.n;
+    let col = i % p.n;
+    var s = 0.0;
+    var su = 0.0;
+    for (var slice = 0u; slice < p.row_blocks; slice++) {
+        let base = (slice * p.m + row) * p.w_rows;
+        s += partials[base + col];
+        if (GLU) {
+            su += partials[base + p.up_offset + col];
+        }
+    }
+    store(row, col, s, su);
+}
+#endif
+#endif
+
+#if COOP
+// ---- coop: many rows on devices with 8×8 f32 cooperative matrices (Apple7+'s simdgroup
+// matrices; Vulkan drivers whose VK_KHR_cooperative_matrix lists 8×8×8 f32). A 32-invocation
+// workgroup (one subgroup there) computes a 32×32 output tile as 4×4 accumulator matrices. Each
+// K step of 8 stages x (32 rows × 8) and Wᵀ (8 × 32 columns) as f32 in workgroup memory, then
+// 16 coopMultiplyAdds; the result goes through workgroup memory to the shared epilogue. Not for
+// GLU epilogues (the launcher keeps those on gemm_shared). No device here offers it: naga
+// validates it, and the tuner's twin check must pass on the user's device before it is chosen. ----
+var<workgroup> coop_x: array<f32, 256>;   // [row 32][k 8]
+var<workgroup> coop_w: array<f32, 256>;   // [k 8][column 32]
+var<workgroup> coop_out: array<f32, 1024>; // [row 32][column 32]
+
+@compute @workgroup_size(32)
+fn coop(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+    let t = wid.x + wid.y * nwg.x;
+    let row0 = (t % p.row_blocks) * 32u;
+    let col0 = (t / p.row_blocks) * 32u;
+    var c00: coop_mat8x8<f32, C>; var c01: coop_mat8x8<f32, C>; var c02: coop_mat8x8<f32, C>; var c03: coop_mat8x8<f32, C>;
+    var c10: coop_mat8x8<f32, C>; var c11: coop_mat8x8<f32, C>; var c12: coop_mat8x8<f32, C>; var c13: coop_mat8x8<f32, C>;
+    var c20: coop_mat8x8<f32, C>; var c21: coop_mat8x8<f32, C>; var c22: coop_mat8x8<f32, C>; var c23: coop_mat8x8<f32, C>;
+    var c30: coop_mat8x8<f32, C>; var c31: coop_mat8x8<f32, C>; var c32: coop_mat8x8<f32, C>; var c33: coop_mat8x8<f32, C>;
+    let r = min(row0 + lid, p.m - 1u);
+    let cw = min(col0 + lid, p.n - 1u);
+    for (var k8 = 0u; k8 < p.k8; k8++) {
+        // Lane l stages x row l and W row (output column) l of this K step; zeros past K.
+        let k4 = 2u * k8;
+        let x_lo = select(vec4<f32>(0.0), load_x4(r, k4), k4 < p.k4);
+        let x_hi = select(vec4<f32>(0.0), load_x4(r, min(k4 + 1u, p.k4 - 1u)), k4 + 1u < p.k4);
+        let w8 = load_w8(w_base(cw), k8);
+        for (var j = 0u; j < 4u; j++) {
+            coop_x[lid * 8u + j] = x_lo[j];
+            coop_x[lid * 8u + 4u + j] = x_hi[j];
+            coop_w[j * 32u + lid] = w8.lo[j];
+            coop_w[(4u + j) * 32u + lid] = w8.hi[j];
+        }
+        workgroupBarrier();
+        let a0 = coopLoadT<coop_mat8x8<f32, A>>(&coop_x[0], 8u);
+        let a1 = coopLoadT<coop_mat8x8<f32, A>>(&coop_x[64], 8u);
+        let a2 = coopLoadT<coop_mat8x8<f32, A>>(&coop_x[128], 8u);
+        let a3 = coopLoadT<coop_mat8x8<f32, A>>(&coop_x[192], 8u);
+        let b0 = coopLoadT<coop_mat8x8<f32, B>>(&coop_w[0], 32u);
+        let b1 = coopLoadT<coop_mat8x8<f32, B>>(&coop_w[8], 32u);
+        let b2 = coopLoadT<coop_mat8x8<f32, B>>(&coop_w[16], 32u);
+        let b3 = coopLoadT<coop_mat8x8<f32, B>>(&coop_w[24], 32u);
+        c00 = coopMultiplyAdd(a0, b0, c00); c01 = coopMultiplyAdd(a0, b1, c01);
+        c02 = coopMultiplyAdd(a0, b2, c02); c03 = coopMultiplyAdd(a0, b3, c03);
+        c10 = coopMultiplyAdd(a1, b0, c10); c11 = coopMultiplyAdd(a1, b1, c11);
+        c12 = coopMultiplyAdd(a1, b2, c12); c13 = coopMultiplyAdd(a1, b3, c13);
+        c20 = coopMultiplyAdd(a2, b0, c20); c21 = coopMultiplyAdd(a2, b1, c21);
+        c22 = coopMultiplyAdd(a2, b2, c22); c23 = coopMultiplyAdd(a2, b3, c23);
+        c30 = coopMultiplyAdd(a3, b0, c30); c31 = coopMultiplyAdd(a3, b1, c31);
+        c32 = coopMultiplyAdd(a3, b2, c32); c33 = coopMultiplyAdd(a3, b3, c33);
+        workgroupBarrier();
+    }
+    coopStoreT(c00, &coop_out[0], 32u); coopStoreT(c01, &coop_out[8], 32u);
+    coopStoreT(c02, &coop_out[16], 32u); coopStoreT(c03, &coop_out[24], 32u);
+    coopStoreT(c10, &coop_out[256], 32u); coopStoreT(c11, &coop_out[264], 32u);
+    coopStoreT(c12, &coop_out[272], 32u); coopStoreT(c13, &coop_out[280], 32u);
+    coopStoreT(c20, &coop_out[512], 32u); coopStoreT(c21, &coop_out[520], 32u);
+    coopStoreT(c22, &coop_out[528], 32u); coopStoreT(c23, &coop_out[536], 32u);
+    coopStoreT(c30, &coop_out[768], 32u); coopStoreT(c31, &coop_out[776], 32u);
+    coopStoreT(c32, &coop_out[784], 32u); coopStoreT(c33, &coop_out[792], 32u);
+    workgroupBarrier();
+    for (var e = lid; e < 1024u; e += 32u) {
+        let row = row0 + e / 32u;
+        let col = col0 + e % 32u;
+        if (row < p.m && col < p.n) {
+            store(row, col, coop_out[e], 0.0);
+        }
     }
 }
 #endif

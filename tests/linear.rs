@@ -7,7 +7,7 @@ use common::{gpu, F32_TOL, HALF_TOL};
 use flashvla::kernels::linear::{linear, linear_ref, Epilogue, Linear, LinearPath};
 use flashvla::kernels::{LevelTable, LevelTableCpu};
 use flashvla::util::{assert_close, SplitMix};
-use flashvla::{DType, Tensor, WeightStorage};
+use flashvla::{DType, SharedTile, Tensor, WeightStorage};
 
 struct Case {
     m: usize,
@@ -528,11 +528,19 @@ fn x_column_window_reads_part_of_a_wider_row() {
     let g = gpu();
     let mut rng = SplitMix::new(10);
     // (offset, K, row stride): vec4-aligned and not.
-    for (off, k, stride, m, n) in [
+    let paths = [
+        LinearPath::Auto,
+        LinearPath::Shared(SharedTile::T32x32),
+        LinearPath::Skinny(2),
+    ];
+    for ((off, k, stride, m, n), path) in [
         (8, 16, 40, 5, 9),
         (3, 10, 17, 12, 20),
         (64, 32, 128, 40, 70),
-    ] {
+    ]
+    .into_iter()
+    .flat_map(|c| paths.map(|p| (c, p)))
+    {
         let wide = rng.vec(m * stride, 1.0);
         let w = rng.vec(n * k, 0.5);
         let xt = g.upload(&wide, &[m, stride]).unwrap();
@@ -550,7 +558,7 @@ fn x_column_window_reads_part_of_a_wider_row() {
                 level_bias: None,
                 x_cols: Some((off, k)),
             },
-            LinearPath::Auto,
+            path,
         )
         .unwrap();
         g.run(&[&d]).unwrap();
@@ -561,7 +569,7 @@ fn x_column_window_reads_part_of_a_wider_row() {
         let mut want = vec![0.0; m * n];
         linear_ref(&x, &wr, None, m, k, Epilogue::None, None, None, &mut want);
         assert_close(
-            &format!("x window {off}+{k} of {stride}"),
+            &format!("x window {off}+{k} of {stride}, {path:?}"),
             &g.read(&out).unwrap(),
             &want,
             F32_TOL,
@@ -589,4 +597,107 @@ fn x_column_window_reads_part_of_a_wider_row() {
     .unwrap()
     .to_string();
     assert!(e.contains("do not fit"), "{e}");
+}
+
+#[test]
+fn gpu_class_variants_match_the_twin() {
+    // gemm_shared at each tile and skinny at each split, against the twin: every epilogue in
+    // bf16, and the other dtypes on a plain and a GLU epilogue; shapes that are not tile
+    // multiples (M past one tile, N not a multiple of 8, K not of 4 or 16), both storages.
+    let mut rng = SplitMix::new(21);
+    let mut paths: Vec<(LinearPath, usize)> = SharedTile::ALL
+        .into_iter()
+        .map(|t| (LinearPath::Shared(t), 70))
+        .collect();
+    paths.extend([1u8, 2, 4].map(|s| (LinearPath::Skinny(s), 37)));
+    for (path, m) in paths {
+        for dtype in dtypes() {
+            let epis: &[Epilogue] = if dtype == DType::Bf16 {
+                &Epilogue::ALL
+            } else {
+                &[Epilogue::None, Epilogue::SwiGlu]
+            };
+            for &epi in epis {
+                run_case(
+                    &Case {
+                        m,
+                        n: 45,
+                        k: 150,
+                        epi,
+                        dtype,
+                        path,
+                        bias: epi != Epilogue::None,
+                    },
+                    &mut rng,
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gpu_class_random_awkward_shapes() {
+    let mut rng = SplitMix::new(22);
+    for i in 0..16 {
+        let k = 1 + rng.below(300);
+        let n = 1 + rng.below(90);
+        let path = match i % 4 {
+            0 => LinearPath::Shared(SharedTile::ALL[rng.below(3)]),
+            1 => LinearPath::Skinny([1, 2, 4][rng.below(3)]),
+            2 => LinearPath::Skinny(4),
+            _ => LinearPath::Shared(SharedTile::T32x32),
+        };
+        let m = match path {
+            LinearPath::Skinny(_) => 1 + rng.below(64),
+            _ => 1 + rng.below(140),
+        };
+        let ds = dtypes();
+        run_case(
+            &Case {
+                m,
+                n,
+                k,
+                epi: Epilogue::ALL[rng.below(Epilogue::ALL.len())],
+                dtype: ds[rng.below(ds.len())],
+                path,
+                bias: i % 3 != 0,
+            },
+            &mut rng,
+        );
+    }
+}
+
+#[test]
+fn gpu_class_paths_the_device_or_problem_cannot_take_are_errors() {
+    let g = gpu();
+    let x = g.zeros(&[70, 8]).unwrap();
+    let w = g.upload_weight(&[0.0; 6 * 8], &[6, 8], DType::F32).unwrap();
+    let out = g.zeros(&[70, 6]).unwrap();
+    let e = linear(
+        g,
+        &plain(&x, &w, &out, Epilogue::None),
+        LinearPath::Skinny(1),
+    )
+    .err()
+    .expect("70 rows are past skinny")
+    .to_string();
+    assert!(e.contains("linear") && e.contains("64"), "{e}");
+    let x10 = g.zeros(&[10, 8]).unwrap();
+    let out10 = g.zeros(&[10, 6]).unwrap();
+    let e = linear(
+        g,
+        &plain(&x10, &w, &out10, Epilogue::None),
+        LinearPath::Skinny(3),
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("1, 2 or 4"), "{e}");
+    if !g.caps().coop_f32_8x8 {
+        let e = linear(g, &plain(&x, &w, &out, Epilogue::None), LinearPath::Coop)
+            .err()
+            .expect("no cooperative matrices on this device")
+            .to_string();
+        assert!(e.contains("cooperative"), "{e}");
+    }
 }

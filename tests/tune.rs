@@ -12,8 +12,9 @@ use flashvla::DType;
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// Shapes a software adapter measures in well under a second per candidate, with a few-row
-/// launch (M ≤ 8) so that `small_m` is a candidate, and GQA attention.
+/// Shapes a software adapter measures in well under a second per candidate: a few-row launch
+/// (M ≤ 8, so `small_m` is a candidate), a tick's rows (`skinny`), many rows (`gemm_shared`),
+/// and GQA attention.
 fn tiny() -> ShapeSet {
     let lin = |m, n, k, epilogue| LinearShape {
         m,
@@ -27,6 +28,7 @@ fn tiny() -> ShapeSet {
         linear: vec![
             lin(24, 64, 72, Epilogue::SwiGlu),
             lin(4, 48, 64, Epilogue::None),
+            lin(72, 40, 48, Epilogue::GeluTanh),
         ],
         attention: vec![
             (
@@ -93,6 +95,18 @@ fn the_search_keeps_the_fastest_candidate_that_passes_its_twin_check() {
     let md = r.markdown();
     assert!(md.contains("| weight-storage | buffer |"), "{md}");
     assert!(md.contains("| linear-few-rows | SmallM |"), "{md}");
+    for split in [1, 2, 4] {
+        assert!(
+            md.contains(&format!("| linear-mid-rows | skinny split-K {split} |")),
+            "{md}"
+        );
+    }
+    for tile in ["32x32", "64x64", "128x64"] {
+        assert!(
+            md.contains(&format!("| linear-many-rows | gemm_shared {tile} |")),
+            "{md}"
+        );
+    }
 }
 
 #[test]

@@ -15,8 +15,8 @@ mod timing;
 mod tuning;
 pub use timing::TimingMethod;
 pub use tuning::{
-    AttentionPath, AttentionTuning, BlockRows, FewRows, KvSharing, LinearTuning, NormTuning,
-    NormVariant, TuneMode, Tuning,
+    AttentionPath, AttentionTuning, BlockRows, FewRows, KvSharing, LinearTuning, ManyRows, MidRows,
+    NormTuning, NormVariant, SharedTile, TuneMode, Tuning,
 };
 
 #[cfg(vulkan_replay)]
@@ -65,6 +65,20 @@ pub struct Caps {
     pub max_texture_dim: u32,
     /// A CPU rasteriser (lavapipe, WARP, SwiftShader): prefer barrier-free kernels.
     pub is_cpu: bool,
+    /// `EXPERIMENTAL_COOPERATIVE_MATRIX` granted with 8×8×8 f32 matrices (the only kind wgpu 30
+    /// offers): the `coop` GEMM can run.
+    pub coop_f32_8x8: bool,
+}
+
+/// Whether `adapter` lists 8×8×8 f32 cooperative matrices (what wgpu 30's WGSL can use).
+fn offers_coop_f32_8x8(adapter: &wgpu::Adapter) -> bool {
+    adapter
+        .features()
+        .contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
+        && adapter.cooperative_matrix_properties().iter().any(|p| {
+            use wgpu::CooperativeScalarType::F32;
+            (p.m_size, p.n_size, p.k_size) == (8, 8, 8) && p.ab_type == F32 && p.cr_type == F32
+        })
 }
 
 /// An open device and everything the kernels share: queue, pipeline cache, dummy buffers.
@@ -101,6 +115,7 @@ pub struct Gpu {
     /// Staging textures for activations, by (width, height) in texels (see
     /// [`Gpu::activation_texture`]).
     act_textures: Mutex<HashMap<(&'static str, u32, u32), wgpu::TextureView>>,
+    scratch: Mutex<HashMap<&'static str, wgpu::Buffer>>,
 }
 
 fn instance(backends: wgpu::Backends) -> wgpu::Instance {
@@ -251,7 +266,11 @@ impl Gpu {
     async fn open(adapter: wgpu::Adapter, opts: &GpuOptions) -> Result<Gpu> {
         let info = adapter.get_info();
         let offered = adapter.features();
-        let features = offered & wanted_features();
+        let coop = offers_coop_f32_8x8(&adapter);
+        let mut features = offered & wanted_features();
+        if coop {
+            features |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+        }
         let al = adapter.limits();
         // Ask for what the adapter has where our kernels can use more than the defaults.
         let limits = wgpu::Limits {
@@ -274,7 +293,14 @@ impl Gpu {
                 label: Some("flashvla"),
                 required_features: features,
                 required_limits: limits.clone(),
-                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                // SAFETY: only the cooperative-matrix feature is experimental here, and its one
+                // user (the `coop` GEMM) must pass its CPU-twin check on this device before the
+                // tuner can select it.
+                experimental_features: if coop {
+                    unsafe { wgpu::ExperimentalFeatures::enabled() }
+                } else {
+                    wgpu::ExperimentalFeatures::disabled()
+                },
                 memory_hints: wgpu::MemoryHints::Performance,
                 trace: wgpu::Trace::Off,
             })
@@ -345,6 +371,10 @@ impl Gpu {
             min_storage_offset_alignment: granted.min_storage_buffer_offset_alignment,
             max_texture_dim: granted.max_texture_dimension_2d,
             is_cpu: info.device_type == wgpu::DeviceType::Cpu,
+            coop_f32_8x8: device
+                .features()
+                .contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
+                && adapter.as_ref().is_some_and(offers_coop_f32_8x8),
         };
         let dummy = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("flashvla dummy"),
@@ -355,6 +385,7 @@ impl Gpu {
         let tuning = Tuning::defaults(&caps, info.backend).with_knobs(&opts.kernels, opts.weights);
         Ok(Gpu {
             act_textures: Mutex::default(),
+            scratch: Mutex::default(),
             adapter,
             device,
             queue,
@@ -475,6 +506,37 @@ impl Gpu {
         let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
         cache.insert((role, width, height), view.clone());
         Ok(Some(view))
+    }
+
+    /// A storage buffer of at least `bytes`, shared by every dispatch that needs scratch space
+    /// under the same `role` (split-K partial sums): as with [`Gpu::activation_texture`], writer
+    /// and reader are back to back in one queue. A larger request replaces the shared buffer;
+    /// dispatches built earlier keep theirs alive.
+    pub(crate) fn scratch_buffer(&self, role: &'static str, bytes: u64) -> Result<wgpu::Buffer> {
+        let bytes = bytes.max(16).next_multiple_of(256);
+        if bytes > self.caps.max_storage_binding {
+            return Err(Error::Device(format!(
+                "{role}: {bytes} bytes of scratch pass the adapter's storage binding limit {}",
+                self.caps.max_storage_binding
+            )));
+        }
+        let mut cache = self.scratch.lock().unwrap();
+        if let Some(b) = cache.get(role) {
+            if b.size() >= bytes {
+                return Ok(b.clone());
+            }
+        }
+        let buffer = self.scoped("scratch buffer", || {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(role),
+                size: bytes,
+                usage: wgpu::BufferUsages::STORAGE,
+                mapped_at_creation: false,
+            })
+        })?;
+        self.memory.add(bytes);
+        cache.insert(role, buffer.clone());
+        Ok(buffer)
     }
 
     /// Moves a new storage texture into the state kernels use it in (GENERAL on Vulkan), so the

@@ -67,11 +67,115 @@ pub enum BlockRows {
     GatherModel,
 }
 
+/// The output tile of `gemm_shared`: BM × BN outputs per workgroup, TM × TN per invocation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SharedTile {
+    /// 32 × 32, 4 × 4 per invocation: 64 invocations, 4 KiB of workgroup memory.
+    T32x32,
+    /// 64 × 64, 4 × 4 per invocation: 256 invocations, 12 KiB.
+    T64x64,
+    /// 128 × 64, 8 × 4 per invocation: 256 invocations, 16 KiB.
+    T128x64,
+}
+
+impl SharedTile {
+    /// Every tile shape, smallest first.
+    pub const ALL: [SharedTile; 3] = [SharedTile::T32x32, SharedTile::T64x64, SharedTile::T128x64];
+
+    /// `[BM, BN, TM, TN]`.
+    pub fn dims(self) -> [u32; 4] {
+        match self {
+            SharedTile::T32x32 => [32, 32, 4, 4],
+            SharedTile::T64x64 => [64, 64, 4, 4],
+            SharedTile::T128x64 => [128, 64, 8, 4],
+        }
+    }
+
+    /// Invocations per workgroup.
+    pub fn invocations(self) -> u32 {
+        let [bm, bn, tm, tn] = self.dims();
+        (bm / tm) * (bn / tn)
+    }
+
+    /// Workgroup memory: an x tile of BM × 16 and a W tile of 2·BN × 16 f32 (gate and up rows).
+    pub fn workgroup_bytes(self) -> u32 {
+        let [bm, bn, ..] = self.dims();
+        (bm + 2 * bn) * 16 * 4
+    }
+
+    /// Whether a device with `caps` can run it.
+    pub fn fits(self, caps: &Caps) -> bool {
+        self.invocations() <= caps.max_invocations
+            && self.workgroup_bytes() <= caps.max_workgroup_storage
+    }
+
+    /// `32x32`, `64x64`, `128x64`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SharedTile::T32x32 => "32x32",
+            SharedTile::T64x64 => "64x64",
+            SharedTile::T128x64 => "128x64",
+        }
+    }
+}
+
+/// The linear family's variant for many rows (M > `kernels::linear::SKINNY_ROWS`: prefill, vision).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ManyRows {
+    /// `tiled`: register blocks, no workgroup memory, no barriers.
+    Blocked,
+    /// `gemm_shared` with this tile.
+    Shared(SharedTile),
+    /// `coop`: 8×8 f32 cooperative matrices (only where the device offers them; GLU epilogues
+    /// run `gemm_shared` 64×64).
+    Coop,
+}
+
+impl ManyRows {
+    /// `tiled`, `gemm_shared 64x64`, `coop`.
+    pub fn name(self) -> String {
+        match self {
+            ManyRows::Blocked => "tiled".into(),
+            ManyRows::Shared(t) => format!("gemm_shared {}", t.name()),
+            ManyRows::Coop => "coop".into(),
+        }
+    }
+}
+
+/// The linear family's variant for a tick's rows (`SMALL_M_ROWS` < M ≤ `SKINNY_ROWS`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MidRows {
+    /// `tiled`.
+    Blocked,
+    /// `skinny`: each weight read once, K split into this many slices (1, 2 or 4).
+    Skinny {
+        /// Slices of K; with more than one, `skinny_reduce` adds them up.
+        splits: u8,
+    },
+}
+
+impl MidRows {
+    /// `tiled`, `skinny split-K 2`.
+    pub fn name(self) -> String {
+        match self {
+            MidRows::Blocked => "tiled".into(),
+            MidRows::Skinny { splits } => format!("skinny split-K {splits}"),
+        }
+    }
+}
+
 /// The linear family (`kernels::linear`, `shaders/linear.wgsl`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct LinearTuning {
     /// What runs at M ≤ 8.
     pub few_rows: FewRows,
+    /// What runs at 8 < M ≤ 64.
+    pub mid_rows: MidRows,
+    /// What runs at M > 64.
+    pub many_rows: ManyRows,
     /// The tiled GEMM's block height.
     pub rows: BlockRows,
     /// The tiled GEMM shares x across a subgroup by shuffles (where subgroups have one fixed
@@ -158,8 +262,9 @@ impl Tuning {
     /// measured fastest on lavapipe: texture weights (not on GL), `tiled` at every M with the
     /// gather model's block heights, shared x, cache-sized strips, GEMM-shaped attention with
     /// shuffled K/V, a subgroup per norm row. GPUs get the variants written for them, untuned:
-    /// buffer weights, `small_m` for few rows, 4-row blocks, fused attention over workgroup-memory
-    /// tiles, the workgroup tree.
+    /// buffer weights, `small_m` for few rows, `skinny` with two K slices for a tick's rows,
+    /// `gemm_shared` 64×64 for many rows (4-row `tiled` where it does not fit), fused attention
+    /// over workgroup-memory tiles, the workgroup tree.
     pub fn defaults(caps: &Caps, backend: wgpu::Backend) -> Tuning {
         let cpu = caps.is_cpu;
         Tuning {
@@ -170,6 +275,16 @@ impl Tuning {
             },
             linear: LinearTuning {
                 few_rows: if cpu { FewRows::Tiled } else { FewRows::SmallM },
+                mid_rows: if cpu {
+                    MidRows::Blocked
+                } else {
+                    MidRows::Skinny { splits: 2 }
+                },
+                many_rows: if cpu || !SharedTile::T64x64.fits(caps) {
+                    ManyRows::Blocked
+                } else {
+                    ManyRows::Shared(SharedTile::T64x64)
+                },
                 rows: if cpu {
                     BlockRows::GatherModel
                 } else {
@@ -257,12 +372,15 @@ impl Tuning {
         };
         let on = |b: bool, s: &str| if b { format!(", {s}") } else { String::new() };
         format!(
-            "weights {}; linear: few rows {}, tiled {rows}{}{}{}{}; attention: {}{}{}; norm: {}",
+            "weights {}; linear: few rows {}, tick rows {}, many rows {}, tiled {rows}{}{}{}{}; \
+             attention: {}{}{}; norm: {}",
             self.weights.name(),
             match l.few_rows {
                 FewRows::SmallM => "small_m",
                 FewRows::Tiled => "tiled",
             },
+            l.mid_rows.name(),
+            l.many_rows.name(),
             on(l.shared_x, "shared x"),
             on(l.stage_x, "x staged with texture weights"),
             on(l.out4, "vec4 epilogue"),
@@ -302,6 +420,7 @@ mod tests {
             min_storage_offset_alignment: 256,
             max_texture_dim: 16384,
             is_cpu: cpu,
+            coop_f32_8x8: false,
         }
     }
 

@@ -20,10 +20,11 @@ use crate::config::PolicyConfig;
 use crate::error::Result;
 pub use crate::gpu::TuneMode;
 use crate::gpu::{
-    AttentionPath, BlockRows, DType, FewRows, Gpu, KvSharing, NormVariant, Tuning, WeightStorage,
+    AttentionPath, BlockRows, DType, FewRows, Gpu, KvSharing, ManyRows, MidRows, NormVariant,
+    SharedTile, Tuning, WeightStorage,
 };
 use crate::kernels::attention::AttentionShape;
-use crate::kernels::linear::{Epilogue, LinearPath, SMALL_M_ROWS};
+use crate::kernels::linear::{Epilogue, LinearPath, SKINNY_ROWS, SMALL_M_ROWS};
 use crate::kernels::norm::{NormKind, WeightMode};
 use serde::Serialize;
 use std::time::Duration;
@@ -232,6 +233,10 @@ pub enum Dimension {
     WeightStorage,
     /// `linear.few_rows`, timed on the cases with M ≤ 8.
     LinearFewRows,
+    /// `linear.mid_rows`, timed on the cases with 8 < M ≤ 64 (a tick's rows).
+    LinearMidRows,
+    /// `linear.many_rows`, timed on the cases with M > 64 (prefill, vision).
+    LinearManyRows,
     /// `linear.shared_x`.
     LinearSharedX,
     /// `linear.rows`.
@@ -246,9 +251,11 @@ pub enum Dimension {
 
 impl Dimension {
     /// In search order: storage first (every GEMM depends on it), then each family.
-    pub const ALL: [Dimension; 7] = [
+    pub const ALL: [Dimension; 9] = [
         Dimension::WeightStorage,
         Dimension::LinearFewRows,
+        Dimension::LinearMidRows,
+        Dimension::LinearManyRows,
         Dimension::LinearSharedX,
         Dimension::LinearBlockRows,
         Dimension::AttentionPath,
@@ -282,6 +289,21 @@ impl Dimension {
             Dimension::LinearFewRows => {
                 with(&|x| x.linear.few_rows = FewRows::SmallM);
                 with(&|x| x.linear.few_rows = FewRows::Tiled);
+            }
+            Dimension::LinearMidRows => {
+                with(&|x| x.linear.mid_rows = MidRows::Blocked);
+                for splits in [1u8, 2, 4] {
+                    with(&|x| x.linear.mid_rows = MidRows::Skinny { splits });
+                }
+            }
+            Dimension::LinearManyRows => {
+                with(&|x| x.linear.many_rows = ManyRows::Blocked);
+                for tile in SharedTile::ALL.into_iter().filter(|t| t.fits(c)) {
+                    with(&|x| x.linear.many_rows = ManyRows::Shared(tile));
+                }
+                if c.coop_f32_8x8 {
+                    with(&|x| x.linear.many_rows = ManyRows::Coop);
+                }
             }
             Dimension::LinearSharedX => {
                 with(&|x| x.linear.shared_x = false);
@@ -319,11 +341,11 @@ impl Dimension {
 
     /// The cases that time this dimension at `shapes`.
     fn cases(self, gpu: &Gpu, shapes: &ShapeSet) -> Vec<Result<Case>> {
-        let linear = |few: bool| -> Vec<Result<Case>> {
+        let linear = |rows: std::ops::RangeInclusive<usize>| -> Vec<Result<Case>> {
             shapes
                 .linear
                 .iter()
-                .filter(|l| !few || l.m <= SMALL_M_ROWS)
+                .filter(|l| rows.contains(&l.m))
                 .enumerate()
                 .map(|(i, l)| {
                     let seed = 100 + i as u64;
@@ -342,9 +364,11 @@ impl Dimension {
         };
         match self {
             Dimension::WeightStorage | Dimension::LinearSharedX | Dimension::LinearBlockRows => {
-                linear(false)
+                linear(1..=usize::MAX)
             }
-            Dimension::LinearFewRows => linear(true),
+            Dimension::LinearFewRows => linear(1..=SMALL_M_ROWS),
+            Dimension::LinearMidRows => linear(SMALL_M_ROWS + 1..=SKINNY_ROWS),
+            Dimension::LinearManyRows => linear(SKINNY_ROWS + 1..=usize::MAX),
             Dimension::AttentionPath | Dimension::AttentionKv => shapes
                 .attention
                 .iter()
@@ -443,7 +467,7 @@ pub fn measure(
     let start = Instant::now();
     let mut best = gpu.tuning();
     let mut trials = Vec::new();
-    let bound = Dimension::ALL.len() * 3;
+    let bound = Dimension::ALL.len() * 4;
     let mut complete = true;
     'search: for dim in Dimension::ALL {
         let mut times: Vec<(Tuning, f64)> = Vec::new();
@@ -537,6 +561,8 @@ fn describe_field(dim: Dimension, t: &Tuning) -> String {
     match dim {
         Dimension::WeightStorage => t.weights.name().into(),
         Dimension::LinearFewRows => format!("{:?}", t.linear.few_rows),
+        Dimension::LinearMidRows => t.linear.mid_rows.name(),
+        Dimension::LinearManyRows => t.linear.many_rows.name(),
         Dimension::LinearSharedX => format!("shared x {}", t.linear.shared_x),
         Dimension::LinearBlockRows => match t.linear.rows {
             BlockRows::Fixed(r) => format!("{r} rows"),

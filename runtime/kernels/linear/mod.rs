@@ -1,18 +1,27 @@
 //! Packed linear `y = x·Wᵀ + b` with fused epilogues (`shaders/linear.wgsl`).
 //!
-//! Two paths: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; many rows) and `small_m`
-//! (≤ 8 rows, the K loop split across lanes so each weight is read once). [`LinearPath::Auto`]
-//! picks by M.
-//! W comes from a buffer or, on CPU adapters, a weight texture ([`crate::gpu::WeightStorage`]);
-//! with a texture the tiled path first stages x in a texture too (`pack_x`, run as the
-//! dispatch's `pre` step).
+//! Every launch is three steps: validate the problem, select a variant from the device's
+//! [`crate::gpu::Tuning`] (by M: few rows, a tick's rows, many rows) filtered by what the device
+//! can run, encode. The variants:
+//! - [`blocked`]: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; what CPU adapters run
+//!   fastest) and `small_m` (≤ 8 rows, the K loop split across lanes so each weight is read once);
+//! - [`gpu_class`]: `gemm_shared` (workgroup-memory tiles, three shapes), `skinny` (a tick's rows,
+//!   weight-streaming split-K with a subgroup reduction) and `coop` (cooperative matrices).
+//!
+//! W comes from a buffer or a weight texture ([`crate::gpu::WeightStorage`]); with a texture
+//! `tiled` first stages x in a texture too (`pack_x`, run as the dispatch's `pre` step).
 
 use super::{expect_f32, LevelTable, LevelTableCpu};
 use crate::error::{Error, Result};
-use variants::{pack_spec, spec, Tiling, SMALL_M_TILING};
+use variants::pack_spec;
 
+mod blocked;
+mod gpu_class;
 mod variants;
-use crate::gpu::{build, grid, Access, Bind, DType, Dispatch, Gpu, Tensor, WeightTexture};
+use crate::gpu::{
+    build, grid, Access, Bind, DType, Dispatch, Gpu, SharedTile, Tensor, WeightTexture,
+};
+pub use blocked::cpu_tile_rows;
 pub use variants::variants;
 
 const KERNEL: &str = "linear";
@@ -40,6 +49,28 @@ const LAYOUT_PACK: &[Access] = &[
     Access::Uniform,
     Access::Read,
     Access::ActivationTextureWrite,
+];
+/// [`LAYOUT`] plus split-K's partial sums (`skinny` with SPLIT, `skinny_reduce`).
+const LAYOUT_SPLIT: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::ReadWrite, // partials
+];
+/// [`LAYOUT_SPLIT`] with a texture-backed `w`.
+const LAYOUT_TEX_SPLIT: &[Access] = &[
+    Access::Uniform,
+    Access::Read,
+    Access::WeightTexture,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+    Access::ReadWrite,
 ];
 /// [`LAYOUT`] with a texture-backed `w` (see [`crate::gpu::WeightStorage`]).
 const LAYOUT_TEX: &[Access] = &[
@@ -119,11 +150,21 @@ impl Epilogue {
     }
 }
 
+/// Which variant a launch runs: `Auto` (the device's tuning, what the model uses) or one named
+/// (tests, benchmarks, the tuner's twin checks).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LinearPath {
     Auto,
+    /// `tiled`: register blocks, barrier-free.
     Tiled,
+    /// `small_m`: at most [`SMALL_M_ROWS`] rows.
     SmallM,
+    /// `gemm_shared` with this tile.
+    Shared(SharedTile),
+    /// `skinny` with K split into this many slices (at most [`SKINNY_ROWS`] rows).
+    Skinny(u8),
+    /// `coop` (8×8 f32 cooperative matrices).
+    Coop,
 }
 
 /// Arguments of one linear launch. `w` is `[N, K]` (or `[2N, K]` for GLU epilogues), `out` is
@@ -194,6 +235,7 @@ struct PackParams {
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<crate::kernels::ParamCheck> {
     use crate::kernels::ParamCheck;
+    use variants::{spec, SMALL_M_TILING};
     let x = XReads {
         vec4: true,
         x8: true,
@@ -214,80 +256,132 @@ pub(crate) fn param_checks() -> Vec<crate::kernels::ParamCheck> {
     ]
 }
 
-/// Blocks per column strip of `tiled`: 16 (128 columns), or 8 when a strip's weights would not
-/// stay in a CPU core's cache next to x while every row block walks it (long K: on lavapipe
-/// K = 4096 bf16 went from 47–49% to 54–59% of the FMA peak at M = 40–50). Lanes of a subgroup
-/// must share their rows, so 8 only where subgroups are at most 8 wide.
-fn strip_blocks(gpu: &Gpu, k: usize, dtype: DType) -> usize {
-    let strip_bytes = 128 * k * dtype.size();
-    let cache_strips = gpu.tuning().linear.cache_strips;
-    if cache_strips && gpu.caps().subgroup_max_size <= 8 && strip_bytes > 512 << 10 {
-        8
-    } else {
-        16
-    }
-}
-
-/// Rows per block of `tiled` for `m` rows, as the device's tuning says
-/// ([`crate::gpu::BlockRows`]): a fixed height (4 by default on GPUs, where registers per thread
-/// bound occupancy), or one of 4, 8, 9, 10 by [`cpu_tile_rows`] (10 at M = 40 and 50, the
-/// expert's token counts; the CPU adapters' default): there every weight texel a lane loads is a
-/// gather costing about as much as the multiply-adds it feeds, so taller blocks amortise it
-/// (docs/kernels.md has the measurements). The model sizes blocks whose x is subgroup-shared
-/// (`sgx`); without it, 4 rows.
-fn tile_rows(gpu: &Gpu, m: usize, sgx: Option<u32>) -> usize {
-    match (gpu.tuning().linear.rows, sgx) {
-        (crate::gpu::BlockRows::Fixed(r), _) => usize::from(r).clamp(1, 16),
-        (crate::gpu::BlockRows::GatherModel, Some(_)) => cpu_tile_rows(m),
-        (crate::gpu::BlockRows::GatherModel, None) => 4,
-    }
-}
-
-/// `tile_rows` on CPU adapters (kept free of GPU types so it unit-tests): the block height
-/// with the least modelled time, `blocks · (rows + 1)` (a block's K loop costs about one row's
-/// multiply-adds in gathers on top of its rows: the 4-to-8-row measurement above), ties to the
-/// taller block. Few heights keep the pipeline count down; 9 and 10 fit M = 18, 27, 40, 45, 50.
-pub fn cpu_tile_rows(m: usize) -> usize {
-    [10, 9, 8, 4]
-        .into_iter()
-        .min_by_key(|&r| m.max(1).div_ceil(r) * (r + 1))
-        .unwrap_or(4)
-}
-
-/// Subgroup sizes the subgroup-shared-x variant of `tiled` is built for.
-const SGX_SIZES: [u32; 3] = [4, 8, 16];
-
-/// The subgroup size for `tiled`'s shared-x variant, when the tuning asks for it (the default on
-/// CPU adapters, where every per-lane load is a gather) and the device can run it: subgroups of
-/// one fixed size that divides 16.
-fn sgx_size(gpu: &Gpu) -> Option<u32> {
-    let c = gpu.caps();
-    (gpu.tuning().linear.shared_x
-        && c.subgroup
-        && c.subgroup_min_size == c.subgroup_max_size
-        && SGX_SIZES.contains(&c.subgroup_min_size))
-    .then_some(c.subgroup_min_size)
-}
-
 /// The most rows the small-M path takes.
 pub const SMALL_M_ROWS: usize = 8;
 
-/// What [`LinearPath::Auto`] runs for `m` rows under `few_rows`, the tuning's choice for
-/// M ≤ [`SMALL_M_ROWS`]: `small_m` by default on GPUs, whose grid has one workgroup per 8
-/// columns (`tiled` would launch a handful of workgroups); `tiled` on CPU adapters (lavapipe),
-/// where it won at every M: measured 3.4× faster at M = 1 and 3.6× at M = 8 (2048×720, bf16),
-/// because `small_m`'s workgroup-memory reduction and barrier cost more than the arithmetic
-/// there. Kept free of GPU types so it unit-tests.
-pub fn choose_path(m: usize, few_rows: crate::gpu::FewRows) -> LinearPath {
-    if m <= SMALL_M_ROWS && few_rows == crate::gpu::FewRows::SmallM {
-        LinearPath::SmallM
+/// The most rows `skinny` takes: each lane keeps every row's sum in registers.
+pub const SKINNY_ROWS: usize = 64;
+
+/// What [`LinearPath::Auto`] runs for `m` rows under the device's linear tuning, before the
+/// capability filter: `few_rows` up to [`SMALL_M_ROWS`], `mid_rows` up to [`SKINNY_ROWS`],
+/// `many_rows` past it. On CPU adapters the defaults are `tiled` at every M (it won everywhere
+/// on lavapipe: 3.4× faster than `small_m` at M = 1, 3.6× at M = 8, 2048×720 bf16, because a
+/// workgroup-memory reduction and its barrier cost more than the arithmetic there). Kept free of
+/// GPU types so it unit-tests.
+pub fn choose_path(m: usize, t: &crate::gpu::LinearTuning) -> LinearPath {
+    use crate::gpu::{FewRows, ManyRows, MidRows};
+    if m <= SMALL_M_ROWS {
+        match t.few_rows {
+            FewRows::SmallM => LinearPath::SmallM,
+            FewRows::Tiled => LinearPath::Tiled,
+        }
+    } else if m <= SKINNY_ROWS {
+        match t.mid_rows {
+            MidRows::Blocked => LinearPath::Tiled,
+            MidRows::Skinny { splits } => LinearPath::Skinny(splits),
+        }
     } else {
-        LinearPath::Tiled
+        match t.many_rows {
+            ManyRows::Blocked => LinearPath::Tiled,
+            ManyRows::Shared(tile) => LinearPath::Shared(tile),
+            ManyRows::Coop => LinearPath::Coop,
+        }
     }
 }
 
-/// Validates `a` and builds the dispatch.
-pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
+/// A launch that passed validation: the sizes every encoder needs.
+struct Problem<'a> {
+    a: &'a Linear<'a>,
+    m: usize,
+    n: usize,
+    k: usize,
+    /// Elements between x rows, and the column of a row where this layer's input starts.
+    x_stride: usize,
+    x_offset: usize,
+    /// Rows of W (2N for a GLU).
+    w_rows: usize,
+    glu: bool,
+    /// x readable as vec4 (K, the window and the stride multiples of 4).
+    vec4_x: bool,
+    /// The gate table (gated residual) or the per-token bias: they share the bindings.
+    table: Option<LevelTable<'a>>,
+}
+
+impl Problem<'_> {
+    /// The parameter block with the sizes set and every variant-specific field zero.
+    fn params(&self) -> Params {
+        let (gate_stride, gate_offset, n_levels) = match &self.table {
+            Some(t) => (t.row_stride, t.col_offset, t.n_levels()),
+            None => (0, 0, 1),
+        };
+        let a = self.a;
+        Params {
+            m: self.m as u32,
+            n: self.n as u32,
+            k: self.k as u32,
+            k4: self.k.div_ceil(4) as u32,
+            x_stride: self.x_stride as u32,
+            w_stride4: (a.w.row_stride / 4) as u32,
+            up_offset: self.n as u32,
+            has_bias: a.bias.is_some() as u32,
+            gate_stride: gate_stride as u32,
+            gate_offset: gate_offset as u32,
+            n_levels: n_levels as u32,
+            row_blocks: 0,
+            level_bias: (a.epilogue != Epilogue::GatedResidual && a.level_bias.is_some()) as u32,
+            x_offset: self.x_offset as u32,
+            strips: 0,
+            strip_blocks: 0,
+            k8: self.k.div_ceil(8) as u32,
+            w_hlog2: WeightTexture::h_log2_of(a.w.texture.as_deref()),
+            w_rows: self.w_rows as u32,
+            _pad: 0,
+        }
+    }
+
+    /// Bindings 1–6: `x` (or its staging texture), W, bias, the level table, out.
+    fn binds<'b>(&'b self, x: Bind<'b>) -> Vec<Bind<'b>> {
+        let (gt, gl) = match &self.table {
+            Some(t) => (Bind::Tensor(t.table), Bind::Tensor(t.levels)),
+            None => (Bind::Dummy, Bind::Dummy),
+        };
+        let a = self.a;
+        vec![
+            x,
+            Bind::Tensor(a.w),
+            a.bias.map(Bind::Tensor).unwrap_or(Bind::Dummy),
+            gt,
+            gl,
+            Bind::Tensor(a.out),
+        ]
+    }
+
+    /// `MxNxK dtype[ texture]`, for labels.
+    fn shape_label(&self) -> String {
+        format!(
+            "{}x{}x{} {}{}",
+            self.m,
+            self.n,
+            self.k,
+            self.a.w.dtype.name(),
+            if self.a.w.texture.is_some() {
+                " texture"
+            } else {
+                ""
+            }
+        )
+    }
+
+    /// Sets the counts every variant shares: FLOPs, and bytes of W, x and out.
+    fn count(&self, d: &mut Dispatch) {
+        d.flops = 2.0 * (self.m * self.w_rows * self.k) as f64;
+        d.bytes =
+            (self.a.w.bytes() + (self.m * self.k * 4) as u64 + (self.m * self.n * 4) as u64) as f64;
+    }
+}
+
+/// Checks `a` against what every variant needs.
+fn validate<'a>(gpu: &Gpu, a: &'a Linear<'a>) -> Result<Problem<'a>> {
     let x = a.x;
     if x.shape.len() != 2 || x.dtype != DType::F32 || x.row_stride != x.cols() {
         return Err(Error::launch(
@@ -354,7 +448,6 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
     if let Some(b) = a.bias {
         expect_f32(KERNEL, "bias", b, &[w_rows])?;
     }
-    // The gate (gated residual) and the per-token bias share the level-table bindings.
     let table = match (a.epilogue, &a.gate, &a.level_bias) {
         (_, Some(_), Some(_)) if a.epilogue == Epilogue::GatedResidual => {
             return Err(Error::launch(
@@ -369,167 +462,86 @@ pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
         (_, _, Some(b)) => Some(*b),
         _ => None,
     };
-    let (gate_stride, gate_offset, n_levels) = match &table {
-        Some(t) => {
-            t.check(KERNEL, m, n)?;
-            (t.row_stride, t.col_offset, t.n_levels())
-        }
-        None => (0, 0, 1),
-    };
-    let small = match path {
-        LinearPath::Auto => choose_path(m, gpu.tuning().linear.few_rows) == LinearPath::SmallM,
-        LinearPath::SmallM => true,
-        LinearPath::Tiled => false,
-    };
-    if small && m > SMALL_M_ROWS {
-        return Err(Error::launch(
-            KERNEL,
-            format!("small-M path takes at most {SMALL_M_ROWS} rows, got {m}"),
-        ));
+    if let Some(t) = &table {
+        t.check(KERNEL, m, n)?;
     }
-    let vec4_x = k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0;
-    let entry = if small { "small_m" } else { "tiled" };
-    let tex = w.texture.as_deref();
-    // With texture weights the tiled GEMM reads x from a texture too, staged by `pack_x`: a row
-    // of vec4 texels per x row, zero-padded to whole K steps of 8.
-    let staged_texels = 2 * k.div_ceil(8);
-    let staging = match (tex, small) {
-        (Some(_), false) if gpu.tuning().linear.stage_x => {
-            gpu.activation_texture("linear.x", staged_texels as u32, m as u32)?
-        }
-        _ => None,
-    };
-    // Staged x reads the same whatever K is (the texture is zero-padded to whole K steps).
-    let reads = XReads {
-        vec4: vec4_x || staging.is_some(),
-        x8: staging.is_some() || (vec4_x && k % 8 == 0),
-        tex: staging.is_some(),
-    };
-    let sgx = (entry == "tiled" && (vec4_x || reads.tex))
-        .then(|| sgx_size(gpu))
-        .flatten();
-    let tiling = if small {
-        SMALL_M_TILING
-    } else {
-        Tiling {
-            rows: tile_rows(gpu, m, sgx),
-            // Only a GLU has an up half; one pipeline for the others whatever N.
-            up_aligned: !glu || n % 4 == 0,
-            out4: gpu.tuning().linear.out4
-                && n % 4 == 0
-                && table
-                    .as_ref()
-                    .is_none_or(|t| t.row_stride % 4 == 0 && t.col_offset % 4 == 0),
-        }
-    };
-    let pipeline = gpu.pipeline(&spec(
-        entry,
-        w.dtype,
-        tex.is_some(),
-        reads,
-        a.epilogue,
-        sgx,
-        tiling,
-    ))?;
-    // Tiled: a flat list of `rows` × 8-column blocks (4 for GLU), 16 blocks per column strip,
-    // 64 blocks per workgroup (see the shader); small-M: 8 columns per workgroup.
-    let strip_blocks = strip_blocks(gpu, k, w.dtype);
-    let strips = n.div_ceil(strip_blocks * if glu { 4 } else { 8 });
-    let row_blocks = m.div_ceil(tiling.rows);
-    let count = if small {
-        n.div_ceil(8)
-    } else {
-        (strips * row_blocks * strip_blocks).div_ceil(64)
-    };
-    let w_hlog2 = WeightTexture::h_log2_of(tex);
-    let params = Params {
-        m: m as u32,
-        n: n as u32,
-        k: k as u32,
-        k4: k.div_ceil(4) as u32,
-        x_stride: x_stride as u32,
-        w_stride4: (w.row_stride / 4) as u32,
-        up_offset: n as u32,
-        has_bias: a.bias.is_some() as u32,
-        gate_stride: gate_stride as u32,
-        gate_offset: gate_offset as u32,
-        n_levels: n_levels as u32,
-        row_blocks: row_blocks as u32,
-        level_bias: (a.epilogue != Epilogue::GatedResidual && a.level_bias.is_some()) as u32,
-        x_offset: x_offset as u32,
-        strips: strips as u32,
-        strip_blocks: strip_blocks as u32,
-        k8: k.div_ceil(8) as u32,
-        w_hlog2,
-        w_rows: w_rows as u32,
-        _pad: 0,
-    };
-    let gate_binds = match &table {
-        Some(t) => [Bind::Tensor(t.table), Bind::Tensor(t.levels)],
-        None => [Bind::Dummy, Bind::Dummy],
-    };
-    let [gt, gl] = gate_binds;
-    let pre = match &staging {
-        Some(view) => vec![stage_rows(
-            gpu,
-            &StagedRows {
-                x,
-                rows: m,
-                k,
-                x_stride,
-                x_offset,
-                row_offset: 0,
-                valid_rows: m,
-            },
-            view,
-        )?],
-        None => Vec::new(),
-    };
-    let mut d = build(
-        gpu,
-        KERNEL,
-        pipeline,
-        match (tex.is_some(), &staging) {
-            (true, Some(_)) => LAYOUT_TEX_X,
-            (true, None) => LAYOUT_TEX,
-            _ => LAYOUT,
-        },
-        &params,
-        &[
-            match &staging {
-                Some(view) => Bind::View(view),
-                None => Bind::Tensor(x),
-            },
-            Bind::Tensor(w),
-            a.bias.map(Bind::Tensor).unwrap_or(Bind::Dummy),
-            gt,
-            gl,
-            Bind::Tensor(a.out),
-        ],
-        grid(KERNEL, gpu, count as u64)?,
-    )?;
-    d.pre = pre;
-    d.label = format!(
-        "linear[{entry}{} {}x{}x{} {}{} {}]",
-        if small {
-            String::new()
-        } else {
-            format!(" {}-row", tiling.rows)
-        },
+    Ok(Problem {
+        a,
         m,
         n,
         k,
-        w.dtype.name(),
-        match (tex.is_some(), !d.pre.is_empty()) {
-            (true, true) => " texture x-staged",
-            (true, false) => " texture",
-            _ => "",
+        x_stride,
+        x_offset,
+        w_rows,
+        glu,
+        vec4_x: k % 4 == 0 && x_offset % 4 == 0 && x_stride % 4 == 0,
+        table,
+    })
+}
+
+/// The variant to encode: `path`, or for [`LinearPath::Auto`] the tuning's choice for M with
+/// what the device cannot run replaced (a tile past its workgroup limits: `tiled`; `coop`
+/// without cooperative matrices, or for a GLU: `gemm_shared` 64×64). An explicit path the
+/// device or the problem cannot take is an error.
+fn select(gpu: &Gpu, p: &Problem, path: LinearPath) -> Result<LinearPath> {
+    let caps = gpu.caps();
+    let shared_or_tiled = |t: SharedTile| {
+        if t.fits(caps) {
+            LinearPath::Shared(t)
+        } else {
+            LinearPath::Tiled
+        }
+    };
+    let coop_ok = caps.coop_f32_8x8 && !p.glu;
+    let chosen = match path {
+        LinearPath::Auto => match choose_path(p.m, &gpu.tuning().linear) {
+            LinearPath::Shared(t) => shared_or_tiled(t),
+            LinearPath::Coop if !coop_ok => shared_or_tiled(SharedTile::T64x64),
+            other => other,
         },
-        a.epilogue.name()
-    );
-    d.flops = 2.0 * (m * w_rows * k) as f64;
-    d.bytes = (w.bytes() + (m * k * 4) as u64 + (m * n * 4) as u64) as f64;
-    Ok(d)
+        explicit => explicit,
+    };
+    let refuse = |why: String| Err(Error::launch(KERNEL, why));
+    match chosen {
+        LinearPath::SmallM if p.m > SMALL_M_ROWS => refuse(format!(
+            "small-M path takes at most {SMALL_M_ROWS} rows, got {}",
+            p.m
+        )),
+        LinearPath::Skinny(_) if p.m > SKINNY_ROWS => refuse(format!(
+            "skinny takes at most {SKINNY_ROWS} rows, got {}",
+            p.m
+        )),
+        LinearPath::Skinny(s) if !matches!(s, 1 | 2 | 4) => {
+            refuse(format!("skinny splits K into 1, 2 or 4 slices, not {s}"))
+        }
+        LinearPath::Shared(t) if !t.fits(caps) => refuse(format!(
+            "gemm_shared {} needs {} invocations and {} B of workgroup memory; the device \
+             allows {} and {} B",
+            t.name(),
+            t.invocations(),
+            t.workgroup_bytes(),
+            caps.max_invocations,
+            caps.max_workgroup_storage
+        )),
+        LinearPath::Coop if !caps.coop_f32_8x8 => refuse(
+            "coop needs 8×8 f32 cooperative matrices (EXPERIMENTAL_COOPERATIVE_MATRIX)".into(),
+        ),
+        LinearPath::Coop if p.glu => refuse("coop takes no GLU epilogue".into()),
+        ok => Ok(ok),
+    }
+}
+
+/// Validates `a`, selects a variant from `path` and the device's tuning, and builds the
+/// dispatch.
+pub fn linear(gpu: &Gpu, a: &Linear, path: LinearPath) -> Result<Dispatch> {
+    let p = validate(gpu, a)?;
+    match select(gpu, &p, path)? {
+        LinearPath::SmallM => blocked::encode(gpu, &p, true),
+        LinearPath::Auto | LinearPath::Tiled => blocked::encode(gpu, &p, false),
+        LinearPath::Shared(t) => gpu_class::shared(gpu, &p, t),
+        LinearPath::Skinny(splits) => gpu_class::skinny(gpu, &p, splits),
+        LinearPath::Coop => gpu_class::coop(gpu, &p),
+    }
 }
 
 /// Rows of an f32 activation to stage in a texture ([`stage_rows`]).
@@ -660,12 +672,36 @@ mod tests {
 
     #[test]
     fn auto_path_choice() {
-        use crate::gpu::FewRows;
-        assert_eq!(choose_path(1, FewRows::SmallM), LinearPath::SmallM);
-        assert_eq!(choose_path(8, FewRows::SmallM), LinearPath::SmallM);
-        assert_eq!(choose_path(9, FewRows::SmallM), LinearPath::Tiled);
-        assert_eq!(choose_path(1, FewRows::Tiled), LinearPath::Tiled);
-        assert_eq!(choose_path(50, FewRows::Tiled), LinearPath::Tiled);
+        use crate::gpu::{BlockRows, FewRows, LinearTuning, ManyRows, MidRows};
+        let t = |few_rows, mid_rows, many_rows| LinearTuning {
+            few_rows,
+            mid_rows,
+            many_rows,
+            rows: BlockRows::Fixed(4),
+            shared_x: false,
+            stage_x: false,
+            out4: false,
+            cache_strips: false,
+        };
+        let gpu = t(
+            FewRows::SmallM,
+            MidRows::Skinny { splits: 2 },
+            ManyRows::Shared(SharedTile::T64x64),
+        );
+        assert_eq!(choose_path(1, &gpu), LinearPath::SmallM);
+        assert_eq!(choose_path(8, &gpu), LinearPath::SmallM);
+        assert_eq!(choose_path(9, &gpu), LinearPath::Skinny(2));
+        assert_eq!(choose_path(64, &gpu), LinearPath::Skinny(2));
+        assert_eq!(
+            choose_path(65, &gpu),
+            LinearPath::Shared(SharedTile::T64x64)
+        );
+        let cpu = t(FewRows::Tiled, MidRows::Blocked, ManyRows::Blocked);
+        for m in [1, 8, 50, 1024] {
+            assert_eq!(choose_path(m, &cpu), LinearPath::Tiled);
+        }
+        let coop = t(FewRows::Tiled, MidRows::Blocked, ManyRows::Coop);
+        assert_eq!(choose_path(256, &coop), LinearPath::Coop);
     }
 
     #[test]

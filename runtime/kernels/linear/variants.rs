@@ -1,8 +1,11 @@
 //! The linear family's WGSL variants: the preprocessor defines of each entry point, the tiled
 //! GEMM's per-row code written out, and the list naga validates.
 
-use super::{Epilogue, XReads, LAYOUT, LAYOUT_PACK, LAYOUT_TEX, LAYOUT_TEX_X, SGX_SIZES};
-use crate::gpu::{DType, ShaderFamily, ShaderSpec};
+use super::blocked::SGX_SIZES;
+use super::gpu_class::skinny_capacity;
+use super::{Epilogue, Problem, XReads, LAYOUT, LAYOUT_PACK, LAYOUT_TEX, LAYOUT_TEX_X};
+use super::{LAYOUT_SPLIT, LAYOUT_TEX_SPLIT};
+use crate::gpu::{DType, ShaderFamily, ShaderSpec, SharedTile};
 
 pub(super) fn pack_spec(vec4_x: bool) -> ShaderSpec {
     let mut defines = vec![("PACK_X", "1".to_string())];
@@ -141,6 +144,106 @@ pub(super) fn spec(
     }
 }
 
+/// A GPU-class entry point (`gemm_shared`, `skinny`, `skinny_reduce`, `coop`) with its own
+/// `defines`: x from its buffer, the scalar epilogue, and with `split` the partial-sum binding.
+fn gpu_class_spec_of(
+    entry: &'static str,
+    wdtype: DType,
+    texture: bool,
+    vec4_x: bool,
+    epi: Epilogue,
+    defines: Vec<(&'static str, String)>,
+    split: bool,
+) -> ShaderSpec {
+    let x = XReads {
+        vec4: vec4_x,
+        x8: false,
+        tex: false,
+    };
+    let mut s = spec(entry, wdtype, texture, x, epi, None, SMALL_M_TILING);
+    s.defines.extend(defines);
+    if split {
+        s.layout = if texture {
+            LAYOUT_TEX_SPLIT
+        } else {
+            LAYOUT_SPLIT
+        };
+    }
+    s
+}
+
+/// [`gpu_class_spec_of`] for a validated problem.
+pub(super) fn gpu_class_spec(
+    entry: &'static str,
+    p: &Problem,
+    defines: Vec<(&'static str, String)>,
+    split: bool,
+) -> ShaderSpec {
+    gpu_class_spec_of(
+        entry,
+        p.a.w.dtype,
+        p.a.w.texture.is_some(),
+        p.vec4_x,
+        p.a.epilogue,
+        defines,
+        split,
+    )
+}
+
+/// The GPU-class variants for naga: every tile, both skinny reductions with and without
+/// split-K at the smallest and largest row capacity, `coop`; each dtype, storage and x read,
+/// for a plain, a GLU and a gated epilogue.
+fn gpu_class_variants() -> Vec<ShaderSpec> {
+    let mut v = Vec::new();
+    for dt in [DType::F32, DType::F16, DType::Bf16] {
+        for texture in [false, true] {
+            for vec4_x in [false, true] {
+                for epi in [Epilogue::None, Epilogue::SwiGlu, Epilogue::GatedResidual] {
+                    let mut push = |entry, defines: Vec<(&'static str, String)>, split| {
+                        v.push(gpu_class_spec_of(
+                            entry, dt, texture, vec4_x, epi, defines, split,
+                        ))
+                    };
+                    for t in SharedTile::ALL {
+                        let [bm, bn, tm, tn] = t.dims();
+                        push(
+                            "gemm_shared",
+                            vec![
+                                ("GEMM_SHARED", "1".into()),
+                                ("BM", bm.to_string()),
+                                ("BN", bn.to_string()),
+                                ("TM", tm.to_string()),
+                                ("TN", tn.to_string()),
+                            ],
+                            false,
+                        );
+                    }
+                    for rows in [skinny_capacity(1), skinny_capacity(64)] {
+                        for sg in [false, true] {
+                            for split in [false, true] {
+                                let mut d = vec![("SKINNY", "1".to_string())];
+                                d.push(("MAXR", rows.to_string()));
+                                if sg {
+                                    d.push(("SG_REDUCE", "1".into()));
+                                }
+                                if split {
+                                    d.push(("SPLIT", "1".into()));
+                                    push("skinny_reduce", d.clone(), true);
+                                }
+                                push("skinny", d, split);
+                            }
+                        }
+                    }
+                    if !epi.is_glu() {
+                        push("coop", vec![("COOP", "1".into())], false);
+                    }
+                }
+            }
+        }
+    }
+    v
+}
+
 /// All WGSL variants this launcher can request (for naga validation).
 pub fn variants() -> Vec<ShaderSpec> {
     let mut v = Vec::new();
@@ -215,5 +318,6 @@ pub fn variants() -> Vec<ShaderSpec> {
     }
     v.push(pack_spec(false));
     v.push(pack_spec(true));
+    v.extend(gpu_class_variants());
     v
 }
