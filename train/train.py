@@ -73,6 +73,14 @@ def horizon(run):
     return run["chunk_size"] * (run["slots"] if run["kind"] != "stock" else 1)
 
 
+def tokenizer_corpus(tasks):
+    """The prompts the tiny tokenizer is trained on: the easy prompts (mw.TASK_PROMPTS) where
+    every task is among them, as the shipped checkpoints were made; else every known prompt."""
+    if all(t in mw.TASK_PROMPTS for t in tasks):
+        return sorted(mw.TASK_PROMPTS.values())
+    return sorted(mw.PROMPTS.values())
+
+
 def open_dataset(run):
     """The LeRobotDataset, checked against what this recipe expects."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -92,7 +100,10 @@ def open_dataset(run):
             raise SystemExit(f"{root}: {key} has shape {feats[key]['shape']}, expected {list(shape)}")
     tasks = list(ds.meta.tasks.index)
     if run["tasks"]:
-        want_prompts = [mw.TASK_PROMPTS[t] for t in run["tasks"]]
+        unknown = [t for t in run["tasks"] if t not in mw.PROMPTS]
+        if unknown:
+            raise SystemExit(f"tasks {unknown} have no prompt in mw.PROMPTS: add one")
+        want_prompts = [mw.PROMPTS[t] for t in run["tasks"]]
         absent = [p for p in want_prompts if p not in tasks]
         if absent:
             raise SystemExit(f"{root} holds the tasks {tasks}, not {absent}: record them or fix `tasks`")
@@ -141,7 +152,7 @@ def make_policy(run, ds, out):
 
     if run["kind"] == "stock":
         vlm_dir = os.path.join(out, "tiny_smolvlm")
-        P.make_vlm(vlm_dir, run["model"], sorted(mw.TASK_PROMPTS.values()))
+        P.make_vlm(vlm_dir, run["model"], tokenizer_corpus(run["tasks"]))
         cfg = P.policy_config(run, dataset_to_policy_features(ds.meta.features), os.path.abspath(vlm_dir))
         policy, pre, post = P.build(cfg, ds.meta.stats)
         return policy, pre, post
