@@ -12,6 +12,9 @@ use crate::{Policy, Profile, ProfileOptions, StreamOptions};
 use std::time::Duration;
 use web_time::Instant;
 
+#[cfg(not(target_arch = "wasm32"))]
+pub mod compare;
+
 fn identity_stats() -> NormStats {
     NormStats::identity()
 }
@@ -261,6 +264,12 @@ fn observation(cfg: &PolicyConfig) -> Observation {
 /// tick, then a profile of every dispatch of a vision pass, the prefill and a tick
 /// ([`crate::Streamer::profile`]), medians of `reps`.
 pub fn profile(policy: &Policy, reps: usize) -> Result<Profile> {
+    profile_with(policy, reps, true)
+}
+
+/// [`profile`], or with `timed` false the passes' dispatches with their FLOP and byte counts
+/// alone (`bench --count`: what docs/gpu-model.md's rooflines start from).
+pub fn profile_with(policy: &Policy, reps: usize, timed: bool) -> Result<Profile> {
     if policy.gpu().is_none() {
         return Err(crate::Error::Input(
             "--profile times GPU dispatches, and this policy runs on the CPU twins: use --backend gpu"
@@ -274,7 +283,14 @@ pub fn profile(policy: &Policy, reps: usize) -> Result<Profile> {
         s.step()?;
     }
     s.step()?;
-    s.profile(&obs, &ProfileOptions { reps, peak: true })
+    s.profile(
+        &obs,
+        &ProfileOptions {
+            reps,
+            peak: timed,
+            timed,
+        },
+    )
 }
 
 /// Runs `ticks` steady streaming ticks and `reps` isolated decodes on `policy`.

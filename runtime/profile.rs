@@ -23,6 +23,9 @@ pub struct ProfileOptions {
     /// Measure the FMA probe's peak (the kernel benchmark's probe, `check::measure_roofline`)
     /// first, for the "% of peak" columns; a few seconds on a CPU adapter.
     pub peak: bool,
+    /// Time the dispatches and passes; `false` lists them with their FLOP and byte counts only
+    /// (every time 0), which needs one observation's work and no more (`bench --count`).
+    pub timed: bool,
 }
 
 impl Default for ProfileOptions {
@@ -30,6 +33,7 @@ impl Default for ProfileOptions {
         ProfileOptions {
             reps: 5,
             peak: true,
+            timed: true,
         }
     }
 }
@@ -58,6 +62,8 @@ pub struct DispatchTime {
     pub label: String,
     /// FLOPs the launcher counts for it (0: a copy or layout change, no FLOP count).
     pub flops: f64,
+    /// Bytes it must move at least (weights, inputs and outputs once), as the launcher counts.
+    pub bytes: f64,
     /// Median time, milliseconds.
     pub ms: f64,
 }
@@ -100,6 +106,16 @@ pub struct Group {
 }
 
 impl PassProfile {
+    /// FLOPs of the pass, as the launchers count them.
+    pub fn flops(&self) -> f64 {
+        self.dispatches.iter().map(|d| d.flops).sum()
+    }
+
+    /// Bytes the pass must move, as the launchers count them.
+    pub fn bytes(&self) -> f64 {
+        self.dispatches.iter().map(|d| d.bytes).sum()
+    }
+
     /// Sum of the dispatches' median times, milliseconds.
     pub fn sum_ms(&self) -> f64 {
         self.dispatches.iter().map(|d| d.ms).sum()
@@ -279,6 +295,7 @@ mod tests {
 
     fn d(family: &'static str, stage: &str, ms: f64, flops: f64) -> DispatchTime {
         DispatchTime {
+            bytes: 0.0,
             family,
             stage: stage.into(),
             label: String::new(),
@@ -312,7 +329,8 @@ mod tests {
         assert!((p.gap_ms() - -0.5).abs() < 1e-12);
         assert!(ProfileOptions {
             reps: 0,
-            peak: false
+            peak: false,
+            timed: true
         }
         .check()
         .is_err());

@@ -16,6 +16,7 @@ use std::collections::BTreeSet;
 const OPTS: ProfileOptions = ProfileOptions {
     reps: 2,
     peak: false,
+    timed: true,
 };
 
 /// The tiny SmolVLA with a small SigLIP tower and `cameras` cameras.
@@ -264,7 +265,11 @@ fn bad_input_is_an_error_not_a_panic() {
     }
     // A repetition count out of range.
     for reps in [0, 1001] {
-        let opts = ProfileOptions { reps, peak: false };
+        let opts = ProfileOptions {
+            reps,
+            peak: false,
+            timed: true,
+        };
         match s.profile(&o, &opts) {
             Err(Error::Input(m)) => assert!(m.contains("repetitions"), "{m}"),
             r => panic!("reps {reps}: {:?}", r.map(|_| ())),

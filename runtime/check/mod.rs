@@ -2,7 +2,7 @@
 //! check` runs them and prints a table; the benchmarks verify the same cases before timing them.
 
 use crate::error::Result;
-use crate::gpu::{DType, Gpu, Tensor};
+use crate::gpu::{DType, Gpu, SharedTile, Tensor};
 use crate::kernels::linear::{Epilogue, LinearPath};
 use crate::kernels::norm::{NormKind, WeightMode};
 use crate::kernels::Dispatch;
@@ -182,6 +182,50 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
             12,
         ));
         v.push(gather_case(gpu, 48, 4096, 960, DType::F16, 13));
+    }
+    // Every GPU-class linear candidate the tuner may pick on this device, explicitly (the
+    // variant `Auto` runs is covered above): each shared-memory tile at a vision-like M past one
+    // tile, each skinny split at a tick's rows, and the cooperative-matrix GEMM where offered.
+    for (i, t) in SharedTile::ALL.into_iter().enumerate() {
+        if t.fits(gpu.caps()) {
+            let path = LinearPath::Shared(t);
+            v.push(linear_case(
+                gpu,
+                130,
+                200,
+                300,
+                bf,
+                Epilogue::GeluTanh,
+                path,
+                40 + i as u64,
+            ));
+        }
+    }
+    for splits in [1u8, 2, 4] {
+        let path = LinearPath::Skinny(splits);
+        let seed = 50 + u64::from(splits);
+        v.push(linear_case(
+            gpu,
+            40,
+            300,
+            720,
+            bf,
+            Epilogue::SwiGlu,
+            path,
+            seed,
+        ));
+    }
+    if gpu.caps().coop_f32_8x8 {
+        v.push(linear_case(
+            gpu,
+            130,
+            200,
+            300,
+            bf,
+            Epilogue::Residual,
+            LinearPath::Coop,
+            60,
+        ));
     }
     v.extend([
         // Gemma (π0.5): 8 q + 1 kv heads of 256; SmolVLM: 15 + 5 of 64.

@@ -32,10 +32,18 @@ fn profile_pass(
     gpu: &Gpu,
     name: &'static str,
     steps: &[&Dispatch],
-    reps: usize,
+    opts: &ProfileOptions,
 ) -> Result<PassProfile> {
-    let times = gpu.time_each(steps, reps)?;
-    let wall = gpu.time_pass_wall(steps, reps)?;
+    let reps = opts.reps;
+    let zero = || vec![Duration::ZERO];
+    let (times, wall) = if opts.timed {
+        (
+            gpu.time_each(steps, reps)?,
+            gpu.time_pass_wall(steps, reps)?,
+        )
+    } else {
+        (steps.iter().map(|_| zero()).collect(), zero())
+    };
     let dispatches = steps
         .iter()
         .zip(times)
@@ -44,6 +52,7 @@ fn profile_pass(
             stage: d.stage.to_string(),
             label: d.label.clone(),
             flops: d.flops,
+            bytes: d.bytes,
             ms: median_ms(t),
         })
         .collect();
@@ -84,11 +93,11 @@ impl GpuDecoder {
         if let (Some(enc), Some(image)) = (&self.vision, images.first()) {
             enc.write_image(&gpu, image)?;
             let list = flat(enc.list().iter());
-            passes.push(profile_pass(&gpu, "vision", &list, reps)?);
+            passes.push(profile_pass(&gpu, "vision", &list, opts)?);
         }
         let pf = self.prefill.as_ref().expect("observe() built the prefill");
         let list = flat(pf.dispatches());
-        passes.push(profile_pass(&gpu, "prefill", &list, reps)?);
+        passes.push(profile_pass(&gpu, "prefill", &list, opts)?);
         if images.len() > 1 {
             // The tower's output held the first camera's tokens for every image gather above:
             // the observation's own prefill again.
@@ -97,9 +106,9 @@ impl GpuDecoder {
         }
         let pass = self.pass.as_ref().expect("built with the prefill");
         let list = flat(pass.list(self.cur, false));
-        passes.push(profile_pass(&gpu, "tick", &list, reps)?);
+        passes.push(profile_pass(&gpu, "tick", &list, opts)?);
         let method = gpu.dispatch_timing();
-        let empty_submit_ms = (method == TimingMethod::SplitSubmits)
+        let empty_submit_ms = (opts.timed && method == TimingMethod::SplitSubmits)
             .then(|| gpu.time_empty_submit(reps).map(median_ms))
             .transpose()?;
         Ok(Profile {

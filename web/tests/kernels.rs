@@ -7,8 +7,9 @@ use flashvla::gpu::KernelKnobs;
 use flashvla::kernels::attention::{
     attention, attention_ref, Attention, AttentionCpu, AttentionShape, SuffixKeys, View, ViewCpu,
 };
+use flashvla::kernels::linear::{linear, linear_ref, Epilogue, Linear, LinearPath};
 use flashvla::util::{compare, SplitMix};
-use flashvla::{Gpu, GpuOptions};
+use flashvla::{DType, Gpu, GpuOptions, SharedTile};
 use wasm_bindgen_test::*;
 
 wasm_bindgen_test_configure!(run_in_browser);
@@ -156,4 +157,81 @@ async fn attention_cases(g: &Gpu, path: &str) {
 
 fn web_sys_log(s: &str) {
     wasm_bindgen_test::console_log!("{s}");
+}
+
+/// One linear launch on `path` vs the twin (bf16 weights, with bias): Ok, or what differed.
+async fn check_linear(
+    g: &Gpu,
+    path: LinearPath,
+    (m, n, k): (usize, usize, usize),
+    epilogue: Epilogue,
+    seed: u64,
+) -> Result<(), String> {
+    let mut rng = SplitMix::new(seed);
+    let w_rows = if epilogue.is_glu() { 2 * n } else { n };
+    let x = rng.vec(m * k, 1.0);
+    let w: Vec<f32> = rng
+        .vec(w_rows * k, 0.5)
+        .into_iter()
+        .map(|v| DType::Bf16.round(v))
+        .collect();
+    let b = rng.vec(w_rows, 0.5);
+    let init = rng.vec(m * n, 1.0);
+    let e = |e: flashvla::Error| e.to_string();
+    let xt = g.upload(&x, &[m, k]).map_err(e)?;
+    let wt = g.upload_weight(&w, &[w_rows, k], DType::Bf16).map_err(e)?;
+    let bt = g.upload(&b, &[w_rows]).map_err(e)?;
+    let out = g.upload(&init, &[m, n]).map_err(e)?;
+    let d = linear(
+        g,
+        &Linear {
+            x: &xt,
+            w: &wt,
+            bias: Some(&bt),
+            out: &out,
+            epilogue,
+            gate: None,
+            level_bias: None,
+            x_cols: None,
+        },
+        path,
+    )
+    .map_err(e)?;
+    g.run(&[&d]).map_err(e)?;
+    let got = g.read_async(&out).await.map_err(e)?;
+    let mut want = init.clone();
+    linear_ref(&x, &w, Some(&b), m, k, epilogue, None, None, &mut want);
+    let tol = 1e-5 * (k as f32).sqrt().max(1.0);
+    let r = compare(&got, &want, tol, 1e-5);
+    if r.pass {
+        Ok(())
+    } else {
+        Err(format!(
+            "{}: max abs err {:e} at {}",
+            d.label, r.max_abs, r.worst_index
+        ))
+    }
+}
+
+// The GPU-class linear candidates the tuner may pick, under Tint: each shared-memory tile and each
+// skinny split (WebGPU has no subgroups here, so the workgroup-memory reduction), GLU and not.
+#[wasm_bindgen_test]
+async fn gpu_class_linear_candidates_match_their_twin() {
+    let g = Gpu::request(&GpuOptions::default()).await.unwrap();
+    let mut cases: Vec<(LinearPath, (usize, usize, usize))> = SharedTile::ALL
+        .into_iter()
+        .filter(|t| t.fits(g.caps()))
+        .map(|t| (LinearPath::Shared(t), (70, 45, 150)))
+        .collect();
+    cases.extend([1u8, 2, 4].map(|s| (LinearPath::Skinny(s), (37, 45, 150))));
+    let mut failures = vec![];
+    for (i, (path, shape)) in cases.into_iter().enumerate() {
+        for epi in [Epilogue::GeluTanh, Epilogue::SwiGlu, Epilogue::Residual] {
+            match check_linear(&g, path, shape, epi, 30 + i as u64).await {
+                Ok(()) => web_sys_log(&format!("{path:?} {epi:?}: ok")),
+                Err(e) => failures.push(format!("{path:?} {epi:?}: {e}")),
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

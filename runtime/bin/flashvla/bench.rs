@@ -7,6 +7,38 @@ use flashvla::Backend;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// `bench --compare-tuning`: defaults against the tuner's choice, in one run.
+fn compare_tuning(
+    gpu: Option<std::sync::Arc<flashvla::Gpu>>,
+    a: &BenchArgs,
+) -> flashvla::Result<ExitCode> {
+    let Some(gpu) = gpu else {
+        return Err(flashvla::Error::Input(
+            "--compare-tuning times GPU kernels: use --backend gpu".into(),
+        ));
+    };
+    let preset = a.preset.as_deref().unwrap_or_default();
+    let spinner = ui::spinner("comparing kernel variants");
+    let r = flashvla::bench::compare::compare_tuning(
+        gpu,
+        preset,
+        std::time::Duration::from_secs_f64(a.budget_s),
+        a.reps,
+        &mut |what| spinner.set_message(what.to_string()),
+    );
+    spinner.finish_and_clear();
+    let r = r?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string(&r).map_err(|e| flashvla::Error::Input(e.to_string()))?
+        );
+    } else {
+        print!("{}", r.markdown());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 #[derive(clap::Args)]
 pub struct BenchArgs {
     /// A random-weight policy at real expert dimensions: smolvla-expert or pi05-expert.
@@ -29,12 +61,27 @@ pub struct BenchArgs {
     /// and by layer, with the whole passes' wall times.
     #[arg(long)]
     profile: bool,
+    /// With --profile: list the dispatches with their FLOP and byte counts, untimed (one
+    /// observation's work; what docs/gpu-model.md's rooflines start from).
+    #[arg(long, requires = "profile")]
+    count: bool,
+    /// Instead: profile the preset's passes under the default kernel variants, tune at its
+    /// shapes, profile again under the tuned ones (and the defaults once more), and print both
+    /// with their ratio. Needs --preset.
+    #[arg(long, requires = "preset", conflicts_with = "profile")]
+    compare_tuning: bool,
+    /// The tuner's budget for --compare-tuning, seconds.
+    #[arg(long, default_value_t = 120.0, value_parser = crate::args::seconds_f64)]
+    budget_s: f64,
     #[arg(long)]
     json: bool,
 }
 
 pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
     let gpu = ui::open_gpu(a.backend)?;
+    if a.compare_tuning {
+        return compare_tuning(gpu, &a);
+    }
     let (name, policy) = match &a.preset {
         Some(p) => match flashvla::bench::preset_policy(gpu.clone(), p)? {
             Some(pol) => (p.clone(), pol),
@@ -61,7 +108,7 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
     let tuning = gpu.as_ref().map(|g| g.tuning());
     if a.profile {
         let spinner = ui::spinner("profiling every dispatch");
-        let p = flashvla::bench::profile(&policy, a.reps);
+        let p = flashvla::bench::profile_with(&policy, a.reps, !a.count);
         spinner.finish_and_clear();
         let p = p?;
         if a.json {
