@@ -89,7 +89,22 @@ fn the_search_keeps_the_fastest_candidate_that_passes_its_twin_check() {
             .iter()
             .map(|t| t.ms.unwrap())
             .fold(f64::INFINITY, f64::min);
-        assert_eq!(chosen[0].ms, Some(fastest), "{dim:?}:\n{}", r.markdown());
+        // The fastest, or the current choice (measured first) that it did not beat by the
+        // margin twice.
+        let current = rows[0];
+        if chosen[0].ms != Some(fastest) {
+            assert!(
+                std::ptr::eq(*chosen[0], current),
+                "{dim:?}:\n{}",
+                r.markdown()
+            );
+            let challenger = rows.iter().find(|t| t.ms == Some(fastest)).unwrap();
+            let first_beat = fastest < current.ms.unwrap() * (1.0 - tune::SWITCH_MARGIN);
+            let again_beat = challenger
+                .confirm_ms
+                .is_some_and(|(new, old)| new < old * (1.0 - tune::SWITCH_MARGIN));
+            assert!(!(first_beat && again_beat), "{dim:?}:\n{}", r.markdown());
+        }
     }
     // Every GEMM, attention and norm variant the search can pick computes what the twin does.
     let md = r.markdown();

@@ -6,7 +6,8 @@
 //!   can run them (subgroups of one fixed size, GL's lack of read-only storage textures).
 //! - **Search**: coordinate descent from the defaults, one dimension at a time, each candidate
 //!   timed on that family's cases with the others held, within a time budget. A candidate whose
-//!   twin check fails on any case is rejected and never selected.
+//!   twin check fails on any case is rejected and never selected; one that is faster replaces
+//!   the current choice only by [`SWITCH_MARGIN`], twice.
 //! - **When**: `flashvla tune` measures and prints the table; opening a device through
 //!   [`crate::Device`] reads the cache and measures on a miss ([`TuneMode`], `FLASHVLA_TUNE`).
 //! - **Cache**: [`cache`], a JSON file per device, keyed by the adapter, its driver, the wgpu
@@ -34,6 +35,11 @@ use web_time::Instant;
 /// candidate may run past it). A search cut short caches what it chose, marked incomplete;
 /// `flashvla tune` measures everything.
 pub const DEFAULT_BUDGET: Duration = Duration::from_secs(5);
+
+/// How much faster than the current choice a candidate must be, in its first timing and again
+/// when both are timed back to back, to replace it: on a noisy machine a variant that merely
+/// ties never displaces the measured defaults.
+pub const SWITCH_MARGIN: f64 = 0.05;
 
 /// A linear launch to time: `[m, k] × [n (2n for GLU), k]ᵀ`.
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -402,6 +408,9 @@ pub struct Trial {
     pub ms: Option<f64>,
     /// Why it was rejected: a twin mismatch, or a launch that could not be built.
     pub rejected: Option<String>,
+    /// For the fastest challenger of a current choice it beat by [`SWITCH_MARGIN`]: both timed
+    /// once more back to back, (this candidate, the current choice), ms.
+    pub confirm_ms: Option<(f64, f64)>,
     /// Whether it was kept.
     pub chosen: bool,
 }
@@ -439,7 +448,9 @@ impl Report {
                     (Some(why), _) => format!("rejected: {why}"),
                     (None, true) => "**chosen**".into(),
                     (None, false) => String::new(),
-                }
+                } + &t.confirm_ms.map_or(String::new(), |(new, old)| {
+                    format!(" (timed again: {new:.3} vs the current choice's {old:.3})")
+                })
             );
         }
         s
@@ -496,16 +507,47 @@ pub fn measure(
                 candidate: describe_field(dim, &cand),
                 ms,
                 rejected,
+                confirm_ms: None,
                 chosen: false,
             });
             progress(trials.len(), bound.max(trials.len()));
         }
-        // The fastest passing candidate; where every one failed, the current choice stays.
-        if let Some((t, _)) = times
+        // The fastest passing candidate replaces the current choice (measured first) only when
+        // it is faster by SWITCH_MARGIN, and again when both are timed once more back to back;
+        // where every one failed, the current choice stays.
+        let incumbent = times.first().filter(|(t, _)| *t == best).copied();
+        if let Some(&(fastest, ms)) = times
             .iter()
             .min_by(|a, b| a.1.partial_cmp(&b.1).unwrap_or(std::cmp::Ordering::Equal))
         {
-            best = *t;
+            best = match incumbent {
+                Some((cur, cur_ms)) if fastest != cur => {
+                    let beats = |new: f64, old: f64| new < old * (1.0 - SWITCH_MARGIN);
+                    let again = |t: Tuning| {
+                        gpu.set_tuning(t);
+                        time_candidate(gpu, dim, shapes, &t, check).ok()
+                    };
+                    let confirmed = beats(ms, cur_ms)
+                        && match (again(fastest), again(cur)) {
+                            (Some(new), Some(old)) => {
+                                if let Some(tr) = trials[first..]
+                                    .iter_mut()
+                                    .find(|tr| tr.candidate == describe_field(dim, &fastest))
+                                {
+                                    tr.confirm_ms = Some((new, old));
+                                }
+                                beats(new, old)
+                            }
+                            _ => false,
+                        };
+                    if confirmed {
+                        fastest
+                    } else {
+                        cur
+                    }
+                }
+                _ => fastest,
+            };
         }
         for tr in &mut trials[first..] {
             tr.chosen = tr.rejected.is_none() && tr.candidate == describe_field(dim, &best);
