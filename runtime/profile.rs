@@ -192,6 +192,8 @@ fn row(name: String, n: usize, ms: f64, flops: f64, total: f64, peak: Option<f64
 pub struct Profile {
     /// The adapter, as [`crate::Gpu::describe`] names it.
     pub adapter: String,
+    /// The kernel variants the profiled plan was recorded with ([`crate::gpu::Tuning::describe`]).
+    pub variants: Option<String>,
     /// How each dispatch was timed.
     pub method: TimingMethod,
     /// Timed repetitions behind every median.
@@ -217,6 +219,9 @@ impl Profile {
         let mut s = String::new();
         let peak = self.fma_gflops;
         let _ = writeln!(s, "adapter: {}", self.adapter);
+        if let Some(v) = &self.variants {
+            let _ = writeln!(s, "kernel variants of the plan: {v}");
+        }
         let _ = writeln!(
             s,
             "timing: {}; median of {} repetitions after a warm-up",

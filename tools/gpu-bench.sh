@@ -13,9 +13,10 @@
 # six files: info.txt, check.txt, tune.jsonl, bench.jsonl, compare.json, log.txt. A step that
 # fails or runs out of time is logged and the next one runs.
 #
-# GPU_BENCH_PRESETS (default: smolvla-expert pi05-expert smolvla-full pi05-full) and
-# GPU_BENCH_COMPARE (default: smolvla-full; empty for none) choose what runs; the rehearsal on
-# lavapipe uses the expert presets alone.
+# GPU_BENCH_PRESETS (default: smolvla-expert pi05-expert smolvla-full pi05-full; a directory
+# there means that checkpoint) and GPU_BENCH_COMPARE (default: smolvla-full; empty for none)
+# choose what runs, GPU_BENCH_BIN the binary. CI rehearses the script on lavapipe with the shipped
+# demo policy (.ci/run); the rehearsal before a real run uses the expert presets.
 set -uo pipefail
 
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -42,7 +43,7 @@ run() {
     local out=${1:?usage: tools/gpu-bench.sh run OUT}
     mkdir -p "$out" || exit 1
     local log="$out/log.txt"
-    local bin="$dir/flashvla"
+    local bin=${GPU_BENCH_BIN:-$dir/flashvla}
     [ -x "$bin" ] || bin="$here/target/release/flashvla"
     [ -x "$bin" ] || { echo "no flashvla binary: run 'tools/gpu-bench.sh prepare' first" | tee "$log"; exit 1; }
     local start=$SECONDS deadline=${GPU_BENCH_DEADLINE_S:-450}
@@ -80,11 +81,15 @@ run() {
     step info 30 "$out/info.txt" "$bin" info
     step check 90 "$out/check.txt" "$bin" check
     local presets=${GPU_BENCH_PRESETS:-smolvla-expert pi05-expert smolvla-full pi05-full}
+    # A preset's name, or a checkpoint directory.
+    policy() { if [ -d "$1" ]; then echo --model "$1"; else echo --preset "$1"; fi; }
     for p in $presets; do
-        step "tune $p" 60 "$out/tune.jsonl" "$bin" tune --preset "$p" --budget-s 30 --json --no-cache
+        # shellcheck disable=SC2046
+        step "tune $p" 60 "$out/tune.jsonl" "$bin" tune $(policy "$p") --budget-s 30 --json --no-cache
     done
     for p in $presets; do
-        step "bench $p" 60 "$out/bench.jsonl" "$bin" bench --preset "$p" --backend gpu --ticks 20 --reps 5 --json
+        # shellcheck disable=SC2046
+        step "bench $p" 60 "$out/bench.jsonl" "$bin" bench $(policy "$p") --backend gpu --ticks 20 --reps 5 --json
     done
     for p in ${GPU_BENCH_COMPARE-smolvla-full}; do
         step "compare $p" 150 "$out/compare.json" "$bin" bench --preset "$p" --backend gpu \

@@ -99,12 +99,17 @@ pub fn linear_case_in(
     }
     // f32 accumulation over K terms against an f64 twin: the absolute tolerance grows with √K.
     let (atol, rtol) = (1e-4 * ((k as f32).sqrt() / 4.0).max(1.0), 1e-4);
-    // The entry point the launcher chose, from its label "linear[<entry> ...]".
+    // The variant the launcher chose, from its label "linear[<entry> <parameters> MxNxK ...]":
+    // the entry point and its tile, split or block height.
+    let is_shape = |w: &str| {
+        let parts: Vec<&str> = w.split('x').collect();
+        parts.len() == 3 && parts.iter().all(|p| p.parse::<usize>().is_ok())
+    };
     let entry = d.label["linear[".len()..]
         .split(' ')
-        .next()
-        .unwrap_or("")
-        .to_string();
+        .take_while(|w| !is_shape(w))
+        .collect::<Vec<_>>()
+        .join(" ");
     Ok(Case {
         kernel: format!("linear/{entry}/{}", epi.name()),
         shape: format!("M={m} N={n} K={k} {} {}", dtype.name(), storage.name()),

@@ -83,6 +83,9 @@ pub struct GpuDecoder {
     pub last_vision: Duration,
     /// See `last_vision`.
     pub last_prefill: Duration,
+    /// The kernel variants the plan was recorded with (the device's tuning then; a later
+    /// `set_tuning` changes only plans recorded after it).
+    plan_tuning: Option<crate::gpu::Tuning>,
 }
 
 impl GpuDecoder {
@@ -136,6 +139,7 @@ impl GpuDecoder {
             last_host: HostCost::default(),
             last_vision: Duration::ZERO,
             last_prefill: Duration::ZERO,
+            plan_tuning: None,
         })
     }
 
@@ -154,6 +158,7 @@ impl GpuDecoder {
             if self.runner.name() != "wgpu" {
                 self.runner = Box::new(WgpuTicks);
             }
+            self.plan_tuning = Some(gpu.tuning());
             let pf = Prefill::build(gpu, model, layout, self.vision.as_ref())?;
             self.pass = Some(ExpertPass::build(gpu, model, &self.bufs, &pf)?);
             self.prefill = Some(pf);
@@ -162,6 +167,11 @@ impl GpuDecoder {
         let (v, p) = pf.run(gpu, model, self.vision.as_ref(), images, tokens, state)?;
         (self.last_vision, self.last_prefill) = (v, p);
         Ok(())
+    }
+
+    /// The kernel variants the current plan was recorded with (after the first observation).
+    pub fn plan_tuning(&self) -> Option<crate::gpu::Tuning> {
+        self.plan_tuning
     }
 
     /// Replaces the action buffer (`[tokens, max_action_dim]`).

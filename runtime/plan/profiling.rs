@@ -112,6 +112,7 @@ impl GpuDecoder {
             .then(|| gpu.time_empty_submit(reps).map(median_ms))
             .transpose()?;
         Ok(Profile {
+            variants: self.plan_tuning.map(|t| t.describe()),
             adapter: gpu.describe(),
             method,
             reps,
