@@ -11,7 +11,9 @@ launchers count, and on each device below the lower bound
     max(FLOPs / peak, bytes / bandwidth) + dispatches * launch
 
 with the term that dominates: FLOP-, bandwidth- or launch-bound. `--views V` adds a row per file
-for one policy invocation with V cameras: V vision passes, the prefill and one tick.
+for one policy invocation with V cameras: V vision passes, the prefill and one tick. The presets
+have one camera, so that prefill is one view's prefix: with V views the VLM's GEMMs grow about
+linearly in the prefix's tokens, and the row is a lower bound twice over.
 
 The peaks are the vendors' published figures for the f32 vector units, what flashvla's WGSL
 kernels run on (tensor cores are not reachable through wgpu 30 at these types: see
@@ -73,7 +75,7 @@ def main():
         if a.views:
             by = {r["name"]: r for r in rows}
             if "vision" in by:
-                inv = {"name": f"invocation, {a.views} views", "flops": 0.0, "bytes": 0.0, "dispatches": 0}
+                inv = {"name": f"invocation, {a.views} views (one view's prefill)", "flops": 0.0, "bytes": 0.0, "dispatches": 0}
                 for r, times in ((by["vision"], a.views), (by["prefill"], 1), (by["tick"], 1)):
                     for k in ("flops", "bytes", "dispatches"):
                         inv[k] += r[k] * times
