@@ -236,6 +236,18 @@ fn the_cache_is_used_only_when_whole_and_current() {
         cache::load(&path, &key, None).unwrap_err(),
         cache::Miss::Stale("flashvla differs".into())
     );
+    // A cache from before a tuning field existed (here: without the per-row-class GEMM
+    // choice) is stale by its key, not corrupt.
+    let mut old = serde_json::to_value(&e).unwrap();
+    old["tuning"]["linear"]
+        .as_object_mut()
+        .unwrap()
+        .remove("many_rows");
+    std::fs::write(&path, old.to_string()).unwrap();
+    assert_eq!(
+        cache::load(&path, &key, None).unwrap_err(),
+        cache::Miss::Stale("flashvla differs".into())
+    );
     e.key.flashvla = key.flashvla.clone();
     e.key.driver_info = "another driver".into();
     std::fs::write(&path, serde_json::to_string(&e).unwrap()).unwrap();

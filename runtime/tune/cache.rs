@@ -27,11 +27,17 @@ pub struct CacheKey {
     pub driver_info: String,
     /// wgpu's version (pinned in Cargo.toml).
     pub wgpu: String,
-    /// flashvla's version: new kernels make old measurements stale.
+    /// flashvla's version and the candidate set's revision: new kernels make old measurements
+    /// stale.
     pub flashvla: String,
     /// [`super::ShapeSet::fingerprint`] of the shapes it was measured at.
     pub shapes: String,
 }
+
+/// The candidate set's revision, part of the key's `flashvla` field: raised whenever variants or
+/// `Tuning` fields are added, so a cache measured before them is stale rather than unreadable
+/// (2: the GPU-class GEMMs and the per-row-class linear choice).
+const TUNING_FORMAT: u32 = 2;
 
 /// wgpu's version, as Cargo.toml pins it.
 const WGPU_VERSION: &str = "30.0.2";
@@ -48,7 +54,7 @@ impl CacheKey {
             driver: i.driver.clone(),
             driver_info: i.driver_info.clone(),
             wgpu: WGPU_VERSION.into(),
-            flashvla: env!("CARGO_PKG_VERSION").into(),
+            flashvla: format!("{} tuning-{TUNING_FORMAT}", env!("CARGO_PKG_VERSION")),
             shapes: fingerprint.into(),
         }
     }
@@ -118,9 +124,15 @@ pub fn load(
     }
     let text = crate::fsio::read_to_string(path, crate::fsio::Kind::TuningCache)
         .map_err(|e| Miss::Corrupt(e.to_string()))?;
-    let entry: CacheEntry =
+    // The key first: a cache written before a tuning field existed is stale, not corrupt.
+    let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| Miss::Corrupt(e.to_string()))?;
-    let k = &entry.key;
+    let k: CacheKey = value
+        .get("key")
+        .cloned()
+        .ok_or_else(|| Miss::Corrupt("no key".into()))
+        .and_then(|v| serde_json::from_value(v).map_err(|e| Miss::Corrupt(e.to_string())))?;
+    let k = &k;
     let differs = [
         ("vendor", k.vendor != key.vendor),
         ("device", k.device != key.device),
@@ -136,7 +148,7 @@ pub fn load(
     ];
     match differs.iter().find(|(_, d)| *d) {
         Some((field, _)) => Err(Miss::Stale(format!("{field} differs"))),
-        None => Ok(entry),
+        None => serde_json::from_value(value).map_err(|e| Miss::Corrupt(e.to_string())),
     }
 }
 

@@ -338,7 +338,20 @@ fn operand<'a>(what: &str, v: Option<View<'a>>, needed: bool) -> Result<Option<V
 }
 
 /// Validates `a` and builds the dispatch.
-pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
+/// A launch that passed validation: its operands and their 4-float offsets and strides.
+struct Checked<'a> {
+    prefix_k: Option<View<'a>>,
+    prefix_v: Option<View<'a>>,
+    suffix_k: Option<View<'a>>,
+    suffix_v: Option<View<'a>>,
+    /// Whether the queries see suffix keys.
+    suffix_keys: bool,
+    /// (offset, stride) of q, prefix_k, prefix_v, suffix_k, suffix_v, in vec4s.
+    views: [(u32, u32); 5],
+}
+
+/// Checks `a`'s shape, operands and output against what every path needs.
+fn validate<'a>(a: &Attention<'a>) -> Result<Checked<'a>> {
     let s = &a.shape;
     let (hq, hkv, d) = (s.n_heads, s.n_kv_heads, s.head_dim);
     let nq = s.n_queries();
@@ -413,8 +426,35 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
             "out must not share a buffer with an input",
         ));
     }
+    Ok(Checked {
+        prefix_k,
+        prefix_v,
+        suffix_k,
+        suffix_v,
+        suffix_keys,
+        views: [
+            (q_off4, q_stride4),
+            (pk_off4, pk_stride4),
+            (pv_off4, pv_stride4),
+            (sk_off4, sk_stride4),
+            (sv_off4, sv_stride4),
+        ],
+    })
+}
 
-    // One workgroup per kv head and per WG·R (query, query head) slots of its group.
+/// What the device's tuning selects for `s`: the path, and the fused kernel's tiling, subgroup
+/// size and workgroups per kv head.
+struct Selection {
+    path: Path,
+    tiling: Tiling,
+    sg: Option<u32>,
+    tiles: usize,
+}
+
+/// One workgroup per kv head and per WG·R (query, query head) slots of its group.
+fn select(gpu: &Gpu, s: &AttentionShape) -> Selection {
+    let (hq, hkv, d) = (s.n_heads, s.n_kv_heads, s.head_dim);
+    let nq = s.n_queries();
     let tuning = gpu.tuning().attention;
     let limit = gpu.caps().max_workgroup_storage;
     let slots = nq * (hq / hkv);
@@ -434,6 +474,38 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
             .unwrap_or_else(|| slots_per_lane(slots, sg.is_some())),
     );
     let tiles = slots.div_ceil(tiling.slots_per_workgroup());
+    Selection {
+        path: choose_path(gpu),
+        tiling,
+        sg,
+        tiles,
+    }
+}
+
+/// Validates `a`, selects the path and tiling from the device's tuning, and builds the dispatch
+/// (the GEMM-shaped passes fall back to the fused kernel where their textures would not fit).
+pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
+    let s = &a.shape;
+    let (hq, hkv, d) = (s.n_heads, s.n_kv_heads, s.head_dim);
+    let nq = s.n_queries();
+    let kv_width = hkv * d;
+    let c = validate(a)?;
+    let Selection {
+        path,
+        tiling,
+        sg,
+        tiles,
+    } = select(gpu, s);
+    let Checked {
+        prefix_k,
+        prefix_v,
+        suffix_k,
+        suffix_v,
+        suffix_keys,
+        views,
+    } = c;
+    let [(q_off4, q_stride4), (pk_off4, pk_stride4), (pv_off4, pv_stride4), (sk_off4, sk_stride4), (sv_off4, sv_stride4)] =
+        views;
     let flags = Flag::TailBlock1.bit(s.prefix_tail_block1)
         | Flag::OwnBlock.bit(s.suffix_keys == SuffixKeys::OwnBlock)
         | Flag::DropSuffixKeys.bit(s.suffix_keys == SuffixKeys::None)
@@ -482,7 +554,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         flops: 4.0 * (pairs * hq * d) as f64,
         bytes: 4.0 * (2 * nq * hq * d + 2 * kv_rows * kv_width) as f64,
     };
-    let gemm = match choose_path(gpu) {
+    let gemm = match path {
         Path::Gemm => gemm::dispatch(gpu, a, suffix_keys, &params, work)?,
         Path::Fused => None,
     };
