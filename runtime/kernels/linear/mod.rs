@@ -3,9 +3,9 @@
 //! Every launch is three steps: validate the problem, select a variant from the device's
 //! [`crate::gpu::Tuning`] (by M: few rows, a tick's rows, many rows) filtered by what the device
 //! can run, encode. The variants:
-//! - [`blocked`]: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; what CPU adapters run
+//! - `blocked.rs`: `tiled` (blocks of 4–10 rows × 8 columns, barrier-free; what CPU adapters run
 //!   fastest) and `small_m` (≤ 8 rows, the K loop split across lanes so each weight is read once);
-//! - [`gpu_class`]: `gemm_shared` (workgroup-memory tiles, three shapes), `skinny` (a tick's rows,
+//! - `gpu_class.rs`: `gemm_shared` (workgroup-memory tiles, three shapes), `skinny` (a tick's rows,
 //!   weight-streaming split-K with a subgroup reduction) and `coop` (cooperative matrices).
 //!
 //! W comes from a buffer or a weight texture ([`crate::gpu::WeightStorage`]); with a texture
