@@ -9,6 +9,9 @@
 //   COLD:  x_out[i] = y_i for i < n_valid, x_out[n_valid] = fresh noise (if n_valid < N), 0 after.
 //   (any other value runs as EULER; the host refuses to write such a state.)
 //   st.pop != 0 and POP (a popped tensor is bound): popped = y_0. Otherwise popped is not written.
+// RTC guidance (GUIDE, a `guide` [2, N·C·A] bound: the target, then the weights): with
+// st.guidance = g ≠ 0 the velocity is first guided, v' = v − g·(target − (x − t·v))·weight with
+// t = st.guide_time, and y_i uses v' (runtime/model/rtc.rs; LeRobot's RTC denoise step).
 // Fresh noise is Philox4x32-10 + Box–Muller (NOISE_PHILOX), copied from `noise` [C, A]
 // (NOISE_BUFFER), or 0 (NOISE_NONE, a dispatch built without a noise source).
 //
@@ -34,8 +37,8 @@ struct State {
     n_valid: u32,
     mode: u32, // MODE_*
     pop: u32,  // 0 or 1
-    _pad0: u32,
-    _pad1: u32,
+    guide_time: f32, // RTC: LeRobot's time t of this step
+    guidance: f32,   // RTC: g(t); 0 leaves v unguided
 }
 
 // MODE_* (the Rust `StepMode`) and NOISE_* (the noise source) are emitted ahead of this source.
@@ -51,11 +54,14 @@ struct State {
 @group(0) @binding(5) var<storage, read> v: array<f32>;
 @group(0) @binding(6) var<storage, read> delta: array<f32>;
 @group(0) @binding(7) var<storage, read> noise: array<f32>;
+@group(0) @binding(8) var<storage, read> guide: array<f32>;
 
 // Build-time: the fresh-noise source (0 none, 1 Philox, 2 `noise` buffer) and whether a popped
 // tensor is bound (otherwise binding 3 aliases x_out and must never be written).
 override NOISE: u32 = NOISE_PHILOX;
 override POP: bool = false;
+// Build-time: a `guide` is bound (the isolated decoder's dispatch); otherwise binding 8 is a dummy.
+override GUIDE: bool = false;
 #endif
 
 const PHILOX_M0: u32 = 0xD2511F53u;
@@ -124,7 +130,14 @@ fn y(slot: u32, e: u32) -> f32 {
         return 0.0;
     }
     let i = slot * p.slot_len + e;
-    return x_in[i] - delta[slot] * v[i];
+    var vi = v[i];
+    if (GUIDE && st.guidance != 0.0) {
+        // The same order of operations as LeRobot's torch code.
+        let x1 = x_in[i] - st.guide_time * vi;
+        let err = (guide[i] - x1) * guide[p.n_slots * p.slot_len + i];
+        vi = vi - st.guidance * err;
+    }
+    return x_in[i] - delta[slot] * vi;
 }
 
 // The slot that receives fresh noise this tick, or 0xffffffff (never a slot) when none does.

@@ -45,6 +45,7 @@ fn check_steps(
     (n, c, a): (usize, usize, usize),
     src: Source,
     bind_popped: bool,
+    guided: bool,
     states: &[FlowState],
     rng: &mut SplitMix,
 ) {
@@ -60,6 +61,14 @@ fn check_steps(
     let nt = g.upload(&noise, &[c, a]).unwrap();
     let out = g.zeros(&[n * c, a]).unwrap();
     let popped = g.zeros(&[c, a]).unwrap();
+    // RTC guide: a target near x's scale, weights in [0, 1] (some exactly 0 and 1).
+    let mut guide = rng.vec(len, 1.0);
+    guide.extend((0..len).map(|i| match i % 5 {
+        0 => 0.0,
+        1 => 1.0,
+        _ => (rng.next_u64() % 1000) as f32 / 1000.0,
+    }));
+    let gt = g.upload(&guide, &[2, n * c, a]).unwrap();
     let sb = FlowStateBuffer::new(g, &states[0]);
     let d = flow_step(
         g,
@@ -72,6 +81,7 @@ fn check_steps(
             n_slots: n,
             mode: gpu_mode(src, &nt),
             state: &sb,
+            guide: guided.then_some(&gt),
         },
     )
     .unwrap();
@@ -80,12 +90,23 @@ fn check_steps(
         g.write(&out, &vec![f32::NAN; len]).unwrap();
         g.write(&popped, &vec![f32::NAN; c * a]).unwrap();
         g.run(&[&d]).unwrap();
-        let (want, want_pop) = flow_step_ref(&x, &v, &delta, n, cpu_mode(src, &noise), state);
+        let (want, want_pop) = flow_step_ref(
+            &x,
+            &v,
+            &delta,
+            n,
+            cpu_mode(src, &noise),
+            state,
+            guided.then_some(&guide[..]),
+        );
         let what = format!(
-            "flow {:?} src={src:?} N={n} C={c} A={a} n_valid={} pop={} bound={bind_popped}",
+            "flow {:?} src={src:?} N={n} C={c} A={a} n_valid={} pop={} bound={bind_popped} \
+             guide={guided} g={} t={}",
             state.step_mode().unwrap(),
             state.n_valid,
-            state.pop
+            state.pop,
+            state.guidance,
+            state.guide_time
         );
         assert_close(&what, &g.read(&out).unwrap(), &want, F32_TOL, F32_TOL);
         assert_eq!(want_pop.is_empty(), !state.pops(), "{what}: twin's popped");
@@ -125,10 +146,37 @@ fn step_matches_twin_in_every_mode_and_awkward_shape() {
                         states.push(FlowState::with(rng.next_u64(), tick, n_valid, mode, pop));
                     }
                 }
-                check_steps((n, c, a), src, bind_popped, &states, &mut rng);
+                check_steps((n, c, a), src, bind_popped, false, &states, &mut rng);
             }
         }
     }
+}
+
+/// RTC guidance: a dispatch with a guide bound, against the twin, at the isolated decoder's
+/// shape (one slot, Euler) and at awkward multi-slot shapes in every mode; g = 0 must be the
+/// plain step, and a dispatch without a guide ignores the state's guidance.
+#[test]
+fn guided_step_matches_twin() {
+    let mut rng = SplitMix::new(23);
+    for (n, c, a) in [(1, 6, 8), (1, 7, 3), (1, 1, 1), (3, 5, 7), (2, 50, 32)] {
+        let mut states = Vec::new();
+        for mode in MODES {
+            for (t, gw) in [(1.0, 10.0), (0.6666667, 3.7), (0.1, 0.05), (0.5, 0.0)] {
+                let pop = rng.next_u64() % 2 == 0;
+                let state = FlowState::with(rng.next_u64(), 3, n as u32, mode, pop);
+                states.push(state.guided(t, gw));
+            }
+        }
+        check_steps((n, c, a), Source::None, true, true, &states, &mut rng);
+        check_steps((n, c, a), Source::Philox, false, false, &states, &mut rng);
+    }
+    // g = 0 with a guide bound is bit-for-bit the unguided twin.
+    let (x, v, delta) = (rng.vec(12, 1.0), rng.vec(12, 1.0), [0.25]);
+    let guide = rng.vec(24, 1.0);
+    let plain = FlowState::euler(1, 1, 1);
+    let with = flow_step_ref(&x, &v, &delta, 1, FlowMode::Euler, &plain, Some(&guide));
+    let without = flow_step_ref(&x, &v, &delta, 1, FlowMode::Euler, &plain, None);
+    assert_eq!(with, without);
 }
 
 #[test]
@@ -176,6 +224,7 @@ fn modes_move_slots_exactly() {
         n_slots: n,
         mode,
         state: &sb,
+        guide: None,
     };
     let d = flow_step(g, &step(FlowMode::Shift(Noise::Buffer(&nt)))).unwrap();
     let run = |state: FlowState| {
@@ -261,6 +310,7 @@ fn cold_and_shift_draw_the_same_philox_slot() {
             n_slots: n,
             mode: FlowMode::Shift(Noise::Philox),
             state: &sb,
+            guide: None,
         },
     )
     .unwrap();
@@ -324,6 +374,7 @@ fn drive_plan(src: Source) {
                     n_slots: n,
                     mode: gpu_mode(src, &nt),
                     state: &sb,
+                    guide: None,
                 },
             )
             .unwrap()
@@ -346,7 +397,8 @@ fn drive_plan(src: Source) {
         let i = (tick as usize - 1) % 2;
         g.write(&bufs[1 - i], &vec![f32::NAN; len]).unwrap();
         g.run(&[&plan[i]]).unwrap();
-        let (want, want_pop) = flow_step_ref(&x, &v, &delta, n, cpu_mode(src, &noise), &state);
+        let (want, want_pop) =
+            flow_step_ref(&x, &v, &delta, n, cpu_mode(src, &noise), &state, None);
         let got = g.read(&bufs[1 - i]).unwrap();
         let what = format!("{src:?} tick {tick} {state:?}");
         assert_close(&what, &got, &want, F32_TOL, F32_TOL);
@@ -527,6 +579,7 @@ fn bad_launches_are_errors_naming_the_kernel() {
         n_slots: n,
         mode: FlowMode::Shift(Noise::Buffer(&noise)),
         state: &sb,
+        guide: None,
     };
     let err = |step: FlowStep| -> String {
         let e = flow_step(g, &step)
@@ -574,6 +627,11 @@ fn bad_launches_are_errors_naming_the_kernel() {
         ..ok
     });
     assert!(e.contains("popped") && e.contains("[2, 5]"), "{e}");
+    let e = err(FlowStep {
+        guide: Some(&noise),
+        ..ok
+    });
+    assert!(e.contains("guide") && e.contains("[2, 6, 4]"), "{e}");
 
     let u = g.upload_u32(&[0; 8], &[8]).unwrap();
     let e = gaussian(g, &u, &sb).err().unwrap().to_string();
@@ -600,6 +658,9 @@ fn bad_launches_are_errors_naming_the_kernel() {
     bad_pop.pop = 2;
     let e = sb.write(g, &bad_pop).err().unwrap().to_string();
     assert!(e.contains("flow") && e.contains("pop"), "{e}");
+    let bad_guidance = FlowState::euler(1, 1, 1).guided(0.5, f32::NAN);
+    let e = sb.write(g, &bad_guidance).err().unwrap().to_string();
+    assert!(e.contains("flow") && e.contains("guidance"), "{e}");
     assert!(
         std::panic::catch_unwind(|| flow_step_ref(
             &[0.0; 3],
@@ -607,7 +668,8 @@ fn bad_launches_are_errors_naming_the_kernel() {
             &[0.0],
             1,
             FlowMode::Euler,
-            &bad_pop
+            &bad_pop,
+            None
         ))
         .is_err(),
         "the twin refuses a bad state"

@@ -273,6 +273,57 @@ def _run_isolated(job, d, policy, forward_owner, pre, post, images, state, task,
         out[f"prefix.{i}.v"] = v[0].float().contiguous()
     save_file(out, os.path.join(d, "outputs.safetensors"), metadata=_meta(job, prompt_valid=valid))
     print(f"wrote {d}: {sorted(os.listdir(d))}; action {tuple(action.shape)}")
+    if not d.endswith("_bf16"):
+        _run_rtc(job, d, policy, batch, noise, normalized)
+
+
+# RTC cases (`_run_rtc`): schedule, max guidance weight, the config's execution horizon, the
+# request's horizon (None: the config's), the inference delay, and the leftover: rows of the
+# plain chunk from this row on ("shift") or that many rows of random normalised actions.
+RTC_CASES = [
+    ("LINEAR", 10.0, 4, None, 2, ("shift", 1)),
+    ("EXP", 5.0, 4, 6, 1, ("random", 3)),
+    ("ZEROS", 10.0, 3, None, 3, ("random", 6)),
+    ("ONES", 2.5, 5, None, 0, ("random", 4)),
+]
+
+
+def _run_rtc(job, d, policy, batch, noise, normalized):
+    """LeRobot's Real-Time Chunking through its own `predict_action_chunk(batch, noise,
+    inference_delay=, prev_chunk_left_over=, execution_horizon=)` for each of RTC_CASES, on the
+    same observation and noise as the plain chunk. Writes `rtc.safetensors`: per case the
+    leftover (normalised, [rows, action_dim]) and the normalised chunk; the settings are in its
+    metadata (`cases`, JSON)."""
+    import json
+
+    from lerobot.configs import RTCAttentionSchedule
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    gen = torch.Generator().manual_seed(77)
+    out, cases = {}, []
+    for i, (schedule, max_w, horizon, request_horizon, delay, (kind, n)) in enumerate(RTC_CASES):
+        if kind == "shift":
+            left = normalized[0, n:].clone()
+        else:
+            left = torch.randn((n, normalized.shape[-1]), generator=gen)
+        policy.config.rtc_config = RTCConfig(
+            prefix_attention_schedule=RTCAttentionSchedule[schedule], max_guidance_weight=max_w,
+            execution_horizon=horizon)
+        policy.init_rtc_processor()
+        with torch.no_grad():
+            chunk = policy.predict_action_chunk(
+                batch, noise=noise.clone(), inference_delay=delay, prev_chunk_left_over=left[None],
+                execution_horizon=request_horizon)
+        out[f"case{i}.leftover"] = left.contiguous()
+        out[f"case{i}.action.normalized"] = chunk[0].contiguous()
+        cases.append(dict(schedule=schedule.lower(), max_guidance_weight=max_w, execution_horizon=horizon,
+                          request_horizon=request_horizon, inference_delay=delay))
+        # Guidance must have changed the chunk, or the case proves nothing.
+        assert not torch.allclose(chunk, normalized), f"RTC case {i} left the chunk unchanged"
+    policy.config.rtc_config = None
+    policy.init_rtc_processor()
+    save_file(out, os.path.join(d, "rtc.safetensors"), metadata={**_meta(job), "cases": json.dumps(cases)})
+    print(f"wrote {d}/rtc.safetensors: {len(cases)} cases")
 
 
 def _smolvla(d, bf16=False, chunk=6, film=False):

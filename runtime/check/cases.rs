@@ -439,6 +439,7 @@ pub fn flow_case(gpu: &Gpu, n: usize, c: usize, a: usize, seed: u64) -> Result<C
             n_slots: n,
             mode,
             state: &sb,
+            guide: None,
         },
     )?;
     let (want_x, want_pop) = flow::flow_step_ref(
@@ -448,6 +449,7 @@ pub fn flow_case(gpu: &Gpu, n: usize, c: usize, a: usize, seed: u64) -> Result<C
         n,
         flow::FlowMode::Shift(flow::Noise::Philox),
         &state,
+        None,
     );
     let want: Vec<f32> = want_pop.into_iter().chain(want_x).collect();
     Ok(Case {
@@ -632,4 +634,54 @@ pub fn prefix_attention_shape(
         queries_are_prefix: true,
         scale: 1.0 / (d as f32).sqrt(),
     }
+}
+
+/// One isolated Euler step with RTC guidance (the guide bound, g ≠ 0) on a `rows × a` chunk.
+pub fn flow_guided_case(gpu: &Gpu, rows: usize, a: usize, seed: u64) -> Result<Case> {
+    let mut rng = SplitMix::new(seed);
+    let len = rows * a;
+    let (x, v) = (rng.vec(len, 1.0), rng.vec(len, 1.0));
+    let mut guide = rng.vec(len, 1.0);
+    guide.extend((0..len).map(|i| 1.0 - (i / a) as f32 / rows as f32));
+    let delta = [0.1f32];
+    let state = flow::FlowState::euler(seed, 1, 1).guided(0.7, 4.2);
+    let sb = flow::FlowStateBuffer::new(gpu, &state);
+    let xt = gpu.upload(&x, &[rows, a])?;
+    let vt = gpu.upload(&v, &[rows, a])?;
+    let dt = gpu.upload(&delta, &[1])?;
+    let gt = gpu.upload(&guide, &[2, rows, a])?;
+    let xo = gpu.zeros(&[rows, a])?;
+    let dsp = flow::flow_step(
+        gpu,
+        &flow::FlowStep {
+            x_in: &xt,
+            v: &vt,
+            delta: &dt,
+            x_out: &xo,
+            popped: None,
+            n_slots: 1,
+            mode: flow::FlowMode::Euler,
+            state: &sb,
+            guide: Some(&gt),
+        },
+    )?;
+    let (want, _) = flow::flow_step_ref(
+        &x,
+        &v,
+        &delta,
+        1,
+        flow::FlowMode::Euler,
+        &state,
+        Some(&guide),
+    );
+    Ok(whole_output_case(
+        "flow/euler+rtc",
+        format!("H={rows} A={a}"),
+        vec![dsp],
+        xo,
+        want,
+        None,
+        1e-4,
+        1e-4,
+    ))
 }

@@ -238,6 +238,7 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
         patch_embed_case(gpu, 64, 16, 768, 17),
         pixel_shuffle_case(gpu, 32, 768, 4, 18),
         flow_case(gpu, 4, 10, 32, 19),
+        flow_guided_case(gpu, 10, 32, 21),
         // SmolVLA expert streaming N=4, C=10 over a 1-camera prefix (64 image + 48 text + state):
         // self-attention and cross-attention layers; π0.5 (8/1 heads of 256) over 256 + 40 tokens.
         attention_case(
@@ -285,6 +286,7 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
             27,
         ),
         flow_case(gpu, 5, 50, 32, 20),
+        flow_guided_case(gpu, 50, 32, 22),
     ]);
     v
 }

@@ -22,8 +22,13 @@
 //! noise slot is always the last one. `n_valid ≥ N` means no padding (and, in COLD, no fresh slot).
 //!
 //! **Build-time choices.** A dispatch is built for one fresh-noise source ([`FlowMode`]: Philox,
-//! a caller buffer, or none) and for whether a `popped` tensor is bound; everything else is the
-//! state's.
+//! a caller buffer, or none), for whether a `popped` tensor is bound and for whether an RTC
+//! `guide` is bound; everything else is the state's.
+//!
+//! **RTC guidance.** With a `guide` bound (`[2, N·C, A]`: the target, then the weights) and a
+//! state whose `guidance` g is non-zero ([`FlowState::guided`]), each velocity is first guided,
+//! `v′ = v − g·(target − (x − t·v))·weight` at the state's `guide_time` t, and `y` uses `v′`
+//! (see [`crate::model::rtc`]). g = 0 is the plain step.
 //!
 //! **RNG.** Element `e` of a noise run (the fresh slot — slot N−1 in SHIFT, slot `n_valid` in
 //! COLD — or a [`gaussian`] tensor) comes from Philox4x32-10 with counter `(e / 4, tick, 0, 0)` and
@@ -47,6 +52,7 @@ const LAYOUT: &[Access] = &[
     Access::Read,      // v
     Access::Read,      // delta
     Access::Read,      // noise
+    Access::Read,      // guide (RTC)
 ];
 /// `gaussian` and `bits` bind a prefix of the step's layout: params, state, out.
 const RNG_LAYOUT: &[Access] = &[Access::Uniform, Access::Uniform, Access::ReadWrite];
@@ -107,7 +113,6 @@ impl StepMode {
 
 crate::shader_params! {
 /// The per-tick values, laid out as the shader's `State` uniform (32 bytes).
-#[derive(Eq)]
 pub struct FlowState {
     /// The Philox key: the seed's low and high words.
     pub key: [u32; 2],
@@ -120,8 +125,11 @@ pub struct FlowState {
     pub mode: u32,
     /// 1: write `popped = y_0` (when the dispatch has a `popped` tensor); 0: leave it untouched.
     pub pop: u32,
-    _pad0: u32,
-    _pad1: u32,
+    /// RTC: LeRobot's time t of this step (the clean-chunk estimate is `x − t·v`).
+    pub guide_time: f32,
+    /// RTC: the guidance weight g(t); 0 (the default) takes the plain step. Needs a dispatch
+    /// with a guide bound.
+    pub guidance: f32,
 }
 }
 
@@ -138,8 +146,8 @@ impl FlowState {
             n_valid,
             mode: mode as u32,
             pop: pop as u32,
-            _pad0: 0,
-            _pad1: 0,
+            guide_time: 0.0,
+            guidance: 0.0,
         }
     }
     /// Steady tick: SHIFT with pop. `n_valid` is normally N (the buffer is full).
@@ -153,6 +161,12 @@ impl FlowState {
     /// Isolated Euler step: EULER, no pop.
     pub fn euler(seed: u64, tick: u32, n_valid: u32) -> Self {
         Self::with(seed, tick, n_valid, StepMode::Euler, false)
+    }
+    /// This state with RTC guidance at time `time` and weight `guidance` (0: none).
+    pub fn guided(mut self, time: f32, guidance: f32) -> Self {
+        self.guide_time = time;
+        self.guidance = guidance;
+        self
     }
     /// This state with the pop flag set or cleared.
     pub fn with_pop(mut self, pop: bool) -> Self {
@@ -178,9 +192,18 @@ impl FlowState {
     pub fn pops(&self) -> bool {
         self.pop != 0
     }
-    /// Refuses a `mode` outside [`StepMode`] or a `pop` other than 0/1.
+    /// Refuses a `mode` outside [`StepMode`], a `pop` other than 0/1 or non-finite guidance.
     pub fn check(&self) -> Result<()> {
         self.step_mode()?;
+        if !(self.guide_time.is_finite() && self.guidance.is_finite()) {
+            return Err(Error::launch(
+                KERNEL,
+                format!(
+                    "state guidance {} at time {} must be finite",
+                    self.guidance, self.guide_time
+                ),
+            ));
+        }
         if self.pop > 1 {
             return Err(Error::launch(
                 KERNEL,
@@ -222,7 +245,7 @@ impl FlowStateBuffer {
 }
 
 /// Arguments of one flow step dispatch. `x_in`, `v` and `x_out` are `[N·C, A]`, `delta` is `[N]`,
-/// `popped` and a noise buffer are `[C, A]`. `x_out` must not be `x_in`: slots move, so the caller
+/// `popped` and a noise buffer are `[C, A]`, an RTC `guide` is `[2, N·C, A]`. `x_out` must not be `x_in`: slots move, so the caller
 /// ping-pongs. `mode` picks the fresh-noise source; the step itself follows `state` at run time.
 pub struct FlowStep<'a> {
     pub x_in: &'a Tensor,
@@ -233,6 +256,7 @@ pub struct FlowStep<'a> {
     pub n_slots: usize,
     pub mode: FlowMode<&'a Tensor>,
     pub state: &'a FlowStateBuffer,
+    pub guide: Option<&'a Tensor>,
 }
 
 crate::shader_params! {
@@ -258,11 +282,16 @@ impl Params {
     }
 }
 
-/// `noise`: 0 none, 1 Philox, 2 buffer (the shader's `NOISE`); `pop`: a popped tensor is bound.
-fn step_spec(noise: NoiseCode, pop: bool) -> ShaderSpec {
+/// `noise`: 0 none, 1 Philox, 2 buffer (the shader's `NOISE`); `pop`: a popped tensor is bound;
+/// `guide`: an RTC guide is bound.
+fn step_spec(noise: NoiseCode, pop: bool, guide: bool) -> ShaderSpec {
     ShaderSpec {
         consts: shader_consts(),
-        constants: vec![("NOISE", noise as u32 as f64), ("POP", pop as u32 as f64)],
+        constants: vec![
+            ("NOISE", noise as u32 as f64),
+            ("POP", pop as u32 as f64),
+            ("GUIDE", guide as u32 as f64),
+        ],
         ..ShaderSpec::new(ShaderFamily::Flow, "update", LAYOUT)
     }
 }
@@ -291,7 +320,7 @@ fn shader_consts() -> Vec<(&'static str, u32)> {
 #[cfg(test)]
 pub(crate) fn param_checks() -> Vec<super::ParamCheck> {
     use super::ParamCheck;
-    let step = step_spec(NoiseCode::Philox, true);
+    let step = step_spec(NoiseCode::Philox, true, false);
     vec![
         ParamCheck::of::<Params>(step.clone(), 0),
         ParamCheck::of::<FlowState>(step, 1),
@@ -315,7 +344,8 @@ fn rng_spec(bits: bool) -> ShaderSpec {
 /// `override` constants and its mode is runtime state, so one source covers all of them.
 pub fn variants() -> Vec<ShaderSpec> {
     vec![
-        step_spec(NoiseCode::Philox, false),
+        step_spec(NoiseCode::Philox, false, false),
+        step_spec(NoiseCode::None, true, true),
         rng_spec(false),
         rng_spec(true),
     ]
@@ -360,8 +390,12 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
     };
     // Outputs must not alias inputs or each other: slots move across invocations, and wgpu
     // refuses a buffer bound both read-only and read-write in one dispatch anyway.
+    if let Some(g) = a.guide {
+        expect_f32(KERNEL, "guide", g, &[2, rows, dims])?;
+    }
     let mut reads = vec![("x_in", x), ("v", a.v), ("delta", a.delta)];
     reads.extend(noise.map(|t| ("noise", t)));
+    reads.extend(a.guide.map(|t| ("guide", t)));
     let mut writes = vec![("x_out", a.x_out)];
     writes.extend(a.popped.map(|t| ("popped", t)));
     for (i, &(w, o)) in writes.iter().enumerate() {
@@ -383,7 +417,8 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
         Some(Noise::Buffer(_)) => (NoiseCode::Buffer, "noise buffer"),
     };
     let pop = a.popped.is_some();
-    let pipeline = gpu.pipeline(&step_spec(noise_id, pop))?;
+    let guided = a.guide.is_some();
+    let pipeline = gpu.pipeline(&step_spec(noise_id, pop, guided))?;
     let params = Params::new(n, chunk * dims);
     let mut d = build(
         gpu,
@@ -403,6 +438,7 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
             Bind::Tensor(a.v),
             Bind::Tensor(a.delta),
             noise.map(Bind::Tensor).unwrap_or(Bind::Dummy),
+            a.guide.map(Bind::Tensor).unwrap_or(Bind::Dummy),
         ],
         grid(KERNEL, gpu, params.workgroups())?,
     )?;
@@ -410,11 +446,17 @@ pub fn flow_step(gpu: &Gpu, a: &FlowStep) -> Result<Dispatch> {
     // The step (euler / shift / cold) and the pop are the state's, so the label names only the
     // build: shape, noise source and whether a popped tensor is bound.
     d.label = format!(
-        "flow[step {n}x{chunk}x{dims} {noise_name}{}]",
-        if pop { " +popped" } else { "" }
+        "flow[step {n}x{chunk}x{dims} {noise_name}{}{}]",
+        if pop { " +popped" } else { "" },
+        if guided { " +rtc" } else { "" }
     );
     d.flops = 2.0 * elems as f64;
     d.bytes = (4 * (3 * elems + if pop { chunk * dims } else { 0 })) as f64;
+    if guided {
+        // Guided ticks read the target and weights too (5 more flops per element).
+        d.flops += 5.0 * elems as f64;
+        d.bytes += (8 * elems) as f64;
+    }
     Ok(d)
 }
 
@@ -505,7 +547,8 @@ pub fn gaussian_ref(seed: u64, tick: u32, n: usize) -> Vec<f32> {
 }
 
 /// CPU twin of [`flow_step`] on `[N·C, A]` row-major data, for a dispatch built with `mode`'s noise
-/// source and run under `state` (its [`StepMode`] and pop flag). Returns `(x_out, popped)`:
+/// source (and `guide`, `[2, N·C, A]` packed, if bound) and run under `state` (its [`StepMode`],
+/// pop flag and guidance). Returns `(x_out, popped)`:
 /// `popped` is `y_0` (`[C, A]`) when `state.pop` is set — what a launch with a `popped` tensor
 /// writes — and empty when it is clear (the launch leaves `popped` untouched).
 ///
@@ -518,21 +561,35 @@ pub fn flow_step_ref(
     n_slots: usize,
     mode: FlowMode<&[f32]>,
     state: &FlowState,
+    guide: Option<&[f32]>,
 ) -> (Vec<f32>, Vec<f32>) {
     if let Err(e) = state.check() {
         panic!("{e}");
     }
     let slot_len = x_in.len() / n_slots;
     let n_valid = state.n_valid as usize;
+    let total = x_in.len();
+    let guided = |i: usize, x: f32, v: f32| -> f32 {
+        match guide {
+            Some(g) if state.guidance != 0.0 => {
+                let x1 = x - state.guide_time * v;
+                let err = (g[i] - x1) * g[total + i];
+                v - state.guidance * err
+            }
+            _ => v,
+        }
+    };
     let y = |slot: usize| -> Vec<f32> {
         let range = slot * slot_len..(slot + 1) * slot_len;
         if slot >= n_valid {
             return vec![0.0; slot_len];
         }
+        let base = range.start;
         x_in[range.clone()]
             .iter()
             .zip(&v[range])
-            .map(|(&x, &v)| x - delta[slot] * v)
+            .enumerate()
+            .map(|(e, (&x, &v))| x - delta[slot] * guided(base + e, x, v))
             .collect()
     };
     let fresh = || match mode.noise() {

@@ -1,6 +1,6 @@
 //! Policies: the typed config, the forward pass written once against a small ops interface
 //! ([`ops`], [`forward`]), its CPU-twin implementation ([`eager`], the oracle in [`mod@reference`]),
-//! the decode schedules and the precomputed time conditioning.
+//! the decode schedules, RTC guidance ([`rtc`]) and the precomputed time conditioning.
 
 #[doc(hidden)]
 pub mod demo;
@@ -8,6 +8,7 @@ pub mod eager;
 pub mod forward;
 pub mod ops;
 pub mod reference;
+pub mod rtc;
 pub mod schedule;
 pub mod time;
 

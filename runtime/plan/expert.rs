@@ -60,6 +60,7 @@ impl ExpertPass {
                     n_slots: sch.n_slots,
                     mode,
                     state: &bufs.state,
+                    guide: bufs.guide.as_ref(),
                 },
             )?;
             d.stage = Stage::part("flow");

@@ -54,6 +54,9 @@ pub(crate) struct Buffers {
     pub delta: Tensor,
     pub noise: Tensor,
     pub state: FlowStateBuffer,
+    /// Isolated decoders: the RTC guide (`[2, H, A]`: target, weights) the flow step binds;
+    /// a step's state turns it on ([`crate::kernels::flow::FlowState::guided`]).
+    pub guide: Option<Tensor>,
     pub norm_table: Option<Tensor>,
     pub action_time_bias: Option<Tensor>,
     pub site_stride: usize,
@@ -115,6 +118,9 @@ impl GpuDecoder {
             delta: gpu.upload(&schedule.delta, &[n_slots])?,
             noise: gpu.zeros(&[tokens / n_slots, a])?,
             state: FlowStateBuffer::try_new(gpu, &FlowState::euler(0, 0, n_slots as u32))?,
+            guide: (mode == DecodeMode::Isolated)
+                .then(|| gpu.zeros(&[2, tokens, a]))
+                .transpose()?,
             norm_table: (tables.site_stride > 0)
                 .then(|| gpu.upload(&tables.norm, &[n_levels, tables.norm.len() / n_levels]))
                 .transpose()?,
@@ -177,6 +183,17 @@ impl GpuDecoder {
     /// Replaces the action buffer (`[tokens, max_action_dim]`).
     pub fn set_buffer(&mut self, data: &[f32]) -> Result<()> {
         self.gpu.write(&self.bufs.x[self.cur], data)
+    }
+
+    /// Writes the RTC guide ([`crate::model::rtc::Guide::packed`]) the isolated flow step
+    /// binds; a streaming decoder has none.
+    pub fn set_guide(&mut self, packed: &[f32]) -> Result<()> {
+        match &self.bufs.guide {
+            Some(g) => self.gpu.write(g, packed),
+            None => Err(Error::Input(
+                "RTC guides isolated decoding; this decoder streams".into(),
+            )),
+        }
     }
 
     /// The action buffer.

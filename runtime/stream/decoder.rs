@@ -10,6 +10,7 @@ use crate::error::{Error, Result};
 use crate::kernels::attention::SuffixKeys;
 use crate::kernels::flow::{flow_step_ref, FlowMode, FlowState, Noise};
 use crate::model::reference::{Oracle, PrefixCache, SuffixSpec};
+use crate::model::rtc::Guide;
 use crate::model::schedule::{DecodeMode, Schedule};
 use crate::model::time::TimeTables;
 use crate::model::{prepare_state, Observation};
@@ -49,8 +50,14 @@ pub(crate) trait Decoder: Send {
     fn observe(&mut self, images: &[Vec<f32>], tokens: &[u32], state: &[f32]) -> Result<()>;
 
     /// Isolated decoding: `steps` Euler steps over the buffer's `rows` tokens, t = 1, 1 − 1/S,
-    /// …, 1/S.
-    fn euler_steps(&mut self, rows: usize, steps: usize, seed: u64) -> Result<()>;
+    /// …, 1/S, each guided towards `guide` (RTC) when one is given.
+    fn euler_steps(
+        &mut self,
+        rows: usize,
+        steps: usize,
+        seed: u64,
+        guide: Option<&Guide>,
+    ) -> Result<()>;
 
     /// One streaming tick: an expert pass over the buffer at `levels` and a flow step; `pop`
     /// pops slot 0 as the tick's chunk.
@@ -146,10 +153,19 @@ impl Decoder for GpuDecoder {
         GpuDecoder::observe(self, images, tokens, state)
     }
 
-    fn euler_steps(&mut self, rows: usize, steps: usize, seed: u64) -> Result<()> {
+    fn euler_steps(
+        &mut self,
+        rows: usize,
+        steps: usize,
+        seed: u64,
+        guide: Option<&Guide>,
+    ) -> Result<()> {
+        if let Some(g) = guide {
+            self.set_guide(&g.packed())?;
+        }
         let levels: Vec<Vec<u32>> = (0..steps).map(|s| vec![s as u32; rows]).collect();
         for (s, lv) in levels.iter().enumerate() {
-            self.tick(lv, &FlowState::euler(seed, s as u32 + 1, 1), None, None)?;
+            self.tick(lv, &euler_state(seed, s, steps, guide), None, None)?;
         }
         Ok(())
     }
@@ -222,6 +238,19 @@ impl Decoder for GpuDecoder {
     }
 }
 
+/// Isolated Euler step `s` of `steps`: its flow state, guided (RTC) at LeRobot's time for the
+/// step when a guide is given.
+fn euler_state(seed: u64, s: usize, steps: usize, guide: Option<&Guide>) -> FlowState {
+    let state = FlowState::euler(seed, s as u32 + 1, 1);
+    match guide {
+        Some(g) => {
+            let (t, w) = g.step(s, steps);
+            state.guided(t, w)
+        }
+        None => state,
+    }
+}
+
 /// The kernels' CPU twins (slow, exact: the GPU path's oracle) running one decode mode.
 pub(crate) struct CpuDecoder {
     oracle: Arc<Oracle>,
@@ -278,8 +307,15 @@ impl Decoder for CpuDecoder {
         Ok(())
     }
 
-    fn euler_steps(&mut self, rows: usize, steps: usize, _seed: u64) -> Result<()> {
+    fn euler_steps(
+        &mut self,
+        rows: usize,
+        steps: usize,
+        seed: u64,
+        guide: Option<&Guide>,
+    ) -> Result<()> {
         let prefix = observed(&self.prefix)?;
+        let packed = guide.map(Guide::packed);
         let mut x = self.buffer.clone();
         for s in 0..steps {
             let spec = SuffixSpec {
@@ -288,10 +324,16 @@ impl Decoder for CpuDecoder {
                 suffix_keys: self.schedule.suffix_keys,
             };
             let v = self.oracle.expert(&self.tables, prefix, &x, &spec)?;
-            let dt = self.schedule.delta[0];
-            for (xi, vi) in x.iter_mut().zip(&v) {
-                *xi -= dt * vi;
-            }
+            let state = euler_state(seed, s, steps, guide);
+            (x, _) = flow_step_ref(
+                &x,
+                &v,
+                &self.schedule.delta,
+                1,
+                FlowMode::Euler,
+                &state,
+                packed.as_deref(),
+            );
         }
         self.buffer = x;
         Ok(())
@@ -319,7 +361,7 @@ impl Decoder for CpuDecoder {
             Some(b) => FlowMode::Shift(Noise::Buffer(b)),
             None => FlowMode::Shift(Noise::Philox),
         };
-        let (next, popped) = flow_step_ref(&self.buffer, &v, &delta, n, mode, state);
+        let (next, popped) = flow_step_ref(&self.buffer, &v, &delta, n, mode, state, None);
         self.buffer = next;
         Ok(Submitted {
             ticket: None,
