@@ -1,12 +1,13 @@
-//! The async controller's schedule (horizon E, delay d, skip_stale, deadline misses, cold start,
-//! reset, errors) against a scripted worker whose replies say which observation they came from,
+//! The async controller's schedule (horizon E, delay d, skip_stale, RTC's leftover, deadline
+//! misses, cold start, reset, errors) against a scripted worker whose replies say which observation they came from,
 //! and the real demo policy through the worker against a directly driven `Streamer`.
 
 use flashvla::control::worker::{
     Backend, DecodeMode, InferReply, InferRequest, PolicyInfo, PolicySource, PolicyWorker,
-    SessionId, Sessions, WorkerOptions,
+    RtcInputs, SessionId, Sessions, WorkerOptions,
 };
 use flashvla::control::{ActionSource, ControlOptions, Controller, HoldAction};
+use flashvla::model::rtc::RtcConfig;
 use flashvla::model::Observation;
 use flashvla::{Error, Result};
 use flashvla::{Policy, StreamOptions};
@@ -24,6 +25,7 @@ struct Scripted {
     gate: Option<mpsc::Receiver<()>>,
     count: u64,
     launched: Arc<Mutex<Vec<f32>>>,
+    rtc: Arc<Mutex<Vec<Option<RtcInputs>>>>,
 }
 
 impl Sessions for Scripted {
@@ -33,6 +35,7 @@ impl Sessions for Scripted {
         }
         let id = req.obs.state[0];
         self.launched.lock().unwrap().push(id);
+        self.rtc.lock().unwrap().push(req.rtc.clone());
         if req.obs.state[1] < 0.0 {
             return Err(Error::Input(format!(
                 "scripted failure for observation {id}"
@@ -74,24 +77,33 @@ struct Rig {
     worker: Arc<PolicyWorker>,
     permits: Option<mpsc::Sender<()>>,
     launched: Arc<Mutex<Vec<f32>>>,
+    /// Each inference's RTC inputs, in launch order.
+    rtc: Arc<Mutex<Vec<Option<RtcInputs>>>>,
 }
 
 fn rig(cold: u64, gated: bool) -> Rig {
+    rig_with(info(), cold, gated)
+}
+
+fn rig_with(info: PolicyInfo, cold: u64, gated: bool) -> Rig {
     let launched = Arc::new(Mutex::new(Vec::new()));
+    let rtc = Arc::new(Mutex::new(Vec::new()));
     let (tx, rx) = mpsc::channel();
-    let l = Arc::clone(&launched);
+    let (l, r) = (Arc::clone(&launched), Arc::clone(&rtc));
     let gate = gated.then_some(rx);
-    let worker = PolicyWorker::spawn_custom(info(), move || Scripted {
+    let worker = PolicyWorker::spawn_custom(info, move || Scripted {
         cold,
         gate,
         count: 0,
         launched: l,
+        rtc: r,
     })
     .unwrap();
     Rig {
         worker,
         permits: gated.then_some(tx),
         launched,
+        rtc,
     }
 }
 
@@ -188,6 +200,57 @@ fn skip_stale_consumes_rows_d_to_d_plus_e() {
     // d + E must fit in the chunk.
     let mut o = ControlOptions::new(6, 3);
     o.skip_stale = true;
+    assert!(matches!(
+        Controller::new(&r.worker, o),
+        Err(Error::Config(_))
+    ));
+}
+
+/// RTC: every launch after the first sends the current chunk's rows not yet executed (from row
+/// d + E − d = E of it) as the leftover with delay d, and each new chunk runs from row d.
+#[test]
+fn rtc_sends_the_leftover_and_consumes_rows_d_to_d_plus_e() {
+    let (e, d) = (4, 2);
+    let mut with_rtc = info();
+    with_rtc.rtc = Some(RtcConfig::default());
+    let r = rig_with(with_rtc, 0, false);
+    let mut o = ControlOptions::new(e, d);
+    o.rtc = true;
+    let mut c = Controller::new(&r.worker, o).unwrap();
+    for s in 0..3 * e {
+        settle(&mut c);
+        let a = c.act(&obs(s)).unwrap();
+        let k = s / e;
+        let launch = if k == 0 { 0 } else { k * e - d };
+        assert_eq!(a.values[0], (100 * launch + d + s % e) as f32, "step {s}");
+    }
+    settle(&mut c);
+    let rtc = r.rtc.lock().unwrap().clone();
+    let launched = r.launched.lock().unwrap().clone();
+    assert!(rtc.len() >= 3, "{rtc:?}");
+    assert_eq!(
+        rtc[0], None,
+        "the episode's first inference has no leftover"
+    );
+    for (i, inputs) in rtc.iter().enumerate().skip(1) {
+        let inputs = inputs.as_ref().expect("a leftover after the first chunk");
+        assert_eq!(inputs.inference_delay, d);
+        assert_eq!(inputs.execution_horizon, None);
+        // The previous chunk (launched at launched[i - 1]) from row E: rows E..ROWS.
+        let prev = launched[i - 1];
+        let want: Vec<f32> = (e..ROWS)
+            .flat_map(|r| [100.0 * prev + r as f32, -1.0])
+            .collect();
+        assert_eq!(inputs.leftover, want, "launch {i}");
+    }
+    // RTC needs a worker with RTC on, and d + E within the chunk.
+    let plain = rig(0, false);
+    let mut o = ControlOptions::new(e, d);
+    o.rtc = true;
+    let err = Controller::new(&plain.worker, o.clone()).err().unwrap();
+    assert!(err.to_string().contains("RTC needs a worker"), "{err}");
+    let mut o = ControlOptions::new(6, 3);
+    o.rtc = true;
     assert!(matches!(
         Controller::new(&r.worker, o),
         Err(Error::Config(_))
@@ -430,23 +493,14 @@ fn isolated_sessions_and_the_session_limit() {
         state: vec![0.25; 8],
     };
     for k in 0..2u64 {
-        let r = s
-            .infer(InferRequest {
-                obs: ob.clone(),
-                noise: None,
-            })
-            .wait()
-            .unwrap();
+        let r = s.infer(InferRequest::new(ob.clone())).wait().unwrap();
         assert!(!r.hold);
         assert_eq!(r.rows, policy.config().isolated.chunk_size);
         let want = policy.decode_isolated(&ob, None, 5 + k).unwrap().concat();
         assert_eq!(r.actions, want, "inference {k}");
     }
     let second = worker.session(6);
-    let req = InferRequest {
-        obs: ob.clone(),
-        noise: None,
-    };
+    let req = InferRequest::new(ob.clone());
     let e = second.infer(req.clone()).wait().unwrap_err().to_string();
     assert!(e.contains("too many open sessions (1)"), "{e}");
     drop(s);
@@ -479,13 +533,12 @@ impl Sessions for Panicky {
 fn a_panicking_inference_fails_its_request_not_the_worker() {
     let worker = PolicyWorker::spawn_custom(info(), || Panicky).unwrap();
     let s = worker.session(0);
-    let req = |x: f32| InferRequest {
-        obs: Observation {
+    let req = |x: f32| {
+        InferRequest::new(Observation {
             images: Vec::new(),
             tokens: vec![1],
             state: vec![x, 0.0],
-        },
-        noise: None,
+        })
     };
     let e = s.infer(req(1.0)).wait().unwrap_err().to_string();
     assert!(e.contains("panicked (scripted bug)"), "{e}");

@@ -162,7 +162,7 @@ fn guided_step_matches_twin() {
         let mut states = Vec::new();
         for mode in MODES {
             for (t, gw) in [(1.0, 10.0), (0.6666667, 3.7), (0.1, 0.05), (0.5, 0.0)] {
-                let pop = rng.next_u64() % 2 == 0;
+                let pop = rng.next_u64().is_multiple_of(2);
                 let state = FlowState::with(rng.next_u64(), 3, n as u32, mode, pop);
                 states.push(state.guided(t, gw));
             }

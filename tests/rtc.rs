@@ -196,3 +196,65 @@ fn bad_rtc_requests_are_errors_and_the_decoder_stays_usable() {
     assert!(e.to_string().contains("max_guidance_weight"), "{e}");
     assert_eq!(dec.decode(&obs, Some(&noise), 0).unwrap(), good);
 }
+
+/// Through the worker (what `serve --rtc` and the controller use): a request carrying the raw
+/// leftover gets the guided chunk; without RTC on such a request is refused; a streaming worker
+/// cannot turn RTC on.
+#[test]
+fn worker_sessions_guide_requests_that_carry_a_leftover() {
+    use flashvla::control::worker::{DecodeMode, WorkerOptions};
+    use flashvla::control::worker::{InferRequest, PolicySource, PolicyWorker, RtcInputs};
+    let d = fixture("smolvla_tiny");
+    let policy = Policy::load_cpu(&d).unwrap();
+    let cfg = policy.config().clone();
+    let (obs, noise) = observation(&cfg, &load(d.join("inputs.safetensors")));
+    let c = &cases(&d)[0];
+    let raw: Vec<f32> = c
+        .leftover
+        .iter()
+        .enumerate()
+        .map(|(i, &z)| cfg.action_norm.unnormalize(i % cfg.action_dim, z))
+        .collect();
+    let mut req = InferRequest::new(obs.clone());
+    req.noise = Some(noise.clone());
+    req.rtc = Some(RtcInputs {
+        leftover: raw.clone(),
+        inference_delay: c.delay,
+        execution_horizon: c.request_horizon,
+    });
+    let mut opts = WorkerOptions::new(PolicySource::Dir(d.clone()), flashvla::Backend::Cpu);
+    opts.rtc = Some(c.cfg);
+    let worker = PolicyWorker::spawn(opts).unwrap();
+    assert_eq!(worker.info().rtc, Some(c.cfg));
+    let reply = worker.session(0).infer(req.clone()).wait().unwrap();
+    let mut dec = policy.isolated_decoder().unwrap();
+    dec.set_rtc_config(c.cfg).unwrap();
+    let want = dec
+        .decode_rtc(
+            &obs,
+            Some(&noise),
+            0,
+            &RtcRequest {
+                leftover: Leftover::Raw(&raw),
+                inference_delay: c.delay,
+                execution_horizon: c.request_horizon,
+            },
+        )
+        .unwrap();
+    assert_eq!(reply.actions, want.concat());
+
+    let plain = PolicyWorker::spawn(WorkerOptions::new(
+        PolicySource::Dir(d.clone()),
+        flashvla::Backend::Cpu,
+    ))
+    .unwrap();
+    let e = plain.session(0).infer(req).wait().unwrap_err().to_string();
+    assert!(e.contains("RTC is off"), "{e}");
+
+    let streaming = fixture("smolvla_flashvla_tiny");
+    let mut opts = WorkerOptions::new(PolicySource::Dir(streaming), flashvla::Backend::Cpu);
+    opts.rtc = Some(RtcConfig::default());
+    opts.mode = Some(DecodeMode::Streaming);
+    let e = PolicyWorker::spawn(opts).err().unwrap().to_string();
+    assert!(e.contains("RTC guides isolated decoding"), "{e}");
+}

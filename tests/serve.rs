@@ -1704,3 +1704,155 @@ async fn protocol_violations_close_with_1002() {
         );
     }
 }
+
+/// `serve --rtc`: a client sending the last chunk's un-executed rows (`prev_chunk_left_over`,
+/// un-normalised, with `inference_delay`) gets LeRobot's RTC chunk (the fixture's case 0,
+/// `tools/make_lerobot_fixtures.py`); the metadata frame advertises the keys; malformed RTC keys
+/// are error frames by name; a server without RTC refuses a leftover.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_rtc_guides_towards_the_clients_leftover() {
+    use flashvla::model::rtc::{PrefixSchedule, RtcConfig};
+    let dir = format!(
+        "{}/tests/fixtures/lerobot/smolvla_tiny",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let read = |file: &str| std::fs::read(format!("{dir}/{file}")).unwrap();
+    let f32s = |bytes: &[u8], name: &str| -> (Vec<usize>, Vec<f32>) {
+        let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
+        let t = st.tensor(name).unwrap();
+        let v = t
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        (t.shape().to_vec(), v)
+    };
+    let policy = Policy::load_cpu(&dir).unwrap();
+    let cfg = policy.config().clone();
+    let un = |z: &[f32]| -> Vec<f32> {
+        z.iter()
+            .enumerate()
+            .map(|(i, &v)| cfg.action_norm.unnormalize(i % cfg.action_dim, v))
+            .collect()
+    };
+    // Case 0 of rtc.safetensors: linear, max 10, horizon 4, delay 2.
+    let rtc = read("rtc.safetensors");
+    let (lshape, left) = f32s(&rtc, "case0.leftover");
+    let (_, want) = f32s(&rtc, "case0.action.normalized");
+    let (left, want) = (un(&left), un(&want));
+    let inputs = read("inputs.safetensors");
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&inputs).unwrap();
+    let task = meta.metadata().as_ref().unwrap()["task"].clone();
+    let (_, state) = f32s(&inputs, "observation.state");
+    let (nshape, noise) = f32s(&inputs, "noise");
+    let (ishape, img) = f32s(&inputs, "observation.images.top");
+    let keys = KeyMap {
+        name: "tiny".into(),
+        state: vec!["state".into()],
+        images: vec![flashvla::serve::keys::ImageKey {
+            key: "cam_top".into(),
+            camera: "top".into(),
+        }],
+        prompt: "prompt".into(),
+        default_prompt: None,
+        noise: "noise".into(),
+    };
+    let obs = |extra: Vec<(&str, Value)>| {
+        let mut m = vec![
+            ("state", msgpack::ndarray_f32(&[state.len()], &state)),
+            ("prompt", Value::from(task.as_str())),
+            ("noise", msgpack::ndarray_f32(&nshape, &noise)),
+            ("cam_top", msgpack::ndarray_f32(&ishape, &img)),
+        ];
+        m.extend(extra);
+        msgpack::map(m)
+    };
+    let rtc_keys = |shape: &[usize], left: &[f32], delay: Value| {
+        vec![
+            ("prev_chunk_left_over", msgpack::ndarray_f32(shape, left)),
+            ("inference_delay", delay),
+        ]
+    };
+    let mut opts = WorkerOptions::new(PolicySource::Dir(dir.clone().into()), Backend::Gpu);
+    opts.rtc = Some(RtcConfig {
+        prefix_attention_schedule: PrefixSchedule::Linear,
+        max_guidance_weight: 10.0,
+        execution_horizon: 4,
+    });
+    let worker = PolicyWorker::spawn(opts).unwrap();
+    let (url, _) = start(worker, quiet(KeyChoice::Fixed(keys.clone()))).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    let r = field(&c.metadata, "rtc");
+    assert_eq!(
+        field(r, "prefix_attention_schedule").as_str(),
+        Some("linear")
+    );
+    assert_eq!(field(r, "execution_horizon").as_u64(), Some(4));
+    let r = c
+        .infer(&obs(rtc_keys(&lshape, &left, Value::from(2))))
+        .await
+        .unwrap();
+    let (_, got) = actions(&r);
+    let err = got
+        .iter()
+        .zip(&want)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        err <= 1e-4,
+        "served RTC chunk vs LeRobot: max abs err {err}"
+    );
+    // Without a leftover: the plain chunk (LeRobot's `action`).
+    let r = c
+        .infer(&obs(vec![("inference_delay", Value::from(2))]))
+        .await
+        .unwrap();
+    let (_, got) = actions(&r);
+    let (_, plain) = f32s(&read("outputs.safetensors"), "action");
+    let err = got
+        .iter()
+        .zip(&plain)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(err <= 1e-4, "plain chunk: max abs err {err}");
+    let bad: Vec<(Vec<(&str, Value)>, &str)> = vec![
+        (
+            rtc_keys(&[left.len()], &left, Value::from(2)),
+            "expected [rows, 4]",
+        ),
+        (
+            rtc_keys(&lshape, &left, Value::from(-1)),
+            "`inference_delay` must be a non-negative integer",
+        ),
+        (
+            vec![("prev_chunk_left_over", msgpack::ndarray_f32(&lshape, &left))],
+            "needs `inference_delay`",
+        ),
+        (
+            rtc_keys(&[7, 4], &[0.0; 28], Value::from(2)),
+            "more than the chunk",
+        ),
+        (
+            rtc_keys(&[1, 4], &[f32::NAN, 0.0, 0.0, 0.0], Value::from(0)),
+            "not finite",
+        ),
+    ];
+    for (extra, needle) in bad {
+        let mut c = PolicyClient::connect(&url).await.unwrap();
+        let e = c.infer(&obs(extra)).await.unwrap_err().to_string();
+        assert!(e.contains(needle), "{needle}: {e}");
+    }
+    // A server without --rtc refuses a leftover by name.
+    let plain_worker = PolicyWorker::spawn(WorkerOptions::new(
+        PolicySource::Dir(dir.clone().into()),
+        Backend::Gpu,
+    ))
+    .unwrap();
+    let (url, _) = start(plain_worker, quiet(KeyChoice::Fixed(keys))).await;
+    let mut c = PolicyClient::connect(&url).await.unwrap();
+    assert!(get(c.metadata.as_map().unwrap(), "rtc").is_none());
+    let e = c
+        .infer(&obs(rtc_keys(&lshape, &left, Value::from(2))))
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("start serve with --rtc"), "{e}");
+}

@@ -14,6 +14,7 @@
 
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
 use flashvla::control::{ActionSource, ControlOptions, Controller as RsController, HoldAction};
+use flashvla::model::rtc::{Leftover, PrefixSchedule, RtcConfig, RtcRequest};
 use flashvla::preprocess::lerobot::{self, Expect, RawObservation};
 use flashvla::preprocess::raw::{Dtype, RawArray};
 use flashvla::{
@@ -316,6 +317,26 @@ fn device(name: &str) -> Result<Device, Error> {
     }
 }
 
+/// An RTC leftover: `[rows, action_dim]` (or LeRobot's batch of one, `[1, rows, action_dim]`;
+/// an empty array is no rows), flattened.
+fn leftover(obj: &Bound<'_, PyAny>, action_dim: usize) -> PyResult<Vec<f32>> {
+    let what = "prev_chunk_left_over";
+    let v = raw_view(obj, what)?;
+    let shape = v.view.shape.clone();
+    let ok = match shape[..] {
+        [_, d] | [1, _, d] => d == action_dim,
+        [0] => true,
+        _ => false,
+    };
+    if !ok {
+        return Err(input(format!(
+            "{what} has shape {shape:?}; expected [rows, {action_dim}] (the un-executed rows of \
+             the last chunk)"
+        )));
+    }
+    floats(obj, what)
+}
+
 fn chunk_to_numpy<'py>(
     py: Python<'py>,
     chunk: &[Vec<f32>],
@@ -370,32 +391,88 @@ impl Policy {
 
     /// One isolated chunk, `[chunk_size, action_dim]` float32, un-normalised: S Euler steps
     /// from `noise` (`[chunk_size, max_action_dim]`, standard normal) or from Philox at `seed`.
-    #[pyo3(signature = (observation, noise = None, seed = 0))]
+    ///
+    /// Real-Time Chunking (LeRobot's keyword arguments): `prev_chunk_left_over`, the last
+    /// chunk's rows not yet executed (`[rows, action_dim]`, or `[1, rows, action_dim]`, as this
+    /// method returned them: un-normalised), steers the new chunk towards them over
+    /// `inference_delay` rows weighted 1 and up to `execution_horizon` rows falling to 0
+    /// (settings: [`Policy::set_rtc`], LeRobot's defaults until set). Dropping the first
+    /// `inference_delay` rows of the result is the caller's, as in LeRobot's action queue.
+    #[pyo3(signature = (observation, noise = None, seed = 0, inference_delay = None, prev_chunk_left_over = None, execution_horizon = None))]
+    #[allow(clippy::too_many_arguments)]
     fn predict_action_chunk<'py>(
         &self,
         py: Python<'py>,
         observation: &Bound<'py, PyAny>,
         noise: Option<&Bound<'py, PyAny>>,
         seed: u64,
+        inference_delay: Option<usize>,
+        prev_chunk_left_over: Option<&Bound<'py, PyAny>>,
+        execution_horizon: Option<usize>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let obs = self::observation(
-            &self.pre,
-            &expect(self.policy.config().state_dim),
-            observation,
-        )?;
+        let cfg = self.policy.config();
+        let obs = self::observation(&self.pre, &expect(cfg.state_dim), observation)?;
         let noise = noise.map(|n| floats(n, "noise")).transpose()?;
+        let leftover = prev_chunk_left_over
+            .map(|l| leftover(l, cfg.action_dim))
+            .transpose()?;
+        if leftover.is_some() && inference_delay.is_none() {
+            return Err(input(
+                "prev_chunk_left_over needs inference_delay (rows executed while this chunk is \
+                 inferred)",
+            ));
+        }
         let chunk = py
             .detach(|| -> Result<_, Error> {
                 let mut slot = lock(&self.isolated)?;
                 if slot.is_none() {
                     *slot = Some(self.policy.isolated_decoder()?);
                 }
-                slot.as_mut()
-                    .expect("set above")
-                    .decode(&obs, noise.as_deref(), seed)
+                let dec = slot.as_mut().expect("set above");
+                match &leftover {
+                    Some(l) => dec.decode_rtc(
+                        &obs,
+                        noise.as_deref(),
+                        seed,
+                        &RtcRequest {
+                            leftover: Leftover::Raw(l),
+                            inference_delay: inference_delay.expect("checked above"),
+                            execution_horizon,
+                        },
+                    ),
+                    None => dec.decode(&obs, noise.as_deref(), seed),
+                }
             })
             .map_err(err)?;
-        chunk_to_numpy(py, &chunk, self.policy.config().action_dim)
+        chunk_to_numpy(py, &chunk, cfg.action_dim)
+    }
+
+    /// Real-Time Chunking's settings for later `predict_action_chunk` calls (LeRobot's
+    /// `RTCConfig`): `prefix_attention_schedule` `"zeros"`, `"ones"`, `"linear"` or `"exp"`
+    /// (LeRobot's names in any case), the guidance cap and the default execution horizon.
+    #[pyo3(signature = (prefix_attention_schedule = "linear", max_guidance_weight = 10.0, execution_horizon = 10))]
+    fn set_rtc(
+        &self,
+        py: Python<'_>,
+        prefix_attention_schedule: &str,
+        max_guidance_weight: f32,
+        execution_horizon: usize,
+    ) -> PyResult<()> {
+        let cfg = RtcConfig {
+            prefix_attention_schedule: PrefixSchedule::parse(prefix_attention_schedule)
+                .map_err(err)?,
+            max_guidance_weight,
+            execution_horizon,
+        };
+        cfg.validate().map_err(err)?;
+        py.detach(|| -> Result<_, Error> {
+            let mut slot = lock(&self.isolated)?;
+            if slot.is_none() {
+                *slot = Some(self.policy.isolated_decoder()?);
+            }
+            slot.as_mut().expect("set above").set_rtc_config(cfg)
+        })
+        .map_err(err)
     }
 
     /// A streaming decoder for one episode at a time (FlashVLA checkpoints; `stock=True`
@@ -631,9 +708,11 @@ impl Controller {
     /// next inference starts `delay` d actions before the boundary. `period` (seconds) is the
     /// loop's nominal period, for the jitter metric; `hold` a fixed action for deadline misses
     /// (default: repeat the last one); `mode` `"streaming"` or `"isolated"` (default: the
-    /// checkpoint's own).
+    /// checkpoint's own). `rtc=True` (isolated) sends each launch the current chunk's
+    /// un-executed rows as Real-Time Chunking's leftover (LeRobot's default RTC settings) and
+    /// runs each new chunk from row d.
     #[new]
-    #[pyo3(signature = (path, horizon, delay, device = "auto", skip_stale = false, period = None, seed = 0, hold = None, mode = None))]
+    #[pyo3(signature = (path, horizon, delay, device = "auto", skip_stale = false, period = None, seed = 0, hold = None, mode = None, rtc = false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -646,6 +725,7 @@ impl Controller {
         seed: u64,
         hold: Option<&Bound<'_, PyAny>>,
         mode: Option<&str>,
+        rtc: bool,
     ) -> PyResult<Self> {
         let hold = hold.map(|h| floats(h, "hold")).transpose()?;
         let mode = match mode {
@@ -671,9 +751,11 @@ impl Controller {
             .detach(move || -> Result<_, Error> {
                 let mut wo = WorkerOptions::new(PolicySource::Dir(path), self::device(&dev)?);
                 wo.mode = mode;
+                wo.rtc = rtc.then(RtcConfig::default);
                 let worker = PolicyWorker::spawn(wo)?;
                 let mut opts = ControlOptions::new(horizon, delay);
                 opts.skip_stale = skip_stale;
+                opts.rtc = rtc;
                 opts.period = period;
                 opts.seed = seed;
                 if let Some(h) = hold {

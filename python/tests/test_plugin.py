@@ -211,3 +211,46 @@ def test_lerobot_eval_cli_builds_the_plugin_from_type_and_from_path(monkeypatch,
 def test_lerobot_cli_rejects_a_flashvla_policy_without_a_checkpoint(monkeypatch):
     with pytest.raises(ValueError, match="needs a checkpoint directory"):
         lerobot_eval_setup(monkeypatch, ["--policy.type=flashvla", "--policy.device=cpu"])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", ["smolvla_tiny", "pi05_tiny"])
+def test_plugin_rtc_equals_lerobot_native_rtc(name, backend):
+    """Two inferences the way LeRobot's RTC loop runs them: a plain chunk, then one guided
+    towards its rows from d on (the leftover), through LeRobot's native policy with an
+    RTCConfig and through the plugin with the same one. The native leftover is normalised (its
+    predict_action_chunk's space), the plugin's un-normalised (its own); the post-processed
+    actions must agree."""
+    from lerobot.configs import RTCAttentionSchedule
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    rtc = RTCConfig(prefix_attention_schedule=RTCAttentionSchedule.LINEAR, max_guidance_weight=10.0,
+                    execution_horizon=4)
+    d = fixture(name)
+    native, npre, npost = lerobot_native.load(d)
+    native.config.rtc_config = rtc
+    native.init_rtc_processor()
+    fp, fpre, fpost = plugin(d, backend, mode="isolated", rtc_config=rtc)
+    assert fp.supports_rtc()
+    o1, o2 = raw_observations(d, 2)
+    shape = (1, fp.flashvla.chunk_size, fp.flashvla.max_action_dim)
+    gen = torch.Generator().manual_seed(5)
+    n1, n2 = torch.randn(shape, generator=gen), torch.randn(shape, generator=gen)
+    delay = 2
+
+    def run(policy, pre, post):
+        with torch.no_grad():
+            first = policy.predict_action_chunk(pre(dict(o1)), noise=n1.clone())
+            second = policy.predict_action_chunk(pre(dict(o2)), noise=n2.clone(), inference_delay=delay,
+                                                 prev_chunk_left_over=first[0, delay:].clone())
+        return post(first)[0].numpy(), post(second)[0].numpy()
+
+    want_plain, want = run(native, npre, npost)
+    got_plain, got = run(fp, fpre, fpost)
+    assert np.abs(got_plain - want_plain).max() <= 1e-4
+    err = np.abs(got - want).max()
+    assert err <= 1e-4, f"RTC chunk: max abs err {err} against LeRobot's native {name}"
+    # The guidance did something: without the leftover the second chunk differs.
+    with torch.no_grad():
+        unguided = fpost(fp.predict_action_chunk(fpre(dict(o2)), noise=n2.clone()))[0].numpy()
+    assert np.abs(unguided - want).max() > 1e-2

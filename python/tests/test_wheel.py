@@ -296,3 +296,45 @@ except flashvla_rs.GpuError as e:
     assert r.returncode == 0, r.stderr
     assert "auto: cpu" in r.stdout, r.stdout
     assert "gpu: GpuError" in r.stdout and "no adapter" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rtc_matches_lerobots_real_time_chunking(backend):
+    """predict_action_chunk(..., inference_delay, prev_chunk_left_over, execution_horizon) against
+    LeRobot's own RTC on the tiny SmolVLA (tools/make_lerobot_fixtures.py: rtc.safetensors, one
+    case per prefix schedule). The wheel speaks un-normalised actions both ways, so the fixture's
+    normalised leftover and chunk are un-normalised with the checkpoint's action statistics."""
+    import json
+
+    from safetensors import safe_open
+
+    d = fixture("smolvla_tiny")
+    policy = flashvla_rs.Policy(d, device=device_of(backend))
+    tensors, meta = read_inputs(d / "inputs.safetensors")
+    obs = observation(tensors, meta)
+    with safe_open(d / "policy_postprocessor_step_0_unnormalizer_processor.safetensors", "np") as f:
+        mean, std = f.get_tensor("action.mean"), f.get_tensor("action.std")
+    with safe_open(d / "rtc.safetensors", "np") as f:
+        cases = json.loads(f.metadata()["cases"])
+        rtc = {k: f.get_tensor(k) for k in f.keys()}
+    plain = policy.predict_action_chunk(obs, noise=tensors["noise"])
+    for i, c in enumerate(cases):
+        policy.set_rtc(c["schedule"].upper(), c["max_guidance_weight"], c["execution_horizon"])
+        left = rtc[f"case{i}.leftover"] * std + mean
+        chunk = policy.predict_action_chunk(
+            obs, noise=tensors["noise"], inference_delay=c["inference_delay"],
+            prev_chunk_left_over=left[None], execution_horizon=c["request_horizon"])
+        want = rtc[f"case{i}.action.normalized"] * std + mean
+        np.testing.assert_allclose(chunk, want, atol=1e-4, rtol=0, err_msg=f"case {i}: {c}")
+        assert np.abs(chunk - plain).max() > 0.1, f"case {i} barely guided"
+    with pytest.raises(flashvla_rs.InputError, match="needs inference_delay"):
+        policy.predict_action_chunk(obs, noise=tensors["noise"], prev_chunk_left_over=left)
+    with pytest.raises(flashvla_rs.InputError, match=r"expected \[rows, 4\]"):
+        policy.predict_action_chunk(obs, noise=tensors["noise"], inference_delay=1,
+                                    prev_chunk_left_over=np.zeros((2, 3), np.float32))
+    with pytest.raises(flashvla_rs.InputError, match="RTC prefix schedule `cosine`"):
+        policy.set_rtc("cosine")
+    with pytest.raises(flashvla_rs.InputError, match="max_guidance_weight"):
+        policy.set_rtc("linear", 0.0)
+    # Still usable, and without a leftover still the plain chunk.
+    np.testing.assert_array_equal(policy.predict_action_chunk(obs, noise=tensors["noise"]), plain)

@@ -10,6 +10,10 @@
 //!   replaces the current one after E actions. d = 0 launches at the boundary and waits.
 //! - `skip_stale` ("RTC realignment"): a promoted chunk is consumed over rows [d, d + E), since
 //!   its first d rows were planned for the launch time, d steps ago. Needs d + E ≤ chunk rows.
+//! - `rtc` (LeRobot's Real-Time Chunking, [`crate::model::rtc`]; isolated workers with RTC on):
+//!   each launch also sends the current chunk's rows not yet executed as the leftover, with
+//!   inference delay d, and the new chunk is consumed from row d as with `skip_stale` (LeRobot's
+//!   action queue drops the first d rows). The episode's first inference has no leftover.
 //! - A chunk that is not ready when needed is a deadline miss: the step returns the hold action
 //!   (the last executed action, or a fixed safe action) and the controller tries again next step.
 //! - A cold-start inference (the streaming policy's first N − 1 after reset) yields a chunk of the
@@ -31,7 +35,7 @@ use serde::Serialize;
 use std::sync::Arc;
 use std::time::Duration;
 use web_time::Instant;
-use worker::{InferReply, InferRequest, Pending, PolicyInfo, PolicyWorker, Session};
+use worker::{InferReply, InferRequest, Pending, PolicyInfo, PolicyWorker, RtcInputs, Session};
 
 /// What a deadline miss executes.
 #[derive(Clone, Debug, PartialEq)]
@@ -51,6 +55,9 @@ pub struct ControlOptions {
     pub delay: usize,
     /// Consume a promoted chunk from row d (FlashVLA's `skip_stale_actions`).
     pub skip_stale: bool,
+    /// Guide each chunk towards the previous one's leftover (RTC), consuming it from row d.
+    /// Needs a worker with RTC on ([`worker::WorkerOptions::rtc`]).
+    pub rtc: bool,
     /// What a deadline miss executes.
     pub on_miss: HoldAction,
     /// The loop's nominal period, for jitter (deviation of step intervals from it).
@@ -66,6 +73,7 @@ impl ControlOptions {
             horizon,
             delay,
             skip_stale: false,
+            rtc: false,
             on_miss: HoldAction::Last,
             period: None,
             seed: 0,
@@ -294,11 +302,17 @@ impl Controller {
                 "delay d = {d} exceeds the horizon E = {e} (need 0 ≤ d ≤ E)"
             )));
         }
-        if opts.skip_stale && d + e > rows {
+        if (opts.skip_stale || opts.rtc) && d + e > rows {
             return Err(Error::Config(format!(
-                "skip_stale consumes rows [d, d + E) = [{d}, {}) but a chunk has {rows}",
+                "{} consumes rows [d, d + E) = [{d}, {}) but a chunk has {rows}",
+                if opts.rtc { "RTC" } else { "skip_stale" },
                 d + e
             )));
+        }
+        if opts.rtc && info.rtc.is_none() {
+            return Err(Error::Config(
+                "RTC needs a worker with RTC on (isolated mode, WorkerOptions::rtc)".into(),
+            ));
         }
         if let HoldAction::Fixed(a) = &opts.on_miss {
             if a.len() != info.action_dim || a.iter().any(|v| !v.is_finite()) {
@@ -436,13 +450,28 @@ impl Controller {
 
     fn launch(&mut self, obs: &Observation) {
         self.metrics.inferences += 1;
+        let mut req = InferRequest::new(obs.clone());
+        req.rtc = self.leftover();
         self.in_flight = Some(InFlight {
-            pending: self.session.infer(InferRequest {
-                obs: obs.clone(),
-                noise: None,
-            }),
+            pending: self.session.infer(req),
             launched: Instant::now(),
         });
+    }
+
+    /// With RTC: the current chunk's rows not yet executed, as the next inference's leftover
+    /// (LeRobot's `ActionQueue.get_left_over`). None before the first chunk or for a hold chunk.
+    fn leftover(&self) -> Option<RtcInputs> {
+        let cur = self
+            .current
+            .as_ref()
+            .filter(|c| self.opts.rtc && !c.reply.hold)?;
+        let r = &cur.reply;
+        let from = (cur.offset + self.executed).min(r.rows);
+        Some(RtcInputs {
+            leftover: r.actions[from * r.action_dim..].to_vec(),
+            inference_delay: self.opts.delay,
+            execution_horizon: None,
+        })
     }
 
     fn finish(&mut self, r: Result<InferReply>, launched: Instant) -> Result<()> {
@@ -550,7 +579,7 @@ impl Controller {
         } else {
             self.metrics.chunks += 1;
         }
-        let offset = if self.opts.skip_stale {
+        let offset = if self.opts.skip_stale || self.opts.rtc {
             self.opts.delay
         } else {
             0

@@ -14,6 +14,7 @@ use crate::config::ColdStartHold;
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
 use crate::guard::{check_chunk, ActionBounds, BoundsChoice};
+use crate::model::rtc::{Leftover, RtcConfig, RtcRequest};
 use crate::model::Observation;
 use crate::preprocess::Preprocessor;
 use crate::weights::HostWeights;
@@ -55,6 +56,8 @@ pub struct WorkerOptions {
     pub extra_latency: Duration,
     /// The bounds every chunk is checked against ([`crate::guard`]).
     pub action_bounds: BoundsChoice,
+    /// RTC for isolated sessions (`None`: requests carrying a leftover are refused).
+    pub rtc: Option<RtcConfig>,
 }
 
 impl WorkerOptions {
@@ -67,6 +70,7 @@ impl WorkerOptions {
             max_sessions: 64,
             extra_latency: Duration::ZERO,
             action_bounds: BoundsChoice::default(),
+            rtc: None,
         }
     }
 }
@@ -108,6 +112,9 @@ pub struct PolicyInfo {
     /// The state's normalisation (`None` for custom backends): what a synthetic or warm-up
     /// observation un-normalises from, so that it stays inside the statistics.
     pub state_norm: Option<crate::config::NormStats>,
+    /// RTC's settings when the worker guides isolated chunks (requests may then carry
+    /// [`InferRequest::rtc`]).
+    pub rtc: Option<RtcConfig>,
 }
 
 impl PolicyInfo {
@@ -137,6 +144,7 @@ impl PolicyInfo {
             cold_start: ColdStartHold::ZeroDelta,
             action_bounds: None,
             state_norm: None,
+            rtc: None,
         }
     }
 }
@@ -149,6 +157,32 @@ pub struct InferRequest {
     /// Caller noise, `[rows, max_action_dim]`: the fresh slot's noise when streaming, the whole
     /// chunk's when isolated. `None` draws it from the session's Philox stream.
     pub noise: Option<Vec<f32>>,
+    /// RTC guidance towards the previous chunk (isolated sessions of a worker with RTC on).
+    pub rtc: Option<RtcInputs>,
+}
+
+impl InferRequest {
+    /// A request for `obs` with the session's own noise and no RTC.
+    pub fn new(obs: Observation) -> InferRequest {
+        InferRequest {
+            obs,
+            noise: None,
+            rtc: None,
+        }
+    }
+}
+
+/// An inference's RTC inputs, owned (LeRobot's `prev_chunk_left_over`, `inference_delay`,
+/// `execution_horizon`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RtcInputs {
+    /// The previous chunk's rows not yet executed, un-normalised as replies carry them,
+    /// `[rows][action_dim]` row-major.
+    pub leftover: Vec<f32>,
+    /// d: rows executed while this inference runs.
+    pub inference_delay: usize,
+    /// This request's horizon instead of the worker's.
+    pub execution_horizon: Option<usize>,
 }
 
 /// One inference's output.
@@ -256,12 +290,15 @@ impl PolicyWorker {
                     let mut policy = load_policy(&opts.device, opts.source)?;
                     policy.set_action_bounds(&opts.action_bounds)?;
                     let pre = policy.preprocessor(None)?;
-                    let sessions = PolicySessions::new(
+                    let mut sessions = PolicySessions::new(
                         policy,
                         opts.mode,
                         opts.max_sessions,
                         opts.extra_latency,
                     )?;
+                    if let Some(r) = opts.rtc {
+                        sessions.set_rtc(r)?;
+                    }
                     let info = sessions.info(pre);
                     Ok((sessions, info))
                 })();
@@ -491,6 +528,7 @@ pub struct PolicySessions {
     mode: DecodeMode,
     max_sessions: usize,
     extra_latency: Duration,
+    rtc: Option<RtcConfig>,
     sessions: HashMap<SessionId, SessionState>,
 }
 
@@ -517,8 +555,22 @@ impl PolicySessions {
             mode,
             max_sessions,
             extra_latency,
+            rtc: None,
             sessions: HashMap::new(),
         })
+    }
+
+    /// Turns RTC on for isolated sessions (LeRobot's `RTCConfig`). Streaming sessions have
+    /// nothing to guide: refused.
+    pub fn set_rtc(&mut self, cfg: RtcConfig) -> Result<()> {
+        if self.mode == DecodeMode::Streaming {
+            return Err(Error::Config(
+                "RTC guides isolated decoding; this worker streams (use --mode isolated)".into(),
+            ));
+        }
+        cfg.validate()?;
+        self.rtc = Some(cfg);
+        Ok(())
     }
 
     /// What clients see of the policy, preprocessing with `pre`.
@@ -550,6 +602,7 @@ impl PolicySessions {
             cold_start: c.cold_start,
             action_bounds: self.policy.action_bounds().cloned(),
             state_norm: Some(c.state_norm.clone()),
+            rtc: self.rtc,
         }
     }
 
@@ -565,10 +618,13 @@ impl PolicySessions {
                 DecodeMode::Streaming => {
                     Decoder::Streaming(Box::new(self.policy.streamer(StreamOptions { seed })?))
                 }
-                DecodeMode::Isolated => Decoder::Isolated {
-                    decoder: Box::new(self.policy.isolated_decoder()?),
-                    seed,
-                },
+                DecodeMode::Isolated => {
+                    let mut decoder = Box::new(self.policy.isolated_decoder()?);
+                    if let Some(r) = self.rtc {
+                        decoder.set_rtc_config(r)?;
+                    }
+                    Decoder::Isolated { decoder, seed }
+                }
             };
             self.sessions.insert(
                 id,
@@ -588,6 +644,12 @@ impl Sessions for PolicySessions {
         let cfg = policy.config();
         let t0 = Instant::now();
         let extra = self.extra_latency;
+        if req.rtc.is_some() && self.rtc.is_none() {
+            return Err(Error::Input(
+                "this request carries an RTC leftover but RTC is off (start serve with --rtc)"
+                    .into(),
+            ));
+        }
         let st = self.state(id, seed)?;
         let (actions, rows, hold) = match &mut st.decoder {
             Decoder::Streaming(s) => {
@@ -611,11 +673,20 @@ impl Sessions for PolicySessions {
                 (out, rows, !chunk)
             }
             Decoder::Isolated { decoder, seed } => {
-                let chunk = decoder.decode(
-                    &req.obs,
-                    req.noise.as_deref(),
-                    seed.wrapping_add(st.inferences),
-                )?;
+                let (noise, seed) = (req.noise.as_deref(), seed.wrapping_add(st.inferences));
+                let chunk = match &req.rtc {
+                    Some(r) => decoder.decode_rtc(
+                        &req.obs,
+                        noise,
+                        seed,
+                        &RtcRequest {
+                            leftover: Leftover::Raw(&r.leftover),
+                            inference_delay: r.inference_delay,
+                            execution_horizon: r.execution_horizon,
+                        },
+                    )?,
+                    None => decoder.decode(&req.obs, noise, seed)?,
+                };
                 let rows = chunk.len();
                 (chunk.concat(), rows, false)
             }

@@ -222,7 +222,7 @@ impl Guide {
         max_action_dim: usize,
     ) -> Result<Guide> {
         cfg.validate()?;
-        if action_dim == 0 || leftover.len() % action_dim != 0 {
+        if action_dim == 0 || !leftover.len().is_multiple_of(action_dim) {
             return Err(Error::Input(format!(
                 "RTC leftover has {} values, not whole rows of action_dim {action_dim}",
                 leftover.len()

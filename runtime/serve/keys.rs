@@ -13,10 +13,10 @@
 //! without a vision tower, like the shipped demo; the metadata frame says so.
 
 use super::msgpack::{self, as_scalar, NdArray};
-use crate::control::worker::{InferRequest, PolicyInfo};
+use crate::control::worker::{InferRequest, PolicyInfo, RtcInputs};
 use crate::error::{Error, Result};
 use crate::preprocess::lerobot::{Decoded, Expect, Image, Prompt, RawObservation};
-use crate::preprocess::raw::RawArray;
+use crate::preprocess::raw::{RawArray, Scalar};
 use rmpv::Value;
 use serde::{Deserialize, Serialize};
 use std::borrow::Cow;
@@ -411,9 +411,73 @@ fn parse(value: &Value, choice: &KeyChoice, info: &PolicyInfo) -> Result<WireReq
             )),
             e => e,
         })?;
+    let rtc = rtc_inputs(root, info)?;
     Ok(WireRequest {
         keys: keys.name,
-        request: InferRequest { obs, noise },
+        request: InferRequest { obs, noise, rtc },
         images,
     })
+}
+
+/// The request key of RTC's leftover: the previous chunk's rows not yet executed, as served
+/// (un-normalised), a float ndarray `[rows, action_dim]` (LeRobot's `prev_chunk_left_over`).
+pub const RTC_LEFTOVER_KEY: &str = "prev_chunk_left_over";
+/// The request key of RTC's inference delay d (an integer ≥ 0; needed with a leftover).
+pub const RTC_DELAY_KEY: &str = "inference_delay";
+/// The request key of RTC's execution horizon for this request (optional integer).
+pub const RTC_HORIZON_KEY: &str = "execution_horizon";
+
+/// RTC's request keys. Without a leftover (an episode's first request) there is nothing to
+/// guide towards, as in LeRobot, and the delay is ignored.
+fn rtc_inputs(root: &[(Value, Value)], info: &PolicyInfo) -> Result<Option<RtcInputs>> {
+    let left = match msgpack::get(root, RTC_LEFTOVER_KEY) {
+        None | Some(Value::Nil) => return Ok(None),
+        Some(v) => v,
+    };
+    if info.rtc.is_none() {
+        return Err(Error::Request(format!(
+            "`{RTC_LEFTOVER_KEY}` asks for RTC, which is off: start serve with --rtc (isolated mode)"
+        )));
+    }
+    let what = format!("`{RTC_LEFTOVER_KEY}`");
+    let a = NdArray::from_value(left, &what)
+        .ok_or_else(|| Error::Request(format!("{what} is not an ndarray")))??;
+    let dim = info.action_dim;
+    let rows_ok = match a.shape[..] {
+        [_, d] => d == dim,
+        [0] => true,
+        _ => false,
+    };
+    if !rows_ok {
+        return Err(Error::Request(format!(
+            "{what} has shape {:?}; expected [rows, {dim}] (the un-executed rows of the last chunk)",
+            a.shape
+        )));
+    }
+    let count = |key: &str, v: &Value| -> Result<usize> {
+        match as_scalar(v) {
+            Some(Scalar::Int(i)) if i >= 0 => Ok(i as usize),
+            Some(Scalar::UInt(u)) => Ok(u as usize),
+            _ => Err(Error::Request(format!(
+                "`{key}` must be a non-negative integer"
+            ))),
+        }
+    };
+    let inference_delay = match msgpack::get(root, RTC_DELAY_KEY) {
+        Some(v) => count(RTC_DELAY_KEY, v)?,
+        None => {
+            return Err(Error::Request(format!(
+                "`{RTC_LEFTOVER_KEY}` needs `{RTC_DELAY_KEY}` (steps executed while this chunk is inferred)"
+            )))
+        }
+    };
+    let execution_horizon = match msgpack::get(root, RTC_HORIZON_KEY) {
+        None | Some(Value::Nil) => None,
+        Some(v) => Some(count(RTC_HORIZON_KEY, v)?),
+    };
+    Ok(Some(RtcInputs {
+        leftover: a.to_f32(),
+        inference_delay,
+        execution_horizon,
+    }))
 }

@@ -223,6 +223,32 @@ pub fn metadata(worker: &PolicyWorker, opts: &ServeOptions) -> Value {
             ]),
         ),
     ];
+    // RTC (serve --rtc): its settings and the request keys that carry the leftover.
+    if let Some(r) = &i.rtc {
+        use keys::{RTC_DELAY_KEY, RTC_HORIZON_KEY, RTC_LEFTOVER_KEY};
+        m.push((
+            "rtc",
+            msgpack::map(vec![
+                (
+                    "prefix_attention_schedule",
+                    Value::from(r.prefix_attention_schedule.name()),
+                ),
+                (
+                    "max_guidance_weight",
+                    Value::from(r.max_guidance_weight as f64),
+                ),
+                ("execution_horizon", Value::from(r.execution_horizon as u64)),
+                (
+                    "request_keys",
+                    Value::Array(
+                        [RTC_LEFTOVER_KEY, RTC_DELAY_KEY, RTC_HORIZON_KEY]
+                            .map(Value::from)
+                            .to_vec(),
+                    ),
+                ),
+            ]),
+        ));
+    }
     if let Some(b) = &i.action_bounds {
         let list = |v: &[f32]| Value::Array(v.iter().map(|&x| Value::from(x as f64)).collect());
         m.push((

@@ -3,6 +3,7 @@
 from dataclasses import dataclass
 
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
 
 @PreTrainedConfig.register_subclass("flashvla")
@@ -21,6 +22,9 @@ class FlashVLAConfig(PreTrainedConfig):
     seed: the streaming decoder's noise seed (isolated chunks draw their noise from torch's
         global generator, as LeRobot's own SmolVLA and pi0.5 do).
     tokenizer: a tokenizer.json (or its directory) where the checkpoint has none.
+    rtc_config: LeRobot's Real-Time Chunking settings (isolated mode), as SmolVLA's and pi0.5's
+        configs carry them: with it enabled, `predict_action_chunk(..., inference_delay=,
+        prev_chunk_left_over=, execution_horizon=)` guides the chunk towards the leftover.
     """
 
     checkpoint: str | None = None
@@ -29,6 +33,7 @@ class FlashVLAConfig(PreTrainedConfig):
     n_action_steps: int | None = None
     seed: int = 0
     tokenizer: str | None = None
+    rtc_config: RTCConfig | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

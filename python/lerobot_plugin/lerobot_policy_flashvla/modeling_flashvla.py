@@ -59,6 +59,11 @@ class FlashVLAPolicy(PreTrainedPolicy):
         rows = self.flashvla.stream_chunk_size if self.streaming else self.flashvla.chunk_size
         self.n_action_steps = min(config.n_action_steps or rows, rows)
         self.streamer = self.flashvla.streamer(seed=config.seed) if self.streaming else None
+        if self._rtc_enabled():
+            if self.streaming:
+                raise ValueError("RTC guides isolated decoding: use mode='isolated' with rtc_config")
+            r = config.rtc_config
+            self.flashvla.set_rtc(r.prefix_attention_schedule.value, r.max_guidance_weight, r.execution_horizon)
         # No trainable weights live in torch; LeRobot reads a parameter's device in places.
         self._anchor = torch.nn.Parameter(torch.zeros(0), requires_grad=False)
         self.reset()
@@ -96,6 +101,13 @@ class FlashVLAPolicy(PreTrainedPolicy):
     def forward(self, batch):
         raise NotImplementedError("the flashvla policy runs inference only; train with LeRobot's own policy")
 
+    def supports_rtc(self) -> bool:
+        """Isolated decoding takes LeRobot's RTC keyword arguments; a stream has no chunk to guide."""
+        return not self.streaming
+
+    def _rtc_enabled(self) -> bool:
+        return self.config.rtc_config is not None and self.config.rtc_config.enabled
+
     def reset(self):
         """A new episode: the action queue empties and the stream restarts (its cold start)."""
         self._queue = deque(maxlen=self.n_action_steps)
@@ -116,7 +128,19 @@ class FlashVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, noise: Tensor | None = None, **kwargs) -> Tensor:
         """`[1, rows, action_dim]` un-normalised actions: one isolated chunk, or one streaming
-        tick's chunk (the hold action during the cold start)."""
+        tick's chunk (the hold action during the cold start).
+
+        With `rtc_config` enabled, LeRobot's RTC keywords (`inference_delay`,
+        `prev_chunk_left_over`, `execution_horizon`) guide the isolated chunk; the leftover is in
+        this method's own (un-normalised) action space, which is what LeRobot's action queue
+        keeps as the "original" actions of this policy. Without it they are ignored, as by
+        LeRobot's own policies."""
+        rtc = {}
+        left = kwargs.get("prev_chunk_left_over")
+        if self._rtc_enabled() and left is not None:
+            rtc = dict(inference_delay=kwargs.get("inference_delay"),
+                       prev_chunk_left_over=np.ascontiguousarray(_numpy(left), dtype=np.float32),
+                       execution_horizon=kwargs.get("execution_horizon"))
         obs = self._observation(batch)
         if self.streaming:
             if noise is not None:
@@ -131,7 +155,7 @@ class FlashVLAPolicy(PreTrainedPolicy):
                 if n.shape[0] != 1:
                     raise ValueError(f"noise of batch {n.shape[0]}: flashvla decodes one observation at a time")
                 n = n[0]
-            actions = self.flashvla.predict_action_chunk(obs, noise=np.ascontiguousarray(n, dtype=np.float32))
+            actions = self.flashvla.predict_action_chunk(obs, noise=np.ascontiguousarray(n, dtype=np.float32), **rtc)
         return torch.from_numpy(actions)[None].to(self.config.device or "cpu")
 
     def flashvla_step(self, obs: dict) -> flashvla_rs.Step:

@@ -80,3 +80,42 @@ impl BoundsArgs {
         self.choice_or(flashvla::guard::BoundsChoice::default())
     }
 }
+
+/// `--rtc` and its settings (LeRobot's `RTCConfig`), shared by run and serve.
+#[derive(clap::Args, Clone)]
+pub struct RtcArgs {
+    /// Real-Time Chunking (LeRobot 0.6.1's) for isolated decoding: a request carrying the last
+    /// chunk's un-executed rows (`prev_chunk_left_over`, with `inference_delay`) gets a chunk
+    /// guided towards them. With `run --async`, the controller sends them itself.
+    #[arg(long)]
+    rtc: bool,
+    /// With --rtc: how the prefix weights fall from 1 to 0 over the execution horizon.
+    #[arg(long, value_enum, default_value_t = flashvla::model::rtc::PrefixSchedule::Linear)]
+    rtc_schedule: flashvla::model::rtc::PrefixSchedule,
+    /// With --rtc: the largest guidance weight.
+    #[arg(long, default_value_t = 10.0, value_parser = guidance)]
+    rtc_max_guidance_weight: f64,
+    /// With --rtc: rows guided towards the leftover (a request may name its own).
+    #[arg(long, default_value_t = 10, value_parser = count::<0, 1024>)]
+    rtc_execution_horizon: usize,
+}
+
+fn guidance(s: &str) -> Result<f64, String> {
+    let g: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if g.is_finite() && g > 0.0 && g <= 1e6 {
+        Ok(g)
+    } else {
+        Err(format!("{g} is not a guidance weight in (0, 1e6]"))
+    }
+}
+
+impl RtcArgs {
+    /// The RTC settings, or `None` without `--rtc`.
+    pub fn config(&self) -> Option<flashvla::model::rtc::RtcConfig> {
+        self.rtc.then_some(flashvla::model::rtc::RtcConfig {
+            prefix_attention_schedule: self.rtc_schedule,
+            max_guidance_weight: self.rtc_max_guidance_weight as f32,
+            execution_horizon: self.rtc_execution_horizon,
+        })
+    }
+}

@@ -1,7 +1,7 @@
 //! `flashvla run`: the demo (or any) policy over a synthetic observation stream, directly or
 //! under the async controller.
 
-use crate::args::{count, hz, latency_ms, BoundsArgs};
+use crate::args::{count, hz, latency_ms, BoundsArgs, RtcArgs};
 use crate::ui::{self, model_or_demo};
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
 use flashvla::control::{ActionSource, ControlOptions, Controller};
@@ -53,6 +53,8 @@ pub struct RunArgs {
     extra_latency_ms: f64,
     #[command(flatten)]
     bounds: BoundsArgs,
+    #[command(flatten)]
+    rtc: RtcArgs,
 }
 
 /// The synthetic observation shape of a worker's policy (what it reports, not its config).
@@ -197,12 +199,15 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
     // Both ranges are checked by clap, so these durations cannot overflow.
     opts.extra_latency = Duration::from_secs_f64(a.extra_latency_ms / 1e3);
     opts.action_bounds = a.bounds.choice()?;
+    opts.rtc = a.rtc.config();
+    let opts_rtc = opts.rtc.is_some();
     let worker = PolicyWorker::spawn(opts)?;
     let info = worker.info().clone();
     let horizon = a.horizon.unwrap_or(info.chunk_rows);
     let period = Duration::from_secs_f64(1.0 / a.hz);
     let mut copts = ControlOptions::new(horizon, a.delay);
     copts.skip_stale = a.skip_stale;
+    copts.rtc = opts_rtc;
     copts.period = Some(period);
     copts.seed = a.seed;
     let mut ctl = Controller::new(&worker, copts)?;
@@ -215,7 +220,11 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             info.adapter,
             a.hz,
             a.delay,
-            if a.skip_stale { ", skip stale" } else { "" },
+            match (a.skip_stale, opts_rtc) {
+                (_, true) => ", RTC",
+                (true, false) => ", skip stale",
+                _ => "",
+            },
             a.ticks
         );
     }
@@ -267,7 +276,7 @@ fn run_async(a: RunArgs) -> flashvla::Result<ExitCode> {
             "{}",
             serde_json::json!({"summary": {
                 "steps": a.ticks, "hz_target": a.hz, "hz": a.ticks as f64 / wall,
-                "horizon": horizon, "delay": a.delay, "skip_stale": a.skip_stale,
+                "horizon": horizon, "delay": a.delay, "skip_stale": a.skip_stale, "rtc": opts_rtc,
                 "backend": info.backend.name(), "mode": info.mode.name(),
                 "actions": sources, "control": r,
             }})

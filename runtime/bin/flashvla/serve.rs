@@ -1,6 +1,6 @@
 //! `flashvla serve`: the openpi-protocol websocket server.
 
-use crate::args::{age, count, seconds, BoundsArgs};
+use crate::args::{age, count, seconds, BoundsArgs, RtcArgs};
 use crate::run::{obs_shape_of_info, synthetic_observation};
 use crate::ui::model_or_demo;
 use flashvla::control::worker::{PolicySource, PolicyWorker, WorkerOptions};
@@ -69,6 +69,8 @@ pub struct ServeArgs {
     token_file: Option<PathBuf>,
     #[command(flatten)]
     bounds: BoundsArgs,
+    #[command(flatten)]
+    rtc: RtcArgs,
 }
 
 /// The serve token: `--token-file`, else FLASHVLA_SERVE_TOKEN, else none.
@@ -92,6 +94,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
     // One more than the connections: the warm-up session below, closed before serving.
     wopts.max_sessions = a.max_connections + 1;
     wopts.action_bounds = a.bounds.choice()?;
+    wopts.rtc = a.rtc.config();
     let worker = PolicyWorker::spawn(wopts)?;
     // Compile every pipeline before the first client arrives (the first inference is otherwise
     // hundreds of milliseconds slower): one inference on a throwaway session.
@@ -100,7 +103,7 @@ pub fn serve(a: ServeArgs) -> flashvla::Result<ExitCode> {
         let warm = worker.session(a.seed);
         let mut obs = synthetic_observation(&obs_shape_of_info(info), 0);
         obs.tokens = flashvla::serve::keys::encode_prompt(info, "warm up", &obs.state)?;
-        warm.infer(flashvla::control::worker::InferRequest { obs, noise: None })
+        warm.infer(flashvla::control::worker::InferRequest::new(obs))
             .wait()?;
     }
     let opts = ServeOptions {
