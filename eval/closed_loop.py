@@ -75,10 +75,10 @@ def episode_noise(seed, index, rows, dims):
 class FlashvlaServer:
     """`flashvla serve` on a free loopback port, for the lifetime of this object."""
 
-    def __init__(self, binary, checkpoint, backend="gpu", seed=0):
+    def __init__(self, binary, checkpoint, backend="gpu", seed=0, extra=()):
         self.port = _free_port()
         args = [binary, "serve", "--checkpoint", checkpoint, "--port", str(self.port), "--keys", KEYS,
-                "--backend", backend, "--seed", str(seed)]
+                "--backend", backend, "--seed", str(seed), *extra]
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 300
         while time.time() < deadline:
@@ -134,9 +134,17 @@ class FlashvlaPolicy:
         self.episodes += 1
         self._reset, self.seed, self.index = self.reset_key, seed, 0
 
-    def __call__(self, obs):
+    def __call__(self, obs, rtc=None):
+        """One inference; `rtc` = (leftover rows, d) from an RTC scheduler, sent as LeRobot's
+        keyword arguments (`serve --rtc`)."""
         state, image, prompt = obs
         req = {"observation/state": state, "observation/image": image, "prompt": prompt}
+        if rtc is not None:
+            if "rtc" not in self.meta:
+                raise RuntimeError("an RTC mode needs `flashvla serve --rtc`")
+            left, delay = rtc
+            req["prev_chunk_left_over"] = np.ascontiguousarray(left, dtype=np.float32)
+            req["inference_delay"] = int(delay)
         if self._reset:
             req["reset"] = True
             self._reset = False
@@ -188,11 +196,12 @@ class LeRobotPolicy:
         pass
 
 
-def run_episode(task, seed, policy, horizon, delay, max_steps=mw.MAX_STEPS, record=False):
-    """One episode on the simulator's clock; stops at the first success or at Meta-World's limit."""
+def run_episode(task, seed, policy, horizon, delay, max_steps=mw.MAX_STEPS, record=False, rtc=False):
+    """One episode on the simulator's clock; stops at the first success or at Meta-World's limit.
+    With `rtc`, the scheduler hands each inference the executing chunk's leftover (scheduler.py)."""
     policy.start(seed)
     state = task.reset(seed)
-    sched = Scheduler(horizon, delay, policy)
+    sched = Scheduler(horizon, delay, policy, rtc=rtc)
     actions = []
     t0 = time.perf_counter()
     success = False
@@ -250,12 +259,24 @@ def controls(tasks, seeds, limits=None):
     return out
 
 
-def make_policy(mode, binary, backend):
-    """(policy, server or None) for a mode entry."""
+def rtc_args(cfg):
+    """`flashvla serve`'s RTC flags for the config's `rtc` settings (hard.json)."""
+    r = cfg["rtc"]
+    return ["--rtc", "--rtc-schedule", r["prefix_attention_schedule"].lower(),
+            "--rtc-max-guidance-weight", str(r["max_guidance_weight"]),
+            "--rtc-execution-horizon", str(r["execution_horizon"])]
+
+
+def make_policy(mode, binary, backend, cfg=None):
+    """(policy, server or None) for a mode entry; an RTC mode's server runs with the config's
+    RTC settings."""
     ck = os.path.join(ROOT, mode["checkpoint"])
     if mode["runtime"] == "lerobot":
+        if mode.get("rtc"):
+            raise ValueError(f"{mode['name']}: RTC modes run on flashvla")
         return LeRobotPolicy(ck), None
-    server = FlashvlaServer(binary, ck, backend)
+    extra = rtc_args(cfg) if mode.get("rtc") else []
+    server = FlashvlaServer(binary, ck, backend, extra=extra)
     return FlashvlaPolicy(server, ck, isolated_noise=True), server
 
 
@@ -267,13 +288,14 @@ def evaluate(cfg, binary, backend, only=None, log=print):
         for mode in cfg["modes"]:
             if only and mode["name"] not in only:
                 continue
-            policy, server = make_policy(mode, binary, backend)
+            policy, server = make_policy(mode, binary, backend, cfg)
             try:
                 per_task = {}
                 t0 = time.time()
                 for name, task in tasks.items():
                     policy.latencies_ms = []
-                    eps = [run_episode(task, s, policy, cfg["horizon"], mode.get("delay", 0), episode_limit(cfg, name))
+                    eps = [run_episode(task, s, policy, cfg["horizon"], mode.get("delay", 0), episode_limit(cfg, name),
+                                       rtc=bool(mode.get("rtc")))
                            for s in seeds]
                     per_task[name] = summarize(eps, policy.latencies_ms)
                     log(f"{mode['name']:>28} {name:>24}: {per_task[name]['successes']}/{len(eps)}"
@@ -450,10 +472,6 @@ def main():
     cfg.pop("_comment", None)
     if args.episodes:
         cfg["episodes"] = args.episodes
-    rtc = [m["name"] for m in cfg["modes"] if m.get("rtc") and (not args.modes or m["name"] in args.modes)]
-    if rtc:
-        raise SystemExit(f"{rtc}: RTC modes are not driven by closed_loop.py yet (issue 27, part 3); "
-                         "run the others with --modes")
     needs_flashvla = args.check_lerobot or any(
         m["runtime"] == "flashvla" and (not args.modes or m["name"] in args.modes) for m in cfg["modes"])
     if needs_flashvla and not os.path.exists(args.flashvla):

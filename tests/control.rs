@@ -206,8 +206,9 @@ fn skip_stale_consumes_rows_d_to_d_plus_e() {
     ));
 }
 
-/// RTC: every launch after the first sends the current chunk's rows not yet executed (from row
-/// d + E − d = E of it) as the leftover with delay d, and each new chunk runs from row d.
+/// RTC: every launch after the first sends the current chunk's rows not yet executed as the
+/// leftover with delay d. The first chunk was waited for and runs from row 0 (launch 1, at step
+/// E − d, gets its rows from E − d); later chunks run from row d, so their leftovers start at E.
 #[test]
 fn rtc_sends_the_leftover_and_consumes_rows_d_to_d_plus_e() {
     let (e, d) = (4, 2);
@@ -221,8 +222,12 @@ fn rtc_sends_the_leftover_and_consumes_rows_d_to_d_plus_e() {
         settle(&mut c);
         let a = c.act(&obs(s)).unwrap();
         let k = s / e;
-        let launch = if k == 0 { 0 } else { k * e - d };
-        assert_eq!(a.values[0], (100 * launch + d + s % e) as f32, "step {s}");
+        let (launch, offset) = if k == 0 { (0, 0) } else { (k * e - d, d) };
+        assert_eq!(
+            a.values[0],
+            (100 * launch + offset + s % e) as f32,
+            "step {s}"
+        );
     }
     settle(&mut c);
     let rtc = r.rtc.lock().unwrap().clone();
@@ -238,7 +243,8 @@ fn rtc_sends_the_leftover_and_consumes_rows_d_to_d_plus_e() {
         assert_eq!(inputs.execution_horizon, None);
         // The previous chunk (launched at launched[i - 1]) from row E: rows E..ROWS.
         let prev = launched[i - 1];
-        let want: Vec<f32> = (e..ROWS)
+        let from = if i == 1 { e - d } else { e };
+        let want: Vec<f32> = (from..ROWS)
             .flat_map(|r| [100.0 * prev + r as f32, -1.0])
             .collect();
         assert_eq!(inputs.leftover, want, "launch {i}");

@@ -123,20 +123,22 @@ def test_the_demo_config_records_what_the_protocol_says(proto):
     assert used <= seed_range(proto["seeds"]["demos"])
 
 
-def test_closed_loop_runs_the_protocols_seeds_and_limits_and_refuses_rtc_for_now(proto):
-    import subprocess
-
+def test_closed_loop_runs_the_protocols_seeds_limits_and_rtc_settings(proto):
     import closed_loop
 
     assert closed_loop.eval_seeds(proto) == list(range(20_000, 20_050))
     assert closed_loop.eval_seeds(load("eval/configs/benchmark.json"))[:2] == [10_000, 10_001]
     assert closed_loop.episode_limit(proto, "assembly-v3") == proto["episode_limits"]["assembly-v3"]
     assert closed_loop.episode_limit(load("eval/configs/benchmark.json"), "push-v3") == mw.MAX_STEPS
-    # Until RTC is in flashvla, a run that includes an RTC mode stops before it starts anything, rather
-    # than running it as plain isolated decoding.
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "eval/closed_loop.py"), "--config",
-                        os.path.join(ROOT, "eval/configs/hard.json")], capture_output=True, text=True, timeout=60)
-    assert r.returncode != 0 and "RTC modes are not driven" in r.stderr
+    # RTC modes serve with the protocol's RTC settings, under flashvla serve's flag names.
+    r = proto["rtc"]
+    assert closed_loop.rtc_args(proto) == [
+        "--rtc", "--rtc-schedule", "linear", "--rtc-max-guidance-weight", str(r["max_guidance_weight"]),
+        "--rtc-execution-horizon", str(r["execution_horizon"])]
+    assert r["execution_horizon"] == proto["horizon"]
+    rtc_modes = [m for m in proto["modes"] if m.get("rtc")]
+    assert [m["delay"] for m in rtc_modes] == proto["delays"]
+    assert all(m["runtime"] == "flashvla" and m["checkpoint"].endswith("hard-stock") for m in rtc_modes)
 
 
 def test_every_version_is_listed_with_its_reason(proto):

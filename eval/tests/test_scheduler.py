@@ -78,3 +78,35 @@ def test_bad_settings_are_errors():
     s = Scheduler(8, 1, lambda o: ([[0.0]] * 4, False))
     with pytest.raises(ValueError, match="cannot serve E = 8"):
         s.act(lambda: None)
+
+
+@pytest.mark.parametrize("e,d", [(8, 0), (8, 2), (8, 6), (4, 4)])
+def test_rtc_hands_over_the_unexecuted_rows_and_consumes_rows_d_to_d_plus_e(e, d):
+    """RTC: launch k >= 1 gets the rows of chunk k - 1 not yet executed at its launch step, with
+    d. Chunk 0 was waited for and runs from row 0, so launch 1 (at step E - d) gets its rows from
+    E - d; later chunks run rows [d, d + E) (d = 0: from 0), so their leftovers start at row E."""
+    rows = 16
+    calls = []
+
+    def infer(obs, rtc=None):
+        k = len(calls)
+        calls.append(rtc)
+        return [(k, r) for r in range(rows)], False
+
+    s = Scheduler(e, d, infer, rtc=True)
+    actions = [s.act(lambda: None)[0] for _ in range(5 * e)]
+    assert calls[0] is None
+    for k, rtc in enumerate(calls[1:], start=1):
+        left, delay = rtc
+        start = e - d if k == 1 else e
+        assert delay == d and left == [(k - 1, r) for r in range(start, rows)], (k, left)
+    assert [r for _, r in actions[:e]] == list(range(e))
+    assert [r for _, r in actions[e:2 * e]] == list(range(d, d + e))
+
+
+def test_rtc_needs_room_for_d_plus_e_rows():
+    s = Scheduler(8, 4, lambda o, rtc=None: ([[0.0]] * 10, False), rtc=True)
+    for _ in range(8):  # the first chunk was waited for: rows 0..8 of 10 serve
+        s.act(lambda: None)
+    with pytest.raises(ValueError, match="after skipping d = 4"):
+        s.act(lambda: None)

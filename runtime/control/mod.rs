@@ -13,7 +13,9 @@
 //! - `rtc` (LeRobot's Real-Time Chunking, [`crate::model::rtc`]; isolated workers with RTC on):
 //!   each launch also sends the current chunk's rows not yet executed as the leftover, with
 //!   inference delay d, and the new chunk is consumed from row d as with `skip_stale` (LeRobot's
-//!   action queue drops the first d rows). The episode's first inference has no leftover.
+//!   action queue drops the rows its inference delay covered). A chunk the loop waited for (the
+//!   episode's first; every one at d = 0) had no delay and runs from row 0. The episode's first
+//!   inference has no leftover.
 //! - A chunk that is not ready when needed is a deadline miss: the step returns the hold action
 //!   (the last executed action, or a fixed safe action) and the controller tries again next step.
 //! - A cold-start inference (the streaming policy's first N − 1 after reset) yields a chunk of the
@@ -541,13 +543,14 @@ impl Controller {
                 // instead of blocking, and the new chunk is taken at a later step.
                 self.launch(obs);
             }
-            if (idle && !self.fault_pending) || d == 0 {
+            let waited = (idle && !self.fault_pending) || d == 0;
+            if waited {
                 if let Err(err) = self.wait_in_flight() {
                     self.fault(err);
                 }
             }
             match self.ready.take() {
-                Some(reply) => self.promote(reply),
+                Some(reply) => self.promote(reply, waited),
                 None => {
                     self.hold_into(obs, out);
                     if self.fault_pending {
@@ -572,14 +575,15 @@ impl Controller {
         })
     }
 
-    fn promote(&mut self, reply: InferReply) {
+    /// Makes `reply` the current chunk; `waited`: the loop blocked on it (no delay to skip).
+    fn promote(&mut self, reply: InferReply, waited: bool) {
         self.fault_pending = false;
         if reply.hold {
             self.metrics.hold_chunks += 1;
         } else {
             self.metrics.chunks += 1;
         }
-        let offset = if self.opts.skip_stale || self.opts.rtc {
+        let offset = if self.opts.skip_stale || (self.opts.rtc && !waited) {
             self.opts.delay
         } else {
             0
