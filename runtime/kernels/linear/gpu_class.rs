@@ -3,26 +3,17 @@
 //! buffer and W from its buffer or texture through the shader's common loads, and ends in the
 //! common epilogue; which one runs is the device's tuning (`runtime/tune` measures them).
 
-use super::variants::gpu_class_spec;
-use super::{Problem, KERNEL, SKINNY_ROWS};
+use super::variants::{
+    coop_defines, gpu_class_spec, shared_defines, skinny_capacity, skinny_defines,
+};
+use super::{Problem, KERNEL};
 use crate::error::Result;
 use crate::gpu::{build, grid, Bind, Dispatch, Gpu, SharedTile};
 
 /// `gemm_shared`: one workgroup per BM × BN output tile.
 pub(super) fn shared(gpu: &Gpu, p: &Problem, tile: SharedTile) -> Result<Dispatch> {
-    let [bm, bn, tm, tn] = tile.dims();
-    let spec = gpu_class_spec(
-        "gemm_shared",
-        p,
-        vec![
-            ("GEMM_SHARED", "1".into()),
-            ("BM", bm.to_string()),
-            ("BN", bn.to_string()),
-            ("TM", tm.to_string()),
-            ("TN", tn.to_string()),
-        ],
-        false,
-    );
+    let [bm, bn, ..] = tile.dims();
+    let spec = gpu_class_spec("gemm_shared", p, shared_defines(tile), false);
     let row_blocks = p.m.div_ceil(bm as usize);
     let mut params = p.params();
     params.row_blocks = row_blocks as u32;
@@ -46,12 +37,6 @@ pub(super) fn shared(gpu: &Gpu, p: &Problem, tile: SharedTile) -> Result<Dispatc
     Ok(d)
 }
 
-/// Row capacity of a `skinny` pipeline for `m` rows: the next multiple of 8 (its per-lane sums
-/// are unrolled to this many rows).
-pub(super) fn skinny_capacity(m: usize) -> usize {
-    m.div_ceil(8).clamp(1, SKINNY_ROWS / 8) * 8
-}
-
 /// Whether `skinny` reduces a column's 8 lanes with subgroup shuffles: subgroups of at least 8
 /// lanes, so each column's 8 consecutive invocations share one.
 fn subgroup_reduce(gpu: &Gpu) -> bool {
@@ -68,16 +53,7 @@ pub(super) fn skinny(gpu: &Gpu, p: &Problem, splits: u8) -> Result<Dispatch> {
     let per_slice = k4.div_ceil(splits).div_ceil(8) * 8;
     let splits = k4.div_ceil(per_slice);
     let split = splits > 1;
-    let mut defines = vec![
-        ("SKINNY", "1".to_string()),
-        ("MAXR", skinny_capacity(p.m).to_string()),
-    ];
-    if subgroup_reduce(gpu) {
-        defines.push(("SG_REDUCE", "1".into()));
-    }
-    if split {
-        defines.push(("SPLIT", "1".into()));
-    }
+    let defines = skinny_defines(skinny_capacity(p.m), subgroup_reduce(gpu), split);
     let strips = p.n.div_ceil(8);
     let mut params = p.params();
     params.strips = strips as u32;
@@ -132,7 +108,7 @@ pub(super) fn skinny(gpu: &Gpu, p: &Problem, splits: u8) -> Result<Dispatch> {
 
 /// `coop`: one 32-invocation workgroup per 32 × 32 output tile.
 pub(super) fn coop(gpu: &Gpu, p: &Problem) -> Result<Dispatch> {
-    let spec = gpu_class_spec("coop", p, vec![("COOP", "1".into())], false);
+    let spec = gpu_class_spec("coop", p, coop_defines(), false);
     let row_blocks = p.m.div_ceil(32);
     let mut params = p.params();
     params.row_blocks = row_blocks as u32;

@@ -2,9 +2,8 @@
 //! GEMM's per-row code written out, and the list naga validates.
 
 use super::blocked::SGX_SIZES;
-use super::gpu_class::skinny_capacity;
 use super::{Epilogue, Problem, XReads, LAYOUT, LAYOUT_PACK, LAYOUT_TEX, LAYOUT_TEX_X};
-use super::{LAYOUT_SPLIT, LAYOUT_TEX_SPLIT};
+use super::{LAYOUT_SPLIT, LAYOUT_TEX_SPLIT, SKINNY_ROWS};
 use crate::gpu::{DType, ShaderFamily, ShaderSpec, SharedTile};
 
 pub(super) fn pack_spec(vec4_x: bool) -> ShaderSpec {
@@ -144,6 +143,42 @@ pub(super) fn spec(
     }
 }
 
+/// `gemm_shared`'s defines for `tile`: one place for the launcher and the naga list.
+pub(super) fn shared_defines(tile: SharedTile) -> Vec<(&'static str, String)> {
+    let [bm, bn, tm, tn] = tile.dims();
+    vec![
+        ("GEMM_SHARED", "1".into()),
+        ("BM", bm.to_string()),
+        ("BN", bn.to_string()),
+        ("TM", tm.to_string()),
+        ("TN", tn.to_string()),
+    ]
+}
+
+/// Row capacity of a `skinny` pipeline for `m` rows: the next multiple of 8 (its per-lane sums
+/// are unrolled to this many rows).
+pub(super) fn skinny_capacity(m: usize) -> usize {
+    m.div_ceil(8).clamp(1, SKINNY_ROWS / 8) * 8
+}
+
+/// `skinny`'s (and `skinny_reduce`'s) defines: `rows` of row capacity, lanes reduced by
+/// subgroup shuffles (`sg`) or in workgroup memory, split-K partial sums (`split`).
+pub(super) fn skinny_defines(rows: usize, sg: bool, split: bool) -> Vec<(&'static str, String)> {
+    let mut d = vec![("SKINNY", "1".to_string()), ("MAXR", rows.to_string())];
+    if sg {
+        d.push(("SG_REDUCE", "1".into()));
+    }
+    if split {
+        d.push(("SPLIT", "1".into()));
+    }
+    d
+}
+
+/// `coop`'s defines.
+pub(super) fn coop_defines() -> Vec<(&'static str, String)> {
+    vec![("COOP", "1".into())]
+}
+
 /// A GPU-class entry point (`gemm_shared`, `skinny`, `skinny_reduce`, `coop`) with its own
 /// `defines`: x from its buffer, the scalar epilogue, and with `split` the partial-sum binding.
 fn gpu_class_spec_of(
@@ -205,37 +240,20 @@ fn gpu_class_variants() -> Vec<ShaderSpec> {
                         ))
                     };
                     for t in SharedTile::ALL {
-                        let [bm, bn, tm, tn] = t.dims();
-                        push(
-                            "gemm_shared",
-                            vec![
-                                ("GEMM_SHARED", "1".into()),
-                                ("BM", bm.to_string()),
-                                ("BN", bn.to_string()),
-                                ("TM", tm.to_string()),
-                                ("TN", tn.to_string()),
-                            ],
-                            false,
-                        );
+                        push("gemm_shared", shared_defines(t), false);
                     }
                     for rows in [skinny_capacity(1), skinny_capacity(64)] {
                         for sg in [false, true] {
                             for split in [false, true] {
-                                let mut d = vec![("SKINNY", "1".to_string())];
-                                d.push(("MAXR", rows.to_string()));
-                                if sg {
-                                    d.push(("SG_REDUCE", "1".into()));
-                                }
                                 if split {
-                                    d.push(("SPLIT", "1".into()));
-                                    push("skinny_reduce", d.clone(), true);
+                                    push("skinny_reduce", skinny_defines(rows, sg, true), true);
                                 }
-                                push("skinny", d, split);
+                                push("skinny", skinny_defines(rows, sg, split), split);
                             }
                         }
                     }
                     if !epi.is_glu() {
-                        push("coop", vec![("COOP", "1".into())], false);
+                        push("coop", coop_defines(), false);
                     }
                 }
             }
