@@ -325,8 +325,11 @@ mod tests {
         // t = 0.9: c = 9, inv_r2 = (0.81 + 0.01)/0.81.
         let g = guidance_weight(step_time(1, 10), 10.0);
         assert!((g - 9.0 * 0.82 / 0.81).abs() < 1e-4, "{g}");
-        // Small t: small weight.
-        assert!(guidance_weight(0.1, 10.0) < 0.2);
+        // t = 0.5: c = 1, inv_r2 = 2, the smallest weight; it grows again towards t = 0
+        // (t = 0.1: 0.82 / 0.09), where the cap takes over.
+        assert!((guidance_weight(0.5, 10.0) - 2.0).abs() < 1e-6);
+        assert!((guidance_weight(0.1, 10.0) - 0.82 / 0.09).abs() < 1e-4);
+        assert_eq!(guidance_weight(0.01, 10.0), 10.0);
     }
 
     #[test]
