@@ -42,10 +42,13 @@ KEYS = os.path.join(HERE, "metaworld_keys.json")
 EVAL_SEED_BASE = 10_000  # demonstrations use seeds 0..99
 
 
-def eval_seeds(cfg):
-    """The config's evaluation seeds: `episodes` of them from its `seeds.eval.start` (the hard
-    protocol's 20000) or from EVAL_SEED_BASE."""
-    start = cfg.get("seeds", {}).get("eval", {}).get("start", EVAL_SEED_BASE)
+def eval_seeds(cfg, which="eval"):
+    """The config's seeds: `episodes` of them from its `seeds.<which>.start` (the hard protocol's
+    eval seeds 20000.., or its screening seeds 30000.. for the headroom check) or, for `eval`,
+    from EVAL_SEED_BASE."""
+    if which != "eval" and which not in cfg.get("seeds", {}):
+        raise SystemExit(f"the config has no `seeds.{which}`")
+    start = cfg.get("seeds", {}).get(which, {}).get("start", EVAL_SEED_BASE)
     return [start + i for i in range(cfg["episodes"])]
 
 
@@ -280,8 +283,8 @@ def make_policy(mode, binary, backend, cfg=None):
     return FlashvlaPolicy(server, ck, isolated_noise=True), server
 
 
-def evaluate(cfg, binary, backend, only=None, log=print):
-    seeds = eval_seeds(cfg)
+def evaluate(cfg, binary, backend, only=None, log=print, seeds=None):
+    seeds = seeds or eval_seeds(cfg)
     results = {"config": cfg, "backend": backend, "modes": {}}
     tasks = {name: mw.Task(name, cfg.get("image_size", 64)) for name in cfg["tasks"]}
     try:
@@ -457,6 +460,9 @@ def main():
     ap.add_argument("--backend", default="gpu", choices=["gpu", "cpu"])
     ap.add_argument("--modes", nargs="*", help="run only these modes")
     ap.add_argument("--episodes", type=int, help="replaces the config's episodes per task")
+    ap.add_argument("--seeds", default="eval", choices=["eval", "screening"],
+                    help="which of the config's seed sets (screening: the hard protocol's headroom check)")
+    ap.add_argument("--tasks", nargs="*", help="replaces the config's tasks (a reserve's screening)")
     ap.add_argument("--out", help="results JSON (default: the config's out)")
     ap.add_argument("--plot", help="PNG of success against d")
     ap.add_argument("--check-lerobot", action="store_true",
@@ -472,15 +478,19 @@ def main():
     cfg.pop("_comment", None)
     if args.episodes:
         cfg["episodes"] = args.episodes
+    if args.tasks:
+        cfg["tasks"] = args.tasks
+    seeds = eval_seeds(cfg, args.seeds)
     needs_flashvla = args.check_lerobot or any(
         m["runtime"] == "flashvla" and (not args.modes or m["name"] in args.modes) for m in cfg["modes"])
     if needs_flashvla and not os.path.exists(args.flashvla):
         raise SystemExit(f"no flashvla binary at {args.flashvla}: cargo build --release first")
     out = args.out or cfg.get("out")
     started = time.time()
-    results = {"controls": controls(cfg["tasks"], eval_seeds(cfg), cfg.get("episode_limits"))}
+    results = {"controls": controls(cfg["tasks"], seeds, cfg.get("episode_limits")), "seed_set": args.seeds,
+               "seeds": [seeds[0], seeds[-1]]}
     print("controls (scripted expert / zero actions):", json.dumps(results["controls"]))
-    results.update(evaluate(cfg, args.flashvla, args.backend, args.modes))
+    results.update(evaluate(cfg, args.flashvla, args.backend, args.modes, seeds=seeds))
     if args.record_lerobot:
         record_lerobot(cfg)
     if args.check_lerobot:
