@@ -1,6 +1,7 @@
 //! The trained Meta-World policies flashvla ships (`weights/metaworld-*`, made by `train/`) against
 //! PyTorch on a real Meta-World observation (`train/export.py` writes the fixtures):
-//! - the stock SmolVLA's isolated chunk equals LeRobot's `predict_action_chunk` with the same noise;
+//! - the stock SmolVLAs' isolated chunks (the easy one and the hard protocol's) equal LeRobot's
+//!   `predict_action_chunk` with the same noise;
 //! - the FlashVLA fine-tune's stream, and the no-causal ablation's, equal the reference stream whose
 //!   every tick is the training model's packed forward (the tick's buffer in the config of its
 //!   cold-start call), on the CPU twins and on the GPU.
@@ -31,6 +32,7 @@ fn shipped_checkpoints_have_meta_worlds_dims_and_their_masks() {
         ("metaworld-stock", false, true),
         ("metaworld-flashvla", true, true),
         ("metaworld-nocausal", true, false),
+        ("metaworld-hard-stock", false, true),
     ] {
         let ck = Checkpoint::open(checkpoint(name)).unwrap();
         let c = &ck.config;
@@ -57,6 +59,16 @@ fn stock_chunk_equals_lerobot_on_the_cpu_twins() {
 fn stock_chunk_equals_lerobot_on_the_gpu() {
     let p = Policy::load_on(common::gpu(), checkpoint("metaworld-stock")).unwrap();
     check_isolated(&p, &fixtures("metaworld-stock"), 1e-4);
+}
+
+/// The hard protocol's stock checkpoint (eval/configs/hard.json), 32-action chunks.
+#[test]
+fn hard_stock_chunk_equals_lerobot_on_the_cpu_twins_and_the_gpu() {
+    let p = Policy::load_cpu(checkpoint("metaworld-hard-stock")).unwrap();
+    assert_eq!(p.config().isolated.chunk_size, 32);
+    check_isolated(&p, &fixtures("metaworld-hard-stock"), 1e-4);
+    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-hard-stock")).unwrap();
+    check_isolated(&p, &fixtures("metaworld-hard-stock"), 1e-4);
 }
 
 #[test]

@@ -263,12 +263,16 @@ def main():
         os.replace(tmp, state_path)
 
     csv_path = os.path.join(out, "loss.csv")
+    # `seconds` is the run's training wall time, summed over resumed segments (steps redone after
+    # a stop between saves count once, in the segment that kept them).
+    seconds_before = 0.0
     if step == 0:
         with open(csv_path, "w") as f:
             f.write("step,loss,lr,seconds\n")
     else:  # drop rows logged after the state we resumed from
         with open(csv_path) as f:
             rows = [r for r in f.read().splitlines()[1:] if int(r.split(",")[0]) <= step]
+        seconds_before = float(rows[-1].split(",")[3]) if rows else 0.0
         with open(csv_path, "w") as f:
             f.write("step,loss,lr,seconds\n" + "".join(r + "\n" for r in rows))
 
@@ -306,7 +310,7 @@ def main():
             lr = scheduler.get_last_lr()[0]
             bar.set_postfix(loss=f"{mean:.4f}", lr=f"{lr:.1e}")
             with open(csv_path, "a") as f:
-                f.write(f"{step},{mean:.6f},{lr:.3e},{time.time() - started:.1f}\n")
+                f.write(f"{step},{mean:.6f},{lr:.3e},{seconds_before + time.time() - started:.1f}\n")
             acc, acc_n = 0.0, 0
         if step % run["save_every"] == 0 or step == run["steps"]:
             save_state()
