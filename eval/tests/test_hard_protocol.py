@@ -41,9 +41,10 @@ def seed_range(r, n=None):
 
 
 def test_tasks_are_four_to_six_from_lerobots_harder_groups(proto):
-    tasks, reserves = proto["tasks"], proto["reserves"]
-    assert 4 <= len(tasks) <= 6 and len(set(tasks + reserves)) == len(tasks) + len(reserves)
-    for t in tasks + reserves:
+    tasks, reserves, out = proto["tasks"], proto["reserves"], proto.get("swapped_out", [])
+    everything = tasks + reserves + out
+    assert 4 <= len(tasks) <= 6 and len(set(everything)) == len(everything)
+    for t in everything:
         group = proto["task_groups"][t]
         assert t in LEROBOT_GROUPS[group], (t, group)
         assert t in mw.PROMPTS and proto["task_stages"][t]
@@ -93,7 +94,7 @@ def test_limits_follow_the_rule_over_the_recorded_expert_controls(proto):
     ev = proto["seeds"]["eval"]
     assert controls["seeds"] == [ev["start"], ev["start"] + ev["per_task"] - 1]
     assert controls["noise_std"] == proto["demos"]["action_noise"]
-    for t in proto["tasks"] + proto["reserves"]:
+    for t in proto["tasks"] + proto["reserves"] + proto.get("swapped_out", []):
         limit, c = proto["episode_limits"][t], controls["tasks"][t]
         assert c["proposed_limit"] <= limit <= mw.MAX_STEPS, t
         for k in ("clean", "noised"):
@@ -115,7 +116,10 @@ def test_expert_episode_is_seeded():
 
 def test_the_demo_config_records_what_the_protocol_says(proto):
     demos = load(proto["demos"]["config"])
-    assert demos["tasks"] == proto["tasks"] + proto["reserves"]
+    # Registered order (v1): the tasks, then the reserves; a swap moves a reserve into a task's place.
+    registered = proto["versions"][0]
+    assert registered["version"] == 1
+    assert sorted(demos["tasks"]) == sorted(proto["tasks"] + proto["reserves"] + proto.get("swapped_out", []))
     assert demos["episode_limits"] == {t: proto["episode_limits"][t] for t in demos["tasks"]}
     assert demos["action_noise"] == proto["demos"]["action_noise"]
     assert demos["episodes_per_task"] == proto["demos"]["episodes_per_task"]
@@ -145,3 +149,26 @@ def test_every_version_is_listed_with_its_reason(proto):
     versions = proto["versions"]
     assert [v["version"] for v in versions] == list(range(1, proto["version"] + 1))
     assert all(v["change"] and v["reason"] and v["date"] for v in versions)
+
+
+def test_the_headroom_swap_follows_the_registered_rule(proto):
+    """v4: every task's screening rate from the recorded files; a task at >= 49/50 or <= 2/50 was
+    swapped for the first untried reserve whose own rate lies strictly between, in its place; the
+    mean lies in the target."""
+    h = proto["headroom"]["result"]
+    rates = {}
+    for path in h["files"]:
+        for t, r in load(path)["modes"]["flashvla-isolated-sync"]["tasks"].items():
+            rates[t] = r["successes"]
+            assert r["episodes"] == 50
+    assert rates == h["successes_of_50"]
+    registered = ["pick-place-wall-v3", "shelf-place-v3", "assembly-v3", "bin-picking-v3", "stick-push-v3"]
+    reserves = ["disassemble-v3", "peg-insert-side-v3"]
+    final = []
+    for t in registered:
+        while not 2 < rates[t] < 49:
+            t = reserves.pop(0)
+        final.append(t)
+    assert final == proto["tasks"] and reserves == proto["reserves"]
+    mean = sum(rates[t] for t in final) / (50 * len(final))
+    assert 0.4 <= mean <= 0.9 and mean == pytest.approx(h["mean_after_swaps"])
