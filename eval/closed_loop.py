@@ -463,6 +463,8 @@ def main():
     ap.add_argument("--seeds", default="eval", choices=["eval", "screening"],
                     help="which of the config's seed sets (screening: the hard protocol's headroom check)")
     ap.add_argument("--tasks", nargs="*", help="replaces the config's tasks (a reserve's screening)")
+    ap.add_argument("--skip-controls", action="store_true",
+                    help="leave out the scripted-expert and zero-action controls (a run of one mode among many)")
     ap.add_argument("--out", help="results JSON (default: the config's out)")
     ap.add_argument("--plot", help="PNG of success against d")
     ap.add_argument("--check-lerobot", action="store_true",
@@ -487,9 +489,10 @@ def main():
         raise SystemExit(f"no flashvla binary at {args.flashvla}: cargo build --release first")
     out = args.out or cfg.get("out")
     started = time.time()
-    results = {"controls": controls(cfg["tasks"], seeds, cfg.get("episode_limits")), "seed_set": args.seeds,
-               "seeds": [seeds[0], seeds[-1]]}
-    print("controls (scripted expert / zero actions):", json.dumps(results["controls"]))
+    results = {"controls": {} if args.skip_controls else controls(cfg["tasks"], seeds, cfg.get("episode_limits")),
+               "seed_set": args.seeds, "seeds": [seeds[0], seeds[-1]]}
+    if not args.skip_controls:
+        print("controls (scripted expert / zero actions):", json.dumps(results["controls"]))
     results.update(evaluate(cfg, args.flashvla, args.backend, args.modes, seeds=seeds))
     if args.record_lerobot:
         record_lerobot(cfg)
