@@ -33,6 +33,7 @@ fn shipped_checkpoints_have_meta_worlds_dims_and_their_masks() {
         ("metaworld-flashvla", true, true),
         ("metaworld-nocausal", true, false),
         ("metaworld-hard-stock", false, true),
+        ("metaworld-hard-flashvla", true, true),
     ] {
         let ck = Checkpoint::open(checkpoint(name)).unwrap();
         let c = &ck.config;
@@ -59,6 +60,15 @@ fn stock_chunk_equals_lerobot_on_the_cpu_twins() {
 fn stock_chunk_equals_lerobot_on_the_gpu() {
     let p = Policy::load_on(common::gpu(), checkpoint("metaworld-stock")).unwrap();
     check_isolated(&p, &fixtures("metaworld-stock"), 1e-4);
+}
+
+/// The hard protocol's FlashVLA fine-tune: its stream against the training forward.
+#[test]
+fn hard_flashvla_stream_equals_the_training_forward_on_the_cpu_twins_and_the_gpu() {
+    let p = Policy::load_cpu(checkpoint("metaworld-hard-flashvla")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-hard-flashvla"), 1e-4);
+    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-hard-flashvla")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-hard-flashvla"), 1e-4);
 }
 
 /// The hard protocol's stock checkpoint (eval/configs/hard.json), 32-action chunks.
