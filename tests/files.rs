@@ -381,3 +381,50 @@ fn files_flags_name_must_be_regular_and_small() {
     });
     assert!(e.contains("a FIFO"), "{e}");
 }
+
+/// A folder the LeRobot plugin saves while fine-tuning (`type: flashvla`, `init` naming the
+/// checkpoint beside it) opens that checkpoint; a name leading out, one naming another plugin
+/// folder, or none at all is refused with the reason.
+#[test]
+fn a_plugin_folder_opens_the_checkpoint_its_init_names_and_no_other() {
+    let root = tmp("plugin");
+    let folder = root.join("pretrained_model");
+    copy_dir(Path::new(SMOLVLA), &folder.join("flashvla_checkpoint"));
+    let write = |v: serde_json::Value| std::fs::write(folder.join("config.json"), v.to_string()).unwrap();
+    write(serde_json::json!({"type": "flashvla", "init": "flashvla_checkpoint", "checkpoint": null}));
+    let direct = Checkpoint::open(folder.join("flashvla_checkpoint")).unwrap();
+    let followed = Checkpoint::open(&folder).unwrap();
+    assert_eq!(followed.dir, folder.join("flashvla_checkpoint"));
+    assert_eq!(
+        format!("{:?}", followed.config),
+        format!("{:?}", direct.config)
+    );
+    // `checkpoint` where `init` is unset (the plugin's inference config).
+    write(serde_json::json!({"type": "flashvla", "checkpoint": "flashvla_checkpoint"}));
+    assert_eq!(Checkpoint::open(&folder).unwrap().dir, folder.join("flashvla_checkpoint"));
+    let absolute = folder.join("flashvla_checkpoint").display().to_string();
+    for name in ["../pretrained_model/flashvla_checkpoint", absolute.as_str()] {
+        write(serde_json::json!({"type": "flashvla", "init": name}));
+        let e = open_err(&folder);
+        assert!(e.contains("not a folder inside this one"), "{name}: {e}");
+    }
+    write(serde_json::json!({"type": "flashvla"}));
+    assert!(open_err(&folder).contains("neither `init` nor `checkpoint`"));
+    // A plugin folder naming a plugin folder.
+    let outer = root.join("outer");
+    std::fs::create_dir_all(&outer).unwrap();
+    std::fs::rename(&folder, outer.join("inner")).unwrap();
+    let inner = outer.join("inner");
+    std::fs::write(
+        inner.join("config.json"),
+        serde_json::json!({"type": "flashvla", "init": "flashvla_checkpoint"}).to_string(),
+    )
+    .unwrap();
+    std::fs::write(
+        outer.join("config.json"),
+        serde_json::json!({"type": "flashvla", "init": "inner"}).to_string(),
+    )
+    .unwrap();
+    assert!(open_err(&outer).contains("names another plugin folder"));
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -63,13 +63,21 @@ fn ckpt_err(path: &Path, message: impl std::fmt::Display) -> Error {
 }
 
 impl Checkpoint {
-    /// Opens and validates the checkpoint in `dir`.
+    /// Opens and validates the checkpoint in `dir`. A folder the LeRobot plugin saved while
+    /// fine-tuning (`type: flashvla`, its `init` naming `flashvla_checkpoint/` beside it) opens
+    /// the checkpoint it names.
     pub fn open(dir: impl AsRef<Path>) -> Result<Checkpoint> {
-        let dir = dir.as_ref().to_path_buf();
+        Checkpoint::open_following(dir.as_ref().to_path_buf(), true)
+    }
+
+    fn open_following(dir: PathBuf, follow: bool) -> Result<Checkpoint> {
         let cfg_path = dir.join("config.json");
         let text = fsio::read_to_string(&cfg_path, fsio::Kind::ConfigJson)?;
         let raw: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| ckpt_err(&cfg_path, format!("not JSON: {e}")))?;
+        if raw.get("type").and_then(|t| t.as_str()) == Some("flashvla") {
+            return Checkpoint::open_plugin_folder(&dir, &raw, follow);
+        }
         // LeRobot's draccus configs carry a `type`; flashvla's canonical ones a `family`.
         use super::layouts::{self, Layout};
         let (config, prompt, layout) = match raw.get("type").and_then(|t| t.as_str()) {
@@ -111,6 +119,37 @@ impl Checkpoint {
     }
 
     /// A checkpoint from bytes already in memory: a canonical `config.json`'s text and the
+    /// The checkpoint a LeRobot-plugin config names: `init` (a fine-tune's own checkpoint) or
+    /// `checkpoint`, relative and inside `dir`, and not itself a plugin folder.
+    fn open_plugin_folder(dir: &Path, raw: &serde_json::Value, follow: bool) -> Result<Checkpoint> {
+        let cfg_path = dir.join("config.json");
+        let named = ["init", "checkpoint"]
+            .iter()
+            .find_map(|k| raw.get(*k).and_then(|v| v.as_str()).map(|v| (*k, v)));
+        let (key, name) = match (follow, named) {
+            (true, Some(n)) => n,
+            (false, _) => {
+                return Err(ckpt_err(
+                    &cfg_path,
+                    "a flashvla plugin folder names another plugin folder; name the checkpoint itself",
+                ))
+            }
+            (true, None) => {
+                return Err(ckpt_err(
+                    &cfg_path,
+                    "a flashvla plugin config with neither `init` nor `checkpoint`: nothing to load",
+                ))
+            }
+        };
+        let target = fsio::inside(dir, name, key).map_err(|_| {
+            ckpt_err(
+                &cfg_path,
+                format!("`{key}` {name:?} is not a folder inside this one: open that checkpoint directly"),
+            )
+        })?;
+        Checkpoint::open_following(target, false)
+    }
+
     /// `model.safetensors` bytes, checked as [`Checkpoint::open`] checks a directory. This is how
     /// the browser loads a policy it fetched. LeRobot and openpi layouts need the files beside
     /// their config (statistics, prompt settings) and are refused: convert them to flashvla's
