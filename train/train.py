@@ -279,6 +279,8 @@ def main():
     from tqdm import tqdm
 
     n, c = run["slots"], run["chunk_size"]
+    # The shipped checkpoints' draws: times from `rng`, noise from `gen` (which also shuffles).
+    draws = P.BatchDraws(rng, gen)
     params = [p for p in policy.parameters() if p.requires_grad]
     n_samples = len(samples["task"])
     perm, cursor = torch.randperm(n_samples, generator=gen), 0
@@ -293,7 +295,7 @@ def main():
         if run["kind"] == "stock":
             loss, _ = policy.forward(batch)
         else:
-            loss = P.flashvla_loss(policy, batch, n, c, rng, gen, chunk_causal=run["kind"] == "flashvla")
+            loss = P.flashvla_loss(policy, batch, n, c, draws, chunk_causal=run["kind"] == "flashvla")
         if not torch.isfinite(loss):
             raise SystemExit(f"step {step}: the loss is {loss.item()}; lower the learning rate or check the data")
         optimizer.zero_grad(set_to_none=True)

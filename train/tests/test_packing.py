@@ -11,7 +11,10 @@ import sys
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+# The rules live in the LeRobot plugin (its training side packs with them); the module is numpy
+# only, so it is imported on its own, without the plugin package (which needs LeRobot).
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "python", "lerobot_plugin",
+                                "lerobot_policy_flashvla"))
 
 import packing  # noqa: E402
 
