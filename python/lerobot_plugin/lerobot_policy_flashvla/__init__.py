@@ -1,5 +1,8 @@
 """LeRobot policy plugin: ``--policy.type=flashvla --policy.checkpoint=DIR`` runs a SmolVLA, pi0.5
-or FlashVLA checkpoint on flashvla's Rust runtime (``flashvla_rs``) inside LeRobot's own loops.
+or FlashVLA checkpoint on flashvla's Rust runtime (``flashvla_rs``) inside LeRobot's own loops, and
+``lerobot-train --policy.type=flashvla --policy.init=DIR`` fine-tunes a SmolVLA or pi0.5
+checkpoint into a streaming FlashVLA one (``trainable.py``; the objective ``objective.py`` over
+``packing.py``; the families ``smolvla_flashvla.py``, ``pi05_flashvla.py``).
 
 LeRobot 0.6.1 discovers it by its distribution name (``lerobot_policy_*``) and imports it, which
 registers the config; the policy and processors are found by LeRobot's naming convention

@@ -6,6 +6,11 @@ decodes an isolated chunk per inference (noise drawn from torch's global generat
 LeRobot's SmolVLA and pi0.5 draw it, so a seed gives the same actions); a FlashVLA checkpoint
 streams, one tick and one popped chunk per inference (the first N - 1 after `reset()` are the cold
 start's hold action). Observations reach flashvla raw: its own preprocessing is LeRobot's.
+
+With `init` set the policy is instead the PyTorch model of `trainable.py` (LeRobot's SmolVLA or
+π0.5 with FlashVLA's additions): `forward` returns the multi-buffer loss for LeRobot's trainer, the
+same queue semantics stream in PyTorch over preprocessed batches, and `save_pretrained` writes
+the checkpoint flashvla streams beside LeRobot's files.
 """
 
 import json
@@ -42,14 +47,24 @@ class FlashVLAPolicy(PreTrainedPolicy):
     config_class = FlashVLAConfig
     name = "flashvla"
 
-    def __init__(self, config: FlashVLAConfig, dataset_stats=None, **kwargs):
+    def __init__(self, config: FlashVLAConfig, dataset_stats=None, dataset_meta=None, *, _weights=None,
+                 _draws=0, **kwargs):
         super().__init__(config)
+        self.config = config
+        self.torch_model = None
+        if config.trains:
+            from .trainable import TorchFlashVLA
+
+            self.torch_model = TorchFlashVLA(config, dataset_stats, dataset_meta, weights=_weights, draws=_draws)
+            self.streaming = True
+            self.n_action_steps = min(config.n_action_steps or config.chunk_size, config.chunk_size)
+            self.reset()
+            return
         if not config.checkpoint:
             raise ValueError(
                 "the flashvla policy needs a checkpoint directory: --policy.checkpoint=DIR "
-                "(FlashVLAConfig(checkpoint=...))"
+                "(FlashVLAConfig(checkpoint=...)), or --policy.init=DIR to fine-tune one"
             )
-        self.config = config
         self.flashvla = flashvla_rs.Policy(config.checkpoint, device=config.backend, tokenizer=config.tokenizer)
         if config.mode == "streaming" and not self.flashvla.streaming:
             raise ValueError(
@@ -72,6 +87,8 @@ class FlashVLAPolicy(PreTrainedPolicy):
     def from_pretrained(cls, pretrained_name_or_path, *, config: FlashVLAConfig | None = None, **kwargs):
         """A directory saved by `save_pretrained` (its config.json names the checkpoint), or a
         checkpoint directory itself (canonical, LeRobot, openpi or FlashVLA layout)."""
+        from . import trainable
+
         path = Path(pretrained_name_or_path)
         if config is None:
             config_json = path / "config.json"
@@ -80,6 +97,21 @@ class FlashVLAPolicy(PreTrainedPolicy):
                 config = FlashVLAConfig.from_pretrained(path)
             else:
                 config = FlashVLAConfig(checkpoint=str(path))
+        # A saved fine-tune names its checkpoint relative to itself.
+        for key in ("init", "checkpoint"):
+            value = getattr(config, key)
+            if value and not Path(value).is_absolute() and (path / value).is_dir():
+                setattr(config, key, str(path / value))
+        if config.trains:
+            # Its weights, and its draw count (an exact resume), are the saved fine-tune's where
+            # there is one (lerobot-train --resume), else the init checkpoint's.
+            saved = path / trainable.CHECKPOINT_DIR
+            weights = str(saved) if saved.is_dir() else None
+            policy = cls(config, kwargs.get("dataset_stats"), kwargs.get("dataset_meta"), _weights=weights,
+                         _draws=trainable.saved_draws(path))
+            policy.to(config.device or "cpu")
+            policy.eval()
+            return policy
         if not config.checkpoint:
             config.checkpoint = str(path)
         return cls(config)
@@ -90,16 +122,39 @@ class FlashVLAPolicy(PreTrainedPolicy):
         # make_pre_post_processors(pretrained_path=DIR)) finds them as it finds a native policy's.
         from .processor_flashvla import make_flashvla_pre_post_processors
 
+        if self.torch_model is not None:
+            # The flashvla config names the checkpoint saved beside it (relative, so the folder
+            # can move); lerobot-train writes its processors next to it.
+            import copy
+
+            from .trainable import CHECKPOINT_DIR
+
+            saved = copy.copy(self.config)
+            saved.init = CHECKPOINT_DIR
+            saved._save_pretrained(save_directory)
+            self.torch_model.save(str(save_directory))
+            return
         self.config._save_pretrained(save_directory)
         pre, post = make_flashvla_pre_post_processors(self.config)
         pre.save_pretrained(save_directory)
         post.save_pretrained(save_directory)
 
-    def get_optim_params(self) -> dict:
-        raise NotImplementedError("the flashvla policy runs inference only; train with LeRobot's own policy")
+    def _inference_only(self):
+        return ValueError("a flashvla policy with `checkpoint` runs inference only on flashvla: fine-tune with "
+                          "--policy.init=<a SmolVLA or π0.5 checkpoint> instead")
 
-    def forward(self, batch):
-        raise NotImplementedError("the flashvla policy runs inference only; train with LeRobot's own policy")
+    def get_optim_params(self) -> dict:
+        if self.torch_model is None:
+            raise self._inference_only()
+        return self.torch_model.optim_params()
+
+    def forward(self, batch, reduction: str = "mean"):
+        """FlashVLA's multi-buffer joint loss on a preprocessed batch (LeRobot's SmolVLA
+        processors; `action` holds N·C future actions)."""
+        if self.torch_model is None:
+            raise self._inference_only()
+        loss = self.torch_model.loss(batch, reduction=reduction)
+        return loss, {"loss": loss.mean().item()}
 
     def supports_rtc(self) -> bool:
         """Isolated decoding takes LeRobot's RTC keyword arguments; a stream has no chunk to guide."""
@@ -111,7 +166,9 @@ class FlashVLAPolicy(PreTrainedPolicy):
     def reset(self):
         """A new episode: the action queue empties and the stream restarts (its cold start)."""
         self._queue = deque(maxlen=self.n_action_steps)
-        if self.streamer is not None:
+        if self.torch_model is not None:
+            self.torch_model.reset()
+        elif self.streamer is not None:
             self.streamer.reset()
 
     def _observation(self, batch: dict) -> dict:
@@ -134,7 +191,14 @@ class FlashVLAPolicy(PreTrainedPolicy):
         `prev_chunk_left_over`, `execution_horizon`) guide the isolated chunk; the leftover is in
         this method's own (un-normalised) action space, which is what LeRobot's action queue
         keeps as the "original" actions of this policy. Without it they are ignored, as by
-        LeRobot's own policies."""
+        LeRobot's own policies.
+
+        The PyTorch policy (`init`) takes a preprocessed batch and returns one streaming tick's
+        chunk normalised, as LeRobot's own policies do (its postprocessor un-normalises)."""
+        if self.torch_model is not None:
+            if noise is not None:
+                raise ValueError("a streaming policy draws its own noise (FlashVLAConfig.seed)")
+            return self.torch_model.tick(batch)[None]
         rtc = {}
         left = kwargs.get("prev_chunk_left_over")
         if self._rtc_enabled() and left is not None:

@@ -27,7 +27,12 @@ def make_flashvla_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """`dataset_stats` is ignored: the checkpoint's own normalisation statistics apply."""
+    """`dataset_stats` is ignored: the checkpoint's own normalisation statistics apply. A policy
+    that fine-tunes (`init`) gets LeRobot's SmolVLA processors with the dataset's statistics."""
+    if config.trains:
+        from .trainable import processors
+
+        return processors(config, dataset_stats)
     pre = PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](
         steps=[
             RenameObservationsProcessorStep(rename_map={}),
