@@ -15,7 +15,7 @@ per checkpoint as two layers:
       flashvla_training.json      the training draws' count, for an exact resume
       flashvla_checkpoint/        the *-flashvla checkpoint flashvla streams as it is
 
-`flashvla run --checkpoint pretrained_model` (and the wheel, and this plugin with
+`flashvla run --model pretrained_model` (and the wheel, and this plugin with
 `--policy.checkpoint=pretrained_model`) follow `init` to `flashvla_checkpoint/`.
 """
 
