@@ -166,8 +166,36 @@ def test_lerobot_train_fine_tunes_a_tiny_smolvla_into_a_flashvla_checkpoint(fine
     assert "loss" in r.stdout + r.stderr
 
 
-def test_the_fine_tune_streams_in_flashvla_as_the_plugins_pytorch_stream_does(fine_tune, dataset):
+def stream_gap(torch_policy, pre, post, rs, dataset, ticks, c, cameras):
+    """Both streams over `ticks` dataset frames from the same noise (slot 0 and each fresh slot):
+    the plugin's PyTorch stream through LeRobot's processors, and flashvla's streamer on the raw
+    frames. Returns the largest action difference and which ticks were cold-start holds."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    a = rs.max_action_dim
+    streamer = rs.streamer(seed=0)
+    ds = LeRobotDataset("flashvla/tiny-test", root=str(dataset))
+    gen = torch.Generator().manual_seed(5)
+    noise0 = torch.randn((c, a), generator=gen)
+    torch_policy.reset()
+    torch_policy.torch_model.stream.reset(noise0)
+    streamer.reset(noise0.numpy())
+    worst, holds = 0.0, []
+    for k in range(ticks):
+        item = ds[k * 2]
+        raw = {key: item[key] for key in [*cameras, "observation.state"]}
+        fresh = torch.randn((c, a), generator=gen)
+        torch_policy.torch_model.stream.set_next_noise(fresh)
+        streamer.set_next_noise(fresh.numpy())
+        with torch.no_grad():
+            mine = post(torch_policy.predict_action_chunk(pre({**raw, "task": item["task"]})))[0].numpy()
+        step = streamer.step({**{key: v.numpy() for key, v in raw.items()}, "task": item["task"]})
+        worst = max(worst, float(np.abs(mine - step.actions).max()))
+        holds.append(step.is_hold)
+    return worst, holds
+
+
+def test_the_fine_tune_streams_in_flashvla_as_the_plugins_pytorch_stream_does(fine_tune, dataset):
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot_policy_flashvla.modeling_flashvla import FlashVLAPolicy
 
@@ -180,31 +208,8 @@ def test_the_fine_tune_streams_in_flashvla_as_the_plugins_pytorch_stream_does(fi
     # flashvla on the same folder (it follows `init` to flashvla_checkpoint/).
     rs = flashvla_rs.Policy(str(d), device="cpu")
     assert rs.streaming
-    n, c, a = 2, 3, rs.max_action_dim
-    streamer = rs.streamer(seed=0)
-    ds = LeRobotDataset("flashvla/tiny-test", root=str(dataset))
-    gen = torch.Generator().manual_seed(5)
-    noise0 = torch.randn((c, a), generator=gen)
-    torch_policy.reset()
-    torch_policy.torch_model.stream.reset(noise0)
-    streamer.reset(noise0.numpy())
-    worst = 0.0
-    chunks = 0
-    for k in range(5):
-        item = ds[k * 2]
-        raw = {"observation.images.top": item["observation.images.top"], "observation.state": item["observation.state"],
-               "task": item["task"]}
-        fresh = torch.randn((c, a), generator=gen)
-        torch_policy.torch_model.stream.set_next_noise(fresh)
-        streamer.set_next_noise(fresh.numpy())
-        with torch.no_grad():
-            mine = post(torch_policy.predict_action_chunk(pre(dict(raw))))[0].numpy()
-        step = streamer.step({"observation.images.top": raw["observation.images.top"].numpy(),
-                              "observation.state": raw["observation.state"].numpy(), "task": raw["task"]})
-        assert step.is_hold == (k < n - 1)
-        worst = max(worst, float(np.abs(mine - step.actions).max()))
-        chunks += not step.is_hold
-    assert chunks == 4
+    worst, holds = stream_gap(torch_policy, pre, post, rs, dataset, ticks=5, c=3, cameras=list(CAMERAS))
+    assert holds == [True, False, False, False, False]  # N - 1 = 1 cold tick
     assert worst <= 1e-4, worst
 
 
@@ -218,7 +223,6 @@ def test_a_tiny_pi05_fine_tunes_and_streams_in_flashvla_as_in_pytorch(tmp_path):
     import transformers
 
     import lerobot_native
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot_policy_flashvla.modeling_flashvla import FlashVLAPolicy
 
@@ -253,28 +257,9 @@ def test_a_tiny_pi05_fine_tunes_and_streams_in_flashvla_as_in_pytorch(tmp_path):
         transformers.AutoTokenizer.from_pretrained = original
     rs = flashvla_rs.Policy(str(d), device="cpu", tokenizer=str(init / "tokenizer.json"))
     assert rs.streaming
-    c, a = 3, rs.max_action_dim
-    streamer = rs.streamer(seed=0)
-    ds = LeRobotDataset("flashvla/tiny-test", root=str(data))
-    gen = torch.Generator().manual_seed(5)
-    noise0 = torch.randn((c, a), generator=gen)
-    torch_policy.reset()
-    torch_policy.torch_model.stream.reset(noise0)
-    streamer.reset(noise0.numpy())
-    worst, chunks = 0.0, 0
-    for k in range(4):
-        item = ds[k * 3]
-        raw = {key: item[key] for key in ("observation.images.top", "observation.images.side", "observation.state")}
-        raw["task"] = item["task"]
-        fresh = torch.randn((c, a), generator=gen)
-        torch_policy.torch_model.stream.set_next_noise(fresh)
-        streamer.set_next_noise(fresh.numpy())
-        with torch.no_grad():
-            mine = post(torch_policy.predict_action_chunk(pre(dict(raw))))[0].numpy()
-        step = streamer.step({**{key: v.numpy() for key, v in raw.items() if key != "task"}, "task": raw["task"]})
-        worst = max(worst, float(np.abs(mine - step.actions).max()))
-        chunks += not step.is_hold
-    assert chunks == 3
+    worst, holds = stream_gap(torch_policy, pre, post, rs, data, ticks=4, c=3,
+                              cameras=["observation.images.top", "observation.images.side"])
+    assert holds == [True, False, False, False]
     assert worst <= 1e-4, worst
 
 
