@@ -390,8 +390,11 @@ fn a_plugin_folder_opens_the_checkpoint_its_init_names_and_no_other() {
     let root = tmp("plugin");
     let folder = root.join("pretrained_model");
     copy_dir(Path::new(SMOLVLA), &folder.join("flashvla_checkpoint"));
-    let write = |v: serde_json::Value| std::fs::write(folder.join("config.json"), v.to_string()).unwrap();
-    write(serde_json::json!({"type": "flashvla", "init": "flashvla_checkpoint", "checkpoint": null}));
+    let write =
+        |v: serde_json::Value| std::fs::write(folder.join("config.json"), v.to_string()).unwrap();
+    write(
+        serde_json::json!({"type": "flashvla", "init": "flashvla_checkpoint", "checkpoint": null}),
+    );
     let direct = Checkpoint::open(folder.join("flashvla_checkpoint")).unwrap();
     let followed = Checkpoint::open(&folder).unwrap();
     assert_eq!(followed.dir, folder.join("flashvla_checkpoint"));
@@ -401,7 +404,10 @@ fn a_plugin_folder_opens_the_checkpoint_its_init_names_and_no_other() {
     );
     // `checkpoint` where `init` is unset (the plugin's inference config).
     write(serde_json::json!({"type": "flashvla", "checkpoint": "flashvla_checkpoint"}));
-    assert_eq!(Checkpoint::open(&folder).unwrap().dir, folder.join("flashvla_checkpoint"));
+    assert_eq!(
+        Checkpoint::open(&folder).unwrap().dir,
+        folder.join("flashvla_checkpoint")
+    );
     let absolute = folder.join("flashvla_checkpoint").display().to_string();
     for name in ["../pretrained_model/flashvla_checkpoint", absolute.as_str()] {
         write(serde_json::json!({"type": "flashvla", "init": name}));

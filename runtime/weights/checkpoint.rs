@@ -128,18 +128,14 @@ impl Checkpoint {
             .find_map(|k| raw.get(*k).and_then(|v| v.as_str()).map(|v| (*k, v)));
         let (key, name) = match (follow, named) {
             (true, Some(n)) => n,
-            (false, _) => {
-                return Err(ckpt_err(
-                    &cfg_path,
-                    "a flashvla plugin folder names another plugin folder; name the checkpoint itself",
-                ))
-            }
-            (true, None) => {
-                return Err(ckpt_err(
-                    &cfg_path,
-                    "a flashvla plugin config with neither `init` nor `checkpoint`: nothing to load",
-                ))
-            }
+            (false, _) => return Err(ckpt_err(
+                &cfg_path,
+                "a flashvla plugin folder names another plugin folder; name the checkpoint itself",
+            )),
+            (true, None) => return Err(ckpt_err(
+                &cfg_path,
+                "a flashvla plugin config with neither `init` nor `checkpoint`: nothing to load",
+            )),
         };
         let target = fsio::inside(dir, name, key).map_err(|_| {
             ckpt_err(
