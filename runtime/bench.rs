@@ -5,7 +5,7 @@
 
 use crate::config::*;
 use crate::error::Result;
-use crate::model::demo::{stack, RandomWeights};
+use crate::model::demo::RandomWeights;
 use crate::model::Observation;
 use crate::DType;
 use crate::{Policy, Profile, ProfileOptions, StreamOptions};
@@ -19,135 +19,38 @@ fn identity_stats() -> NormStats {
     NormStats::identity()
 }
 
-pub const PRESETS: [&str; 4] = ["smolvla-expert", "pi05-expert", "smolvla-full", "pi05-full"];
-
-/// An 18-layer Gemma stack with one KV head of 256 (π0.5's VLM and expert shapes).
-fn gemma(width: usize, heads: usize, mlp: usize) -> StackConfig {
-    stack(
-        width,
-        18,
-        heads,
-        1,
-        256,
-        mlp,
-        Activation::GeluTanh,
-        NormStyle::Gemma,
-        1e-6,
-        10_000.0,
-    )
+/// The presets: `<family>-expert` and `<family>-full` for every family.
+pub fn presets() -> Vec<String> {
+    let names = || crate::families::ALL.iter().map(|f| f.name());
+    let expert = names().map(|n| format!("{n}-expert"));
+    expert.chain(names().map(|n| format!("{n}-full"))).collect()
 }
 
-/// The preset's config: streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
+/// The preset's config: the family's bench model ([`crate::families::FamilyModule::bench_model`]),
+/// streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
 pub fn preset(name: &str) -> Option<PolicyConfig> {
-    let (family, vlm, expert, coupling, tc, state_token, vocab) = match name {
-        // SmolVLA: expert 720 wide, 16 layers, 15/5 heads of 64, MLP 2048, cross-attention every
-        // other layer; a VLM with the same K/V width (5 × 64).
-        "smolvla-expert" => (
-            Family::Smolvla,
-            stack(
-                320,
-                16,
-                5,
-                5,
-                64,
-                640,
-                Activation::Silu,
-                NormStyle::Llama,
-                1e-5,
-                100_000.0,
-            ),
-            stack(
-                720,
-                16,
-                15,
-                5,
-                64,
-                2048,
-                Activation::Silu,
-                NormStyle::Llama,
-                1e-5,
-                100_000.0,
-            ),
-            Coupling::Cross {
-                self_attn_every_n: 2,
-            },
-            TimeConditioning::ConcatFilm,
-            true,
-            512,
-        ),
-        // π0.5: expert 1024 wide, 18 layers, 8/1 heads of 256, MLP 4096, adaRMS.
-        "pi05-expert" => (
-            Family::Pi05,
-            gemma(256, 1, 512),
-            gemma(1024, 8, 4096),
-            Coupling::Joint,
-            TimeConditioning::AdaRms,
-            false,
-            512,
-        ),
-        // The whole SmolVLA(-FlashVLA): SigLIP-B/16 at 512² + ×4 pixel shuffle (64 tokens per
-        // camera), the 16 kept SmolVLM2 layers (960 wide, 15/5 heads of 64, MLP 2560, vocab
-        // 49280), the 720-wide expert.
-        "smolvla-full" => (
-            Family::Smolvla,
-            stack(
-                960,
-                16,
-                15,
-                5,
-                64,
-                2560,
-                Activation::Silu,
-                NormStyle::Llama,
-                1e-5,
-                10_000.0,
-            ),
-            stack(
-                720,
-                16,
-                15,
-                5,
-                64,
-                2048,
-                Activation::Silu,
-                NormStyle::Llama,
-                1e-5,
-                10_000.0,
-            ),
-            Coupling::Cross {
-                self_attn_every_n: 2,
-            },
-            TimeConditioning::ConcatFilm,
-            true,
-            49280,
-        ),
-        // The whole π0.5: SigLIP So400m/14 at 224² + projector (256 tokens per camera), Gemma-2B
-        // (18 layers, 2048 wide, 8/1 heads of 256, MLP 16384, vocab 257152), Gemma-300M expert
-        // with adaRMS.
-        "pi05-full" => (
-            Family::Pi05,
-            gemma(2048, 8, 16384),
-            gemma(1024, 8, 4096),
-            Coupling::Joint,
-            TimeConditioning::AdaRms,
-            false,
-            257152,
-        ),
+    let (family, size) = name.rsplit_once('-')?;
+    let full = match size {
+        "full" => true,
+        "expert" => false,
         _ => return None,
     };
-    let full = name.ends_with("-full");
+    let module = crate::families::ALL
+        .into_iter()
+        .find(|f| f.name() == family)?;
+    let m = module.bench_model(full);
     Some(PolicyConfig {
-        family,
-        vlm,
-        vocab_size: vocab,
-        expert,
-        coupling,
-        time_conditioning: tc,
+        family: module.family(),
+        vlm: m.vlm,
+        vocab_size: m.vocab_size,
+        expert: m.expert,
+        coupling: m.coupling,
+        time_conditioning: m.time_conditioning,
         action_dim: 7,
         state_dim: 8,
         max_action_dim: 32,
         max_state_dim: 32,
-        state_token,
+        state_token: m.state_token,
         streaming: true,
         stream: StreamConfig {
             chunk_size: 10,
@@ -163,15 +66,12 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         state_norm: identity_stats(),
         min_period: 4e-3,
         max_period: 4.0,
-        vision: full.then(|| match family {
-            Family::Smolvla => crate::config::vision::VisionConfig::smolvla(),
-            Family::Pi05 => crate::config::vision::VisionConfig::pi05(),
-        }),
-        cameras: if full {
+        cameras: if m.vision.is_some() {
             vec!["observation.images.top".into()]
         } else {
             vec![]
         },
+        vision: m.vision,
         empty_cameras: 0,
     })
 }

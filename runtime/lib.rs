@@ -47,6 +47,8 @@ pub mod check;
 pub mod config;
 pub mod control;
 pub mod error;
+pub mod families;
+pub mod floats;
 pub mod fsio;
 pub mod gpu;
 pub mod guard;

@@ -195,3 +195,61 @@ fn no_import_cycles_and_no_long_files() {
         panic!("import cycle between submodules: {}", c.join(" -> "));
     }
 }
+
+/// Whether `line` names the policy `Family` enum's path (not `ShaderFamily::…`).
+fn names_family_path(line: &str) -> bool {
+    line.match_indices("Family::").any(|(i, _)| {
+        !line[..i]
+            .chars()
+            .next_back()
+            .is_some_and(|c| c.is_alphanumeric() || c == '_')
+    })
+}
+
+/// A family's particulars live in its module under `runtime/families/`; everything else chooses
+/// by capability. So no `Family` is matched, compared or `matches!`-tested anywhere else in the
+/// library (naming one to build a config, as the demo policies do, is fine).
+#[test]
+fn families_are_matched_only_in_their_modules() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("runtime");
+    let mut files = Vec::new();
+    sources(&root, &mut files);
+    let mut found = Vec::new();
+    for f in &files {
+        if f.starts_with(root.join("families")) {
+            continue;
+        }
+        let src = std::fs::read_to_string(f).unwrap();
+        for (n, line) in src.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            let matched = names_family_path(code)
+                && (code.contains("=>")
+                    || code.contains("==")
+                    || code.contains("!=")
+                    || code.contains("matches!")
+                    || code.contains("if let"));
+            let on_family = code.contains("match ") && code.trim_end().ends_with(".family {");
+            if matched || on_family {
+                found.push(format!("{}:{}: {}", f.display(), n + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        files.iter().any(|f| f.starts_with(root.join("families"))),
+        "runtime/families/ is missing"
+    );
+    assert!(
+        found.is_empty(),
+        "Family matched outside runtime/families/ (ask the family module instead):\n{}",
+        found.join("\n")
+    );
+}
+
+#[test]
+fn the_family_check_sees_what_it_looks_for() {
+    assert!(names_family_path("Family::Pi05 => h,"));
+    assert!(names_family_path(
+        "if cfg.family == crate::config::Family::Smolvla {"
+    ));
+    assert!(!names_family_path("ShaderFamily::Linear => \"linear\","));
+}

@@ -2,8 +2,8 @@
 //! `tools/make_lerobot_fixtures.py processors`), held to LeRobot's normalizer arithmetic, and
 //! openpi's `norm_stats.json`.
 
+use flashvla::families::processor::{load_lerobot, load_openpi};
 use flashvla::model::config::{NormMode, NormStats};
-use flashvla::weights::processor::{load_lerobot, load_openpi};
 use std::path::PathBuf;
 
 fn fixture(name: &str) -> PathBuf {

@@ -1,7 +1,7 @@
 //! `flashvla bench --compare-tuning`: a bench preset's passes under the default kernel variants
 //! and under the tuner's choice, in one run (the README's tuned-against-defaults table).
 
-use super::{preset, preset_policy, profile, PRESETS};
+use super::{preset, preset_policy, presets, profile};
 use crate::error::Result;
 use crate::Profile;
 use std::time::Duration;
@@ -50,7 +50,7 @@ pub fn compare_tuning(
     let Some(cfg) = preset(name) else {
         return Err(crate::Error::Input(format!(
             "unknown preset {name:?}; presets: {}",
-            PRESETS.join(", ")
+            presets().join(", ")
         )));
     };
     let defaults = gpu.knobs_over(crate::gpu::Tuning::defaults(gpu.caps(), gpu.info().backend));

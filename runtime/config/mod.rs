@@ -95,6 +95,32 @@ pub enum TimeConditioning {
     ConcatFilm,
 }
 
+impl TimeConditioning {
+    /// Modulation vectors each expert norm's `dense` makes of the condition: adaRMS's scale,
+    /// shift and gate, FiLM's scale and shift; `None`: the norms are not conditioned.
+    pub fn norm_modulations(self) -> Option<usize> {
+        match self {
+            TimeConditioning::AdaRms => Some(3),
+            TimeConditioning::ConcatFilm => Some(2),
+            TimeConditioning::Concat => None,
+        }
+    }
+
+    /// Whether the expert's norms carry a gain: adaRMS's `1 + scale` takes its place (openpi's
+    /// conditioned norm has no weight); FiLM modulates a gained norm.
+    pub fn expert_norm_gain(self) -> bool {
+        self != TimeConditioning::AdaRms
+    }
+
+    /// Whether the action token is `action_time_mlp_*` of `[a ‖ emb(t)]` (the concat kinds).
+    pub fn action_time_mlp(self) -> bool {
+        matches!(
+            self,
+            TimeConditioning::Concat | TimeConditioning::ConcatFilm
+        )
+    }
+}
+
 /// Hold action returned during the cold start.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -601,7 +627,8 @@ impl PolicyConfig {
         serde_json::to_string_pretty(self).expect("config serialises")
     }
 
-    /// Checks every field; the error names the first bad one.
+    /// Checks every field; the error names the first bad one. The family's own rules are
+    /// [`crate::families::validate`]'s.
     pub fn validate(&self) -> Result<()> {
         self.vlm.validate("vlm")?;
         if self.vision.is_some() && self.cameras.is_empty() {
@@ -721,15 +748,6 @@ impl PolicyConfig {
             return Err(field(
                 "isolated",
                 "chunk_size and num_steps must be positive",
-            ));
-        }
-        if self.family == Family::Pi05 && self.time_conditioning != TimeConditioning::AdaRms {
-            return Err(field("time_conditioning", "pi05 uses ada_rms"));
-        }
-        if self.family == Family::Smolvla && self.time_conditioning == TimeConditioning::AdaRms {
-            return Err(field(
-                "time_conditioning",
-                "smolvla uses concat or concat_film",
             ));
         }
         self.action_norm.validate("action_norm", self.action_dim)?;

@@ -1,7 +1,7 @@
 //! What a decoder runs, by [`DecodeMode`]: the noise levels of its expert passes, the buffer's
 //! shape and the suffix mask. Written once here for the CPU twins and the GPU plan alike.
 
-use crate::config::{Family, PolicyConfig};
+use crate::config::PolicyConfig;
 use crate::kernels::attention::SuffixKeys;
 
 /// How a chunk is decoded.
@@ -76,10 +76,7 @@ impl Schedule {
                     n_slots: 1,
                     t: (0..s).map(|i| (s - i) as f32 / s as f32).collect(),
                     delta: vec![1.0 / s as f32],
-                    block_len: match cfg.family {
-                        Family::Pi05 => h,
-                        Family::Smolvla => 1,
-                    },
+                    block_len: crate::families::of(cfg.family).isolated_block_len(h),
                     suffix_keys: SuffixKeys::UpToOwnBlock,
                 }
             }

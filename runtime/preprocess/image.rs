@@ -12,14 +12,7 @@
 
 use crate::error::{Error, Result};
 
-/// Where the padding goes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Padding {
-    /// SmolVLA: the image sits in the bottom-right corner.
-    LeftTop,
-    /// π0.5 / openpi: the image is centred (an odd remainder goes right/bottom).
-    Centered,
-}
+pub use crate::families::Padding;
 
 /// A camera frame as clients send it.
 #[derive(Clone, Copy, Debug)]

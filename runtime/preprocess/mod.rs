@@ -13,10 +13,10 @@ pub mod synthetic;
 pub use image::{Frame, Padding};
 pub use prompt::{PromptFormat, PromptTokenizer};
 
-use crate::config::{Family, PolicyConfig};
+use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
+use crate::families::PromptInfo;
 use crate::model::{select_cameras, Observation};
-use crate::weights::layouts::PromptInfo;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -39,13 +39,10 @@ pub struct Preprocessor {
 impl Preprocessor {
     /// Preprocessing for `cfg` with `tokenizer` (`None`: byte-level prompts).
     pub fn new(cfg: &PolicyConfig, tokenizer: Option<PromptTokenizer>) -> Preprocessor {
-        let image = cfg.vision.as_ref().map(|v| {
-            let pad = match cfg.family {
-                Family::Smolvla => Padding::LeftTop,
-                Family::Pi05 => Padding::Centered,
-            };
-            (v.image_size, pad)
-        });
+        let image = cfg
+            .vision
+            .as_ref()
+            .map(|v| (v.image_size, crate::families::of(cfg.family).padding()));
         Preprocessor {
             cameras: cfg.cameras.clone(),
             empty_cameras: cfg.empty_cameras,

@@ -57,9 +57,10 @@ pub enum PromptFormat {
 impl PromptFormat {
     /// The format of `cfg`'s family.
     pub fn of(cfg: &crate::config::PolicyConfig) -> PromptFormat {
-        match cfg.family {
-            crate::config::Family::Smolvla => PromptFormat::Smolvla,
-            crate::config::Family::Pi05 => PromptFormat::Pi05 {
+        use crate::families::PromptStyle;
+        match crate::families::of(cfg.family).prompt_style() {
+            PromptStyle::TaskLine => PromptFormat::Smolvla,
+            PromptStyle::TaskAndStateBins => PromptFormat::Pi05 {
                 state_dim: cfg.state_dim,
                 state_norm: Box::new(cfg.state_norm.clone()),
             },

@@ -20,12 +20,12 @@ pub use streamer::{PendingStep, Streamer};
 
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
+use crate::families::PromptInfo;
 use crate::gpu::Gpu;
 use crate::guard::{ActionBounds, BoundsChoice};
 use crate::model::reference::Oracle;
 use crate::plan::GpuModel;
 use crate::preprocess::Preprocessor;
-use crate::weights::layouts::PromptInfo;
 use crate::weights::{Checkpoint, WeightSource};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -344,7 +344,7 @@ impl Policy {
         src: &dyn WeightSource,
         progress: &mut dyn FnMut(&str),
     ) -> Result<Policy> {
-        config.validate()?;
+        crate::families::validate(&config)?;
         let engine = match gpu {
             Some(gpu) => {
                 let model = GpuModel::upload_with_progress(&gpu, &config, src, progress)?;

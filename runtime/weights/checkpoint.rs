@@ -1,12 +1,12 @@
 //! Checkpoints: a directory with `config.json` and `model.safetensors` (memory-mapped; f32, bf16
 //! or f16 tensors), in flashvla's canonical names or a LeRobot / openpi layout mapped onto them
-//! ([`super::layouts`]). Opening is strict: a tensor the schema ([`mod@super::schema`]) needs that is
+//! ([`crate::families`]). Opening is strict: a tensor the schema ([`mod@super::schema`]) needs that is
 //! missing, a tensor nobody uses, or a wrong shape is an error that names every key.
 
-use super::decode::decode_floats;
 use super::schema::schema;
 use crate::config::PolicyConfig;
 use crate::error::{Error, Result};
+use crate::floats::decode_floats;
 use crate::fsio;
 use crate::gpu::DType;
 use half::{bf16, f16};
@@ -32,7 +32,7 @@ pub struct Checkpoint {
     /// The config (translated for LeRobot / openpi layouts).
     pub config: PolicyConfig,
     /// For layouts translated from LeRobot: how its prompts are built.
-    pub prompt: Option<super::layouts::PromptInfo>,
+    pub prompt: Option<crate::families::PromptInfo>,
     map: Bytes,
     entries: HashMap<String, Entry>,
 }
@@ -78,30 +78,7 @@ impl Checkpoint {
         if raw.get("type").and_then(|t| t.as_str()) == Some("flashvla") {
             return Checkpoint::open_plugin_folder(&dir, &raw, follow);
         }
-        // LeRobot's draccus configs carry a `type`; flashvla's canonical ones a `family`.
-        use super::layouts::{self, Layout};
-        let (config, prompt, layout) = match raw.get("type").and_then(|t| t.as_str()) {
-            Some("smolvla") | Some("smolvla-flashvla") => {
-                let (c, p) = layouts::lerobot_smolvla(&dir, &raw)?;
-                (c, Some(p), Layout::LerobotSmolvla)
-            }
-            Some("pi05") | Some("pi05-flashvla") => {
-                let (c, p) = layouts::lerobot_pi05(&dir, &raw)?;
-                (c, Some(p), Layout::LerobotPi05)
-            }
-            Some(other) => {
-                return Err(ckpt_err(
-                    &cfg_path,
-                    format!("policy type {other:?} is not supported (smolvla, pi05, smolvla-flashvla, pi05-flashvla, or flashvla's canonical config)"),
-                ))
-            }
-            // openpi's PyTorch conversions carry a small config of their own.
-            None if raw.get("action_horizon").is_some() && raw.get("family").is_none() => {
-                let (c, p) = layouts::openpi_pi05(&dir, &raw)?;
-                (c, Some(p), Layout::LerobotPi05)
-            }
-            None => (PolicyConfig::from_json(&text)?, None, Layout::Canonical),
-        };
+        let (config, prompt, layout) = crate::families::open_config(&dir, &text, &raw)?;
         super::schema::check_sizes(&config)?;
         let st_path = dir.join("model.safetensors");
         #[cfg(not(target_arch = "wasm32"))]
@@ -164,8 +141,9 @@ impl Checkpoint {
             ));
         }
         let config = PolicyConfig::from_json(config_json)?;
+        crate::families::validate(&config)?;
         super::schema::check_sizes(&config)?;
-        use super::layouts::Layout;
+        use crate::families::Layout;
         Checkpoint::index(
             dir,
             config,
@@ -179,11 +157,10 @@ impl Checkpoint {
     fn index(
         dir: PathBuf,
         config: PolicyConfig,
-        prompt: Option<super::layouts::PromptInfo>,
-        layout: super::layouts::Layout,
+        prompt: Option<crate::families::PromptInfo>,
+        layout: crate::families::Layout,
         map: Bytes,
     ) -> Result<Checkpoint> {
-        use super::layouts;
         let st_path = dir.join("model.safetensors");
         let (header, meta) = safetensors::SafeTensors::read_metadata(&map).map_err(|e| {
             let why = match e {
@@ -200,7 +177,8 @@ impl Checkpoint {
         let mut stored_as: HashMap<String, String> = HashMap::new();
         for (stored, info) in meta.tensors() {
             // Unknown LeRobot names keep their stored name and are reported as unexpected.
-            let name = layouts::canonical_name(layout, &stored).unwrap_or_else(|| stored.clone());
+            let name =
+                crate::families::canonical_name(layout, &stored).unwrap_or_else(|| stored.clone());
             let dtype = match info.dtype {
                 safetensors::Dtype::F32 => DType::F32,
                 safetensors::Dtype::BF16 => DType::Bf16,

@@ -1,10 +1,8 @@
-//! Weights: checkpoints (canonical, LeRobot and openpi layouts), their normalisation statistics,
-//! the schema every layout maps onto, and the typed per-layer weights it resolves into.
+//! Weights: checkpoints (canonical, or a family's LeRobot / openpi layout, which
+//! [`crate::families`] translates), the schema every layout maps onto, and the typed per-layer
+//! weights it resolves into.
 
 pub mod checkpoint;
-pub mod decode;
-pub mod layouts;
-pub mod processor;
 pub mod schema;
 
 pub use checkpoint::{write_checkpoint, Checkpoint};

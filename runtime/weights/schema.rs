@@ -11,7 +11,7 @@
 use super::HostTensor;
 use super::WeightSource;
 use crate::config::vision::{Connector, VisionConfig};
-use crate::config::{Coupling, Family, PolicyConfig, TimeConditioning};
+use crate::config::{Coupling, PolicyConfig};
 use crate::error::Result;
 use crate::gpu::DType;
 
@@ -50,12 +50,9 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
         add("state_proj.bias".into(), &[vl.width]);
     }
     let w = ex.width;
-    let norm_dense = match cfg.time_conditioning {
-        TimeConditioning::AdaRms => Some(3 * w),
-        TimeConditioning::ConcatFilm => Some(2 * w),
-        TimeConditioning::Concat => None,
-    };
-    let norm_weight = cfg.family == Family::Smolvla;
+    let tc = cfg.time_conditioning;
+    let norm_dense = tc.norm_modulations().map(|m| m * w);
+    let norm_weight = tc.expert_norm_gain();
     let norm = |name: String, v: &mut Vec<(String, Vec<usize>)>| {
         if norm_weight {
             v.push((format!("{name}.weight"), vec![w]));
@@ -91,7 +88,7 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
     v.push(("action_in_proj.bias".into(), vec![w]));
     v.push(("action_out_proj.weight".into(), vec![a, w]));
     v.push(("action_out_proj.bias".into(), vec![a]));
-    if cfg.family == Family::Smolvla {
+    if tc.action_time_mlp() {
         v.push(("action_time_mlp_in.weight".into(), vec![w, 2 * w]));
         v.push(("action_time_mlp_in.bias".into(), vec![w]));
         v.push(("action_time_mlp_out.weight".into(), vec![w, w]));
@@ -491,7 +488,7 @@ pub fn resolve<S: Store>(
         None
     };
     let w = ex.width;
-    let gains = cfg.family == Family::Smolvla;
+    let gains = cfg.time_conditioning.expert_norm_gain();
     let kv = vl.num_kv_heads * vl.head_dim;
     let mut expert = Vec::with_capacity(ex.depth);
     for i in 0..ex.depth {
@@ -538,7 +535,7 @@ pub fn resolve<S: Store>(
     let action_out = r.affine("action_out_proj", w)?;
     let mut action_time = None;
     let mut action_time_in = None;
-    if cfg.family == Family::Smolvla {
+    if cfg.time_conditioning.action_time_mlp() {
         // [W_action | W_time] · [a ‖ emb(t)]: the action half is a GEMM per tick, the time half
         // (and the bias) a per-level bias computed once.
         let stored = src.stored("action_time_mlp_in.weight")?;
@@ -558,11 +555,7 @@ pub fn resolve<S: Store>(
             bias: r.host("action_time_mlp_in.bias", &[w])?,
         });
     }
-    let dense = match cfg.time_conditioning {
-        TimeConditioning::AdaRms => 3 * w,
-        TimeConditioning::ConcatFilm => 2 * w,
-        TimeConditioning::Concat => 0,
-    };
+    let dense = cfg.time_conditioning.norm_modulations().unwrap_or(0) * w;
     let mut time_mlp = None;
     let mut norm_dense = Vec::new();
     if dense > 0 {

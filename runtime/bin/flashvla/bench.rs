@@ -88,7 +88,7 @@ pub fn bench(a: BenchArgs) -> flashvla::Result<ExitCode> {
             None => {
                 return Err(flashvla::Error::Input(format!(
                     "unknown preset {p:?}; presets: {}",
-                    flashvla::bench::PRESETS.join(", ")
+                    flashvla::bench::presets().join(", ")
                 )))
             }
         },

@@ -40,7 +40,7 @@ pub fn tune(a: TuneArgs) -> flashvla::Result<ExitCode> {
             None => {
                 return Err(flashvla::Error::Input(format!(
                     "unknown preset {p:?}; presets: {}",
-                    flashvla::bench::PRESETS.join(", ")
+                    flashvla::bench::presets().join(", ")
                 )))
             }
         },

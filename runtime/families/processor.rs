@@ -25,7 +25,7 @@ pub struct Normalization {
 
 /// `v[key]` as a `T` (LeRobot JSON: processors here, configs in `layouts`), `None` where the key is absent: a value of another type (`"4"`, `null` or
 /// `4.7` for a count) is an error naming the key, never a silent default.
-pub(in crate::weights) fn field<T: serde::de::DeserializeOwned>(
+pub(in crate::families) fn field<T: serde::de::DeserializeOwned>(
     v: &Value,
     key: &str,
     path: &Path,
@@ -97,7 +97,7 @@ fn read_stats(path: &Path) -> Result<std::collections::HashMap<String, Vec<f32>>
     let mut out = std::collections::HashMap::new();
     for (name, t) in st.tensors() {
         // Counts and the like (integer dtypes) are not statistics.
-        let Some(v) = super::decode::decode_floats(t.dtype(), t.data()) else {
+        let Some(v) = crate::floats::decode_floats(t.dtype(), t.data()) else {
             continue;
         };
         out.insert(name, v);

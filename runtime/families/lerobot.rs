@@ -1,10 +1,10 @@
-//! Checkpoint layouts other than flashvla's canonical one, mapped onto the canonical schema.
+//! What the LeRobot and openpi translations of every family share.
 //!
 //! A LeRobot policy directory (`config.json` with a `"type"`, `model.safetensors`, processor
 //! files) is recognised by its config. Its draccus config is translated into a
 //! [`PolicyConfig`] (dims from the VLM's HF config that `vlm_model_name` names, or from a
 //! built-in table for the public variants), and every stored tensor name is rewritten to the
-//! canonical one by [`canonical_name`], so strict coverage checking works unchanged.
+//! canonical one by [`super::canonical_name`], so strict coverage checking works unchanged.
 //!
 //! Supported: LeRobot `smolvla` (cross-attention mode) and `pi05` (also openpi's PyTorch
 //! conversions, whose names lack the `model.` prefix), and FlashVLA's streaming fine-tunes of
@@ -12,19 +12,12 @@
 //! SmolVLA-FlashVLA's time MLP and FiLM layers.
 
 use super::processor;
-use crate::fsio;
-pub(in crate::weights) use processor::field;
-
-mod pi05;
-mod smolvla;
+pub(super) use super::processor::field;
 use crate::config::vision::VisionConfig;
 use crate::config::*;
 use crate::error::{Error, Result};
-use pi05::pi05_name;
-pub use pi05::{lerobot_pi05, openpi_pi05};
+use crate::fsio;
 use serde_json::Value;
-pub use smolvla::lerobot_smolvla;
-use smolvla::smolvla_name;
 use std::path::{Path, PathBuf};
 
 /// What the translation learnt beyond the model config: how prompts are built.
@@ -36,14 +29,14 @@ pub struct PromptInfo {
     pub vlm_dir: Option<PathBuf>,
 }
 
-fn bad(path: &Path, msg: impl std::fmt::Display) -> Error {
+pub(super) fn bad(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Checkpoint {
         path: path.display().to_string(),
         message: msg.to_string(),
     }
 }
 
-fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
+pub(super) fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
     v[key]
         .as_u64()
         .map(|x| x as usize)
@@ -51,7 +44,7 @@ fn get_usize(v: &Value, key: &str, path: &Path) -> Result<usize> {
 }
 
 /// [`field`] in an HF config, which writes an unset value as `null`.
-fn hf_field<T: serde::de::DeserializeOwned>(
+pub(super) fn hf_field<T: serde::de::DeserializeOwned>(
     v: &Value,
     key: &str,
     path: &Path,
@@ -59,7 +52,7 @@ fn hf_field<T: serde::de::DeserializeOwned>(
     Ok(field::<Option<T>>(v, key, path)?.flatten())
 }
 
-fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
+pub(super) fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
     let mut out = Vec::new();
     for key in ["input_features", "output_features"] {
         if let Some(m) = v[key].as_object() {
@@ -83,7 +76,7 @@ fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
 }
 
 /// `<dir>/flashvla.json`'s `"architecture"` object, if the checkpoint carries one.
-fn architecture(dir: &Path) -> Result<Option<Value>> {
+pub(super) fn architecture(dir: &Path) -> Result<Option<Value>> {
     let f = dir.join("flashvla.json");
     // `exists`, not `is_file`: a FIFO or device there is refused by the read, not ignored.
     if !f.exists() {
@@ -99,7 +92,7 @@ fn architecture(dir: &Path) -> Result<Option<Value>> {
 }
 
 /// openpi's gemma names (flashvla.json) → HF text-config names.
-const GEMMA_TO_HF: [(&str, &str); 9] = [
+pub(super) const GEMMA_TO_HF: [(&str, &str); 9] = [
     ("width", "hidden_size"),
     ("depth", "num_hidden_layers"),
     ("mlp_dim", "intermediate_size"),
@@ -112,7 +105,7 @@ const GEMMA_TO_HF: [(&str, &str); 9] = [
 ];
 
 /// flashvla.json `architecture.vision` keys: HF SiglipVisionConfig names.
-const SIGLIP: [(&str, &str); 7] = [
+pub(super) const SIGLIP: [(&str, &str); 7] = [
     ("hidden_size", "hidden_size"),
     ("intermediate_size", "intermediate_size"),
     ("num_hidden_layers", "num_hidden_layers"),
@@ -122,7 +115,7 @@ const SIGLIP: [(&str, &str); 7] = [
     ("layer_norm_eps", "layer_norm_eps"),
 ];
 
-fn merge_into(
+pub(super) fn merge_into(
     target: &mut Value,
     over: &Value,
     names: &[(&str, &str)],
@@ -156,32 +149,37 @@ fn merge_into(
 
 /// The robot-facing part every LeRobot config shares: real state/action dims, cameras (in the
 /// config's order, which is the prefix order), the normalisation from the processor files.
-struct RobotSide {
-    action_dim: usize,
-    state_dim: usize,
-    cameras: Vec<String>,
-    empty_cameras: usize,
-    state_norm: NormStats,
-    action_norm: NormStats,
+pub(super) struct RobotSide {
+    pub(super) action_dim: usize,
+    pub(super) state_dim: usize,
+    pub(super) cameras: Vec<String>,
+    pub(super) empty_cameras: usize,
+    pub(super) state_norm: NormStats,
+    pub(super) action_norm: NormStats,
 }
 
 /// What differs between the families' translations; [`assemble`] adds the shared rest.
-struct FamilyParts {
-    family: Family,
-    vlm: StackConfig,
-    vocab_size: usize,
-    expert: StackConfig,
-    coupling: Coupling,
-    time_conditioning: TimeConditioning,
-    state_token: bool,
-    vision: VisionConfig,
+pub(super) struct FamilyParts {
+    pub(super) family: Family,
+    pub(super) vlm: StackConfig,
+    pub(super) vocab_size: usize,
+    pub(super) expert: StackConfig,
+    pub(super) coupling: Coupling,
+    pub(super) time_conditioning: TimeConditioning,
+    pub(super) state_token: bool,
+    pub(super) vision: VisionConfig,
     /// The config key of the isolated decoder's step count.
-    steps_key: &'static str,
+    pub(super) steps_key: &'static str,
 }
 
 /// The canonical config from a family's parts and the LeRobot fields every family shares:
 /// padded dims, chunk size and steps, FlashVLA's stream settings, time-embedding periods.
-fn assemble(v: &Value, cfg_path: &Path, robot: RobotSide, f: FamilyParts) -> Result<PolicyConfig> {
+pub(super) fn assemble(
+    v: &Value,
+    cfg_path: &Path,
+    robot: RobotSide,
+    f: FamilyParts,
+) -> Result<PolicyConfig> {
     let chunk = get_usize(v, "chunk_size", cfg_path)?;
     let streaming = flashvla_stream(v, cfg_path)?;
     Ok(PolicyConfig {
@@ -220,12 +218,12 @@ fn assemble(v: &Value, cfg_path: &Path, robot: RobotSide, f: FamilyParts) -> Res
     })
 }
 
-fn is_placeholder_camera(name: &str) -> bool {
+pub(super) fn is_placeholder_camera(name: &str) -> bool {
     name.strip_prefix("observation.images.empty_camera_")
         .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()))
 }
 
-fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
+pub(super) fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
     let cfg_path = dir.join("config.json");
     let dim = |kind: &str| -> Result<usize> {
         features(v, kind)
@@ -257,7 +255,10 @@ fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
 /// is `chunk_size`), `cold_start_mode`, and `chunk_causal` (flashvla's own field: false for a
 /// checkpoint fine-tuned with block-diagonal attention between chunks, the causal-mask ablation;
 /// absent means chunk-wise causal, as FlashVLA trains). `None` for stock checkpoints.
-fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdStartHold)>> {
+pub(super) fn flashvla_stream(
+    v: &Value,
+    path: &Path,
+) -> Result<Option<(StreamConfig, ColdStartHold)>> {
     let kind = v["type"].as_str().unwrap_or("");
     if !kind.ends_with("-flashvla") {
         return Ok(None);
@@ -287,7 +288,7 @@ fn flashvla_stream(v: &Value, path: &Path) -> Result<Option<(StreamConfig, ColdS
 /// directory inside the checkpoint that may hold its `tokenizer.json` (a hub name such as
 /// `google/paligemma-3b-pt-224` is looked for there too). A name leading out of the checkpoint
 /// is ignored with a warning: `--tokenizer` names one outside.
-fn tokenizer_dir(dir: &Path) -> Option<PathBuf> {
+pub(super) fn tokenizer_dir(dir: &Path) -> Option<PathBuf> {
     let f = std::fs::read_dir(dir).ok()?.flatten().find(|e| {
         let n = e.file_name().to_string_lossy().to_string();
         n.starts_with("policy_preprocessor") && n.ends_with(".json")
@@ -304,28 +305,7 @@ fn tokenizer_dir(dir: &Path) -> Option<PathBuf> {
         .ok()
 }
 
-/// Which stored naming a checkpoint uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Layout {
-    /// flashvla's own names.
-    Canonical,
-    /// LeRobot `smolvla` (and `smolvla-flashvla`).
-    LerobotSmolvla,
-    /// LeRobot `pi05` / openpi PyTorch conversions (no `model.` prefix) / FlashVLA's newest.
-    LerobotPi05,
-}
-
-/// A stored tensor name → the canonical name (`None`: a name flashvla does not know, reported
-/// as unexpected).
-pub fn canonical_name(layout: Layout, stored: &str) -> Option<String> {
-    match layout {
-        Layout::Canonical => Some(stored.to_string()),
-        Layout::LerobotSmolvla => smolvla_name(stored),
-        Layout::LerobotPi05 => pi05_name(stored),
-    }
-}
-
-fn rename(n: &str, rules: &[(&str, &str)], top: &[&str]) -> Option<String> {
+pub(super) fn rename(n: &str, rules: &[(&str, &str)], top: &[&str]) -> Option<String> {
     for (from, to) in rules {
         if let Some(rest) = n.strip_prefix(from) {
             return Some(format!("{to}{rest}"));

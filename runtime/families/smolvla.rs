@@ -1,16 +1,92 @@
-//! LeRobot SmolVLA (and SmolVLA-FlashVLA): the config translation and the tensor names.
+//! SmolVLA (and SmolVLA-FlashVLA): LeRobot's config translation and tensor names, its prompt,
+//! padding and isolated-chunk attention, and its bench presets.
 
-use super::{
+use super::lerobot::{
     architecture, assemble, bad, field, get_usize, hf_field, merge_into, robot_side, FamilyParts,
     PromptInfo,
 };
-use super::{rename, GEMMA_TO_HF, SIGLIP};
+use super::lerobot::{rename, GEMMA_TO_HF, SIGLIP};
 use crate::config::vision::{Connector, VisionConfig};
 use crate::config::*;
 use crate::error::Result;
 use crate::fsio;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
+
+/// The SmolVLA family.
+pub struct SmolVla;
+
+impl super::FamilyModule for SmolVla {
+    fn family(&self) -> Family {
+        Family::Smolvla
+    }
+    fn name(&self) -> &'static str {
+        "smolvla"
+    }
+    fn lerobot_types(&self) -> &'static [&'static str] {
+        &["smolvla", "smolvla-flashvla"]
+    }
+    fn translate(&self, dir: &Path, raw: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+        lerobot_smolvla(dir, raw)
+    }
+    fn canonical_name(&self, stored: &str) -> Option<String> {
+        canonical_name(stored)
+    }
+    fn padding(&self) -> super::Padding {
+        super::Padding::LeftTop
+    }
+    fn prompt_style(&self) -> super::PromptStyle {
+        super::PromptStyle::TaskLine
+    }
+    /// SmolVLA's action tokens attend causally among themselves.
+    fn isolated_block_len(&self, _chunk: usize) -> usize {
+        1
+    }
+    fn check(&self, cfg: &PolicyConfig) -> Result<()> {
+        if cfg.time_conditioning == TimeConditioning::AdaRms {
+            return Err(crate::error::Error::Config(
+                "time_conditioning: smolvla uses concat or concat_film".into(),
+            ));
+        }
+        Ok(())
+    }
+    /// The expert: 720 wide (SmolVLM2's 960 × 0.75), 16 layers, 15/5 heads of 64, LeRobot's MLP
+    /// rule (2048), cross-attention every other layer, FiLM. `full`: SigLIP-B/16 at 512² with
+    /// the ×4 pixel shuffle (64 tokens per camera) and the 16 kept SmolVLM2 layers (vocabulary
+    /// 49280); else a 320-wide VLM with the expert's K/V width (5 × 64).
+    fn bench_model(&self, full: bool) -> super::BenchModel {
+        let stack = |width, heads, mlp, rope_theta| StackConfig {
+            width,
+            depth: 16,
+            num_heads: heads,
+            num_kv_heads: 5,
+            head_dim: 64,
+            mlp_dim: mlp,
+            activation: Activation::Silu,
+            norm: NormStyle::Llama,
+            rms_norm_eps: 1e-5,
+            rope_theta,
+        };
+        let theta = if full { 10_000.0 } else { 100_000.0 };
+        let expert = stack(720, 15, smolvla_expert_mlp(720), theta);
+        let (vlm, vocab_size) = if full {
+            (stack(960, 15, 2560, theta), 49280)
+        } else {
+            (stack(320, 5, 640, theta), 512)
+        };
+        super::BenchModel {
+            vlm,
+            vocab_size,
+            expert,
+            coupling: Coupling::Cross {
+                self_attn_every_n: 2,
+            },
+            time_conditioning: TimeConditioning::ConcatFilm,
+            state_token: true,
+            vision: full.then(VisionConfig::smolvla),
+        }
+    }
+}
 
 /// `int(2·w/3)·4` rounded up to a multiple of 256: LeRobot's expert MLP size. Saturating: the
 /// width is not validated yet, and a huge one must fail validation, not overflow here.
@@ -217,7 +293,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         config.vlm.rope_theta = t as f32;
         config.expert.rope_theta = t as f32;
     }
-    config.validate()?;
+    super::validate(&config)?;
     let prompt = PromptInfo {
         tokenizer_max_length: field(v, "tokenizer_max_length", &cfg_path)?.unwrap_or(48),
         vlm_dir,
@@ -226,7 +302,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
 }
 
 /// LeRobot SmolVLA names.
-pub(super) fn smolvla_name(stored: &str) -> Option<String> {
+pub(super) fn canonical_name(stored: &str) -> Option<String> {
     let n = stored.strip_prefix("model.").unwrap_or(stored);
     let rules: [(&str, &str); 9] = [
         (

@@ -1,11 +1,12 @@
-//! LeRobot π0.5, openpi's PyTorch conversions and FlashVLA's π0.5 key generations: the config
-//! translation and the tensor names.
+//! π0.5: LeRobot's and openpi's PyTorch config translations and FlashVLA's π0.5 key generations:
+//! the tensor names; its prompt, padding and isolated-chunk attention; its bench presets.
 
-use super::{
+use super::lerobot::{
     architecture, assemble, bad, field, get_usize, hf_field, merge_into, robot_side, FamilyParts,
     PromptInfo,
 };
-use super::{processor, rename, tokenizer_dir, RobotSide, GEMMA_TO_HF, SIGLIP};
+use super::lerobot::{rename, tokenizer_dir, RobotSide, GEMMA_TO_HF, SIGLIP};
+use super::processor;
 use crate::config::vision::{Connector, VisionConfig};
 use crate::config::*;
 use crate::error::Result;
@@ -13,11 +14,101 @@ use crate::fsio;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 
-/// openpi's Gemma variants (`gemma.py: get_config`), in HF text-config names.
+/// The π0.5 family.
+pub struct Pi05;
+
+impl super::FamilyModule for Pi05 {
+    fn family(&self) -> Family {
+        Family::Pi05
+    }
+    fn name(&self) -> &'static str {
+        "pi05"
+    }
+    fn lerobot_types(&self) -> &'static [&'static str] {
+        &["pi05", "pi05-flashvla"]
+    }
+    /// openpi's PyTorch conversions carry a small config of their own, with `action_horizon`.
+    fn claims_untyped(&self, raw: &Value) -> bool {
+        raw.get("action_horizon").is_some()
+    }
+    fn translate(&self, dir: &Path, raw: &Value) -> Result<(PolicyConfig, PromptInfo)> {
+        if raw.get("type").is_some() {
+            lerobot_pi05(dir, raw)
+        } else {
+            openpi_pi05(dir, raw)
+        }
+    }
+    fn canonical_name(&self, stored: &str) -> Option<String> {
+        canonical_name(stored)
+    }
+    fn padding(&self) -> super::Padding {
+        super::Padding::Centered
+    }
+    fn prompt_style(&self) -> super::PromptStyle {
+        super::PromptStyle::TaskAndStateBins
+    }
+    /// π0.5's action tokens attend bidirectionally within the chunk.
+    fn isolated_block_len(&self, chunk: usize) -> usize {
+        chunk
+    }
+    fn check(&self, cfg: &PolicyConfig) -> Result<()> {
+        if cfg.time_conditioning != TimeConditioning::AdaRms {
+            return Err(crate::error::Error::Config(
+                "time_conditioning: pi05 uses ada_rms".into(),
+            ));
+        }
+        Ok(())
+    }
+    /// The expert: openpi's `gemma_300m` (1024 wide, 18 layers, 8/1 heads of 256, MLP 4096)
+    /// with adaRMS. `full`: SigLIP So400m/14 at 224² with PaliGemma's projector (256 tokens per
+    /// camera) and `gemma_2b` (2048 wide, MLP 16384, vocabulary 257152); else a 256-wide
+    /// 18-layer Gemma VLM with one K/V head of 256.
+    fn bench_model(&self, full: bool) -> super::BenchModel {
+        let expert = gemma(GEMMA_300M);
+        let (vlm, vocab_size) = if full {
+            (gemma(GEMMA_2B), GEMMA_VOCAB)
+        } else {
+            (gemma((256, 18, 512, 1)), 512)
+        };
+        super::BenchModel {
+            vlm,
+            vocab_size,
+            expert,
+            coupling: Coupling::Joint,
+            time_conditioning: TimeConditioning::AdaRms,
+            state_token: false,
+            vision: full.then(VisionConfig::pi05),
+        }
+    }
+}
+
+/// openpi's Gemma variants (`gemma.py: get_config`): width, depth, MLP, query heads; every one
+/// has one K/V head of 256.
+const GEMMA_2B: (usize, usize, usize, usize) = (2048, 18, 16384, 8);
+const GEMMA_300M: (usize, usize, usize, usize) = (1024, 18, 4096, 8);
+const GEMMA_VOCAB: usize = 257152;
+
+/// A Gemma stack of (width, depth, MLP, query heads).
+fn gemma((width, depth, mlp_dim, num_heads): (usize, usize, usize, usize)) -> StackConfig {
+    StackConfig {
+        width,
+        depth,
+        num_heads,
+        num_kv_heads: 1,
+        head_dim: 256,
+        mlp_dim,
+        activation: Activation::GeluTanh,
+        norm: NormStyle::Gemma,
+        rms_norm_eps: 1e-6,
+        rope_theta: 10_000.0,
+    }
+}
+
+/// openpi's Gemma variants by name, in HF text-config names.
 fn gemma_variant(name: &str, path: &Path) -> Result<Value> {
-    let (w, depth, mlp) = match name {
-        "gemma_2b" => (2048, 18, 16384),
-        "gemma_300m" => (1024, 18, 4096),
+    let (w, depth, mlp, heads) = match name {
+        "gemma_2b" => GEMMA_2B,
+        "gemma_300m" => GEMMA_300M,
         other => {
             return Err(bad(
                 path,
@@ -25,10 +116,12 @@ fn gemma_variant(name: &str, path: &Path) -> Result<Value> {
             ))
         }
     };
+    let g = gemma((w, depth, mlp, heads));
     Ok(serde_json::json!({
-        "hidden_size": w, "num_hidden_layers": depth, "intermediate_size": mlp,
-        "num_attention_heads": 8, "num_key_value_heads": 1, "head_dim": 256,
-        "vocab_size": 257152, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
+        "hidden_size": g.width, "num_hidden_layers": g.depth, "intermediate_size": g.mlp_dim,
+        "num_attention_heads": g.num_heads, "num_key_value_heads": g.num_kv_heads,
+        "head_dim": g.head_dim, "vocab_size": GEMMA_VOCAB, "rms_norm_eps": g.rms_norm_eps,
+        "rope_theta": g.rope_theta,
     }))
 }
 
@@ -156,7 +249,7 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
             steps_key: "num_inference_steps",
         },
     )?;
-    config.validate()?;
+    super::validate(&config)?;
     let prompt = PromptInfo {
         tokenizer_max_length: field(v, "tokenizer_max_length", &cfg_path)?.unwrap_or(200),
         vlm_dir: tokenizer_dir(dir),
@@ -298,7 +391,7 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
 ///
 /// Several stored names may land on one canonical name (aliases of one tensor); the loader
 /// requires them to hold the same values.
-pub(super) fn pi05_name(stored: &str) -> Option<String> {
+pub(super) fn canonical_name(stored: &str) -> Option<String> {
     let n = stored.strip_prefix("model.").unwrap_or(stored);
     if n.starts_with("state_proj.") {
         return Some(format!("unused.{n}"));
