@@ -808,6 +808,7 @@ fn with_field(
     let tag: String = format!("{key}-{value:?}")
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .take(80)
         .collect();
     let dst = std::env::temp_dir().join(format!(
         "flashvla-typed-{fixture_name}-{tag}-{}",
@@ -895,14 +896,93 @@ fn wrong_typed_lerobot_fields_are_errors_naming_the_field() {
         assert!(e.contains(&format!("`{key}`")), "{key} = {value}: {e}");
         let _ = std::fs::remove_dir_all(d);
     }
-    // Missing: the default (5 slots), as documented.
-    let d = with_field(
-        "smolvla_flashvla_tiny",
-        "config.json",
+}
+
+/// The typed LeRobot configs: a field the translation reads may not be missing, a field flashvla
+/// does not know may not be there, and a known setting flashvla does not implement may not be
+/// on. Each error names the field; a setting that does not change the model may be left out.
+#[test]
+fn lerobot_configs_are_read_strictly() {
+    use serde_json::json;
+    let refused = |fixture_name: &str, key: &str, value: Option<serde_json::Value>| {
+        let d = with_field(fixture_name, "config.json", key, value.clone());
+        let e = match Checkpoint::open(&d) {
+            Ok(_) => panic!("{fixture_name}: {key} = {value:?} loaded"),
+            Err(e) => e.to_string(),
+        };
+        let _ = std::fs::remove_dir_all(d);
+        assert!(e.contains(key), "{fixture_name}: {key} = {value:?}: {e}");
+        e
+    };
+    // Missing fields that are read: no default stands in for them.
+    for key in [
         "num_buffer_slots",
-        None,
+        "cold_start_mode",
+        "use_adarms_time_cond",
+        "chunk_size",
+        "vlm_model_name",
+        "num_steps",
+        "min_period",
+        "empty_cameras",
+        "tokenizer_max_length",
+        "resize_imgs_with_padding",
+        "input_features",
+    ] {
+        refused("smolvla_flashvla_tiny", key, None);
+    }
+    for key in [
+        "paligemma_variant",
+        "image_resolution",
+        "num_inference_steps",
+        "max_period",
+    ] {
+        refused("pi05_tiny", key, None);
+    }
+    // Unknown fields (a newer LeRobot's, or a typo) may change the model.
+    let e = refused("smolvla_tiny", "num_vlm_layerz", Some(json!(4)));
+    assert!(e.contains("unknown field"), "{e}");
+    let e = refused("pi05_tiny", "use_visual_memory", Some(json!(true)));
+    assert!(e.contains("unknown field"), "{e}");
+    // Settings flashvla does not implement.
+    for key in [
+        "adapt_to_pi_aloha",
+        "use_delta_joint_actions_aloha",
+        "add_image_special_tokens",
+    ] {
+        let e = refused("smolvla_tiny", key, Some(json!(true)));
+        assert!(e.contains("not supported"), "{e}");
+    }
+    // A stock type with FlashVLA's streaming fields, and the reverse.
+    refused("smolvla_tiny", "num_buffer_slots", Some(json!(4)));
+    refused("smolvla_tiny", "use_adarms_time_cond", Some(json!(true)));
+    // A feature without its shape.
+    let d = fixture("smolvla_tiny");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("config.json")).unwrap()).unwrap();
+    v["input_features"]["observation.state"] = json!({"type": "STATE"});
+    let e = refused(
+        "smolvla_tiny",
+        "input_features",
+        Some(v["input_features"].clone()),
     );
-    assert_eq!(Checkpoint::open(&d).unwrap().config.stream.num_slots, 5);
+    assert!(
+        e.contains("observation.state") && e.contains("shape"),
+        "{e}"
+    );
+    // Hub, training and runtime settings may be absent (older LeRobot configs lack some).
+    for key in [
+        "push_to_hub",
+        "optimizer_lr",
+        "use_cache",
+        "rtc_config",
+        "n_action_steps",
+    ] {
+        let d = with_field("smolvla_tiny", "config.json", key, None);
+        Checkpoint::open(&d).unwrap_or_else(|e| panic!("without {key}: {e}"));
+        let _ = std::fs::remove_dir_all(d);
+    }
+    let d = with_field("pi05_tiny", "config.json", "time_sampling_scale", None);
+    Checkpoint::open(&d).unwrap();
     let _ = std::fs::remove_dir_all(d);
 }
 

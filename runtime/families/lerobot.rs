@@ -52,27 +52,21 @@ pub(super) fn hf_field<T: serde::de::DeserializeOwned>(
     Ok(field::<Option<T>>(v, key, path)?.flatten())
 }
 
-pub(super) fn features(v: &Value, kind: &str) -> Vec<(String, Vec<usize>)> {
+pub(super) fn features(c: &Shared, kind: &str, path: &Path) -> Result<Vec<(String, Vec<usize>)>> {
     let mut out = Vec::new();
-    for key in ["input_features", "output_features"] {
-        if let Some(m) = v[key].as_object() {
-            for (name, spec) in m {
-                if spec["type"] == kind {
-                    let shape = spec["shape"]
-                        .as_array()
-                        .map(|a| {
-                            a.iter()
-                                .filter_map(|x| x.as_u64())
-                                .map(|x| x as usize)
-                                .collect()
-                        })
-                        .unwrap_or_default();
-                    out.push((name.clone(), shape));
-                }
+    for (key, map) in [
+        ("input_features", c.input_features),
+        ("output_features", c.output_features),
+    ] {
+        for (name, spec) in map {
+            let f: Feature = serde_json::from_value(spec.clone())
+                .map_err(|e| bad(path, format!("{key}.{name}: {e}")))?;
+            if f.kind == kind {
+                out.push((name.clone(), f.shape));
             }
         }
     }
-    out
+    Ok(out)
 }
 
 /// `<dir>/flashvla.json`'s `"architecture"` object, if the checkpoint carries one.
@@ -168,20 +162,18 @@ pub(super) struct FamilyParts {
     pub(super) time_conditioning: TimeConditioning,
     pub(super) state_token: bool,
     pub(super) vision: VisionConfig,
-    /// The config key of the isolated decoder's step count.
-    pub(super) steps_key: &'static str,
 }
 
 /// The canonical config from a family's parts and the LeRobot fields every family shares:
 /// padded dims, chunk size and steps, FlashVLA's stream settings, time-embedding periods.
 pub(super) fn assemble(
-    v: &Value,
+    c: &Shared,
     cfg_path: &Path,
     robot: RobotSide,
     f: FamilyParts,
 ) -> Result<PolicyConfig> {
-    let chunk = get_usize(v, "chunk_size", cfg_path)?;
-    let streaming = flashvla_stream(v, cfg_path)?;
+    let chunk = c.chunk_size;
+    let streaming = flashvla_stream(c, cfg_path)?;
     Ok(PolicyConfig {
         family: f.family,
         vlm: f.vlm,
@@ -191,8 +183,8 @@ pub(super) fn assemble(
         time_conditioning: f.time_conditioning,
         action_dim: robot.action_dim,
         state_dim: robot.state_dim,
-        max_action_dim: get_usize(v, "max_action_dim", cfg_path)?,
-        max_state_dim: get_usize(v, "max_state_dim", cfg_path)?,
+        max_action_dim: c.max_action_dim,
+        max_state_dim: c.max_state_dim,
         state_token: f.state_token,
         streaming: streaming.is_some(),
         stream: streaming
@@ -205,13 +197,13 @@ pub(super) fn assemble(
             }),
         isolated: IsolatedConfig {
             chunk_size: chunk,
-            num_steps: get_usize(v, f.steps_key, cfg_path)?,
+            num_steps: c.num_steps,
         },
         cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
         action_norm: robot.action_norm,
         state_norm: robot.state_norm,
-        min_period: field(v, "min_period", cfg_path)?.unwrap_or(4e-3),
-        max_period: field(v, "max_period", cfg_path)?.unwrap_or(4.0),
+        min_period: c.min_period,
+        max_period: c.max_period,
         vision: Some(f.vision),
         cameras: robot.cameras,
         empty_cameras: robot.empty_cameras,
@@ -223,10 +215,10 @@ pub(super) fn is_placeholder_camera(name: &str) -> bool {
         .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()))
 }
 
-pub(super) fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
+pub(super) fn robot_side(dir: &Path, c: &Shared) -> Result<RobotSide> {
     let cfg_path = dir.join("config.json");
     let dim = |kind: &str| -> Result<usize> {
-        features(v, kind)
+        features(c, kind, &cfg_path)?
             .first()
             .and_then(|(_, s)| s.first().copied())
             .ok_or_else(|| bad(&cfg_path, format!("no {kind} feature in the config")))
@@ -240,32 +232,42 @@ pub(super) fn robot_side(dir: &Path, v: &Value) -> Result<RobotSide> {
         state_dim: dim("STATE")?,
         // LeRobot lists `empty_cameras` placeholders (`…empty_camera_<i>`) among the features;
         // they are never sent and add no tokens, so they are not cameras here.
-        cameras: features(v, "VISUAL")
+        cameras: features(c, "VISUAL", &cfg_path)?
             .into_iter()
             .map(|(n, _)| n)
             .filter(|n| !is_placeholder_camera(n))
             .collect(),
-        empty_cameras: field(v, "empty_cameras", &cfg_path)?.unwrap_or(0),
+        empty_cameras: c.empty_cameras,
         state_norm,
         action_norm,
     })
 }
 
 /// FlashVLA's streaming settings from a `*-flashvla` config: `num_buffer_slots` N (chunk size C
-/// is `chunk_size`), `cold_start_mode`, and `chunk_causal` (flashvla's own field: false for a
-/// checkpoint fine-tuned with block-diagonal attention between chunks, the causal-mask ablation;
-/// absent means chunk-wise causal, as FlashVLA trains). `None` for stock checkpoints.
+/// is `chunk_size`) and `cold_start_mode`, both required, and `chunk_causal` (flashvla's own
+/// field: false for a checkpoint fine-tuned with block-diagonal attention between chunks, the
+/// causal-mask ablation; FlashVLA's released configs lack it and all train chunk-wise causal).
+/// `None` for stock checkpoints, which must not carry the streaming fields.
 pub(super) fn flashvla_stream(
-    v: &Value,
+    c: &Shared,
     path: &Path,
 ) -> Result<Option<(StreamConfig, ColdStartHold)>> {
-    let kind = v["type"].as_str().unwrap_or("");
-    if !kind.ends_with("-flashvla") {
+    if !c.kind.ends_with("-flashvla") {
+        if c.num_buffer_slots.is_some() || c.cold_start_mode.is_some() {
+            return Err(bad(
+                path,
+                format!(
+                    "type {:?} is a stock policy but the config has FlashVLA's num_buffer_slots / \
+                     cold_start_mode: a streaming fine-tune's type is `{}-flashvla`",
+                    c.kind, c.kind
+                ),
+            ));
+        }
         return Ok(None);
     }
-    let slots = field(v, "num_buffer_slots", path)?.unwrap_or(5);
-    let cold_mode: Option<String> = field(v, "cold_start_mode", path)?;
-    let cold = match cold_mode.as_deref().unwrap_or("zero_delta") {
+    let need = |name: &str| bad(path, format!("type {:?} needs `{name}`", c.kind));
+    let slots = c.num_buffer_slots.ok_or_else(|| need("num_buffer_slots"))?;
+    let cold = match c.cold_start_mode.ok_or_else(|| need("cold_start_mode"))? {
         "zero_delta" => ColdStartHold::ZeroDelta,
         "current_state" => ColdStartHold::CurrentState,
         other => {
@@ -275,11 +277,10 @@ pub(super) fn flashvla_stream(
             ))
         }
     };
-    let chunk_causal = field(v, "chunk_causal", path)?.unwrap_or(true);
     let stream = StreamConfig {
-        chunk_size: get_usize(v, "chunk_size", path)?,
+        chunk_size: c.chunk_size,
         num_slots: slots,
-        chunk_causal,
+        chunk_causal: c.chunk_causal.unwrap_or(true),
     };
     Ok(Some((stream, cold)))
 }
@@ -304,6 +305,200 @@ pub(super) fn tokenizer_dir(dir: &Path) -> Option<PathBuf> {
         .map_err(|e| tracing::warn!("{e}"))
         .ok()
 }
+
+/// One `input_features` / `output_features` entry.
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct Feature {
+    #[serde(rename = "type")]
+    pub(super) kind: String,
+    pub(super) shape: Vec<usize>,
+}
+
+/// The fields every family's LeRobot config carries that the shared translation reads.
+pub(super) struct Shared<'a> {
+    pub(super) kind: &'a str,
+    pub(super) input_features: &'a serde_json::Map<String, Value>,
+    pub(super) output_features: &'a serde_json::Map<String, Value>,
+    pub(super) chunk_size: usize,
+    pub(super) max_state_dim: usize,
+    pub(super) max_action_dim: usize,
+    pub(super) num_steps: usize,
+    pub(super) min_period: f64,
+    pub(super) max_period: f64,
+    pub(super) empty_cameras: usize,
+    pub(super) num_buffer_slots: Option<usize>,
+    pub(super) cold_start_mode: Option<&'a str>,
+    pub(super) chunk_causal: Option<bool>,
+}
+
+/// `v` as the typed config `T`; a missing, unknown or mistyped field is an error that names it.
+pub(super) fn typed<T: serde::de::DeserializeOwned>(v: &Value, path: &Path) -> Result<T> {
+    serde_path_to_error::deserialize(v).map_err(|e| {
+        let at = e.path().to_string();
+        let inner = e.into_inner();
+        if at == "." {
+            bad(path, inner)
+        } else {
+            // `key`.rest: the top-level key as the config spells it, then where in it.
+            let cut = at.find(['.', '[']).unwrap_or(at.len());
+            bad(path, format!("`{}`{}: {inner}", &at[..cut], &at[cut..]))
+        }
+    })
+}
+
+/// A field that must be present but may be `null` (`T | None` in LeRobot's dataclasses).
+pub(super) fn nullable<'de, D, T>(d: D) -> std::result::Result<Option<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    <Option<T> as serde::Deserialize>::deserialize(d)
+}
+
+/// Declares a family's LeRobot config: the fields every LeRobot policy config carries, the
+/// family's own (`read`: the translation uses them, so they are required), and the ones it
+/// knowingly ignores (`ignored`: training, hub and runtime settings, accepted when present). Any
+/// other field is refused by name: a field flashvla does not know may change the model.
+macro_rules! lerobot_config {
+    (
+        $(#[$m:meta])* $name:ident,
+        read { $($(#[$fm:meta])* $f:ident : $t:ty,)* }
+        ignored { $($ig:ident),* $(,)? }
+    ) => {
+        $(#[$m])*
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        pub(super) struct $name {
+            #[serde(rename = "type")]
+            pub(super) kind: String,
+            pub(super) input_features: serde_json::Map<String, serde_json::Value>,
+            pub(super) output_features: serde_json::Map<String, serde_json::Value>,
+            pub(super) chunk_size: usize,
+            pub(super) max_state_dim: usize,
+            pub(super) max_action_dim: usize,
+            pub(super) min_period: f64,
+            pub(super) max_period: f64,
+            pub(super) empty_cameras: usize,
+            pub(super) tokenizer_max_length: usize,
+            /// FlashVLA's streaming fine-tunes (`*-flashvla`) only; required there.
+            #[serde(default)]
+            pub(super) num_buffer_slots: Option<usize>,
+            #[serde(default)]
+            pub(super) cold_start_mode: Option<String>,
+            #[serde(default)]
+            pub(super) chunk_causal: Option<bool>,
+            $($(#[$fm])* pub(super) $f: $t,)*
+            $(
+                #[serde(default)]
+                #[allow(dead_code)]
+                $ig: Option<serde::de::IgnoredAny>,
+            )*
+            // LeRobot's `PreTrainedConfig`, optimiser and scheduler presets: nothing here
+            // changes the model's arithmetic.
+            #[serde(default)]
+            #[allow(dead_code)]
+            n_obs_steps: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            normalization_mapping: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            device: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            use_amp: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            use_peft: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            push_to_hub: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            repo_id: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            private: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            tags: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            license: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            pretrained_path: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            pretrained_revision: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            n_action_steps: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            optimizer_lr: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            optimizer_betas: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            optimizer_eps: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            optimizer_weight_decay: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            optimizer_grad_clip_norm: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            scheduler_warmup_steps: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            scheduler_decay_steps: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            scheduler_decay_lr: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            rtc_config: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            compile_model: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            compile_mode: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            freeze_vision_encoder: Option<serde::de::IgnoredAny>,
+            #[serde(default)]
+            #[allow(dead_code)]
+            train_expert_only: Option<serde::de::IgnoredAny>,
+        }
+
+        impl $name {
+            /// The shared fields, with the family's step count.
+            pub(super) fn shared(&self, num_steps: usize) -> $crate::families::lerobot::Shared<'_> {
+                $crate::families::lerobot::Shared {
+                    kind: &self.kind,
+                    input_features: &self.input_features,
+                    output_features: &self.output_features,
+                    chunk_size: self.chunk_size,
+                    max_state_dim: self.max_state_dim,
+                    max_action_dim: self.max_action_dim,
+                    num_steps,
+                    min_period: self.min_period,
+                    max_period: self.max_period,
+                    empty_cameras: self.empty_cameras,
+                    num_buffer_slots: self.num_buffer_slots,
+                    cold_start_mode: self.cold_start_mode.as_deref(),
+                    chunk_causal: self.chunk_causal,
+                }
+            }
+        }
+    };
+}
+pub(super) use lerobot_config;
 
 pub(super) fn rename(n: &str, rules: &[(&str, &str)], top: &[&str]) -> Option<String> {
     for (from, to) in rules {

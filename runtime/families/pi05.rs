@@ -2,8 +2,8 @@
 //! the tensor names; its prompt, padding and isolated-chunk attention; its bench presets.
 
 use super::lerobot::{
-    architecture, assemble, bad, field, get_usize, hf_field, merge_into, robot_side, FamilyParts,
-    PromptInfo,
+    architecture, assemble, bad, field, get_usize, hf_field, lerobot_config, merge_into,
+    robot_side, typed, FamilyParts, PromptInfo, Shared,
 };
 use super::lerobot::{rename, tokenizer_dir, RobotSide, GEMMA_TO_HF, SIGLIP};
 use super::processor;
@@ -146,23 +146,75 @@ fn gemma_stack(hf: &Value, path: &Path) -> Result<StackConfig> {
 /// overrides any of them (`vlm`/`expert` in openpi's gemma names, `vision` in SiglipVisionConfig
 /// names). π0.5 has no state token: the state reaches the model through the prompt.
 pub fn lerobot_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
-    pi05_config(dir, v, robot_side(dir, v)?)
+    let cfg_path = dir.join("config.json");
+    let c: Pi05Config = typed(v, &cfg_path)?;
+    if c.use_relative_actions {
+        return Err(bad(
+            &cfg_path,
+            "use_relative_actions is not supported (actions relative to the state)",
+        ));
+    }
+    if c.state_cond == Some(true) {
+        return Err(bad(
+            &cfg_path,
+            "state_cond = true (the state added to the time condition) is not supported",
+        ));
+    }
+    let shared = c.shared(c.num_inference_steps);
+    let robot = robot_side(dir, &shared)?;
+    let fields = Pi05Fields {
+        paligemma_variant: &c.paligemma_variant,
+        action_expert_variant: &c.action_expert_variant,
+        image_resolution: &c.image_resolution,
+        tokenizer_max_length: c.tokenizer_max_length,
+    };
+    pi05_config(dir, &fields, &shared, robot)
 }
 
-/// The π0.5 translation shared by LeRobot configs and openpi conversions: `v` in LeRobot's
-/// names, the robot side already read.
-fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig, PromptInfo)> {
+lerobot_config! {
+    /// LeRobot's `PI05Config` (`type: pi05`) and FlashVLA's fine-tune of it (`pi05-flashvla`),
+    /// as draccus saves them.
+    Pi05Config,
+    read {
+        paligemma_variant: String,
+        action_expert_variant: String,
+        image_resolution: Vec<u64>,
+        num_inference_steps: usize,
+        use_relative_actions: bool,
+        /// FlashVLA's π0.5: the state added to the time condition (refused when true).
+        #[serde(default)]
+        state_cond: Option<bool>,
+    }
+    ignored {
+        dtype, gradient_checkpointing, relative_exclude_joints, action_feature_names,
+        time_sampling_beta_alpha, time_sampling_beta_beta, time_sampling_offset,
+        time_sampling_scale,
+    }
+}
+
+/// What the π0.5 translation reads beyond the shared fields, from a LeRobot config or an openpi
+/// conversion.
+struct Pi05Fields<'a> {
+    paligemma_variant: &'a str,
+    action_expert_variant: &'a str,
+    image_resolution: &'a [u64],
+    tokenizer_max_length: usize,
+}
+
+/// The π0.5 translation shared by LeRobot configs and openpi conversions, the robot side
+/// already read.
+fn pi05_config(
+    dir: &Path,
+    f: &Pi05Fields,
+    shared: &Shared,
+    robot: RobotSide,
+) -> Result<(PolicyConfig, PromptInfo)> {
     let cfg_path = dir.join("config.json");
     let arch_path = dir.join("flashvla.json");
     let arch = architecture(dir)?;
-    let variant = |key: &str, default: &str| {
-        let name: Option<String> = field(v, key, &cfg_path)?;
-        gemma_variant(name.as_deref().unwrap_or(default), &cfg_path)
-    };
-    let mut vlm = variant("paligemma_variant", "gemma_2b")?;
-    let mut ex = variant("action_expert_variant", "gemma_300m")?;
-    let resolution: Vec<u64> =
-        field(v, "image_resolution", &cfg_path)?.unwrap_or_else(|| vec![224, 224]);
+    let mut vlm = gemma_variant(f.paligemma_variant, &cfg_path)?;
+    let mut ex = gemma_variant(f.action_expert_variant, &cfg_path)?;
+    let resolution = f.image_resolution;
     if resolution.len() != 2 || resolution[0] != resolution[1] {
         return Err(bad(
             &cfg_path,
@@ -221,20 +273,8 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
             ),
         ));
     }
-    if field(v, "use_relative_actions", &cfg_path)? == Some(true) {
-        return Err(bad(
-            &cfg_path,
-            "use_relative_actions is not supported (actions relative to the state)",
-        ));
-    }
-    if field(v, "state_cond", &cfg_path)? == Some(true) {
-        return Err(bad(
-            &cfg_path,
-            "state_cond = true (the state added to the time condition) is not supported",
-        ));
-    }
     let config = assemble(
-        v,
+        shared,
         &cfg_path,
         robot,
         FamilyParts {
@@ -246,12 +286,11 @@ fn pi05_config(dir: &Path, v: &Value, robot: RobotSide) -> Result<(PolicyConfig,
             time_conditioning: TimeConditioning::AdaRms,
             state_token: false,
             vision,
-            steps_key: "num_inference_steps",
         },
     )?;
     super::validate(&config)?;
     let prompt = PromptInfo {
-        tokenizer_max_length: field(v, "tokenizer_max_length", &cfg_path)?.unwrap_or(200),
+        tokenizer_max_length: f.tokenizer_max_length,
         vlm_dir: tokenizer_dir(dir),
     };
     Ok((config, prompt))
@@ -360,22 +399,38 @@ pub fn openpi_pi05(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> 
     let side = architecture(dir)?
         .and_then(|a| a["vision"]["image_size"].as_u64())
         .unwrap_or(224);
+    // openpi's conventions where its small config is silent (`pi0_config.py`: the Gemma
+    // variants, 10 steps, prompts up to 200 tokens; the default time-embedding periods).
     let text = |key: &str, default: &str| -> Result<String> {
         Ok(field(v, key, &cfg_path)?.unwrap_or_else(|| default.to_string()))
     };
-    let lerobot_like = serde_json::json!({
-        "type": "pi05",
-        "paligemma_variant": text("paligemma_variant", "gemma_2b")?,
-        "action_expert_variant": text("action_expert_variant", "gemma_300m")?,
-        "chunk_size": get_usize(v, "action_horizon", &cfg_path)?,
-        "max_action_dim": pad,
-        "max_state_dim": pad,
-        "num_inference_steps": field::<u64>(&over, "num_steps", &fj)?.unwrap_or(10),
-        "tokenizer_max_length": field::<u64>(v, "max_token_len", &cfg_path)?.unwrap_or(200),
-        "image_resolution": [side, side],
-    });
-    let (config, prompt) = pi05_config(dir, &lerobot_like, robot)?;
-    Ok((config, prompt))
+    let (vlm_variant, expert_variant) = (
+        text("paligemma_variant", "gemma_2b")?,
+        text("action_expert_variant", "gemma_300m")?,
+    );
+    let no_features = serde_json::Map::new();
+    let shared = Shared {
+        kind: "pi05",
+        input_features: &no_features,
+        output_features: &no_features,
+        chunk_size: get_usize(v, "action_horizon", &cfg_path)?,
+        max_state_dim: pad,
+        max_action_dim: pad,
+        num_steps: field::<usize>(&over, "num_steps", &fj)?.unwrap_or(10),
+        min_period: 4e-3,
+        max_period: 4.0,
+        empty_cameras: robot.empty_cameras,
+        num_buffer_slots: None,
+        cold_start_mode: None,
+        chunk_causal: None,
+    };
+    let fields = Pi05Fields {
+        paligemma_variant: &vlm_variant,
+        action_expert_variant: &expert_variant,
+        image_resolution: &[side, side],
+        tokenizer_max_length: field::<usize>(v, "max_token_len", &cfg_path)?.unwrap_or(200),
+    };
+    pi05_config(dir, &fields, &shared, robot)
 }
 
 /// π0.5 names, in every generation a checkpoint may use:

@@ -2,8 +2,8 @@
 //! padding and isolated-chunk attention, and its bench presets.
 
 use super::lerobot::{
-    architecture, assemble, bad, field, get_usize, hf_field, merge_into, robot_side, FamilyParts,
-    PromptInfo,
+    architecture, assemble, bad, get_usize, hf_field, lerobot_config, merge_into, nullable,
+    robot_side, typed, FamilyParts, PromptInfo,
 };
 use super::lerobot::{rename, GEMMA_TO_HF, SIGLIP};
 use crate::config::vision::{Connector, VisionConfig};
@@ -88,6 +88,32 @@ impl super::FamilyModule for SmolVla {
     }
 }
 
+lerobot_config! {
+    /// LeRobot's `SmolVLAConfig` (`type: smolvla`) and FlashVLA's fine-tune of it
+    /// (`smolvla-flashvla`), as draccus saves them.
+    SmolvlaConfig,
+    read {
+        vlm_model_name: String,
+        num_vlm_layers: i64,
+        num_expert_layers: i64,
+        attention_mode: String,
+        self_attn_every_n_layers: i64,
+        expert_width_multiplier: f64,
+        #[serde(deserialize_with = "nullable")]
+        resize_imgs_with_padding: Option<Vec<usize>>,
+        num_steps: usize,
+        adapt_to_pi_aloha: bool,
+        use_delta_joint_actions_aloha: bool,
+        add_image_special_tokens: bool,
+        /// FlashVLA's time MLP and FiLM in every expert norm (`smolvla-flashvla` only).
+        #[serde(default)]
+        use_adarms_time_cond: Option<bool>,
+    }
+    ignored {
+        pad_language_to, prefix_length, use_cache, train_state_proj, load_vlm_weights,
+    }
+}
+
 /// `int(2·w/3)·4` rounded up to a multiple of 256: LeRobot's expert MLP size. Saturating: the
 /// width is not validated yet, and a huge one must fail validation, not overflow here.
 fn smolvla_expert_mlp(width: usize) -> usize {
@@ -135,10 +161,41 @@ fn smolvlm_config(ckpt: &Path, name: &str) -> Result<(Value, Option<PathBuf>)> {
 pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInfo)> {
     let cfg_path = dir.join("config.json");
     let arch_path = dir.join("flashvla.json");
-    let name: Option<String> = field(v, "vlm_model_name", &cfg_path)?;
-    let name = name
-        .as_deref()
-        .unwrap_or("HuggingFaceTB/SmolVLM2-500M-Video-Instruct");
+    let c: SmolvlaConfig = typed(v, &cfg_path)?;
+    for (flag, on, what) in [
+        (
+            "adapt_to_pi_aloha",
+            c.adapt_to_pi_aloha,
+            "Aloha's joint and gripper transforms",
+        ),
+        (
+            "use_delta_joint_actions_aloha",
+            c.use_delta_joint_actions_aloha,
+            "Aloha's delta joint actions",
+        ),
+        (
+            "add_image_special_tokens",
+            c.add_image_special_tokens,
+            "image special tokens around each camera's tokens",
+        ),
+    ] {
+        if on {
+            return Err(bad(
+                &cfg_path,
+                format!("{flag} = true ({what}) is not supported"),
+            ));
+        }
+    }
+    if c.use_adarms_time_cond.is_some() != c.kind.ends_with("-flashvla") {
+        return Err(bad(
+            &cfg_path,
+            format!(
+                "use_adarms_time_cond belongs to smolvla-flashvla configs and only there (type {:?})",
+                c.kind
+            ),
+        ));
+    }
+    let name = c.vlm_model_name.as_str();
     let arch = architecture(dir)?;
     let (mut vlm, vlm_dir) = match (smolvlm_config(dir, name), &arch) {
         (Ok(x), _) => x,
@@ -168,30 +225,27 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     let head_dim = hf_field(tc, "head_dim", &cfg_path)?.unwrap_or(width / heads);
     let kv = hf_field(tc, "num_key_value_heads", &cfg_path)?.unwrap_or(heads);
     let total_layers = get_usize(tc, "num_hidden_layers", &cfg_path)?;
-    let vlm_layers = match field::<i64>(v, "num_vlm_layers", &cfg_path)? {
-        Some(n) if n > 0 => n as usize,
+    // LeRobot: a non-positive count keeps every layer (the expert: one per VLM layer).
+    let vlm_layers = match c.num_vlm_layers {
+        n if n > 0 => n as usize,
         _ => total_layers,
     };
-    if let Some(n) = field::<i64>(v, "num_expert_layers", &cfg_path)? {
-        if n > 0 && n as usize != vlm_layers {
-            return Err(bad(
-                &cfg_path,
-                format!("num_expert_layers = {n} differs from num_vlm_layers = {vlm_layers}; only one expert layer per VLM layer is supported"),
-            ));
-        }
+    let n = c.num_expert_layers;
+    if n > 0 && n as usize != vlm_layers {
+        return Err(bad(
+            &cfg_path,
+            format!("num_expert_layers = {n} differs from num_vlm_layers = {vlm_layers}; only one expert layer per VLM layer is supported"),
+        ));
     }
-    let mode: Option<String> = field(v, "attention_mode", &cfg_path)?;
-    let mode = mode.as_deref().unwrap_or("cross_attn");
+    let mode = c.attention_mode.as_str();
     if mode != "cross_attn" {
         return Err(bad(
             &cfg_path,
             format!("attention_mode {mode:?} is not supported (cross_attn only)"),
         ));
     }
-    let every = field::<i64>(v, "self_attn_every_n_layers", &cfg_path)?
-        .unwrap_or(2)
-        .max(1) as usize;
-    let mult: f64 = field(v, "expert_width_multiplier", &cfg_path)?.unwrap_or(0.75);
+    let every = c.self_attn_every_n_layers.max(1) as usize;
+    let mult = c.expert_width_multiplier;
     if !(mult.is_finite() && mult > 0.0) {
         return Err(bad(
             &cfg_path,
@@ -214,7 +268,9 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         rope_theta: 10000.0,
     };
     // LeRobot's `tuple[int, int] | None`: null means no resize.
-    let image = hf_field::<Vec<usize>>(v, "resize_imgs_with_padding", &cfg_path)?
+    let image = c
+        .resize_imgs_with_padding
+        .as_ref()
         .and_then(|a| a.first().copied());
     let vision = VisionConfig {
         hidden_size: get_usize(vc, "hidden_size", &cfg_path)?,
@@ -240,15 +296,16 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             ));
         }
     }
-    let robot = robot_side(dir, v)?;
+    let shared = c.shared(c.num_steps);
+    let robot = robot_side(dir, &shared)?;
     // FlashVLA's SmolVLA adds a time MLP and FiLM in every expert norm.
-    let time_conditioning = if field(v, "use_adarms_time_cond", &cfg_path)? == Some(true) {
+    let time_conditioning = if c.use_adarms_time_cond == Some(true) {
         TimeConditioning::ConcatFilm
     } else {
         TimeConditioning::Concat
     };
     let mut config = assemble(
-        v,
+        &shared,
         &cfg_path,
         robot,
         FamilyParts {
@@ -262,7 +319,6 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
             time_conditioning,
             state_token: true,
             vision,
-            steps_key: "num_steps",
         },
     )?;
     if let Some(o) = arch.as_ref().and_then(|a| a.get("expert")) {
@@ -295,7 +351,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
     }
     super::validate(&config)?;
     let prompt = PromptInfo {
-        tokenizer_max_length: field(v, "tokenizer_max_length", &cfg_path)?.unwrap_or(48),
+        tokenizer_max_length: c.tokenizer_max_length,
         vlm_dir,
     };
     Ok((config, prompt))
