@@ -131,3 +131,13 @@ def inference_mask(prefix_valid, prefix_marks, n, c, real, chunk_causal=True):
     if not chunk_causal:
         allowed[:, p:, p:] &= (tok_slot[:, None] == tok_slot[None, :])[None]
     return allowed
+
+
+def require_stream_fields(d, extra):
+    """A `*-flashvla` config's buffer settings, as flashvla's loader reads them: `num_buffer_slots`
+    and `cold_start_mode` required; `chunk_causal` (flashvla's own field) absent means causal, as in
+    FlashVLA's released configs."""
+    missing = [k for k in ("num_buffer_slots", "cold_start_mode") if k not in extra]
+    if missing:
+        raise ValueError(f"{d}/config.json lacks {missing}, which a FlashVLA checkpoint carries")
+    extra.setdefault("chunk_causal", True)

@@ -127,9 +127,7 @@ def read_config(d):
                          "conversion)")
     extra = {k: c.pop(k) for k in FLASHVLA_FIELDS if k in c}
     if c["type"] == "pi05-flashvla":
-        extra.setdefault("num_buffer_slots", 5)
-        extra.setdefault("chunk_causal", True)
-        extra.setdefault("cold_start_mode", "zero_delta")
+        packing.require_stream_fields(d, extra)
     c["type"] = "pi05"
     with tempfile.TemporaryDirectory() as tmp:
         with open(os.path.join(tmp, "config.json"), "w") as f:

@@ -191,8 +191,7 @@ def read_config(d):
         raise ValueError(f"{d}: config type {c.get('type')!r} is not a SmolVLA checkpoint")
     extra = {k: c.pop(k) for k in FLASHVLA_FIELDS if k in c}
     if c["type"] == "smolvla-flashvla":
-        extra.setdefault("chunk_causal", True)
-        extra.setdefault("cold_start_mode", "zero_delta")
+        packing.require_stream_fields(d, extra)
     c["type"] = "smolvla"
     vlm = os.path.join(d, c["vlm_model_name"])
     if os.path.isdir(vlm):
