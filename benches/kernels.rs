@@ -226,8 +226,8 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
         )
         .unwrap(),
     );
-    v.push(rope_case(gpu, 40, 15, 5, 64, 100_000.0, 15).unwrap());
-    v.push(rope_case(gpu, 256, 8, 1, 256, 10_000.0, 16).unwrap());
+    v.push(rope_case(gpu, 40, 15, 5, 64, 100_000.0, 1, 15).unwrap());
+    v.push(rope_case(gpu, 256, 8, 1, 256, 10_000.0, 1, 16).unwrap());
     v.push(time_embedding_case(gpu, 10, 1024).unwrap());
     v.push(gather_case(gpu, 256, 8192, 2048, DType::Bf16, 17).unwrap());
     v.push(patch_embed_case(gpu, 224, 14, 1152, 18).unwrap());

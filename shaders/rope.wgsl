@@ -7,6 +7,8 @@
 // with (cos, sin) looked up from a host-computed table by the row's position: GPU sin/cos of angles
 // in the hundreds of radians are too inexact. Positions past the table reuse its last row (the host
 // validates positions; this only keeps a bad one from reading out of bounds).
+// A row may carry `axes` positions (Qwen2.5-VL's vision RoPE: (h, w)); channel pair c turns with
+// axis c / section, and the table's frequencies are laid out to match.
 // One invocation per (row, head, c) pair, c fastest so neighbouring lanes touch neighbouring columns.
 
 struct Params {
@@ -18,6 +20,8 @@ struct Params {
     head_dim: u32,
     n_positions: u32, // rows of the cos/sin table
     total: u32,       // n_rows · n_heads · half
+    axes: u32,        // positions per row
+    section: u32,     // channel pairs per axis: half / axes
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -36,7 +40,7 @@ fn rope(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let pair = i / p.half;
     let head = pair % p.n_heads;
     let row = pair / p.n_heads;
-    let pos = min(positions[row], p.n_positions - 1u);
+    let pos = min(positions[row * p.axes + c / p.section], p.n_positions - 1u);
     let cs = cos_sin[pos * p.half + c];
     let a = row * p.row_stride + p.col0 + head * p.head_dim + c;
     let x1 = x[a];

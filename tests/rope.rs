@@ -278,3 +278,107 @@ fn bad_launches_are_errors_naming_the_kernel() {
     let ok = rope(g, &base).unwrap();
     g.run(&[&ok]).unwrap();
 }
+
+/// Qwen2.5-VL's vision RoPE as HF writes it (`Qwen2_5_VisionRotaryEmbedding(head_dim / 2)`,
+/// `rot_pos_emb`, `apply_rotary_pos_emb_vision`): `r = cat(h·f, w·f)` with
+/// `f = 1/θ^(2j/(d/2))`, `emb = cat(r, r)`, `y = x·cos(emb) + rotate_half(x)·sin(emb)`, written
+/// out here without the sectioned table so the twin and the kernel are held to the definition.
+fn hf_vision_rope(x: &[f32], d: usize, h: u32, w: u32, theta: f32) -> Vec<f32> {
+    let q = d / 4;
+    let f: Vec<f32> = (0..q)
+        .map(|j| 1.0 / theta.powf((2 * j) as f32 / (d / 2) as f32))
+        .collect();
+    let r: Vec<f32> = f
+        .iter()
+        .map(|&f| h as f32 * f)
+        .chain(f.iter().map(|&f| w as f32 * f))
+        .collect();
+    let emb: Vec<f64> = r.iter().chain(&r).map(|&a| a as f64).collect();
+    let rotate_half: Vec<f32> = (0..d)
+        .map(|i| {
+            if i < d / 2 {
+                -x[i + d / 2]
+            } else {
+                x[i - d / 2]
+            }
+        })
+        .collect();
+    (0..d)
+        .map(|i| x[i] * emb[i].cos() as f32 + rotate_half[i] * emb[i].sin() as f32)
+        .collect()
+}
+
+#[test]
+fn two_axis_rope_is_qwen25_vl_vision_rope() {
+    use flashvla::kernels::rope::rope_ref_axes;
+    let g = gpu();
+    let mut rng = SplitMix::new(29);
+    // (head_dim, heads, rows): Qwen2.5-VL's vision heads (1280 / 16 = 80), small and odd ones.
+    for (d, heads, rows) in [(80, 16, 20), (8, 3, 7), (12, 2, 5), (4, 1, 3), (80, 2, 64)] {
+        let theta = 10000.0;
+        let stride = 3 * heads * d; // a packed q|k|v row; q and k rotate
+        let x = rng.vec(rows * stride, 2.0);
+        // (h, w) patch ids up to a 36-patch grid side (504 px at 14 px patches).
+        let pos: Vec<u32> = (0..2 * rows).map(|_| rng.below(36) as u32).collect();
+        let table = RopeTable::sectioned(g, theta, d, 2, 36).unwrap();
+        let xt = g.upload(&x, &[rows, stride]).unwrap();
+        let pt = g.upload_u32(&pos, &[2 * rows]).unwrap();
+        let launch = Rope {
+            x: &xt,
+            positions: &pt,
+            table: &table,
+            n_rows: rows,
+            head_dim: d,
+            n_heads: 2 * heads,
+            head_start: 0,
+            col_offset: 0,
+        };
+        g.run(&[&rope(g, &launch).unwrap()]).unwrap();
+        let got = g.read(&xt).unwrap();
+        let mut twin = x.clone();
+        rope_ref_axes(&mut twin, stride, &pos, 2, theta, d, 0..2 * heads, 0);
+        let mut want = x.clone();
+        for row in 0..rows {
+            for head in 0..2 * heads {
+                let at = row * stride + head * d;
+                let y = hf_vision_rope(&x[at..at + d], d, pos[2 * row], pos[2 * row + 1], theta);
+                want[at..at + d].copy_from_slice(&y);
+            }
+        }
+        let what = format!("2-axis rope d={d} heads={heads} rows={rows}");
+        assert_close(&format!("{what}: twin vs HF"), &twin, &want, 1e-5, 1e-5);
+        assert_close(
+            &format!("{what}: kernel vs twin"),
+            &got,
+            &twin,
+            F32_TOL,
+            F32_TOL,
+        );
+        // v stays bit-identical.
+        for row in 0..rows {
+            let v = row * stride + 2 * heads * d..(row + 1) * stride;
+            assert_eq!(got[v.clone()], x[v], "{what}: v changed");
+        }
+    }
+    // Axes that do not split the channel pairs evenly, and too few positions, are refused.
+    assert!(RopeTable::sectioned(g, 10000.0, 6, 2, 8).is_err());
+    let table = RopeTable::sectioned(g, 10000.0, 8, 2, 8).unwrap();
+    let xt = g.upload(&[0.0; 16], &[2, 8]).unwrap();
+    let pt = g.upload_u32(&[0, 1], &[2]).unwrap();
+    let e = rope(
+        g,
+        &Rope {
+            x: &xt,
+            positions: &pt,
+            table: &table,
+            n_rows: 2,
+            head_dim: 8,
+            n_heads: 1,
+            head_start: 0,
+            col_offset: 0,
+        },
+    )
+    .err()
+    .expect("2 rows of 2 axes need 4 positions");
+    assert!(e.to_string().contains("positions"), "{e}");
+}

@@ -235,7 +235,8 @@ fn whole_output_case(
     }
 }
 
-/// RoPE on the q|k heads of a packed QKV buffer `[rows, (hq + 2·hkv)·d]`.
+/// RoPE on the q|k heads of a packed QKV buffer `[rows, (hq + 2·hkv)·d]`, `axes` positions a row.
+#[allow(clippy::too_many_arguments)]
 pub fn rope_case(
     gpu: &Gpu,
     rows: usize,
@@ -243,16 +244,23 @@ pub fn rope_case(
     hkv: usize,
     d: usize,
     theta: f32,
+    axes: usize,
     seed: u64,
 ) -> Result<Case> {
     let mut rng = SplitMix::new(seed);
     let stride = (hq + 2 * hkv) * d;
     let x = rng.vec(rows * stride, 1.0);
-    let positions: Vec<u32> = (0..rows as u32).map(|i| 3 + 2 * i).collect();
+    // One axis: a prompt's positions; two: (h, w) patch ids, w fastest, as a vision grid.
+    let positions: Vec<u32> = (0..(rows * axes) as u32)
+        .map(|i| match axes {
+            1 => 3 + 2 * i,
+            _ => (i / 2) / 8 * (1 - i % 2) + (i / 2) % 8 * (i % 2),
+        })
+        .collect();
     let max_pos = positions.iter().max().map_or(1, |&p| p as usize + 1);
-    let table = rope::RopeTable::new(gpu, theta, d, max_pos)?;
+    let table = rope::RopeTable::sectioned(gpu, theta, d, axes, max_pos)?;
     let xt = gpu.upload(&x, &[rows, stride])?;
-    let pt = gpu.upload_u32(&positions, &[rows])?;
+    let pt = gpu.upload_u32(&positions, &[rows * axes])?;
     let dsp = rope::rope(
         gpu,
         &rope::Rope {
@@ -267,10 +275,19 @@ pub fn rope_case(
         },
     )?;
     let mut want = x.clone();
-    rope::rope_ref(&mut want, stride, &positions, theta, d, hq + hkv, 0, 0);
+    rope::rope_ref_axes(
+        &mut want,
+        stride,
+        &positions,
+        axes,
+        theta,
+        d,
+        0..hq + hkv,
+        0,
+    );
     Ok(whole_output_case(
         "rope",
-        format!("rows={rows} heads={hq}+{hkv} d={d}"),
+        format!("rows={rows} heads={hq}+{hkv} d={d} axes={axes}"),
         vec![dsp],
         xt.clone(),
         want,

@@ -1,5 +1,10 @@
 //! Rotary position embedding, half-split, in place on a packed QKV buffer (`shaders/rope.wgsl`).
 //!
+//! One position per row (the language stacks), or several ([`RopeTable::sectioned`]): the
+//! rotated channel pairs split into `axes` equal sections, section `a` turning with the row's
+//! position on axis `a` at the frequencies of a `2·section`-wide head. With two axes that is
+//! Qwen2.5-VL's vision RoPE over (h, w) patch ids: `cat(h·f, w·f)` for `f = inv_freq(θ, d/2)`.
+//!
 //! The angles follow HF transformers / openpi: `inv_freq_c = 1 / θ^(2c/d)` and
 //! `angle = pos · inv_freq_c`, both in f32, so the model sees the same (slightly rounded) angles it
 //! was trained with. cos/sin of those angles are evaluated on the host in f64 and stored in a
@@ -47,21 +52,52 @@ pub fn cos_sin(pos: u32, inv_freq: f32) -> (f32, f32) {
     (angle.cos() as f32, angle.sin() as f32)
 }
 
+/// The frequency of each of a head's `head_dim/2` rotated channel pairs when they split into
+/// `axes` equal sections: section `a` holds `inv_freq(θ, 2·section)`.
+pub fn sectioned_inv_freq(theta: f32, head_dim: usize, axes: usize) -> Vec<f32> {
+    let section = head_dim / 2 / axes;
+    let f = inv_freq(theta, 2 * section);
+    (0..axes).flat_map(|_| f.iter().copied()).collect()
+}
+
 /// The cos/sin of every (position, frequency) pair a model will use, resident on the GPU.
 pub struct RopeTable {
     pub theta: f32,
     pub head_dim: usize,
     pub max_positions: usize,
+    /// Position axes per row (1: one position; 2: Qwen2.5-VL's (h, w)).
+    pub axes: usize,
     /// `[max_positions, head_dim/2, 2]`: (cos, sin) pairs.
     pub cos_sin: Tensor,
 }
 
 impl RopeTable {
+    /// One position per row.
     pub fn new(gpu: &Gpu, theta: f32, head_dim: usize, max_positions: usize) -> Result<Self> {
+        RopeTable::sectioned(gpu, theta, head_dim, 1, max_positions)
+    }
+
+    /// `axes` positions per row, each turning one equal section of the channel pairs.
+    pub fn sectioned(
+        gpu: &Gpu,
+        theta: f32,
+        head_dim: usize,
+        axes: usize,
+        max_positions: usize,
+    ) -> Result<Self> {
         if head_dim == 0 || !head_dim.is_multiple_of(2) {
             return Err(Error::launch(
                 KERNEL,
                 format!("head_dim must be even and positive, got {head_dim}"),
+            ));
+        }
+        if axes == 0 || !(head_dim / 2).is_multiple_of(axes) {
+            return Err(Error::launch(
+                KERNEL,
+                format!(
+                    "{axes} position axes do not split head_dim/2 = {} channel pairs evenly",
+                    head_dim / 2
+                ),
             ));
         }
         if max_positions == 0 || !(theta.is_finite() && theta > 0.0) {
@@ -71,7 +107,7 @@ impl RopeTable {
             ));
         }
         let half = head_dim / 2;
-        let freqs = inv_freq(theta, head_dim);
+        let freqs = sectioned_inv_freq(theta, head_dim, axes);
         let mut data = Vec::with_capacity(max_positions * head_dim);
         for pos in 0..max_positions as u32 {
             for &f in &freqs {
@@ -83,6 +119,7 @@ impl RopeTable {
             theta,
             head_dim,
             max_positions,
+            axes,
             cos_sin: gpu.upload(&data, &[max_positions, half, 2])?,
         })
     }
@@ -106,7 +143,7 @@ impl RopeTable {
 
 /// One RoPE launch: rotate heads `head_start..head_start + n_heads` (each `head_dim` wide, starting
 /// at column `col_offset`) of the first `n_rows` rows of `x` `[rows, row_stride]`, in place.
-/// `positions` is u32 `[n_rows]`.
+/// `positions` is u32 `[n_rows · table.axes]`, a row's axes together.
 pub struct Rope<'a> {
     pub x: &'a Tensor,
     pub positions: &'a Tensor,
@@ -129,6 +166,8 @@ struct Params {
     head_dim: u32,
     n_positions: u32,
     total: u32,
+    axes: u32,
+    section: u32,
 }
 }
 
@@ -176,7 +215,8 @@ pub fn rope(gpu: &Gpu, a: &Rope) -> Result<Dispatch> {
             ),
         ));
     }
-    expect_u32(KERNEL, "positions", a.positions, a.n_rows)?;
+    let axes = a.table.axes;
+    expect_u32(KERNEL, "positions", a.positions, a.n_rows * axes)?;
     // The shader indexes with u32.
     if x.numel() > u32::MAX as usize || a.table.cos_sin.numel() > u32::MAX as usize {
         return Err(Error::launch(
@@ -195,6 +235,8 @@ pub fn rope(gpu: &Gpu, a: &Rope) -> Result<Dispatch> {
         head_dim: d as u32,
         n_positions: a.table.max_positions as u32,
         total: total as u32,
+        axes: axes as u32,
+        section: (half / axes) as u32,
     };
     let mut dispatch = build(
         gpu,
@@ -212,7 +254,7 @@ pub fn rope(gpu: &Gpu, a: &Rope) -> Result<Dispatch> {
     dispatch.label = format!("rope[{}x{}x{d}]", a.n_rows, a.n_heads);
     // Per pair: 4 multiplies, 2 adds; x read and written, one (cos, sin) read.
     dispatch.flops = 6.0 * total as f64;
-    dispatch.bytes = (total * (16 + 8) + a.n_rows * DType::U32.size()) as f64;
+    dispatch.bytes = (total * (16 + 8) + a.n_rows * axes * DType::U32.size()) as f64;
     Ok(dispatch)
 }
 
@@ -229,13 +271,33 @@ pub fn rope_ref(
     head_start: usize,
     col_offset: usize,
 ) {
+    let heads = head_start..head_start + n_heads;
+    rope_ref_axes(
+        x, row_stride, positions, 1, theta, head_dim, heads, col_offset,
+    );
+}
+
+/// [`rope_ref`] with `axes` positions per row (`positions` `[rows · axes]`), section `a` of the
+/// channel pairs turning with axis `a` ([`RopeTable::sectioned`]).
+#[allow(clippy::too_many_arguments)]
+pub fn rope_ref_axes(
+    x: &mut [f32],
+    row_stride: usize,
+    positions: &[u32],
+    axes: usize,
+    theta: f32,
+    head_dim: usize,
+    heads: std::ops::Range<usize>,
+    col_offset: usize,
+) {
     let half = head_dim / 2;
-    let freqs = inv_freq(theta, head_dim);
-    for (row, &pos) in positions.iter().enumerate() {
-        for h in head_start..head_start + n_heads {
+    let section = half / axes;
+    let freqs = sectioned_inv_freq(theta, head_dim, axes);
+    for (row, pos) in positions.chunks_exact(axes).enumerate() {
+        for h in heads.clone() {
             let base = row * row_stride + col_offset + h * head_dim;
             for (c, &f) in freqs.iter().enumerate() {
-                let (cos, sin) = cos_sin(pos, f);
+                let (cos, sin) = cos_sin(pos[c / section], f);
                 let (x1, x2) = (x[base + c], x[base + c + half]);
                 x[base + c] = x1 * cos - x2 * sin;
                 x[base + c + half] = x2 * cos + x1 * sin;
