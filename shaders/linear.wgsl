@@ -240,6 +240,19 @@ fn gelu_tanh(v: V) -> V {
     return 0.5 * v * (1.0 + tanh(inner));
 }
 
+// GELU with the exact erf, as 0.5·v·erfc(−v/√2): erfc from Numerical Recipes' Chebyshev fit
+// (fractional error < 1.2e-7 everywhere), so large negative v keeps its relative accuracy.
+fn gelu_erf(v: V) -> V {
+    let z = abs(v) * 0.7071067811865476;
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -z * z - 1.26551223 + t * (1.00002368 + t * (0.37409196 + t * (0.09678418
+        + t * (-0.18628806 + t * (0.27886807 + t * (-1.13520398 + t * (1.48851587
+        + t * (-0.82215223 + t * 0.17087277))))))));
+    let erfc_z = t * exp(poly);
+    // erfc(−v/√2) = erfc(|z|) for v ≤ 0, 2 − erfc(|z|) for v > 0.
+    return 0.5 * v * select(2.0 - erfc_z, erfc_z, v <= V(0.0));
+}
+
 fn silu(v: V) -> V {
     return v / (1.0 + exp(-v));
 }
@@ -261,6 +274,7 @@ fn store(row: u32, col: u32, acc: V, acc_up: V) {
     let o = (row * p.n + col) / VW;
     switch EPILOGUE {
         case EPI_GELU_TANH: { out[o] = gelu_tanh(y); }
+        case EPI_GELU_ERF: { out[o] = gelu_erf(y); }
         case EPI_SILU: { out[o] = silu(y); }
         case EPI_GEGLU: { out[o] = gelu_tanh(y) * up; }
         case EPI_SWIGLU: { out[o] = silu(y) * up; }

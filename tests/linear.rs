@@ -701,3 +701,43 @@ fn gpu_class_paths_the_device_or_problem_cannot_take_are_errors() {
         assert!(e.contains("cooperative"), "{e}");
     }
 }
+
+/// The exact-GELU epilogue's erf is a fit in the shader: held to libm's erf across the range
+/// activations reach, tightly enough that the tails (gelu(−8) ≈ −5e-15) keep their relative
+/// accuracy, on every path.
+#[test]
+fn gelu_erf_follows_the_exact_erf() {
+    use flashvla::kernels::linear::gelu_erf;
+    let g = gpu();
+    // out[m, j] = gelu(x[m] · w[j]) with k = 4 (x = [v, 0, 0, 0]) and w[j] = [1 + j/8, …].
+    let vals: Vec<f32> = (0..=480).map(|i| -12.0 + i as f32 * 0.05).collect();
+    let (m, k, n) = (vals.len(), 4, 8);
+    let x: Vec<f32> = vals.iter().flat_map(|&v| [v, 0.0, 0.0, 0.0]).collect();
+    let w: Vec<f32> = (0..n)
+        .flat_map(|j| [1.0 + j as f32 / 8.0, 0.0, 0.0, 0.0])
+        .collect();
+    let want: Vec<f32> = vals
+        .iter()
+        .flat_map(|&v| (0..n).map(move |j| gelu_erf(v * (1.0 + j as f32 / 8.0))))
+        .collect();
+    let xt = g.upload(&x, &[m, k]).unwrap();
+    let wt = g.upload_weight(&w, &[n, k], DType::F32).unwrap();
+    for path in [LinearPath::Auto, LinearPath::Tiled] {
+        let out = g.zeros(&[m, n]).unwrap();
+        let d = linear(g, &plain(&xt, &wt, &out, Epilogue::GeluErf), path).unwrap();
+        g.run(&[&d]).unwrap();
+        let got = g.read(&out).unwrap();
+        for (i, (&a, &b)) in got.iter().zip(&want).enumerate() {
+            let tol = 1e-7 + 2e-6 * b.abs();
+            assert!(
+                (a - b).abs() <= tol,
+                "{path:?}: gelu_erf({}) = {a}, exact {b}",
+                vals[i / n] * (1.0 + (i % n) as f32 / 8.0)
+            );
+        }
+    }
+    // The twin itself against known values: gelu(1) = 0.8413447460685429, gelu(−3) =
+    // −0.004049694, (x/2)(1 + erf(x/√2)).
+    assert!((gelu_erf(1.0) as f64 - 0.841_344_746_068_542_9).abs() < 1e-7);
+    assert!((gelu_erf(-3.0) as f64 + 0.004_049_694_1).abs() < 1e-9);
+}

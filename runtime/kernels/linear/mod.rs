@@ -90,6 +90,8 @@ pub enum Epilogue {
     None,
     /// `out = gelu_tanh(acc)`
     GeluTanh,
+    /// `out = gelu(acc)` with the exact erf (PyTorch's `nn.GELU()`: Qwen2.5-VL's patch merger).
+    GeluErf,
     /// `out = silu(acc)`
     Silu,
     /// `out = gelu_tanh(gate) · up`, W packed as `[gate rows; up rows]` (2N rows).
@@ -103,9 +105,10 @@ pub enum Epilogue {
 }
 
 impl Epilogue {
-    pub const ALL: [Epilogue; 7] = [
+    pub const ALL: [Epilogue; 8] = [
         Epilogue::None,
         Epilogue::GeluTanh,
+        Epilogue::GeluErf,
         Epilogue::Silu,
         Epilogue::GeGlu,
         Epilogue::SwiGlu,
@@ -120,6 +123,7 @@ impl Epilogue {
         match self {
             Epilogue::None => "EPI_NONE",
             Epilogue::GeluTanh => "EPI_GELU_TANH",
+            Epilogue::GeluErf => "EPI_GELU_ERF",
             Epilogue::Silu => "EPI_SILU",
             Epilogue::GeGlu => "EPI_GEGLU",
             Epilogue::SwiGlu => "EPI_SWIGLU",
@@ -141,6 +145,7 @@ impl Epilogue {
         match self {
             Epilogue::None => "none",
             Epilogue::GeluTanh => "gelu",
+            Epilogue::GeluErf => "gelu-erf",
             Epilogue::Silu => "silu",
             Epilogue::GeGlu => "geglu",
             Epilogue::SwiGlu => "swiglu",
@@ -614,6 +619,12 @@ pub fn gelu_tanh(v: f32) -> f32 {
     (0.5 * v * (1.0 + inner.tanh())) as f32
 }
 
+/// `0.5 · v · (1 + erf(v / √2))`, erf exact (libm), in f64.
+pub fn gelu_erf(v: f32) -> f32 {
+    let v = v as f64;
+    (0.5 * v * (1.0 + libm::erf(v * std::f64::consts::FRAC_1_SQRT_2))) as f32
+}
+
 pub fn silu(v: f32) -> f32 {
     let v = v as f64;
     (v / (1.0 + (-v).exp())) as f32
@@ -656,6 +667,7 @@ pub fn linear_ref(
             *o = match epilogue {
                 Epilogue::None => y,
                 Epilogue::GeluTanh => gelu_tanh(y),
+                Epilogue::GeluErf => gelu_erf(y),
                 Epilogue::Silu => silu(y),
                 Epilogue::GeGlu => gelu_tanh(y) * dot(r, c + n) as f32,
                 Epilogue::SwiGlu => silu(y) * dot(r, c + n) as f32,
