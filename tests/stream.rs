@@ -340,9 +340,14 @@ fn shipped_demo_policy_loads_and_streams() {
 #[test]
 fn gpu_stream_equals_the_cpu_twin_stream() {
     let g = common::gpu();
+    // Joint coupling with Qwen2's q/k/v biases in both stacks (LingBot-VLA's layers).
+    let mut biased = pi05_flashvla_tiny();
+    biased.vlm.qkv_bias = true;
+    biased.expert.qkv_bias = true;
     for (name, cfg, dtype) in [
         ("smolvla", smolvla_flashvla_tiny(), DType::F32),
         ("pi05", pi05_flashvla_tiny(), DType::Bf16),
+        ("qkv-bias", biased, DType::F32),
     ] {
         let dir =
             std::env::temp_dir().join(format!("flashvla-parity-{name}-{}", std::process::id()));
@@ -545,4 +550,104 @@ fn a_tick_collected_by_another_backends_stream_is_an_error_not_a_panic() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("runs on the CPU twins"), "{e}");
+}
+
+/// `qkv_bias` stacks read `self_attn.{q,k,v}_proj.bias` (packed as the projection is): the schema
+/// lists them at their shapes, a checkpoint without one names it, and the biases reach the output
+/// (zeroing them changes the stream).
+#[test]
+fn qkv_biases_are_required_and_used() {
+    use flashvla::weights::schema;
+    let mut cfg = pi05_flashvla_tiny();
+    cfg.vlm.qkv_bias = true;
+    cfg.expert.qkv_bias = true;
+    let names = schema(&cfg);
+    let (e, v) = (&cfg.expert, &cfg.vlm);
+    for (name, len) in [
+        (
+            "vlm.layers.0.self_attn.q_proj.bias",
+            v.num_heads * v.head_dim,
+        ),
+        (
+            "vlm.layers.0.self_attn.k_proj.bias",
+            v.num_kv_heads * v.head_dim,
+        ),
+        (
+            "expert.layers.1.self_attn.v_proj.bias",
+            e.num_kv_heads * e.head_dim,
+        ),
+    ] {
+        assert!(
+            names.iter().any(|(n, s)| n == name && s == &[len]),
+            "{name} [{len}] missing from the schema"
+        );
+    }
+    let dir = std::env::temp_dir().join(format!("flashvla-qkv-bias-{}", std::process::id()));
+    write_random(&dir, &cfg, 4, DType::F32).unwrap();
+    let run = |dir: &std::path::Path| {
+        let p = Policy::load_cpu(dir).unwrap();
+        let mut s = p.streamer(StreamOptions { seed: 3 }).unwrap();
+        s.observe(&obs(&p, 0)).unwrap();
+        (0..cfg.stream.num_slots)
+            .map(|_| s.step().unwrap().actions().concat())
+            .last()
+            .unwrap()
+    };
+    let with = run(&dir);
+    // The same weights with the expert's v biases zeroed.
+    let path = dir.join("model.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, t)| {
+            let zero = n.starts_with("expert.") && n.ends_with("v_proj.bias");
+            let data = if zero {
+                vec![0u8; t.data().len()]
+            } else {
+                t.data().to_vec()
+            };
+            (n, t.shape().to_vec(), data)
+        })
+        .collect();
+    tensors.sort();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(n, s, d)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d)
+                .unwrap();
+            (n.clone(), view)
+        })
+        .collect();
+    let zeroed = dir.join("zeroed");
+    std::fs::create_dir_all(&zeroed).unwrap();
+    std::fs::copy(dir.join("config.json"), zeroed.join("config.json")).unwrap();
+    safetensors::serialize_to_file(views, None, &zeroed.join("model.safetensors")).unwrap();
+    let without = run(&zeroed);
+    let moved = with
+        .iter()
+        .zip(&without)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        moved > 1e-4,
+        "zeroing the expert's v biases moved the actions by {moved:e}"
+    );
+    // A checkpoint without one is refused by name.
+    let kept: Vec<_> = tensors
+        .iter()
+        .filter(|(n, _, _)| n != "vlm.layers.0.self_attn.k_proj.bias")
+        .map(|(n, s, d)| {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d)
+                .unwrap();
+            (n.clone(), view)
+        })
+        .collect();
+    safetensors::serialize_to_file(kept, None, &zeroed.join("model.safetensors")).unwrap();
+    let e = Policy::load_cpu(&zeroed)
+        .err()
+        .expect("a missing bias loaded")
+        .to_string();
+    assert!(e.contains("vlm.layers.0.self_attn.k_proj.bias"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

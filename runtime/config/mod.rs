@@ -64,6 +64,13 @@ pub struct StackConfig {
     pub rms_norm_eps: f32,
     /// RoPE base.
     pub rope_theta: f32,
+    /// Whether the q/k/v projections carry biases (Qwen2; Gemma and SmolVLM have none).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub qkv_bias: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// How the expert reads the VLM.
@@ -667,6 +674,12 @@ impl PolicyConfig {
         if let Coupling::Cross { self_attn_every_n } = self.coupling {
             if self_attn_every_n == 0 {
                 return Err(field("coupling.self_attn_every_n", "must be positive"));
+            }
+            if e.qkv_bias {
+                return Err(field(
+                    "expert.qkv_bias",
+                    "q/k/v biases are supported with joint coupling only",
+                ));
             }
         }
         if e.depth > v.depth {

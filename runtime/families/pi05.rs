@@ -101,6 +101,7 @@ fn gemma((width, depth, mlp_dim, num_heads): (usize, usize, usize, usize)) -> St
         norm: NormStyle::Gemma,
         rms_norm_eps: 1e-6,
         rope_theta: 10_000.0,
+        qkv_bias: false,
     }
 }
 
@@ -137,6 +138,7 @@ fn gemma_stack(hf: &Value, path: &Path) -> Result<StackConfig> {
         norm: NormStyle::Gemma,
         rms_norm_eps: hf_field::<f64>(hf, "rms_norm_eps", path)?.unwrap_or(1e-6) as f32,
         rope_theta: hf_field::<f64>(hf, "rope_theta", path)?.unwrap_or(10000.0) as f32,
+        qkv_bias: false,
     })
 }
 

@@ -66,6 +66,7 @@ impl super::FamilyModule for SmolVla {
             norm: NormStyle::Llama,
             rms_norm_eps: 1e-5,
             rope_theta,
+            qkv_bias: false,
         };
         let theta = if full { 10_000.0 } else { 100_000.0 };
         let expert = stack(720, 15, smolvla_expert_mlp(720), theta);
@@ -266,6 +267,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         norm: NormStyle::Llama,
         rms_norm_eps: rms_norm_eps as f32,
         rope_theta: 10000.0,
+        qkv_bias: false,
     };
     // LeRobot's `tuple[int, int] | None`: null means no resize.
     let image = c

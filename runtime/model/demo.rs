@@ -34,6 +34,7 @@ pub fn stack(
         norm,
         rms_norm_eps: eps,
         rope_theta: theta,
+        qkv_bias: false,
     }
 }
 

@@ -102,17 +102,20 @@ pub fn expert_attention(
     }
 }
 
-/// Layer `qkv`'s packed Q|K|V projection of normed `x`, RoPE applied to the q and k heads.
+/// Layer `qkv`'s packed Q|K|V projection of normed `x` (plus its bias, if the stack has one),
+/// RoPE applied to the q and k heads.
+#[allow(clippy::too_many_arguments)]
 fn qkv_rope<O: Ops>(
     o: &mut O,
     x: &O::T,
     qkv: &O::T,
+    bias: Option<&O::T>,
     s: &StackConfig,
     positions: &O::Idx,
     table: &O::Rope,
 ) -> Result<O::T> {
     let stride = (s.num_heads + 2 * s.num_kv_heads) * s.head_dim;
-    let mut out = linear_new(o, Linear::new(x, qkv, None, Epilogue::None), stride)?;
+    let mut out = linear_new(o, Linear::new(x, qkv, bias, Epilogue::None), stride)?;
     o.rope(&mut out, positions, table, s.num_heads + s.num_kv_heads)?;
     Ok(out)
 }
@@ -363,7 +366,7 @@ where
             None,
             s.rms_norm_eps,
         )?;
-        let qkv = qkv_rope(o, &x, &l.qkv, s, &positions, &table)?;
+        let qkv = qkv_rope(o, &x, &l.qkv, l.qkv_bias.as_ref(), s, &positions, &table)?;
         kv.push(match &e.attention {
             ExpertAttention::Cross { k, v, .. } => {
                 // The expert's own projections of this layer's K and V.
@@ -638,9 +641,9 @@ fn expert_attention_layer<O: Ops>(
             };
             o.attention(a, attn)
         }
-        ExpertAttention::Joint { qkv } => {
+        ExpertAttention::Joint { qkv, bias } => {
             let stride = (hq + 2 * hkv) * d;
-            let qkv = qkv_rope(o, x, qkv, s, positions, table)?;
+            let qkv = qkv_rope(o, x, qkv, bias.as_ref(), s, positions, table)?;
             let view = |offset| View {
                 tensor: &qkv,
                 offset,

@@ -36,6 +36,14 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
         );
         add(format!("{p}.self_attn.k_proj.weight"), &[kv, vl.width]);
         add(format!("{p}.self_attn.v_proj.weight"), &[kv, vl.width]);
+        if vl.qkv_bias {
+            add(
+                format!("{p}.self_attn.q_proj.bias"),
+                &[vl.num_heads * vl.head_dim],
+            );
+            add(format!("{p}.self_attn.k_proj.bias"), &[kv]);
+            add(format!("{p}.self_attn.v_proj.bias"), &[kv]);
+        }
         add(
             format!("{p}.self_attn.o_proj.weight"),
             &[vl.width, vl.num_heads * vl.head_dim],
@@ -73,6 +81,12 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
         ));
         v.push((format!("{p}.self_attn.k_proj.weight"), vec![kv, kin]));
         v.push((format!("{p}.self_attn.v_proj.weight"), vec![kv, kin]));
+        if ex.qkv_bias {
+            let q = ex.num_heads * ex.head_dim;
+            v.push((format!("{p}.self_attn.q_proj.bias"), vec![q]));
+            v.push((format!("{p}.self_attn.k_proj.bias"), vec![kv]));
+            v.push((format!("{p}.self_attn.v_proj.bias"), vec![kv]));
+        }
         v.push((
             format!("{p}.self_attn.o_proj.weight"),
             vec![w, ex.num_heads * ex.head_dim],
@@ -160,6 +174,8 @@ pub struct VlmLayer<W> {
     pub input_norm: W,
     /// Packed Q|K|V projection.
     pub qkv: W,
+    /// Its packed bias (`qkv_bias` stacks).
+    pub qkv_bias: Option<W>,
     /// Attention output projection.
     pub o_proj: W,
     /// RMSNorm gain before the MLP.
@@ -177,6 +193,8 @@ pub enum ExpertAttention<W> {
     Joint {
         /// Packed Q|K|V projection.
         qkv: W,
+        /// Its packed bias (`qkv_bias` stacks).
+        bias: Option<W>,
     },
     /// SmolVLA's cross-attention: prefix keys only, through the expert's own k/v projections of
     /// the VLM's K/V (applied in the prefill).
@@ -467,6 +485,10 @@ pub fn resolve<S: Store>(
         vlm.push(VlmLayer {
             input_norm: r.vector(&format!("{pre}.input_layernorm.weight"))?,
             qkv: r.rows(&Resolver::<S>::qkv_names(&pre, "weight"), vl.width)?,
+            qkv_bias: vl
+                .qkv_bias
+                .then(|| r.vector_rows(&Resolver::<S>::qkv_names(&pre, "bias")))
+                .transpose()?,
             o_proj: r.matrix(
                 &format!("{pre}.self_attn.o_proj.weight"),
                 vl.num_heads * vl.head_dim,
@@ -509,6 +531,10 @@ pub fn resolve<S: Store>(
         } else {
             ExpertAttention::Joint {
                 qkv: r.rows(&Resolver::<S>::qkv_names(&pre, "weight"), w)?,
+                bias: ex
+                    .qkv_bias
+                    .then(|| r.vector_rows(&Resolver::<S>::qkv_names(&pre, "bias")))
+                    .transpose()?,
             }
         };
         let o_proj = r.matrix(
