@@ -344,10 +344,14 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
     let mut biased = pi05_flashvla_tiny();
     biased.vlm.qkv_bias = true;
     biased.expert.qkv_bias = true;
+    // LingBot-VLA's norms: FiLM of the raw time embedding, the final norm plain.
+    let mut embedding_film = smolvla_flashvla_tiny();
+    embedding_film.time_conditioning = flashvla::config::TimeConditioning::ConcatEmbeddingFilm;
     for (name, cfg, dtype) in [
         ("smolvla", smolvla_flashvla_tiny(), DType::F32),
         ("pi05", pi05_flashvla_tiny(), DType::Bf16),
         ("qkv-bias", biased, DType::F32),
+        ("embedding-film", embedding_film, DType::F32),
     ] {
         let dir =
             std::env::temp_dir().join(format!("flashvla-parity-{name}-{}", std::process::id()));
@@ -595,35 +599,21 @@ fn qkv_biases_are_required_and_used() {
     };
     let with = run(&dir);
     // The same weights with the expert's v biases zeroed.
-    let path = dir.join("model.safetensors");
-    let bytes = std::fs::read(&path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, t)| {
-            let zero = n.starts_with("expert.") && n.ends_with("v_proj.bias");
-            let data = if zero {
-                vec![0u8; t.data().len()]
-            } else {
-                t.data().to_vec()
-            };
-            (n, t.shape().to_vec(), data)
-        })
-        .collect();
-    tensors.sort();
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(n, s, d)| {
-            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d)
-                .unwrap();
-            (n.clone(), view)
-        })
-        .collect();
+    let zero_v = |n: &str| n.starts_with("expert.") && n.ends_with("v_proj.bias");
     let zeroed = dir.join("zeroed");
-    std::fs::create_dir_all(&zeroed).unwrap();
-    std::fs::copy(dir.join("config.json"), zeroed.join("config.json")).unwrap();
-    safetensors::serialize_to_file(views, None, &zeroed.join("model.safetensors")).unwrap();
+    rewrite_checkpoint(
+        &dir,
+        &zeroed,
+        &cfg,
+        |_| true,
+        |n, d| {
+            if zero_v(n) {
+                vec![0; d.len()]
+            } else {
+                d.to_vec()
+            }
+        },
+    );
     let without = run(&zeroed);
     let moved = with
         .iter()
@@ -634,20 +624,115 @@ fn qkv_biases_are_required_and_used() {
         "zeroing the expert's v biases moved the actions by {moved:e}"
     );
     // A checkpoint without one is refused by name.
-    let kept: Vec<_> = tensors
+    let missing = dir.join("missing");
+    let dropped = "vlm.layers.0.self_attn.k_proj.bias";
+    rewrite_checkpoint(&dir, &missing, &cfg, |n| n != dropped, |_, d| d.to_vec());
+    let e = Policy::load_cpu(&missing)
+        .err()
+        .expect("a missing bias loaded")
+        .to_string();
+    assert!(e.contains(dropped), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `dir`'s f32 checkpoint rewritten into `dst`: tensors `keep` accepts, each through `edit`, and
+/// `config` as its config.json.
+fn rewrite_checkpoint(
+    dir: &std::path::Path,
+    dst: &std::path::Path,
+    config: &flashvla::config::PolicyConfig,
+    keep: impl Fn(&str) -> bool,
+    edit: impl Fn(&str, &[u8]) -> Vec<u8>,
+) {
+    let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let tensors: Vec<(String, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| keep(n))
+        .map(|(n, t)| {
+            let data = edit(&n, t.data());
+            (n, t.shape().to_vec(), data)
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
-        .filter(|(n, _, _)| n != "vlm.layers.0.self_attn.k_proj.bias")
         .map(|(n, s, d)| {
             let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d)
                 .unwrap();
             (n.clone(), view)
         })
         .collect();
-    safetensors::serialize_to_file(kept, None, &zeroed.join("model.safetensors")).unwrap();
-    let e = Policy::load_cpu(&zeroed)
-        .err()
-        .expect("a missing bias loaded")
-        .to_string();
-    assert!(e.contains("vlm.layers.0.self_attn.k_proj.bias"), "{e}");
+    std::fs::create_dir_all(dst).unwrap();
+    std::fs::write(dst.join("config.json"), config.to_json()).unwrap();
+    safetensors::serialize_to_file(views, None, &dst.join("model.safetensors")).unwrap();
+}
+
+/// LingBot-VLA's norm conditioning (`ConcatEmbeddingFilm`): every expert layer norm reads
+/// `{γ, β}` linears of the raw time embedding, the final norm and the time MLP read nothing. With
+/// γ = β = 0 (how LingBot initialises them) the policy is exactly the plain concat policy with
+/// the same weights; with random ones the actions move.
+#[test]
+fn embedding_film_is_the_concat_policy_when_gamma_and_beta_are_zero() {
+    use flashvla::config::TimeConditioning;
+    use flashvla::weights::schema;
+    let mut cfg = smolvla_flashvla_tiny();
+    cfg.time_conditioning = TimeConditioning::ConcatEmbeddingFilm;
+    let names: Vec<String> = schema(&cfg).into_iter().map(|(n, _)| n).collect();
+    let w = cfg.expert.width;
+    assert!(names
+        .iter()
+        .any(|n| n == "expert.layers.0.input_layernorm.gamma.weight"));
+    assert!(schema(&cfg)
+        .iter()
+        .any(|(n, s)| n == "expert.layers.1.post_attention_layernorm.beta.bias" && s == &[w]));
+    for absent in [
+        "expert.norm.gamma.weight",
+        "expert.norm.dense.weight",
+        "time_mlp_in.weight",
+    ] {
+        assert!(!names.iter().any(|n| n == absent), "{absent} in the schema");
+    }
+    assert!(names.iter().any(|n| n == "expert.norm.weight"));
+    let dir = std::env::temp_dir().join(format!("flashvla-emb-film-{}", std::process::id()));
+    write_random(&dir, &cfg, 6, DType::F32).unwrap();
+    let film = |n: &str| n.contains(".gamma.") || n.contains(".beta.");
+    let zeroed = dir.join("zeroed");
+    rewrite_checkpoint(
+        &dir,
+        &zeroed,
+        &cfg,
+        |_| true,
+        |n, d| {
+            if film(n) {
+                vec![0; d.len()]
+            } else {
+                d.to_vec()
+            }
+        },
+    );
+    let mut plain = cfg.clone();
+    plain.time_conditioning = TimeConditioning::Concat;
+    let concat = dir.join("concat");
+    rewrite_checkpoint(&dir, &concat, &plain, |n| !film(n), |_, d| d.to_vec());
+    let run = |dir: &std::path::Path| {
+        let p = Policy::load_cpu(dir).unwrap();
+        let mut s = p.streamer(StreamOptions { seed: 8 }).unwrap();
+        s.observe(&obs(&p, 0)).unwrap();
+        (0..cfg.stream.num_slots + 2)
+            .map(|_| s.step().unwrap().actions().concat())
+            .collect::<Vec<_>>()
+            .concat()
+    };
+    let (z, c, r) = (run(&zeroed), run(&concat), run(&dir));
+    assert_eq!(z, c, "γ = β = 0 must leave every norm as it is");
+    let moved = r
+        .iter()
+        .zip(&c)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        moved > 1e-4,
+        "random γ and β moved the actions by {moved:e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

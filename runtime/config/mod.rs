@@ -100,6 +100,10 @@ pub enum TimeConditioning {
     /// SmolVLA-FlashVLA: `Concat`, plus FiLM in every expert norm: `[scale, shift] = dense(cond)`
     /// from the same time MLP as π0.5, no gate.
     ConcatFilm,
+    /// LingBot-VLA (`adanorm_time` + `old_adanorm`): `Concat`, plus FiLM in every expert *layer*
+    /// norm, `(1 + γ(e)) · (w · x̂) + β(e)`, with `γ` and `β` two linears of the raw sinusoidal
+    /// embedding `e` (no time MLP, no gate); the final norm is not modulated.
+    ConcatEmbeddingFilm,
 }
 
 impl TimeConditioning {
@@ -108,9 +112,24 @@ impl TimeConditioning {
     pub fn norm_modulations(self) -> Option<usize> {
         match self {
             TimeConditioning::AdaRms => Some(3),
-            TimeConditioning::ConcatFilm => Some(2),
+            TimeConditioning::ConcatFilm | TimeConditioning::ConcatEmbeddingFilm => Some(2),
             TimeConditioning::Concat => None,
         }
+    }
+
+    /// Whether the norms' condition is the time MLP of the embedding (`time_mlp_in/out`), not
+    /// the embedding itself.
+    pub fn time_mlp(self) -> bool {
+        matches!(
+            self,
+            TimeConditioning::AdaRms | TimeConditioning::ConcatFilm
+        )
+    }
+
+    /// Whether the expert's final norm is modulated too (it is wherever the layer norms are,
+    /// except LingBot-VLA's).
+    pub fn final_norm_modulated(self) -> bool {
+        self.norm_modulations().is_some() && self != TimeConditioning::ConcatEmbeddingFilm
     }
 
     /// Whether the expert's norms carry a gain: adaRMS's `1 + scale` takes its place (openpi's
@@ -121,10 +140,7 @@ impl TimeConditioning {
 
     /// Whether the action token is `action_time_mlp_*` of `[a ‖ emb(t)]` (the concat kinds).
     pub fn action_time_mlp(self) -> bool {
-        matches!(
-            self,
-            TimeConditioning::Concat | TimeConditioning::ConcatFilm
-        )
+        self != TimeConditioning::AdaRms
     }
 }
 

@@ -2,7 +2,7 @@
 //! of levels, so the time MLP and every norm's dense layer leave the hot path.
 
 use super::ops::HostTensor;
-use crate::config::{PolicyConfig, TimeConditioning};
+use crate::config::PolicyConfig;
 use crate::kernels::embed;
 use crate::kernels::linear::{linear_ref, Epilogue};
 use crate::weights::schema::{Affine, HostSide};
@@ -44,16 +44,18 @@ impl TimeTables {
             );
             out
         };
-        let k = match cfg.time_conditioning {
-            TimeConditioning::AdaRms => 3,
-            TimeConditioning::ConcatFilm => 2,
-            TimeConditioning::Concat => 0,
-        };
+        let k = cfg.time_conditioning.norm_modulations().unwrap_or(0);
         let mut norm = Vec::new();
-        if let (true, Some((mlp_in, mlp_out))) = (k > 0, &host.time_mlp) {
-            // cond = SiLU(time_mlp_out(SiLU(time_mlp_in(emb(t))))): note the trailing SiLU.
-            let h = lin(&emb, mlp_in, Epilogue::Silu);
-            let cond = lin(&h, mlp_out, Epilogue::Silu);
+        if k > 0 {
+            // cond = SiLU(time_mlp_out(SiLU(time_mlp_in(emb(t))))) (note the trailing SiLU), or
+            // the embedding itself where there is no time MLP (LingBot-VLA).
+            let cond = match &host.time_mlp {
+                Some((mlp_in, mlp_out)) => {
+                    let h = lin(&emb, mlp_in, Epilogue::Silu);
+                    lin(&h, mlp_out, Epilogue::Silu)
+                }
+                None => emb.clone(),
+            };
             let per_site: Vec<Vec<f32>> = host
                 .norm_dense
                 .iter()

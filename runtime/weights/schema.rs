@@ -11,7 +11,7 @@
 use super::HostTensor;
 use super::WeightSource;
 use crate::config::vision::{Connector, VisionConfig};
-use crate::config::{Coupling, PolicyConfig};
+use crate::config::{Coupling, PolicyConfig, TimeConditioning};
 use crate::error::Result;
 use crate::gpu::DType;
 
@@ -61,13 +61,26 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
     let tc = cfg.time_conditioning;
     let norm_dense = tc.norm_modulations().map(|m| m * w);
     let norm_weight = tc.expert_norm_gain();
+    let final_name = "expert.norm";
     let norm = |name: String, v: &mut Vec<(String, Vec<usize>)>| {
         if norm_weight {
             v.push((format!("{name}.weight"), vec![w]));
         }
-        if let Some(d) = norm_dense {
-            v.push((format!("{name}.dense.weight"), vec![d, w]));
-            v.push((format!("{name}.dense.bias"), vec![d]));
+        let modulated = name != final_name || tc.final_norm_modulated();
+        match norm_dense {
+            Some(_) if !modulated => {}
+            // LingBot-VLA stores γ and β as two linears; they are packed as one dense at load.
+            Some(_) if tc == TimeConditioning::ConcatEmbeddingFilm => {
+                for part in ["gamma", "beta"] {
+                    v.push((format!("{name}.{part}.weight"), vec![w, w]));
+                    v.push((format!("{name}.{part}.bias"), vec![w]));
+                }
+            }
+            Some(d) => {
+                v.push((format!("{name}.dense.weight"), vec![d, w]));
+                v.push((format!("{name}.dense.bias"), vec![d]));
+            }
+            None => {}
         }
     };
     for i in 0..ex.depth {
@@ -96,7 +109,7 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
         v.push((format!("{p}.mlp.up_proj.weight"), vec![ex.mlp_dim, w]));
         v.push((format!("{p}.mlp.down_proj.weight"), vec![w, ex.mlp_dim]));
     }
-    norm("expert.norm".into(), &mut v);
+    norm(final_name.into(), &mut v);
     let a = cfg.max_action_dim;
     v.push(("action_in_proj.weight".into(), vec![w, a]));
     v.push(("action_in_proj.bias".into(), vec![w]));
@@ -108,7 +121,7 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
         v.push(("action_time_mlp_out.weight".into(), vec![w, w]));
         v.push(("action_time_mlp_out.bias".into(), vec![w]));
     }
-    if norm_dense.is_some() {
+    if tc.time_mlp() {
         for n in ["time_mlp_in", "time_mlp_out"] {
             v.push((format!("{n}.weight"), vec![w, w]));
             v.push((format!("{n}.bias"), vec![w]));
@@ -581,16 +594,38 @@ pub fn resolve<S: Store>(
             bias: r.host("action_time_mlp_in.bias", &[w])?,
         });
     }
-    let dense = cfg.time_conditioning.norm_modulations().unwrap_or(0) * w;
+    let tc = cfg.time_conditioning;
+    let dense = tc.norm_modulations().unwrap_or(0) * w;
     let mut time_mlp = None;
     let mut norm_dense = Vec::new();
-    if dense > 0 {
+    if tc.time_mlp() {
         time_mlp = Some((
             r.host_affine("time_mlp_in", w, w)?,
             r.host_affine("time_mlp_out", w, w)?,
         ));
-        for site in norm_sites(cfg) {
-            norm_dense.push(r.host_affine(&format!("{site}.dense"), dense, w)?);
+    }
+    if dense > 0 {
+        let sites = norm_sites(cfg);
+        let last = sites.len() - 1;
+        for (i, site) in sites.iter().enumerate() {
+            norm_dense.push(if i == last && !tc.final_norm_modulated() {
+                // An unmodulated norm: scale 0 and shift 0 leave y · (1 + 0) + 0 = y exactly.
+                Affine {
+                    weight: HostTensor::new(&[dense, w], vec![0.0; dense * w]),
+                    bias: HostTensor::new(&[dense], vec![0.0; dense]),
+                }
+            } else if tc == TimeConditioning::ConcatEmbeddingFilm {
+                let (g, b) = (
+                    r.host_affine(&format!("{site}.gamma"), w, w)?,
+                    r.host_affine(&format!("{site}.beta"), w, w)?,
+                );
+                Affine {
+                    weight: HostTensor::new(&[dense, w], [g.weight.data, b.weight.data].concat()),
+                    bias: HostTensor::new(&[dense], [g.bias.data, b.bias.data].concat()),
+                }
+            } else {
+                r.host_affine(&format!("{site}.dense"), dense, w)?
+            });
         }
     }
     let vision = cfg.vision.as_ref().map(|v| r.vision(v)).transpose()?;
