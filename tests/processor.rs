@@ -101,3 +101,34 @@ fn missing_or_broken_processor_files_are_named() {
     std::fs::write(&openpi, r#"{"norm_stats": {"state": {"mean": [0.5]}}}"#).unwrap();
     assert!(load_openpi(&openpi, NormMode::MeanStd).is_err());
 }
+
+/// LingBot-VLA's `bounds_99_woclip`: `(x − q01)/(q99 − q01 + 1e-6)·2 − 1` and its inverse
+/// `(y + 1)/2·(q99 − q01 + 1e-6) + q01`, with the 1e-6 added even to a zero range and no
+/// clipping past the bounds, in LingBot's order of operations.
+#[test]
+fn quantile_bounds_are_lingbots_bounds_99_woclip() {
+    let eps = 1e-6f32;
+    let s = NormStats {
+        mode: NormMode::QuantileBounds,
+        q01: vec![-1.0, 0.25, 3.0],
+        q99: vec![2.0, 0.25, 3.5],
+        eps,
+        ..NormStats::identity()
+    };
+    for (i, x) in [(0, 0.5f32), (0, 7.0), (1, 0.25), (1, -4.0), (2, 3.1)] {
+        let (lo, hi) = (s.q01[i], s.q99[i]);
+        let want = (x - lo) / (hi - lo + eps) * 2.0 - 1.0;
+        let z = s.normalize(i, x);
+        assert_eq!(z, want, "normalize dim {i} x {x}");
+        let back = (z + 1.0) / 2.0 * (hi - lo + eps) + lo;
+        assert_eq!(s.unnormalize(i, z), back, "unnormalize dim {i}");
+        assert!(
+            (back - x).abs() <= 1e-5 * x.abs().max(1.0),
+            "round trip dim {i}: {back} vs {x}"
+        );
+    }
+    // Past the bounds stays past them (no clipping): x = 7 on [-1, 2] is z = 4.33.
+    assert!(s.normalize(0, 7.0) > 4.3);
+    // The zero range (dim 1) divides by eps, not by zero.
+    assert!(s.normalize(1, 0.25 + 1e-6).is_finite());
+}

@@ -156,7 +156,7 @@ fn lerobot_stats(json_path: &Path, registry: &str, feature_type: &str) -> Result
     let stats = read_stats(&stats_path)?;
     let need: &[&str] = match mode {
         NormMode::MeanStd => &["mean", "std"],
-        NormMode::Quantiles => &["q01", "q99"],
+        NormMode::Quantiles | NormMode::QuantileBounds => &["q01", "q99"],
         NormMode::Quantile10 => &["q10", "q90"],
         NormMode::MinMax => &["min", "max"],
         NormMode::Identity => &[],

@@ -49,7 +49,7 @@ fn stats(mode: NormMode, dim: usize, seed: u64) -> NormStats {
             s.mean = r.vec(dim, 0.5);
             s.std = (0..dim).map(|_| r.uniform(0.5, 1.5)).collect();
         }
-        NormMode::Quantiles => {
+        NormMode::Quantiles | NormMode::QuantileBounds => {
             s.q01 = (0..dim).map(|_| r.uniform(-1.5, -0.5)).collect();
             s.q99 = (0..dim).map(|_| r.uniform(0.5, 1.5)).collect();
         }
