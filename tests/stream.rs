@@ -601,19 +601,7 @@ fn qkv_biases_are_required_and_used() {
     // The same weights with the expert's v biases zeroed.
     let zero_v = |n: &str| n.starts_with("expert.") && n.ends_with("v_proj.bias");
     let zeroed = dir.join("zeroed");
-    rewrite_checkpoint(
-        &dir,
-        &zeroed,
-        &cfg,
-        |_| true,
-        |n, d| {
-            if zero_v(n) {
-                vec![0; d.len()]
-            } else {
-                d.to_vec()
-            }
-        },
-    );
+    rewrite_checkpoint(&dir, &zeroed, &cfg, |_| true, zero_v);
     let without = run(&zeroed);
     let moved = with
         .iter()
@@ -626,7 +614,7 @@ fn qkv_biases_are_required_and_used() {
     // A checkpoint without one is refused by name.
     let missing = dir.join("missing");
     let dropped = "vlm.layers.0.self_attn.k_proj.bias";
-    rewrite_checkpoint(&dir, &missing, &cfg, |n| n != dropped, |_, d| d.to_vec());
+    rewrite_checkpoint(&dir, &missing, &cfg, |n| n != dropped, |_| false);
     let e = Policy::load_cpu(&missing)
         .err()
         .expect("a missing bias loaded")
@@ -635,14 +623,14 @@ fn qkv_biases_are_required_and_used() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `dir`'s f32 checkpoint rewritten into `dst`: tensors `keep` accepts, each through `edit`, and
-/// `config` as its config.json.
+/// `dir`'s f32 checkpoint rewritten into `dst`: the tensors `keep` accepts, those `zero` names
+/// zeroed, and `config` as its config.json.
 fn rewrite_checkpoint(
     dir: &std::path::Path,
     dst: &std::path::Path,
     config: &flashvla::config::PolicyConfig,
     keep: impl Fn(&str) -> bool,
-    edit: impl Fn(&str, &[u8]) -> Vec<u8>,
+    zero: impl Fn(&str) -> bool,
 ) {
     let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
@@ -651,7 +639,11 @@ fn rewrite_checkpoint(
         .into_iter()
         .filter(|(n, _)| keep(n))
         .map(|(n, t)| {
-            let data = edit(&n, t.data());
+            let data = if zero(&n) {
+                vec![0; t.data().len()]
+            } else {
+                t.data().to_vec()
+            };
             (n, t.shape().to_vec(), data)
         })
         .collect();
@@ -698,23 +690,11 @@ fn embedding_film_is_the_concat_policy_when_gamma_and_beta_are_zero() {
     write_random(&dir, &cfg, 6, DType::F32).unwrap();
     let film = |n: &str| n.contains(".gamma.") || n.contains(".beta.");
     let zeroed = dir.join("zeroed");
-    rewrite_checkpoint(
-        &dir,
-        &zeroed,
-        &cfg,
-        |_| true,
-        |n, d| {
-            if film(n) {
-                vec![0; d.len()]
-            } else {
-                d.to_vec()
-            }
-        },
-    );
+    rewrite_checkpoint(&dir, &zeroed, &cfg, |_| true, film);
     let mut plain = cfg.clone();
     plain.time_conditioning = TimeConditioning::Concat;
     let concat = dir.join("concat");
-    rewrite_checkpoint(&dir, &concat, &plain, |n| !film(n), |_, d| d.to_vec());
+    rewrite_checkpoint(&dir, &concat, &plain, |n| !film(n), |_| false);
     let run = |dir: &std::path::Path| {
         let p = Policy::load_cpu(dir).unwrap();
         let mut s = p.streamer(StreamOptions { seed: 8 }).unwrap();
