@@ -969,21 +969,23 @@ fn lerobot_configs_are_read_strictly() {
         e.contains("observation.state") && e.contains("shape"),
         "{e}"
     );
-    // Hub, training and runtime settings may be absent (older LeRobot configs lack some).
-    for key in [
-        "push_to_hub",
-        "optimizer_lr",
-        "use_cache",
-        "rtc_config",
-        "n_action_steps",
+    // Hub, training and runtime settings may be absent (older LeRobot configs lack some), and so
+    // may the switches of features flashvla refuses: absent is off.
+    for (fixture_name, key) in [
+        ("smolvla_tiny", "push_to_hub"),
+        ("smolvla_tiny", "optimizer_lr"),
+        ("smolvla_tiny", "use_cache"),
+        ("smolvla_tiny", "rtc_config"),
+        ("smolvla_tiny", "n_action_steps"),
+        ("smolvla_tiny", "adapt_to_pi_aloha"),
+        ("smolvla_tiny", "add_image_special_tokens"),
+        ("pi05_tiny", "time_sampling_scale"),
+        ("pi05_tiny", "use_relative_actions"),
     ] {
-        let d = with_field("smolvla_tiny", "config.json", key, None);
-        Checkpoint::open(&d).unwrap_or_else(|e| panic!("without {key}: {e}"));
+        let d = with_field(fixture_name, "config.json", key, None);
+        Checkpoint::open(&d).unwrap_or_else(|e| panic!("{fixture_name} without {key}: {e}"));
         let _ = std::fs::remove_dir_all(d);
     }
-    let d = with_field("pi05_tiny", "config.json", "time_sampling_scale", None);
-    Checkpoint::open(&d).unwrap();
-    let _ = std::fs::remove_dir_all(d);
 }
 
 /// The processor files' fields too: `eps` as a string, a non-string normalisation mode.

@@ -182,6 +182,8 @@ lerobot_config! {
         action_expert_variant: String,
         image_resolution: Vec<u64>,
         num_inference_steps: usize,
+        /// Refused when on; absent means off (the config predates the field).
+        #[serde(default)]
         use_relative_actions: bool,
         /// FlashVLA's π0.5: the state added to the time condition (refused when true).
         #[serde(default)]

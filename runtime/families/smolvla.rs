@@ -103,8 +103,12 @@ lerobot_config! {
         #[serde(deserialize_with = "nullable")]
         resize_imgs_with_padding: Option<Vec<usize>>,
         num_steps: usize,
+        // Features flashvla refuses when on. Absent means off: the config predates the field.
+        #[serde(default)]
         adapt_to_pi_aloha: bool,
+        #[serde(default)]
         use_delta_joint_actions_aloha: bool,
+        #[serde(default)]
         add_image_special_tokens: bool,
         /// FlashVLA's time MLP and FiLM in every expert norm (`smolvla-flashvla` only).
         #[serde(default)]
