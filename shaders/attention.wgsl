@@ -5,7 +5,9 @@
 // queries are either the prefix tokens or the suffix tokens of that sequence (QUERIES_ARE_PREFIX).
 // The mask comes from token indices, never from a tensor: prefix token j < prefix_valid is block 0
 // (block 1 for j == P-1 under TAIL_BLOCK1), suffix token i < suffix_valid is block
-// suffix_block_base + i / block_len, and a key is visible iff block(key) <= block(query). Because
+// suffix_block_base + i / block_len (with a head of h > 0 tokens: block suffix_block_base for
+// i < h, then suffix_block_base + 1 + (i − h) / block_len), and a key is visible iff
+// block(key) <= block(query). Because
 // every prefix key but the tail is block 0 and suffix blocks never decrease, the visible keys of a
 // query are two index ranges computed up front (`visible`): the per-key mask is two compares. Under
 // OWN_BLOCK a suffix query sees only the suffix keys of its own block (block-diagonal between
@@ -58,6 +60,7 @@ struct Params {
     suffix_valid: u32,
     block_len: u32,
     suffix_block_base: u32,
+    suffix_head: u32,       // suffix tokens in a block of their own ahead of the rest
     flags: u32,
     scale: f32,
     out_stride4: u32,       // vec4s per output row
@@ -115,7 +118,7 @@ struct Params {
     sv_off4: u32,
     sv_stride4: u32,
     n_kv_heads: u32,
-    _pad0: u32,
+    suffix_head: u32,       // suffix tokens in a block of their own ahead of the rest
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -181,6 +184,19 @@ var<workgroup> vt: array<vec4<f32>, BK * D4>;
 // Lowest finite f32: the running max before the first key (WGSL has no infinity literal).
 const LOWEST: f32 = -3.4028234663852886e38;
 
+// Suffix tokens in the first `b` suffix blocks (the head block first, if any), saturating at
+// suffix_valid + 1 so no product overflows.
+fn suffix_tokens_in(b: u32) -> u32 {
+    let h = p.suffix_head;
+    let cap = p.suffix_valid + 1u;
+    if (b == 0u) {
+        return 0u;
+    }
+    let rest = select(b, b - 1u, h > 0u);   // full blocks after the head block
+    let blocks_cap = cap / p.block_len + 1u;
+    return min(h + min(rest, blocks_cap) * p.block_len, cap);
+}
+
 // Visible keys of query row r (zero ranges for a padded or out-of-range row).
 fn visible(r: u32) -> vec3<u32> {
     let tail = (p.flags & TAIL_BLOCK1) != 0u;
@@ -191,7 +207,8 @@ fn visible(r: u32) -> vec3<u32> {
         qb = select(0u, 1u, tail && r + 1u == p.prefix_len);
     } else {
         valid = r < p.suffix_valid;
-        qb = p.suffix_block_base + r / p.block_len;
+        let h = p.suffix_head;
+        qb = p.suffix_block_base + select(select(0u, 1u, h > 0u) + (r - h) / p.block_len, 0u, r < h);
     }
     var v = vec3<u32>(0u);
     if (valid) {
@@ -201,10 +218,9 @@ fn visible(r: u32) -> vec3<u32> {
         }
         if ((p.flags & DROP_SUFFIX_KEYS) == 0u && qb >= p.suffix_block_base) {
             let seen = qb - p.suffix_block_base + 1u;                      // suffix blocks visible
-            let blocks = (p.suffix_valid + p.block_len - 1u) / p.block_len; // blocks with valid tokens
-            v.z = select(seen * p.block_len, p.suffix_valid, seen >= blocks);
+            v.z = min(suffix_tokens_in(seen), p.suffix_valid);
             if ((p.flags & OWN_BLOCK) != 0u) {
-                v.y = min((seen - 1u) * p.block_len, v.z);
+                v.y = min(suffix_tokens_in(seen - 1u), v.z);
             }
         }
     }

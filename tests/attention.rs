@@ -32,6 +32,7 @@ fn shape(
         block_len,
         suffix_block_base,
         prefix_tail_block1: false,
+        suffix_head: 0,
         suffix_keys: SuffixKeys::UpToOwnBlock,
         queries_are_prefix: false,
         scale: 1.0 / (head_dim as f32).sqrt(),
@@ -425,6 +426,7 @@ fn random_shapes_match_the_twin() {
             (1 + rng.below(s_len.max(1)), rng.below(3)),
         );
         s.prefix_tail_block1 = rng.below(2) == 0;
+        s.suffix_head = [0, 0, 1, 2][rng.below(4)].min(s_len);
         s.suffix_keys = [
             SuffixKeys::UpToOwnBlock,
             SuffixKeys::UpToOwnBlock,
@@ -679,4 +681,33 @@ fn bad_launches_are_errors_naming_the_kernel() {
     let ok = launch(good, q, &out).unwrap();
     g.run(&[&ok]).unwrap();
     assert!(g.read(&out).unwrap().iter().all(|x| x.is_finite()));
+}
+
+/// LingBot-VLA's suffix: the state token first, in a block of its own, then the action chunk (one
+/// bidirectional block, or FlashVLA's chunk-causal buffer). The state sees the prefix and itself;
+/// every action sees the prefix, the state and its chunk; on the GPU as on the twin.
+#[test]
+fn a_suffix_head_block_holds_the_state_token() {
+    let mut rng = SplitMix::new(31);
+    // (suffix tokens, block_len): one chunk of 6 bidirectional actions; a buffer of 3 chunks of 4.
+    for (s_len, l) in [(7, 6), (13, 4)] {
+        let mut s = shape((4, 2, 16), (9, 8), (s_len, s_len), (l, 1));
+        s.suffix_head = 1;
+        for r in 0..s_len {
+            let sees = |k: usize| s.allowed(r, k);
+            let p = s.prefix_len;
+            assert!(
+                (0..8).all(sees) && !sees(8),
+                "row {r}: the valid prefix only"
+            );
+            assert!(sees(p), "row {r} sees the state");
+            for k in 1..s_len {
+                let want = r > 0 && (k - 1) / l <= (r - 1) / l;
+                assert_eq!(sees(p + k), want, "row {r} key {k} (block_len {l})");
+            }
+        }
+        Inputs::new(s, true, &mut rng).check();
+        s.suffix_keys = SuffixKeys::OwnBlock;
+        Inputs::new(s, true, &mut rng).check();
+    }
 }

@@ -619,6 +619,7 @@ pub fn streaming_attention_shape(
         block_len: c,
         suffix_block_base: if state_token { 2 } else { 1 },
         prefix_tail_block1: state_token,
+        suffix_head: 0,
         suffix_keys: if cross {
             SuffixKeys::None
         } else {
@@ -647,6 +648,7 @@ pub fn prefix_attention_shape(
         block_len: 1,
         suffix_block_base: 1,
         prefix_tail_block1: false,
+        suffix_head: 0,
         suffix_keys: SuffixKeys::UpToOwnBlock,
         queries_are_prefix: true,
         scale: 1.0 / (d as f32).sqrt(),

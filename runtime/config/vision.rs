@@ -263,6 +263,7 @@ impl VisionConfig {
             block_len: 1,
             suffix_block_base: 1,
             prefix_tail_block1: false,
+            suffix_head: 0,
             suffix_keys: SuffixKeys::UpToOwnBlock,
             queries_are_prefix: true,
             scale: 1.0 / (self.head_dim() as f32).sqrt(),

@@ -33,6 +33,7 @@ fn shape(
         block_len,
         suffix_block_base: 1,
         prefix_tail_block1: false,
+        suffix_head: 0,
         suffix_keys,
         queries_are_prefix,
         scale: 1.0 / (head_dim as f32).sqrt(),

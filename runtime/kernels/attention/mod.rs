@@ -29,122 +29,15 @@ use crate::gpu::{build, grid, Bind, DType, Dispatch, Gpu, ShaderSpec, Tensor};
 
 mod fused;
 mod gemm;
+mod shape;
 use fused::{sg_size, spec, DEFAULT_BUDGET, LAYOUT, SG_MAX_HEAD_DIM, SG_SIZES};
 pub use fused::{slots_per_lane, tile_budget, Tiling, SLOTS};
+pub use shape::{AttentionShape, SuffixKeys};
 
 const KERNEL: &str = "attention";
 
 /// Head dims with a compiled variant (the shader sizes its private arrays by the head dim).
 pub const HEAD_DIMS: &[usize] = &[8, 12, 16, 24, 32, 48, 64, 72, 80, 96, 128, 160, 192, 256];
-
-/// Which suffix keys a query may see, on top of the block rule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SuffixKeys {
-    /// Every valid suffix key whose block is at most the query's: bidirectional, token-causal or
-    /// chunk-wise causal, by [`AttentionShape::block_len`].
-    UpToOwnBlock,
-    /// Only the suffix keys of the query's own block: block-diagonal attention, FlashVLA's
-    /// causal-mask ablation (each chunk sees the prefix and itself).
-    OwnBlock,
-    /// No suffix key: SmolVLA's cross-attention layers; suffix K/V are not read.
-    None,
-}
-
-/// Shape and mask of one attention launch, shared by the launcher and the CPU twin.
-///
-/// Prefix token `j` is valid iff `j < prefix_valid` and has block 0, except the last one
-/// (`j == prefix_len - 1`) which has block 1 when `prefix_tail_block1` is set (SmolVLA's state
-/// token). Suffix token `i` is valid iff `i < suffix_valid` and has block
-/// `suffix_block_base + i / block_len`: `block_len` = chunk size is chunk-wise causal, 1 is
-/// token-causal, ≥ `suffix_len` is bidirectional.
-#[derive(Clone, Copy, Debug)]
-pub struct AttentionShape {
-    pub n_heads: usize,
-    /// Must divide `n_heads`; query head `h` uses kv head `h / (n_heads / n_kv_heads)`.
-    pub n_kv_heads: usize,
-    pub head_dim: usize,
-    pub prefix_len: usize,
-    pub prefix_valid: usize,
-    pub suffix_len: usize,
-    pub suffix_valid: usize,
-    pub block_len: usize,
-    pub suffix_block_base: usize,
-    pub prefix_tail_block1: bool,
-    /// Which suffix keys a query sees ([`SuffixKeys`]).
-    pub suffix_keys: SuffixKeys,
-    /// Query row `r` is prefix token `r` (`prefix_len` queries); otherwise suffix token `r`
-    /// (`suffix_len` queries).
-    pub queries_are_prefix: bool,
-    /// Softmax scale, usually `1 / sqrt(head_dim)`.
-    pub scale: f32,
-}
-
-impl AttentionShape {
-    pub fn n_queries(&self) -> usize {
-        if self.queries_are_prefix {
-            self.prefix_len
-        } else {
-            self.suffix_len
-        }
-    }
-    /// Length of the global key sequence `[prefix ; suffix]`.
-    pub fn n_keys(&self) -> usize {
-        self.prefix_len + self.suffix_len
-    }
-    /// Position of query row `r` in the global sequence.
-    pub fn query_token(&self, r: usize) -> usize {
-        if self.queries_are_prefix {
-            r
-        } else {
-            self.prefix_len + r
-        }
-    }
-    /// Block of global token `g`, or `None` when it is not valid.
-    pub fn block(&self, g: usize) -> Option<usize> {
-        if g < self.prefix_len {
-            let tail = self.prefix_tail_block1 && g + 1 == self.prefix_len;
-            (g < self.prefix_valid).then_some(tail as usize)
-        } else {
-            let i = g - self.prefix_len;
-            (i < self.suffix_valid).then(|| self.suffix_block_base + i / self.block_len)
-        }
-    }
-    /// Whether query row `r` may attend global key `k`: the whole mask, by definition.
-    pub fn allowed(&self, r: usize, k: usize) -> bool {
-        let suffix_key = k >= self.prefix_len;
-        match (
-            self.block(self.query_token(r)),
-            self.block(k),
-            self.suffix_keys,
-        ) {
-            (_, _, SuffixKeys::None) if suffix_key => false,
-            (Some(bq), Some(bk), SuffixKeys::OwnBlock) if suffix_key => bk == bq,
-            (Some(bq), Some(bk), _) => bk <= bq,
-            _ => false,
-        }
-    }
-    /// The keys query row `r` sees as two ranges, prefix `0..a` and suffix `b.start..b.end`: the
-    /// closed form the shader uses instead of testing [`allowed`](Self::allowed) per key.
-    fn visible(&self, r: usize) -> (usize, std::ops::Range<usize>) {
-        let Some(bq) = self.block(self.query_token(r)) else {
-            return (0, 0..0);
-        };
-        let mut n_prefix = self.prefix_valid;
-        if self.prefix_tail_block1 && bq == 0 {
-            n_prefix = n_prefix.min(self.prefix_len.saturating_sub(1));
-        }
-        if self.suffix_keys == SuffixKeys::None || bq < self.suffix_block_base {
-            return (n_prefix, 0..0);
-        }
-        let seen = bq - self.suffix_block_base + 1; // suffix blocks up to the query's own
-        let end = seen.saturating_mul(self.block_len).min(self.suffix_valid);
-        let start = match self.suffix_keys {
-            SuffixKeys::OwnBlock => ((seen - 1) * self.block_len).min(end),
-            _ => 0,
-        };
-        (n_prefix, start..end)
-    }
-}
 
 /// One operand on the GPU: head `h` of row `t` starts at element `offset + t·stride + h·head_dim`
 /// of `tensor` (an unpadded f32 tensor, read as flat storage).
@@ -220,7 +113,7 @@ struct Params {
     sv_off4: u32,
     sv_stride4: u32,
     n_kv_heads: u32,
-    _pad0: u32,
+    suffix_head: u32,
 }
 }
 
@@ -376,6 +269,15 @@ fn validate<'a>(a: &Attention<'a>) -> Result<Checked<'a>> {
     }
     if s.block_len == 0 {
         return Err(Error::launch(KERNEL, "block_len must be at least 1"));
+    }
+    if s.suffix_head > s.suffix_len {
+        return Err(Error::launch(
+            KERNEL,
+            format!(
+                "suffix_head {} exceeds the {} suffix tokens ({what})",
+                s.suffix_head, s.suffix_len
+            ),
+        ));
     }
     if s.prefix_valid > s.prefix_len || s.suffix_valid > s.suffix_len {
         return Err(Error::launch(
@@ -536,7 +438,7 @@ pub fn attention(gpu: &Gpu, a: &Attention) -> Result<Dispatch> {
         sv_off4,
         sv_stride4,
         n_kv_heads: hkv as u32,
-        _pad0: 0,
+        suffix_head: s.suffix_head as u32,
     };
     fn bind<'a>(v: &Option<View<'a>>) -> Bind<'a> {
         v.map_or(Bind::Dummy, |v| Bind::Tensor(v.tensor))
@@ -732,13 +634,19 @@ mod tests {
             SuffixKeys::None,
         ];
         for (bits, suffix_keys) in (0..4u32).flat_map(|b| keys.map(|k| (b, k))) {
-            for (p, pv, sl, sv, l, base) in [
-                (5, 5, 7, 7, 3, 1),
-                (5, 3, 7, 4, 1, 0),
-                (1, 1, 6, 6, 6, 2),
-                (0, 0, 9, 8, 4, 1),
-                (4, 0, 0, 0, 1, 1),
-                (3, 3, 12, 10, 4, 2),
+            for (p, pv, sl, sv, l, base, head) in [
+                (5, 5, 7, 7, 3, 1, 0),
+                (5, 3, 7, 4, 1, 0, 0),
+                (1, 1, 6, 6, 6, 2, 0),
+                (0, 0, 9, 8, 4, 1, 0),
+                (4, 0, 0, 0, 1, 1, 0),
+                (3, 3, 12, 10, 4, 2, 0),
+                // A head block (LingBot's state token first in the suffix), padded and not.
+                (5, 5, 7, 7, 6, 1, 1),
+                (5, 4, 9, 6, 4, 2, 1),
+                (2, 2, 10, 10, 3, 1, 2),
+                (3, 3, 5, 1, 2, 1, 2),
+                (0, 0, 6, 6, 5, 1, 1),
             ] {
                 let s = AttentionShape {
                     n_heads: 1,
@@ -751,6 +659,7 @@ mod tests {
                     block_len: l,
                     suffix_block_base: base,
                     prefix_tail_block1: bits & 1 != 0,
+                    suffix_head: head,
                     suffix_keys,
                     queries_are_prefix: bits & 2 != 0,
                     scale: 1.0,
