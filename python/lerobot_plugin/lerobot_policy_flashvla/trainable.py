@@ -61,7 +61,7 @@ def family_config(config):
         # The paper's guideline: N·C close to the pretrained chunk length.
         logging.warning(f"N·C = {horizon} future actions exceed {config.init}'s chunk of {cfg.chunk_size}: the "
                         "buffer decodes further ahead than the policy was trained to")
-    cfg.input_features = {config.camera_map.get(k, k): f for k, f in config.input_features.items()}
+    cfg.input_features = as_policy_keys(config, config.input_features)
     cfg.output_features = dict(config.output_features)
     cfg.normalization_mapping = dict(config.normalization_mapping)
     cfg.chunk_size = config.chunk_size
@@ -79,7 +79,7 @@ def check_features(config, cfg):
     if unknown:
         raise ValueError(f"camera_map names {unknown}, which the dataset does not have "
                          f"(its features: {sorted(config.input_features)})")
-    feats = {config.camera_map.get(k, k): f for k, f in {**config.input_features, **config.output_features}.items()}
+    feats = as_policy_keys(config, {**config.input_features, **config.output_features})
     if not feats:
         raise ValueError("the flashvla policy has no input/output features: lerobot-train sets them from the "
                          "dataset (--dataset.repo_id / --dataset.root)")
@@ -148,8 +148,7 @@ class TorchFlashVLA(torch.nn.Module):
         if not streaming and hasattr(F, "install_film"):
             F.install_film(self.policy)
         # Keyed as the policy names the features (`camera_map` applied).
-        self.dataset_stats = {config.camera_map.get(k, k): v for k, v in dataset_stats.items()} \
-            if dataset_stats else _saved_stats(weights)
+        self.dataset_stats = as_policy_keys(config, dataset_stats) if dataset_stats else _saved_stats(weights)
         if config.key_generation == "per_sample":
             self.draws = objective.KeyedDraws(config.seed, draws)
         else:
@@ -158,7 +157,7 @@ class TorchFlashVLA(torch.nn.Module):
             self.draws = objective.BatchDraws(np.random.default_rng(config.seed),
                                               torch.Generator().manual_seed(config.seed))
         self.stream = None
-        self._hold = None
+        self._normalizer = None
 
     # -- training --------------------------------------------------------------------------
 
@@ -188,9 +187,11 @@ class TorchFlashVLA(torch.nn.Module):
         dim = self.policy.config.action_feature.shape[0]
         if self.dataset_stats is None:
             raise ValueError("the PyTorch stream needs the dataset's statistics for its hold action")
-        step = NormalizerProcessorStep(features={**self.policy.config.input_features,
-                                                 **self.policy.config.output_features},
-                                       norm_map=self.policy.config.normalization_mapping, stats=self.dataset_stats)
+        if self._normalizer is None:  # built once: every cold-start tick asks
+            self._normalizer = NormalizerProcessorStep(
+                features={**self.policy.config.input_features, **self.policy.config.output_features},
+                norm_map=self.policy.config.normalization_mapping, stats=self.dataset_stats)
+        step = self._normalizer
         if self.config.cold_start_mode == "current_state":
             raw = step._normalize_observation({"observation.state": batch["observation.state"][:1]},
                                               inverse=True)["observation.state"][0, :dim]
@@ -247,6 +248,11 @@ def saved_draws(d):
         return json.load(f).get("draws") or 0
 
 
+def as_policy_keys(config, by_dataset_key):
+    """`by_dataset_key` keyed as the policy names its features: `camera_map` applied."""
+    return {config.camera_map.get(k, k): v for k, v in by_dataset_key.items()}
+
+
 def processors(config, dataset_stats):
     """The family's LeRobot processors for a fresh fine-tune: its tokenizer and the normaliser
     with the dataset's statistics."""
@@ -255,7 +261,7 @@ def processors(config, dataset_stats):
     cfg, _ = family_config(config)
     if dataset_stats is None:
         logging.warning("no dataset statistics: the normaliser passes values through")
-    stats = {config.camera_map.get(k, k): v for k, v in (dataset_stats or {}).items()} or None
+    stats = as_policy_keys(config, dataset_stats or {}) or None
     pre, post = family(config.init).make_processors(cfg, stats)
     for step in pre.steps:
         if isinstance(step, RenameObservationsProcessorStep):
