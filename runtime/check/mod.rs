@@ -3,6 +3,7 @@
 
 use crate::error::Result;
 use crate::gpu::{DType, Gpu, SharedTile, Tensor};
+use crate::kernels::attention::{AttentionShape, SuffixKeys};
 use crate::kernels::linear::{Epilogue, LinearPath};
 use crate::kernels::norm::{NormKind, WeightMode};
 use crate::kernels::Dispatch;
@@ -286,6 +287,44 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
             "siglip-b16",
             prefix_attention_shape(12, 12, 64, 256),
             27,
+        ),
+        // LingBot-VLA (docs/lingbot.md): the isolated [state ; 50 actions] suffix, the state in a
+        // head block, over a 3-view prefix (3·64 + 24 tokens), 16/2 heads of 128; Qwen2.5-VL's
+        // tower over one 224² view, 16 heads of 80 within its four 64-patch windows.
+        attention_case(
+            gpu,
+            "lingbot-isolated",
+            AttentionShape {
+                block_len: 50,
+                suffix_head: 1,
+                ..streaming_attention_shape(16, 2, 128, 216, 1, 51, false, false)
+            },
+            28,
+        ),
+        attention_case(
+            gpu,
+            "qwen-vision-windows",
+            AttentionShape {
+                prefix_len: 0,
+                prefix_valid: 0,
+                suffix_len: 256,
+                suffix_valid: 256,
+                block_len: 64,
+                suffix_keys: SuffixKeys::OwnBlock,
+                ..streaming_attention_shape(16, 16, 80, 0, 4, 64, false, false)
+            },
+            29,
+        ),
+        // Qwen2.5-VL's patch merger: exact-erf GELU (16 merged tokens, a reduced width).
+        linear_case(
+            gpu,
+            16,
+            1280,
+            1280,
+            bf,
+            Epilogue::GeluErf,
+            LinearPath::Auto,
+            30,
         ),
         flow_case(gpu, 5, 50, 32, 20),
         flow_guided_case(gpu, 50, 32, 22),
