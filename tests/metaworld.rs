@@ -34,6 +34,7 @@ fn shipped_checkpoints_have_meta_worlds_dims_and_their_masks() {
         ("metaworld-nocausal", true, false),
         ("metaworld-hard-stock", false, true),
         ("metaworld-hard-flashvla", true, true),
+        ("metaworld-hard-nocausal", true, false),
     ] {
         let ck = Checkpoint::open(checkpoint(name)).unwrap();
         let c = &ck.config;
@@ -69,6 +70,15 @@ fn hard_flashvla_stream_equals_the_training_forward_on_the_cpu_twins_and_the_gpu
     check_streaming(&p, &fixtures("metaworld-hard-flashvla"), 1e-4);
     let p = Policy::load_on(common::gpu(), checkpoint("metaworld-hard-flashvla")).unwrap();
     check_streaming(&p, &fixtures("metaworld-hard-flashvla"), 1e-4);
+}
+
+/// The hard protocol's no-causal ablation: its block-diagonal stream against the training forward.
+#[test]
+fn hard_nocausal_stream_equals_the_training_forward_on_the_cpu_twins_and_the_gpu() {
+    let p = Policy::load_cpu(checkpoint("metaworld-hard-nocausal")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-hard-nocausal"), 1e-4);
+    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-hard-nocausal")).unwrap();
+    check_streaming(&p, &fixtures("metaworld-hard-nocausal"), 1e-4);
 }
 
 /// The hard protocol's stock checkpoint (eval/configs/hard.json), 32-action chunks.
