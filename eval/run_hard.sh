@@ -24,3 +24,17 @@ for m in "${modes[@]}"; do
         --flashvla "$FLASHVLA" --out "$out.partial"
     mv "$out.partial" "$out"
 done
+# The merge, once every mode has its file: the controls (scripted expert, zero actions) on the same
+# seeds, the step-by-step LeRobot check, eval/results/hard.json and the plot, in the config's mode
+# order; then the hypotheses (eval/hypotheses.py) and the README's tables (eval/report.py).
+mapfile -t all < <(python3 -c "import json; print('\n'.join(m['name'] for m in json.load(open('$cfg'))['modes']))")
+files=()
+for m in "${all[@]}"; do
+    [ -f "eval/results/hard/$m.json" ] || { echo "== $m has no results yet: no merge"; exit 0; }
+    files+=("eval/results/hard/$m.json")
+done
+echo "== merge ($(date -u +%H:%M:%S))"
+MUJOCO_GL=egl "$EVAL_PY" eval/closed_loop.py --config $cfg --modes none --merge "${files[@]}" \
+    --check-lerobot --flashvla "$FLASHVLA" --out eval/results/hard.json \
+    --plot eval/results/hard-success-vs-delay.png
+"$EVAL_PY" eval/report.py eval/results/hard.json
