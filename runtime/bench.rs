@@ -27,7 +27,8 @@ pub fn presets() -> Vec<String> {
 }
 
 /// The preset's config: the family's bench model ([`crate::families::FamilyModule::bench_model`]),
-/// streaming N = 4, C = 10 against isolated H = 50, S = 10 (LIBERO).
+/// streaming N = 4 slots of the family's C (10 for LIBERO's SmolVLA and π0.5, 20 for LingBot's
+/// RoboTwin) against isolated H = 50, S = 10.
 pub fn preset(name: &str) -> Option<PolicyConfig> {
     let (family, size) = name.rsplit_once('-')?;
     let full = match size {
@@ -48,28 +49,32 @@ pub fn preset(name: &str) -> Option<PolicyConfig> {
         time_conditioning: m.time_conditioning,
         action_dim: 7,
         state_dim: 8,
-        max_action_dim: 32,
-        max_state_dim: 32,
+        max_action_dim: m.max_dim,
+        max_state_dim: m.max_dim,
         state_token: m.state_token,
+        suffix_state: m.suffix_state,
+        prompt_scale: m.prompt_scale,
         streaming: true,
         stream: StreamConfig {
-            chunk_size: 10,
+            chunk_size: m.stream_chunk,
             num_slots: 4,
             chunk_causal: true,
         },
         isolated: IsolatedConfig {
             chunk_size: 50,
             num_steps: 10,
+            bf16_times: false,
         },
         cold_start: ColdStartHold::ZeroDelta,
         action_norm: identity_stats(),
         state_norm: identity_stats(),
         min_period: 4e-3,
         max_period: 4.0,
-        cameras: if m.vision.is_some() {
-            vec!["observation.images.top".into()]
-        } else {
-            vec![]
+        cameras: match m.vision {
+            Some(_) => (0..m.cameras)
+                .map(|i| format!("observation.images.camera{i}"))
+                .collect(),
+            None => vec![],
         },
         vision: m.vision,
         empty_cameras: 0,

@@ -1,7 +1,7 @@
 //! Image preparation against LeRobot's own functions (SmolVLA's `resize_with_pad`, π0.5's
 //! `resize_with_pad_torch`): fixtures from `tools/make_vision_fixtures.py preprocessing`.
 
-use flashvla::preprocess::image::{empty, prepare, Frame, Padding};
+use flashvla::preprocess::image::{empty, prepare, Frame, Padding, PixelNorm};
 use flashvla::Error;
 
 fn fixture() -> Vec<u8> {
@@ -63,7 +63,7 @@ fn matches_lerobot_resize_with_pad_for_both_families() {
         ] {
             let (shape, want) = f32s(&st, &format!("{fam}.{name}"));
             assert_eq!(shape, vec![3, size, size]);
-            let got = prepare(frame, size, pad).unwrap();
+            let got = prepare(frame, size, pad, PixelNorm::SignedUnit).unwrap();
             let err = want
                 .iter()
                 .zip(&got)
@@ -74,6 +74,22 @@ fn matches_lerobot_resize_with_pad_for_both_families() {
                 "{fam} {name}: no padding in the case"
             );
         }
+        // LingBot-VLA: `resize_with_pad_item` is LeRobot SmolVLA's resize (left/top black
+        // padding), then Qwen's processor maps [0, 1] with CLIP's mean and std.
+        let (_, smol) = f32s(&st, &format!("smolvla.{name}"));
+        let (mean, std) = (
+            [0.481_454_66f32, 0.457_827_5, 0.408_210_73],
+            [0.268_629_54f32, 0.261_302_6, 0.275_777_1],
+        );
+        let got = prepare(frame, 16, Padding::LeftTop, PixelNorm::ClipMeanStd).unwrap();
+        let plane = 16 * 16;
+        let err = smol
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| ((v + 1.0) / 2.0 - mean[i / plane]) / std[i / plane])
+            .zip(&got)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(err <= 1e-5, "lingbot {name}: max abs err {err}");
     }
 }
 
@@ -85,7 +101,7 @@ fn bad_frames_are_errors_and_empty_cameras_are_minus_one() {
         data: &[0; 10],
     };
     assert!(matches!(
-        prepare(&short, 8, Padding::LeftTop),
+        prepare(&short, 8, Padding::LeftTop, PixelNorm::SignedUnit),
         Err(Error::Input(_))
     ));
     let mut v = vec![0.5; 3 * 4 * 4];
@@ -95,7 +111,9 @@ fn bad_frames_are_errors_and_empty_cameras_are_minus_one() {
         width: 4,
         data: &v,
     };
-    let e = prepare(&inf, 8, Padding::Centered).unwrap_err().to_string();
+    let e = prepare(&inf, 8, Padding::Centered, PixelNorm::SignedUnit)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("inf"), "{e}");
     assert!(empty(4).iter().all(|&x| x == -1.0));
     // A frame at the model size passes through (×2 − 1 only).
@@ -105,7 +123,7 @@ fn bad_frames_are_errors_and_empty_cameras_are_minus_one() {
         width: 8,
         data: &same,
     };
-    assert!(prepare(&f, 8, Padding::Centered)
+    assert!(prepare(&f, 8, Padding::Centered, PixelNorm::SignedUnit)
         .unwrap()
         .iter()
         .all(|&x| x == -0.5));

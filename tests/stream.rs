@@ -347,11 +347,15 @@ fn gpu_stream_equals_the_cpu_twin_stream() {
     // LingBot-VLA's norms: FiLM of the raw time embedding, the final norm plain.
     let mut embedding_film = smolvla_flashvla_tiny();
     embedding_film.time_conditioning = flashvla::config::TimeConditioning::ConcatEmbeddingFilm;
+    // LingBot-VLA's suffix: the state token ahead of the buffer, in its own block.
+    let mut suffix_state = pi05_flashvla_tiny();
+    suffix_state.suffix_state = true;
     for (name, cfg, dtype) in [
         ("smolvla", smolvla_flashvla_tiny(), DType::F32),
         ("pi05", pi05_flashvla_tiny(), DType::Bf16),
         ("qkv-bias", biased, DType::F32),
         ("embedding-film", embedding_film, DType::F32),
+        ("suffix-state", suffix_state, DType::F32),
     ] {
         let dir =
             std::env::temp_dir().join(format!("flashvla-parity-{name}-{}", std::process::id()));

@@ -1,11 +1,12 @@
-//! The SigLIP vision tower + connector on the GPU against its CPU twin, for both families'
-//! connectors, f32 and bf16 weights, awkward sizes (head_dim 12, an odd patch grid), and bad input.
+//! The vision towers + connectors on the GPU against their CPU twin: SigLIP with both families'
+//! connectors and Qwen2.5-VL's (LingBot-VLA), f32 and bf16 weights, awkward sizes (head_dim 12, an
+//! odd patch grid), bad input, and both towers against Hugging Face transformers' own.
 
 mod common;
 use flashvla::model::config::PolicyConfig;
 use flashvla::model::demo::{random_tensors, smolvla_flashvla_tiny, smolvla_vision_tiny};
 use flashvla::model::reference::Oracle;
-use flashvla::model::vision::{Connector, VisionConfig};
+use flashvla::model::vision::{Connector, Tower, VisionConfig};
 use flashvla::plan::vision::VisionEncoder;
 use flashvla::plan::GpuModel;
 use flashvla::weights::HostWeights;
@@ -13,6 +14,8 @@ use flashvla::{DType, Error};
 
 fn with_vision(v: VisionConfig) -> PolicyConfig {
     let mut cfg = smolvla_flashvla_tiny();
+    // The connector feeds the VLM: its width follows the tower's output.
+    cfg.vlm.width = v.connector.out_dim();
     cfg.vision = Some(v);
     cfg.cameras = vec!["observation.images.top".into()];
     cfg.validate().unwrap();
@@ -28,7 +31,29 @@ fn pi_tiny() -> VisionConfig {
         patch_size: 3,
         image_size: 15,
         layer_norm_eps: 1e-6,
+        tower: Tower::Siglip,
         connector: Connector::Linear { out_dim: 64 },
+    }
+}
+
+/// Qwen2.5-VL's tower at a tiny size: 12 × 12 patches, 3 × 3 windows of 2 × 2 merge units, a
+/// full-attention block between window blocks, head_dim 12.
+fn qwen_tiny() -> VisionConfig {
+    VisionConfig {
+        hidden_size: 24,
+        intermediate_size: 40,
+        num_hidden_layers: 3,
+        num_attention_heads: 2,
+        patch_size: 2,
+        image_size: 24,
+        layer_norm_eps: 1e-6,
+        tower: Tower::Qwen2_5 {
+            temporal_patch_size: 2,
+            spatial_merge_size: 2,
+            window_size: 8,
+            fullatt_block_indexes: vec![1],
+        },
+        connector: Connector::PatchMerger { out_dim: 64 },
     }
 }
 
@@ -42,7 +67,11 @@ fn image(v: &VisionConfig, seed: u32) -> Vec<f32> {
 #[test]
 fn gpu_tower_matches_its_cpu_twin() {
     let gpu = common::gpu();
-    for (name, v) in [("smolvla", smolvla_vision_tiny()), ("pi05", pi_tiny())] {
+    for (name, v) in [
+        ("smolvla", smolvla_vision_tiny()),
+        ("pi05", pi_tiny()),
+        ("qwen", qwen_tiny()),
+    ] {
         for dtype in [DType::F32, DType::Bf16] {
             let cfg = with_vision(v.clone());
             let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), dtype).unwrap();
@@ -99,6 +128,33 @@ fn bad_configs_and_images_are_errors() {
         .to_string()
         .contains("VLM width"));
 
+    // Qwen2.5-VL: windows must be equal, the merger and the tower go together, full-attention
+    // blocks must exist.
+    let qwen = |f: &dyn Fn(&mut VisionConfig)| {
+        let mut v = qwen_tiny();
+        f(&mut v);
+        v.validate().unwrap_err().to_string()
+    };
+    assert!(qwen(&|v| v.image_size = 20).contains("equal windows"));
+    assert!(qwen(&|v| v.connector = Connector::Linear { out_dim: 64 }).contains("patch_merger"));
+    assert!(qwen(&|v| if let Tower::Qwen2_5 {
+        fullatt_block_indexes,
+        ..
+    } = &mut v.tower
+    {
+        fullatt_block_indexes.push(3);
+    })
+    .contains("fullatt_block_indexes"));
+    assert!(qwen(
+        &|v| if let Tower::Qwen2_5 { window_size, .. } = &mut v.tower {
+            *window_size = 6;
+        }
+    )
+    .contains("window_size"));
+    let mut v = pi_tiny();
+    v.connector = Connector::PatchMerger { out_dim: 64 };
+    assert!(v.validate().unwrap_err().to_string().contains("qwen2_5"));
+
     let v = smolvla_vision_tiny();
     let cfg = with_vision(v.clone());
     let hw = HostWeights::from_tensors(&cfg, random_tensors(&cfg, 3), DType::F32).unwrap();
@@ -120,11 +176,17 @@ fn bad_configs_and_images_are_errors() {
 #[test]
 fn tower_matches_hugging_face_transformers() {
     let gpu = common::gpu();
-    for kind in ["smolvla", "pi05"] {
-        let path = format!(
-            "{}/tests/fixtures/vision_{kind}.safetensors",
-            env!("CARGO_MANIFEST_DIR")
-        );
+    for kind in [
+        "smolvla",
+        "pi05",
+        "lingbot/qwen_tower_16",
+        "lingbot/qwen_tower_24",
+    ] {
+        let file = match kind.split_once('/') {
+            Some(_) => format!("{kind}.safetensors"),
+            None => format!("vision_{kind}.safetensors"),
+        };
+        let path = format!("{}/tests/fixtures/{file}", env!("CARGO_MANIFEST_DIR"));
         let bytes = std::fs::read(&path).unwrap();
         let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         let meta = meta.metadata().as_ref().expect("fixture metadata");
@@ -146,11 +208,21 @@ fn tower_matches_hugging_face_transformers() {
             assert_eq!(shape, tensors[&name].0, "{kind}: {name}");
             tensors.insert(name, (shape, data));
         }
+        let schema: Vec<String> = v.schema().into_iter().map(|(n, _)| n).collect();
+        for name in st.names() {
+            let extra = ["input.", "expected.", "debug."]
+                .iter()
+                .any(|p| name.starts_with(p));
+            assert!(
+                extra || schema.iter().any(|s| s == name),
+                "{kind}: fixture tensor {name} is not in the schema"
+            );
+        }
         let hw = HostWeights::from_tensors(&cfg, tensors, DType::F32).unwrap();
         let gw = GpuModel::upload(gpu, &cfg, &hw).unwrap();
         let (_, img) = f32s("input.image");
         let (shape, want) = f32s("expected.tokens");
-        assert_eq!(shape, vec![v.tokens(), 64]);
+        assert_eq!(shape, vec![v.tokens(), v.connector.out_dim()]);
         let cpu = Oracle::new(&cfg, &hw).unwrap().encode_image(&img).unwrap();
         let got = VisionEncoder::new(gpu, &v, gw.weights.vision.as_ref().unwrap())
             .unwrap()
@@ -166,8 +238,9 @@ fn tower_matches_hugging_face_transformers() {
                 .iter()
                 .zip(out.iter())
                 .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            // Tighter than F32_TOL: tanh-GELU in Qwen's merger would be off by ~1e-4.
             assert!(
-                err <= common::F32_TOL * scale,
+                err <= 2e-5 * scale,
                 "{kind} {what}: max abs err {err} against transformers (scale {scale})"
             );
         }

@@ -21,6 +21,20 @@ pub enum Family {
     Pi05,
     /// SmolVLA: SmolVLM text model + a narrower expert, cross/self attention, concat time MLP.
     Smolvla,
+    /// LingBot-VLA: Qwen2.5-VL + a Qwen2 expert, joint attention in every layer, concat time MLP
+    /// and FiLM of the time embedding in every expert norm, the state a suffix token.
+    Lingbot,
+}
+
+/// The factor the prompt's token embeddings are multiplied by in the prefix.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PromptScale {
+    /// √width (SmolVLA and π0.5, as LeRobot and openpi build the prefix).
+    #[default]
+    SqrtWidth,
+    /// 1 (LingBot-VLA, as Qwen2.5-VL embeds text).
+    One,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -196,6 +210,10 @@ pub struct IsolatedConfig {
     pub chunk_size: usize,
     /// Euler steps (S).
     pub num_steps: usize,
+    /// The Euler loop as a bf16 deployment computes it (LingBot-VLA's `use_bf16`): dt and every
+    /// step's t rounded to bf16, `t ← bf16(t + dt)`.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub bf16_times: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -224,6 +242,14 @@ pub struct PolicyConfig {
     pub max_state_dim: usize,
     /// SmolVLA: the state is a prefix token (`state_proj`) in its own block after the prompt.
     pub state_token: bool,
+    /// LingBot-VLA (π0's layout): the state is the first *suffix* token, `state_proj` to the
+    /// expert width, in a block of its own that every action token sees; it takes the first
+    /// action token's noise level.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub suffix_state: bool,
+    /// The prompt embeddings' factor in the prefix.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub prompt_scale: PromptScale,
     /// A FlashVLA fine-tune (streams); stock checkpoints run the isolated decoder.
     pub streaming: bool,
     /// The streaming buffer.
@@ -257,6 +283,10 @@ pub struct PolicyConfig {
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_default<T: Default + PartialEq>(x: &T) -> bool {
+    *x == T::default()
 }
 
 fn default_min_period() -> f64 {
@@ -450,6 +480,18 @@ impl PolicyConfig {
                     "q/k/v biases are supported with joint coupling only",
                 ));
             }
+        }
+        if self.suffix_state && self.state_token {
+            return Err(field(
+                "suffix_state",
+                "the state is a prefix token (state_token) or a suffix token, not both",
+            ));
+        }
+        if self.suffix_state && self.streaming && !self.stream.chunk_causal {
+            return Err(field(
+                "stream.chunk_causal",
+                "a suffix state token needs chunk-causal slots: block-diagonal slots would not see it",
+            ));
         }
         if e.depth > v.depth {
             return Err(field(

@@ -186,6 +186,8 @@ pub(super) fn assemble(
         max_action_dim: c.max_action_dim,
         max_state_dim: c.max_state_dim,
         state_token: f.state_token,
+        suffix_state: false,
+        prompt_scale: PromptScale::SqrtWidth,
         streaming: streaming.is_some(),
         stream: streaming
             .as_ref()
@@ -198,6 +200,7 @@ pub(super) fn assemble(
         isolated: IsolatedConfig {
             chunk_size: chunk,
             num_steps: c.num_steps,
+            bf16_times: false,
         },
         cold_start: streaming.as_ref().map_or(ColdStartHold::ZeroDelta, |s| s.1),
         action_norm: robot.action_norm,

@@ -1,4 +1,5 @@
-//! The published policy families, one module each ([`smolvla`], [`pi05`]), behind one trait.
+//! The published policy families, one module each ([`smolvla`], [`pi05`], [`lingbot`]), behind
+//! one trait.
 //!
 //! A family module owns what is particular to its family: translating its LeRobot (or openpi)
 //! configs into a [`PolicyConfig`], its stored tensor names, its prompt format and image padding,
@@ -13,6 +14,7 @@
 //! (LeRobot's normaliser files and openpi's `norm_stats.json`).
 
 pub mod lerobot;
+pub mod lingbot;
 pub mod pi05;
 pub mod processor;
 pub mod smolvla;
@@ -28,10 +30,20 @@ use std::path::Path;
 /// Where a camera frame's padding goes when it is resized to the tower's square.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Padding {
-    /// The image sits in the bottom-right corner (LeRobot SmolVLA's `resize_with_pad`).
+    /// The image sits in the bottom-right corner (LeRobot SmolVLA's `resize_with_pad`, LingBot's
+    /// `resize_with_pad_item`).
     LeftTop,
     /// The image is centred, an odd remainder going right/bottom (openpi, LeRobot π0.5).
     Centered,
+}
+
+/// How resized pixels in [0, 1] become the tower's input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PixelNorm {
+    /// `2x − 1` (SigLIP, as LeRobot and openpi feed it).
+    SignedUnit,
+    /// `(x − mean) / std` per channel with OpenAI CLIP's statistics (Qwen2.5-VL's processor).
+    ClipMeanStd,
 }
 
 /// How a task (and the state) becomes prompt text.
@@ -41,6 +53,8 @@ pub enum PromptStyle {
     TaskLine,
     /// `Task: …, State: <256 bins of the normalised state>;\nAction: `.
     TaskAndStateBins,
+    /// `"<bos>" + task + "\n"`, the `<bos>` as literal text (LingBot-VLA).
+    BosTaskLine,
 }
 
 /// The model a bench preset times: random weights at these dims.
@@ -58,8 +72,18 @@ pub struct BenchModel {
     pub time_conditioning: TimeConditioning,
     /// Whether the state is a prefix token.
     pub state_token: bool,
+    /// Whether the state is the first suffix token.
+    pub suffix_state: bool,
     /// The vision tower (`full` presets only).
     pub vision: Option<VisionConfig>,
+    /// Cameras the `full` preset feeds.
+    pub cameras: usize,
+    /// Actions per streaming slot (4 slots), as the family's FlashVLA recipe sets it.
+    pub stream_chunk: usize,
+    /// Padded state and action dims.
+    pub max_dim: usize,
+    /// The prompt embeddings' factor.
+    pub prompt_scale: crate::config::PromptScale,
 }
 
 /// What one family module provides.
@@ -70,8 +94,9 @@ pub trait FamilyModule: Sync {
     fn name(&self) -> &'static str;
     /// The LeRobot `type`s its checkpoints carry.
     fn lerobot_types(&self) -> &'static [&'static str];
-    /// Whether a config without a `type` (and not flashvla's canonical one) is this family's.
-    fn claims_untyped(&self, _raw: &Value) -> bool {
+    /// Whether a config is this family's by its fields, before (or without) its `type`: openpi's
+    /// untyped π0.5 configs, LingBot-VLA's `pi0`-typed ones.
+    fn claims(&self, _raw: &Value) -> bool {
         false
     }
     /// `dir`'s config (`raw`, already parsed) → the canonical config and how prompts are built.
@@ -80,6 +105,10 @@ pub trait FamilyModule: Sync {
     fn canonical_name(&self, stored: &str) -> Option<String>;
     /// Where camera frames are padded.
     fn padding(&self) -> Padding;
+    /// How resized pixels become the tower's input.
+    fn pixel_norm(&self) -> PixelNorm {
+        PixelNorm::SignedUnit
+    }
     /// How prompts are written.
     fn prompt_style(&self) -> PromptStyle;
     /// The isolated decoder's attention among one chunk's `chunk` action tokens, as a block
@@ -87,19 +116,29 @@ pub trait FamilyModule: Sync {
     fn isolated_block_len(&self, chunk: usize) -> usize;
     /// Rules a config of this family must satisfy beyond [`PolicyConfig::validate`].
     fn check(&self, cfg: &PolicyConfig) -> Result<()>;
+    /// The config once the checkpoint's tensors are known: `dtype` gives a canonical tensor's
+    /// stored precision (a family whose arithmetic follows it, LingBot-VLA's bf16 Euler loop).
+    fn with_storage(
+        &self,
+        cfg: PolicyConfig,
+        _dtype: &dyn Fn(&str) -> Option<crate::gpu::DType>,
+    ) -> PolicyConfig {
+        cfg
+    }
     /// The bench preset at the family's real expert dims (`full`: the whole policy, vision
     /// tower and full-size VLM included; else a shrunk VLM of the same K/V width).
     fn bench_model(&self, full: bool) -> BenchModel;
 }
 
 /// Every family, in the order messages list them.
-pub const ALL: [&dyn FamilyModule; 2] = [&smolvla::SmolVla, &pi05::Pi05];
+pub const ALL: [&dyn FamilyModule; 3] = [&smolvla::SmolVla, &pi05::Pi05, &lingbot::Lingbot];
 
 /// The module of `family`.
 pub fn of(family: Family) -> &'static dyn FamilyModule {
     match family {
         Family::Smolvla => &smolvla::SmolVla,
         Family::Pi05 => &pi05::Pi05,
+        Family::Lingbot => &lingbot::Lingbot,
     }
 }
 
@@ -139,6 +178,9 @@ pub fn open_config(
         let (c, p) = m.translate(dir, raw)?;
         Ok((c, Some(p), Layout::Family(m.family())))
     };
+    if let Some(m) = ALL.iter().find(|m| m.claims(raw)) {
+        return translate(*m);
+    }
     match raw.get("type").and_then(|t| t.as_str()) {
         Some(t) => match ALL.iter().find(|m| m.lerobot_types().contains(&t)) {
             Some(m) => translate(*m),
@@ -156,10 +198,6 @@ pub fn open_config(
                     ),
                 })
             }
-        },
-        None if raw.get("family").is_none() => match ALL.iter().find(|m| m.claims_untyped(raw)) {
-            Some(m) => translate(*m),
-            None => canonical(text),
         },
         None => canonical(text),
     }

@@ -27,9 +27,12 @@ impl super::FamilyModule for Pi05 {
     fn lerobot_types(&self) -> &'static [&'static str] {
         &["pi05", "pi05-flashvla"]
     }
-    /// openpi's PyTorch conversions carry a small config of their own, with `action_horizon`.
-    fn claims_untyped(&self, raw: &Value) -> bool {
-        raw.get("action_horizon").is_some()
+    /// openpi's PyTorch conversions carry a small config of their own, with `action_horizon`
+    /// and neither a `type` nor flashvla's `family`.
+    fn claims(&self, raw: &Value) -> bool {
+        raw.get("type").is_none()
+            && raw.get("family").is_none()
+            && raw.get("action_horizon").is_some()
     }
     fn translate(&self, dir: &Path, raw: &Value) -> Result<(PolicyConfig, PromptInfo)> {
         if raw.get("type").is_some() {
@@ -77,7 +80,12 @@ impl super::FamilyModule for Pi05 {
             coupling: Coupling::Joint,
             time_conditioning: TimeConditioning::AdaRms,
             state_token: false,
+            suffix_state: false,
             vision: full.then(VisionConfig::pi05),
+            cameras: 1,
+            stream_chunk: 10,
+            max_dim: 32,
+            prompt_scale: PromptScale::SqrtWidth,
         }
     }
 }
@@ -255,6 +263,7 @@ fn pi05_config(
         patch_size: get_usize(&vc, "patch_size", &arch_path)?,
         image_size: get_usize(&vc, "image_size", &arch_path)?,
         layer_norm_eps: hf_field::<f64>(&vc, "layer_norm_eps", &arch_path)?.unwrap_or(1e-6) as f32,
+        tower: crate::config::vision::Tower::Siglip,
         connector: Connector::Linear {
             out_dim: vlm_stack.width,
         },

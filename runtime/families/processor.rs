@@ -216,6 +216,17 @@ pub fn load_lerobot(dir: &Path) -> Result<Option<Normalization>> {
 
 /// Statistics from openpi's `norm_stats.json`, applied with `mode`.
 pub fn load_openpi(path: &Path, mode: NormMode) -> Result<Normalization> {
+    load_stats_json(path, mode, ["state", "actions"], NormStats::identity().eps)
+}
+
+/// Statistics from a `norm_stats.json` of openpi's shape (`{"norm_stats": {feature: {mean, std,
+/// q01, q99}}}`), the state's and the action's under `keys`, applied with `mode` and `eps`.
+pub fn load_stats_json(
+    path: &Path,
+    mode: NormMode,
+    keys: [&str; 2],
+    eps: f32,
+) -> Result<Normalization> {
     let text = fsio::read_to_string(path, fsio::Kind::Stats)?;
     let v: Value = serde_json::from_str(&text).map_err(|e| bad(path, format!("not JSON: {e}")))?;
     let root = v.get("norm_stats").unwrap_or(&v);
@@ -240,17 +251,13 @@ pub fn load_openpi(path: &Path, mode: NormMode) -> Result<Normalization> {
             std: list("std"),
             q01: list("q01"),
             q99: list("q99"),
+            eps,
             ..NormStats::identity()
         };
         let need = match mode {
             NormMode::MeanStd => [("mean", &s.mean), ("std", &s.std)],
-            NormMode::Quantiles => [("q01", &s.q01), ("q99", &s.q99)],
-            _ => {
-                return Err(bad(
-                    path,
-                    "openpi statistics hold mean/std and q01/q99 only",
-                ))
-            }
+            NormMode::Quantiles | NormMode::QuantileBounds => [("q01", &s.q01), ("q99", &s.q99)],
+            _ => return Err(bad(path, "these statistics hold mean/std and q01/q99 only")),
         };
         for (n, v) in need {
             if v.is_empty() {
@@ -260,7 +267,7 @@ pub fn load_openpi(path: &Path, mode: NormMode) -> Result<Normalization> {
         Ok(s)
     };
     Ok(Normalization {
-        state: one("state")?,
-        action: one("actions")?,
+        state: one(keys[0])?,
+        action: one(keys[1])?,
     })
 }

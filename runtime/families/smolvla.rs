@@ -84,7 +84,12 @@ impl super::FamilyModule for SmolVla {
             },
             time_conditioning: TimeConditioning::ConcatFilm,
             state_token: true,
+            suffix_state: false,
             vision: full.then(VisionConfig::smolvla),
+            cameras: 1,
+            stream_chunk: 10,
+            max_dim: 32,
+            prompt_scale: PromptScale::SqrtWidth,
         }
     }
 }
@@ -286,6 +291,7 @@ pub fn lerobot_smolvla(dir: &Path, v: &Value) -> Result<(PolicyConfig, PromptInf
         patch_size: get_usize(vc, "patch_size", &cfg_path)?,
         image_size: get_usize(vc, "image_size", &cfg_path)?,
         layer_norm_eps: hf_field::<f64>(vc, "layer_norm_eps", &cfg_path)?.unwrap_or(1e-6) as f32,
+        tower: crate::config::vision::Tower::Siglip,
         connector: Connector::PixelShuffle {
             scale: hf_field(&vlm, "scale_factor", &cfg_path)?.unwrap_or(4),
             out_dim: width,

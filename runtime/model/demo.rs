@@ -105,6 +105,8 @@ pub fn smolvla_flashvla_tiny() -> PolicyConfig {
         max_action_dim: 32,
         max_state_dim: 32,
         state_token: true,
+        suffix_state: false,
+        prompt_scale: PromptScale::SqrtWidth,
         streaming: true,
         stream: StreamConfig {
             chunk_size: 10,
@@ -114,6 +116,7 @@ pub fn smolvla_flashvla_tiny() -> PolicyConfig {
         isolated: IsolatedConfig {
             chunk_size: 50,
             num_steps: 10,
+            bf16_times: false,
         },
         cold_start: ColdStartHold::ZeroDelta,
         action_norm: stats(NormMode::MeanStd, 7, 1),
@@ -162,6 +165,8 @@ pub fn pi05_flashvla_tiny() -> PolicyConfig {
         max_action_dim: 32,
         max_state_dim: 32,
         state_token: false,
+        suffix_state: false,
+        prompt_scale: PromptScale::SqrtWidth,
         streaming: true,
         stream: StreamConfig {
             chunk_size: 5,
@@ -171,6 +176,7 @@ pub fn pi05_flashvla_tiny() -> PolicyConfig {
         isolated: IsolatedConfig {
             chunk_size: 20,
             num_steps: 10,
+            bf16_times: false,
         },
         cold_start: ColdStartHold::CurrentState,
         action_norm: stats(NormMode::Quantiles, 6, 3),
@@ -281,6 +287,7 @@ pub fn smolvla_vision_tiny() -> crate::model::vision::VisionConfig {
         patch_size: 4,
         image_size: 16,
         layer_norm_eps: 1e-6,
+        tower: crate::model::vision::Tower::Siglip,
         connector: crate::model::vision::Connector::PixelShuffle {
             scale: 2,
             out_dim: 64,

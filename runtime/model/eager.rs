@@ -7,7 +7,7 @@ use crate::kernels::attention::{attention_ref, AttentionCpu, ViewCpu};
 use crate::kernels::embed::{gather_into_ref, im2col_ref, pixel_shuffle_ref};
 use crate::kernels::linear::linear_ref;
 use crate::kernels::norm::{norm_ref, ModulationCpu};
-use crate::kernels::rope::rope_ref;
+use crate::kernels::rope::rope_ref_axes;
 use crate::kernels::LevelTableCpu;
 
 /// The CPU-twin implementation of [`Ops`].
@@ -19,6 +19,7 @@ pub struct Eager;
 pub struct HostRope {
     theta: f32,
     head_dim: usize,
+    axes: usize,
 }
 
 fn cpu_view<'a>(v: &View<'a, Eager>) -> ViewCpu<'a> {
@@ -111,8 +112,18 @@ impl Ops for Eager {
         Ok(HostTensor::new(&a.x.shape, data))
     }
 
-    fn rope_table(&mut self, theta: f32, head_dim: usize, _max: usize) -> Result<HostRope> {
-        Ok(HostRope { theta, head_dim })
+    fn rope_table(
+        &mut self,
+        theta: f32,
+        head_dim: usize,
+        axes: usize,
+        _max: usize,
+    ) -> Result<HostRope> {
+        Ok(HostRope {
+            theta,
+            head_dim,
+            axes,
+        })
     }
 
     fn rope(
@@ -123,14 +134,14 @@ impl Ops for Eager {
         n_heads: usize,
     ) -> Result<()> {
         let stride = x.cols();
-        rope_ref(
+        rope_ref_axes(
             &mut x.data,
             stride,
             positions,
+            table.axes,
             table.theta,
             table.head_dim,
-            n_heads,
-            0,
+            0..n_heads,
             0,
         );
         Ok(())
@@ -178,5 +189,15 @@ impl Ops for Eager {
             &[seq / (scale * scale), dim * scale * scale],
             data,
         ))
+    }
+
+    fn reshape(&mut self, x: &HostTensor, shape: &[usize]) -> Result<HostTensor> {
+        if shape.iter().product::<usize>() != x.data.len() {
+            return Err(Error::Input(format!(
+                "cannot reshape {:?} to {shape:?}",
+                x.shape
+            )));
+        }
+        Ok(HostTensor::new(shape, x.data.clone()))
     }
 }

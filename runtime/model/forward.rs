@@ -1,4 +1,4 @@
-//! The policy's forward pass, written once against [`Ops`]: the vision tower, the prefix
+//! The policy's forward pass, written once against [`Ops`]: the vision tower ([`super::towers`]), the prefix
 //! (embedding and VLM prefill) and the action expert. [`super::eager::Eager`] runs it on the CPU
 //! twins; the GPU step plan records it (`plan::recorder`).
 //!
@@ -9,16 +9,15 @@
 use super::ops::{
     linear_new, Attention, Levels, Linear, Modulation, Norm, Ops, Shaped, Stage, View,
 };
+pub use super::towers::vision_tower;
 use super::PrefixLayout;
-use crate::config::vision::{Connector, VisionConfig};
-use crate::config::{PolicyConfig, StackConfig, TimeConditioning};
+use crate::config::vision::VisionConfig;
+use crate::config::{PolicyConfig, PromptScale, StackConfig, TimeConditioning};
 use crate::error::Result;
 use crate::kernels::attention::{AttentionShape, SuffixKeys};
 use crate::kernels::linear::Epilogue;
 use crate::kernels::norm::{NormKind, WeightMode};
-use crate::weights::schema::{
-    ExpertAttention, ExpertLayer, PolicyWeights, VisionWeights, VlmLayer,
-};
+use crate::weights::schema::{ExpertAttention, ExpertLayer, PolicyWeights, VlmLayer};
 
 /// Per expert layer, where its queries find the prefix K/V: views into the VLM layer's packed
 /// QKV output (self/joint layers) or the expert's projections of them (cross layers).
@@ -75,8 +74,9 @@ pub fn prefill_attention(cfg: &PolicyConfig, p: usize) -> AttentionShape {
     }
 }
 
-/// An expert self/joint layer's attention: `t` suffix tokens in blocks of `block_len` after a
-/// `p`-token prefix, seeing `suffix_keys` of the suffix. Cross layers use the same shape with
+/// An expert self/joint layer's attention: `t` action tokens in blocks of `block_len` after a
+/// `p`-token prefix (and, with [`PolicyConfig::suffix_state`], the state token ahead of them in
+/// a block of its own), seeing `suffix_keys` of the suffix. Cross layers use the same shape with
 /// [`SuffixKeys::None`].
 pub fn expert_attention(
     cfg: &PolicyConfig,
@@ -86,18 +86,19 @@ pub fn expert_attention(
     suffix_keys: SuffixKeys,
 ) -> AttentionShape {
     let s = &cfg.expert;
+    let head = usize::from(cfg.suffix_state);
     AttentionShape {
         n_heads: s.num_heads,
         n_kv_heads: s.num_kv_heads,
         head_dim: s.head_dim,
         prefix_len: p,
         prefix_valid: p,
-        suffix_len: t,
-        suffix_valid: t,
+        suffix_len: head + t,
+        suffix_valid: head + t,
         block_len,
         suffix_block_base: if cfg.state_token { 2 } else { 1 },
         prefix_tail_block1: cfg.state_token,
-        suffix_head: 0,
+        suffix_head: head,
         suffix_keys,
         queries_are_prefix: false,
         scale: 1.0 / (s.head_dim as f32).sqrt(),
@@ -162,97 +163,6 @@ fn rms<'a, O: Ops>(
     })
 }
 
-/// The SigLIP tower and connector on one model-ready image `[3, S, S]`: `[tokens, out_dim]`,
-/// unscaled (the prefix applies [`Connector::output_scale`]).
-pub fn vision_tower<O: Ops>(
-    o: &mut O,
-    cfg: &VisionConfig,
-    w: &VisionWeights<O::T>,
-    image: &O::T,
-) -> Result<O::T> {
-    let (d, inter, n) = (cfg.hidden_size, cfg.intermediate_size, cfg.patches());
-    o.stage(Stage::part("vision.embed"));
-    let cols = o.im2col(image, cfg.patch_size)?;
-    // h = position embedding + (patches · Wᵀ + b).
-    let ids = o.indices(&(0..n as u32).collect::<Vec<_>>())?;
-    let mut h = o.zeros(&[n, d])?;
-    o.gather(&ids, &w.position, 1.0, false, &mut h)?;
-    let patch = Linear::new(
-        &cols,
-        &w.patch.weight,
-        Some(&w.patch.bias),
-        Epilogue::Residual,
-    );
-    o.linear(patch, &mut h)?;
-    let layer_norm = |o: &mut O, x: &O::T, a: &crate::weights::schema::Affine<O::T>| {
-        o.norm(Norm {
-            x,
-            kind: NormKind::Layer,
-            weight_mode: WeightMode::Plain,
-            weight: Some(&a.weight),
-            bias: Some(&a.bias),
-            modulation: None,
-            eps: cfg.layer_norm_eps,
-        })
-    };
-    let shape = cfg.attention_shape();
-    for (i, l) in w.layers.iter().enumerate() {
-        o.stage(Stage::layer("vision", i));
-        let x = layer_norm(o, &h, &l.norm1)?;
-        let qkv = linear_new(
-            o,
-            Linear::new(&x, &l.qkv.weight, Some(&l.qkv.bias), Epilogue::None),
-            3 * d,
-        )?;
-        let mut attn = o.zeros(&[n, d])?;
-        let view = |offset| View {
-            tensor: &qkv,
-            offset,
-            stride: 3 * d,
-        };
-        let a = Attention {
-            q: view(0),
-            prefix_k: Some(view(d)),
-            prefix_v: Some(view(2 * d)),
-            suffix_k: None,
-            suffix_v: None,
-            shape,
-        };
-        o.attention(a, &mut attn)?;
-        let out = Linear::new(&attn, &l.out.weight, Some(&l.out.bias), Epilogue::Residual);
-        o.linear(out, &mut h)?;
-        let x = layer_norm(o, &h, &l.norm2)?;
-        let m = linear_new(
-            o,
-            Linear::new(&x, &l.fc1.weight, Some(&l.fc1.bias), Epilogue::GeluTanh),
-            inter,
-        )?;
-        let fc2 = Linear::new(&m, &l.fc2.weight, Some(&l.fc2.bias), Epilogue::Residual);
-        o.linear(fc2, &mut h)?;
-    }
-    o.stage(Stage::part("vision.connector"));
-    let y = layer_norm(o, &h, &w.post_norm)?;
-    let out_dim = cfg.connector.out_dim();
-    match cfg.connector {
-        Connector::PixelShuffle { scale, .. } => {
-            let sh = o.pixel_shuffle(&y, scale)?;
-            linear_new(
-                o,
-                Linear::new(&sh, &w.connector, None, Epilogue::None),
-                out_dim,
-            )
-        }
-        Connector::Linear { .. } => {
-            let bias = w.connector_bias.as_ref();
-            linear_new(
-                o,
-                Linear::new(&y, &w.connector, bias, Epilogue::None),
-                out_dim,
-            )
-        }
-    }
-}
-
 /// The per-observation inputs of the prefix, in the layout [`PrefixLayout`] describes.
 pub struct PrefixInputs<T> {
     /// `[max(text rows, 1), width]`: the prompt's token-embedding rows (gathered on the host from
@@ -260,9 +170,26 @@ pub struct PrefixInputs<T> {
     pub prompt_rows: T,
     /// SmolVLA: `[P, max_state_dim]`, the normalised state in the last row, zeros elsewhere.
     pub state_rows: Option<T>,
+    /// LingBot: `[1, max_state_dim]`, the normalised state (the suffix state token's input).
+    pub suffix_state: Option<T>,
 }
 
-/// The prefix embedding `h [P, width]`: the prompt's rows ×√width after the image rows, zeros
+/// LingBot: the suffix state token's expert row `state_proj(state)` `[1, expert width]`, once
+/// per observation (none for the other families).
+pub fn suffix_state_row<O: Ops>(
+    o: &mut O,
+    w: &PolicyWeights<O::T>,
+    inputs: &PrefixInputs<O::T>,
+) -> Result<Option<O::T>> {
+    let (Some(sp), Some(state)) = (&w.suffix_state_proj, &inputs.suffix_state) else {
+        return Ok(None);
+    };
+    o.stage(Stage::part("prefix.state"));
+    let lin = Linear::new(state, &sp.weight, Some(&sp.bias), Epilogue::None);
+    linear_new(o, lin, sp.weight.rows()).map(Some)
+}
+
+/// The prefix embedding `h [P, width]`: the prompt's rows (×√width, [`PromptScale`]) after the image rows, zeros
 /// where images go, and (SmolVLA) the state token's projection in the last row. Image tokens
 /// are added by [`add_image_tokens`].
 pub fn embed_prefix<O: Ops>(
@@ -287,13 +214,11 @@ pub fn embed_prefix<O: Ops>(
         .collect();
     let ids = o.indices(&ids)?;
     let mut h = o.zeros(&[p, width])?;
-    o.gather(
-        &ids,
-        &inputs.prompt_rows,
-        (width as f32).sqrt(),
-        false,
-        &mut h,
-    )?;
+    let scale = match cfg.prompt_scale {
+        PromptScale::SqrtWidth => (width as f32).sqrt(),
+        PromptScale::One => 1.0,
+    };
+    o.gather(&ids, &inputs.prompt_rows, scale, false, &mut h)?;
     if let (Some(sp), Some(rows)) = (&w.state_proj, &inputs.state_rows) {
         // The state projection over every row (zeros but the last), its bias only on the last
         // row through its two-level bias table: one dispatch, and the rows it adds to stay exact.
@@ -354,7 +279,7 @@ where
     let (hq, hkv, d) = (s.num_heads, s.num_kv_heads, s.head_dim);
     let stride = (hq + 2 * hkv) * d;
     let positions = o.indices(&(0..p as u32).collect::<Vec<_>>())?;
-    let table = o.rope_table(s.rope_theta, d, p.max(1))?;
+    let table = o.rope_table(s.rope_theta, d, 1, p.max(1))?;
     let shape = prefill_attention(cfg, p);
     let mut kv = Vec::with_capacity(w.vlm.len());
     let mut qkvs = Vec::with_capacity(w.vlm.len());
@@ -472,8 +397,11 @@ pub fn embed_suffix<O: Ops>(
     o.linear(Linear::new(x, &a.weight, Some(&a.bias), Epilogue::None), h)
 }
 
-/// The expert over the suffix tokens after [`embed_suffix`] (`h [T, width]`): the velocity
-/// `[T, max_action_dim]`. `suffix` is the self/joint layers' attention shape.
+/// The expert over the action tokens after [`embed_suffix`] (`h [T, width]`): the velocity
+/// `[T, max_action_dim]`. `suffix` is the self/joint layers' attention shape. With a suffix
+/// state token (`state_row`, [`suffix_state_row`]) the pass runs over `[state ; actions]`:
+/// `cond.levels` then has an entry for the state row first.
+#[allow(clippy::too_many_arguments)]
 pub fn expert<O: Ops>(
     o: &mut O,
     cfg: &PolicyConfig,
@@ -481,10 +409,28 @@ pub fn expert<O: Ops>(
     cond: &Conditioning<'_, O>,
     prefix: &[PrefixKv<O::T>],
     h: O::T,
+    state_row: Option<&O::T>,
     suffix: AttentionShape,
 ) -> Result<O::T> {
     let s = &cfg.expert;
-    let (width, hq, d, t) = (s.width, s.num_heads, s.head_dim, h.rows());
+    let (width, hq, d) = (s.width, s.num_heads, s.head_dim);
+    // The action rows move down one behind the state row (zero until it is added).
+    let actions = h.rows();
+    let h = match state_row {
+        Some(_) => {
+            let shift = o.indices(
+                &[u32::MAX]
+                    .into_iter()
+                    .chain(0..actions as u32)
+                    .collect::<Vec<_>>(),
+            )?;
+            let mut shifted = o.zeros(&[actions + 1, width])?;
+            o.gather(&shift, &h, 1.0, false, &mut shifted)?;
+            shifted
+        }
+        None => h,
+    };
+    let t = h.rows();
     let adarms = cfg.time_conditioning == TimeConditioning::AdaRms;
     o.stage(Stage::part("expert.in"));
     let mut hs = match (&w.action_time, cond.action_time_bias) {
@@ -510,6 +456,24 @@ pub fn expert<O: Ops>(
         }
         _ => h,
     };
+    if let Some(state) = state_row {
+        // The state row bypasses the action-time MLP: clear it, then add state_proj(state).
+        let keep = o.indices(
+            &[u32::MAX]
+                .into_iter()
+                .chain(1..t as u32)
+                .collect::<Vec<_>>(),
+        )?;
+        let mut rows = o.zeros(&[t, width])?;
+        o.gather(&keep, &hs, 1.0, false, &mut rows)?;
+        let first = o.indices(
+            &std::iter::once(0)
+                .chain(std::iter::repeat_n(u32::MAX, t - 1))
+                .collect::<Vec<_>>(),
+        )?;
+        o.gather(&first, state, 1.0, true, &mut rows)?;
+        hs = rows;
+    }
     let row_stride = (2 * s.depth + 1) * cond.site_stride;
     let modulation = |site: usize| {
         cond.norm_table.map(|table| Modulation {
@@ -542,7 +506,7 @@ pub fn expert<O: Ops>(
     let p = suffix.prefix_len;
     let positions = o.indices(&(0..t as u32).map(|i| p as u32 + i).collect::<Vec<_>>())?;
     let cross_positions = o.indices(&(0..t as u32).collect::<Vec<_>>())?;
-    let table = o.rope_table(s.rope_theta, d, p + t)?;
+    let table = o.rope_table(s.rope_theta, d, 1, p + t)?;
     let mut attn = o.zeros(&[t, hq * d])?;
     for (i, (l, kv)) in w.expert.iter().zip(prefix).enumerate() {
         o.stage(Stage::layer("expert", i));
@@ -598,6 +562,16 @@ pub fn expert<O: Ops>(
         modulation(2 * s.depth),
         s.rms_norm_eps,
     )?;
+    let x = match state_row {
+        // The velocity is the action rows'.
+        Some(_) => {
+            let rows = o.indices(&(1..t as u32).collect::<Vec<_>>())?;
+            let mut out = o.zeros(&[actions, width])?;
+            o.gather(&rows, &x, 1.0, false, &mut out)?;
+            out
+        }
+        None => x,
+    };
     let a = &w.action_out;
     linear_new(
         o,

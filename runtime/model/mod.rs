@@ -11,6 +11,7 @@ pub mod reference;
 pub mod rtc;
 pub mod schedule;
 pub mod time;
+pub mod towers;
 pub mod windows;
 
 /// The typed config (also [`crate::config`], where it lives: the weights read it too).

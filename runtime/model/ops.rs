@@ -186,14 +186,17 @@ pub trait Ops {
     fn linear(&mut self, a: Linear<'_, Self>, out: &mut Self::T) -> Result<()>;
     /// The norm kernel, into a new tensor.
     fn norm(&mut self, a: Norm<'_, Self>) -> Result<Self::T>;
-    /// The cos/sin of `max_positions` positions.
+    /// The cos/sin of `max_positions` positions on each of `axes` position axes (1: one
+    /// position per row; 2: Qwen2.5-VL's vision (h, w), [`crate::kernels::rope::RopeTable::sectioned`]).
     fn rope_table(
         &mut self,
         theta: f32,
         head_dim: usize,
+        axes: usize,
         max_positions: usize,
     ) -> Result<Self::Rope>;
-    /// RoPE on the first `n_heads` heads of every row of `x`, in place.
+    /// RoPE on the first `n_heads` heads of every row of `x`, in place; `positions` holds the
+    /// table's `axes` positions per row.
     fn rope(
         &mut self,
         x: &mut Self::T,
@@ -216,6 +219,9 @@ pub trait Ops {
     fn im2col(&mut self, image: &Self::T, patch: usize) -> Result<Self::T>;
     /// Idefics3's pixel shuffle of a square token grid.
     fn pixel_shuffle(&mut self, x: &Self::T, scale: usize) -> Result<Self::T>;
+    /// The same row-major values under another shape of the same size, sharing storage where
+    /// the implementation can (Qwen2.5-VL's merger reads `merge²` consecutive rows as one).
+    fn reshape(&mut self, x: &Self::T, shape: &[usize]) -> Result<Self::T>;
 }
 
 /// `a` into a new zeroed `[rows of x, n]` tensor.

@@ -28,6 +28,8 @@ pub struct PrefixCache {
     pub kv: Vec<PrefixKv<HostTensor>>,
     /// Each VLM layer's own post-RoPE K/V, `[P, kv_heads·head_dim]` (what LeRobot caches).
     vlm_kv: Vec<(Vec<f32>, Vec<f32>)>,
+    /// LingBot: the suffix state token's expert row.
+    state_row: Option<HostTensor>,
 }
 
 impl PrefixCache {
@@ -119,8 +121,12 @@ impl Oracle {
         let inputs = PrefixInputs {
             prompt_rows: HostTensor::new(&[tokens.len().max(1), width], rows),
             state_rows,
+            suffix_state: cfg
+                .suffix_state
+                .then(|| HostTensor::new(&[1, cfg.max_state_dim], state.to_vec())),
         };
         let mut h = forward::embed_prefix(o, cfg, &self.weights, &layout, &inputs)?;
+        let state_row = forward::suffix_state_row(o, &self.weights, &inputs)?;
         if let (Some(v), Some(vw)) = (&cfg.vision, &self.weights.vision) {
             for (c, img) in images.iter().enumerate() {
                 let t = encode_image(v, vw, img)?;
@@ -141,7 +147,12 @@ impl Oracle {
             .iter()
             .map(|t| (cols(t, hq * d), cols(t, (hq + hkv) * d)))
             .collect();
-        Ok(PrefixCache { len: p, kv, vlm_kv })
+        Ok(PrefixCache {
+            len: p,
+            kv,
+            vlm_kv,
+            state_row,
+        })
     }
 
     /// One expert pass over the suffix tokens `x` (`[T, max_action_dim]`, normalised actions at
@@ -171,8 +182,17 @@ impl Oracle {
         });
         let atb = (!tables.action_time_bias.is_empty())
             .then(|| HostTensor::new(&[n_levels, width], tables.action_time_bias.clone()));
+        // A suffix state token takes the first action token's level.
+        let levels: Vec<u32> = match &prefix.state_row {
+            Some(_) => spec.levels[..1]
+                .iter()
+                .chain(&spec.levels)
+                .copied()
+                .collect(),
+            None => spec.levels.clone(),
+        };
         let cond = Conditioning::<Eager> {
-            levels: &spec.levels,
+            levels: &levels,
             norm_table: norm_table.as_ref(),
             site_stride: tables.site_stride,
             action_time_bias: atb.as_ref(),
@@ -181,7 +201,8 @@ impl Oracle {
         let mut h = o.zeros(&[t, width])?;
         forward::embed_suffix(o, &self.weights, &x, &mut h)?;
         let shape = forward::expert_attention(cfg, prefix.len, t, spec.block_len, spec.suffix_keys);
-        let v = forward::expert(o, cfg, &self.weights, &cond, &prefix.kv, h, shape)?;
+        let state = prefix.state_row.as_ref();
+        let v = forward::expert(o, cfg, &self.weights, &cond, &prefix.kv, h, state, shape)?;
         Ok(v.data)
     }
 

@@ -54,6 +54,17 @@ pub struct Schedule {
     pub suffix_keys: SuffixKeys,
 }
 
+/// `s` Euler steps from t = 1 as bf16 arithmetic takes them: dt = bf16(1/s), each next t
+/// bf16(t − dt). Returns the step times and dt.
+fn bf16_times(s: usize) -> (Vec<f32>, f32) {
+    let round = |x: f32| half::bf16::from_f32(x).to_f32();
+    let dt = round(1.0 / s as f32);
+    let t = std::iter::successors(Some(1f32), |&t| Some(round(t - dt)))
+        .take(s)
+        .collect();
+    (t, dt)
+}
+
 impl Schedule {
     /// `mode`'s schedule for `cfg`.
     pub fn new(cfg: &PolicyConfig, mode: DecodeMode) -> Schedule {
@@ -71,11 +82,17 @@ impl Schedule {
             }
             DecodeMode::Isolated => {
                 let (h, s) = (cfg.isolated.chunk_size, cfg.isolated.num_steps);
+                let (t, dt) = if cfg.isolated.bf16_times {
+                    bf16_times(s)
+                } else {
+                    let t = (0..s).map(|i| (s - i) as f32 / s as f32).collect();
+                    (t, 1.0 / s as f32)
+                };
                 Schedule {
                     tokens: h,
                     n_slots: 1,
-                    t: (0..s).map(|i| (s - i) as f32 / s as f32).collect(),
-                    delta: vec![1.0 / s as f32],
+                    t,
+                    delta: vec![dt],
                     block_len: crate::families::of(cfg.family).isolated_block_len(h),
                     suffix_keys: SuffixKeys::UpToOwnBlock,
                 }

@@ -46,7 +46,8 @@ impl ExpertPass {
         };
         let shape =
             forward::expert_attention(cfg, pf.layout.len, t, sch.block_len, sch.suffix_keys);
-        let v = forward::expert(&mut r, cfg, w, &cond, &pf.kv, h.clone(), shape)?;
+        let state = pf.state_row.as_ref();
+        let v = forward::expert(&mut r, cfg, w, &cond, &pf.kv, h.clone(), state, shape)?;
         let middle = r.take();
         let flow = |from: usize, mode: FlowMode<&Tensor>| -> Result<Dispatch> {
             let mut d = flow::flow_step(

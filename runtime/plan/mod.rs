@@ -89,6 +89,8 @@ pub struct GpuDecoder {
     /// The kernel variants the plan was recorded with (the device's tuning then; a later
     /// `set_tuning` changes only plans recorded after it).
     plan_tuning: Option<crate::gpu::Tuning>,
+    /// With a suffix state token: `[state's level ; the tick's levels]`, reused every tick.
+    suffix_levels: Vec<u32>,
 }
 
 impl GpuDecoder {
@@ -99,6 +101,7 @@ impl GpuDecoder {
         let schedule = Schedule::new(cfg, mode);
         let tables = TimeTables::new(cfg, &model.host, &schedule.t);
         let (tokens, n_slots) = (schedule.tokens, schedule.n_slots);
+        let head = usize::from(cfg.suffix_state);
         let bytes = (schedule.slot_len(cfg) * 4) as u64;
         let staging = (0..RING)
             .map(|_| {
@@ -114,7 +117,8 @@ impl GpuDecoder {
         let bufs = Buffers {
             x: [gpu.zeros(&[tokens, a])?, gpu.zeros(&[tokens, a])?],
             popped: gpu.zeros(&[tokens / n_slots, a])?,
-            levels: gpu.upload_u32(&vec![0; tokens], &[tokens])?,
+            // A suffix state token's level comes first (`GpuDecoder::submit`).
+            levels: gpu.upload_u32(&vec![0; head + tokens], &[head + tokens])?,
             delta: gpu.upload(&schedule.delta, &[n_slots])?,
             noise: gpu.zeros(&[tokens / n_slots, a])?,
             state: FlowStateBuffer::try_new(gpu, &FlowState::euler(0, 0, n_slots as u32))?,
@@ -146,6 +150,7 @@ impl GpuDecoder {
             last_vision: Duration::ZERO,
             last_prefill: Duration::ZERO,
             plan_tuning: None,
+            suffix_levels: vec![0; head * (1 + tokens)],
         })
     }
 
@@ -258,6 +263,14 @@ impl GpuDecoder {
                 "more than {RING} ticks with an uncollected chunk"
             )));
         }
+        let levels = if self.suffix_levels.is_empty() {
+            levels
+        } else {
+            // The state token takes the first action token's level.
+            self.suffix_levels[0] = levels[0];
+            self.suffix_levels[1..].copy_from_slice(levels);
+            &self.suffix_levels
+        };
         let args = TickArgs {
             levels,
             state,

@@ -19,6 +19,9 @@ pub(crate) struct Prefill {
     /// table is 1 GB, more than one storage binding on many adapters, so it stays on the host).
     prompt_rows: Tensor,
     state_rows: Option<Tensor>,
+    /// LingBot: the state, `[1, max_state_dim]`, and its suffix token's expert row.
+    suffix_state: Option<Tensor>,
+    pub state_row: Option<Tensor>,
     /// Text gather (+ the state row): writes every prefix row, zeros where images go.
     embed: Vec<Dispatch>,
     /// Per camera: its tower output added into its rows (run after the tower, per image).
@@ -44,12 +47,18 @@ impl Prefill {
             .state_token
             .then(|| gpu.zeros(&[p, cfg.max_state_dim]))
             .transpose()?;
+        let suffix_state = cfg
+            .suffix_state
+            .then(|| gpu.zeros(&[1, cfg.max_state_dim]))
+            .transpose()?;
         let inputs = PrefixInputs {
             prompt_rows: prompt_rows.clone(),
             state_rows: state_rows.clone(),
+            suffix_state: suffix_state.clone(),
         };
         let mut r = Recorder::new(gpu);
         let mut h = forward::embed_prefix(&mut r, cfg, &model.weights, &layout, &inputs)?;
+        let state_row = forward::suffix_state_row(&mut r, &model.weights, &inputs)?;
         let embed = r.take();
         let mut image_gathers = Vec::new();
         if let (Some(vc), Some(enc)) = (&cfg.vision, vision) {
@@ -64,6 +73,8 @@ impl Prefill {
             layout,
             prompt_rows,
             state_rows,
+            suffix_state,
+            state_row,
             embed,
             image_gathers,
             layers,
@@ -107,6 +118,9 @@ impl Prefill {
             let mut rows = vec![0.0; p * cfg.max_state_dim];
             rows[(p - 1) * cfg.max_state_dim..].copy_from_slice(state);
             gpu.write(sr, &rows)?;
+        }
+        if let Some(ss) = &self.suffix_state {
+            gpu.write(ss, state)?;
         }
         let t0 = Instant::now();
         let embed: Vec<&Dispatch> = self.embed.iter().collect();

@@ -139,8 +139,14 @@ impl Ops for Recorder<'_> {
         Ok(out)
     }
 
-    fn rope_table(&mut self, theta: f32, head_dim: usize, max: usize) -> Result<RopeTable> {
-        let t = RopeTable::new(self.gpu, theta, head_dim, max)?;
+    fn rope_table(
+        &mut self,
+        theta: f32,
+        head_dim: usize,
+        axes: usize,
+        max: usize,
+    ) -> Result<RopeTable> {
+        let t = RopeTable::sectioned(self.gpu, theta, head_dim, axes, max)?;
         self.keep.push(t.cos_sin.clone());
         Ok(t)
     }
@@ -213,5 +219,25 @@ impl Ops for Recorder<'_> {
         let d = embed::pixel_shuffle(self.gpu, x, scale, &out)?;
         self.push(d);
         Ok(out)
+    }
+
+    fn reshape(&mut self, x: &Tensor, shape: &[usize]) -> Result<Tensor> {
+        let cols = *shape.last().unwrap_or(&1);
+        if shape.iter().product::<usize>() != x.numel()
+            || x.row_stride != x.shape[x.shape.len() - 1]
+        {
+            return Err(crate::Error::launch(
+                "reshape",
+                format!(
+                    "cannot view {:?} (row stride {}) as {shape:?}",
+                    x.shape, x.row_stride
+                ),
+            ));
+        }
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            row_stride: cols,
+            ..x.clone()
+        })
     }
 }

@@ -12,7 +12,7 @@
 
 use crate::error::{Error, Result};
 
-pub use crate::families::Padding;
+pub use crate::families::{Padding, PixelNorm};
 
 /// A camera frame as clients send it.
 #[derive(Clone, Copy, Debug)]
@@ -113,11 +113,31 @@ pub fn resize_bilinear(x: &[f32], c: usize, h: usize, w: usize, oh: usize, ow: u
     out
 }
 
-/// A frame → the tower's `[3, size, size]` input in [−1, 1], as the family prepares it.
-pub fn prepare(frame: &Frame, size: usize, padding: Padding) -> Result<Vec<f32>> {
+/// OpenAI CLIP's per-channel pixel statistics (Qwen2.5-VL's image processor).
+const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
+const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_6, 0.275_777_1];
+
+/// Pixels in [0, 1] of `[3, …]` → the tower's input, in place.
+fn normalise(x: &mut [f32], norm: PixelNorm) {
+    let plane = x.len() / 3;
+    for (c, ch) in x.chunks_exact_mut(plane.max(1)).enumerate().take(3) {
+        for v in ch {
+            *v = match norm {
+                PixelNorm::SignedUnit => *v * 2.0 - 1.0,
+                PixelNorm::ClipMeanStd => (*v - CLIP_MEAN[c]) / CLIP_STD[c],
+            };
+        }
+    }
+}
+
+/// A frame → the tower's `[3, size, size]` input, as the family prepares it: resized (bilinear,
+/// half-pixel centres, aspect kept) and padded black as `padding` says, then normalised.
+pub fn prepare(frame: &Frame, size: usize, padding: Padding, norm: PixelNorm) -> Result<Vec<f32>> {
     let (h, w, x) = frame.to_chw()?;
     if h == size && w == size {
-        return Ok(x.iter().map(|v| v * 2.0 - 1.0).collect());
+        let mut x = x;
+        normalise(&mut x, norm);
+        return Ok(x);
     }
     // Python: ratio = max(w / W, h / H); resized = int(h / ratio), in f64.
     let ratio = (w as f64 / size as f64).max(h as f64 / size as f64);
@@ -131,16 +151,16 @@ pub fn prepare(frame: &Frame, size: usize, padding: Padding) -> Result<Vec<f32>>
         Padding::LeftTop => (size - rh, size - rw),
         Padding::Centered => ((size - rh) / 2, (size - rw) / 2),
     };
-    // Pad with 0 in [0, 1], which is −1 after the map.
-    let mut out = vec![-1.0; 3 * size * size];
+    // Pad with 0 in [0, 1].
+    let mut out = vec![0.0; 3 * size * size];
     for c in 0..3 {
         for y in 0..rh {
             for xx in 0..rw {
-                out[(c * size + top + y) * size + left + xx] =
-                    r[(c * rh + y) * rw + xx] * 2.0 - 1.0;
+                out[(c * size + top + y) * size + left + xx] = r[(c * rh + y) * rw + xx];
             }
         }
     }
+    normalise(&mut out, norm);
     Ok(out)
 }
 

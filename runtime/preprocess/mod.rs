@@ -10,7 +10,7 @@ pub mod prompt;
 pub mod raw;
 pub mod synthetic;
 
-pub use image::{Frame, Padding};
+pub use image::{Frame, Padding, PixelNorm};
 pub use prompt::{PromptFormat, PromptTokenizer};
 
 use crate::config::PolicyConfig;
@@ -28,7 +28,7 @@ pub const MAX_PROMPT_TOKENS: usize = 48;
 pub struct Preprocessor {
     cameras: Vec<String>,
     empty_cameras: usize,
-    image: Option<(usize, Padding)>,
+    image: Option<(usize, Padding, PixelNorm)>,
     vocab_size: usize,
     prompt: PromptFormat,
     /// The checkpoint's tokenizer; `None`: byte-level prompts (the demo-sized policies, whose
@@ -39,10 +39,10 @@ pub struct Preprocessor {
 impl Preprocessor {
     /// Preprocessing for `cfg` with `tokenizer` (`None`: byte-level prompts).
     pub fn new(cfg: &PolicyConfig, tokenizer: Option<PromptTokenizer>) -> Preprocessor {
-        let image = cfg
-            .vision
-            .as_ref()
-            .map(|v| (v.image_size, crate::families::of(cfg.family).padding()));
+        let image = cfg.vision.as_ref().map(|v| {
+            let f = crate::families::of(cfg.family);
+            (v.image_size, f.padding(), f.pixel_norm())
+        });
         Preprocessor {
             cameras: cfg.cameras.clone(),
             empty_cameras: cfg.empty_cameras,
@@ -98,8 +98,9 @@ impl Preprocessor {
         self.empty_cameras
     }
 
-    /// The side of the square image the vision tower takes, and how the family pads to it.
-    pub fn image(&self) -> Option<(usize, Padding)> {
+    /// The side of the square image the vision tower takes, how the family pads to it, and how
+    /// it normalises pixels.
+    pub fn image(&self) -> Option<(usize, Padding, PixelNorm)> {
         self.image
     }
 
@@ -130,10 +131,10 @@ impl Preprocessor {
 
     /// One frame → the tower's model-ready `[3, S, S]` input.
     pub fn image_input(&self, frame: &Frame) -> Result<Vec<f32>> {
-        let (size, pad) = self
+        let (size, pad, norm) = self
             .image
             .ok_or_else(|| Error::Input("this policy has no vision tower".into()))?;
-        image::prepare(frame, size, pad)
+        image::prepare(frame, size, pad, norm)
     }
 
     /// Named frames → model-ready images in the policy's camera order. A frame's name is the

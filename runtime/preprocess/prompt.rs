@@ -45,6 +45,8 @@ pub fn pi05_prompt(task: &str, normalized_state: &[f32]) -> String {
 pub enum PromptFormat {
     /// `task + "\n"`.
     Smolvla,
+    /// `"<bos>" + task + "\n"`.
+    Lingbot,
     /// `Task: …, State: <bins>;\nAction: `, from the raw state normalised with these statistics.
     Pi05 {
         /// The raw state's length.
@@ -60,6 +62,7 @@ impl PromptFormat {
         use crate::families::PromptStyle;
         match crate::families::of(cfg.family).prompt_style() {
             PromptStyle::TaskLine => PromptFormat::Smolvla,
+            PromptStyle::BosTaskLine => PromptFormat::Lingbot,
             PromptStyle::TaskAndStateBins => PromptFormat::Pi05 {
                 state_dim: cfg.state_dim,
                 state_norm: Box::new(cfg.state_norm.clone()),
@@ -71,6 +74,8 @@ impl PromptFormat {
     pub fn text(&self, task: &str, raw_state: &[f32]) -> Result<String> {
         match self {
             PromptFormat::Smolvla => Ok(smolvla_prompt(task)),
+            // LingBot's `prepare_language`: the literal "<bos>", no chat template.
+            PromptFormat::Lingbot => Ok(format!("<bos>{task}\n")),
             PromptFormat::Pi05 {
                 state_dim,
                 state_norm,

@@ -92,7 +92,11 @@ impl Checkpoint {
         };
         #[cfg(target_arch = "wasm32")]
         let map = Bytes::Owned(fsio::read(&st_path, fsio::Kind::Model)?);
-        Checkpoint::index(dir, config, prompt, layout, map)
+        let mut ck = Checkpoint::index(dir, config, prompt, layout, map)?;
+        let family = crate::families::of(ck.config.family);
+        let config = family.with_storage(ck.config.clone(), &|n| ck.dtype(n).ok());
+        ck.config = config;
+        Ok(ck)
     }
 
     /// A checkpoint from bytes already in memory: a canonical `config.json`'s text and the

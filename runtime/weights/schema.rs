@@ -8,12 +8,13 @@
 //! conditioning, folded into per-level tables at load, and the token table, whose prompt rows
 //! each observation gathers).
 
+pub mod vision;
 use super::HostTensor;
 use super::WeightSource;
-use crate::config::vision::{Connector, VisionConfig};
 use crate::config::{Coupling, PolicyConfig, TimeConditioning};
 use crate::error::Result;
 use crate::gpu::DType;
+pub use vision::VisionWeights;
 
 /// Name and shape of every tensor a policy with this config reads, in a stable order.
 pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
@@ -56,6 +57,10 @@ pub fn schema(cfg: &PolicyConfig) -> Vec<(String, Vec<usize>)> {
     if cfg.state_token {
         add("state_proj.weight".into(), &[vl.width, cfg.max_state_dim]);
         add("state_proj.bias".into(), &[vl.width]);
+    }
+    if cfg.suffix_state {
+        add("state_proj.weight".into(), &[ex.width, cfg.max_state_dim]);
+        add("state_proj.bias".into(), &[ex.width]);
     }
     let w = ex.width;
     let tc = cfg.time_conditioning;
@@ -248,40 +253,6 @@ pub struct ActionTime<W> {
     pub out: Affine<W>,
 }
 
-/// One SigLIP block.
-#[derive(Clone, Debug)]
-pub struct VisionLayer<W> {
-    /// LayerNorm before attention.
-    pub norm1: Affine<W>,
-    /// Packed Q|K|V projection and bias.
-    pub qkv: Affine<W>,
-    /// Attention output projection.
-    pub out: Affine<W>,
-    /// LayerNorm before the MLP.
-    pub norm2: Affine<W>,
-    /// MLP in (GELU-tanh).
-    pub fc1: Affine<W>,
-    /// MLP out.
-    pub fc2: Affine<W>,
-}
-
-/// The SigLIP tower and its connector.
-#[derive(Clone, Debug)]
-pub struct VisionWeights<W> {
-    /// Learned absolute position embedding `[patches, D]`.
-    pub position: W,
-    /// The patch convolution as an im2col GEMM matrix `[D, 3·p·p]`, and its bias.
-    pub patch: Affine<W>,
-    /// The blocks.
-    pub layers: Vec<VisionLayer<W>>,
-    /// The post-LayerNorm.
-    pub post_norm: Affine<W>,
-    /// The connector's projection.
-    pub connector: W,
-    /// Its bias (π0.5's linear projector; SmolVLA's has none).
-    pub connector_bias: Option<W>,
-}
-
 /// SmolVLA's state projection. It runs over every prefix row (zeros but the state row) in one
 /// dispatch, its bias added on the state row alone through a two-level bias table built here, at
 /// load, so recording the forward reads nothing back from the device (the browser cannot block
@@ -301,6 +272,8 @@ pub struct PolicyWeights<W> {
     pub vlm: Vec<VlmLayer<W>>,
     /// SmolVLA's state token projection.
     pub state_proj: Option<StateProj<W>>,
+    /// LingBot-VLA's state projection to the expert width: the first suffix row.
+    pub suffix_state_proj: Option<Affine<W>>,
     /// The expert layers.
     pub expert: Vec<ExpertLayer<W>>,
     /// The expert's final norm gain (none under adaRMS).
@@ -414,67 +387,6 @@ impl<S: Store> Resolver<'_, S> {
         let parts = ["gate", "up"].map(|x| format!("{pre}.mlp.{x}_proj.weight"));
         self.rows(&parts, width)
     }
-
-    fn vision(&mut self, v: &VisionConfig) -> Result<VisionWeights<S::W>> {
-        let (d, i, p) = (v.hidden_size, v.intermediate_size, v.patch_size);
-        let stored = self.src.stored("vision.patch_embedding.weight")?;
-        // The convolution [D, 3, p, p] read as [D, 3·p·p]: im2col's column order.
-        let conv = self.values("vision.patch_embedding.weight")?;
-        let patch = Affine {
-            weight: self.store.matrix([d, 3 * p * p], stored, conv)?,
-            bias: self.vector("vision.patch_embedding.bias")?,
-        };
-        let position = self.matrix("vision.position_embedding.weight", d)?;
-        let mut layers = Vec::with_capacity(v.num_hidden_layers);
-        for l in 0..v.num_hidden_layers {
-            let pre = format!("vision.layers.{l}");
-            let ln = |r: &mut Self, n: &str| -> Result<Affine<S::W>> {
-                Ok(Affine {
-                    weight: r.vector(&format!("{pre}.{n}.weight"))?,
-                    bias: r.vector(&format!("{pre}.{n}.bias"))?,
-                })
-            };
-            let norm1 = ln(self, "layer_norm1")?;
-            let qkv = Affine {
-                weight: self.rows(&Self::qkv_names(&pre, "weight"), d)?,
-                bias: self.vector_rows(&Self::qkv_names(&pre, "bias"))?,
-            };
-            let out = self.affine(&format!("{pre}.self_attn.out_proj"), d)?;
-            let norm2 = ln(self, "layer_norm2")?;
-            let fc1 = self.affine(&format!("{pre}.mlp.fc1"), d)?;
-            let fc2 = self.affine(&format!("{pre}.mlp.fc2"), i)?;
-            layers.push(VisionLayer {
-                norm1,
-                qkv,
-                out,
-                norm2,
-                fc1,
-                fc2,
-            });
-        }
-        let post_norm = Affine {
-            weight: self.vector("vision.post_layernorm.weight")?,
-            bias: self.vector("vision.post_layernorm.bias")?,
-        };
-        let (connector, connector_bias) = match v.connector {
-            Connector::PixelShuffle { scale, .. } => (
-                self.matrix("vision.connector.weight", d * scale * scale)?,
-                None,
-            ),
-            Connector::Linear { .. } => (
-                self.matrix("vision.connector.weight", d)?,
-                Some(self.vector("vision.connector.bias")?),
-            ),
-        };
-        Ok(VisionWeights {
-            position,
-            patch,
-            layers,
-            post_norm,
-            connector,
-            connector_bias,
-        })
-    }
 }
 
 /// Resolves `cfg`'s weights from `src` into `store` (and the host-side tensors into host memory),
@@ -522,6 +434,10 @@ pub fn resolve<S: Store>(
     } else {
         None
     };
+    let suffix_state_proj = cfg
+        .suffix_state
+        .then(|| r.affine("state_proj", cfg.max_state_dim))
+        .transpose()?;
     let w = ex.width;
     let gains = cfg.time_conditioning.expert_norm_gain();
     let kv = vl.num_kv_heads * vl.head_dim;
@@ -634,6 +550,7 @@ pub fn resolve<S: Store>(
         PolicyWeights {
             vlm,
             state_proj,
+            suffix_state_proj,
             expert,
             expert_norm,
             action_in,

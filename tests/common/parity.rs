@@ -3,9 +3,9 @@
 //! fixture's safetensors, turning its inputs into an [`Observation`], and the isolated-chunk and
 //! streaming-tick comparisons.
 
-use flashvla::model::config::{Family, PolicyConfig};
+use flashvla::model::config::PolicyConfig;
 use flashvla::model::{select_cameras, Observation};
-use flashvla::preprocess::image::{prepare, Frame, Padding};
+use flashvla::preprocess::image::{prepare, Frame};
 use flashvla::Policy;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -48,10 +48,8 @@ pub fn max_err(a: &[f32], b: &[f32]) -> f32 {
 /// does it, the preprocessor's padding dropped from the prompt) and the noise.
 pub fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>) {
     let size = cfg.vision.as_ref().unwrap().image_size;
-    let padding = match cfg.family {
-        Family::Smolvla => Padding::LeftTop,
-        Family::Pi05 => Padding::Centered,
-    };
+    let family = flashvla::families::of(cfg.family);
+    let (padding, norm) = (family.padding(), family.pixel_norm());
     let images = select_cameras(&cfg.cameras, cfg.empty_cameras, |cam| {
         Ok(inp.0.get(cam).map(|(shape, img)| {
             let frame = Frame::F32Chw {
@@ -59,7 +57,7 @@ pub fn observation(cfg: &PolicyConfig, inp: &Tensors) -> (Observation, Vec<f32>)
                 width: shape[2],
                 data: img,
             };
-            prepare(&frame, size, padding).unwrap()
+            prepare(&frame, size, padding, norm).unwrap()
         }))
     })
     .unwrap();
@@ -102,6 +100,12 @@ pub fn check_isolated(policy: &Policy, fixtures: &Path, tol: f32) {
 /// to `tol`.
 pub fn check_streaming(policy: &Policy, d: &Path, tol: f32) {
     let inp = load(d.join("inputs.safetensors"));
+    let (obs, noise0) = observation(policy.config(), &inp);
+    check_stream_of(policy, d, &obs, &noise0, tol);
+}
+
+/// [`check_streaming`] from an observation and slot-0 noise already read.
+pub fn check_stream_of(policy: &Policy, d: &Path, obs: &Observation, noise0: &[f32], tol: f32) {
     let out = load(d.join("outputs.safetensors"));
     let cfg = policy.config().clone();
     assert!(cfg.streaming);
@@ -110,15 +114,14 @@ pub fn check_streaming(policy: &Policy, d: &Path, tol: f32) {
         cfg.stream.chunk_size,
         cfg.max_action_dim,
     );
-    let (obs, noise0) = observation(&cfg, &inp);
     let (fshape, fresh) = out.get("noise.fresh");
     let ticks = fshape[0];
     let sl = c * a;
     let mut s = policy
         .streamer(flashvla::StreamOptions { seed: 0 })
         .unwrap();
-    s.reset_with_noise(Some(&noise0)).unwrap();
-    s.observe(&obs).unwrap();
+    s.reset_with_noise(Some(noise0)).unwrap();
+    s.observe(obs).unwrap();
     for k in 0..ticks {
         s.set_next_noise(&fresh[k * sl..(k + 1) * sl]).unwrap();
         let before = s.buffer().unwrap();

@@ -67,7 +67,7 @@ pub fn obs_shape_of_info(i: &flashvla::control::worker::PolicyInfo) -> ObsShape 
         } else {
             0
         },
-        image_size: i.preprocessor.image().map_or(0, |(s, _)| s),
+        image_size: i.preprocessor.image().map_or(0, |(s, ..)| s),
         state_norm: i.state_norm.clone(),
     }
 }
