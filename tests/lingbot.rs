@@ -297,3 +297,91 @@ fn lingbot_statistics_and_bf16_times_follow_the_checkpoint() {
         open_err(&d)
     );
 }
+
+/// `flashvla predict` on LingBot from a LeRobot-named observation file: the raw [0, 1] frames
+/// (the fixture's CLIP-normalised views mapped back; the third camera absent), the state, the
+/// prompt ids with their mask, the noise. The family's own image preparation and the suffix
+/// state run inside, and the chunk is the reference's.
+#[test]
+fn predict_reproduces_the_reference_from_raw_frames() {
+    let d = fixture("lingbot_tiny");
+    let inp = load(d.join("inputs.safetensors"));
+    let out = load(d.join("outputs.safetensors"));
+    let cfg = Checkpoint::open(&d).unwrap().config;
+    let (mean, std) = (
+        [0.481_454_66f32, 0.457_827_5, 0.408_210_73],
+        [0.268_629_54f32, 0.261_302_6, 0.275_777_1],
+    );
+    let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+    for (cam, view) in cfg.cameras.iter().zip(VIEWS).take(2) {
+        let (shape, img) = inp.get(&format!("image.{view}"));
+        let plane = shape[1] * shape[2];
+        let raw = img
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| v * std[i / plane] + mean[i / plane])
+            .collect();
+        tensors.push((cam.clone(), shape.clone(), raw));
+    }
+    let state = inp.get("state").1[..cfg.state_dim].to_vec();
+    tensors.push(("observation.state".into(), vec![cfg.state_dim], state));
+    for (from, to) in [
+        ("prompt.ids", "observation.language.tokens"),
+        ("prompt.mask", "observation.language.attention_mask"),
+        ("noise", "noise"),
+    ] {
+        let (shape, v) = inp.get(from);
+        tensors.push((to.into(), shape.clone(), v.clone()));
+    }
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, v)| v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((n, s, _), b)| {
+            let t = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b);
+            (n.clone(), t.unwrap())
+        })
+        .collect();
+    let tmp = std::env::temp_dir().join(format!("flashvla-lingbot-predict-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let inputs = tmp.join("inputs.safetensors");
+    safetensors::serialize_to_file(views, None, &inputs).unwrap();
+    let args = flashvla::predict::PredictArgs::new(d, inputs, tmp.join("out.safetensors"));
+    let r = flashvla::predict::predict(Some(common::gpu()), &args).unwrap();
+    let want = columns(&out.get("actions").1, cfg.max_action_dim, cfg.action_dim);
+    let e = max_err(&r.action, &want);
+    assert!(
+        e <= 1e-4,
+        "predict actions: max abs err {e} against the reference"
+    );
+}
+
+/// The canonical layout: the LingBot checkpoint rewritten under flashvla's names with its
+/// translated config (`family: lingbot`, the Qwen tower, the suffix state) is the same policy.
+#[test]
+fn lingbot_in_the_canonical_layout_is_the_same_policy() {
+    use flashvla::weights::{schema, write_checkpoint};
+    let d = fixture("lingbot_tiny");
+    let ck = Checkpoint::open(&d).unwrap();
+    let tensors = schema(&ck.config)
+        .into_iter()
+        .map(|(name, shape)| {
+            let v = ck.f32(&name).unwrap();
+            (name, (shape, v))
+        })
+        .collect();
+    let out =
+        std::env::temp_dir().join(format!("flashvla-lingbot-canonical-{}", std::process::id()));
+    write_checkpoint(&out, &ck.config, &tensors, flashvla::DType::F32).unwrap();
+    let text = std::fs::read_to_string(out.join("config.json")).unwrap();
+    assert!(
+        text.contains("\"lingbot\"") && text.contains("qwen2_5"),
+        "{text}"
+    );
+    let again = Checkpoint::open(&out).unwrap();
+    assert_eq!(again.config, ck.config);
+    check_actions(&Policy::load_cpu(&out).unwrap(), &d, 1e-4);
+}
