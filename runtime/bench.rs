@@ -383,3 +383,19 @@ pub fn serve_overhead(
         })
     })
 }
+
+#[cfg(test)]
+mod tests {
+    /// Every `<family>-expert|full` preset is a policy the loader would accept.
+    #[test]
+    fn every_preset_is_a_valid_policy() {
+        let names = super::presets();
+        assert_eq!(names.len(), 2 * crate::families::ALL.len());
+        for name in names {
+            let cfg = super::preset(&name).unwrap();
+            crate::families::validate(&cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+            crate::weights::schema::check_sizes(&cfg).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(cfg.vision.is_some(), name.ends_with("-full"), "{name}");
+        }
+    }
+}

@@ -63,22 +63,25 @@ fn stock_chunk_equals_lerobot_on_the_gpu() {
     check_isolated(&p, &fixtures("metaworld-stock"), 1e-4);
 }
 
+/// `name`'s stream against the training forward, on the CPU twins and on the GPU.
+fn stream_on_both_backends(name: &str) {
+    let cpu = Policy::load_cpu(checkpoint(name)).unwrap();
+    let gpu = Policy::load_on(common::gpu(), checkpoint(name)).unwrap();
+    for p in [cpu, gpu] {
+        check_streaming(&p, &fixtures(name), 1e-4);
+    }
+}
+
 /// The hard protocol's FlashVLA fine-tune: its stream against the training forward.
 #[test]
 fn hard_flashvla_stream_equals_the_training_forward_on_the_cpu_twins_and_the_gpu() {
-    let p = Policy::load_cpu(checkpoint("metaworld-hard-flashvla")).unwrap();
-    check_streaming(&p, &fixtures("metaworld-hard-flashvla"), 1e-4);
-    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-hard-flashvla")).unwrap();
-    check_streaming(&p, &fixtures("metaworld-hard-flashvla"), 1e-4);
+    stream_on_both_backends("metaworld-hard-flashvla");
 }
 
 /// The hard protocol's no-causal ablation: its block-diagonal stream against the training forward.
 #[test]
 fn hard_nocausal_stream_equals_the_training_forward_on_the_cpu_twins_and_the_gpu() {
-    let p = Policy::load_cpu(checkpoint("metaworld-hard-nocausal")).unwrap();
-    check_streaming(&p, &fixtures("metaworld-hard-nocausal"), 1e-4);
-    let p = Policy::load_on(common::gpu(), checkpoint("metaworld-hard-nocausal")).unwrap();
-    check_streaming(&p, &fixtures("metaworld-hard-nocausal"), 1e-4);
+    stream_on_both_backends("metaworld-hard-nocausal");
 }
 
 /// The hard protocol's stock checkpoint (eval/configs/hard.json), 32-action chunks.

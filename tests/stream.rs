@@ -560,6 +560,17 @@ fn a_tick_collected_by_another_backends_stream_is_an_error_not_a_panic() {
     assert!(e.contains("runs on the CPU twins"), "{e}");
 }
 
+/// Each of `ticks` ticks' actions (chunk or hold) of `dir`'s policy on the CPU twins, seeded
+/// `seed`, on one observation.
+fn stream_actions(dir: &std::path::Path, seed: u64, ticks: usize) -> Vec<Vec<f32>> {
+    let p = Policy::load_cpu(dir).unwrap();
+    let mut s = p.streamer(StreamOptions { seed }).unwrap();
+    s.observe(&obs(&p, 0)).unwrap();
+    (0..ticks)
+        .map(|_| s.step().unwrap().actions().concat())
+        .collect()
+}
+
 /// `qkv_bias` stacks read `self_attn.{q,k,v}_proj.bias` (packed as the projection is): the schema
 /// lists them at their shapes, a checkpoint without one names it, and the biases reach the output
 /// (zeroing them changes the stream).
@@ -592,15 +603,7 @@ fn qkv_biases_are_required_and_used() {
     }
     let dir = std::env::temp_dir().join(format!("flashvla-qkv-bias-{}", std::process::id()));
     write_random(&dir, &cfg, 4, DType::F32).unwrap();
-    let run = |dir: &std::path::Path| {
-        let p = Policy::load_cpu(dir).unwrap();
-        let mut s = p.streamer(StreamOptions { seed: 3 }).unwrap();
-        s.observe(&obs(&p, 0)).unwrap();
-        (0..cfg.stream.num_slots)
-            .map(|_| s.step().unwrap().actions().concat())
-            .last()
-            .unwrap()
-    };
+    let run = |dir: &std::path::Path| stream_actions(dir, 3, cfg.stream.num_slots).pop().unwrap();
     let with = run(&dir);
     // The same weights with the expert's v biases zeroed.
     let zero_v = |n: &str| n.starts_with("expert.") && n.ends_with("v_proj.bias");
@@ -699,15 +702,7 @@ fn embedding_film_is_the_concat_policy_when_gamma_and_beta_are_zero() {
     plain.time_conditioning = TimeConditioning::Concat;
     let concat = dir.join("concat");
     rewrite_checkpoint(&dir, &concat, &plain, |n| !film(n), |_| false);
-    let run = |dir: &std::path::Path| {
-        let p = Policy::load_cpu(dir).unwrap();
-        let mut s = p.streamer(StreamOptions { seed: 8 }).unwrap();
-        s.observe(&obs(&p, 0)).unwrap();
-        (0..cfg.stream.num_slots + 2)
-            .map(|_| s.step().unwrap().actions().concat())
-            .collect::<Vec<_>>()
-            .concat()
-    };
+    let run = |dir: &std::path::Path| stream_actions(dir, 8, cfg.stream.num_slots + 2).concat();
     let (z, c, r) = (run(&zeroed), run(&concat), run(&dir));
     assert_eq!(z, c, "γ = β = 0 must leave every norm as it is");
     let moved = r

@@ -217,29 +217,36 @@ struct LingbotConfig {
     #[serde(default)]
     chunk_causal: Option<bool>,
     // Training, loading and runtime settings: nothing here changes the arithmetic.
-    #[serde(flatten)]
-    _ignored: Ignored,
-}
-
-/// [`LingbotConfig`]'s accepted-and-ignored fields.
-#[derive(Deserialize, Default)]
-#[allow(dead_code)]
-struct Ignored {
-    n_obs_steps: Option<serde::de::IgnoredAny>,
-    n_action_steps: Option<serde::de::IgnoredAny>,
-    use_cache: Option<serde::de::IgnoredAny>,
-    attention_implementation: Option<serde::de::IgnoredAny>,
-    freeze_vision_encoder: Option<serde::de::IgnoredAny>,
-    train_expert_only: Option<serde::de::IgnoredAny>,
-    train_state_proj: Option<serde::de::IgnoredAny>,
-    normalization_mapping: Option<serde::de::IgnoredAny>,
-    vocab_size: Option<serde::de::IgnoredAny>,
-    use_lm_head: Option<serde::de::IgnoredAny>,
-    expert_vision_type: Option<serde::de::IgnoredAny>,
-    align_params: Option<serde::de::IgnoredAny>,
-    loss_type: Option<serde::de::IgnoredAny>,
-    device: Option<serde::de::IgnoredAny>,
-    use_amp: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "n_obs_steps")]
+    _n_obs_steps: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "n_action_steps")]
+    _n_action_steps: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "use_cache")]
+    _use_cache: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "attention_implementation")]
+    _attention_implementation: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "freeze_vision_encoder")]
+    _freeze_vision_encoder: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "train_expert_only")]
+    _train_expert_only: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "train_state_proj")]
+    _train_state_proj: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "normalization_mapping")]
+    _normalization_mapping: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "vocab_size")]
+    _vocab_size: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "use_lm_head")]
+    _use_lm_head: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "expert_vision_type")]
+    _expert_vision_type: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "align_params")]
+    _align_params: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "loss_type")]
+    _loss_type: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "device")]
+    _device: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "use_amp")]
+    _use_amp: Option<serde::de::IgnoredAny>,
 }
 
 /// Where the Qwen2.5-VL directory `tokenizer_path` names is: inside the checkpoint when

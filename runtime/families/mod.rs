@@ -208,3 +208,16 @@ fn canonical(text: &str) -> Result<(PolicyConfig, Option<PromptInfo>, Layout)> {
     of(c.family).check(&c)?;
     Ok((c, None, Layout::Canonical))
 }
+
+#[cfg(test)]
+mod tests {
+    /// `of` and `ALL` agree: each module is the one its family names, every family once.
+    #[test]
+    fn every_module_is_its_familys() {
+        let mut seen = std::collections::BTreeSet::new();
+        for m in super::ALL {
+            assert_eq!(super::of(m.family()).name(), m.name());
+            assert!(seen.insert(m.name()), "{} listed twice", m.name());
+        }
+    }
+}
