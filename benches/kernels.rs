@@ -9,7 +9,7 @@ use criterion::{Criterion, SamplingMode, Throughput};
 use flashvla::check::{
     attention_case, flow_case, gather_case, linear_case, linear_case_in, measure_roofline,
     norm_case, patch_embed_case, pixel_shuffle_case, prefix_attention_shape, rope_case,
-    streaming_attention_shape, time_embedding_case, Case, FmaProbe, Roofline,
+    streaming_attention_shape, time_embedding_case, Case, FmaProbe, Roofline, RopeShape,
 };
 use flashvla::kernels::linear::{Epilogue, LinearPath};
 use flashvla::kernels::norm::{NormKind, WeightMode};
@@ -226,8 +226,36 @@ fn cases(gpu: &Gpu, full: bool) -> Vec<Case> {
         )
         .unwrap(),
     );
-    v.push(rope_case(gpu, 40, 15, 5, 64, 100_000.0, 1, 15).unwrap());
-    v.push(rope_case(gpu, 256, 8, 1, 256, 10_000.0, 1, 16).unwrap());
+    v.push(
+        rope_case(
+            gpu,
+            RopeShape {
+                rows: 40,
+                hq: 15,
+                hkv: 5,
+                d: 64,
+                theta: 100_000.0,
+                axes: 1,
+            },
+            15,
+        )
+        .unwrap(),
+    );
+    v.push(
+        rope_case(
+            gpu,
+            RopeShape {
+                rows: 256,
+                hq: 8,
+                hkv: 1,
+                d: 256,
+                theta: 10_000.0,
+                axes: 1,
+            },
+            16,
+        )
+        .unwrap(),
+    );
     v.push(time_embedding_case(gpu, 10, 1024).unwrap());
     v.push(gather_case(gpu, 256, 8192, 2048, DType::Bf16, 17).unwrap());
     v.push(patch_embed_case(gpu, 224, 14, 1152, 18).unwrap());

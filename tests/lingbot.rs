@@ -162,13 +162,26 @@ fn lingbot_bf16_matches_the_reference_bf16_run() {
 /// FlashVLA's stream on LingBot (N = 3 slots of C = 4 behind the state token) against the
 /// reference's tick: every tick's velocity over the real slots and every popped chunk.
 fn check_lingbot_stream(policy: &Policy) {
-    let d = fixture("lingbot_flashvla_tiny");
+    check_lingbot_stream_of(policy, "lingbot_flashvla_tiny", 1e-4);
+}
+
+fn check_lingbot_stream_of(policy: &Policy, name: &str, tol: f32) {
+    let d = fixture(name);
     let cfg = policy.config();
     assert!(cfg.streaming && cfg.suffix_state);
     assert_eq!((cfg.stream.num_slots, cfg.stream.chunk_size), (3, 4));
     let inp = load(d.join("inputs.safetensors"));
     let (obs, noise0) = observation(&inp, cfg.state_dim);
-    check_stream_of(policy, &d, &obs, &noise0, 1e-4);
+    check_stream_of(policy, &d, &obs, &noise0, tol);
+}
+
+/// bf16 weights against the reference's bf16 stream (its slot times exact fractions, as
+/// flashvla's stream defines them; f32 against bf16 activations leaves ~2e-2).
+#[test]
+fn lingbot_flashvla_bf16_streams_as_the_reference_bf16_tick() {
+    let d = fixture("lingbot_flashvla_tiny_bf16");
+    let p = Policy::load_on(common::gpu(), d).unwrap();
+    check_lingbot_stream_of(&p, "lingbot_flashvla_tiny_bf16", 5e-2);
 }
 
 #[test]

@@ -4,7 +4,8 @@
     ~/lingbot-ref/bin/python tools/make_lingbot_fixtures.py [lingbot_tiny] [lingbot_flashvla]
 
 Jobs: `lingbot_tiny` writes lingbot_tiny/ and lingbot_tiny_bf16/ (isolated decoding),
-`lingbot_flashvla` writes lingbot_flashvla_tiny/ (FlashVLA streaming); all by default. The venv is transformers 4.51.3 (the version LingBot vendors) over flashvla-dev's torch, as
+`lingbot_flashvla` writes lingbot_flashvla_tiny/ and lingbot_flashvla_tiny_bf16/ (FlashVLA
+streaming); all by default. The venv is transformers 4.51.3 (the version LingBot vendors) over flashvla-dev's torch, as
 tools/make_qwen_tower_fixture.py describes. Fixed seeds; CI does not run this, the Rust tests
 read the committed files. The script asserts its sanity checks (below) before writing.
 
@@ -88,6 +89,25 @@ isolated decoding of noise0 on t = 1, 2/3, 1/3 (2.4e-7), while slot 1 (1.9e-1) a
 chunk (9.2e-2) differ from their isolated counterparts; junk in padded slots changes nothing (0);
 changing fresh[3] or fresh[1] leaves every popped chunk bit-identical (fresh[1] moves v by 0.88),
 changing noise0 moves the later chunk (6.8e-2); a new state moves the chunks (4.8e-2).
+
+## tests/fixtures/lingbot/lingbot_flashvla_tiny_bf16/ (job `lingbot_flashvla`)
+
+The same checkpoint (seed 2030, the same weights) with `model.safetensors` in bf16 as
+lingbot_tiny_bf16 stores it (the policy `.to(bf16)`), the same config.json and side files
+(`qwen2_5_vl/config.json` says `torch_dtype` bfloat16, `flashvla_reference.json` dtype bfloat16
+plus `stream.time_dtype` / `stream.precision`), the same `inputs.safetensors` and `noise.fresh`.
+The stream runs the policy in bf16 as lingbot_tiny_bf16's isolated run does (weights and
+activations bf16, q/k/v upcast to f32 for RoPE and attention, the prefix K/V f32, norms
+normalising in f32, FiLM in f32, ...) EXCEPT the time values, which flashvla defines as fixed
+fractions, not accumulated bf16 steps: the slot times t (1/N, 2/N, ..., the cold-start ones, 1.0)
+and the step 1/N are exact f32 values; the sinusoidal embedding is computed from the f32 t and
+then cast to bf16 (as LingBot casts it); x stays f32 between ticks (cast to bf16 at
+action_in_proj; fresh noise is bf16-exact anyway) and the update is x ← x − f32(v)/N. Outputs as
+lingbot_flashvla_tiny's, f32: `tick.{k}.v` the f32 values of the bf16 velocities, `tick.{k}.action`
+the f32 x after the update (not rounded to bf16). Against the f32 stream (printed): max |Δv| per
+tick 1.5e-2, 1.7e-2, 1.9e-2, 1.8e-2 (mean ≈ 4e-3), max |Δaction| 5.7e-3 (tick 2), 5.3e-3 (tick 3),
+asserted < 5e-2 and < 2e-2; tick 0's slot 0 equals the isolated bf16 C-token pass at t = 1, and the
+first chunk the isolated bf16 decoding of noise0 on the f32 schedule (0, asserted < 1e-2).
 
 ## Sanity checks of lingbot_tiny (asserted; the numbers are printed)
 
@@ -497,13 +517,14 @@ def stream_mask(prefix_pad, n, c, real):
 
 def stream_velocity(policy, prefix, state, x, t_tok, n, real):
     """One expert pass over [state token ; N·C buffer tokens], per-token time; returns v
-    [N·C, max_action_dim] (the buffer rows only)."""
+    [N·C, max_action_dim] (the buffer rows only) in the policy's dtype. x and state are cast to
+    the policy's dtype; the time embedding is computed from the f32 t_tok and then cast."""
     m = policy.model
     w = m.action_in_proj.out_features
-    emb = torch.stack([ref.sinusoidal(t, w) for t in t_tok]).to(policy.dtype)  # [N·C, W], each token its t
-    act = m.action_in_proj(x)
+    emb = torch.stack([ref.sinusoidal(t, w) for t in t_tok]).to(policy.dtype)  # [N·C, W], each token its f32 t
+    act = m.action_in_proj(x.to(policy.dtype))
     fused = m.action_time_mlp_out(F.silu(m.action_time_mlp_in(torch.cat([act, emb], -1))))
-    suffix = torch.cat([m.state_proj(state)[None], fused])
+    suffix = torch.cat([m.state_proj(state.to(policy.dtype))[None], fused])
     cond = torch.cat([emb[:1], emb])  # the state token is conditioned on slot 0's t
     pos = prefix["pad"].long().sum() + torch.arange(suffix.shape[0])  # state at P_valid, token i at P_valid + 1 + i
     mask = stream_mask(prefix["pad"], n, x.shape[0] // n, real)
@@ -514,7 +535,8 @@ def stream_velocity(policy, prefix, state, x, t_tok, n, real):
 @torch.no_grad()
 def stream(policy, prefix, state, noise0, fresh, n):
     """`len(fresh)` ticks from a reset whose slot 0 holds `noise0`, as tools/make_lerobot_fixtures.py's
-    `_stream`. Returns every tick's v and the popped chunks (None while cold)."""
+    `_stream`. Returns every tick's v (f32) and the popped chunks (None while cold). x stays f32
+    between ticks and the update is x − v/N with v cast to f32, whatever the policy's dtype."""
     c, a = noise0.shape
     x = torch.zeros(n * c, a)
     x[:c] = noise0
@@ -522,7 +544,7 @@ def stream(policy, prefix, state, noise0, fresh, n):
     for k in range(fresh.shape[0]):
         t_slot, real = stream_times(k, n)
         t_tok = torch.tensor([t_slot[i // c] for i in range(n * c)], dtype=torch.float32)
-        v = stream_velocity(policy, prefix, state, x, t_tok, n, real)
+        v = stream_velocity(policy, prefix, state, x, t_tok, n, real).float()
         vs.append(v.clone())
         x = x - v / n
         if real < n:
@@ -547,9 +569,9 @@ def flashvla_config():
     return c
 
 
-def flashvla_reference_json(ticks):
+def flashvla_reference_json(ticks, dtype="float32"):
     n, c = FV_SLOTS, FV_CHUNK
-    r = reference_json("float32")
+    r = reference_json(dtype)
     r["chunk"] = c
     r["suffix_len"] = 1 + n * c
     r["suffix"] = "[state token ; N*C buffer tokens, chunk-wise causal over the real slots]"
@@ -564,7 +586,33 @@ def flashvla_reference_json(ticks):
                   "steady: pop slot 0, shift left, last slot <- fresh[k]",
         "chunks_from_tick": n - 1,
     }
+    if dtype != "float32":
+        r["stream"]["time_dtype"] = "float32"
+        r["stream"]["precision"] = (
+            "policy in " + dtype + " (weights, activations; q/k/v f32 for RoPE and attention, norms normalise "
+            "in f32); slot times t and the step 1/N exact f32, the time embedding computed from the f32 t then "
+            "cast to " + dtype + "; x kept f32 between ticks (cast to " + dtype + " at action_in_proj), "
+            "x -= float32(v)/N")
     return r
+
+
+def write_stream(d, policy, dtype, job, inputs, fresh, vs, chunks, ticks):
+    n, c = FV_SLOTS, FV_CHUNK
+    popped = [k for k, ch in enumerate(chunks) if ch is not None]
+    write_checkpoint(d, policy, dtype, flashvla_config(), flashvla_reference_json(ticks, dtype))
+    save_file(inputs, os.path.join(d, "inputs.safetensors"))
+    out = {"noise.fresh": fresh.contiguous()}
+    for k, v in enumerate(vs):
+        out[f"tick.{k}.v"] = v.float().contiguous()
+    for k in popped:
+        out[f"tick.{k}.action"] = chunks[k][:, :ACTION_DIM].float().contiguous()
+    meta = {"generator": "tools/make_lingbot_fixtures.py", "job": job,
+            "reference": "tools/lingbot_reference.py", "source": SOURCE, "transformers": transformers.__version__,
+            "torch": torch.__version__, "dtype": dtype, "slots": str(n), "chunk": str(c), "ticks": str(ticks)}
+    if dtype != "float32":
+        meta["time_dtype"] = "float32"
+    save_file(out, os.path.join(d, "outputs.safetensors"), metadata=meta)
+    print(f"wrote {d}: {listing(d)}; {ticks} ticks, chunks at {popped}")
 
 
 def lingbot_flashvla():
@@ -580,12 +628,12 @@ def lingbot_flashvla():
     fresh = bf16_exact(torch.randn((ticks, c, MAX_DIM), generator=gen))
     inputs["noise"] = noise0
 
-    def prefix_of(inp):
+    def prefix_of(pol, inp):
         pv = torch.stack([ref.patchify(inp[f"image.{v}"], VISION) for v in ref.VIEWS])
         with torch.no_grad():
-            return ref.prefix_pass(policy, pv, inp["image_mask"], inp["prompt.ids"], inp["prompt.mask"])
+            return ref.prefix_pass(pol, pv.to(pol.dtype), inp["image_mask"], inp["prompt.ids"], inp["prompt.mask"])
 
-    prefix = prefix_of(inputs)
+    prefix = prefix_of(policy, inputs)
     vs, chunks = stream(policy, prefix, inputs["state"], noise0, fresh, n)
     popped = [k for k, ch in enumerate(chunks) if ch is not None]
     assert popped == list(range(n - 1, ticks))
@@ -624,16 +672,18 @@ def lingbot_flashvla():
     # Every chunk runs through t = 1, (N−1)/N, …, 1/N. The first one (noise0, slot 0 throughout)
     # sees no other slot: it is isolated decoding of noise0 on that schedule (x −= v/N). The
     # second (fresh[0]) saw slot 0 on the way: it is not isolated decoding of fresh[0].
-    def isolated(noise):
+    def isolated(pol, pre, noise):
+        """x f32 between steps, the pass in the policy's dtype at the f32 t, x −= f32(v)/N."""
         xi = noise.clone()
         with torch.no_grad():
             for i in range(n):
-                v_iso, _ = ref.velocity(policy, prefix, inputs["state"], xi, torch.tensor((n - i) / n, dtype=torch.float32))
-                xi = xi - v_iso / n
+                v_iso, _ = ref.velocity(pol, pre, inputs["state"].to(pol.dtype), xi.to(pol.dtype),
+                                        torch.tensor((n - i) / n, dtype=torch.float32))
+                xi = xi - v_iso.float() / n
         return xi
 
-    d_first = (isolated(noise0)[:, :ACTION_DIM] - chunks[n - 1][:, :ACTION_DIM]).abs().max().item()
-    d_second = (isolated(fresh[0])[:, :ACTION_DIM] - chunks[n][:, :ACTION_DIM]).abs().max().item()
+    d_first = (isolated(policy, prefix, noise0)[:, :ACTION_DIM] - chunks[n - 1][:, :ACTION_DIM]).abs().max().item()
+    d_second = (isolated(policy, prefix, fresh[0])[:, :ACTION_DIM] - chunks[n][:, :ACTION_DIM]).abs().max().item()
     print(f"first chunk vs isolated {n}-step decoding of noise0: max |Δ| {d_first:.3e}; second chunk vs "
           f"isolated decoding of fresh[0]: max |Δ| {d_second:.3e} (it saw slot 0)")
     assert d_first < 1e-5 and d_second > 1e-3
@@ -672,19 +722,39 @@ def lingbot_flashvla():
     print(f"state changed: popped chunks max |Δ| {d_state:.3e}")
     assert d_state > 1e-3
 
-    d = os.path.join(OUT, "lingbot_flashvla_tiny")
-    write_checkpoint(d, policy, "float32", flashvla_config(), flashvla_reference_json(ticks))
-    save_file(inputs, os.path.join(d, "inputs.safetensors"))
-    out = {"noise.fresh": fresh.contiguous()}
-    for k, v in enumerate(vs):
-        out[f"tick.{k}.v"] = v.contiguous()
-    for k in popped:
-        out[f"tick.{k}.action"] = chunks[k][:, :ACTION_DIM].contiguous()
-    meta = {"generator": "tools/make_lingbot_fixtures.py", "job": "lingbot_flashvla",
-            "reference": "tools/lingbot_reference.py", "source": SOURCE, "transformers": transformers.__version__,
-            "torch": torch.__version__, "dtype": "float32", "slots": str(n), "chunk": str(c), "ticks": str(ticks)}
-    save_file(out, os.path.join(d, "outputs.safetensors"), metadata=meta)
-    print(f"wrote {d}: {listing(d)}; {ticks} ticks, chunks at {popped}")
+    # The bf16 stream: the same policy `.to(bf16)` as lingbot_tiny_bf16's, the same inputs and
+    # fresh noise, but the slot times and 1/N exact f32 and x f32 between ticks (see the docstring).
+    policy16 = copy.deepcopy(policy).to(torch.bfloat16)
+    prefix16 = prefix_of(policy16, inputs)
+    vs16, chunks16 = stream(policy16, prefix16, inputs["state"], noise0, fresh, n)
+    assert [k for k, ch in enumerate(chunks16) if ch is not None] == popped
+    assert all(torch.isfinite(v).all() for v in vs16)
+    worst_v16 = worst_a16 = 0.0
+    for k in range(ticks):
+        dv = (vs16[k] - vs[k]).abs()
+        line = f"bf16 stream vs f32, tick {k}: max |Δv| {dv.max().item():.3e} (mean {dv.mean().item():.3e})"
+        worst_v16 = max(worst_v16, dv.max().item())
+        if chunks[k] is not None:
+            da = (chunks16[k][:, :ACTION_DIM] - chunks[k][:, :ACTION_DIM]).abs()
+            line += f", max |Δaction| {da.max().item():.3e} (mean {da.mean().item():.3e})"
+            worst_a16 = max(worst_a16, da.max().item())
+        print(line)
+    assert worst_v16 < 5e-2 and worst_a16 < 2e-2
+    # As in f32: tick 0's slot 0 (t = 1) is the isolated bf16 C-token pass, and the first chunk the
+    # isolated bf16 decoding of noise0 on the same f32 schedule (x f32 between steps).
+    with torch.no_grad():
+        v_iso16, _ = ref.velocity(policy16, prefix16, inputs["state"].to(torch.bfloat16), noise0.to(torch.bfloat16),
+                                  torch.tensor(stream_times(0, n)[0][0], dtype=torch.float32))
+    d_slot16 = (vs16[0][:c] - v_iso16.float()).abs().max().item()
+    d_first16 = (isolated(policy16, prefix16, noise0)[:, :ACTION_DIM] - chunks16[n - 1][:, :ACTION_DIM]).abs().max().item()
+    print(f"bf16: tick 0 slot 0 vs the isolated bf16 C-token pass: max |Δv| {d_slot16:.3e}; first chunk vs "
+          f"isolated bf16 decoding of noise0: max |Δ| {d_first16:.3e}")
+    assert d_slot16 < 1e-2 and d_first16 < 1e-2
+
+    write_stream(os.path.join(OUT, "lingbot_flashvla_tiny"), policy, "float32", "lingbot_flashvla",
+                 inputs, fresh, vs, chunks, ticks)
+    write_stream(os.path.join(OUT, "lingbot_flashvla_tiny_bf16"), policy16, "bfloat16", "lingbot_flashvla",
+                 inputs, fresh, vs16, chunks16, ticks)
 
 
 JOBS = {"lingbot_tiny": lingbot_tiny, "lingbot_flashvla": lingbot_flashvla}

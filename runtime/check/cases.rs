@@ -235,18 +235,28 @@ fn whole_output_case(
     }
 }
 
+/// A RoPE case's shape: `rows` of a packed QKV buffer, `hq` query and `hkv` K/V heads of `d`,
+/// base `theta`, `axes` positions a row.
+#[derive(Clone, Copy, Debug)]
+pub struct RopeShape {
+    pub rows: usize,
+    pub hq: usize,
+    pub hkv: usize,
+    pub d: usize,
+    pub theta: f32,
+    pub axes: usize,
+}
+
 /// RoPE on the q|k heads of a packed QKV buffer `[rows, (hq + 2·hkv)·d]`, `axes` positions a row.
-#[allow(clippy::too_many_arguments)]
-pub fn rope_case(
-    gpu: &Gpu,
-    rows: usize,
-    hq: usize,
-    hkv: usize,
-    d: usize,
-    theta: f32,
-    axes: usize,
-    seed: u64,
-) -> Result<Case> {
+pub fn rope_case(gpu: &Gpu, shape: RopeShape, seed: u64) -> Result<Case> {
+    let RopeShape {
+        rows,
+        hq,
+        hkv,
+        d,
+        theta,
+        axes,
+    } = shape;
     let mut rng = SplitMix::new(seed);
     let stride = (hq + 2 * hkv) * d;
     let x = rng.vec(rows * stride, 1.0);

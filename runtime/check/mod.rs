@@ -230,10 +230,43 @@ pub fn check_cases(gpu: &Gpu) -> Vec<Result<Case>> {
     }
     v.extend([
         // Gemma (π0.5): 8 q + 1 kv heads of 256; SmolVLM: 15 + 5 of 64.
-        rope_case(gpu, 50, 8, 1, 256, 10_000.0, 1, 14),
-        rope_case(gpu, 40, 15, 5, 64, 100_000.0, 1, 15),
+        rope_case(
+            gpu,
+            RopeShape {
+                rows: 50,
+                hq: 8,
+                hkv: 1,
+                d: 256,
+                theta: 10_000.0,
+                axes: 1,
+            },
+            14,
+        ),
+        rope_case(
+            gpu,
+            RopeShape {
+                rows: 40,
+                hq: 15,
+                hkv: 5,
+                d: 64,
+                theta: 100_000.0,
+                axes: 1,
+            },
+            15,
+        ),
         // Qwen2.5-VL's vision RoPE: (h, w) over an 8 × 8 patch grid, 16 heads of 80.
-        rope_case(gpu, 64, 16, 16, 80, 10_000.0, 2, 16),
+        rope_case(
+            gpu,
+            RopeShape {
+                rows: 64,
+                hq: 16,
+                hkv: 16,
+                d: 80,
+                theta: 10_000.0,
+                axes: 2,
+            },
+            16,
+        ),
         time_embedding_case(gpu, 10, 1024),
         time_embedding_case(gpu, 4, 720),
         gather_case(gpu, 48, 4096, 960, DType::Bf16, 16),

@@ -474,7 +474,9 @@ pub fn expert<O: Ops>(
         o.gather(&first, state, 1.0, true, &mut rows)?;
         hs = rows;
     }
-    let row_stride = (2 * s.depth + 1) * cond.site_stride;
+    // Two sites per layer, and the final norm's where it is modulated.
+    let final_modulated = cfg.time_conditioning.final_norm_modulated();
+    let row_stride = (2 * s.depth + usize::from(final_modulated)) * cond.site_stride;
     let modulation = |site: usize| {
         cond.norm_table.map(|table| Modulation {
             table,
@@ -559,7 +561,7 @@ pub fn expert<O: Ops>(
         &hs,
         wm,
         w.expert_norm.as_ref(),
-        modulation(2 * s.depth),
+        modulation(2 * s.depth).filter(|_| final_modulated),
         s.rms_norm_eps,
     )?;
     let x = match state_row {

@@ -295,7 +295,8 @@ pub struct HostSide {
     pub embed_tokens: HostTensor,
     /// π0.5 / FlashVLA's time MLP (adaRMS and FiLM).
     pub time_mlp: Option<(Affine<HostTensor>, Affine<HostTensor>)>,
-    /// Per norm site ([`norm_sites`]), the dense layer that makes its scale/shift(/gate).
+    /// Per modulated norm site ([`norm_sites`], less an unmodulated final norm), the dense layer
+    /// that makes its scale/shift(/gate).
     pub norm_dense: Vec<Affine<HostTensor>>,
     /// SmolVLA: the time half of `action_time_mlp_in` and its bias.
     pub action_time_in: Option<Affine<HostTensor>>,
@@ -524,13 +525,11 @@ pub fn resolve<S: Store>(
         let sites = norm_sites(cfg);
         let last = sites.len() - 1;
         for (i, site) in sites.iter().enumerate() {
-            norm_dense.push(if i == last && !tc.final_norm_modulated() {
-                // An unmodulated norm: scale 0 and shift 0 leave y · (1 + 0) + 0 = y exactly.
-                Affine {
-                    weight: HostTensor::new(&[dense, w], vec![0.0; dense * w]),
-                    bias: HostTensor::new(&[dense], vec![0.0; dense]),
-                }
-            } else if tc == TimeConditioning::ConcatEmbeddingFilm {
+            // An unmodulated final norm (LingBot-VLA) has no site in the tables.
+            if i == last && !tc.final_norm_modulated() {
+                continue;
+            }
+            norm_dense.push(if tc == TimeConditioning::ConcatEmbeddingFilm {
                 let (g, b) = (
                     r.host_affine(&format!("{site}.gamma"), w, w)?,
                     r.host_affine(&format!("{site}.beta"), w, w)?,
