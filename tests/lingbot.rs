@@ -250,6 +250,15 @@ fn lingbot_configs_are_checked_field_by_field() {
     );
     let d = edited("climb", |c| c["tokenizer_path"] = "../x".into(), &[]);
     assert!(open_err(&d).contains("tokenizer_path"), "{}", open_err(&d));
+    // LingBot's own absolute path to the user's Qwen2.5-VL: its copy inside the checkpoint
+    // (same last component) is what flashvla reads.
+    let d = edited(
+        "absolute",
+        |c| c["tokenizer_path"] = "/models/qwen2_5_vl".into(),
+        &[],
+    );
+    let ck = Checkpoint::open(&d).unwrap();
+    assert_eq!(ck.config.vlm.width, 64);
     // The gated adaRMS variant.
     let d = edited("gated", |c| c["old_adanorm"] = false.into(), &[]);
     assert!(open_err(&d).contains("old_adanorm"), "{}", open_err(&d));

@@ -4,7 +4,8 @@
 //! A LingBot checkpoint is a LeRobot-style `config.json` of `type: pi0` with LingBot's own fields
 //! (`adanorm_time`, `old_adanorm`, `norm_type`, `tokenizer_path`, …) beside `model.safetensors`.
 //! LingBot reads the VLM's dims from the Qwen2.5-VL directory `tokenizer_path` names (it holds
-//! the tokenizer too) and hard-codes the expert's; a `qwen_expert_config` in the config (as
+//! the tokenizer too; flashvla looks for it inside the checkpoint, `qwen_dir`) and hard-codes
+//! the expert's; a `qwen_expert_config` in the config (as
 //! LingBot's config class names it) overrides them. Statistics come from `norm_stats.json` in the
 //! checkpoint (LingBot's `{"norm_stats": {"observation.state": …, "action": …}}`), applied as
 //! `norm_type` says.
@@ -249,14 +250,48 @@ struct LingbotConfig {
     _use_amp: Option<serde::de::IgnoredAny>,
 }
 
-/// Where the Qwen2.5-VL directory `tokenizer_path` names is: inside the checkpoint when
-/// relative, as LingBot wrote it when absolute (the user's own Qwen2.5-VL-3B-Instruct).
+/// The Qwen2.5-VL directory `tokenizer_path` names, inside the checkpoint: the path itself when
+/// it stays inside, else its last component there. LingBot writes the absolute path of the
+/// user's own Qwen2.5-VL-3B-Instruct; flashvla reads nothing outside a checkpoint, so a copy of
+/// that directory (its `config.json` and `tokenizer.json`) goes beside the weights.
 fn qwen_dir(dir: &Path, name: &str) -> Result<PathBuf> {
-    if Path::new(name).is_absolute() {
-        Ok(PathBuf::from(name))
-    } else {
-        fsio::inside(dir, name, "tokenizer_path")
+    match fsio::inside(dir, name, "tokenizer_path") {
+        Ok(d) => Ok(d),
+        Err(e) => match Path::new(name).file_name().and_then(|n| n.to_str()) {
+            Some(last) => fsio::inside(dir, last, "tokenizer_path"),
+            None => Err(e),
+        },
     }
+}
+
+/// The VLM config: `config.json` in [`qwen_dir`], or Qwen2.5-VL-3B-Instruct's own (LingBot's
+/// only VLM) when the name says so and no copy is there.
+fn qwen_config(dir: &Path, name: &str) -> Result<(Value, PathBuf, PathBuf)> {
+    let qdir = qwen_dir(dir, name)?;
+    let qpath = qdir.join("config.json");
+    if qpath.exists() {
+        return Ok((read_json(&qpath)?, qpath, qdir));
+    }
+    if name.contains("Qwen2.5-VL-3B") {
+        let v = serde_json::json!({
+            "hidden_size": 2048, "num_hidden_layers": 36, "num_attention_heads": 16,
+            "num_key_value_heads": 2, "intermediate_size": 11008, "vocab_size": QWEN_VOCAB,
+            "rms_norm_eps": 1e-6, "hidden_act": "silu",
+            "vision_config": {"depth": 32, "hidden_size": 1280, "intermediate_size": 3420,
+                "num_heads": 16, "patch_size": 14, "temporal_patch_size": 2,
+                "spatial_merge_size": 2, "window_size": 112, "out_hidden_size": 2048,
+                "fullatt_block_indexes": [7, 15, 23, 31], "hidden_act": "silu", "in_channels": 3},
+        });
+        return Ok((v, dir.join("config.json"), qdir));
+    }
+    Err(bad(
+        &dir.join("config.json"),
+        format!(
+            "tokenizer_path {name:?}: LingBot reads the VLM's dims from its Qwen2.5-VL \
+             config.json, and there is none at {}; copy that directory there",
+            qpath.display()
+        ),
+    ))
 }
 
 fn read_json(path: &Path) -> Result<Value> {
@@ -359,14 +394,7 @@ fn translate(dir: &Path, raw: &Value) -> Result<(PolicyConfig, PromptInfo)> {
             ))
         }
     };
-    let qdir = qwen_dir(dir, &c.tokenizer_path)?;
-    let qpath = qdir.join("config.json");
-    let q = read_json(&qpath).map_err(|e| {
-        bad(
-            &cfg_path,
-            format!("tokenizer_path {:?}: LingBot reads the VLM's dims from its Qwen2.5-VL config.json there ({e})", c.tokenizer_path),
-        )
-    })?;
+    let (q, qpath, qdir) = qwen_config(dir, &c.tokenizer_path)?;
     // transformers 4.51 writes the text fields at the top level; later versions nest them.
     let text = q.get("text_config").filter(|t| t.is_object()).unwrap_or(&q);
     let vlm = qwen_stack(text, &qpath)?;
