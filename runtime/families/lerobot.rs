@@ -53,11 +53,17 @@ pub(super) fn hf_field<T: serde::de::DeserializeOwned>(
 }
 
 pub(super) fn features(c: &Shared, kind: &str, path: &Path) -> Result<Vec<(String, Vec<usize>)>> {
+    features_of([c.input_features, c.output_features], kind, path)
+}
+
+/// [`features`] of a config's `input_features` and `output_features` maps.
+pub(super) fn features_of(
+    [inputs, outputs]: [&serde_json::Map<String, Value>; 2],
+    kind: &str,
+    path: &Path,
+) -> Result<Vec<(String, Vec<usize>)>> {
     let mut out = Vec::new();
-    for (key, map) in [
-        ("input_features", c.input_features),
-        ("output_features", c.output_features),
-    ] {
+    for (key, map) in [("input_features", inputs), ("output_features", outputs)] {
         for (name, spec) in map {
             let f: Feature = serde_json::from_value(spec.clone())
                 .map_err(|e| bad(path, format!("{key}.{name}: {e}")))?;
@@ -213,6 +219,30 @@ pub(super) fn assemble(
     })
 }
 
+/// The length of the first of `features` (a config's `kind` features).
+pub(super) fn first_dim(
+    features: &[(String, Vec<usize>)],
+    kind: &str,
+    path: &Path,
+) -> Result<usize> {
+    features
+        .first()
+        .and_then(|(_, s)| s.first().copied())
+        .ok_or_else(|| bad(path, format!("no {kind} feature in the config")))
+}
+
+/// FlashVLA's `cold_start_mode`.
+pub(super) fn cold_start_mode(mode: &str, path: &Path) -> Result<ColdStartHold> {
+    match mode {
+        "zero_delta" => Ok(ColdStartHold::ZeroDelta),
+        "current_state" => Ok(ColdStartHold::CurrentState),
+        other => Err(bad(
+            path,
+            format!("cold_start_mode {other:?} is not one of zero_delta, current_state"),
+        )),
+    }
+}
+
 pub(super) fn is_placeholder_camera(name: &str) -> bool {
     name.strip_prefix("observation.images.empty_camera_")
         .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()))
@@ -220,12 +250,7 @@ pub(super) fn is_placeholder_camera(name: &str) -> bool {
 
 pub(super) fn robot_side(dir: &Path, c: &Shared) -> Result<RobotSide> {
     let cfg_path = dir.join("config.json");
-    let dim = |kind: &str| -> Result<usize> {
-        features(c, kind, &cfg_path)?
-            .first()
-            .and_then(|(_, s)| s.first().copied())
-            .ok_or_else(|| bad(&cfg_path, format!("no {kind} feature in the config")))
-    };
+    let dim = |kind: &str| first_dim(&features(c, kind, &cfg_path)?, kind, &cfg_path);
     let (state_norm, action_norm) = match processor::load_lerobot(dir)? {
         Some(n) => (n.state, n.action),
         None => (NormStats::identity(), NormStats::identity()),
@@ -270,16 +295,10 @@ pub(super) fn flashvla_stream(
     }
     let need = |name: &str| bad(path, format!("type {:?} needs `{name}`", c.kind));
     let slots = c.num_buffer_slots.ok_or_else(|| need("num_buffer_slots"))?;
-    let cold = match c.cold_start_mode.ok_or_else(|| need("cold_start_mode"))? {
-        "zero_delta" => ColdStartHold::ZeroDelta,
-        "current_state" => ColdStartHold::CurrentState,
-        other => {
-            return Err(bad(
-                path,
-                format!("cold_start_mode {other:?} is not one of zero_delta, current_state"),
-            ))
-        }
-    };
+    let cold = cold_start_mode(
+        c.cold_start_mode.ok_or_else(|| need("cold_start_mode"))?,
+        path,
+    )?;
     let stream = StreamConfig {
         chunk_size: c.chunk_size,
         num_slots: slots,

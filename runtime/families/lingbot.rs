@@ -10,7 +10,9 @@
 //! checkpoint (LingBot's `{"norm_stats": {"observation.state": …, "action": …}}`), applied as
 //! `norm_type` says.
 
-use super::lerobot::{bad, get_usize, hf_field, rename, typed, Feature, PromptInfo};
+use super::lerobot::{
+    bad, cold_start_mode, features_of, first_dim, get_usize, hf_field, rename, typed, PromptInfo,
+};
 use super::processor;
 use crate::config::vision::{Connector, Tower, VisionConfig};
 use crate::config::*;
@@ -425,29 +427,9 @@ fn translate(dir: &Path, raw: &Value) -> Result<(PolicyConfig, PromptInfo)> {
         ));
     }
     let vision = qwen_tower(&q["vision_config"], h, vlm.width, &qpath)?;
-    let feature = |kind: &str| -> Result<Vec<(String, Vec<usize>)>> {
-        let shared_of = |m: &serde_json::Map<String, Value>| -> Result<Vec<(String, Vec<usize>)>> {
-            let mut v = Vec::new();
-            for (name, f) in m {
-                let f: Feature = typed(f, &cfg_path)?;
-                if f.kind == kind {
-                    v.push((name.clone(), f.shape));
-                }
-            }
-            Ok(v)
-        };
-        Ok([
-            shared_of(&c.input_features)?,
-            shared_of(&c.output_features)?,
-        ]
-        .concat())
-    };
-    let dim = |kind: &str| -> Result<usize> {
-        feature(kind)?
-            .first()
-            .and_then(|(_, s)| s.first().copied())
-            .ok_or_else(|| bad(&cfg_path, format!("no {kind} feature in the config")))
-    };
+    let feature =
+        |kind: &str| features_of([&c.input_features, &c.output_features], kind, &cfg_path);
+    let dim = |kind: &str| first_dim(&feature(kind)?, kind, &cfg_path);
     let action_dim = dim("ACTION")?;
     if let Some(a) = c.action_dim.filter(|&a| a != action_dim) {
         return Err(bad(
@@ -543,16 +525,11 @@ fn stream(c: &LingbotConfig, path: &Path) -> Result<(bool, StreamConfig, ColdSta
         };
         return Ok((false, stock, ColdStartHold::ZeroDelta));
     };
-    let cold = match c.cold_start_mode.as_deref() {
-        Some("zero_delta") => ColdStartHold::ZeroDelta,
-        Some("current_state") => ColdStartHold::CurrentState,
-        other => {
-            return Err(bad(
-                path,
-                format!("cold_start_mode {other:?} is not one of zero_delta, current_state"),
-            ))
-        }
-    };
+    let mode = c.cold_start_mode.as_deref();
+    let cold = cold_start_mode(
+        mode.ok_or_else(|| bad(path, "num_buffer_slots needs `cold_start_mode`"))?,
+        path,
+    )?;
     let s = StreamConfig {
         chunk_size: c.chunk_size,
         num_slots: n,

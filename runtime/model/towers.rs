@@ -1,7 +1,7 @@
 //! The vision towers on one model-ready image, written against [`Ops`] like the rest of the
 //! forward pass ([`super::forward`]): SigLIP (SmolVLA, π0.5) and Qwen2.5-VL (LingBot-VLA).
 
-use super::ops::{linear_new, Attention, Linear, Norm, Ops, Stage, View};
+use super::ops::{linear_new, Attention, Linear, Norm, Ops, Shaped, Stage, View};
 use super::windows::WindowLayout;
 use crate::config::vision::{Connector, Tower, VisionConfig};
 use crate::error::Result;
@@ -69,20 +69,7 @@ fn siglip<O: Ops>(
             3 * d,
         )?;
         let mut attn = o.zeros(&[n, d])?;
-        let view = |offset| View {
-            tensor: &qkv,
-            offset,
-            stride: 3 * d,
-        };
-        let a = Attention {
-            q: view(0),
-            prefix_k: Some(view(d)),
-            prefix_v: Some(view(2 * d)),
-            suffix_k: None,
-            suffix_v: None,
-            shape,
-        };
-        o.attention(a, &mut attn)?;
+        o.attention(packed_attention(&qkv, d, shape), &mut attn)?;
         let out = Linear::new(&attn, &l.out.weight, Some(&l.out.bias), Epilogue::Residual);
         o.linear(out, &mut h)?;
         let x = layer_norm(o, &h, &l.norm2)?;
@@ -117,30 +104,27 @@ fn siglip<O: Ops>(
     }
 }
 
-/// `x [rows, 3·D]` packed Q|K|V rows as attention operands: head `h` of Q at `h·head_dim`, of K
-/// at `D + h·head_dim`, of V at `2D + …`.
-fn packed_attention<'a, O: Ops>(
-    qkv: &'a O::T,
+/// Self-attention over packed Q|K|V rows `[rows, 3·D]` (head `h` of Q at `h·head_dim`, of K at
+/// `D + h·head_dim`, of V at `2D + …`): the keys are the prefix's where the queries are
+/// (SigLIP), else the suffix's (Qwen's windows).
+fn packed_attention<O: Ops>(
+    qkv: &O::T,
     d: usize,
     shape: crate::kernels::attention::AttentionShape,
-    prefix: bool,
-) -> Attention<'a, O> {
+) -> Attention<'_, O> {
     let view = |offset| View {
         tensor: qkv,
         offset,
         stride: 3 * d,
     };
-    let (kv, skv) = if prefix {
-        ((Some(view(d)), Some(view(2 * d))), (None, None))
-    } else {
-        ((None, None), (Some(view(d)), Some(view(2 * d))))
-    };
+    let (k, v) = (Some(view(d)), Some(view(2 * d)));
+    let prefix = shape.queries_are_prefix;
     Attention {
         q: view(0),
-        prefix_k: kv.0,
-        prefix_v: kv.1,
-        suffix_k: skv.0,
-        suffix_v: skv.1,
+        prefix_k: if prefix { k } else { None },
+        prefix_v: if prefix { v } else { None },
+        suffix_k: if prefix { None } else { k },
+        suffix_v: if prefix { None } else { v },
         shape,
     }
 }
@@ -172,7 +156,7 @@ fn qwen<O: Ops>(
         .iter()
         .map(|&[y, x]| y * g as u32 + x)
         .collect();
-    let mut rows = o.zeros(&[n, cols_of(cfg)])?;
+    let mut rows = o.zeros(&[n, cols.cols()])?;
     let order = o.indices(&order)?;
     o.gather(&order, &cols, 1.0, false, &mut rows)?;
     let mut h = linear_new(o, Linear::new(&rows, &w.patch, None, Epilogue::None), d)?;
@@ -205,7 +189,7 @@ fn qwen<O: Ops>(
             windowed
         };
         let mut attn = o.zeros(&[n, d])?;
-        o.attention(packed_attention(&qkv, d, shape, false), &mut attn)?;
+        o.attention(packed_attention(&qkv, d, shape), &mut attn)?;
         let proj = Linear::new(
             &attn,
             &l.proj.weight,
@@ -245,9 +229,4 @@ fn qwen<O: Ops>(
     let mut out = o.zeros(&[units, out_dim])?;
     o.gather(&restore, &tokens, 1.0, false, &mut out)?;
     Ok(out)
-}
-
-/// Values per im2col row: `3·p·p`.
-fn cols_of(cfg: &VisionConfig) -> usize {
-    3 * cfg.patch_size * cfg.patch_size
 }
